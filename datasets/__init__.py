@@ -1,0 +1,1 @@
+"""Frames, sequences, readers for recorded formats, synthetic worlds and corruptions."""

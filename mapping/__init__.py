@@ -1,0 +1,1 @@
+"""Dempster-Shafer math, voxel maps and map metrics."""

@@ -1,0 +1,1 @@
+"""Evidential segmenters, α-Nets, discounting, losses, calibration and training."""

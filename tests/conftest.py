@@ -1,0 +1,34 @@
+"""Shared fixtures: the real data in ../shared (overridable by EVMAP_SHARED_DATA)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path:
+    """``../shared/data`` beside the repository, or ``$EVMAP_SHARED_DATA``."""
+    env = os.environ.get("EVMAP_SHARED_DATA")
+    return Path(env) if env else REPO_ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    path = shared_data_dir()
+    if not path.is_dir():
+        pytest.skip(f"real data folder {path} is absent (set EVMAP_SHARED_DATA)")
+    return path
+
+
+@pytest.fixture(params=["numpy", "torch"])
+def backend(request):
+    """Convert float64 numpy arrays to the backend under test, and back."""
+    if request.param == "numpy":
+        return (lambda x: x), (lambda x: x)
+    import torch
+
+    return (lambda x: torch.as_tensor(x)), (lambda x: x.detach().numpy())

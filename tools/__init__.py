@@ -1,0 +1,1 @@
+"""The application layer: CLI, pipeline, config and rerun logging."""
