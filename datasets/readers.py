@@ -1,0 +1,11 @@
+"""Imports every reader and generator so that they register themselves."""
+
+from . import (  # noqa: F401
+    replica,
+    semantickitti,
+    sevenscenes,
+    synthetic_paper,
+    synthetic_room,
+    synthetic_street,
+    tum,
+)
