@@ -30,6 +30,7 @@ CLASS_NAMES: tuple[str, ...] = (
 #: Mean remission per class.
 REMISSION = np.array([0.25, 0.35, 0.45, 0.6, 0.3, 0.4, 0.2, 0.55])
 SENSOR_HEIGHT_M = 1.73
+TILE_M = 10.0
 
 
 def beam_directions(n_beams: int, azimuth_steps: int) -> npt.NDArray[np.float64]:
@@ -95,12 +96,18 @@ class StreetLidarDataset(BaseSequence):
         rng = np.random.default_rng(self.seed)
         x0, x1 = -self.max_range_m - 20, self.n_frames * self.speed + self.max_range_m + 20
         s = LabelledScene()
-        s.add_box((x0, -4.0, -0.2), (x1, 4.0, 0.0), 0, "road")
+
+        def strip(y0: float, y1: float, top: float, label: int, name: str) -> None:
+            # Long surfaces are tiled: float32 ray/triangle tests lose precision on huge triangles
+            for xa in np.arange(x0, x1, TILE_M):
+                s.add_box(
+                    (xa, min(y0, y1), -0.2), (min(xa + TILE_M, x1), max(y0, y1), top), label, name
+                )
+
+        strip(-4.0, 4.0, 0.0, 0, "road")
         for side in (-1, 1):
-            y_in, y_out = sorted((side * 4.0, side * 7.0))
-            s.add_box((x0, y_in, -0.2), (x1, y_out, 0.15), 1, "sidewalk")
-            y_in, y_out = sorted((side * 7.0, side * 12.0))
-            s.add_box((x0, y_in, -0.2), (x1, y_out, 0.05), 6, "terrain")
+            strip(side * 4.0, side * 7.0, 0.15, 1, "sidewalk")
+            strip(side * 7.0, side * 12.0, 0.05, 6, "terrain")
             x = x0
             while x < x1:  # buildings with gaps
                 length = rng.uniform(8, 25)

@@ -1,0 +1,90 @@
+"""Back-projection of depth images and LiDAR scans into world coordinates."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+
+@dataclass(frozen=True)
+class BackProjection:
+    """World points of one frame and where they came from.
+
+    Attributes:
+        points_world: ``(N, 3)`` float32, metres.
+        pixel_index: flat index into the source grid ``(N,)`` int64 (``v * W + u`` for images,
+            the point index for scans), to gather per-pixel values (``bpa.reshape(-1, K+1)[idx]``).
+        colors: ``(N, 3)`` uint8 or None.
+        n_invalid: samples dropped for invalid (0, NaN, inf, negative) depth.
+        n_out_of_range: valid samples dropped by ``min_depth_m`` / ``max_depth_m``.
+    """
+
+    points_world: npt.NDArray[np.float32]
+    pixel_index: npt.NDArray[np.int64]
+    colors: npt.NDArray[np.uint8] | None
+    n_invalid: int
+    n_out_of_range: int
+
+
+def backproject_depth(
+    depth_m: npt.ArrayLike,
+    K: npt.ArrayLike,
+    world_from_camera: npt.ArrayLike,
+    rgb: npt.ArrayLike | None = None,
+    stride: int = 1,
+    min_depth_m: float = 0.1,
+    max_depth_m: float = 10.0,
+) -> BackProjection:
+    """Back-project a depth image: pixel ``(u, v)`` with depth ``z`` → ``T · [z K⁻¹ (u, v, 1)ᵀ; 1]``.
+
+    Args:
+        depth_m: ``(H, W)`` metres along the optical axis; 0, NaN, inf and negative are invalid.
+        K: ``(3, 3)`` intrinsics (pixels).
+        world_from_camera: ``(4, 4)`` pose.
+        rgb: optional ``(H, W, 3)`` uint8 colours kept per point.
+        stride: use every ``stride``-th row and column.
+        min_depth_m, max_depth_m: valid depth range.
+    """
+    depth = np.asarray(depth_m, dtype=np.float32)
+    K = np.asarray(K, dtype=np.float64)
+    T = np.asarray(world_from_camera, dtype=np.float64)
+    h, w = depth.shape
+    v, u = np.mgrid[0:h:stride, 0:w:stride]
+    z = depth[v, u]
+    valid = np.isfinite(z) & (z > 0)
+    in_range = valid & (z >= min_depth_m) & (z <= max_depth_m)
+    u, v, z = u[in_range], v[in_range], z[in_range].astype(np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    cam = np.stack([x, y, z], axis=1)
+    world = cam @ T[:3, :3].T + T[:3, 3]
+    idx = (v * w + u).astype(np.int64)
+    colors = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)[idx] if rgb is not None else None
+    return BackProjection(
+        world.astype(np.float32),
+        idx,
+        colors,
+        n_invalid=int((~valid).sum()),
+        n_out_of_range=int((valid & ~in_range).sum()),
+    )
+
+
+def transform_points(
+    points: npt.ArrayLike,
+    world_from_sensor: npt.ArrayLike,
+    min_range_m: float = 0.0,
+    max_range_m: float = np.inf,
+) -> BackProjection:
+    """LiDAR points ``(N, 3)`` (sensor frame) → world, dropping non-finite and out-of-range points."""
+    p = np.asarray(points, dtype=np.float64)
+    T = np.asarray(world_from_sensor, dtype=np.float64)
+    finite = np.isfinite(p).all(axis=1)
+    r = np.linalg.norm(np.where(finite[:, None], p, 0), axis=1)
+    keep = finite & (r >= min_range_m) & (r <= max_range_m)
+    idx = np.flatnonzero(keep).astype(np.int64)
+    world = p[idx] @ T[:3, :3].T + T[:3, 3]
+    return BackProjection(
+        world.astype(np.float32), idx, None, int((~finite).sum()), int((finite & ~keep).sum())
+    )
