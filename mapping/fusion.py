@@ -1,0 +1,124 @@
+"""Fusion rules: each encodes one observation as an additive state vector and decodes fused sums.
+
+All rules share the map's engine (encode → scatter-add → decode), so a map's whole state is a sum:
+fusion order does not matter and maps of the same place merge by adding their states.
+
+- ``dempster`` (default): Dempster's rule in its exact additive form (see ``mapping.ds``); state
+  ``[a_1..a_K, log u]`` (K+1); decodes masses, ignorance and the mean conflict per fusion.
+- ``cumulative``: Dirichlet evidence sum (EvSemMap / BKI without a kernel); state ``Σ e`` (K);
+  ``p = (E + 1) / (ΣE + K)``, ``u = K / (ΣE + K)``.
+- ``bayes``: sum of log-probabilities with a uniform prior (SemanticFusion / Kimera); state
+  ``Σ log p`` (K); ``p = softmax``.
+- ``vote``: argmax counts; state one-hot counts (K); ``p = counts / n``.
+
+Conflict is a Dempster–Shafer quantity and ignorance an evidential one: rules that have no such
+notion decode them as NaN rather than inventing a value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+
+from . import ds
+
+FUSION_RULES: Final[tuple[str, ...]] = ("dempster", "cumulative", "bayes", "vote")
+#: Probabilities are clamped to at least this before ``log`` in the ``bayes`` rule.
+BAYES_EPS: Final[float] = 1e-6
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """Decoded per-voxel quantities (M voxels, K classes).
+
+    Attributes:
+        probs: expected class probabilities ``(M, K)``.
+        masses: singleton belief masses ``(M, K)`` (equal to ``probs`` for non-evidential rules).
+        uncertainty: ignorance ``u = m(Θ)`` ``(M,)`` (NaN for ``bayes`` and ``vote``).
+        conflict: mean conflict per fusion ``(M,)`` (NaN for non-Dempster rules).
+        total_conflict: ``1 − Π(1 − C_i)`` ``(M,)`` (NaN for non-Dempster rules).
+        labels: argmax class ``(M,)`` int32.
+        belief: mass (or probability) of that class ``(M,)``.
+    """
+
+    probs: npt.NDArray[np.float32]
+    masses: npt.NDArray[np.float32]
+    uncertainty: npt.NDArray[np.float32]
+    conflict: npt.NDArray[np.float32]
+    total_conflict: npt.NDArray[np.float32]
+    labels: npt.NDArray[np.int32]
+    belief: npt.NDArray[np.float32]
+
+
+def state_dim(rule: str, num_classes: int) -> int:
+    """Length of a rule's additive state vector."""
+    check_rule(rule)
+    return num_classes + 1 if rule == "dempster" else num_classes
+
+
+def check_rule(rule: str) -> None:
+    """Raise ``ValueError`` for an unknown rule name."""
+    if rule not in FUSION_RULES:
+        raise ValueError(f"unknown fusion rule {rule!r}, expected one of {FUSION_RULES}")
+
+
+def encode(rule: str, bpa: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
+    """Additive state increments ``(G, D)`` float32 of ``G`` observations ``bpa (G, K+1)``."""
+    m = np.asarray(bpa, dtype=np.float32)
+    k = m.shape[-1] - 1
+    if rule == "dempster":
+        out = np.empty((m.shape[0], k + 1), dtype=np.float32)
+        out[:, :k] = ds.to_additive(m)
+        out[:, k] = ds.log_ignorance(m)
+        return out
+    if rule == "cumulative":
+        return ds.bpa_to_evidence(m).astype(np.float32)
+    if rule == "bayes":
+        return np.log(np.maximum(ds.bpa_to_probability(m), BAYES_EPS)).astype(np.float32)
+    if rule == "vote":
+        out = np.zeros((m.shape[0], k), dtype=np.float32)
+        out[np.arange(m.shape[0]), m[:, :k].argmax(axis=1)] = 1.0
+        return out
+    check_rule(rule)
+    raise AssertionError  # unreachable
+
+
+def decode(rule: str, state: npt.NDArray[np.floating], n_obs: npt.NDArray[np.integer]) -> Decoded:
+    """Decode fused states ``(M, D)`` with their observation counts ``(M,)``."""
+    s = np.asarray(state, dtype=np.float32)
+    m_count = s.shape[0]
+    nan = np.full(m_count, np.nan, dtype=np.float32)
+    if rule == "dempster":
+        k = s.shape[1] - 1
+        a = s[:, :k]
+        m = ds.from_additive(a)
+        masses, u = m[:, :k], m[:, k]
+        probs = masses + u[:, None] / k
+        mean_c, total_c = ds.fused_conflict(a, s[:, k], np.asarray(n_obs, dtype=np.float32))
+        conflict, total = mean_c.astype(np.float32), total_c.astype(np.float32)
+    elif rule == "cumulative":
+        k = s.shape[1]
+        strength = s.sum(axis=1, keepdims=True) + k
+        masses = s / strength
+        probs = (s + 1) / strength
+        u = (k / strength[:, 0]).astype(np.float32)
+        conflict = total = nan
+    elif rule == "bayes":
+        z = s - s.max(axis=1, keepdims=True)
+        e = np.exp(z)
+        probs = masses = e / e.sum(axis=1, keepdims=True)
+        u = conflict = total = nan
+    elif rule == "vote":
+        n = np.maximum(s.sum(axis=1, keepdims=True), 1)
+        probs = masses = s / n
+        u = conflict = total = nan
+    else:
+        check_rule(rule)
+        raise AssertionError
+    labels = masses.argmax(axis=1).astype(np.int32) if m_count else np.zeros(0, np.int32)
+    belief = masses[np.arange(m_count), labels] if m_count else np.zeros(0, np.float32)
+    f32 = lambda x: np.asarray(x, dtype=np.float32)  # noqa: E731
+    return Decoded(f32(probs), f32(masses), f32(u), f32(conflict), f32(total), labels, f32(belief))

@@ -1,0 +1,119 @@
+"""Durable file output: atomic writes, checksummed ``.npz`` archives, binary PLY point clouds."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+
+class MapFileError(ValueError):
+    """A map or checkpoint file is missing, corrupt, of the wrong version or the wrong kind."""
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
+    """Open a temporary file beside ``path``; on success fsync it and rename it over ``path``.
+
+    A crash at any point leaves either the old file or the complete new one, never a partial file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        with contextlib.suppress(OSError):  # make the rename itself durable
+            dir_fd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dir_fd)
+            finally:
+                os.close(dir_fd)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def arrays_checksum(arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 over names, dtypes, shapes and bytes of the arrays (sorted by name)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write arrays to ``path`` (``.npz``, no pickles) atomically, with a ``checksum`` entry."""
+    payload = {k: np.asarray(v) for k, v in arrays.items()}
+    for name, a in payload.items():
+        if a.dtype == object:
+            raise TypeError(f"array {name!r} has dtype object; maps hold plain arrays only")
+    payload["checksum"] = np.array(arrays_checksum(payload))
+    with atomic_write(path) as fh:
+        np.savez(fh, **payload)
+
+
+def load_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Read an archive written by :func:`save_npz`, verifying its checksum (``MapFileError``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MapFileError(f"{path}: file not found")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as exc:  # zipfile / format errors of a corrupt archive
+        raise MapFileError(
+            f"{path}: not a readable .npz archive ({type(exc).__name__}: {exc})"
+        ) from None
+    stored = arrays.pop("checksum", None)
+    if stored is None:
+        raise MapFileError(f"{path}: no checksum (not written by evmap?)")
+    if str(stored) != arrays_checksum(arrays):
+        raise MapFileError(f"{path}: checksum mismatch (file corrupt)")
+    return arrays
+
+
+_PLY_TYPES = {
+    np.dtype("float32"): "float",
+    np.dtype("float64"): "double",
+    np.dtype("uint8"): "uchar",
+    np.dtype("int32"): "int",
+    np.dtype("int16"): "short",
+}
+
+
+def write_ply(path: str | Path, fields: Mapping[str, np.ndarray]) -> None:
+    """Write a binary little-endian PLY with one ``vertex`` element (atomic).
+
+    ``fields`` maps property names to ``(N,)`` arrays of float32/float64/uint8/int32/int16, in order.
+    """
+    cols = {k: np.asarray(v) for k, v in fields.items()}
+    n = len(next(iter(cols.values())))
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    dtype = []
+    for name, a in cols.items():
+        if a.shape != (n,):
+            raise ValueError(f"PLY field {name!r} has shape {a.shape}, expected ({n},)")
+        if a.dtype not in _PLY_TYPES:
+            raise ValueError(f"PLY field {name!r} has unsupported dtype {a.dtype}")
+        header.append(f"property {_PLY_TYPES[a.dtype]} {name}")
+        dtype.append((name, a.dtype.newbyteorder("<")))
+    header.append("end_header")
+    rec = np.empty(n, dtype=dtype)
+    for name, a in cols.items():
+        rec[name] = a
+    with atomic_write(path) as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(rec.tobytes())

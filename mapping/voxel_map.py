@@ -1,0 +1,514 @@
+"""The hashed sparse voxel map: additive fusion states keyed by packed integer voxel coordinates.
+
+Voxel ``(i, j, k) = floor(p / voxel_size_m)``; each axis is offset by 2²⁰ and packed into 21 bits
+of an int64 key, so coordinates must lie in ``[−2²⁰, 2²⁰)`` voxels (±52 km at 5 cm).
+
+Storage (no per-voxel Python objects), in insertion ("slot") order:
+``state (M, D) float32`` (the fusion rule's additive state, D = K+1 for Dempster), ``n_obs (M,)
+int32``, optional ``color (M, 3) uint8`` (running mean) and ``alpha_sum (M,) float32``; plus a
+sorted-key index: ``sorted_keys (M,) int64`` with ``sorted_slots (M,) int32``. That is
+``4·D + 16`` bytes per voxel, plus 3 for colour and 4 for α when tracked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+
+from . import fusion
+from .io import MapFileError, load_npz, save_npz, write_ply
+
+KEY_BITS: Final[int] = 21
+KEY_OFFSET: Final[int] = 1 << (KEY_BITS - 1)
+KEY_MASK: Final[int] = (1 << KEY_BITS) - 1
+FORMAT_VERSION: Final[int] = 1
+POLICIES: Final[tuple[str, ...]] = ("frame_mean", "per_point")
+
+
+def pack_keys(ijk: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """Pack integer voxel coordinates ``(N, 3)`` into int64 keys ``(N,)``."""
+    ijk = np.asarray(ijk, dtype=np.int64)
+    if ijk.size and (ijk.min() < -KEY_OFFSET or ijk.max() >= KEY_OFFSET):
+        bad = int(((ijk < -KEY_OFFSET) | (ijk >= KEY_OFFSET)).any(axis=1).sum())
+        raise ValueError(
+            f"{bad} points lie outside the voxel key range ±{KEY_OFFSET} voxels per axis"
+        )
+    u = ijk + KEY_OFFSET
+    return (u[:, 0] << (2 * KEY_BITS)) | (u[:, 1] << KEY_BITS) | u[:, 2]
+
+
+def unpack_keys(keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """Inverse of :func:`pack_keys`: ``(N,)`` → ``(N, 3)``."""
+    k = np.asarray(keys, dtype=np.int64)
+    return (
+        np.stack([(k >> (2 * KEY_BITS)) & KEY_MASK, (k >> KEY_BITS) & KEY_MASK, k & KEY_MASK], 1)
+        - KEY_OFFSET
+    )
+
+
+def voxel_keys(points: npt.ArrayLike, voxel_size_m: float) -> npt.NDArray[np.int64]:
+    """Keys ``(N,)`` of the voxels containing ``points (N, 3)`` (metres)."""
+    ijk = np.floor(np.asarray(points, dtype=np.float64) / voxel_size_m)
+    lim = float(KEY_OFFSET)
+    if ijk.size and (ijk.min() < -lim or ijk.max() >= lim):
+        bad = int(((ijk < -lim) | (ijk >= lim)).any(axis=1).sum())
+        raise ValueError(
+            f"{bad} points lie outside the voxel key range ±{KEY_OFFSET * voxel_size_m:.0f} m per axis"
+        )
+    return pack_keys(ijk.astype(np.int64))
+
+
+@dataclass(frozen=True)
+class MapView:
+    """Decoded voxels, ordered by key (M voxels, K classes).
+
+    Attributes:
+        keys: packed voxel keys ``(M,)`` int64.
+        centers: voxel centres ``(M, 3)`` float64, metres.
+        labels: argmax class ``(M,)`` int32.
+        probs: expected class probabilities ``(M, K)``.
+        masses: singleton masses ``(M, K)``.
+        belief: mass of the label ``(M,)``.
+        uncertainty: ignorance ``u`` ``(M,)`` (NaN where the rule has none).
+        conflict: mean conflict per fusion ``(M,)`` (NaN where the rule has none).
+        total_conflict: ``1 − Π(1 − C_i)`` ``(M,)``.
+        n_obs: fused observations ``(M,)`` int32.
+        colors: mean colour ``(M, 3)`` uint8 or None.
+        mean_alpha: mean trust of the fused pixels ``(M,)`` or None.
+    """
+
+    keys: npt.NDArray[np.int64]
+    centers: npt.NDArray[np.float64]
+    labels: npt.NDArray[np.int32]
+    probs: npt.NDArray[np.float32]
+    masses: npt.NDArray[np.float32]
+    belief: npt.NDArray[np.float32]
+    uncertainty: npt.NDArray[np.float32]
+    conflict: npt.NDArray[np.float32]
+    total_conflict: npt.NDArray[np.float32]
+    n_obs: npt.NDArray[np.int32]
+    colors: npt.NDArray[np.uint8] | None
+    mean_alpha: npt.NDArray[np.float32] | None
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+
+@dataclass(frozen=True)
+class IntegrateStats:
+    """What one ``integrate`` call did."""
+
+    n_points: int
+    n_voxels: int
+    n_new_voxels: int
+
+
+class VoxelMap:
+    """Sparse voxel map fusing per-point BPAs with one of the rules of :mod:`evmap.mapping.fusion`.
+
+    Args:
+        voxel_size_m: voxel edge length in metres.
+        num_classes: K.
+        fusion: ``dempster`` (default), ``cumulative``, ``bayes`` or ``vote``.
+        policy: ``frame_mean`` (average the BPAs of one frame's points in a voxel into one source)
+            or ``per_point`` (every point is a source).
+        class_names: K names (default ``class_0 …``).
+        track_colors: keep a running mean colour per voxel (+3 bytes/voxel).
+        track_alpha: keep the sum of per-point trust α per voxel (+4 bytes/voxel).
+    """
+
+    def __init__(
+        self,
+        voxel_size_m: float,
+        num_classes: int,
+        fusion: str = "dempster",
+        policy: str = "frame_mean",
+        class_names: tuple[str, ...] | list[str] | None = None,
+        track_colors: bool = False,
+        track_alpha: bool = False,
+    ) -> None:
+        from . import fusion as fusion_rules
+
+        if not (np.isfinite(voxel_size_m) and voxel_size_m > 0):
+            raise ValueError(f"voxel_size_m must be a positive number, got {voxel_size_m}")
+        if num_classes < 1:
+            raise ValueError(f"num_classes must be >= 1, got {num_classes}")
+        fusion_rules.check_rule(fusion)
+        if policy not in POLICIES:
+            raise ValueError(f"unknown policy {policy!r}, expected one of {POLICIES}")
+        names = (
+            tuple(class_names)
+            if class_names is not None
+            else tuple(f"class_{k}" for k in range(num_classes))
+        )
+        if len(names) != num_classes:
+            raise ValueError(f"{len(names)} class names for {num_classes} classes")
+        self.voxel_size_m, self.num_classes = float(voxel_size_m), int(num_classes)
+        self.fusion, self.policy, self.class_names = fusion, policy, names
+        self.track_colors, self.track_alpha = bool(track_colors), bool(track_alpha)
+        self._dim = fusion_rules.state_dim(fusion, num_classes)
+        self._size = 0
+        self._state = np.zeros((0, self._dim), np.float32)
+        self._n_obs = np.zeros(0, np.int32)
+        self._color = np.zeros((0, 3), np.uint8) if track_colors else None
+        self._alpha_sum = np.zeros(0, np.float32) if track_alpha else None
+        self._sorted_keys = np.zeros(0, np.int64)
+        self._sorted_slots = np.zeros(0, np.int32)
+        self.n_integrations = 0
+
+    # Public interface ---------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return self._size
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the map's used storage."""
+        per_slot = [self._state, self._n_obs, self._color, self._alpha_sum]
+        used = sum(a[: self._size].nbytes for a in per_slot if a is not None)
+        return used + self._sorted_keys.nbytes + self._sorted_slots.nbytes
+
+    @property
+    def allocated_bytes(self) -> int:
+        """Bytes allocated (including spare capacity)."""
+        arrays = [
+            self._state,
+            self._n_obs,
+            self._sorted_keys,
+            self._sorted_slots,
+            self._color,
+            self._alpha_sum,
+        ]
+        return sum(a.nbytes for a in arrays if a is not None)
+
+    def integrate(
+        self,
+        points_world: npt.ArrayLike,
+        bpa: npt.ArrayLike,
+        alpha: npt.ArrayLike | None = None,
+        colors: npt.ArrayLike | None = None,
+    ) -> IntegrateStats:
+        """Fuse one frame's observations.
+
+        Args:
+            points_world: ``(N, 3)`` world points, metres.
+            bpa: ``(N, K+1)`` discounted BPAs of those points.
+            alpha: optional trust ``(N,)`` in ``[0, 1]`` (recorded when ``track_alpha``).
+            colors: optional ``(N, 3)`` uint8 (recorded when ``track_colors``).
+
+        Raises:
+            ValueError: wrong shapes, NaN/inf, masses outside ``[0, 1]`` or not summing to 1, points
+                outside the key range. Nothing is fused when it raises.
+        """
+        p, m, a, c = self._check_inputs(points_world, bpa, alpha, colors)
+        n = len(p)
+        if n == 0:
+            self.n_integrations += 1
+            return IntegrateStats(0, 0, 0)
+        keys = voxel_keys(p, self.voxel_size_m)
+
+        # Group the frame's points by voxel (frame-local)
+        order = np.argsort(keys, kind="stable")
+        sk = keys[order]
+        starts = np.flatnonzero(np.concatenate([[True], sk[1:] != sk[:-1]]))
+        uniq = sk[starts]
+        counts = np.diff(np.append(starts, n)).astype(np.int64)
+
+        # Encode: per voxel (frame_mean) or per point (per_point), then sum per voxel
+        if self.policy == "frame_mean":
+            mean_bpa = np.add.reduceat(m[order], starts, axis=0) / counts[:, None]
+            inc = fusion.encode(self.fusion, mean_bpa)
+            obs = np.ones(len(uniq), np.int32)
+        else:
+            inc = np.add.reduceat(fusion.encode(self.fusion, m[order]), starts, axis=0)
+            obs = counts.astype(np.int32)
+
+        slots, n_new = self._lookup_or_insert(uniq)
+        self._state[slots] += inc
+        old_n = self._n_obs[slots].astype(np.float64)
+        self._n_obs[slots] += obs
+        if self._color is not None and c is not None:
+            csum = np.add.reduceat(c[order].astype(np.float64), starts, axis=0)
+            w = counts if self.policy == "per_point" else np.ones(len(uniq))
+            mean_c = csum / counts[:, None]
+            new_n = old_n + w
+            blended = self._color[slots] + (mean_c - self._color[slots]) * (w / new_n)[:, None]
+            self._color[slots] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
+        if self._alpha_sum is not None and a is not None:
+            asum = np.add.reduceat(a[order].astype(np.float64), starts)
+            self._alpha_sum[slots] += (
+                asum if self.policy == "per_point" else asum / counts
+            ).astype(np.float32)
+        self.n_integrations += 1
+        return IntegrateStats(n, len(uniq), n_new)
+
+    def decode(self) -> MapView:
+        """All voxels, decoded, ordered by key."""
+        return self._view(self._sorted_slots, self._sorted_keys)
+
+    def query(self, points: npt.ArrayLike) -> tuple[npt.NDArray[np.bool_], MapView]:
+        """The voxels under ``points (N, 3)``.
+
+        Returns:
+            ``(found (N,), view)`` where ``view`` has one row per *found* point, in input order.
+        """
+        keys = voxel_keys(np.asarray(points, dtype=np.float64).reshape(-1, 3), self.voxel_size_m)
+        pos = np.searchsorted(self._sorted_keys, keys)
+        pos_c = np.minimum(pos, max(self._size - 1, 0))
+        found = (
+            (pos < self._size) & (self._sorted_keys[pos_c] == keys)
+            if self._size
+            else np.zeros(len(keys), bool)
+        )
+        return found, self._view(self._sorted_slots[pos_c[found]], keys[found])
+
+    def merge(self, other: VoxelMap) -> None:
+        """Add ``other``'s voxels into this map (exact: additive states are summed)."""
+        same = (other.voxel_size_m, other.num_classes, other.fusion, other.policy) == (
+            self.voxel_size_m, self.num_classes, self.fusion, self.policy
+        )  # fmt: skip
+        if not same:
+            raise ValueError(
+                "maps differ in voxel size, classes, fusion rule or policy; cannot merge"
+            )
+        keys, slots_o = other._sorted_keys, other._sorted_slots
+        if not len(keys):
+            return
+        slots, _ = self._lookup_or_insert(keys)
+        self._state[slots] += other._state[slots_o]
+        n_self = self._n_obs[slots].astype(np.float64)
+        n_other = other._n_obs[slots_o].astype(np.float64)
+        self._n_obs[slots] += other._n_obs[slots_o]
+        if self._color is not None and other._color is not None:
+            w = n_other / np.maximum(n_self + n_other, 1)
+            blended = (
+                self._color[slots]
+                + (other._color[slots_o].astype(np.float64) - self._color[slots]) * w[:, None]
+            )
+            self._color[slots] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
+        if self._alpha_sum is not None and other._alpha_sum is not None:
+            self._alpha_sum[slots] += other._alpha_sum[slots_o]
+        self.n_integrations += other.n_integrations
+
+    def copy(self) -> VoxelMap:
+        """An independent copy."""
+        out = VoxelMap(self.voxel_size_m, self.num_classes, self.fusion, self.policy, self.class_names,
+                       self.track_colors, self.track_alpha)  # fmt: skip
+        out.merge(self)
+        return out
+
+    # Persistence ----------------------------------------------------------------------------
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The raw map as plain arrays (voxels in key order)."""
+        s = self._sorted_slots
+        arrays = {
+            "format": np.array("evmap-voxel-map"),
+            "format_version": np.array(FORMAT_VERSION),
+            "voxel_size_m": np.array(self.voxel_size_m),
+            "class_names": np.array(self.class_names, dtype=str),
+            "fusion": np.array(self.fusion),
+            "policy": np.array(self.policy),
+            "n_integrations": np.array(self.n_integrations),
+            "keys": self._sorted_keys.copy(),
+            "state": self._state[s],
+            "n_obs": self._n_obs[s],
+        }
+        if self._color is not None:
+            arrays["color"] = self._color[s]
+        if self._alpha_sum is not None:
+            arrays["alpha_sum"] = self._alpha_sum[s]
+        return arrays
+
+    def save(self, path: str | Path) -> None:
+        """Save as a checksummed, versioned ``.npz`` (no pickles), atomically."""
+        save_npz(path, self.to_arrays())
+
+    @classmethod
+    def load(cls, path: str | Path) -> VoxelMap:
+        """Load a map saved by :meth:`save` (``MapFileError`` if corrupt or of another version)."""
+        z = load_npz(path)
+        return cls.from_arrays(z, str(path))
+
+    @classmethod
+    def from_arrays(cls, z: dict[str, np.ndarray], where: str = "map") -> VoxelMap:
+        """Rebuild a map from :meth:`to_arrays` output."""
+        try:
+            if str(z["format"]) != "evmap-voxel-map":
+                raise MapFileError(f"{where}: not an evmap voxel map (format {str(z['format'])!r})")
+            version = int(z["format_version"])
+            if version != FORMAT_VERSION:
+                raise MapFileError(
+                    f"{where}: map format version {version}, this evmap reads {FORMAT_VERSION}"
+                )
+            names = tuple(str(n) for n in z["class_names"])
+            vm = cls(float(z["voxel_size_m"]), len(names), str(z["fusion"]), str(z["policy"]), names,
+                     "color" in z, "alpha_sum" in z)  # fmt: skip
+            keys, state, n_obs = (
+                z["keys"].astype(np.int64),
+                z["state"].astype(np.float32),
+                z["n_obs"].astype(np.int32),
+            )
+        except KeyError as exc:
+            raise MapFileError(f"{where}: missing entry {exc}") from None
+        except ValueError as exc:
+            if isinstance(exc, MapFileError):
+                raise
+            raise MapFileError(f"{where}: bad map header ({exc})") from None
+        m = len(keys)
+        if (
+            state.shape != (m, vm._dim)
+            or n_obs.shape != (m,)
+            or (m > 1 and not (np.diff(keys) > 0).all())
+        ):
+            raise MapFileError(f"{where}: inconsistent map arrays")
+        vm._sorted_keys = keys
+        vm._sorted_slots = np.arange(m, dtype=np.int32)
+        vm._state, vm._n_obs, vm._size = state, n_obs, m
+        if vm._color is not None:
+            vm._color = z["color"].astype(np.uint8)
+        if vm._alpha_sum is not None:
+            vm._alpha_sum = z["alpha_sum"].astype(np.float32)
+        vm.n_integrations = int(z["n_integrations"])
+        return vm
+
+    def to_ply(
+        self, path: str | Path, with_probs: bool = False, palette: np.ndarray | None = None
+    ) -> int:
+        """Write voxel centres with ``red green blue label belief uncertainty conflict n_obs``.
+
+        Colour is the tracked mean colour, else the class colour from ``palette (K, 3) uint8``
+        (default :func:`class_palette`). ``with_probs`` adds ``prob_0 … prob_{K−1}``.
+
+        Returns:
+            the number of voxels written.
+        """
+        v = self.decode()
+        if v.colors is not None:
+            rgb = v.colors
+        else:
+            pal = (
+                class_palette(self.num_classes)
+                if palette is None
+                else np.asarray(palette, np.uint8)
+            )
+            rgb = pal[v.labels] if len(v) else np.zeros((0, 3), np.uint8)
+        fields: dict[str, np.ndarray] = {
+            "x": v.centers[:, 0].astype(np.float32),
+            "y": v.centers[:, 1].astype(np.float32),
+            "z": v.centers[:, 2].astype(np.float32),
+            "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2],
+            "label": v.labels.astype(np.int32),
+            "belief": v.belief, "uncertainty": v.uncertainty, "conflict": v.conflict,
+            "n_obs": v.n_obs.astype(np.int32),
+        }  # fmt: skip
+        if with_probs:
+            for k in range(self.num_classes):
+                fields[f"prob_{k}"] = v.probs[:, k]
+        write_ply(path, fields)
+        return len(v)
+
+    # Private interface ------------------------------------------------------------------------
+
+    def _check_inputs(self, points, bpa, alpha, colors):
+        p = np.asarray(points)
+        m = np.asarray(bpa, dtype=np.float32)
+        k = self.num_classes
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {p.shape}")
+        if m.shape != (len(p), k + 1):
+            raise ValueError(f"bpa must be (N, K+1) = ({len(p)}, {k + 1}), got {m.shape}")
+        if not np.isfinite(p).all():
+            raise ValueError(f"{int((~np.isfinite(p).all(axis=1)).sum())} points are NaN or inf")
+        if not np.isfinite(m).all():
+            raise ValueError("bpa contains NaN or inf")
+        if m.size and (m.min() < -1e-4 or m.max() > 1 + 1e-4):
+            raise ValueError(f"bpa masses must lie in [0, 1], got [{m.min():.4g}, {m.max():.4g}]")
+        if m.size:
+            s = m.sum(axis=1)
+            if np.abs(s - 1).max() > 1e-3:
+                raise ValueError(
+                    f"bpa rows must sum to 1, sums lie in [{s.min():.4g}, {s.max():.4g}]"
+                )
+        a = None
+        if alpha is not None:
+            a = np.asarray(alpha, dtype=np.float32).reshape(-1)
+            if (
+                a.shape != (len(p),)
+                or not np.isfinite(a).all()
+                or (a.size and (a.min() < 0 or a.max() > 1))
+            ):
+                raise ValueError(f"alpha must be (N,) = ({len(p)},) finite values in [0, 1]")
+        c = None
+        if colors is not None:
+            c = np.asarray(colors)
+            if c.shape != (len(p), 3):
+                raise ValueError(f"colors must be (N, 3) = ({len(p)}, 3), got {c.shape}")
+        return p, np.clip(m, 0, 1), a, c
+
+    def _lookup_or_insert(self, uniq: np.ndarray) -> tuple[np.ndarray, int]:
+        """Slots of the sorted unique keys ``uniq``; new keys get new slots."""
+        pos = np.searchsorted(self._sorted_keys, uniq)
+        pos_c = np.minimum(pos, max(self._size - 1, 0))
+        exists = (
+            (pos < self._size) & (self._sorted_keys[pos_c] == uniq)
+            if self._size
+            else np.zeros(len(uniq), bool)
+        )
+        slots = np.empty(len(uniq), np.int32)
+        slots[exists] = self._sorted_slots[pos_c[exists]]
+        new = ~exists
+        n_new = int(new.sum())
+        if n_new:
+            first = self._size
+            self._reserve(first + n_new)
+            new_slots = np.arange(first, first + n_new, dtype=np.int32)
+            slots[new] = new_slots
+            self._sorted_keys = np.insert(self._sorted_keys, pos[new], uniq[new])
+            self._sorted_slots = np.insert(self._sorted_slots, pos[new], new_slots)
+            self._size += n_new
+        return slots, n_new
+
+    def _reserve(self, n: int) -> None:
+        cap = len(self._n_obs)
+        if n <= cap:
+            return
+        new_cap = max(n, int(cap * 1.5) + 1024)
+
+        def grow(a: np.ndarray | None) -> np.ndarray | None:
+            if a is None:
+                return None
+            out = np.zeros((new_cap,) + a.shape[1:], a.dtype)
+            out[: self._size] = a[: self._size]
+            return out
+
+        self._state, self._n_obs = grow(self._state), grow(self._n_obs)
+        self._color, self._alpha_sum = grow(self._color), grow(self._alpha_sum)
+
+    def _view(self, slots: np.ndarray, keys: np.ndarray) -> MapView:
+        d = fusion.decode(self.fusion, self._state[slots], self._n_obs[slots])
+        centers = (unpack_keys(keys) + 0.5) * self.voxel_size_m
+        n_obs = self._n_obs[slots].copy()
+        colors = self._color[slots].copy() if self._color is not None else None
+        mean_alpha = None
+        if self._alpha_sum is not None:
+            mean_alpha = (self._alpha_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
+        return MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.uncertainty,
+                       d.conflict, d.total_conflict, n_obs, colors, mean_alpha)  # fmt: skip
+
+
+def class_palette(n: int) -> npt.NDArray[np.uint8]:
+    """A fixed, distinct colour per class ``(n, 3)`` uint8."""
+    base = np.array(
+        [[128, 64, 128], [244, 35, 232], [70, 70, 70], [102, 102, 156], [190, 153, 153], [153, 153, 153],
+         [250, 170, 30], [220, 220, 0], [107, 142, 35], [152, 251, 152], [70, 130, 180], [220, 20, 60],
+         [255, 0, 0], [0, 0, 142], [0, 0, 70], [0, 60, 100], [0, 80, 100], [0, 0, 230], [119, 11, 32],
+         [0, 255, 255]], dtype=np.uint8)  # fmt: skip
+    if n <= len(base):
+        return base[:n].copy()
+    rng = np.random.default_rng(0)
+    return np.concatenate([base, rng.integers(0, 256, (n - len(base), 3), dtype=np.uint8)])

@@ -1,0 +1,248 @@
+"""VoxelMap: known answers, a slow Dempster reference, order independence, merge, persistence, PLY."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from evmap.mapping import ds
+from evmap.mapping.io import MapFileError
+from evmap.mapping.voxel_map import VoxelMap, pack_keys, unpack_keys, voxel_keys
+
+K = 4
+
+
+def _frames(n_frames=6, n_points=400, seed=0, extent=0.5):
+    """Random frames over a small region so that voxels are revisited."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_frames):
+        p = rng.uniform(0, extent, (n_points, 3))
+        e = rng.gamma(0.8, 2.0, (n_points, K))
+        alpha = rng.uniform(0, 1, n_points)
+        m = ds.evidence_to_bpa(ds.discount(e, alpha))
+        c = rng.integers(0, 256, (n_points, 3), dtype=np.uint8)
+        out.append((p, m, alpha, c))
+    return out
+
+
+def _slow_reference(frames, voxel_size, policy="frame_mean"):
+    """Fuse voxel by voxel with pairwise dempster_combine (float64)."""
+    fused: dict[int, np.ndarray] = {}
+    log_nc: dict[int, float] = {}
+    n: dict[int, int] = {}
+    for p, m, _, _ in frames:
+        keys = voxel_keys(p, voxel_size)
+        sources = []
+        if policy == "frame_mean":
+            for key in np.unique(keys):
+                sources.append((key, m[keys == key].mean(axis=0)))
+        else:
+            sources = list(zip(keys, m))
+        for key, src in sources:
+            if key in fused:
+                fused[key], c = ds.dempster_combine(fused[key], src)
+                log_nc[key] += np.log1p(-c)
+            else:
+                fused[key], log_nc[key], n[key] = src, 0.0, 0
+            n[key] += 1
+    return fused, log_nc, n
+
+
+@pytest.mark.parametrize("policy", ["frame_mean", "per_point"])
+def test_matches_slow_pairwise_reference(policy):
+    frames = _frames(n_frames=4, n_points=150)
+    vm = VoxelMap(0.1, K, policy=policy)
+    for p, m, _, _ in frames:
+        vm.integrate(p, m)
+    ref, ref_lnc, ref_n = _slow_reference(frames, 0.1, policy)
+    v = vm.decode()
+    assert len(v) == len(ref)
+    for i, key in enumerate(v.keys):
+        np.testing.assert_allclose(v.masses[i], ref[key][:K], rtol=2e-4, atol=1e-6)
+        np.testing.assert_allclose(v.uncertainty[i], ref[key][K], rtol=2e-4, atol=1e-6)
+        assert v.n_obs[i] == ref_n[key]
+        if ref_n[key] > 1:
+            np.testing.assert_allclose(
+                v.conflict[i], -np.expm1(ref_lnc[key] / (ref_n[key] - 1)), rtol=1e-3, atol=1e-5
+            )
+        else:
+            assert v.conflict[i] == 0
+
+
+def test_two_points_in_one_voxel_known_answer():
+    vm = VoxelMap(1.0, 2, track_colors=True, track_alpha=True)
+    p = np.array([[0.2, 0.2, 0.2], [0.7, 0.6, 0.9]])
+    m = np.array([[0.6, 0.2, 0.2], [0.4, 0.2, 0.4]])
+    vm.integrate(
+        p, m, alpha=np.array([1.0, 0.5]), colors=np.array([[100, 0, 0], [200, 50, 0]], np.uint8)
+    )
+    v = vm.decode()
+    assert len(v) == 1 and v.n_obs[0] == 1
+    np.testing.assert_allclose(v.centers[0], [0.5, 0.5, 0.5])
+    np.testing.assert_allclose(v.masses[0], [0.5, 0.2], rtol=1e-6)  # frame mean of the two BPAs
+    np.testing.assert_allclose(v.uncertainty[0], 0.3, rtol=1e-6)
+    assert v.labels[0] == 0 and v.belief[0] == pytest.approx(0.5)
+    np.testing.assert_array_equal(v.colors[0], [150, 25, 0])
+    assert v.mean_alpha[0] == pytest.approx(0.75)
+    # a second frame with the same BPA: Dempster of (0.5, 0.2, 0.3) with itself
+    vm.integrate(p[:1], np.array([[0.5, 0.2, 0.3]]))
+    ref, c = ds.dempster_combine(np.array([0.5, 0.2, 0.3]), np.array([0.5, 0.2, 0.3]))
+    v = vm.decode()
+    np.testing.assert_allclose(v.masses[0], ref[:2], rtol=1e-5)
+    np.testing.assert_allclose(v.conflict[0], c, rtol=1e-5)
+    assert v.n_obs[0] == 2
+
+
+def test_fusion_order_independence():
+    frames = _frames()
+    a, b = VoxelMap(0.1, K), VoxelMap(0.1, K)
+    for f in frames:
+        a.integrate(*f[:2])
+    for i in np.random.default_rng(1).permutation(len(frames)):
+        b.integrate(*frames[i][:2])
+    va, vb = a.decode(), b.decode()
+    np.testing.assert_array_equal(va.keys, vb.keys)
+    np.testing.assert_allclose(va.probs, vb.probs, atol=1e-5)
+    np.testing.assert_allclose(va.conflict, vb.conflict, atol=1e-5)
+    np.testing.assert_array_equal(va.n_obs, vb.n_obs)
+
+
+def test_merge_of_two_half_maps_equals_joint_map():
+    frames = _frames()
+    joint, h1, h2 = (VoxelMap(0.1, K, track_alpha=True) for _ in range(3))
+    for i, (p, m, a, _) in enumerate(frames):
+        joint.integrate(p, m, alpha=a)
+        (h1 if i % 2 else h2).integrate(p, m, alpha=a)
+    h1.merge(h2)
+    vj, vm = joint.decode(), h1.decode()
+    np.testing.assert_array_equal(vj.keys, vm.keys)
+    np.testing.assert_allclose(vm.masses, vj.masses, atol=1e-5)
+    np.testing.assert_allclose(vm.conflict, vj.conflict, atol=1e-5)
+    np.testing.assert_allclose(vm.mean_alpha, vj.mean_alpha, atol=1e-5)
+    with pytest.raises(ValueError, match="cannot merge"):
+        h1.merge(VoxelMap(0.2, K))
+
+
+def test_save_load_integrate_more_equals_uninterrupted(tmp_path):
+    frames = _frames()
+    whole = VoxelMap(0.1, K, class_names=("a", "b", "c", "d"), track_colors=True)
+    part = VoxelMap(0.1, K, class_names=("a", "b", "c", "d"), track_colors=True)
+    for i, (p, m, _, c) in enumerate(frames):
+        whole.integrate(p, m, colors=c)
+        if i < 3:
+            part.integrate(p, m, colors=c)
+    part.save(tmp_path / "map.npz")
+    resumed = VoxelMap.load(tmp_path / "map.npz")
+    assert resumed.class_names == ("a", "b", "c", "d") and resumed.n_integrations == 3
+    for p, m, _, c in frames[3:]:
+        resumed.integrate(p, m, colors=c)
+    vw, vr = whole.decode(), resumed.decode()
+    np.testing.assert_array_equal(vw.keys, vr.keys)
+    np.testing.assert_array_equal(vw.n_obs, vr.n_obs)
+    np.testing.assert_allclose(vr.masses, vw.masses, atol=1e-6)
+    np.testing.assert_array_equal(vr.colors, vw.colors)
+
+
+def test_corrupt_and_foreign_map_files(tmp_path):
+    vm = VoxelMap(0.1, K)
+    vm.integrate(*_frames(1)[0][:2])
+    vm.save(tmp_path / "map.npz")
+    raw = bytearray((tmp_path / "map.npz").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (tmp_path / "bad.npz").write_bytes(bytes(raw))
+    with pytest.raises(MapFileError, match="bad.npz"):
+        VoxelMap.load(tmp_path / "bad.npz")
+    (tmp_path / "trunc.npz").write_bytes(bytes(raw[:100]))
+    with pytest.raises(MapFileError, match="trunc.npz"):
+        VoxelMap.load(tmp_path / "trunc.npz")
+    with pytest.raises(MapFileError, match="not found"):
+        VoxelMap.load(tmp_path / "none.npz")
+    from evmap.mapping.io import save_npz
+
+    arrays = vm.to_arrays()
+    arrays["format_version"] = np.array(99)
+    save_npz(tmp_path / "v99.npz", arrays)
+    with pytest.raises(MapFileError, match="version 99"):
+        VoxelMap.load(tmp_path / "v99.npz")
+
+
+def test_ply_round_trip_keeps_every_field(tmp_path):
+    import open3d as o3d
+
+    vm = VoxelMap(0.1, K, track_colors=True)
+    for p, m, _, c in _frames(3):
+        vm.integrate(p, m, colors=c)
+    n = vm.to_ply(tmp_path / "map.ply", with_probs=True)
+    v = vm.decode()
+    pc = o3d.t.io.read_point_cloud(str(tmp_path / "map.ply"))
+    attrs = pc.point
+    assert n == len(v) == len(attrs["positions"])
+    np.testing.assert_allclose(attrs["positions"].numpy(), v.centers, atol=1e-6)
+    np.testing.assert_array_equal(attrs["colors"].numpy(), v.colors)
+    np.testing.assert_array_equal(attrs["label"].numpy().ravel(), v.labels)
+    np.testing.assert_array_equal(attrs["n_obs"].numpy().ravel(), v.n_obs)
+    for name in ("belief", "uncertainty", "conflict"):
+        np.testing.assert_allclose(attrs[name].numpy().ravel(), getattr(v, name), rtol=1e-7)
+    for k in range(K):
+        np.testing.assert_allclose(attrs[f"prob_{k}"].numpy().ravel(), v.probs[:, k], rtol=1e-7)
+
+
+@pytest.mark.parametrize("rule", ["cumulative", "bayes", "vote"])
+def test_other_rules_known_answers(rule):
+    vm = VoxelMap(1.0, 2, fusion=rule)
+    p = np.array([[0.5, 0.5, 0.5]])
+    m1, m2 = np.array([[0.6, 0.2, 0.2]]), np.array([[0.1, 0.5, 0.4]])
+    vm.integrate(p, m1)
+    vm.integrate(p, m2)
+    v = vm.decode()
+    if rule == "cumulative":  # e = K m / u: (6, 2) + (0.5, 2.5) = (6.5, 4.5); S = 13
+        np.testing.assert_allclose(v.probs[0], [7.5 / 13, 5.5 / 13], rtol=1e-6)
+        np.testing.assert_allclose(v.uncertainty[0], 2 / 13, rtol=1e-6)
+    elif rule == "bayes":  # p = m + u/2: (0.7, 0.3) and (0.3, 0.7): product normalised = (0.5, 0.5)
+        np.testing.assert_allclose(v.probs[0], [0.5, 0.5], rtol=1e-6)
+        assert np.isnan(v.uncertainty[0])
+    else:  # one vote each
+        np.testing.assert_allclose(v.probs[0], [0.5, 0.5])
+    assert np.isnan(v.conflict[0]) and v.n_obs[0] == 2
+
+
+def test_query_returns_voxels_under_points():
+    vm = VoxelMap(0.5, 2)
+    vm.integrate(
+        np.array([[0.1, 0.1, 0.1], [1.2, 0.1, 0.1]]), np.array([[0.8, 0.1, 0.1], [0.1, 0.8, 0.1]])
+    )
+    found, v = vm.query(np.array([[0.4, 0.3, 0.2], [5.0, 5.0, 5.0], [1.4, 0.2, 0.4]]))
+    np.testing.assert_array_equal(found, [True, False, True])
+    np.testing.assert_array_equal(v.labels, [0, 1])
+
+
+def test_keys_round_trip_and_range():
+    ijk = np.array([[0, 0, 0], [-1, 2, -3], [(1 << 20) - 1, -(1 << 20), 5]])
+    np.testing.assert_array_equal(unpack_keys(pack_keys(ijk)), ijk)
+    with pytest.raises(ValueError, match="outside the voxel key range"):
+        voxel_keys(np.array([[1e6, 0, 0]]), 0.05)
+
+
+@pytest.mark.parametrize(
+    "points, bpa, match",
+    [
+        (np.zeros((2, 2)), np.full((2, 3), 1 / 3), "points must be"),
+        (np.zeros((2, 3)), np.full((2, 4), 0.25), "bpa must be"),
+        (np.array([[np.nan, 0, 0]]), np.full((1, 3), 1 / 3), "NaN"),
+        (np.zeros((1, 3)), np.array([[0.5, 0.5, 0.5]]), "sum to 1"),
+        (np.zeros((1, 3)), np.array([[1.5, -0.5, 0.0]]), r"\[0, 1\]"),
+    ],
+)
+def test_integrate_rejects_bad_input_and_fuses_nothing(points, bpa, match):
+    vm = VoxelMap(0.1, 2)
+    with pytest.raises(ValueError, match=match):
+        vm.integrate(points, bpa)
+    assert len(vm) == 0 and vm.n_integrations == 0
+
+
+def test_memory_per_voxel():
+    vm = VoxelMap(0.05, 20)
+    p, m, _, _ = _frames(1, 5000, extent=2.0)[0]
+    m = np.concatenate([m, np.zeros((len(m), 16))], 1)[:, [0, 1, 2, 3] + list(range(5, 21)) + [4]]
+    vm.integrate(p, m)
+    assert vm.nbytes / len(vm) == 4 * 21 + 16
