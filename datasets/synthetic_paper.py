@@ -65,13 +65,19 @@ class PaperSyntheticDataset(BaseSequence):
         return self.n_frames
 
     def _load(self, i: int) -> Frame:
-        rng = np.random.default_rng([self.seed, i])
+        return self.view(i, 0)
+
+    def view(self, i: int, v: int = 0) -> Frame:
+        """View ``v`` of image ``i``: the same label layout with an independent draw of the noise
+        mask, evidence and RGB values — a second, pixel-aligned "frame" of the same scene."""
         h = w = self.size
         k = self.num_classes
-        fields = gaussian_filter(
-            rng.standard_normal((k, h, w)), (0, self.smoothness_px, self.smoothness_px), mode="wrap"
-        )
-        labels = fields.argmax(axis=0).astype(np.int32)
+        rng = np.random.default_rng([self.seed, i])
+        sigma = (0, self.smoothness_px, self.smoothness_px)
+        labels = gaussian_filter(rng.standard_normal((k, h, w)), sigma, mode="wrap").argmax(axis=0)
+        labels = labels.astype(np.int32)
+        if v:
+            rng = np.random.default_rng([self.seed, i, v])
         noisy = blob_mask((h, w), self.noise_fraction, rng, self.smoothness_px)
 
         # Evidence: every class starts at U(0.5, 1.5); then the clean / noisy rules
@@ -94,5 +100,5 @@ class PaperSyntheticDataset(BaseSequence):
             labels=labels,
             noise_mask=noisy,
             evidence=evidence.astype(np.float32),
-            meta={"generator": "synthetic://paper", "seed": self.seed},
+            meta={"generator": "synthetic://paper", "seed": self.seed, "view": v},
         )

@@ -1,19 +1,36 @@
-"""Command-line entry points (typer). Heavy imports (torch, open3d) happen only after parsing."""
+"""Command-line entry points: ``map-build``, ``map-train``, ``map-eval`` (typer).
+
+Errors in the input are reported as one line (``map-build: error: …``) with exit code 2; torch and
+open3d are imported only after the arguments are parsed.
+"""
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None)
+DEMO_SEQUENCE = "synthetic://room?n_frames=60&width=320&height=240&seed=7"
+DEMO_CORRUPTIONS = ["gaussian_noise", "motion_blur", "fog", "dark", "overexposure"]
+
+build_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
+train_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
+eval_app = typer.Typer(
+    add_completion=False,
+    rich_markup_mode=None,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
 
 
 def _version() -> str:
     try:
         return version("evmap")
-    except PackageNotFoundError:  # running from a source tree that is not installed
+    except PackageNotFoundError:
         return "0+unknown"
 
 
@@ -23,24 +40,318 @@ def _version_callback(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.command()
+VersionOption = Annotated[
+    bool,
+    typer.Option(
+        "--version", callback=_version_callback, is_eager=True, help="Print the version and exit."
+    ),
+]
+
+
+def _fail(prog: str, msg: str, code: int = 2) -> None:
+    typer.echo(f"{prog}: error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def guarded(prog: str, fn: Callable[[], object]) -> object:
+    """Run ``fn``; known input errors become one line and exit code 2, never a traceback."""
+    from evmap.datasets import DatasetError
+    from evmap.mapping.io import MapFileError
+
+    from .config import ConfigError
+    from .pipeline import Interrupted, PipelineError
+
+    try:
+        return fn()
+    except Interrupted as exc:
+        _fail(prog, str(exc), 130)
+    except (
+        DatasetError,
+        MapFileError,
+        ConfigError,
+        PipelineError,
+        ValueError,
+        FileNotFoundError,
+        OSError,
+    ) as exc:
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        _fail(prog, text)
+    except KeyboardInterrupt:
+        _fail(prog, "interrupted", 130)
+    return None
+
+
+class _Progress:
+    """A one-line progress bar on stderr with frames/s."""
+
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+        self._last = -1
+
+    def __call__(self, done: int, total: int, rate: float) -> None:
+        if not self.enabled or total <= 0:
+            return
+        step = done * 20 // total
+        if not self.tty and step == self._last and done != total:
+            return
+        self._last = step
+        bar = "#" * step + "-" * (20 - step)
+        line = f"[{bar}] {done}/{total} frames {rate:.1f} frames/s"
+        sys.stderr.write(("\r" + line) if self.tty else line + "\n")
+        if self.tty and done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+# map-build ---------------------------------------------------------------------------------------
+
+
+@build_app.command()
 def build(
-    sequence: Annotated[str | None, typer.Argument(help="Recorded sequence folder or URI.")] = None,
-    show_version: Annotated[
+    sequence: Annotated[
+        str | None,
+        typer.Argument(
+            help="Sequence folder, synthetic://… URI, or 'demo' (the embedded default)."
+        ),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", "--out-dir", help="Output folder.")] = None,
+    config: Annotated[Path | None, typer.Option(help="YAML config (partial).")] = None,
+    dump_config: Annotated[
+        bool, typer.Option("--dump-config", help="Print the resolved config and exit.")
+    ] = False,
+    rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording (headless).")] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Open a live rerun viewer.")] = False,
+    voxel_size: Annotated[
+        float | None, typer.Option(help="Voxel edge in metres.", rich_help_panel="Mapping")
+    ] = None,
+    fusion: Annotated[
+        str | None,
+        typer.Option(help="dempster | cumulative | bayes | vote.", rich_help_panel="Mapping"),
+    ] = None,
+    policy: Annotated[
+        str | None, typer.Option(help="frame_mean | per_point.", rich_help_panel="Mapping")
+    ] = None,
+    max_voxels: Annotated[
+        int | None,
+        typer.Option(help="Stop once the map holds this many voxels.", rich_help_panel="Mapping"),
+    ] = None,
+    discount: Annotated[
+        str | None,
+        typer.Option(
+            help="none | global | mask | scale | shafer | linear.", rich_help_panel="Perception"
+        ),
+    ] = None,
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(help="Segmenter + alpha-net checkpoint.", rich_help_panel="Perception"),
+    ] = None,
+    temperature: Annotated[
+        float | None,
+        typer.Option(help="Override the checkpoint's temperature.", rich_help_panel="Perception"),
+    ] = None,
+    device: Annotated[
+        str | None, typer.Option(help="auto | cpu | cuda.", rich_help_panel="Perception")
+    ] = None,
+    max_frames: Annotated[
+        int | None,
+        typer.Option("--max-frames", "-n", help="Use at most N frames.", rich_help_panel="Data"),
+    ] = None,
+    stride: Annotated[
+        int | None,
+        typer.Option("--stride", "-j", help="Use every N-th frame.", rich_help_panel="Data"),
+    ] = None,
+    corrupt: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma-separated corruptions to apply on the fly.", rich_help_panel="Data"
+        ),
+    ] = None,
+    checkpoint_every: Annotated[
+        int | None,
+        typer.Option(help="Checkpoint map + cursor every N frames.", rich_help_panel="Durability"),
+    ] = None,
+    resume: Annotated[
         bool,
         typer.Option(
-            "--version", callback=_version_callback, is_eager=True, help="Print the version."
+            "--resume",
+            help="Continue from the output folder's checkpoint.",
+            rich_help_panel="Durability",
         ),
     ] = False,
+    skip_bad_frames: Annotated[
+        bool,
+        typer.Option(
+            "--skip-bad-frames",
+            help="Warn and skip unreadable frames.",
+            rich_help_panel="Durability",
+        ),
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    show_version: VersionOption = False,
 ) -> None:
-    """Build a fused evidential voxel map from a recorded sequence."""
-    typer.echo(
-        "map-build: building maps is not implemented yet in this version (see the mapping issue)",
-        err=True,
+    """Build a fused evidential voxel map from a recorded sequence.
+
+    Examples:
+
+      map-build demo                      # synthetic room with corruptions, shipped checkpoint
+
+      map-build ../shared/data/7scenes-redkitchen-seq01 --out runs/kitchen --rrd runs/kitchen/run.rrd -n 30
+
+      map-build synthetic://room --fusion cumulative --discount none --dump-config
+    """
+    from .config import load_config
+
+    demo = sequence == "demo"
+    data = {
+        "sequence": DEMO_SEQUENCE if demo else sequence,
+        "max_frames": max_frames,
+        "stride": stride,
+    }
+    if demo:
+        data.update(corruptions=DEMO_CORRUPTIONS, corruption_probability=0.5)
+    if corrupt:
+        data["corruptions"] = [c.strip() for c in corrupt.split(",") if c.strip()]
+    out_dir = out or (Path("runs/demo") if demo else None)
+    overrides = {
+        "data": data,
+        "perception": {"discount": discount, "checkpoint": str(checkpoint) if checkpoint else None,
+                       "temperature": temperature, "device": device},
+        "mapping": {"voxel_size_m": voxel_size, "fusion": fusion, "policy": policy, "max_voxels": max_voxels},
+        "rerun": {"rrd": str(rrd) if rrd else (str(out_dir / "demo.rrd") if demo else None), "spawn": spawn or None},
+        "output": {"out_dir": str(out_dir) if out_dir else None, "checkpoint_every": checkpoint_every},
+    }  # fmt: skip
+    cfg = guarded("map-build", lambda: load_config(config, overrides))
+    if dump_config:
+        from .config import dump_config as dump
+
+        typer.echo(dump(cfg), nl=False)
+        raise typer.Exit()
+    if not cfg.data.sequence:
+        _fail("map-build", "missing SEQUENCE (a folder, a synthetic://… URI, or 'demo')")
+
+    from .pipeline import MapBuildPipeline
+
+    pipeline = MapBuildPipeline(
+        cfg, resume=resume, skip_bad_frames=skip_bad_frames, progress=_Progress(not quiet)
     )
-    raise typer.Exit(2)
+    metrics = guarded("map-build", pipeline.run)
+    summary = (
+        f"map-build: {metrics['frames']} frames, {metrics['voxels']} voxels, {metrics['frames_per_s']:.1f} frames/s, "
+        f"mean alpha {metrics['mean_alpha']:.3f}, mean conflict {metrics['mean_conflict']:.3f} -> {cfg.output.out_dir}"
+    )
+    if "map_metrics" in metrics and "voxel_miou" in metrics["map_metrics"]:
+        mm = metrics["map_metrics"]
+        summary += f" (voxel mIoU {mm['voxel_miou']:.3f}, voxel ECE {mm['voxel_ece']:.3f})"
+    typer.echo(summary)
 
 
 def main() -> None:
-    """Console-script entry point of ``map-build``."""
-    app()
+    """Console entry point of ``map-build``."""
+    build_app()
+
+
+# map-train ---------------------------------------------------------------------------------------
+
+
+@train_app.command()
+def train(
+    out: Annotated[Path, typer.Option("--out", help="Checkpoint file to write.")],
+    sequence: Annotated[str, typer.Option(help="Training sequence.")] = "synthetic://room",
+    n_frames: Annotated[int, typer.Option(help="Frames of a synthetic sequence.")] = 80,
+    width: Annotated[int, typer.Option(help="Image width of a synthetic sequence.")] = 160,
+    height: Annotated[int, typer.Option(help="Image height of a synthetic sequence.")] = 120,
+    mode: Annotated[str, typer.Option(help="joint | alpha_only | segmenter.")] = "joint",
+    alpha_variant: Annotated[str, typer.Option(help="logistic | cnn | attn.")] = "cnn",
+    input_kind: Annotated[str, typer.Option(help="rgb | rgbd.")] = "rgb",
+    init_checkpoint: Annotated[
+        Path | None, typer.Option(help="Frozen segmenter for alpha_only.")
+    ] = None,
+    epochs: Annotated[int, typer.Option()] = 40,
+    batch_size: Annotated[int, typer.Option()] = 8,
+    lr: Annotated[float, typer.Option()] = 3e-3,
+    corruptions: Annotated[
+        str, typer.Option(help="Comma-separated corruptions drawn per frame.")
+    ] = ",".join(DEMO_CORRUPTIONS),
+    corruption_probability: Annotated[float, typer.Option()] = 0.8,
+    severities: Annotated[str, typer.Option(help="Comma-separated severities 1..5.")] = "1,2,3,4,5",
+    seed: Annotated[int, typer.Option()] = 0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    show_version: VersionOption = False,
+) -> None:
+    """Train the evidential segmenter and/or the alpha-net; fits and stores a temperature.
+
+    Example (the shipped checkpoint is made by the two commands in README):
+
+      map-train --out seg.pt --mode segmenter --corruption-probability 0.3
+    """
+
+    def run():
+        from evmap.perception.train import TrainConfig
+        from evmap.perception.train import train as run_train
+
+        opts = (
+            {"n_frames": n_frames, "width": width, "height": height}
+            if sequence.startswith("synthetic://")
+            else {}
+        )
+        cfg = TrainConfig(sequence=sequence, sequence_options=opts, mode=mode, alpha_variant=None if mode == "segmenter" else alpha_variant,
+                          input_kind=input_kind, init_checkpoint=str(init_checkpoint) if init_checkpoint else None,
+                          epochs=epochs, batch_size=batch_size, lr=lr,
+                          corruptions=[c for c in corruptions.split(",") if c],
+                          corruption_probability=corruption_probability, seed=seed,
+                          severities=[int(s) for s in severities.split(",")])  # fmt: skip
+
+        def progress(epoch, total, record):
+            if not quiet:
+                vals = " ".join(f"{k}={v:.3f}" for k, v in record.items() if k != "epoch")
+                typer.echo(f"epoch {epoch}/{total} {vals}", err=True)
+
+        return run_train(cfg, out, progress)
+
+    res = guarded("map-train", run)
+    typer.echo(f"map-train: wrote {res.checkpoint} in {res.seconds:.0f} s; temperature {res.temperature:.4f}; "
+               + ", ".join(f"val {k} {v:.4f}" for k, v in res.val.items()))  # fmt: skip
+
+
+def train_main() -> None:
+    """Console entry point of ``map-train``."""
+    train_app()
+
+
+# map-eval ----------------------------------------------------------------------------------------
+
+
+@eval_app.callback()
+def _eval_root(show_version: VersionOption = False) -> None:
+    """Experiments and evaluations (each writes JSON, a report and PNGs)."""
+
+
+@eval_app.command("paper-synthetic")
+def eval_paper(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path(
+        "runs/paper-synthetic"
+    ),
+    epochs: Annotated[int, typer.Option(help="alpha-net training epochs (paper: 120).")] = 120,
+    lr: Annotated[
+        float, typer.Option(help="alpha-net learning rate (paper: 1e-4; see the report).")
+    ] = 5e-2,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Reproduce the paper's synthetic experiment (V1-V4, calibration, formulas, alpha statistics)."""
+
+    def run():
+        from .eval_paper import PaperExperimentConfig
+        from .eval_paper import run as run_paper
+
+        return run_paper(PaperExperimentConfig(epochs=epochs, lr=lr, seed=seed), out)
+
+    r = guarded("map-eval", run)
+    v1, v4 = r["variants"]["V1"], r["variants"]["V4"]
+    typer.echo(f"map-eval: ECE V1 {v1['ece']:.4f} -> V4 {v4['ece']:.4f}; noisy ECE {v1['ece_noisy']:.4f} -> "
+               f"{v4['ece_noisy']:.4f}; alpha-noise IoU {r['alpha']['noise_iou']:.4f}; wrote {out}/results.json")  # fmt: skip
+
+
+def eval_main() -> None:
+    """Console entry point of ``map-eval``."""
+    eval_app()

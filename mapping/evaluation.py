@@ -1,0 +1,67 @@
+"""Evaluation of a fused map against ground-truth point labels.
+
+Voxel ground truth is the majority of the ground-truth labels of all points that fell in a voxel
+(ties → the lowest class id), accumulated with the map's own engine (a ``vote`` map fed one-hot
+labels). Only voxels that have both a fused state and ground truth are scored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from . import metrics
+from .voxel_map import MapView, VoxelMap
+
+
+class VoxelGroundTruth:
+    """Per-voxel label counts of ground-truth points."""
+
+    def __init__(self, voxel_size_m: float, num_classes: int) -> None:
+        self.num_classes = num_classes
+        self.counts = VoxelMap(voxel_size_m, num_classes, fusion="vote", policy="per_point")
+
+    def add(self, points_world: npt.ArrayLike, labels: npt.ArrayLike) -> None:
+        """Count ``labels (N,)`` (−1/255 ignored) of ``points_world (N, 3)``."""
+        p = np.asarray(points_world)
+        y = np.asarray(labels).reshape(-1)
+        keep = (y >= 0) & (y < self.num_classes)
+        if not keep.any():
+            return
+        onehot = np.zeros((int(keep.sum()), self.num_classes + 1), np.float32)
+        onehot[np.arange(len(onehot)), y[keep]] = 1.0
+        self.counts.integrate(p[keep], onehot)
+
+    def labels_for(self, keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int32]:
+        """Majority label for each key ``(M,)`` (−1 where no ground truth fell)."""
+        gt = self.counts.decode()
+        pos = np.searchsorted(gt.keys, keys)
+        pos_c = np.minimum(pos, max(len(gt) - 1, 0))
+        found = (pos < len(gt)) & (gt.keys[pos_c] == keys) if len(gt) else np.zeros(len(keys), bool)
+        return np.where(found, gt.labels[pos_c], -1).astype(np.int32)
+
+
+def evaluate_map(view: MapView, gt: VoxelGroundTruth, n_bins: int = 15) -> dict[str, float]:
+    """Voxel mIoU, accuracy, ECE/Brier/NLL of decoded probabilities, conflict/ignorance by correctness."""
+    y = gt.labels_for(view.keys)
+    has = y >= 0
+    out: dict[str, float] = {"voxels_with_ground_truth": int(has.sum())}
+    if not has.any():
+        return out
+    pred, probs = view.labels[has], view.probs[has]
+    yy = y[has]
+    correct = pred == yy
+    out.update(
+        voxel_miou=metrics.mean_iou(pred, yy, gt.num_classes)[0],
+        voxel_accuracy=float(correct.mean()),
+        voxel_ece=metrics.expected_calibration_error(probs, yy, n_bins),
+        voxel_brier=metrics.brier_score(probs, yy),
+        voxel_nll=metrics.negative_log_likelihood(probs, yy),
+    )
+    for name, values in (("conflict", view.conflict[has]), ("uncertainty", view.uncertainty[has])):
+        for tag, sel in (("correct", correct), ("wrong", ~correct)):
+            v = values[sel]
+            out[f"mean_{name}_{tag}"] = (
+                float(np.nanmean(v)) if v.size and np.isfinite(v).any() else float("nan")
+            )
+    return out

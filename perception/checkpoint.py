@@ -1,0 +1,143 @@
+"""Checkpoints: segmenter + α-Net weights with everything needed to rebuild them.
+
+A checkpoint is a plain dict (tensors, strings, numbers, lists) saved with ``torch.save`` and read
+with ``torch.load(..., weights_only=True)``: no pickled code. It records the format and version,
+class names, input kind, segmenter width and evidence function, α-Net variant, temperature, the
+training config and the library versions.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from evmap.mapping.io import MapFileError, atomic_write
+from torch import nn
+
+from .alpha_net import ALPHA_VARIANTS, make_alpha_net
+from .segmenter import INPUT_CHANNELS, EvidentialSegmenter, make_segmenter
+
+CHECKPOINT_FORMAT = "evmap-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: the rebuilt modules and their metadata."""
+
+    segmenter: EvidentialSegmenter
+    alpha_net: nn.Module | None
+    class_names: tuple[str, ...]
+    temperature: float = 1.0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def input_kind(self) -> str:
+        return self.segmenter.input_kind
+
+    @property
+    def alpha_variant(self) -> str | None:
+        return self.meta.get("alpha_variant")
+
+
+def save_checkpoint(
+    path: str | Path,
+    segmenter: EvidentialSegmenter,
+    alpha_net: nn.Module | None,
+    class_names: tuple[str, ...] | list[str],
+    alpha_variant: str | None,
+    width: int,
+    temperature: float = 1.0,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Write a checkpoint atomically."""
+    import numpy
+    import scipy
+
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "class_names": list(class_names),
+        "input_kind": segmenter.input_kind,
+        "evidence": segmenter.evidence,
+        "width": int(width),
+        "alpha_variant": alpha_variant,
+        "temperature": float(temperature),
+        "segmenter": {k: v.detach().cpu() for k, v in segmenter.state_dict().items()},
+        "alpha_net": None
+        if alpha_net is None
+        else {k: v.detach().cpu() for k, v in alpha_net.state_dict().items()},
+        "versions": {
+            "torch": torch.__version__,
+            "numpy": numpy.__version__,
+            "scipy": scipy.__version__,
+            "evmap": _evmap_version(),
+        },  # fmt: skip
+        "extra": extra or {},
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_write(path) as fh:
+        fh.write(buf.getvalue())
+
+
+def load_checkpoint(
+    path: str | Path, num_classes: int | None = None, map_location: str = "cpu"
+) -> Checkpoint:
+    """Read and rebuild a checkpoint (``MapFileError`` naming the file on any problem).
+
+    Args:
+        path: the ``.pt`` file.
+        num_classes: if given, the checkpoint must have this many classes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MapFileError(f"{path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:
+        raise MapFileError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise MapFileError(
+            f"{path}: not an evmap checkpoint (a plain state dict or another tool's file?)"
+        )
+    if ck.get("version") != CHECKPOINT_VERSION:
+        raise MapFileError(
+            f"{path}: checkpoint version {ck.get('version')}, this evmap reads {CHECKPOINT_VERSION}"
+        )
+    names = tuple(ck["class_names"])
+    if num_classes is not None and len(names) != num_classes:
+        raise MapFileError(f"{path}: checkpoint has {len(names)} classes, expected {num_classes}")
+    if ck["input_kind"] not in INPUT_CHANNELS or (
+        ck["alpha_variant"] not in (None, *ALPHA_VARIANTS)
+    ):
+        raise MapFileError(f"{path}: unknown input kind or alpha-net variant")
+    seg = make_segmenter(ck["input_kind"], len(names), ck["width"], ck["evidence"])
+    alpha = None
+    try:
+        seg.load_state_dict(ck["segmenter"], strict=True)
+        if ck["alpha_variant"] is not None:
+            alpha = make_alpha_net(ck["alpha_variant"], INPUT_CHANNELS[ck["input_kind"]])
+            alpha.load_state_dict(ck["alpha_net"], strict=True)
+    except (RuntimeError, KeyError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0][:200]
+        raise MapFileError(
+            f"{path}: weights do not match the recorded architecture ({first})"
+        ) from None
+    seg.eval()
+    if alpha is not None:
+        alpha.eval()
+    meta = {k: ck[k] for k in ("alpha_variant", "width", "evidence", "versions", "extra")}
+    return Checkpoint(seg, alpha, names, float(ck["temperature"]), meta)
+
+
+def _evmap_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("evmap")
+    except PackageNotFoundError:
+        return "0+unknown"

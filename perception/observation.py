@@ -1,0 +1,161 @@
+"""Per-frame perception: evidence → trust α → discounted BPA, packaged as an ``Observation``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from evmap.mapping import ds
+from torch import nn
+
+from .calibration import apply_temperature
+from .segmenter import make_input, range_input
+
+DISCOUNTS: Final[tuple[str, ...]] = ("none", "global", "mask", "scale", "shafer", "linear")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What perception says about one frame (grid ``(H, W)`` for images, ``(N,)`` for scans).
+
+    Attributes:
+        bpa: discounted BPA ``grid + (K+1,)`` float32.
+        alpha: trust α ``grid`` float32 in ``[0, 1]``.
+        probs: expected probabilities of the discounted (and tempered) evidence ``grid + (K,)``.
+        labels: ``argmax probs`` ``grid`` int32.
+        evidence: raw evidence before discounting ``grid + (K,)`` float32, or None.
+    """
+
+    bpa: npt.NDArray[np.float32]
+    alpha: npt.NDArray[np.float32]
+    probs: npt.NDArray[np.float32]
+    labels: npt.NDArray[np.int32]
+    evidence: npt.NDArray[np.float32] | None = None
+
+    @property
+    def uncertainty(self) -> npt.NDArray[np.float32]:
+        """Ignorance ``u`` per pixel / point."""
+        return self.bpa[..., -1]
+
+
+class Perceiver:
+    """Runs the evidential segmenter and the α-Net on a frame and discounts the evidence.
+
+    Args:
+        segmenter: an ``EvidentialSegmenter`` (or None to use ``frame.evidence``).
+        alpha_net: an α-Net (needed by ``scale``/``shafer``/``linear``).
+        discount: one of :data:`DISCOUNTS`; ``none`` (V1), ``global`` (V2), ``mask`` (V3, α from
+            the frame's noise mask), or a formula applied with the learned α (V4).
+        temperature: divides the discounted evidence (1 = off).
+        global_alpha: α of ``global``.
+        alpha_noisy, alpha_clean: α of ``mask``.
+        device: torch device.
+    """
+
+    def __init__(
+        self,
+        segmenter: nn.Module | None,
+        alpha_net: nn.Module | None = None,
+        discount: str = "scale",
+        temperature: float = 1.0,
+        global_alpha: float = 0.5,
+        alpha_noisy: float = 0.1,
+        alpha_clean: float = 0.9,
+        device: str = "cpu",
+    ) -> None:
+        if discount not in DISCOUNTS:
+            raise ValueError(f"unknown discount {discount!r}, expected one of {DISCOUNTS}")
+        if discount in ("scale", "shafer", "linear") and alpha_net is None:
+            raise ValueError(
+                f"discount {discount!r} needs an alpha-net (use 'none', 'global' or 'mask' without one)"
+            )
+        self.device = torch.device(device)
+        self.segmenter = segmenter.to(self.device).eval() if segmenter is not None else None
+        self.alpha_net = alpha_net.to(self.device).eval() if alpha_net is not None else None
+        self.discount, self.temperature = discount, float(temperature)
+        self.global_alpha, self.alpha_noisy, self.alpha_clean = (
+            global_alpha,
+            alpha_noisy,
+            alpha_clean,
+        )
+
+    @property
+    def input_kind(self) -> str:
+        return getattr(self.segmenter, "input_kind", "rgb")
+
+    @torch.inference_mode()
+    def perceive(self, frame, range_projection=None) -> Observation:
+        """Observation of one ``Frame``; LiDAR frames need their ``RangeProjection``."""
+        x = self._input(frame, range_projection)
+        if self.segmenter is not None:
+            evidence = self.segmenter(x)[0].movedim(0, -1)  # (H, W, K)
+        elif frame.evidence is not None:
+            evidence = torch.as_tensor(frame.evidence, device=self.device)
+        else:
+            raise ValueError(f"frame {frame.index}: no segmenter and no evidence in the frame")
+        learned = self.alpha_net(x)[0] if self.alpha_net is not None else None
+        if range_projection is not None and self.segmenter is not None:
+            rows = torch.as_tensor(range_projection.rows, device=self.device)
+            cols = torch.as_tensor(range_projection.cols, device=self.device)
+            evidence = evidence[rows, cols]
+            learned = learned[rows, cols] if learned is not None else None
+        return self.observe(evidence.float().cpu().numpy(), frame.noise_mask,
+                            None if learned is None else learned.float().cpu().numpy())  # fmt: skip
+
+    def observe(
+        self, evidence: np.ndarray, noise_mask: np.ndarray | None, learned_alpha: np.ndarray | None
+    ) -> Observation:
+        """Discount raw evidence ``grid + (K,)`` into an :class:`Observation` (numpy)."""
+        grid = evidence.shape[:-1]
+        if not np.isfinite(evidence).all() or evidence.min(initial=0) < 0:
+            raise ValueError("the segmenter produced NaN, inf or negative evidence")
+        mode = self.discount
+        if mode == "none":
+            alpha, e_hat = np.ones(grid, np.float32), evidence
+        elif mode == "global":
+            alpha = np.full(grid, self.global_alpha, np.float32)
+            e_hat = ds.discount(evidence, self.global_alpha, "global")
+        elif mode == "mask":
+            mask = np.zeros(grid, bool) if noise_mask is None else np.asarray(noise_mask, bool)
+            alpha = np.where(mask, self.alpha_noisy, self.alpha_clean).astype(np.float32)
+            e_hat = ds.discount(evidence, alpha, "scale")
+        else:
+            if learned_alpha is None or not np.isfinite(learned_alpha).all():
+                raise ValueError("the alpha-net produced no or non-finite trust values")
+            alpha = np.clip(learned_alpha, 0, 1).astype(np.float32)
+            e_hat = ds.discount(evidence, alpha, mode)
+        if self.temperature != 1.0:
+            e_hat = apply_temperature(e_hat, self.temperature)
+        bpa = ds.evidence_to_bpa(e_hat).astype(np.float32)
+        probs = ds.expected_probability(e_hat).astype(np.float32)
+        return Observation(
+            bpa, alpha, probs, probs.argmax(-1).astype(np.int32), evidence.astype(np.float32)
+        )
+
+    def _input(self, frame, range_projection) -> torch.Tensor:
+        if self.input_kind == "range":
+            if range_projection is None or frame.points is None:
+                raise ValueError(
+                    f"frame {frame.index}: a range segmenter needs LiDAR points and their projection"
+                )
+            from evmap.datasets.semantickitti import range_image_channels
+
+            remission = (
+                frame.intensity
+                if frame.intensity is not None
+                else np.zeros(len(frame.points), np.float32)
+            )
+            ch = range_image_channels(frame.points, remission, range_projection)
+            return range_input(torch.as_tensor(ch, device=self.device)[None])
+        if frame.rgb is None:
+            raise ValueError(f"frame {frame.index}: the segmenter needs an RGB image")
+        rgb = torch.as_tensor(frame.rgb, device=self.device)[None]
+        depth = (
+            torch.as_tensor(frame.depth_m, device=self.device)[None]
+            if frame.depth_m is not None
+            else None
+        )
+        return make_input(rgb, depth, self.input_kind)

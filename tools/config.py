@@ -1,0 +1,216 @@
+"""Typed run configuration: dataclass sections, an optional partial YAML file, CLI overrides.
+
+Precedence: CLI options > YAML file > defaults. ``map-build --dump-config`` prints the defaults;
+every run writes the resolved config next to its outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+#: The checkpoint shipped with evmap (trained by map-train on synthetic://room, see README).
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "room_rgb_cnn.pt"
+
+
+class ConfigError(ValueError):
+    """A config file or option is invalid (one line, naming the key)."""
+
+
+@dataclass
+class DataConfig:
+    """Where frames come from."""
+
+    sequence: str = "synthetic://room"
+    """Sequence folder or ``synthetic://…`` URI."""
+    format: str | None = None
+    """Reader name (guessed from the path when None)."""
+    max_frames: int | None = None
+    """Stop after this many frames (None = all)."""
+    stride: int = 1
+    """Use every ``stride``-th frame."""
+    corruptions: list[str] = field(default_factory=list)
+    """Corruptions applied on the fly (empty = none)."""
+    corruption_probability: float = 0.5
+    corruption_region: str = "patches"
+    corruption_seed: int = 0
+
+
+@dataclass
+class PerceptionConfig:
+    """Segmenter, α-Net and discounting."""
+
+    checkpoint: str | None = None
+    """Segmenter + α-Net checkpoint (None = the shipped one)."""
+    discount: str = "scale"
+    """none | global | mask | scale | shafer | linear."""
+    temperature: float | None = None
+    """Divides the discounted evidence; None = the checkpoint's fitted temperature."""
+    global_alpha: float = 0.5
+    alpha_noisy: float = 0.1
+    alpha_clean: float = 0.9
+    device: str = "auto"
+    """auto | cpu | cuda (auto = cuda when available)."""
+
+
+@dataclass
+class MappingConfig:
+    """The voxel map."""
+
+    voxel_size_m: float = 0.05
+    fusion: str = "dempster"
+    policy: str = "frame_mean"
+    min_depth_m: float = 0.1
+    max_depth_m: float = 8.0
+    pixel_stride: int = 1
+    """Back-project every ``pixel_stride``-th row and column."""
+    max_voxels: int | None = None
+    """Stop integrating (keeping the map) once the map holds this many voxels."""
+
+
+@dataclass
+class RerunConfig:
+    """Visual logging."""
+
+    rrd: str | None = None
+    """Save a recording to this file (headless)."""
+    spawn: bool = False
+    """Open a live viewer."""
+    map_every: int = 10
+    """Log the fused map every N frames (and at the end)."""
+
+
+@dataclass
+class OutputConfig:
+    """Run outputs."""
+
+    out_dir: str = "runs/latest"
+    ply_with_probs: bool = False
+    checkpoint_every: int = 0
+    """Save map + cursor every N frames (0 = never)."""
+
+
+@dataclass
+class BuildConfig:
+    """Everything ``map-build`` depends on."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    rerun: RerunConfig = field(default_factory=RerunConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+def to_dict(cfg: Any) -> dict:
+    """A config as plain nested dicts."""
+    return dataclasses.asdict(cfg)
+
+
+def _merge(obj: Any, values: dict, where: str) -> Any:
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(values).__name__}")
+    known = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(known)})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            changes[key] = _merge(current, value or {}, f"{where}.{key}")
+        else:
+            changes[key] = _coerce(value, current, f"{where}.{key}")
+    return dataclasses.replace(obj, **changes)
+
+
+def _coerce(value: Any, current: Any, where: str) -> Any:
+    if value is None or current is None:
+        return value
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if isinstance(current, (int, float)) and not isinstance(current, bool):
+        try:
+            return (
+                type(current)(value)
+                if not (isinstance(current, int) and isinstance(value, float))
+                else value
+            )
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if isinstance(current, list) and not isinstance(value, list):
+        raise ConfigError(f"{where}: expected a list, got {value!r}")
+    if isinstance(current, str) and not isinstance(value, str):
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
+    return value
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> BuildConfig:
+    """Defaults, then the YAML file (partial), then ``overrides`` (nested dict; None values skipped)."""
+    cfg = BuildConfig()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: invalid YAML ({str(exc).splitlines()[0]})") from None
+        cfg = _merge(cfg, data, str(p))
+    if overrides:
+        clean = {s: {k: v for k, v in sec.items() if v is not None} for s, sec in overrides.items()}
+        cfg = _merge(cfg, clean, "option")
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: BuildConfig) -> None:
+    """Check values and ranges (``ConfigError``)."""
+    from evmap.mapping.fusion import FUSION_RULES
+    from evmap.mapping.voxel_map import POLICIES
+    from evmap.perception.observation import DISCOUNTS
+
+    m, p = cfg.mapping, cfg.perception
+    checks = [
+        (m.voxel_size_m > 0, "mapping.voxel_size_m must be > 0"),
+        (m.fusion in FUSION_RULES, f"mapping.fusion must be one of {FUSION_RULES}"),
+        (m.policy in POLICIES, f"mapping.policy must be one of {POLICIES}"),
+        (0 <= m.min_depth_m < m.max_depth_m, "mapping.min_depth_m must be >= 0 and < max_depth_m"),
+        (m.pixel_stride >= 1, "mapping.pixel_stride must be >= 1"),
+        (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
+        (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
+        (p.temperature is None or p.temperature > 0, "perception.temperature must be > 0"),
+        (
+            0 <= p.global_alpha <= 1 and 0 <= p.alpha_noisy <= 1 and 0 <= p.alpha_clean <= 1,
+            "alpha values must lie in [0, 1]",
+        ),
+        (
+            p.device in ("auto", "cpu", "cuda") or p.device.startswith("cuda:"),
+            "perception.device must be auto, cpu or cuda",
+        ),
+        (cfg.data.stride >= 1, "data.stride must be >= 1"),
+        (cfg.data.max_frames is None or cfg.data.max_frames >= 1, "data.max_frames must be >= 1"),
+        (cfg.rerun.map_every >= 1, "rerun.map_every must be >= 1"),
+        (cfg.output.checkpoint_every >= 0, "output.checkpoint_every must be >= 0"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise ConfigError(msg)
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` → ``cuda`` when torch sees a GPU, else ``cpu``."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def dump_config(cfg: BuildConfig) -> str:
+    """YAML text of a config."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)

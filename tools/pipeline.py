@@ -1,0 +1,354 @@
+"""``MapBuildPipeline``: frames → perception → back-projection → voxel fusion → exports.
+
+``run()`` reads as the table of contents: open everything, fuse every frame, export the map
+(``map.npz``, ``map.ply``), write the resolved config and ``metrics.json``. Checkpoints
+(``checkpoint/map.npz`` + ``checkpoint/cursor.json``) are written every ``checkpoint_every``
+frames and on SIGINT/SIGTERM; ``resume=True`` continues from them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from evmap.datasets import DatasetError
+from evmap.mapping.io import MapFileError, atomic_write
+
+from .config import DEFAULT_CHECKPOINT, BuildConfig, dump_config, resolve_device, to_dict
+from .rerun_logger import make_logger
+
+STAGES = ("load", "perceive", "backproject", "integrate", "log")
+
+
+class PipelineError(RuntimeError):
+    """A run cannot go on; the message is one line naming the file or frame."""
+
+
+class Interrupted(RuntimeError):
+    """SIGINT/SIGTERM arrived; the map was checkpointed and exported."""
+
+
+@dataclass
+class RunStats:
+    """Counters of a run (all integers or floats, JSON-ready)."""
+
+    frames: int = 0
+    skipped_frames: int = 0
+    points: int = 0
+    invalid_depth_pixels: int = 0
+    out_of_range_points: int = 0
+    alpha_sum: float = 0.0
+    alpha_count: int = 0
+    stage_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
+    warnings: list[str] = field(default_factory=list)
+
+
+class MapBuildPipeline:
+    """Builds a map as configured. ``progress`` receives ``(done, total, frames_per_s)``."""
+
+    def __init__(
+        self,
+        cfg: BuildConfig,
+        resume: bool = False,
+        skip_bad_frames: bool = False,
+        progress: Callable[[int, int, float], None] | None = None,
+    ) -> None:
+        self.cfg, self.resume, self.skip_bad_frames, self.progress = (
+            cfg,
+            resume,
+            skip_bad_frames,
+            progress,
+        )
+        self.out = Path(cfg.output.out_dir)
+        self.stats = RunStats()
+        self._stop_signal: int | None = None
+
+    # Public interface ---------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        """Build, export and report; returns the metrics written to ``metrics.json``."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._open()
+        self._write_config()
+        t0 = time.perf_counter()
+        interrupted = False
+        try:
+            self._run_pipeline()
+        except Interrupted:
+            interrupted = True
+        finally:
+            self.logger.close()
+        wall = time.perf_counter() - t0
+        self._save_checkpoint()
+        self._export()
+        metrics = self._write_metrics(wall, interrupted)
+        if interrupted:
+            raise Interrupted(f"interrupted by signal {self._stop_signal}; map saved to {self.out}")
+        return metrics
+
+    # Private interface --------------------------------------------------------------------------
+
+    def _open(self) -> None:
+        from evmap.datasets import CorruptedSequence, open_sequence
+        from evmap.mapping.evaluation import VoxelGroundTruth
+        from evmap.mapping.voxel_map import VoxelMap, class_palette
+        from evmap.perception.checkpoint import load_checkpoint
+        from evmap.perception.observation import Perceiver
+
+        d, p, m = self.cfg.data, self.cfg.perception, self.cfg.mapping
+        seq = open_sequence(d.sequence, format=d.format)
+        if d.corruptions:
+            seq = CorruptedSequence(seq, d.corruptions, probability=d.corruption_probability,
+                                    region=d.corruption_region, seed=d.corruption_seed)  # fmt: skip
+        self.sequence = seq
+        indices = list(range(0, len(seq), d.stride))
+        self.indices = indices[: d.max_frames] if d.max_frames else indices
+        ck_path = Path(p.checkpoint) if p.checkpoint else DEFAULT_CHECKPOINT
+        ck = load_checkpoint(ck_path)
+        self.checkpoint_path = ck_path
+        self.class_names = ck.class_names
+        temperature = ck.temperature if p.temperature is None else p.temperature
+        self.temperature = temperature
+        self.perceiver = Perceiver(ck.segmenter, ck.alpha_net, p.discount, temperature, p.global_alpha,
+                                   p.alpha_noisy, p.alpha_clean, resolve_device(p.device))  # fmt: skip
+        k = len(self.class_names)
+        self.map = VoxelMap(
+            m.voxel_size_m,
+            k,
+            m.fusion,
+            m.policy,
+            self.class_names,
+            track_colors=True,
+            track_alpha=True,
+        )
+        seq_names = tuple(getattr(seq, "class_names", ()) or ())
+        self.gt = VoxelGroundTruth(m.voxel_size_m, k) if seq_names == self.class_names else None
+        if seq_names and seq_names != self.class_names:
+            self.stats.warnings.append(
+                "sequence classes differ from the checkpoint's: no map metrics"
+            )
+        self.palette = class_palette(k)
+        self.start = 0
+        if self.resume:
+            self._load_checkpoint()
+        self.logger = make_logger(self.cfg.rerun.rrd, self.cfg.rerun.spawn)
+        self.logger.log_static(self.class_names, self.palette)
+
+    def _run_pipeline(self) -> None:
+        import torch
+
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        every = self.cfg.output.checkpoint_every
+        t_start = time.perf_counter()
+        try:
+            with torch.inference_mode():
+                for pos in range(self.start, len(self.indices)):
+                    if self._stop_signal is not None:
+                        raise Interrupted
+                    self._process(self.indices[pos])
+                    self.start = pos + 1
+                    if every and self.start % every == 0:
+                        self._save_checkpoint()
+                    if self.cfg.mapping.max_voxels and len(self.map) >= self.cfg.mapping.max_voxels:
+                        self.stats.warnings.append(
+                            f"stopped at {len(self.map)} voxels (max_voxels)"
+                        )
+                        break
+                    if self.progress is not None:
+                        done = self.start
+                        rate = done / max(time.perf_counter() - t_start, 1e-9)
+                        self.progress(done, len(self.indices), rate)
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+        self.logger.log_map(
+            self.indices[max(self.start - 1, 0)] if self.indices else 0, self.map.decode()
+        )
+
+    def _on_signal(self, signum, _frame) -> None:
+        self._stop_signal = signum
+
+    def _process(self, i: int) -> None:
+        from evmap.mapping.backproject import backproject_depth, transform_points
+
+        st, m = self.stats, self.cfg.mapping
+        t = time.perf_counter_ns()
+        try:
+            frame = self.sequence[i]
+            if frame.world_from_sensor is None:
+                raise DatasetError(f"frame {i}: no pose")
+            if frame.depth_m is None and frame.points is None:
+                raise DatasetError(f"frame {i}: no depth image or LiDAR points")
+            t = self._tick("load", t)
+            proj = None
+            if frame.points is not None:
+                from evmap.datasets.semantickitti import spherical_projection
+
+                proj = spherical_projection(frame.points)
+            obs = self.perceiver.perceive(frame, proj)
+            t = self._tick("perceive", t)
+            k1 = len(self.class_names) + 1
+            if frame.depth_m is not None:
+                bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
+                                       m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
+                flat_labels = frame.labels.reshape(-1) if frame.labels is not None else None
+            else:
+                bp = transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
+                flat_labels = frame.labels
+            bpa = obs.bpa.reshape(-1, k1)[bp.pixel_index]
+            alpha = obs.alpha.reshape(-1)[bp.pixel_index]
+            t = self._tick("backproject", t)
+            self.map.integrate(bp.points_world, bpa, alpha, bp.colors)
+            if self.gt is not None and flat_labels is not None:
+                self.gt.add(bp.points_world, flat_labels[bp.pixel_index])
+            t = self._tick("integrate", t)
+        except (DatasetError, ValueError) as exc:
+            msg = (
+                str(exc)
+                if str(exc).startswith(("frame", "/")) or "frame" in str(exc)
+                else f"frame {i}: {exc}"
+            )
+            if not self.skip_bad_frames:
+                raise PipelineError(msg) from None
+            st.skipped_frames += 1
+            st.warnings.append(msg)
+            return
+        st.frames += 1
+        st.points += len(bp.points_world)
+        st.invalid_depth_pixels += bp.n_invalid
+        st.out_of_range_points += bp.n_out_of_range
+        st.alpha_sum += float(obs.alpha.sum())
+        st.alpha_count += int(obs.alpha.size)
+        fps = st.frames / max(sum(st.stage_ns.values()) / 1e9, 1e-9)
+        self.logger.log_frame(frame, obs, {"mean_alpha": float(obs.alpha.mean()), "voxels": float(len(self.map)),
+                                           "frames_per_s": fps})  # fmt: skip
+        if st.frames % self.cfg.rerun.map_every == 0:
+            view = self.map.decode()
+            self.logger.log_map(i, view)
+        self._tick("log", t)
+
+    def _tick(self, stage: str, t: int) -> int:
+        now = time.perf_counter_ns()
+        self.stats.stage_ns[stage] += now - t
+        return now
+
+    # Checkpoints ----------------------------------------------------------------------------------
+
+    @property
+    def _ck_dir(self) -> Path:
+        return self.out / "checkpoint"
+
+    def _save_checkpoint(self) -> None:
+        self.map.save(self._ck_dir / "map.npz")
+        if self.gt is not None:
+            self.gt.counts.save(self._ck_dir / "ground_truth.npz")
+        cursor = {"next_position": self.start, "indices": len(self.indices), "stats": _stats_dict(self.stats),
+                  "sequence": self.cfg.data.sequence}  # fmt: skip
+        with atomic_write(self._ck_dir / "cursor.json", "w") as fh:
+            json.dump(cursor, fh)
+
+    def _load_checkpoint(self) -> None:
+        from evmap.mapping.voxel_map import VoxelMap
+
+        cursor_file = self._ck_dir / "cursor.json"
+        if not cursor_file.is_file():
+            raise PipelineError(f"{cursor_file}: no checkpoint to resume from")
+        try:
+            cursor = json.loads(cursor_file.read_text())
+            start = int(cursor["next_position"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise PipelineError(f"{cursor_file}: corrupt cursor") from None
+        if cursor.get("sequence") != self.cfg.data.sequence:
+            raise PipelineError(
+                f"{cursor_file}: checkpoint is of {cursor.get('sequence')!r}, not {self.cfg.data.sequence!r}"
+            )
+        loaded = VoxelMap.load(self._ck_dir / "map.npz")
+        if (
+            loaded.class_names != self.class_names
+            or loaded.fusion != self.map.fusion
+            or loaded.voxel_size_m != self.map.voxel_size_m
+        ):
+            raise MapFileError(
+                f"{self._ck_dir / 'map.npz'}: checkpoint map does not match this configuration"
+            )
+        self.map = loaded
+        if self.gt is not None and (self._ck_dir / "ground_truth.npz").is_file():
+            self.gt.counts = VoxelMap.load(self._ck_dir / "ground_truth.npz")
+        for key, value in cursor.get("stats", {}).items():
+            if hasattr(self.stats, key) and key not in ("stage_ns", "warnings"):
+                setattr(self.stats, key, value)
+        self.start = start
+
+    # Outputs --------------------------------------------------------------------------------------
+
+    def _export(self) -> None:
+        self.map.save(self.out / "map.npz")
+        self.map.to_ply(self.out / "map.ply", with_probs=self.cfg.output.ply_with_probs)
+
+    def _write_config(self) -> None:
+        with atomic_write(self.out / "config.yaml", "w") as fh:
+            fh.write(dump_config(self.cfg))
+
+    def _write_metrics(self, wall_s: float, interrupted: bool) -> dict:
+        from evmap.mapping.evaluation import evaluate_map
+
+        st = self.stats
+        view = self.map.decode()
+        conflict = view.conflict[view.n_obs > 1]
+        busy_s = sum(st.stage_ns.values()) / 1e9
+        out = {
+            "sequence": self.cfg.data.sequence,
+            "checkpoint": str(self.checkpoint_path),
+            "temperature": self.temperature,
+            "frames": st.frames,
+            "skipped_frames": st.skipped_frames,
+            "interrupted": interrupted,
+            "voxels": len(view),
+            "points": st.points,
+            "invalid_depth_pixels": st.invalid_depth_pixels,
+            "out_of_range_points": st.out_of_range_points,
+            "seconds": wall_s,
+            "frames_per_s": st.frames / busy_s if busy_s else 0.0,
+            "stage_seconds": {s: ns / 1e9 for s, ns in st.stage_ns.items()},
+            "stage_ms_per_frame": {
+                s: ns / 1e6 / max(st.frames, 1) for s, ns in st.stage_ns.items()
+            },
+            "mean_alpha": st.alpha_sum / st.alpha_count if st.alpha_count else float("nan"),
+            "mean_conflict": float(np.nanmean(conflict))
+            if conflict.size and np.isfinite(conflict).any()
+            else 0.0,
+            "mean_uncertainty": float(np.nanmean(view.uncertainty))
+            if len(view) and np.isfinite(view.uncertainty).any()
+            else float("nan"),
+            "map_bytes": self.map.nbytes,
+            "warnings": st.warnings[:50],
+            "config": to_dict(self.cfg),
+        }
+        if self.gt is not None:
+            out["map_metrics"] = evaluate_map(view, self.gt)
+        with atomic_write(self.out / "metrics.json", "w") as fh:
+            json.dump(_finite(out), fh, indent=2)
+        return out
+
+
+def _stats_dict(st: RunStats) -> dict:
+    return {k: v for k, v in st.__dict__.items() if k not in ("stage_ns", "warnings")}
+
+
+def _finite(obj):
+    """JSON cannot hold NaN/inf: write them as null."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
