@@ -154,7 +154,6 @@ def train(
 
     t0 = time.perf_counter()
     torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
     if cfg.mode not in ("joint", "alpha_only", "segmenter"):
         raise ValueError(f"unknown training mode {cfg.mode!r}")
     base = open_sequence(cfg.sequence, **cfg.sequence_options)

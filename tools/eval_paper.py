@@ -108,9 +108,10 @@ def evaluate(e0, a0, e1, a1, labels, noise, formula="scale", temperature=1.0) ->
     p = ds.expected_probability(d0)
     k = p.shape[-1]
     b0, b1 = ds.evidence_to_bpa(d0)[..., :k], ds.evidence_to_bpa(d1)[..., :k]
-    ece = lambda sel, binning="uniform": metrics.expected_calibration_error(
-        p[sel], labels[sel], 15, binning
-    )  # noqa: E731
+
+    def ece(sel, binning="uniform"):
+        return metrics.expected_calibration_error(p[sel], labels[sel], 15, binning)  # noqa: E731
+
     every = np.ones(labels.shape, bool)
     return {
         "ece": ece(every), "ece_adaptive": ece(every, "adaptive"), "ece_noisy": ece(noise), "ece_clean": ece(~noise),
