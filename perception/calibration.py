@@ -1,9 +1,9 @@
 """Temperature calibration of (discounted) evidence, fitted by NLL on held-out data.
 
-The temperature divides the discounted evidence before it is fused: ``ê_T = ê / T``, so
+The temperature divides the discounted evidence: ``ê_T = ê / T``, so the calibrated probability is
 ``p_T = (ê/T + 1) / (Σ ê/T + K)``. ``T > 1`` weakens overconfident evidence, ``T < 1`` strengthens
-timid evidence; ignorance moves accordingly (``u_T = K / (Σ ê/T + K)``). One scalar, fitted once on
-a held-out split and stored with the checkpoint.
+timid evidence. One scalar, fitted once on a held-out split and stored with the checkpoint; the
+perceiver applies it to the per-pixel probabilities it reports (the fused BPAs keep their strength).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import minimize_scalar
 
-T_BOUNDS = (1e-3, 1e3)
+T_BOUNDS = (1e-4, 1e4)
 
 
 def apply_temperature(evidence: npt.ArrayLike, temperature: float) -> np.ndarray:

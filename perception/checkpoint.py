@@ -71,9 +71,9 @@ def save_checkpoint(
         if alpha_net is None
         else {k: v.detach().cpu() for k, v in alpha_net.state_dict().items()},
         "versions": {
-            "torch": torch.__version__,
-            "numpy": numpy.__version__,
-            "scipy": scipy.__version__,
+            "torch": str(torch.__version__),  # TorchVersion is not a plain str for weights_only
+            "numpy": str(numpy.__version__),
+            "scipy": str(scipy.__version__),
             "evmap": _evmap_version(),
         },  # fmt: skip
         "extra": extra or {},

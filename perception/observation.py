@@ -24,7 +24,8 @@ class Observation:
     Attributes:
         bpa: discounted BPA ``grid + (K+1,)`` float32.
         alpha: trust α ``grid`` float32 in ``[0, 1]``.
-        probs: expected probabilities of the discounted (and tempered) evidence ``grid + (K,)``.
+        probs: calibrated probabilities ``grid + (K,)``: the expected probability of the
+            discounted evidence divided by the temperature (the BPA itself is not tempered).
         labels: ``argmax probs`` ``grid`` int32.
         evidence: raw evidence before discounting ``grid + (K,)`` float32, or None.
     """
@@ -49,7 +50,8 @@ class Perceiver:
         alpha_net: an α-Net (needed by ``scale``/``shafer``/``linear``).
         discount: one of :data:`DISCOUNTS`; ``none`` (V1), ``global`` (V2), ``mask`` (V3, α from
             the frame's noise mask), or a formula applied with the learned α (V4).
-        temperature: divides the discounted evidence (1 = off).
+        temperature: divides the discounted evidence for the calibrated ``probs`` (1 = off); the BPA
+            that is fused keeps its evidential strength, so ignorance stays meaningful.
         global_alpha: α of ``global``.
         alpha_noisy, alpha_clean: α of ``mask``.
         device: torch device.
@@ -127,10 +129,9 @@ class Perceiver:
                 raise ValueError("the alpha-net produced no or non-finite trust values")
             alpha = np.clip(learned_alpha, 0, 1).astype(np.float32)
             e_hat = ds.discount(evidence, alpha, mode)
-        if self.temperature != 1.0:
-            e_hat = apply_temperature(e_hat, self.temperature)
         bpa = ds.evidence_to_bpa(e_hat).astype(np.float32)
-        probs = ds.expected_probability(e_hat).astype(np.float32)
+        tempered = apply_temperature(e_hat, self.temperature) if self.temperature != 1.0 else e_hat
+        probs = ds.expected_probability(tempered).astype(np.float32)
         return Observation(
             bpa, alpha, probs, probs.argmax(-1).astype(np.int32), evidence.astype(np.float32)
         )
@@ -152,7 +153,7 @@ class Perceiver:
             return range_input(torch.as_tensor(ch, device=self.device)[None])
         if frame.rgb is None:
             raise ValueError(f"frame {frame.index}: the segmenter needs an RGB image")
-        rgb = torch.as_tensor(frame.rgb, device=self.device)[None]
+        rgb = torch.tensor(frame.rgb, device=self.device)[None]
         depth = (
             torch.as_tensor(frame.depth_m, device=self.device)[None]
             if frame.depth_m is not None

@@ -3,4 +3,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-.venv/bin/map-build --version
+.venv/bin/map-build demo --out runs/demo "$@"

@@ -355,3 +355,58 @@ def eval_paper(
 def eval_main() -> None:
     """Console entry point of ``map-eval``."""
     eval_app()
+
+
+@eval_app.command("perception")
+def eval_perception(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path(
+        "runs/eval-perception"
+    ),
+    sequence: Annotated[str, typer.Option(help="Rendered sequence.")] = "synthetic://room",
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Checkpoint whose segmenter is frozen.")
+    ] = None,
+    epochs: Annotated[int, typer.Option(help="alpha-net epochs per variant.")] = 15,
+    eval_frames: Annotated[
+        int, typer.Option(help="Held-out frames per corruption and severity.")
+    ] = 12,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """alpha-net logistic vs cnn vs attn per corruption type and severity (Tables 3 and 6 in kind)."""
+
+    def run():
+        from .eval_perception import run as run_perception
+
+        return run_perception(out, str(checkpoint) if checkpoint else None, sequence, epochs=epochs,
+                              eval_frames=eval_frames, seed=seed)  # fmt: skip
+
+    r = guarded("map-eval", run)
+    means = "; ".join(f"{n}: mIoU {m['miou']:.3f} ECE {m['ece']:.3f}" for n, m in r["mean"].items())
+    typer.echo(f"map-eval: {means}; wrote {out}/results.json")
+
+
+@eval_app.command("mapping")
+def eval_mapping(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/eval-mapping"),
+    sequence: Annotated[
+        str, typer.Option(help="Labelled sequence.")
+    ] = "synthetic://room?n_frames=60&width=320&height=240&seed=11",
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
+    ] = None,
+    max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
+) -> None:
+    """Maps of one corrupted sequence under each discount and fusion rule (voxel mIoU, ECE, conflict)."""
+
+    def run():
+        from .eval_mapping import run as run_mapping
+
+        return run_mapping(
+            out, sequence, str(checkpoint) if checkpoint else None, max_frames=max_frames
+        )
+
+    r = guarded("map-eval", run)
+    rows = "; ".join(
+        f"{n}: mIoU {v.get('voxel_miou', float('nan')):.3f}" for n, v in r["variants"].items()
+    )
+    typer.echo(f"map-eval: {rows}; wrote {out}/table.md")

@@ -49,7 +49,7 @@ class PerceptionConfig:
     discount: str = "scale"
     """none | global | mask | scale | shafer | linear."""
     temperature: float | None = None
-    """Divides the discounted evidence; None = the checkpoint's fitted temperature."""
+    """Calibrates the per-pixel probabilities (ê/T); None = the checkpoint's fitted temperature."""
     global_alpha: float = 0.5
     alpha_noisy: float = 0.1
     alpha_clean: float = 0.9

@@ -1,0 +1,128 @@
+"""Losses with hand-computed values; alpha-nets; segmenter wrapper; temperature recovery."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from evmap.mapping import ds
+from evmap.perception.alpha_net import DualAlphaNet, count_parameters, make_alpha_net
+from evmap.perception.calibration import fit_temperature
+from evmap.perception.losses import (
+    alpha_regulariser,
+    conflict_loss,
+    cross_entropy_loss,
+    edl_loss,
+    total_variation,
+)
+from evmap.perception.segmenter import EvidentialSegmenter, logits_to_evidence, make_segmenter
+
+
+def _ev(values):  # (K,) → (1, K, 1, 1)
+    return torch.tensor(values, dtype=torch.float64).reshape(1, -1, 1, 1)
+
+
+def test_edl_loss_known_values():
+    y = torch.zeros((1, 1, 1), dtype=torch.long)
+    # e = (1, 0): concentration (2, 1), S = 3; log form ψ(3) − ψ(2) = 1/2
+    assert edl_loss(_ev([1.0, 0.0]), y, 0.0, "log").item() == pytest.approx(0.5)
+    # mse form: p = (2/3, 1/3): (1/3)² + (1/3)² + Σ p(1−p)/(S+1) = 2/9 + 1/9
+    assert edl_loss(_ev([1.0, 0.0]), y, 0.0, "mse").item() == pytest.approx(1 / 3)
+    # KL term: e = (0, 3), y = 0 → α̃ = (1, 4): KL(Dir(1,4) || Dir(1,1)) = log 4 − 3/4
+    with_kl = edl_loss(_ev([0.0, 3.0]), y, 1.0, "log").item()
+    without = edl_loss(_ev([0.0, 3.0]), y, 0.0, "log").item()
+    assert with_kl - without == pytest.approx(math.log(4) - 0.75)
+    # the KL term vanishes when all evidence is on the true class
+    assert edl_loss(_ev([5.0, 0.0]), y, 1.0) == pytest.approx(edl_loss(_ev([5.0, 0.0]), y, 0.0))
+
+
+def test_cross_entropy_tv_reg_known_values():
+    probs = torch.tensor([[0.7, 0.3], [0.2, 0.8]], dtype=torch.float64).T.reshape(1, 2, 1, 2)
+    labels = torch.tensor([[[0, -1]]])
+    assert cross_entropy_loss(probs, labels).item() == pytest.approx(-math.log(0.7))
+    alpha = torch.tensor([[[0.0, 1.0], [1.0, 1.0]]])
+    assert total_variation(alpha).item() == pytest.approx(0.5)
+    a = torch.tensor([[[0.8, 0.6]]], dtype=torch.float64)
+    # pixel 0 correct (argmax 0 = label 0) → −log 0.8; pixel 1 wrong (argmax 1, label 0) → −log 0.4
+    labels2 = torch.tensor([[[0, 0]]])
+    assert alpha_regulariser(a, probs, labels2).item() == pytest.approx(
+        -(math.log(0.8) + math.log(0.4)) / 2
+    )
+
+
+def test_conflict_loss_lowers_alpha_where_frames_disagree():
+    """Two frames see the same 20 pixels; on half of them their evidence disagrees."""
+    k, n = 3, 20
+    e_a = torch.zeros(n, k, dtype=torch.float64)
+    e_b = torch.zeros(n, k, dtype=torch.float64)
+    e_a[:, 0] = 8.0
+    e_b[:10, 0] = 8.0  # agree
+    e_b[10:, 1] = 8.0  # disagree
+    logits = torch.zeros(
+        2, n, dtype=torch.float64, requires_grad=True
+    )  # free per-pixel α for each frame
+    opt = torch.optim.SGD([logits], lr=5.0)
+    for _ in range(100):
+        alpha = torch.sigmoid(logits)
+        bpa_a = ds.evidence_to_bpa(
+            ds.discount(e_a, alpha[0], "scale", validate=False), validate=False
+        )
+        bpa_b = ds.evidence_to_bpa(
+            ds.discount(e_b, alpha[1], "scale", validate=False), validate=False
+        )
+        loss = conflict_loss(bpa_a, bpa_b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    alpha = torch.sigmoid(logits).detach()
+    assert (alpha[:, 10:] < 0.3).all()  # discounted where the frames conflict
+    assert torch.allclose(
+        alpha[:, :10], torch.full((2, 10), 0.5, dtype=torch.float64)
+    )  # no gradient where they agree
+
+
+def test_alpha_net_sizes_and_ranges():
+    assert count_parameters(make_alpha_net("logistic")) == 4
+    for variant in ("cnn", "attn"):
+        assert 100 < count_parameters(make_alpha_net(variant)) < 10_000
+    x = torch.rand(2, 3, 24, 32)
+    for variant in ("logistic", "cnn", "attn"):
+        a = make_alpha_net(variant)(x)
+        assert a.shape == (2, 24, 32) and (a > 0).all() and (a < 1).all()
+    net = make_alpha_net("logistic")
+    with torch.no_grad():
+        net.linear.weight[:] = torch.tensor([1.0, 2.0, 3.0]).reshape(1, 3, 1, 1)
+        net.linear.bias[:] = -3.0
+    px = torch.tensor([0.5, 0.25, 0.5]).reshape(1, 3, 1, 1)
+    assert net(px).item() == pytest.approx(1 / (1 + math.exp(-(0.5 + 0.5 + 1.5 - 3.0))))
+    ar, ad = DualAlphaNet("cnn")(x, torch.rand(2, 1, 24, 32))
+    assert ar.shape == ad.shape == (2, 24, 32)
+
+
+def test_evidential_wrapper_and_segmenter():
+    class Const(torch.nn.Module):
+        def forward(self, x):
+            return torch.stack([x[:, 0] * 0 + 2.0, x[:, 0] * 0 - 1.0], 1)
+
+    seg = EvidentialSegmenter(Const(), 2, "softplus")
+    e = seg(torch.zeros(1, 3, 4, 5))
+    np.testing.assert_allclose(e[0, :, 0, 0].numpy(), np.log1p(np.exp([2.0, -1.0])), rtol=1e-6)
+    assert logits_to_evidence(torch.tensor([100.0]), "exp").item() == pytest.approx(math.exp(10.0))
+    with pytest.raises(ValueError, match="expected"):
+        EvidentialSegmenter(Const(), 3)(torch.zeros(1, 3, 4, 5))
+    fcn = make_segmenter("rgbd", 6).eval()
+    out = fcn(torch.rand(1, 4, 48, 64))
+    assert out.shape == (1, 6, 48, 64) and (out >= 0).all()
+
+
+def test_temperature_recovers_known_value():
+    rng = np.random.default_rng(0)
+    e = rng.gamma(1.0, 4.0, (40_000, 5))
+    t_true = 2.5
+    p = ds.expected_probability(e / t_true)
+    labels = (rng.uniform(size=(len(p), 1)) > p.cumsum(1)).sum(1)
+    assert fit_temperature(e, labels) == pytest.approx(t_true, rel=0.05)
+    with pytest.raises(ValueError, match="no labelled"):
+        fit_temperature(e[:3], np.full(3, -1))
