@@ -21,6 +21,7 @@ import numpy.typing as npt
 
 from . import fusion
 from .io import MapFileError, load_npz, save_npz, write_ply
+from .kernels import FrameGrouper, check_bpa_rows
 
 KEY_BITS: Final[int] = 21
 KEY_OFFSET: Final[int] = 1 << (KEY_BITS - 1)
@@ -159,6 +160,7 @@ class VoxelMap:
         self._sorted_keys = np.zeros(0, np.int64)
         self._sorted_slots = np.zeros(0, np.int32)
         self.n_integrations = 0
+        self._grouper = FrameGrouper()
 
     # Public interface ---------------------------------------------------------------------
 
@@ -209,37 +211,45 @@ class VoxelMap:
         if n == 0:
             self.n_integrations += 1
             return IntegrateStats(0, 0, 0)
-        keys = voxel_keys(p, self.voxel_size_m)
-
-        # Group the frame's points by voxel (frame-local)
-        order = np.argsort(keys, kind="stable")
-        sk = keys[order]
-        starts = np.flatnonzero(np.concatenate([[True], sk[1:] != sk[:-1]]))
-        uniq = sk[starts]
-        counts = np.diff(np.append(starts, n)).astype(np.int64)
-
-        # Encode: per voxel (frame_mean) or per point (per_point), then sum per voxel
+        # Group the frame's points by voxel (frame-local hash, compiled), then sort the groups
         if self.policy == "frame_mean":
-            mean_bpa = np.add.reduceat(m[order], starts, axis=0) / counts[:, None]
-            inc = fusion.encode(self.fusion, mean_bpa)
+            blocks = [m]  # validated by the kernel while it sums
+        else:
+            check_bpa_rows(m)
+            blocks = [fusion.encode(self.fusion, m)]
+        if self._color is not None and c is not None:
+            blocks.append(c)
+        if self._alpha_sum is not None and a is not None:
+            blocks.append(a[:, None])
+        uniq, sums, counts = self._grouper.group(
+            p, self.voxel_size_m, blocks, check_first=self.policy == "frame_mean"
+        )
+        order = np.argsort(uniq)
+        uniq, counts = uniq[order], counts[order]
+        sums = [s_[order] for s_ in sums]
+
+        # Encode per voxel (frame_mean: one source = the mean BPA) or sum per-point encodings
+        if self.policy == "frame_mean":
+            inc = fusion.encode(self.fusion, sums[0] / counts[:, None])
             obs = np.ones(len(uniq), np.int32)
         else:
-            inc = np.add.reduceat(fusion.encode(self.fusion, m[order]), starts, axis=0)
+            inc = sums[0].astype(np.float32)
             obs = counts.astype(np.int32)
 
         slots, n_new = self._lookup_or_insert(uniq)
         self._state[slots] += inc
         old_n = self._n_obs[slots].astype(np.float64)
         self._n_obs[slots] += obs
+        extra = iter(sums[1:])
         if self._color is not None and c is not None:
-            csum = np.add.reduceat(c[order].astype(np.float64), starts, axis=0)
+            mean_c = next(extra) / counts[:, None]
             w = counts if self.policy == "per_point" else np.ones(len(uniq))
-            mean_c = csum / counts[:, None]
-            new_n = old_n + w
-            blended = self._color[slots] + (mean_c - self._color[slots]) * (w / new_n)[:, None]
+            blended = (
+                self._color[slots] + (mean_c - self._color[slots]) * (w / (old_n + w))[:, None]
+            )
             self._color[slots] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
         if self._alpha_sum is not None and a is not None:
-            asum = np.add.reduceat(a[order].astype(np.float64), starts)
+            asum = next(extra)[:, 0]
             self._alpha_sum[slots] += (
                 asum if self.policy == "per_point" else asum / counts
             ).astype(np.float32)
@@ -422,18 +432,7 @@ class VoxelMap:
             raise ValueError(f"points must be (N, 3), got {p.shape}")
         if m.shape != (len(p), k + 1):
             raise ValueError(f"bpa must be (N, K+1) = ({len(p)}, {k + 1}), got {m.shape}")
-        if not np.isfinite(p).all():
-            raise ValueError(f"{int((~np.isfinite(p).all(axis=1)).sum())} points are NaN or inf")
-        if not np.isfinite(m).all():
-            raise ValueError("bpa contains NaN or inf")
-        if m.size and (m.min() < -1e-4 or m.max() > 1 + 1e-4):
-            raise ValueError(f"bpa masses must lie in [0, 1], got [{m.min():.4g}, {m.max():.4g}]")
-        if m.size:
-            s = m.sum(axis=1)
-            if np.abs(s - 1).max() > 1e-3:
-                raise ValueError(
-                    f"bpa rows must sum to 1, sums lie in [{s.min():.4g}, {s.max():.4g}]"
-                )
+        # Finiteness, key range and the BPA rows are checked by the grouping kernel in one pass.
         a = None
         if alpha is not None:
             a = np.asarray(alpha, dtype=np.float32).reshape(-1)
@@ -448,7 +447,7 @@ class VoxelMap:
             c = np.asarray(colors)
             if c.shape != (len(p), 3):
                 raise ValueError(f"colors must be (N, 3) = ({len(p)}, 3), got {c.shape}")
-        return p, np.clip(m, 0, 1), a, c
+        return p, m, a, c
 
     def _lookup_or_insert(self, uniq: np.ndarray) -> tuple[np.ndarray, int]:
         """Slots of the sorted unique keys ``uniq``; new keys get new slots."""

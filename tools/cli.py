@@ -410,3 +410,31 @@ def eval_mapping(
         f"{n}: mIoU {v.get('voxel_miou', float('nan')):.3f}" for n, v in r["variants"].items()
     )
     typer.echo(f"map-eval: {rows}; wrote {out}/table.md")
+
+
+# map-bench ---------------------------------------------------------------------------------------
+
+bench_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
+
+
+@bench_app.command()
+def bench(
+    quick: Annotated[bool, typer.Option("--quick", help="Fewer frames and repetitions.")] = False,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the results as JSON.")
+    ] = None,
+    png_dir: Annotated[
+        Path | None, typer.Option("--png-dir", help="Write the linearity plot here.")
+    ] = None,
+    show_version: VersionOption = False,
+) -> None:
+    """Measure fusion, perception and end-to-end throughput against baselines run alongside."""
+    from .bench import run, summary
+
+    res = guarded("map-bench", lambda: run(quick, json_out, png_dir))
+    typer.echo(summary(res))
+
+
+def bench_main() -> None:
+    """Console entry point of ``map-bench``."""
+    bench_app()

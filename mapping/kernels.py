@@ -1,0 +1,335 @@
+"""Compiled (numba) per-frame grouping for ``VoxelMap.integrate``, with a numpy fallback.
+
+The hot path of fusion is per point: find the point's voxel and add its BPA to that voxel's
+frame-local sum. ``FrameGrouper.group`` does it in two passes over the points:
+
+1. keys and group ids through a frame-local open-addressing hash table (no sort), with a one-entry
+   cache for runs of neighbouring pixels in the same voxel; points are checked to be finite and in
+   the key range;
+2. per-group sums of the value blocks, split over the cores (per-thread partial sums), checking on
+   the way that every BPA row is finite, within ``[0, 1]`` and sums to 1.
+
+Nothing of the map is touched before both passes succeed. Everything per voxel (means, logarithms,
+the global index) then runs on the few thousand groups only. Results equal the numpy fallback (a
+stable sort) up to float32 summation order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+try:  # numba is a dependency; the fallback keeps evmap usable where it cannot be installed
+    import numba as nb
+
+    nb.config.THREADING_LAYER = "workqueue"  # always available; the TBB on PyPI may be too old
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only without numba
+    HAVE_NUMBA = False
+
+KEY_BITS = 21
+KEY_OFFSET = 1 << (KEY_BITS - 1)
+_EMPTY = np.int64(-1)  # valid keys are >= 0 (coordinates are offset)
+MASS_TOL = 1e-4  # masses may exceed [0, 1] by this much (float rounding)
+SUM_TOL = 1e-3  # rows may miss a total of 1 by this much
+
+if HAVE_NUMBA:
+
+    @nb.njit(cache=True, nogil=True)
+    def _assign_groups(
+        points, voxel_size, table_keys, table_ids, shift, gid, uniq, err
+    ):  # pragma: no cover
+        n = points.shape[0]
+        mask = table_keys.shape[0] - 1
+        n_groups = 0
+        lim = KEY_OFFSET
+        last_key = np.int64(-1)
+        last_gid = 0
+        for i in range(n):
+            x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                err[0], err[1] = 1, i
+                return n_groups
+            fx, fy, fz = (
+                np.floor(x / voxel_size),
+                np.floor(y / voxel_size),
+                np.floor(z / voxel_size),
+            )
+            if fx < -lim or fx >= lim or fy < -lim or fy >= lim or fz < -lim or fz >= lim:
+                err[0], err[1] = 2, i
+                return n_groups
+            key = ((np.int64(fx) + lim) << 42) | ((np.int64(fy) + lim) << 21) | (np.int64(fz) + lim)
+            if key == last_key:
+                gid[i] = last_gid
+                continue
+            h = (
+                np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
+                & mask
+            )
+            while True:
+                k = table_keys[h]
+                if k == key:
+                    g = table_ids[h]
+                    break
+                if k == -1:
+                    table_keys[h] = key
+                    table_ids[h] = n_groups
+                    uniq[n_groups] = key
+                    g = n_groups
+                    n_groups += 1
+                    break
+                h = (h + 1) & mask
+            gid[i] = g
+            last_key, last_gid = key, g
+        return n_groups
+
+    @nb.njit(cache=True, nogil=True)
+    def _clear(table_keys, uniq, n_groups, shift):  # pragma: no cover
+        mask = table_keys.shape[0] - 1
+        for g in range(n_groups):
+            key = uniq[g]
+            h = (
+                np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
+                & mask
+            )
+            while table_keys[h] != key:
+                h = (h + 1) & mask
+            table_keys[h] = -1
+
+    @nb.njit(cache=True, nogil=True)
+    def _merge_groups(
+        table_keys, table_ids, shift, n_a, uniq_a, uniq_b, n_b, remap
+    ):  # pragma: no cover
+        """Map the groups of a second half (``uniq_b``) into the first half's table and ids."""
+        mask = table_keys.shape[0] - 1
+        n = n_a
+        for gb in range(n_b):
+            key = uniq_b[gb]
+            h = (
+                np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
+                & mask
+            )
+            while True:
+                k = table_keys[h]
+                if k == key:
+                    remap[gb] = table_ids[h]
+                    break
+                if k == -1:
+                    table_keys[h] = key
+                    table_ids[h] = n
+                    uniq_a[n] = key
+                    remap[gb] = n
+                    n += 1
+                    break
+                h = (h + 1) & mask
+        return n
+
+    @nb.njit(cache=True, parallel=True, fastmath=True)
+    def _sum_rows(values, gid, n_groups, n_chunks, check, err):  # pragma: no cover
+        n, d = values.shape
+        partial = np.zeros((n_chunks, n_groups, d), np.float32)
+        counts = np.zeros((n_chunks, n_groups), np.int64)
+        bad = np.full((n_chunks, 2), -1, np.int64)
+        step = (n + n_chunks - 1) // n_chunks
+        lo_tol, hi_tol = np.float32(-MASS_TOL), np.float32(1.0 + MASS_TOL)
+        for c in nb.prange(n_chunks):
+            acc = partial[c]
+            cnt = counts[c]
+            for i in range(c * step, min(n, c * step + step)):
+                g = gid[i]
+                row = acc[g]
+                s = np.float32(0.0)
+                lo = np.float32(0.0)
+                hi = np.float32(0.0)
+                for j in range(d):
+                    v = np.float32(values[i, j])
+                    s += v
+                    lo = min(lo, v)
+                    hi = max(hi, v)
+                    row[j] += v
+                cnt[g] += 1
+                # NaN/inf fail every comparison below (fastmath may not keep isfinite exact)
+                if (
+                    check
+                    and bad[c, 0] < 0
+                    and not (abs(s - 1.0) <= SUM_TOL and lo >= lo_tol and hi <= hi_tol)
+                ):
+                    bad[c, 0], bad[c, 1] = 3, i
+        for c in range(n_chunks):
+            if bad[c, 0] >= 0:
+                err[0], err[1] = bad[c, 0], bad[c, 1]
+                break
+        out = np.zeros((n_groups, d), np.float64)
+        cnt = np.zeros(n_groups, np.int64)
+        for c in range(n_chunks):
+            for g in range(n_groups):
+                cnt[g] += counts[c, g]
+                for j in range(d):
+                    out[g, j] += partial[c, g, j]
+        return out, cnt
+
+
+def _raise(
+    code: int, index: int, what: str, voxel_size_m: float, rows: npt.NDArray | None = None
+) -> None:
+    if (
+        code == 3 and rows is not None
+    ):  # the kernel flags a bad row; say exactly what is wrong with it
+        r = rows[index].astype(np.float64)
+        code = (
+            1
+            if not np.isfinite(r).all()
+            else (2 if (r < -MASS_TOL).any() or (r > 1 + MASS_TOL).any() else 3)
+        )
+    if code == 1:
+        raise ValueError(f"{what} {index} contains NaN or inf")
+    if code == 2 and what == "point":
+        raise ValueError(
+            f"point {index} lies outside the voxel key range ±{KEY_OFFSET * voxel_size_m:.0f} m per axis"
+        )
+    if code == 2:
+        raise ValueError(f"bpa row {index}: masses must lie in [0, 1]")
+    raise ValueError(f"bpa row {index}: masses must sum to 1")
+
+
+class FrameGrouper:
+    """Reusable scratch (hash table) for grouping one frame's points by voxel."""
+
+    def __init__(self, _nested: bool = False) -> None:
+        self._keys = np.zeros(0, np.int64)
+        self._ids = np.zeros(0, np.int32)
+        self._shift = 64
+        self._second = None if _nested else FrameGrouper(_nested=True)
+        self._executor = None
+
+    def _pool(self):
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="evmap-group")
+        return self._executor
+
+    def _reserve(self, n: int) -> None:
+        cap = 1 << max(10, int(np.ceil(np.log2(max(2 * n, 2)))))
+        if len(self._keys) < cap:
+            self._keys = np.full(cap, _EMPTY, np.int64)
+            self._ids = np.zeros(cap, np.int32)
+            self._shift = 64 - int(np.log2(cap))
+
+    def group(
+        self,
+        points: npt.NDArray,
+        voxel_size_m: float,
+        blocks: list[npt.NDArray],
+        check_first: bool = True,
+    ) -> tuple[npt.NDArray[np.int64], list[npt.NDArray[np.float64]], npt.NDArray[np.int64]]:
+        """Group ``points (N, 3)`` by voxel and sum each ``(N, D)`` block per voxel.
+
+        ``check_first``: validate ``blocks[0]`` as BPA rows (finite, in ``[0, 1]``, summing to 1).
+
+        Returns:
+            ``(keys (U,), sums [(U, D) float64 per block], counts (U,))``, groups in first-seen
+            order (numba) or key order (fallback).
+
+        Raises:
+            ValueError: a point is NaN/inf or outside the key range, or a BPA row is invalid.
+        """
+        if not HAVE_NUMBA:
+            return _group_numpy(points, voxel_size_m, blocks, check_first)
+        n = len(points)
+        pts = points if points.dtype in (np.float32, np.float64) else points.astype(np.float64)
+        gid = np.empty(n, np.int32)
+        uniq = np.empty(n, np.int64)
+        if (
+            n >= 100_000
+        ):  # two halves hashed on two threads (the kernels release the GIL), then merged
+            half = n // 2
+            self._reserve(n)
+            self._second._reserve(n)
+            uniq_b = np.empty(n - half, np.int64)
+            err_b = np.full(2, -1, np.int64)
+            fut = self._pool().submit(_assign_groups, pts[half:], float(voxel_size_m), self._second._keys,
+                                      self._second._ids, self._second._shift, gid[half:], uniq_b, err_b)  # fmt: skip
+            err = np.full(2, -1, np.int64)
+            n_a = _assign_groups(
+                pts[:half],
+                float(voxel_size_m),
+                self._keys,
+                self._ids,
+                self._shift,
+                gid[:half],
+                uniq,
+                err,
+            )
+            n_b = fut.result()
+            _clear(self._second._keys, uniq_b, n_b, self._second._shift)
+            if err[0] < 0 and err_b[0] >= 0:
+                err[0], err[1] = err_b[0], err_b[1] + half
+            remap = np.empty(n_b, np.int32)
+            n_groups = (
+                n_a
+                if err[0] >= 0
+                else _merge_groups(
+                    self._keys, self._ids, self._shift, n_a, uniq, uniq_b, n_b, remap
+                )
+            )
+            if err[0] < 0:
+                gid[half:] = remap[gid[half:]]
+        else:
+            self._reserve(n)
+            err = np.full(2, -1, np.int64)
+            n_groups = _assign_groups(
+                pts, float(voxel_size_m), self._keys, self._ids, self._shift, gid, uniq, err
+            )
+        _clear(self._keys, uniq, n_groups, self._shift)
+        if err[0] >= 0:
+            _raise(int(err[0]), int(err[1]), "point", voxel_size_m)
+        chunks = max(1, min(nb.get_num_threads(), n // 50_000 + 1))
+        sums, counts = [], None
+        for j, block in enumerate(blocks):
+            out, cnt = _sum_rows(
+                np.ascontiguousarray(block), gid, n_groups, chunks, j == 0 and check_first, err
+            )
+            if err[0] >= 0:
+                _raise(int(err[0]), int(err[1]), "bpa row", voxel_size_m, block)
+            sums.append(out)
+            counts = cnt if counts is None else counts
+        if counts is None:
+            counts = np.bincount(gid, minlength=n_groups).astype(np.int64)
+        return uniq[:n_groups].copy(), sums, counts
+
+
+def check_bpa_rows(m: npt.NDArray) -> None:
+    """Raise ``ValueError`` naming the first BPA row that is not finite, in ``[0, 1]`` and summing to 1."""
+    s = m.sum(axis=1)
+    for code, bad in ((1, ~np.isfinite(s)), (3, np.abs(s - 1) > SUM_TOL),
+                      (2, ((m < -MASS_TOL) | (m > 1 + MASS_TOL)).any(axis=1))):  # fmt: skip
+        if bad.any():
+            _raise(code, int(np.flatnonzero(bad)[0]), "bpa row", 1.0)
+
+
+def _group_numpy(points, voxel_size_m, blocks, check_first):
+    """Fallback: the same checks, a stable sort by key, then ``reduceat``."""
+    p = np.asarray(points, np.float64)
+    finite = np.isfinite(p).all(axis=1)
+    if not finite.all():
+        _raise(1, int(np.flatnonzero(~finite)[0]), "point", voxel_size_m)
+    ijk = np.floor(p / voxel_size_m)
+    out_of = ((ijk < -KEY_OFFSET) | (ijk >= KEY_OFFSET)).any(axis=1)
+    if out_of.any():
+        _raise(2, int(np.flatnonzero(out_of)[0]), "point", voxel_size_m)
+    if check_first and blocks:
+        check_bpa_rows(blocks[0])
+    u = ijk.astype(np.int64) + KEY_OFFSET
+    keys = (u[:, 0] << 42) | (u[:, 1] << 21) | u[:, 2]
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+    starts = (
+        np.flatnonzero(np.concatenate([[True], sk[1:] != sk[:-1]]))
+        if len(sk)
+        else np.zeros(0, np.int64)
+    )
+    counts = np.diff(np.append(starts, len(sk))).astype(np.int64)
+    sums = [np.add.reduceat(b[order].astype(np.float64), starts, axis=0) if len(sk) else np.zeros((0, b.shape[1]))
+            for b in blocks]  # fmt: skip
+    return sk[starts], sums, counts

@@ -1,0 +1,49 @@
+"""The compiled grouping kernel against the numpy fallback, and its input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from evmap.mapping import ds, kernels
+
+
+@pytest.mark.parametrize("n", [1, 5000, 150_001])  # 150k points takes the two-thread path
+def test_numba_grouping_equals_numpy_fallback(n):
+    rng = np.random.default_rng(n)
+    pts = rng.uniform(-3, 3, (n, 3)).astype(np.float32)
+    pts[: n // 2] = np.round(pts[: n // 2], 1)  # many points on voxel boundaries and shared voxels
+    m = ds.evidence_to_bpa(rng.gamma(1.0, 2.0, (n, 5))).astype(np.float32)
+    colors = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    keys, sums, counts = kernels.FrameGrouper().group(pts, 0.1, [m, colors])
+    ref_keys, ref_sums, ref_counts = kernels._group_numpy(pts, 0.1, [m, colors], True)
+    order = np.argsort(keys)
+    np.testing.assert_array_equal(keys[order], ref_keys)
+    np.testing.assert_array_equal(counts[order], ref_counts)
+    np.testing.assert_allclose(sums[0][order], ref_sums[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(sums[1][order], ref_sums[1])
+
+
+@pytest.mark.parametrize("n", [10, 200_000])
+def test_kernel_rejects_bad_rows_and_points(n):
+    g = kernels.FrameGrouper()
+    pts = np.zeros((n, 3), np.float32)
+    m = np.full((n, 3), 1 / 3, np.float32)
+    bad = n - 3
+    for row, match in (
+        ([np.nan, 0.5, 0.5], "NaN"),
+        ([1.5, -0.5, 0.0], r"\[0, 1\]"),
+        ([0.5, 0.5, 0.5], "sum to 1"),
+    ):
+        mm = m.copy()
+        mm[bad] = row
+        with pytest.raises(ValueError, match=f"bpa row {bad}.*{match}"):
+            g.group(pts, 0.05, [mm])
+    p = pts.copy()
+    p[bad, 1] = np.inf
+    with pytest.raises(ValueError, match=f"point {bad} contains NaN"):
+        g.group(p, 0.05, [m])
+    p[bad, 1] = 1e7
+    with pytest.raises(ValueError, match=f"point {bad} lies outside"):
+        g.group(p, 0.05, [m])
+    keys, _, counts = g.group(pts, 0.05, [m])  # the scratch table is clean after errors
+    assert len(keys) == 1 and counts[0] == n

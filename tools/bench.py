@@ -1,0 +1,370 @@
+"""``map-bench``: fusion, perception and end-to-end throughput, with baselines measured in the same run.
+
+Every timing is a median over repetitions after a warm-up. Fusion frames are 640x480 depth renders
+of ``synthetic://room`` along its moving camera (so the map grows), back-projected once before
+timing; their BPAs come from random evidence. Baselines: a straightforward vectorised torch fusion
+(unique + ``index_add_`` of per-point additive vectors), a per-point pairwise Dempster loop into a
+dict (timed on a subsample), Open3D ``VoxelBlockGrid`` TSDF integration of the same depth frames at
+the same voxel size, and the memory-bandwidth bound (measured copy bandwidth / bytes per point).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from evmap.mapping import ds
+
+
+def _median_time(fn, reps: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def machine() -> dict:
+    """What the numbers were measured on."""
+    import torch
+
+    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "python": platform.python_version(),
+            "torch": str(torch.__version__), "torch_threads": torch.get_num_threads(), "numpy": np.__version__}  # fmt: skip
+
+
+def room_frames(n: int, width: int = 640, height: int = 480, seed: int = 3):
+    """Depth frames of the synthetic room: (points_world (N, 3) float32, depth, K, pose) per frame."""
+    from evmap.datasets import open_sequence
+    from evmap.mapping.backproject import backproject_depth
+
+    seq = open_sequence(
+        "synthetic://room", n_frames=n, width=width, height=height, seed=seed, orbit_fraction=0.3
+    )
+    out = []
+    for f in seq:
+        bp = backproject_depth(
+            f.depth_m, f.K, f.world_from_sensor, min_depth_m=0.05, max_depth_m=20
+        )
+        out.append((bp.points_world, f.depth_m, f.K, f.world_from_sensor))
+    return out
+
+
+def random_bpa(n: int, k: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    e = rng.gamma(0.7, 3.0, (n, k)).astype(np.float32)
+    return ds.evidence_to_bpa(e).astype(np.float32)
+
+
+# Fusion -----------------------------------------------------------------------------------------
+
+
+def bench_fusion(frames, bpas, reps: int, voxel_size_m: float = 0.05) -> dict:
+    """``VoxelMap.integrate`` over the frames into one growing map; per-frame median."""
+    from evmap.mapping.voxel_map import VoxelMap
+
+    k = bpas[0].shape[1] - 1
+    per_frame: list[float] = []
+    maps = []
+    for _ in range(reps):
+        vm = VoxelMap(voxel_size_m, k)
+        vm.integrate(frames[0][0], bpas[0])  # warm-up (compilation, first allocation)
+        vm = VoxelMap(voxel_size_m, k)
+        for (pts, *_), m in zip(frames, bpas):
+            t = time.perf_counter()
+            vm.integrate(pts, m)
+            per_frame.append(time.perf_counter() - t)
+        maps.append(vm)
+    dt = statistics.median(per_frame)
+    n = len(frames[0][0])
+    return {"frames_per_s": 1 / dt, "points_per_s": n / dt, "ms_per_frame": 1e3 * dt, "points_per_frame": n,
+            "voxels": len(maps[-1]), "bytes_per_voxel": maps[-1].nbytes / max(len(maps[-1]), 1)}  # fmt: skip
+
+
+def torch_naive_fusion(frames, bpas, voxel_size_m: float = 0.05) -> tuple[float, object]:
+    """The baseline: torch unique + index_add_ of per-point additive vectors, merged by sort."""
+    import torch
+
+    keys_g = torch.zeros(0, dtype=torch.int64)
+    state_g = torch.zeros((0, bpas[0].shape[1]), dtype=torch.float32)
+    times = []
+    for (pts, *_), m in zip(frames, bpas):
+        t = time.perf_counter()
+        p = torch.from_numpy(pts)
+        mm = torch.from_numpy(m)
+        ijk = torch.floor(p.double() / voxel_size_m).long() + (1 << 20)
+        keys = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+        k = mm.shape[1] - 1
+        u = mm[:, k:].clamp_min(ds.EPS_U)
+        a = torch.cat([torch.log1p(mm[:, :k] / u), torch.log(u)], 1)  # per-point logarithms
+        uniq, inv = torch.unique(keys, return_inverse=True)
+        sums = torch.zeros((len(uniq), k + 1)).index_add_(0, inv, a)
+        all_keys = torch.cat([keys_g, uniq])
+        merged, inv2 = torch.unique(all_keys, return_inverse=True)
+        new_state = torch.zeros((len(merged), k + 1)).index_add_(
+            0, inv2, torch.cat([state_g, sums])
+        )
+        keys_g, state_g = merged, new_state
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), (keys_g, state_g)
+
+
+def pairwise_loop_fusion(pts, m, n_points: int, voxel_size_m: float = 0.05) -> float:
+    """Seconds per point of the textbook per-point loop: pairwise Dempster into a dict."""
+    store: dict[tuple[int, int, int], np.ndarray] = {}
+    start = (
+        len(pts) // 2 - n_points // 2
+    )  # a contiguous run of pixels: voxels are revisited as in a frame
+    idx = range(start, start + n_points)
+    t = time.perf_counter()
+    for i in idx:
+        key = tuple(int(c) for c in np.floor(pts[i] / voxel_size_m))
+        if key in store:
+            store[key], _ = ds.dempster_combine(store[key], m[i])
+        else:
+            store[key] = m[i].astype(np.float64)
+    return (time.perf_counter() - t) / n_points
+
+
+def open3d_tsdf(frames, reps: int, voxel_size_m: float = 0.05) -> float:
+    """Median seconds per frame of Open3D VoxelBlockGrid TSDF integration of the same depths."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    def run():
+        vbg = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight"), (o3c.float32, o3c.float32), ((1), (1)),
+                                            voxel_size_m, 8, 100_000, o3c.Device("CPU:0"))  # fmt: skip
+        times = []
+        for _, depth, K, T in frames:
+            d = o3d.t.geometry.Image(o3c.Tensor(np.round(depth * 1000).astype(np.uint16)))
+            intr = o3c.Tensor(K)
+            extr = o3c.Tensor(np.linalg.inv(T))
+            t = time.perf_counter()
+            blocks = vbg.compute_unique_block_coordinates(d, intr, extr, 1000.0, 20.0)
+            vbg.integrate(blocks, d, intr, extr, 1000.0, 20.0)
+            times.append(time.perf_counter() - t)
+        return times
+
+    run()
+    return statistics.median([t for _ in range(reps) for t in run()])
+
+
+def bandwidth_bound(k: int) -> dict:
+    """Copy bandwidth of this machine and the points/s it allows at ``12 + 4(K+1)`` bytes per point."""
+    a = np.ones(64 * 2**20 // 8)
+    b = np.empty_like(a)
+    dt = _median_time(lambda: np.copyto(b, a), 5)
+    bw = 2 * a.nbytes / dt  # read + write
+    per_point = 12 + 4 * (k + 1)
+    return {"bandwidth_gb_per_s": bw / 1e9, "bytes_per_point": per_point, "points_per_s": bw / per_point,
+            "frames_per_s": bw / per_point / (640 * 480)}  # fmt: skip
+
+
+# Perception and end to end -----------------------------------------------------------------------
+
+
+def bench_perception(k: int, reps: int) -> dict:
+    """Segmenter + cnn α-Net frames/s at 320x240 and 640x480 (K classes, untrained weights)."""
+    import torch
+    from evmap.perception.alpha_net import make_alpha_net
+    from evmap.perception.segmenter import make_segmenter
+
+    seg, alpha = make_segmenter("rgb", k).eval(), make_alpha_net("cnn").eval()
+    out = {}
+    for w, h in ((320, 240), (640, 480)):
+        x = torch.rand(1, 3, h, w)
+
+        def step(x=x):
+            with torch.inference_mode():
+                seg(x)
+                alpha(x)
+
+        dt = _median_time(step, reps, warmup=2)
+        with torch.inference_mode():
+            dt_alpha = _median_time(lambda x=x: alpha(x), reps, warmup=1)
+        out[f"{w}x{h}"] = {
+            "frames_per_s": 1 / dt,
+            "ms_per_frame": 1e3 * dt,
+            "alpha_net_ms": 1e3 * dt_alpha,
+        }
+    return out
+
+
+def bench_end_to_end(k: int, n_frames: int) -> dict:
+    """``map-build`` on synthetic://room at 320x240 with a K-class checkpoint (untrained weights)."""
+    from evmap.perception.alpha_net import make_alpha_net
+    from evmap.perception.checkpoint import save_checkpoint
+    from evmap.perception.segmenter import make_segmenter
+
+    from .config import load_config
+    from .pipeline import MapBuildPipeline
+
+    with tempfile.TemporaryDirectory() as tmp:
+        names = [f"class_{i}" for i in range(k)]
+        ck = Path(tmp) / "k.pt"
+        save_checkpoint(ck, make_segmenter("rgb", k), make_alpha_net("cnn"), names, "cnn", 16)
+        cfg = load_config(None, {"data": {"sequence": f"synthetic://room?n_frames={n_frames}&width=320&height=240&num_classes={k}"},
+                                 "perception": {"checkpoint": str(ck), "device": "cpu"},
+                                 "output": {"out_dir": str(Path(tmp) / "out")}})  # fmt: skip
+        m = MapBuildPipeline(cfg).run()
+    st = m["stage_seconds"]
+    core = st["perceive"] + st["backproject"] + st["integrate"]
+    return {"frames_per_s": m["frames"] / core, "frames_per_s_with_loading_and_logging": m["frames_per_s"],
+            "ms_per_frame": m["stage_ms_per_frame"], "frames": m["frames"], "voxels": m["voxels"]}  # fmt: skip
+
+
+def linearity(frames, k: int, out_png: Path | None) -> dict:
+    """Fusion frames/s against points per frame (pixel subsampling of the same frames)."""
+    from evmap.mapping.voxel_map import VoxelMap
+
+    rows = []
+    for stride in (4, 3, 2, 1):
+        sub = [(p[:: stride * stride]) for p, *_ in frames]
+        bp = [random_bpa(len(p), k, i) for i, p in enumerate(sub)]
+        vm = VoxelMap(0.05, k)
+        vm.integrate(sub[0], bp[0])
+        vm = VoxelMap(0.05, k)
+        times = []
+        for p, m in zip(sub, bp):
+            t = time.perf_counter()
+            vm.integrate(p, m)
+            times.append(time.perf_counter() - t)
+        dt = statistics.median(times)
+        rows.append(
+            {
+                "points_per_frame": len(sub[0]),
+                "frames_per_s": 1 / dt,
+                "points_per_s": len(sub[0]) / dt,
+            }
+        )
+    if out_png is not None:
+        from .plots import _plt
+
+        plt = _plt()
+        fig, ax = plt.subplots(figsize=(5, 4))
+        x = [r["points_per_frame"] for r in rows]
+        ax.plot(x, [r["frames_per_s"] for r in rows], "o-", label="measured")
+        ax.plot(
+            x,
+            [rows[-1]["points_per_s"] / xi for xi in x],
+            "k--",
+            label="linear cost (from largest)",
+        )
+        ax.set(
+            xlabel="points per frame",
+            ylabel="frames/s",
+            xscale="log",
+            yscale="log",
+            title=f"fusion cost, K={k}",
+        )
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out_png, dpi=110)
+        plt.close(fig)
+    return {"rows": rows}
+
+
+def run(
+    quick: bool = False, json_path: str | Path | None = None, png_dir: str | Path | None = None
+) -> dict:
+    """Run everything; returns the JSON-shaped results."""
+    n_frames = 6 if quick else 15
+    reps = 2 if quick else 5
+    frames = room_frames(n_frames)
+    res: dict = {"machine": machine(), "fusion": {}, "baselines": {}}
+    bpas = {k: [random_bpa(len(f[0]), k, i) for i, f in enumerate(frames)] for k in (10, 20)}
+    for k in (10, 20):
+        res["fusion"][f"K{k}"] = bench_fusion(frames, bpas[k], reps)
+    from evmap.datasets import open_sequence
+    from evmap.mapping.backproject import transform_points
+
+    lidar = open_sequence("synthetic://street-lidar", n_frames=n_frames)
+    scans = [(transform_points(f.points, f.world_from_sensor).points_world,) for f in lidar]
+    res["fusion"]["lidar"] = bench_fusion(
+        scans, [random_bpa(len(s[0]), 20, i) for i, s in enumerate(scans)], reps
+    )
+    n = len(frames[0][0])
+    t_torch, _ = torch_naive_fusion(frames, bpas[20])
+    res["baselines"]["torch_naive"] = {
+        "frames_per_s": 1 / t_torch,
+        "points_per_s": n / t_torch,
+        "ms_per_frame": 1e3 * t_torch,
+    }
+    per_point = pairwise_loop_fusion(frames[0][0], bpas[20][0], 500 if quick else 3000)
+    res["baselines"]["pairwise_loop"] = {"frames_per_s": 1 / (per_point * n), "points_per_s": 1 / per_point,
+                                         "note": "timed on a contiguous run of pixels of one frame"}  # fmt: skip
+    t_o3d = open3d_tsdf(frames, reps)
+    res["baselines"]["open3d_tsdf"] = {
+        "frames_per_s": 1 / t_o3d,
+        "points_per_s": n / t_o3d,
+        "ms_per_frame": 1e3 * t_o3d,
+    }
+    res["bound"] = bandwidth_bound(20)
+    res["perception"] = bench_perception(20, reps)
+    res["end_to_end"] = bench_end_to_end(20, 10 if quick else 30)
+    res["linearity"] = linearity(
+        frames[: max(3, n_frames // 2)],
+        20,
+        Path(png_dir) / "fusion_linearity.png" if png_dir else None,
+    )
+    from evmap.mapping.voxel_map import VoxelMap
+
+    vm = VoxelMap(0.05, 20)
+    for (p, *_), m in zip(frames, bpas[20]):
+        vm.integrate(p, m)
+    vm_full = VoxelMap(0.05, 20, track_colors=True, track_alpha=True)
+    rng = np.random.default_rng(0)
+    for (p, *_), m in zip(frames, bpas[20]):
+        vm_full.integrate(
+            p, m, rng.uniform(0, 1, len(p)), rng.integers(0, 255, (len(p), 3), dtype=np.uint8)
+        )
+    res["memory"] = {"bytes_per_voxel": vm.nbytes / len(vm), "bytes_per_voxel_with_color_alpha": vm_full.nbytes / len(vm_full),
+                     "target_bytes_per_voxel": 4 * 21 + 16, "voxels": len(vm),
+                     "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}  # fmt: skip
+    k20 = res["fusion"]["K20"]
+    res["ratios"] = {
+        "vs_torch_naive": k20["points_per_s"] / res["baselines"]["torch_naive"]["points_per_s"],
+        "vs_pairwise_loop": k20["points_per_s"] / res["baselines"]["pairwise_loop"]["points_per_s"],
+        "vs_open3d_tsdf": k20["points_per_s"] / res["baselines"]["open3d_tsdf"]["points_per_s"],
+        "of_bandwidth_bound": k20["points_per_s"] / res["bound"]["points_per_s"],
+    }
+    res["targets"] = {
+        "fusion_150_fps_K20": k20["frames_per_s"] >= 150,
+        "3.5x_torch_naive": res["ratios"]["vs_torch_naive"] >= 3.5,
+        "300x_pairwise_loop": res["ratios"]["vs_pairwise_loop"] >= 300,
+        "within_2x_open3d_tsdf": res["ratios"]["vs_open3d_tsdf"] >= 0.5,
+        "memory_le_4(K+1)+16": res["memory"]["bytes_per_voxel"] <= 4 * 21 + 16,
+        "end_to_end_15_fps_320x240_K20": res["end_to_end"]["frames_per_s"] >= 15,
+    }
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(res, indent=2))
+    return res
+
+
+def summary(res: dict) -> str:
+    """Human-readable lines for the terminal."""
+    f, b, r = res["fusion"], res["baselines"], res["ratios"]
+    lines = [
+        f"fusion K10: {f['K10']['frames_per_s']:.1f} frames/s ({f['K10']['points_per_s'] / 1e6:.1f} M points/s)",
+        f"fusion K20: {f['K20']['frames_per_s']:.1f} frames/s ({f['K20']['points_per_s'] / 1e6:.1f} M points/s)",
+        f"fusion LiDAR ({f['lidar']['points_per_frame']} points): {f['lidar']['frames_per_s']:.1f} scans/s",
+        f"torch naive: {b['torch_naive']['frames_per_s']:.1f} frames/s -> ours x{r['vs_torch_naive']:.2f}",
+        f"pairwise loop: {b['pairwise_loop']['points_per_s']:.0f} points/s -> ours x{r['vs_pairwise_loop']:.0f}",
+        f"open3d TSDF: {b['open3d_tsdf']['frames_per_s']:.1f} frames/s -> ours x{r['vs_open3d_tsdf']:.2f}",
+        f"bandwidth bound: {res['bound']['frames_per_s']:.0f} frames/s ({res['bound']['bandwidth_gb_per_s']:.1f} GB/s) -> ours at {100 * r['of_bandwidth_bound']:.1f} %",
+        f"perception 320x240: {res['perception']['320x240']['frames_per_s']:.1f} frames/s; 640x480: {res['perception']['640x480']['frames_per_s']:.1f}",
+        f"end to end 320x240 K20: {res['end_to_end']['frames_per_s']:.1f} frames/s (with rendering+logging {res['end_to_end']['frames_per_s_with_loading_and_logging']:.1f})",
+        f"memory: {res['memory']['bytes_per_voxel']:.1f} bytes/voxel (target {res['memory']['target_bytes_per_voxel']}), peak RSS {res['memory']['peak_rss_mb']:.0f} MB",
+        "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
+    ]  # fmt: skip
+    return "\n".join(lines)
