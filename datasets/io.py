@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +66,9 @@ def read_depth_png(
 def read_matrix(path: Path, shape: tuple[int, int]) -> npt.NDArray[np.float64]:
     """Read a whitespace-separated matrix file of the given shape."""
     try:
-        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an empty file is reported below as a wrong shape
+            m = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except FileNotFoundError:
         raise DatasetError(f"{path}: file not found") from None
     except ValueError as exc:

@@ -89,7 +89,7 @@ class _Progress:
         self.tty = sys.stderr.isatty()
         self._last = -1
 
-    def __call__(self, done: int, total: int, rate: float) -> None:
+    def __call__(self, done: int, total: int, rate: float, map_mb: float = 0.0) -> None:
         if not self.enabled or total <= 0:
             return
         step = done * 20 // total
@@ -97,7 +97,7 @@ class _Progress:
             return
         self._last = step
         bar = "#" * step + "-" * (20 - step)
-        line = f"[{bar}] {done}/{total} frames {rate:.1f} frames/s"
+        line = f"[{bar}] {done}/{total} frames {rate:.1f} frames/s map {map_mb:.1f} MB"
         sys.stderr.write(("\r" + line) if self.tty else line + "\n")
         if self.tty and done == total:
             sys.stderr.write("\n")
@@ -244,6 +244,8 @@ def build(
         mm = metrics["map_metrics"]
         summary += f" (voxel mIoU {mm['voxel_miou']:.3f}, voxel ECE {mm['voxel_ece']:.3f})"
     typer.echo(summary)
+    for warning in metrics["warnings"]:
+        typer.echo(f"map-build: warning: {warning}", err=True)
 
 
 def main() -> None:

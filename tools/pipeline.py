@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from evmap.datasets import DatasetError
+from evmap.datasets.io import check_rigid
 from evmap.mapping.io import MapFileError, atomic_write
 
 from .config import DEFAULT_CHECKPOINT, BuildConfig, dump_config, resolve_device, to_dict
@@ -50,14 +51,14 @@ class RunStats:
 
 
 class MapBuildPipeline:
-    """Builds a map as configured. ``progress`` receives ``(done, total, frames_per_s)``."""
+    """Builds a map as configured. ``progress`` receives ``(done, total, frames_per_s, map_mb)``."""
 
     def __init__(
         self,
         cfg: BuildConfig,
         resume: bool = False,
         skip_bad_frames: bool = False,
-        progress: Callable[[int, int, float], None] | None = None,
+        progress: Callable[[int, int, float, float], None] | None = None,
     ) -> None:
         self.cfg, self.resume, self.skip_bad_frames, self.progress = (
             cfg,
@@ -77,19 +78,28 @@ class MapBuildPipeline:
         self._open()
         self._write_config()
         t0 = time.perf_counter()
-        interrupted = False
+        interrupted, error = False, None
         try:
             self._run_pipeline()
         except Interrupted:
             interrupted = True
+        except PipelineError as exc:
+            error = exc
         finally:
             self.logger.close()
         wall = time.perf_counter() - t0
+        # Whatever happened, the frames fused so far are kept
         self._save_checkpoint()
         self._export()
-        metrics = self._write_metrics(wall, interrupted)
+        metrics = self._write_metrics(wall, interrupted, str(error) if error else None)
         if interrupted:
-            raise Interrupted(f"interrupted by signal {self._stop_signal}; map saved to {self.out}")
+            raise Interrupted(
+                f"interrupted by signal {self._stop_signal}; map of {self.stats.frames} frames saved to {self.out}"
+            )
+        if error is not None:
+            raise PipelineError(
+                f"{error} (map of the {self.stats.frames} frames before it saved to {self.out})"
+            )
         return metrics
 
     # Private interface --------------------------------------------------------------------------
@@ -157,13 +167,14 @@ class MapBuildPipeline:
                         self._save_checkpoint()
                     if self.cfg.mapping.max_voxels and len(self.map) >= self.cfg.mapping.max_voxels:
                         self.stats.warnings.append(
-                            f"stopped at {len(self.map)} voxels (max_voxels)"
+                            f"stopped after frame {self.indices[pos]}: the map holds {len(self.map)} voxels "
+                            f"(max_voxels {self.cfg.mapping.max_voxels}); the map so far is kept"
                         )
                         break
                     if self.progress is not None:
                         done = self.start
                         rate = done / max(time.perf_counter() - t_start, 1e-9)
-                        self.progress(done, len(self.indices), rate)
+                        self.progress(done, len(self.indices), rate, self.map.nbytes / 2**20)
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
@@ -183,6 +194,7 @@ class MapBuildPipeline:
             frame = self.sequence[i]
             if frame.world_from_sensor is None:
                 raise DatasetError(f"frame {i}: no pose")
+            check_rigid(frame.world_from_sensor, f"frame {i}")
             if frame.depth_m is None and frame.points is None:
                 raise DatasetError(f"frame {i}: no depth image or LiDAR points")
             t = self._tick("load", t)
@@ -227,7 +239,7 @@ class MapBuildPipeline:
         st.alpha_count += int(obs.alpha.size)
         fps = st.frames / max(sum(st.stage_ns.values()) / 1e9, 1e-9)
         self.logger.log_frame(frame, obs, {"mean_alpha": float(obs.alpha.mean()), "voxels": float(len(self.map)),
-                                           "frames_per_s": fps})  # fmt: skip
+                                           "map_mb": self.map.nbytes / 2**20, "frames_per_s": fps})  # fmt: skip
         if st.frames % self.cfg.rerun.map_every == 0:
             view = self.map.decode()
             self.logger.log_map(i, view)
@@ -295,7 +307,7 @@ class MapBuildPipeline:
         with atomic_write(self.out / "config.yaml", "w") as fh:
             fh.write(dump_config(self.cfg))
 
-    def _write_metrics(self, wall_s: float, interrupted: bool) -> dict:
+    def _write_metrics(self, wall_s: float, interrupted: bool, error: str | None = None) -> dict:
         from evmap.mapping.evaluation import evaluate_map
 
         st = self.stats
@@ -309,6 +321,7 @@ class MapBuildPipeline:
             "frames": st.frames,
             "skipped_frames": st.skipped_frames,
             "interrupted": interrupted,
+            "error": error,
             "voxels": len(view),
             "points": st.points,
             "invalid_depth_pixels": st.invalid_depth_pixels,
