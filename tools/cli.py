@@ -144,7 +144,17 @@ def build(
     ] = None,
     checkpoint: Annotated[
         Path | None,
-        typer.Option(help="Segmenter + alpha-net checkpoint.", rich_help_panel="Perception"),
+        typer.Option(
+            help="Segmenter + alpha-net checkpoint (ESPNet: the .pth).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    segmenter: Annotated[
+        str | None, typer.Option(help="evmap | espnet.", rich_help_panel="Perception")
+    ] = None,
+    alpha_checkpoint: Annotated[
+        Path | None,
+        typer.Option(help="Take the alpha-net from this checkpoint.", rich_help_panel="Perception"),
     ] = None,
     temperature: Annotated[
         float | None,
@@ -215,7 +225,8 @@ def build(
     out_dir = out or (Path("runs/demo") if demo else None)
     overrides = {
         "data": data,
-        "perception": {"discount": discount, "checkpoint": str(checkpoint) if checkpoint else None,
+        "perception": {"discount": discount, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
+                       "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
                        "temperature": temperature, "device": device},
         "mapping": {"voxel_size_m": voxel_size, "fusion": fusion, "policy": policy, "max_voxels": max_voxels},
         "rerun": {"rrd": str(rrd) if rrd else (str(out_dir / "demo.rrd") if demo else None), "spawn": spawn or None},
@@ -440,3 +451,36 @@ def bench(
 def bench_main() -> None:
     """Console entry point of ``map-bench``."""
     bench_app()
+
+
+@eval_app.command("segmenter")
+def eval_segmenter(
+    checkpoint: Annotated[
+        Path, typer.Option(help="Network weights (ESPNet .pth or an evmap checkpoint).")
+    ],
+    image: Annotated[Path, typer.Option(help="RGB image.")],
+    labels: Annotated[Path, typer.Option(help="Label image (train ids, 255 = ignore).")],
+    json_out: Annotated[Path, typer.Option("--json", help="Results file.")] = Path(
+        "runs/eval-segmenter.json"
+    ),
+    segmenter: Annotated[str, typer.Option(help="espnet | evmap.")] = "espnet",
+    alpha_checkpoint: Annotated[
+        list[Path] | None,
+        typer.Option(help="evmap checkpoints whose alpha-nets discount (repeatable)."),
+    ] = None,
+    width: Annotated[int, typer.Option(help="Working width (Cityscapes weights: 1024).")] = 1024,
+    height: Annotated[int, typer.Option(help="Working height (512).")] = 512,
+) -> None:
+    """A pretrained segmenter made evidential on a real labelled image, clean and corrupted."""
+    if segmenter not in ("espnet", "evmap"):
+        _fail("map-eval", f"--segmenter must be espnet or evmap, got {segmenter!r}")
+
+    def run():
+        from .eval_segmenter import run as run_seg
+
+        return run_seg(checkpoint, image, labels, json_out, segmenter,
+                       [str(p) for p in alpha_checkpoint] if alpha_checkpoint else None, (width, height))  # fmt: skip
+
+    r = guarded("map-eval", run)
+    typer.echo(f"map-eval: pixel accuracy {r['pixel_accuracy']:.4f}, mIoU {r['miou']:.4f}, ECE {r['ece']:.4f} "
+               f"(calibrated {r['calibrated']['ece']:.4f}, T {r['temperature']:.3f}); wrote {json_out}")  # fmt: skip

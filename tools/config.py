@@ -44,8 +44,12 @@ class DataConfig:
 class PerceptionConfig:
     """Segmenter, α-Net and discounting."""
 
+    segmenter: str = "evmap"
+    """evmap (a map-train checkpoint) | espnet (pretrained ESPNet weights given as checkpoint)."""
     checkpoint: str | None = None
-    """Segmenter + α-Net checkpoint (None = the shipped one)."""
+    """Segmenter (+ α-Net) checkpoint (None = the shipped one; required for espnet)."""
+    alpha_checkpoint: str | None = None
+    """Take the α-Net from this evmap checkpoint (espnet default: the shipped one's)."""
     discount: str = "scale"
     """none | global | mask | scale | shafer | linear."""
     temperature: float | None = None
@@ -183,6 +187,11 @@ def validate(cfg: BuildConfig) -> None:
         (m.pixel_stride >= 1, "mapping.pixel_stride must be >= 1"),
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
+        (p.segmenter in ("evmap", "espnet"), "perception.segmenter must be evmap or espnet"),
+        (
+            p.segmenter != "espnet" or bool(p.checkpoint),
+            "perception.segmenter espnet needs --checkpoint (the .pth weights)",
+        ),
         (p.temperature is None or p.temperature > 0, "perception.temperature must be > 0"),
         (
             0 <= p.global_alpha <= 1 and 0 <= p.alpha_noisy <= 1 and 0 <= p.alpha_clean <= 1,

@@ -120,12 +120,28 @@ class MapBuildPipeline:
         indices = list(range(0, len(seq), d.stride))
         self.indices = indices[: d.max_frames] if d.max_frames else indices
         ck_path = Path(p.checkpoint) if p.checkpoint else DEFAULT_CHECKPOINT
-        ck = load_checkpoint(ck_path)
         self.checkpoint_path = ck_path
-        self.class_names = ck.class_names
-        temperature = ck.temperature if p.temperature is None else p.temperature
+        if p.segmenter == "espnet":
+            from evmap.perception.espnet import load_espnet_segmenter
+
+            segmenter, self.class_names = load_espnet_segmenter(ck_path)
+            alpha_net, fitted_t = (
+                load_checkpoint(p.alpha_checkpoint or DEFAULT_CHECKPOINT).alpha_net,
+                1.0,
+            )
+        else:
+            ck = load_checkpoint(ck_path)
+            segmenter, alpha_net, self.class_names, fitted_t = (
+                ck.segmenter,
+                ck.alpha_net,
+                ck.class_names,
+                ck.temperature,
+            )
+            if p.alpha_checkpoint:
+                alpha_net = load_checkpoint(p.alpha_checkpoint).alpha_net
+        temperature = fitted_t if p.temperature is None else p.temperature
         self.temperature = temperature
-        self.perceiver = Perceiver(ck.segmenter, ck.alpha_net, p.discount, temperature, p.global_alpha,
+        self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device))  # fmt: skip
         k = len(self.class_names)
         self.map = VoxelMap(
