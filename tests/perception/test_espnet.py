@@ -37,9 +37,14 @@ def test_both_weight_files_load_strictly(models):
     assert len(names) == 19 and names[0] == "road" and names[-1] == "bicycle"
     camvid = load_espnet(models / "espnet_p_2_q_8_camvid.pth")
     assert camvid.classifier.weight.shape[0] == 12
+
     # every value of the files is used (README: 358,193 and 368,341 values)
-    assert sum(v.numel() for v in camvid.state_dict().values()) == 358_193
-    assert sum(v.numel() for v in seg.net.net.state_dict().values()) == 368_341
+    def values(net):  # num_batches_tracked is not in the released files
+        return sum(
+            v.numel() for k, v in net.state_dict().items() if not k.endswith("num_batches_tracked")
+        )
+
+    assert values(camvid) == 358_193 and values(seg.net.net) == 368_341
     with torch.inference_mode():
         e = seg(torch.rand(1, 3, 60, 100))  # sides not divisible by 8 are padded
     assert e.shape == (1, 19, 60, 100) and (e >= 0).all()
