@@ -17,8 +17,9 @@ import torch
 from evmap.mapping.io import MapFileError, atomic_write
 from torch import nn
 
-from .alpha_net import ALPHA_VARIANTS, make_alpha_net
-from .segmenter import INPUT_CHANNELS, EvidentialSegmenter, make_segmenter
+from .alpha_net import ALPHA_VARIANTS, DualAlphaNet, make_alpha_net
+from .dual import DualBranchSegmenter
+from .segmenter import INPUT_CHANNELS, make_segmenter
 
 CHECKPOINT_FORMAT = "evmap-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -28,7 +29,7 @@ CHECKPOINT_VERSION = 1
 class Checkpoint:
     """A loaded checkpoint: the rebuilt modules and their metadata."""
 
-    segmenter: EvidentialSegmenter
+    segmenter: nn.Module
     alpha_net: nn.Module | None
     class_names: tuple[str, ...]
     temperature: float = 1.0
@@ -45,7 +46,7 @@ class Checkpoint:
 
 def save_checkpoint(
     path: str | Path,
-    segmenter: EvidentialSegmenter,
+    segmenter: nn.Module,
     alpha_net: nn.Module | None,
     class_names: tuple[str, ...] | list[str],
     alpha_variant: str | None,
@@ -62,6 +63,7 @@ def save_checkpoint(
         "version": CHECKPOINT_VERSION,
         "class_names": list(class_names),
         "input_kind": segmenter.input_kind,
+        "dual": isinstance(segmenter, DualBranchSegmenter),
         "evidence": segmenter.evidence,
         "width": int(width),
         "alpha_variant": alpha_variant,
@@ -115,12 +117,19 @@ def load_checkpoint(
         ck["alpha_variant"] not in (None, *ALPHA_VARIANTS)
     ):
         raise MapFileError(f"{path}: unknown input kind or alpha-net variant")
-    seg = make_segmenter(ck["input_kind"], len(names), ck["width"], ck["evidence"])
+    dual = bool(ck.get("dual", False))
+    if dual:
+        seg = DualBranchSegmenter(len(names), ck["width"], ck["evidence"])
+    else:
+        seg = make_segmenter(ck["input_kind"], len(names), ck["width"], ck["evidence"])
     alpha = None
     try:
         seg.load_state_dict(ck["segmenter"], strict=True)
         if ck["alpha_variant"] is not None:
-            alpha = make_alpha_net(ck["alpha_variant"], INPUT_CHANNELS[ck["input_kind"]])
+            if dual:
+                alpha = DualAlphaNet(ck["alpha_variant"])
+            else:
+                alpha = make_alpha_net(ck["alpha_variant"], INPUT_CHANNELS[ck["input_kind"]])
             alpha.load_state_dict(ck["alpha_net"], strict=True)
     except (RuntimeError, KeyError, TypeError) as exc:
         first = str(exc).strip().splitlines()[0][:200]

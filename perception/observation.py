@@ -78,6 +78,9 @@ class Perceiver:
         self.segmenter = segmenter.to(self.device).eval() if segmenter is not None else None
         self.alpha_net = alpha_net.to(self.device).eval() if alpha_net is not None else None
         self.discount, self.temperature = discount, float(temperature)
+        from .dual import DualBranchSegmenter
+
+        self.dual = isinstance(segmenter, DualBranchSegmenter)
         self.global_alpha, self.alpha_noisy, self.alpha_clean = (
             global_alpha,
             alpha_noisy,
@@ -92,6 +95,8 @@ class Perceiver:
     def perceive(self, frame, range_projection=None) -> Observation:
         """Observation of one ``Frame``; LiDAR frames need their ``RangeProjection``."""
         x = self._input(frame, range_projection)
+        if self.dual:
+            return self._perceive_dual(x, frame)
         if self.segmenter is not None:
             evidence = self.segmenter(x)[0].movedim(0, -1)  # (H, W, K)
         elif frame.evidence is not None:
@@ -106,6 +111,41 @@ class Perceiver:
             learned = learned[rows, cols] if learned is not None else None
         return self.observe(evidence.float().cpu().numpy(), frame.noise_mask,
                             None if learned is None else learned.float().cpu().numpy())  # fmt: skip
+
+    def _perceive_dual(self, x: torch.Tensor, frame) -> Observation:
+        """Two branches, each discounted (learned α per branch, or the global / mask α for both),
+        combined by Dempster's rule (paper §4.12)."""
+        from .dual import fuse_dual
+
+        e_rgb, e_d = self.segmenter(x)
+        grid = e_rgb.shape[-2:]
+        if self.discount == "none":
+            a_rgb = a_d = None
+        elif self.discount == "global":
+            a_rgb = a_d = torch.full((1, *grid), self.global_alpha)
+        elif self.discount == "mask":
+            mask = (
+                torch.zeros((1, *grid), dtype=torch.bool)
+                if frame.noise_mask is None
+                else torch.as_tensor(frame.noise_mask)[None]
+            )
+            a_rgb = a_d = torch.where(mask, self.alpha_noisy, self.alpha_clean).float()
+        else:
+            a_rgb, a_d = self.alpha_net(x[:, :3], x[:, 3:4])
+        mode = self.discount if self.discount in ("scale", "shafer", "linear") else "scale"
+        bpa, _ = fuse_dual(e_rgb, e_d, a_rgb, a_d, mode)
+        bpa = bpa[0].float().cpu().numpy()
+        if not np.isfinite(bpa).all():
+            raise ValueError("the segmenter produced NaN or inf evidence")
+        e_hat = ds.bpa_to_evidence(bpa)
+        tempered = apply_temperature(e_hat, self.temperature) if self.temperature != 1.0 else e_hat
+        probs = ds.expected_probability(tempered).astype(np.float32)
+        alpha = (
+            np.ones(bpa.shape[:2], np.float32) if a_rgb is None else a_rgb[0].float().cpu().numpy()
+        )
+        return Observation(
+            bpa.astype(np.float32), alpha, probs, probs.argmax(-1).astype(np.int32), None
+        )
 
     def observe(
         self, evidence: np.ndarray, noise_mask: np.ndarray | None, learned_alpha: np.ndarray | None

@@ -18,13 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from evmap.mapping import metrics
+from evmap.mapping import ds, metrics
 
-from .alpha_net import count_parameters, make_alpha_net
+from .alpha_net import DualAlphaNet, count_parameters, make_alpha_net
 from .calibration import fit_temperature
 from .checkpoint import load_checkpoint, save_checkpoint
+from .dual import DualBranchSegmenter
 from .losses import LossWeights, discounted_probability, total_loss
-from .segmenter import INPUT_CHANNELS, make_input, make_segmenter
+from .segmenter import INPUT_CHANNELS, make_input, make_segmenter, range_input
 
 
 @dataclass
@@ -43,6 +44,9 @@ class TrainConfig:
     corruption_region: str = "patches"
     corruption_coverage: float = 0.35
     input_kind: str = "rgb"
+    """rgb | rgbd | dual (an RGB and a depth branch fused by Dempster's rule, §4.12) | range (LiDAR)."""
+    range_width: int = 2048
+    """Columns of the LiDAR range image (64 rows)."""
     width: int = 16
     evidence: str = "softplus"
     alpha_variant: str | None = "cnn"
@@ -105,7 +109,39 @@ def pixel_correspondences(
     return ia, ib
 
 
-def _tensors(frames, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _range_grid(frame, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A LiDAR frame as range-image input ``(5, 64, W)``, labels ``(64, W)`` and noise mask ``(64, W)``."""
+    from evmap.datasets.semantickitti import range_image_channels, spherical_projection
+
+    proj = spherical_projection(frame.points, width=width)
+    remission = (
+        frame.intensity if frame.intensity is not None else np.zeros(len(frame.points), np.float32)
+    )
+    labels = proj.to_image(frame.labels.astype(np.int64), fill=-1)
+    noise = (
+        proj.to_image(frame.noise_mask, fill=False)
+        if frame.noise_mask is not None
+        else np.zeros(labels.shape, bool)
+    )
+    return range_image_channels(frame.points, remission, proj), labels, noise
+
+
+def _noise_masks(frames, kind: str, range_width: int) -> np.ndarray:
+    if kind == "range":
+        return np.stack([_range_grid(f, range_width)[2] for f in frames])
+    return np.stack(
+        [
+            f.noise_mask if f.noise_mask is not None else np.zeros(f.labels.shape, bool)
+            for f in frames
+        ]
+    )
+
+
+def _tensors(frames, kind: str, range_width: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
+    if kind == "range":
+        grids = [_range_grid(f, range_width) for f in frames]
+        x = range_input(torch.as_tensor(np.stack([g[0] for g in grids])))
+        return x, torch.as_tensor(np.stack([g[1] for g in grids]))
     rgb = torch.as_tensor(np.stack([f.rgb for f in frames]))
     depth = torch.as_tensor(np.stack([f.depth_m for f in frames])) if kind == "rgbd" else None
     labels = torch.as_tensor(np.stack([f.labels for f in frames]).astype(np.int64))
@@ -113,22 +149,87 @@ def _tensors(frames, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
     return make_input(rgb, depth, kind), labels
 
 
+class _Model:
+    """Uniform access to a (segmenter, α-Net) pair: single-branch or dual-branch (§4.12)."""
+
+    def __init__(self, seg, alpha_net) -> None:
+        from .dual import DualBranchSegmenter
+
+        self.seg, self.alpha_net = seg, alpha_net
+        self.dual = isinstance(seg, DualBranchSegmenter)
+
+    def outputs(self, x: torch.Tensor) -> dict:
+        """Discounted BPA ``(B, H, W, K+1)`` and the (RGB) α ``(B, H, W)`` of a batch."""
+        from evmap.mapping import ds
+
+        from .dual import fuse_dual
+
+        if self.dual:
+            e_rgb, e_d = self.seg(x)
+            a_rgb, a_d = (
+                self.alpha_net(x[:, :3], x[:, 3:4]) if self.alpha_net is not None else (None, None)
+            )
+            bpa, _ = fuse_dual(e_rgb, e_d, a_rgb, a_d)
+            return {"bpa": bpa, "alpha": a_rgb, "branches": ((e_rgb, a_rgb), (e_d, a_d))}
+        e = self.seg(x)
+        a = self.alpha_net(x) if self.alpha_net is not None else None
+        e_hat = (
+            e.movedim(1, -1)
+            if a is None
+            else ds.discount(e.movedim(1, -1), a, "scale", validate=False)
+        )
+        return {"bpa": ds.evidence_to_bpa(e_hat, validate=False), "alpha": a, "branches": ((e, a),)}
+
+    def loss(
+        self, out: dict, y, weights: LossWeights, kl_w: float, pairs, train_segmenter: bool
+    ) -> dict:
+        """§3.4 loss; for two branches, CE on the fused BPA plus EDL / L_reg / L_TV per branch."""
+        from .losses import (
+            alpha_regulariser,
+            conflict_loss,
+            cross_entropy_loss,
+            edl_loss,
+            total_variation,
+        )
+
+        if not self.dual:
+            e, a = out["branches"][0]
+            return total_loss(e, a, y, weights, kl_w, pairs, train_segmenter)
+        k = out["bpa"].shape[-1] - 1
+        probs = (out["bpa"][..., :k] + out["bpa"][..., k:] / k).movedim(-1, 1)
+        terms = {"ce": cross_entropy_loss(probs, y)}
+        for tag, (e, a) in zip(("rgb", "depth"), out["branches"]):
+            if train_segmenter:
+                terms[f"edl_{tag}"] = weights.edl * edl_loss(e, y, kl_w)
+            if a is not None:
+                terms[f"reg_{tag}"] = weights.reg * alpha_regulariser(
+                    a, discounted_probability(e, a), y
+                )
+                terms[f"tv_{tag}"] = weights.tv * total_variation(a)
+        if pairs is not None:
+            terms["conflict"] = weights.conflict * conflict_loss(*pairs)
+        terms["total"] = sum(terms.values())
+        return terms
+
+
 def evaluate_frames(
-    segmenter, alpha_net, frames, kind: str, temperature: float = 1.0
+    segmenter, alpha_net, frames, kind: str, temperature: float = 1.0, range_width: int = 2048
 ) -> dict[str, float]:
     """mIoU, accuracy, ECE, Brier, NLL and α-noise IoU of discounted probabilities on ``frames``."""
+    model = _Model(segmenter, alpha_net)
     probs, labels, alphas, masks = [], [], [], []
     with torch.inference_mode():
         for i in range(0, len(frames), 8):
-            x, y = _tensors(frames[i : i + 8], kind)
-            e = segmenter(x) / temperature
-            a = alpha_net(x) if alpha_net is not None else None
-            probs.append(discounted_probability(e, a).movedim(1, -1).numpy())
+            x, y = _tensors(frames[i : i + 8], kind, range_width)
+            out = model.outputs(x)
+            a = out["alpha"]
+            probs.append(
+                ds.expected_probability(ds.bpa_to_evidence(out["bpa"]) / temperature).numpy()
+            )
             labels.append(y.numpy())
             if a is not None:
                 alphas.append(a.numpy())
-            masks.append(np.stack([f.noise_mask if f.noise_mask is not None else np.zeros(f.labels.shape, bool)
-                                   for f in frames[i : i + 8]]))  # fmt: skip
+            masks.append(_noise_masks(frames[i : i + 8], kind, range_width))
     p, y = np.concatenate(probs), np.concatenate(labels)
     k = p.shape[-1]
     out = {
@@ -158,8 +259,11 @@ def train(
         raise ValueError(f"unknown training mode {cfg.mode!r}")
     base = open_sequence(cfg.sequence, **cfg.sequence_options)
     clean = [base[i] for i in range(len(base))]
-    if any(f.labels is None or f.rgb is None for f in clean):
-        raise ValueError(f"{cfg.sequence}: training needs RGB frames with labels")
+    lidar = cfg.input_kind == "range"
+    if any(f.labels is None or (f.points is None if lidar else f.rgb is None) for f in clean):
+        raise ValueError(
+            f"{cfg.sequence}: training needs labelled {'LiDAR' if lidar else 'RGB'} frames"
+        )
     class_names = tuple(base.class_names)
     k = len(class_names)
     n = len(clean)
@@ -176,13 +280,20 @@ def train(
         seg = load_checkpoint(cfg.init_checkpoint, num_classes=k).segmenter
         for p in seg.parameters():
             p.requires_grad_(False)
+    elif cfg.input_kind == "dual":
+        seg = DualBranchSegmenter(k, cfg.width, cfg.evidence)
     else:
         seg = make_segmenter(cfg.input_kind, k, cfg.width, cfg.evidence)
-    alpha_net = (
-        make_alpha_net(cfg.alpha_variant, INPUT_CHANNELS[seg.input_kind])
-        if cfg.alpha_variant and cfg.mode != "segmenter"
-        else None
-    )
+    dual = isinstance(seg, DualBranchSegmenter)
+    if not cfg.alpha_variant or cfg.mode == "segmenter":
+        alpha_net = None
+    else:
+        alpha_net = (
+            DualAlphaNet(cfg.alpha_variant)
+            if dual
+            else make_alpha_net(cfg.alpha_variant, INPUT_CHANNELS[seg.input_kind])
+        )
+    model = _Model(seg, alpha_net)
     params = [p for p in seg.parameters() if p.requires_grad] + (
         list(alpha_net.parameters()) if alpha_net else []
     )
@@ -209,21 +320,21 @@ def train(
         order = rng.permutation(len(frames))
         kl_w = min(1.0, epoch / max(cfg.kl_anneal_epochs, 1))
         sums: dict[str, float] = {}
-        for start in range(0, len(order), cfg.batch_size):
-            batch = [int(i) for i in order[start : start + cfg.batch_size]]
+        # floor(n / batch) batches of at least batch_size frames (no batch of one: batch norm needs two)
+        for chunk in np.array_split(order, max(1, len(order) // cfg.batch_size)):
+            batch = [int(i) for i in chunk]
             partners = [min(i + cfg.pair_gap, len(frames) - 1) for i in batch]
             use_pairs = has_geometry and alpha_net is not None and cfg.weights.conflict > 0
             ids = batch + (partners if use_pairs else [])
-            x, y = _tensors([frames[i] for i in ids], seg.input_kind)
-            e = seg(x)
-            a = alpha_net(x) if alpha_net is not None else None
+            x, y = _tensors([frames[i] for i in ids], seg.input_kind, cfg.range_width)
+            out = model.outputs(x)
             pairs = None
             if use_pairs:
                 pairs = _pair_bpas(
-                    e, a, batch, partners, clean, train_idx, cfg.pairs_per_frame, rng
+                    out["bpa"], batch, partners, clean, train_idx, cfg.pairs_per_frame, rng
                 )
-            terms = total_loss(
-                e, a, y, cfg.weights, kl_w, pairs, train_segmenter=cfg.mode != "alpha_only"
+            terms = model.loss(
+                out, y, cfg.weights, kl_w, pairs, train_segmenter=cfg.mode != "alpha_only"
             )
             opt.zero_grad()
             terms["total"].backward()
@@ -239,7 +350,9 @@ def train(
             record.update(
                 {
                     f"val_{k2}": v
-                    for k2, v in evaluate_frames(seg, alpha_net, val_frames, seg.input_kind).items()
+                    for k2, v in evaluate_frames(
+                        seg, alpha_net, val_frames, seg.input_kind, 1.0, cfg.range_width
+                    ).items()
                 }
             )
         history.append(record)
@@ -252,12 +365,10 @@ def train(
         alpha_net.eval()
     cal_frames = corrupted(20_000, cal_idx)
     with torch.inference_mode():
-        x, y = _tensors(cal_frames, seg.input_kind)
-        e = seg(x)
-        a = alpha_net(x) if alpha_net is not None else None
-        e_hat = e if a is None else e * a[:, None]
-    temperature = fit_temperature(e_hat.movedim(1, -1).numpy(), y.numpy())
-    val = evaluate_frames(seg, alpha_net, val_frames, seg.input_kind, temperature)
+        x, y = _tensors(cal_frames, seg.input_kind, cfg.range_width)
+        e_hat = ds.bpa_to_evidence(model.outputs(x)["bpa"])
+    temperature = fit_temperature(e_hat.numpy(), y.numpy())
+    val = evaluate_frames(seg, alpha_net, val_frames, seg.input_kind, temperature, cfg.range_width)
     n_params = {"segmenter": count_parameters(seg) if cfg.mode != "alpha_only" else sum(p.numel() for p in seg.parameters()),
                 "alpha_net": count_parameters(alpha_net) if alpha_net else 0}  # fmt: skip
     extra = {
@@ -272,30 +383,29 @@ def train(
 
 
 def _width_of(seg) -> int:
-    return int(seg.net.downsample[0][0].out_channels)
+    net = seg.rgb.net if isinstance(seg, DualBranchSegmenter) else seg.net
+    return int(net.downsample[0][0].out_channels)
 
 
-def _pair_bpas(e, a, batch, partners, clean, train_idx, max_pairs, rng):
-    """Discounted BPAs at corresponding pixels of each (frame, partner) in the batch."""
-    from evmap.mapping import ds
+def _pair_bpas(bpa, batch, partners, clean, train_idx, max_pairs, rng):
+    """Discounted BPAs ``(P, K+1)`` at corresponding pixels of each (frame, partner) in the batch.
 
+    ``bpa (2B, H, W, K+1)`` holds the batch frames first, then their partners.
+    """
     nb = len(batch)
-    k = e.shape[1]
-    ea, eb = [], []
+    k1 = bpa.shape[-1]
+    pa, pb = [], []
     for j, (i, pi) in enumerate(zip(batch, partners)):
         if i == pi:
             continue
         ia, ib = pixel_correspondences(clean[train_idx[i]], clean[train_idx[pi]], max_pairs, rng)
         if len(ia) == 0:
             continue
-        fa = (e[j] * a[j][None]).reshape(k, -1)[:, torch.as_tensor(ia)].T
-        fb = (e[nb + j] * a[nb + j][None]).reshape(k, -1)[:, torch.as_tensor(ib)].T
-        ea.append(fa)
-        eb.append(fb)
-    if not ea:
+        pa.append(bpa[j].reshape(-1, k1)[torch.as_tensor(ia)])
+        pb.append(bpa[nb + j].reshape(-1, k1)[torch.as_tensor(ib)])
+    if not pa:
         return None
-    to_bpa = lambda x: ds.evidence_to_bpa(torch.cat(x), validate=False)  # noqa: E731
-    return to_bpa(ea), to_bpa(eb)
+    return torch.cat(pa), torch.cat(pb)
 
 
 class _ListSequence:

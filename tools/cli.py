@@ -276,7 +276,9 @@ def train(
     height: Annotated[int, typer.Option(help="Image height of a synthetic sequence.")] = 120,
     mode: Annotated[str, typer.Option(help="joint | alpha_only | segmenter.")] = "joint",
     alpha_variant: Annotated[str, typer.Option(help="logistic | cnn | attn.")] = "cnn",
-    input_kind: Annotated[str, typer.Option(help="rgb | rgbd.")] = "rgb",
+    input_kind: Annotated[
+        str, typer.Option(help="rgb | rgbd | dual (RGB and depth branches) | range (LiDAR).")
+    ] = "rgb",
     init_checkpoint: Annotated[
         Path | None, typer.Option(help="Frozen segmenter for alpha_only.")
     ] = None,

@@ -121,6 +121,7 @@ class MapBuildPipeline:
         self.indices = indices[: d.max_frames] if d.max_frames else indices
         ck_path = Path(p.checkpoint) if p.checkpoint else DEFAULT_CHECKPOINT
         self.checkpoint_path = ck_path
+        self.range_width = 2048
         if p.segmenter == "espnet":
             from evmap.perception.espnet import load_espnet_segmenter
 
@@ -218,7 +219,7 @@ class MapBuildPipeline:
             if frame.points is not None:
                 from evmap.datasets.semantickitti import spherical_projection
 
-                proj = spherical_projection(frame.points)
+                proj = spherical_projection(frame.points, width=self.range_width)
             obs = self.perceiver.perceive(frame, proj)
             t = self._tick("perceive", t)
             k1 = len(self.class_names) + 1
