@@ -119,3 +119,16 @@ def test_map_eval_help_lists_experiments():
     assert res.exit_code == 0
     for cmd in ("paper-synthetic", "perception", "mapping"):
         assert cmd in res.output
+
+
+def test_map_build_with_temporal_alpha(tmp_path):
+    out = tmp_path / "ema"
+    res = runner.invoke(build_app, ["synthetic://room?n_frames=4&width=64&height=48", "--alpha-temporal", "ema",
+                                    "--out", str(out), "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert (
+        yaml.safe_load((out / "config.yaml").read_text())["perception"]["alpha_temporal"] == "ema"
+    )
+    res = runner.invoke(build_app, ["synthetic://room?n_frames=2", "--alpha-temporal", "ema", "--discount", "mask",
+                                    "--out", str(tmp_path / "x"), "-q"])  # fmt: skip
+    assert res.exit_code == 2 and "smooths a learned alpha" in res.output

@@ -156,6 +156,13 @@ def build(
         Path | None,
         typer.Option(help="Take the alpha-net from this checkpoint.", rich_help_panel="Perception"),
     ] = None,
+    alpha_temporal: Annotated[
+        str | None,
+        typer.Option(
+            help="none | ema: fuse alpha over frames (warped by depth and pose).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     temperature: Annotated[
         float | None,
         typer.Option(help="Override the checkpoint's temperature.", rich_help_panel="Perception"),
@@ -227,6 +234,7 @@ def build(
         "data": data,
         "perception": {"discount": discount, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
                        "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
+                       "alpha_temporal": alpha_temporal,
                        "temperature": temperature, "device": device},
         "mapping": {"voxel_size_m": voxel_size, "fusion": fusion, "policy": policy, "max_voxels": max_voxels},
         "rerun": {"rrd": str(rrd) if rrd else (str(out_dir / "demo.rrd") if demo else None), "spawn": spawn or None},

@@ -54,6 +54,9 @@ class PerceptionConfig:
     """none | global | mask | scale | shafer | linear."""
     temperature: float | None = None
     """Calibrates the per-pixel probabilities (ê/T); None = the checkpoint's fitted temperature."""
+    alpha_temporal: str = "none"
+    """none | ema: fuse α over consecutive frames, warped by depth and pose (§4.9)."""
+    alpha_ema_decay: float = 0.6
     global_alpha: float = 0.5
     alpha_noisy: float = 0.1
     alpha_clean: float = 0.9
@@ -188,6 +191,8 @@ def validate(cfg: BuildConfig) -> None:
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
         (p.segmenter in ("evmap", "espnet"), "perception.segmenter must be evmap or espnet"),
+        (p.alpha_temporal in ("none", "ema"), "perception.alpha_temporal must be none or ema"),
+        (0 <= p.alpha_ema_decay < 1, "perception.alpha_ema_decay must lie in [0, 1)"),
         (
             p.segmenter != "espnet" or bool(p.checkpoint),
             "perception.segmenter espnet needs --checkpoint (the .pth weights)",

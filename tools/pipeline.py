@@ -144,6 +144,15 @@ class MapBuildPipeline:
         self.temperature = temperature
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device))  # fmt: skip
+        self.alpha_ema = None
+        if p.alpha_temporal == "ema":
+            if p.discount not in ("scale", "shafer", "linear"):
+                raise PipelineError(
+                    f"alpha_temporal ema smooths a learned alpha; discount {p.discount!r} has none"
+                )
+            from evmap.perception.temporal import AlphaEMA
+
+            self.alpha_ema = AlphaEMA(p.alpha_ema_decay)
         k = len(self.class_names)
         self.map = VoxelMap(
             m.voxel_size_m,
@@ -221,6 +230,15 @@ class MapBuildPipeline:
 
                 proj = spherical_projection(frame.points, width=self.range_width)
             obs = self.perceiver.perceive(frame, proj)
+            if (
+                self.alpha_ema is not None
+                and frame.depth_m is not None
+                and obs.evidence is not None
+            ):
+                fused = self.alpha_ema.update(
+                    obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
+                )
+                obs = self.perceiver.observe(obs.evidence, frame.noise_mask, fused)
             t = self._tick("perceive", t)
             k1 = len(self.class_names) + 1
             if frame.depth_m is not None:

@@ -1,0 +1,89 @@
+"""Temporal fusion of the trust map α across consecutive frames (paper §4.9): an EMA over the
+previous frame's fused α warped into the current frame by depth and relative pose.
+
+Warping is backward: each current pixel is back-projected with its depth, moved into the previous
+camera and projected; it takes the previous α at the nearest pixel when the previous depth there
+agrees (not occluded, within ``depth_tol`` relative). Pixels without a correspondence keep the
+current α.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+
+def warp_previous(
+    prev_values: npt.NDArray,
+    prev_depth: npt.NDArray,
+    prev_K: npt.NDArray,
+    prev_pose: npt.NDArray,
+    depth: npt.NDArray,
+    K: npt.NDArray,
+    pose: npt.NDArray,
+    depth_tol: float = 0.02,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+    """The previous frame's per-pixel values seen from the current frame.
+
+    Args:
+        prev_values: ``(H', W')`` values of the previous frame.
+        prev_depth, prev_K, prev_pose: its depth (metres), intrinsics and ``world_from_camera``.
+        depth, K, pose: the current frame's.
+        depth_tol: relative depth agreement needed for a correspondence.
+
+    Returns:
+        ``(warped (H, W) float32, valid (H, W) bool)``.
+    """
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    z = depth.astype(np.float64)
+    ok = np.isfinite(z) & (z > 0)
+    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
+    rel = np.linalg.inv(prev_pose) @ pose  # previous_from_current
+    prev_cam = cam @ rel[:3, :3].T + rel[:3, 3]
+    pz = prev_cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pu = np.round(prev_K[0, 0] * prev_cam[..., 0] / pz + prev_K[0, 2])
+        pv = np.round(prev_K[1, 1] * prev_cam[..., 1] / pz + prev_K[1, 2])
+    hp, wp = prev_depth.shape
+    ok &= (pz > 0) & (pu >= 0) & (pu < wp) & (pv >= 0) & (pv < hp)
+    pu_i = np.where(ok, pu, 0).astype(np.int64)
+    pv_i = np.where(ok, pv, 0).astype(np.int64)
+    d_prev = prev_depth[pv_i, pu_i]
+    ok &= np.isfinite(d_prev) & (np.abs(d_prev - pz) <= depth_tol * np.abs(pz))
+    warped = np.where(ok, prev_values[pv_i, pu_i], np.nan).astype(np.float32)
+    return warped, ok
+
+
+@dataclass
+class AlphaEMA:
+    """``α̃_t = λ · warp(α̃_{t−1}) + (1 − λ) · α_t`` where a correspondence exists, else ``α_t``.
+
+    Args:
+        decay: λ in ``[0, 1)``.
+    """
+
+    decay: float = 0.6
+    _prev: tuple | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.decay < 1:
+            raise ValueError(f"EMA decay must lie in [0, 1), got {self.decay}")
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def update(
+        self, alpha: npt.NDArray, depth: npt.NDArray, K: npt.NDArray, pose: npt.NDArray
+    ) -> npt.NDArray[np.float32]:
+        """Fuse the current α ``(H, W)`` with the history; returns the fused α."""
+        fused = np.asarray(alpha, np.float32)
+        if self._prev is not None:
+            warped, ok = warp_previous(*self._prev, depth, K, pose)
+            fused = np.where(ok, self.decay * warped + (1 - self.decay) * fused, fused).astype(
+                np.float32
+            )
+        self._prev = (fused, depth, K, pose)
+        return fused
