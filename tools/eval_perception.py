@@ -75,7 +75,12 @@ def run(
                 m["frames_per_s"] = len(bad) / (time.perf_counter() - t0)
                 row[name] = m
             results[kind][str(sev)] = row
-    summary = {name: {k: float(np.nanmean([results[t][s][name].get(k, np.nan) for t in TYPES for s in results[t]]))
+
+    def mean(values: list[float]) -> float:
+        finite = [v for v in values if np.isfinite(v)]
+        return float(np.mean(finite)) if finite else float("nan")
+
+    summary = {name: {k: mean([results[t][s][name].get(k, np.nan) for t in TYPES for s in results[t]])
                       for k in KEYS} for name in models}  # fmt: skip
     report = {
         "sequence": sequence,
