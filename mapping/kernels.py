@@ -35,6 +35,25 @@ SUM_TOL = 1e-3  # rows may miss a total of 1 by this much
 
 if HAVE_NUMBA:
 
+    @nb.njit(cache=True, nogil=True, inline="always")
+    def _slot(key, shift, mask):  # pragma: no cover
+        """Multiplicative (Fibonacci) hash of a key into the table."""
+        return np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift)) & mask
+
+    @nb.njit(cache=True, nogil=True, inline="always")
+    def _find_or_insert(table_keys, table_ids, key, shift, mask, new_id):  # pragma: no cover
+        """The id stored for ``key``, inserting ``new_id`` when absent; returns ``(id, inserted)``."""
+        h = _slot(key, shift, mask)
+        while True:
+            k = table_keys[h]
+            if k == key:
+                return table_ids[h], False
+            if k == -1:
+                table_keys[h] = key
+                table_ids[h] = new_id
+                return new_id, True
+            h = (h + 1) & mask
+
     @nb.njit(cache=True, nogil=True)
     def _assign_groups(
         points, voxel_size, table_keys, table_ids, shift, gid, uniq, err
@@ -62,23 +81,10 @@ if HAVE_NUMBA:
             if key == last_key:
                 gid[i] = last_gid
                 continue
-            h = (
-                np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
-                & mask
-            )
-            while True:
-                k = table_keys[h]
-                if k == key:
-                    g = table_ids[h]
-                    break
-                if k == -1:
-                    table_keys[h] = key
-                    table_ids[h] = n_groups
-                    uniq[n_groups] = key
-                    g = n_groups
-                    n_groups += 1
-                    break
-                h = (h + 1) & mask
+            g, inserted = _find_or_insert(table_keys, table_ids, key, shift, mask, n_groups)
+            if inserted:
+                uniq[n_groups] = key
+                n_groups += 1
             gid[i] = g
             last_key, last_gid = key, g
         return n_groups
@@ -88,10 +94,7 @@ if HAVE_NUMBA:
         mask = table_keys.shape[0] - 1
         for g in range(n_groups):
             key = uniq[g]
-            h = (
-                np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
-                & mask
-            )
+            h = _slot(key, shift, mask)
             while table_keys[h] != key:
                 h = (h + 1) & mask
             table_keys[h] = -1
@@ -105,23 +108,11 @@ if HAVE_NUMBA:
         n = n_a
         for gb in range(n_b):
             key = uniq_b[gb]
-            h = (
-                np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
-                & mask
-            )
-            while True:
-                k = table_keys[h]
-                if k == key:
-                    remap[gb] = table_ids[h]
-                    break
-                if k == -1:
-                    table_keys[h] = key
-                    table_ids[h] = n
-                    uniq_a[n] = key
-                    remap[gb] = n
-                    n += 1
-                    break
-                h = (h + 1) & mask
+            g, inserted = _find_or_insert(table_keys, table_ids, key, shift, mask, n)
+            remap[gb] = g
+            if inserted:
+                uniq_a[n] = key
+                n += 1
         return n
 
     @nb.njit(cache=True, parallel=True, fastmath=True)
