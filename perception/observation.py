@@ -109,8 +109,11 @@ class Perceiver:
             cols = torch.as_tensor(range_projection.cols, device=self.device)
             evidence = evidence[rows, cols]
             learned = learned[rows, cols] if learned is not None else None
-        return self.observe(evidence.float().cpu().numpy(), frame.noise_mask,
-                            None if learned is None else learned.float().cpu().numpy())  # fmt: skip
+        return self.observe(
+            evidence.float().cpu(),
+            frame.noise_mask,
+            None if learned is None else learned.float().cpu(),
+        )
 
     def _perceive_dual(self, x: torch.Tensor, frame) -> Observation:
         """Two branches, each discounted (learned α per branch, or the global / mask α for both),
@@ -147,33 +150,48 @@ class Perceiver:
             bpa.astype(np.float32), alpha, probs, probs.argmax(-1).astype(np.int32), None
         )
 
-    def observe(
-        self, evidence: np.ndarray, noise_mask: np.ndarray | None, learned_alpha: np.ndarray | None
-    ) -> Observation:
-        """Discount raw evidence ``grid + (K,)`` into an :class:`Observation` (numpy)."""
-        grid = evidence.shape[:-1]
-        if not np.isfinite(evidence).all() or evidence.min(initial=0) < 0:
+    def observe(self, evidence, noise_mask, learned_alpha) -> Observation:
+        """Discount raw evidence ``grid + (K,)`` into an :class:`Observation`.
+
+        Inputs may be numpy arrays or torch tensors; the arithmetic runs in torch (multi-threaded)
+        and the observation holds numpy arrays.
+        """
+        e = torch.as_tensor(evidence, dtype=torch.float32)
+        grid = e.shape[:-1]
+        if not bool(torch.isfinite(e).all()) or (e.numel() and float(e.min()) < 0):
             raise ValueError("the segmenter produced NaN, inf or negative evidence")
         mode = self.discount
         if mode == "none":
-            alpha, e_hat = np.ones(grid, np.float32), evidence
+            alpha, e_hat = torch.ones(grid), e
         elif mode == "global":
-            alpha = np.full(grid, self.global_alpha, np.float32)
-            e_hat = ds.discount(evidence, self.global_alpha, "global")
+            alpha = torch.full(grid, float(self.global_alpha))
+            e_hat = e * self.global_alpha
         elif mode == "mask":
-            mask = np.zeros(grid, bool) if noise_mask is None else np.asarray(noise_mask, bool)
-            alpha = np.where(mask, self.alpha_noisy, self.alpha_clean).astype(np.float32)
-            e_hat = ds.discount(evidence, alpha, "scale")
+            mask = (
+                torch.zeros(grid, dtype=torch.bool)
+                if noise_mask is None
+                else torch.as_tensor(np.asarray(noise_mask, bool))
+            )
+            alpha = torch.where(
+                mask, torch.tensor(float(self.alpha_noisy)), torch.tensor(float(self.alpha_clean))
+            )
+            e_hat = e * alpha[..., None]
         else:
-            if learned_alpha is None or not np.isfinite(learned_alpha).all():
+            a = (
+                None
+                if learned_alpha is None
+                else torch.as_tensor(learned_alpha, dtype=torch.float32)
+            )
+            if a is None or not bool(torch.isfinite(a).all()):
                 raise ValueError("the alpha-net produced no or non-finite trust values")
-            alpha = np.clip(learned_alpha, 0, 1).astype(np.float32)
-            e_hat = ds.discount(evidence, alpha, mode)
-        bpa = ds.evidence_to_bpa(e_hat).astype(np.float32)
+            alpha = a.clamp(0, 1)
+            e_hat = ds.discount(e, alpha, mode, validate=False)
+        bpa = ds.evidence_to_bpa(e_hat, validate=False)
         tempered = apply_temperature(e_hat, self.temperature) if self.temperature != 1.0 else e_hat
-        probs = ds.expected_probability(tempered).astype(np.float32)
+        probs = ds.expected_probability(tempered, validate=False)
+        labels = probs.argmax(-1).to(torch.int32)
         return Observation(
-            bpa, alpha, probs, probs.argmax(-1).astype(np.int32), evidence.astype(np.float32)
+            bpa.numpy(), alpha.float().numpy(), probs.numpy(), labels.numpy(), e.numpy()
         )
 
     def _input(self, frame, range_projection) -> torch.Tensor:

@@ -2,7 +2,7 @@
 
 ``run()`` reads as the table of contents: open everything, fuse every frame, export the map
 (``map.npz``, ``map.ply``), write the resolved config and ``metrics.json``. Checkpoints
-(``checkpoint/map.npz`` + ``checkpoint/cursor.json``) are written every ``checkpoint_every``
+(``checkpoint/checkpoint.npz``: map, ground-truth counts and cursor in one atomic file) are written every ``checkpoint_every``
 frames and on SIGINT/SIGTERM; ``resume=True`` continues from them.
 """
 
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from evmap.datasets import DatasetError
 from evmap.datasets.io import check_rigid
-from evmap.mapping.io import MapFileError, atomic_write
+from evmap.mapping.io import MapFileError, atomic_write, save_npz
 
 from .config import DEFAULT_CHECKPOINT, BuildConfig, dump_config, resolve_device, to_dict
 from .rerun_logger import make_logger
@@ -292,41 +292,48 @@ class MapBuildPipeline:
         return self.out / "checkpoint"
 
     def _save_checkpoint(self) -> None:
-        self.map.save(self._ck_dir / "map.npz")
-        if self.gt is not None:
-            self.gt.counts.save(self._ck_dir / "ground_truth.npz")
+        """One atomic file holds the map, the ground-truth counts and the cursor, so a crash at
+        any point leaves a consistent checkpoint (``cursor.json`` is a readable copy for people)."""
         cursor = {"next_position": self.start, "indices": len(self.indices), "stats": _stats_dict(self.stats),
                   "sequence": self.cfg.data.sequence}  # fmt: skip
+        arrays = {f"map/{k}": v for k, v in self.map.to_arrays().items()}
+        if self.gt is not None:
+            arrays.update({f"gt/{k}": v for k, v in self.gt.counts.to_arrays().items()})
+        arrays["cursor"] = np.array(json.dumps(cursor))
+        save_npz(self._ck_dir / "checkpoint.npz", arrays)
         with atomic_write(self._ck_dir / "cursor.json", "w") as fh:
             json.dump(cursor, fh)
 
     def _load_checkpoint(self) -> None:
+        from evmap.mapping.io import load_npz
         from evmap.mapping.voxel_map import VoxelMap
 
-        cursor_file = self._ck_dir / "cursor.json"
-        if not cursor_file.is_file():
-            raise PipelineError(f"{cursor_file}: no checkpoint to resume from")
+        path = self._ck_dir / "checkpoint.npz"
+        if not path.is_file():
+            raise PipelineError(f"{path}: no checkpoint to resume from")
+        arrays = load_npz(path)
         try:
-            cursor = json.loads(cursor_file.read_text())
+            cursor = json.loads(str(arrays["cursor"]))
             start = int(cursor["next_position"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            raise PipelineError(f"{cursor_file}: corrupt cursor") from None
+        except (KeyError, json.JSONDecodeError, TypeError, ValueError):
+            raise MapFileError(f"{path}: corrupt cursor") from None
         if cursor.get("sequence") != self.cfg.data.sequence:
             raise PipelineError(
-                f"{cursor_file}: checkpoint is of {cursor.get('sequence')!r}, not {self.cfg.data.sequence!r}"
+                f"{path}: checkpoint is of {cursor.get('sequence')!r}, not {self.cfg.data.sequence!r}"
             )
-        loaded = VoxelMap.load(self._ck_dir / "map.npz")
-        if (
-            loaded.class_names != self.class_names
-            or loaded.fusion != self.map.fusion
-            or loaded.voxel_size_m != self.map.voxel_size_m
+        part = lambda prefix: {
+            k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)
+        }  # noqa: E731
+        loaded = VoxelMap.from_arrays(part("map/"), str(path))
+        if (loaded.class_names, loaded.fusion, loaded.voxel_size_m) != (
+            self.class_names,
+            self.map.fusion,
+            self.map.voxel_size_m,
         ):
-            raise MapFileError(
-                f"{self._ck_dir / 'map.npz'}: checkpoint map does not match this configuration"
-            )
+            raise MapFileError(f"{path}: checkpoint map does not match this configuration")
         self.map = loaded
-        if self.gt is not None and (self._ck_dir / "ground_truth.npz").is_file():
-            self.gt.counts = VoxelMap.load(self._ck_dir / "ground_truth.npz")
+        if self.gt is not None and "gt/keys" in arrays:
+            self.gt.counts = VoxelMap.from_arrays(part("gt/"), str(path))
         for key, value in cursor.get("stats", {}).items():
             if hasattr(self.stats, key) and key not in ("stage_ns", "warnings"):
                 setattr(self.stats, key, value)

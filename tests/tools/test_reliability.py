@@ -121,11 +121,11 @@ def test_wrong_checkpoint_and_corrupt_resume(shared_data, tmp_path):
     assert "plain.pt: not an evmap checkpoint" in text
     out = tmp_path / "run"
     assert runner.invoke(build_app, [ROOM, "--out", str(out), "-n", "2", "-q"]).exit_code == 0
-    raw = bytearray((out / "checkpoint" / "map.npz").read_bytes())
+    raw = bytearray((out / "checkpoint" / "checkpoint.npz").read_bytes())
     raw[len(raw) // 3] ^= 0x55
-    (out / "checkpoint" / "map.npz").write_bytes(bytes(raw))
+    (out / "checkpoint" / "checkpoint.npz").write_bytes(bytes(raw))
     text = _one_line_error(runner.invoke(build_app, [ROOM, "--out", str(out), "--resume", "-q"]))
-    assert "checkpoint/map.npz" in text and ("checksum" in text or "not a readable" in text)
+    assert "checkpoint/checkpoint.npz" in text and ("checksum" in text or "not a readable" in text)
 
 
 def test_max_voxels_stops_and_keeps_the_map(tmp_path):
@@ -173,7 +173,9 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     # the last checkpoint is loadable whatever the kill interrupted
-    VoxelMap.load(tmp_path / "killed" / "checkpoint" / "map.npz")
+    from evmap.mapping.io import load_npz
+
+    assert "cursor" in load_npz(tmp_path / "killed" / "checkpoint" / "checkpoint.npz")
     resumed = subprocess.run([_map_build(), seq, "--out", str(tmp_path / "killed"), *common, "--resume"],
                              capture_output=True, text=True)  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr
