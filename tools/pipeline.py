@@ -321,9 +321,10 @@ class MapBuildPipeline:
             raise PipelineError(
                 f"{path}: checkpoint is of {cursor.get('sequence')!r}, not {self.cfg.data.sequence!r}"
             )
-        part = lambda prefix: {
-            k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)
-        }  # noqa: E731
+
+        def part(prefix: str) -> dict:
+            return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+
         loaded = VoxelMap.from_arrays(part("map/"), str(path))
         if (loaded.class_names, loaded.fusion, loaded.voxel_size_m) != (
             self.class_names,
