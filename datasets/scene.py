@@ -29,6 +29,15 @@ class RayHits:
     meshes: npt.NDArray[np.int64]
 
 
+def rotate_vectors(v: npt.NDArray, R: npt.NDArray) -> npt.NDArray[np.float64]:
+    """``R · v`` for vectors ``(..., 3)``, element-wise (a BLAS matmul would leave OpenBLAS threads
+    spinning against the torch inference that follows on a small machine)."""
+    out = np.empty(v.shape, dtype=np.float64)
+    for r in range(3):
+        out[..., r] = R[r, 0] * v[..., 0] + R[r, 1] * v[..., 1] + R[r, 2] * v[..., 2]
+    return out
+
+
 class LabelledScene:
     """Triangle meshes with one class id each, for exact ray casting and closest-point queries."""
 

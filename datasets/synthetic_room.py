@@ -15,7 +15,7 @@ import numpy.typing as npt
 
 from .frame import BaseSequence, DatasetError, Frame
 from .registry import register_synthetic
-from .scene import LabelledScene
+from .scene import LabelledScene, rotate_vectors
 
 BASE_CLASSES: tuple[str, ...] = ("floor", "wall", "ceiling", "table", "chair", "object")
 MAX_CLASSES = 20
@@ -188,7 +188,7 @@ class RoomDataset(BaseSequence):
 
     def _load(self, i: int) -> Frame:
         T = self.pose(i)
-        dirs = self._rays @ T[:3, :3].T  # z-component 1 in the camera: t is the depth
+        dirs = rotate_vectors(self._rays, T[:3, :3])  # z-component 1 in the camera: t is the depth
         hits = self.scene.cast(T[:3, 3], dirs)
         hit = np.isfinite(hits.t)
         depth = np.where(hit, hits.t, 0.0).astype(np.float32)

@@ -15,7 +15,7 @@ import numpy.typing as npt
 
 from .frame import BaseSequence, DatasetError, Frame
 from .registry import register_synthetic
-from .scene import LabelledScene
+from .scene import LabelledScene, rotate_vectors
 
 CLASS_NAMES: tuple[str, ...] = (
     "road",
@@ -150,7 +150,7 @@ class StreetLidarDataset(BaseSequence):
 
     def _load(self, i: int) -> Frame:
         T = self.pose(i)
-        dirs_world = self._dirs @ T[:3, :3].T
+        dirs_world = rotate_vectors(self._dirs, T[:3, :3])
         hits = self.scene.cast(T[:3, 3], dirs_world)
         keep = np.isfinite(hits.t) & (hits.t <= self.max_range_m)
         t = hits.t[keep]

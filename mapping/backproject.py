@@ -28,6 +28,20 @@ class BackProjection:
     n_out_of_range: int
 
 
+def rigid_transform(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, T: np.ndarray
+) -> npt.NDArray[np.float64]:
+    """``T · [x y z 1]ᵀ`` for coordinate vectors ``(N,)`` → ``(N, 3)``.
+
+    Written element-wise on purpose: a BLAS matmul here leaves OpenBLAS threads spinning, which on
+    a 2-core machine halved the speed of the torch inference that runs right after it.
+    """
+    out = np.empty((len(x), 3))
+    for r in range(3):
+        out[:, r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
+    return out
+
+
 def backproject_depth(
     depth_m: npt.ArrayLike,
     K: npt.ArrayLike,
@@ -58,8 +72,7 @@ def backproject_depth(
     u, v, z = u[in_range], v[in_range], z[in_range].astype(np.float64)
     x = (u - K[0, 2]) * z / K[0, 0]
     y = (v - K[1, 2]) * z / K[1, 1]
-    cam = np.stack([x, y, z], axis=1)
-    world = cam @ T[:3, :3].T + T[:3, 3]
+    world = rigid_transform(x, y, z, T)
     idx = (v * w + u).astype(np.int64)
     colors = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)[idx] if rgb is not None else None
     return BackProjection(
@@ -84,7 +97,8 @@ def transform_points(
     r = np.linalg.norm(np.where(finite[:, None], p, 0), axis=1)
     keep = finite & (r >= min_range_m) & (r <= max_range_m)
     idx = np.flatnonzero(keep).astype(np.int64)
-    world = p[idx] @ T[:3, :3].T + T[:3, 3]
+    q = p[idx]
+    world = rigid_transform(q[:, 0], q[:, 1], q[:, 2], T)
     return BackProjection(
         world.astype(np.float32), idx, None, int((~finite).sum()), int((finite & ~keep).sum())
     )

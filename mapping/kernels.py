@@ -6,8 +6,9 @@ frame-local sum. ``FrameGrouper.group`` does it in two passes over the points:
 1. keys and group ids through a frame-local open-addressing hash table (no sort), with a one-entry
    cache for runs of neighbouring pixels in the same voxel; points are checked to be finite and in
    the key range;
-2. per-group sums of the value blocks, split over the cores (per-thread partial sums), checking on
-   the way that every BPA row is finite, within ``[0, 1]`` and sums to 1.
+2. per-group sums of the value blocks, in two halves on two threads (the kernels release the GIL;
+   plain threads that sleep when idle, so they do not spin against torch's OpenMP pool), checking
+   on the way that every BPA row is finite, within ``[0, 1]`` and sums to 1.
 
 Nothing of the map is touched before both passes succeed. Everything per voxel (means, logarithms,
 the global index) then runs on the few thousand groups only. Results equal the numpy fallback (a
@@ -22,7 +23,6 @@ import numpy.typing as npt
 try:  # numba is a dependency; the fallback keeps evmap usable where it cannot be installed
     import numba as nb
 
-    nb.config.THREADING_LAYER = "workqueue"  # always available; the TBB on PyPI may be too old
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
@@ -115,49 +115,31 @@ if HAVE_NUMBA:
                 n += 1
         return n
 
-    @nb.njit(cache=True, parallel=True, fastmath=True)
-    def _sum_rows(values, gid, n_groups, n_chunks, check, err):  # pragma: no cover
-        n, d = values.shape
-        partial = np.zeros((n_chunks, n_groups, d), np.float32)
-        counts = np.zeros((n_chunks, n_groups), np.int64)
-        bad = np.full((n_chunks, 2), -1, np.int64)
-        step = (n + n_chunks - 1) // n_chunks
+    @nb.njit(cache=True, nogil=True, fastmath=True)
+    def _sum_chunk(values, gid, lo_i, hi_i, acc, cnt, check, bad):  # pragma: no cover
+        """Add rows ``lo_i:hi_i`` of ``values`` into ``acc[gid]``; flag the first invalid BPA row."""
+        d = values.shape[1]
         lo_tol, hi_tol = np.float32(-MASS_TOL), np.float32(1.0 + MASS_TOL)
-        for c in nb.prange(n_chunks):
-            acc = partial[c]
-            cnt = counts[c]
-            for i in range(c * step, min(n, c * step + step)):
-                g = gid[i]
-                row = acc[g]
-                s = np.float32(0.0)
-                lo = np.float32(0.0)
-                hi = np.float32(0.0)
-                for j in range(d):
-                    v = np.float32(values[i, j])
-                    s += v
-                    lo = min(lo, v)
-                    hi = max(hi, v)
-                    row[j] += v
-                cnt[g] += 1
-                # NaN/inf fail every comparison below (fastmath may not keep isfinite exact)
-                if (
-                    check
-                    and bad[c, 0] < 0
-                    and not (abs(s - 1.0) <= SUM_TOL and lo >= lo_tol and hi <= hi_tol)
-                ):
-                    bad[c, 0], bad[c, 1] = 3, i
-        for c in range(n_chunks):
-            if bad[c, 0] >= 0:
-                err[0], err[1] = bad[c, 0], bad[c, 1]
-                break
-        out = np.zeros((n_groups, d), np.float64)
-        cnt = np.zeros(n_groups, np.int64)
-        for c in range(n_chunks):
-            for g in range(n_groups):
-                cnt[g] += counts[c, g]
-                for j in range(d):
-                    out[g, j] += partial[c, g, j]
-        return out, cnt
+        for i in range(lo_i, hi_i):
+            g = gid[i]
+            row = acc[g]
+            s = np.float32(0.0)
+            lo = np.float32(0.0)
+            hi = np.float32(0.0)
+            for j in range(d):
+                v = np.float32(values[i, j])
+                s += v
+                lo = min(lo, v)
+                hi = max(hi, v)
+                row[j] += v
+            cnt[g] += 1
+            # NaN/inf fail every comparison below (fastmath may not keep isfinite exact)
+            if (
+                check
+                and bad[0] < 0
+                and not (abs(s - 1.0) <= SUM_TOL and lo >= lo_tol and hi <= hi_tol)
+            ):
+                bad[0], bad[1] = 3, i
 
 
 def _raise(
@@ -199,6 +181,29 @@ class FrameGrouper:
 
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="evmap-group")
         return self._executor
+
+    def _sum(self, values, gid, n_groups, check, err):
+        """Per-group sums ``(U, D)`` float64 and counts; two halves on two threads for large frames."""
+        n, d = values.shape
+        halves = [(0, n)] if n < 100_000 else [(0, n // 2), (n // 2, n)]
+        accs = [np.zeros((n_groups, d), np.float32) for _ in halves]
+        cnts = [np.zeros(n_groups, np.int64) for _ in halves]
+        bads = [np.full(2, -1, np.int64) for _ in halves]
+        jobs = [
+            (values, gid, lo, hi, accs[c], cnts[c], check, bads[c])
+            for c, (lo, hi) in enumerate(halves)
+        ]
+        fut = self._pool().submit(_sum_chunk, *jobs[1]) if len(jobs) > 1 else None
+        _sum_chunk(*jobs[0])
+        if fut is not None:
+            fut.result()
+        bad = next((b for b in bads if b[0] >= 0), None)
+        if bad is not None:
+            err[0], err[1] = bad
+        out = accs[0].astype(np.float64)
+        for a in accs[1:]:
+            out += a
+        return out, sum(cnts[1:], cnts[0])
 
     def _reserve(self, n: int) -> None:
         cap = 1 << max(10, int(np.ceil(np.log2(max(2 * n, 2)))))
@@ -275,11 +280,10 @@ class FrameGrouper:
         _clear(self._keys, uniq, n_groups, self._shift)
         if err[0] >= 0:
             _raise(int(err[0]), int(err[1]), "point", voxel_size_m)
-        chunks = max(1, min(nb.get_num_threads(), n // 50_000 + 1))
         sums, counts = [], None
         for j, block in enumerate(blocks):
-            out, cnt = _sum_rows(
-                np.ascontiguousarray(block), gid, n_groups, chunks, j == 0 and check_first, err
+            out, cnt = self._sum(
+                np.ascontiguousarray(block), gid, n_groups, j == 0 and check_first, err
             )
             if err[0] >= 0:
                 _raise(int(err[0]), int(err[1]), "bpa row", voxel_size_m, block)

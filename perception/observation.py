@@ -156,7 +156,9 @@ class Perceiver:
         Inputs may be numpy arrays or torch tensors; the arithmetic runs in torch (multi-threaded)
         and the observation holds numpy arrays.
         """
-        e = torch.as_tensor(evidence, dtype=torch.float32)
+        e = torch.as_tensor(
+            evidence, dtype=torch.float32
+        ).contiguous()  # (H, W, K) views are slow to scan
         grid = e.shape[:-1]
         if not bool(torch.isfinite(e).all()) or (e.numel() and float(e.min()) < 0):
             raise ValueError("the segmenter produced NaN, inf or negative evidence")
@@ -189,7 +191,7 @@ class Perceiver:
         bpa = ds.evidence_to_bpa(e_hat, validate=False)
         tempered = apply_temperature(e_hat, self.temperature) if self.temperature != 1.0 else e_hat
         probs = ds.expected_probability(tempered, validate=False)
-        labels = probs.argmax(-1).to(torch.int32)
+        labels = e_hat.argmax(-1).to(torch.int32)  # the argmax of p = (ê/T + 1)/S is that of ê
         return Observation(
             bpa.numpy(), alpha.float().numpy(), probs.numpy(), labels.numpy(), e.numpy()
         )

@@ -199,8 +199,29 @@ def bench_perception(k: int, reps: int) -> dict:
     return out
 
 
+def write_recording(folder: Path, n_frames: int, width: int, height: int, num_classes: int) -> None:
+    """Render ``synthetic://room`` once and store it as a 7-Scenes recording (PNG colour, 16-bit mm depth)."""
+    from evmap.datasets import open_sequence
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    seq = open_sequence(
+        "synthetic://room", n_frames=n_frames, width=width, height=height, num_classes=num_classes
+    )
+    for f in seq:
+        stem = folder / f"frame-{f.index:06d}"
+        Image.fromarray(f.rgb).save(f"{stem}.color.png")
+        Image.fromarray(np.round(f.depth_m * 1000).astype(np.uint16)).save(f"{stem}.depth.png")
+        np.savetxt(f"{stem}.pose.txt", f.world_from_sensor)
+    np.savetxt(folder / "camera-intrinsics.txt", seq.K)
+
+
 def bench_end_to_end(k: int, n_frames: int) -> dict:
-    """``map-build`` on synthetic://room at 320x240 with a K-class checkpoint (untrained weights)."""
+    """``map-build`` on a recorded 320x240 RGB-D sequence with a K-class checkpoint (untrained weights).
+
+    The sequence is rendered and written to disk first, so the run reads real files (PNG decoding
+    included) and the renderer's own thread pool does not compete with the mapper.
+    """
     from evmap.perception.alpha_net import make_alpha_net
     from evmap.perception.checkpoint import save_checkpoint
     from evmap.perception.segmenter import make_segmenter
@@ -212,10 +233,15 @@ def bench_end_to_end(k: int, n_frames: int) -> dict:
         names = [f"class_{i}" for i in range(k)]
         ck = Path(tmp) / "k.pt"
         save_checkpoint(ck, make_segmenter("rgb", k), make_alpha_net("cnn"), names, "cnn", 16)
-        cfg = load_config(None, {"data": {"sequence": f"synthetic://room?n_frames={n_frames}&width=320&height=240&num_classes={k}"},
-                                 "perception": {"checkpoint": str(ck), "device": "cpu"},
-                                 "output": {"out_dir": str(Path(tmp) / "out")}})  # fmt: skip
-        m = MapBuildPipeline(cfg).run()
+        write_recording(Path(tmp) / "seq", n_frames, 320, 240, max(k, 6))
+
+        def config(out: str, frames: int | None):
+            return load_config(None, {"data": {"sequence": str(Path(tmp) / "seq"), "max_frames": frames},
+                                      "perception": {"checkpoint": str(ck), "device": "cpu"},
+                                      "output": {"out_dir": str(Path(tmp) / out)}})  # fmt: skip
+
+        MapBuildPipeline(config("warmup", 3)).run()  # JIT caches, torch's first-call set-up
+        m = MapBuildPipeline(config("out", None)).run()
     st = m["stage_seconds"]
     core = st["perceive"] + st["backproject"] + st["integrate"]
     return {"frames_per_s": m["frames"] / core, "frames_per_s_with_loading_and_logging": m["frames_per_s"],

@@ -6,7 +6,12 @@ open3d are imported only after the arguments are parsed.
 
 from __future__ import annotations
 
+import os
 import sys
+
+# The mapper's BLAS calls are tiny; OpenBLAS worker threads spinning after them slow torch's own
+# threads down on small machines. Set before numpy is first imported (commands import it lazily).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path

@@ -16,6 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from evmap.mapping.backproject import rigid_transform
 
 
 class NullLogger:
@@ -84,7 +85,8 @@ class RerunLogger:
             rr.log("trust/uncertainty", rr.Image(_heat(obs.uncertainty)))
         if frame.points is not None and obs is not None and obs.labels.ndim == 1:
             T = frame.world_from_sensor if frame.world_from_sensor is not None else np.eye(4)
-            pts = frame.points @ T[:3, :3].T + T[:3, 3]
+            p = frame.points
+            pts = rigid_transform(p[:, 0], p[:, 1], p[:, 2], T)
             rr.log("world/lidar", rr.Points3D(pts, class_ids=obs.labels, radii=0.03))
         for name, value in scalars.items():
             if value is not None and np.isfinite(value):
