@@ -46,14 +46,22 @@ def map_labels(raw: npt.NDArray[np.uint32]) -> npt.NDArray[np.int32]:
     return _LUT[np.asarray(raw, dtype=np.uint32) & 0xFFFF]
 
 
-def read_scan(path: Path) -> npt.NDArray[np.float32]:
-    """Read a ``.bin`` scan as ``(N, 4)`` float32 (x, y, z, remission)."""
+def _record_count(path: Path, record_bytes: int, what: str) -> int:
+    """Number of fixed-size records in ``path`` (``DatasetError`` if missing or truncated)."""
     try:
         size = path.stat().st_size
     except FileNotFoundError:
         raise DatasetError(f"{path}: file not found") from None
-    if size % 16:
-        raise DatasetError(f"{path}: truncated scan ({size} bytes is not a multiple of 16)")
+    if size % record_bytes:
+        raise DatasetError(
+            f"{path}: truncated {what} ({size} bytes is not a multiple of {record_bytes})"
+        )
+    return size // record_bytes
+
+
+def read_scan(path: Path) -> npt.NDArray[np.float32]:
+    """Read a ``.bin`` scan as ``(N, 4)`` float32 (x, y, z, remission)."""
+    _record_count(path, 16, "scan")
     scan = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
     if not np.isfinite(scan).all():
         raise DatasetError(f"{path}: scan contains NaN or inf")
@@ -62,14 +70,9 @@ def read_scan(path: Path) -> npt.NDArray[np.float32]:
 
 def read_labels(path: Path, n_points: int) -> npt.NDArray[np.int32]:
     """Read a ``.label`` file for a scan of ``n_points`` points; returns class ids ``(N,)``."""
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: file not found") from None
-    if size % 4:
-        raise DatasetError(f"{path}: truncated label file ({size} bytes is not a multiple of 4)")
-    if size // 4 != n_points:
-        raise DatasetError(f"{path}: {size // 4} labels for a scan of {n_points} points")
+    count = _record_count(path, 4, "label file")
+    if count != n_points:
+        raise DatasetError(f"{path}: {count} labels for a scan of {n_points} points")
     return map_labels(np.fromfile(path, dtype=np.uint32))
 
 

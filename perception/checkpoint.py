@@ -86,6 +86,18 @@ def save_checkpoint(
         fh.write(buf.getvalue())
 
 
+def read_torch_file(path: Path, what: str, map_location: str = "cpu") -> Any:
+    """``torch.load(path, weights_only=True)`` with one-line ``MapFileError``s naming the file."""
+    if not path.is_file():
+        raise MapFileError(f"{path}: {what} not found")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except (
+        Exception
+    ) as exc:  # truncated zip, pickle with code, wrong format: all the same to a user
+        raise MapFileError(f"{path}: not a readable {what} ({type(exc).__name__})") from None
+
+
 def load_checkpoint(
     path: str | Path, num_classes: int | None = None, map_location: str = "cpu"
 ) -> Checkpoint:
@@ -96,12 +108,7 @@ def load_checkpoint(
         num_classes: if given, the checkpoint must have this many classes.
     """
     path = Path(path)
-    if not path.is_file():
-        raise MapFileError(f"{path}: checkpoint not found")
-    try:
-        ck = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:
-        raise MapFileError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
+    ck = read_torch_file(path, "checkpoint", map_location)
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise MapFileError(
             f"{path}: not an evmap checkpoint (a plain state dict or another tool's file?)"

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from evmap.mapping.io import MapFileError
 from torch import nn
 
+from .checkpoint import read_torch_file
 from .segmenter import EvidentialSegmenter
 
 BN_EPS = 1e-3
@@ -217,14 +218,7 @@ def load_espnet(path: str | Path, map_location: str = "cpu") -> ESPNet:
         MapFileError: missing, unreadable or truncated file, or keys / shapes that do not match.
     """
     path = Path(path)
-    if not path.is_file():
-        raise MapFileError(f"{path}: ESPNet weights not found")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:
-        raise MapFileError(
-            f"{path}: not a readable PyTorch state dict ({type(exc).__name__})"
-        ) from None
+    state = read_torch_file(path, "PyTorch state dict", map_location)
     if not isinstance(state, dict) or "classifier.weight" not in state:
         raise MapFileError(f"{path}: not an ESPNet state dict (no 'classifier.weight')")
     state = {k.removeprefix("module."): v for k, v in state.items()}
