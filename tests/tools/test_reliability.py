@@ -269,3 +269,30 @@ def test_semantickitti_reader_with_hostile_sizes(n_bytes, label_bytes, tmp_path_
         assert "\n" not in str(exc) and "000000" in str(exc)
         return
     assert len(f.points) == len(f.labels) == n_bytes // 16 and np.isfinite(f.points).all()
+
+
+def test_more_bad_inputs_through_the_cli(shared_data, tmp_path):
+    # a truncated LiDAR scan
+    d = tmp_path / "kitti"
+    d.mkdir()
+    (d / "000000.bin").write_bytes(np.zeros(10, np.float32).tobytes())
+    text = _one_line_error(runner.invoke(build_app, [str(d), "--out", str(tmp_path / "o1"), "-q"]))
+    assert "000000.bin: truncated scan" in text
+    # a pose far outside the voxel key range (±52 km at 5 cm)
+    k = _kitchen(shared_data, tmp_path, n=1)
+    T = np.eye(4)
+    T[0, 3] = 1e6
+    np.savetxt(k / "frame-000000.pose.txt", T)
+    text = _one_line_error(runner.invoke(build_app, [str(k), "--out", str(tmp_path / "o2"), "-q"]))
+    assert "frame 0" in text and "outside the voxel key range" in text
+
+
+def test_empty_frame_is_not_an_error(shared_data, tmp_path):
+    k = _kitchen(shared_data, tmp_path, n=2)
+    Image.fromarray(np.zeros((480, 640), np.uint16)).save(
+        k / "frame-000001.depth.png"
+    )  # no valid depth
+    res = runner.invoke(build_app, [str(k), "--out", str(tmp_path / "o"), "-q"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["frames"] == 2 and m["invalid_depth_pixels"] >= 480 * 640
