@@ -365,19 +365,32 @@ def eval_paper(
         float, typer.Option(help="alpha-net learning rate (paper: 1e-4; see the report).")
     ] = 5e-2,
     seed: Annotated[int, typer.Option()] = 0,
+    seeds: Annotated[
+        int, typer.Option(help="Repeat over N seeds; adds statistics.json (t-test, Cohen's d).")
+    ] = 1,
 ) -> None:
     """Reproduce the paper's synthetic experiment (V1-V4, calibration, formulas, alpha statistics)."""
+    if seeds < 1:
+        _fail("map-eval", "--seeds must be >= 1")
 
     def run():
-        from .eval_paper import PaperExperimentConfig
+        from .eval_paper import PaperExperimentConfig, run_seeds
         from .eval_paper import run as run_paper
 
-        return run_paper(PaperExperimentConfig(epochs=epochs, lr=lr, seed=seed), out)
+        cfg = PaperExperimentConfig(epochs=epochs, lr=lr, seed=seed)
+        if seeds == 1:
+            return run_paper(cfg, out)
+        res = run_seeds(cfg, out, seeds)
+        st = res["statistics"]["V4_vs_V1"]["ece"]
+        typer.echo(f"map-eval: over {seeds} seeds ECE V1 {st['mean_baseline']:.4f} ± {st['std_baseline']:.4f}, "
+                   f"V4 {st['mean_method']:.4f} ± {st['std_method']:.4f}, p = {st['p_value']:.3g}, d = {st['cohens_d']:.2f}")  # fmt: skip
+        return res["per_seed"][0]
 
     r = guarded("map-eval", run)
     v1, v4 = r["variants"]["V1"], r["variants"]["V4"]
     typer.echo(f"map-eval: ECE V1 {v1['ece']:.4f} -> V4 {v4['ece']:.4f}; noisy ECE {v1['ece_noisy']:.4f} -> "
-               f"{v4['ece_noisy']:.4f}; alpha-noise IoU {r['alpha']['noise_iou']:.4f}; wrote {out}/results.json")  # fmt: skip
+               f"{v4['ece_noisy']:.4f}; alpha-noise IoU {r['alpha']['noise_iou']:.4f} (seed {seed}); "
+               f"wrote {out}/{'statistics.json and seed_*/' if seeds > 1 else ''}results.json")  # fmt: skip
 
 
 def eval_main() -> None:

@@ -291,3 +291,30 @@ def report(r: dict) -> str:
         "(Table 2 vs §4.3.5) disagree with each other.",
     ]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+STAT_KEYS = ("ece", "ece_noisy", "ece_clean", "miou", "brier", "nll", "conflict")
+
+
+def seed_statistics(per_seed: list[dict], baseline: str = "V1", method: str = "V4") -> dict:
+    """Table 4 in kind: mean ± std over seeds, paired t-test and Cohen's d, ``method`` vs ``baseline``."""
+    from evmap.mapping.temporal import paired_comparison
+
+    return {key: paired_comparison([r["variants"][baseline][key] for r in per_seed],
+                                   [r["variants"][method][key] for r in per_seed])
+            for key in STAT_KEYS}  # fmt: skip
+
+
+def run_seeds(cfg: PaperExperimentConfig, out_dir: str | Path, seeds: int) -> dict:
+    """Run the experiment for seeds ``cfg.seed … cfg.seed + seeds − 1`` (each in ``out_dir/seed_N``)
+    and write ``statistics.json`` with :func:`seed_statistics`."""
+    from dataclasses import replace
+
+    out = Path(out_dir)
+    per_seed = [
+        run(replace(cfg, seed=cfg.seed + s), out / f"seed_{cfg.seed + s}") for s in range(seeds)
+    ]
+    stats = {"seeds": [cfg.seed + s for s in range(seeds)], "V4_vs_V1": seed_statistics(per_seed)}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "statistics.json").write_text(json.dumps(stats, indent=2))
+    return {"per_seed": per_seed, "statistics": stats}

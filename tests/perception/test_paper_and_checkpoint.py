@@ -79,3 +79,19 @@ def test_bad_checkpoints_are_rejected(tmp_path):
         load_checkpoint(tmp_path / "trunc.pt")
     with pytest.raises(MapFileError, match="not found"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_seed_statistics_against_scipy():
+    from evmap.tools.eval_paper import STAT_KEYS, seed_statistics
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    per_seed = [
+        {"variants": {v: {k: float(rng.uniform()) for k in STAT_KEYS} for v in ("V1", "V4")}}
+        for _ in range(4)
+    ]
+    st = seed_statistics(per_seed)
+    v1 = [r["variants"]["V1"]["ece"] for r in per_seed]
+    v4 = [r["variants"]["V4"]["ece"] for r in per_seed]
+    assert st["ece"]["p_value"] == pytest.approx(stats.ttest_rel(v4, v1).pvalue)
+    assert st["ece"]["mean_method"] == pytest.approx(np.mean(v4))
