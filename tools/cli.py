@@ -512,3 +512,51 @@ def eval_segmenter(
     r = guarded("map-eval", run)
     typer.echo(f"map-eval: pixel accuracy {r['pixel_accuracy']:.4f}, mIoU {r['miou']:.4f}, ECE {r['ece']:.4f} "
                f"(calibrated {r['calibrated']['ece']:.4f}, T {r['temperature']:.3f}); wrote {json_out}")  # fmt: skip
+
+
+@eval_app.command("convergence")
+def eval_convergence(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/convergence"),
+    alpha: Annotated[
+        float, typer.Option(help="alpha_t of the recursive update (0 < alpha < 1).")
+    ] = 0.5,
+    steps: Annotated[int, typer.Option(help="Observations per voxel.")] = 40,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """The recursive update of paper 3.5: calibration error against t with the fitted exponential bound."""
+    if not 0 < alpha < 1:
+        _fail("map-eval", "--alpha must lie in (0, 1)")
+
+    def run():
+        import json
+
+        import numpy as np
+
+        from evmap.mapping.recursive import convergence_curve
+
+        from .plots import _plt
+
+        res = convergence_curve(steps=steps, alpha=alpha, seed=seed)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(res, indent=2))
+        plt = _plt()
+        fig, ax = plt.subplots(figsize=(5, 4))
+        t = res["t"]
+        ax.plot(t, res["error"], "o", ms=3, label="measured E_t")
+        tt = np.asarray(t)
+        ax.plot(tt, res["C"] * np.exp(-res["gamma"] * tt) + res["floor"], "k--",
+                label=f"C exp(-{res['gamma']:.3f} t) + {res['floor']:.3f}")  # fmt: skip
+        ax.set(
+            xlabel="t (observations)",
+            ylabel="||m_t - p||^2",
+            title=f"recursive update, alpha = {alpha}",
+        )
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "convergence.png", dpi=110)
+        plt.close(fig)
+        return res
+
+    r = guarded("map-eval", run)
+    typer.echo(f"map-eval: E_0 {r['error'][0]:.4f} -> E_{steps} {r['error'][-1]:.4f}; gamma {r['gamma']:.4f}; "
+               f"monotone {r['monotone']}; wrote {out}/convergence.png")  # fmt: skip
