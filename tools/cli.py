@@ -531,7 +531,6 @@ def eval_convergence(
         import json
 
         import numpy as np
-
         from evmap.mapping.recursive import convergence_curve
 
         from .plots import _plt
