@@ -279,3 +279,19 @@ def selectivity(alpha: npt.ArrayLike, noise_mask: npt.ArrayLike) -> float:
     if n.all() or not n.any():
         return float("nan")
     return float(a[~n].mean() - a[n].mean())
+
+
+def auroc(scores: npt.ArrayLike, positive: npt.ArrayLike) -> float:
+    """Area under the ROC curve of ``scores`` for detecting ``positive`` samples (ties count half).
+
+    Computed from ranks (the Mann–Whitney U statistic). NaN when either class is empty.
+    """
+    from scipy.stats import rankdata
+
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    pos = np.asarray(positive).astype(bool).reshape(-1)
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = rankdata(s)
+    return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))

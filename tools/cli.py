@@ -559,3 +559,32 @@ def eval_convergence(
     r = guarded("map-eval", run)
     typer.echo(f"map-eval: E_0 {r['error'][0]:.4f} -> E_{steps} {r['error'][-1]:.4f}; gamma {r['gamma']:.4f}; "
                f"monotone {r['monotone']}; wrote {out}/convergence.png")  # fmt: skip
+
+
+@eval_app.command("uncertainty")
+def eval_uncertainty(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/uncertainty"),
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Evidential checkpoint (default: shipped).")
+    ] = None,
+    mc_passes: Annotated[int, typer.Option(help="MC-dropout passes.")] = 10,
+    members: Annotated[
+        int, typer.Option(help="Ensemble members (the checkpoint + trained ones).")
+    ] = 3,
+    member_epochs: Annotated[int, typer.Option(help="Training epochs per extra member.")] = 15,
+) -> None:
+    """Evidential (with and without alpha-net) vs MC-dropout vs deep ensemble (Table 7 in kind)."""
+
+    def run():
+        from .eval_uncertainty import run as run_unc
+
+        return run_unc(
+            out, str(checkpoint) if checkpoint else None, mc_passes, members, member_epochs
+        )
+
+    r = guarded("map-eval", run)
+    rows = "; ".join(
+        f"{n}: ECE {m['ece']:.3f} AUROC {m['auroc_wrong']:.3f} {m['frames_per_s']:.1f} fps"
+        for n, m in r.items()
+    )
+    typer.echo(f"map-eval: {rows}; wrote {out}/results.json")

@@ -111,3 +111,11 @@ def test_shape_mismatch_is_rejected():
         M.expected_calibration_error(PROBS, LABELS[:3])
     with pytest.raises(ValueError, match="disagree"):
         M.alpha_noise_iou(np.ones(3), np.ones(4, bool))
+
+
+def test_auroc_known_values():
+    assert M.auroc([0.1, 0.2, 0.8, 0.9], [0, 0, 1, 1]) == 1.0
+    assert M.auroc([0.9, 0.8, 0.2, 0.1], [0, 0, 1, 1]) == 0.0
+    # six positive/negative pairs: four ordered right, one tied, one wrong
+    assert M.auroc([0.1, 0.5, 0.5, 0.9, 0.3], [0, 1, 0, 1, 1]) == pytest.approx((4 + 0.5) / 6)
+    assert np.isnan(M.auroc([0.1, 0.2], [1, 1]))

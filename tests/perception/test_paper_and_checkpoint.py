@@ -95,3 +95,15 @@ def test_seed_statistics_against_scipy():
     v4 = [r["variants"]["V4"]["ece"] for r in per_seed]
     assert st["ece"]["p_value"] == pytest.approx(stats.ttest_rel(v4, v1).pvalue)
     assert st["ece"]["mean_method"] == pytest.approx(np.mean(v4))
+
+
+def test_uncertainty_baselines_run_and_rank_errors(tmp_path):
+    from evmap.tools.eval_uncertainty import run
+
+    r = run(tmp_path, mc_passes=3, members=1, eval_frames=3)
+    assert set(r) == {"evidential", "evidential+alpha", "mc_dropout", "ensemble"}
+    for m in r.values():
+        assert 0 <= m["ece"] <= 1 and m["frames_per_s"] > 0
+    # the evidential ignorance ranks wrong pixels above right ones far better than chance
+    assert r["evidential"]["auroc_wrong"] > 0.7
+    assert r["mc_dropout"]["passes"] == 3 and r["ensemble"]["members"] == 1
