@@ -4,7 +4,8 @@ On held-out corrupted frames of ``synthetic://room``: the evidential segmenter (
 uncertainty), the same with the α-Net (u after discounting), MC-dropout of the same segmenter
 (N stochastic passes, predictive entropy) and a deep ensemble (M members trained with different
 seeds, predictive entropy). Metrics: mIoU, ECE, Brier, NLL, AUROC of the uncertainty for
-detecting wrong pixels, and frames/s — so the cost of each is on the table.
+detecting wrong pixels, and frames/s (one batched pass over the frames after a warm-up; indicative,
+not a benchmark) — so the cost of each is on the table.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ def run(
 
     def evidential(seg, alpha_net):
         with torch.inference_mode():
+            seg(x[:1]), alpha_net(x[:1]) if alpha_net is not None else None  # warm-up
             t = time.perf_counter()
             e = seg(x).movedim(1, -1)
             if alpha_net is not None:
@@ -88,6 +90,7 @@ def run(
             m.train()
     torch.manual_seed(seed)
     with torch.inference_mode():
+        seg(x[:1])  # warm-up
         t = time.perf_counter()
         probs = [
             ds.expected_probability(seg(x).movedim(1, -1) / ck.temperature).numpy()
@@ -107,6 +110,8 @@ def run(
         member = load_checkpoint(out / f"member_{mbr}.pt")
         segs.append((member.segmenter, member.temperature))  # each member with its own temperature
     with torch.inference_mode():
+        for s, _ in segs:
+            s(x[:1])  # warm-up
         t = time.perf_counter()
         probs = [ds.expected_probability(s(x).movedim(1, -1) / temp).numpy() for s, temp in segs]
         dt = time.perf_counter() - t
