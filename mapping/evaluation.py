@@ -34,11 +34,10 @@ class VoxelGroundTruth:
 
     def labels_for(self, keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int32]:
         """Majority label for each key ``(M,)`` (−1 where no ground truth fell)."""
-        gt = self.counts.decode()
-        pos = np.searchsorted(gt.keys, keys)
-        pos_c = np.minimum(pos, max(len(gt) - 1, 0))
-        found = (pos < len(gt)) & (gt.keys[pos_c] == keys) if len(gt) else np.zeros(len(keys), bool)
-        return np.where(found, gt.labels[pos_c], -1).astype(np.int32)
+        found, view = self.counts.query_keys(keys)  # decodes only the voxels asked for
+        labels = np.full(len(found), -1, np.int32)
+        labels[found] = view.labels
+        return labels
 
 
 def evaluate_map(view: MapView, gt: VoxelGroundTruth, n_bins: int = 15) -> dict[str, float]:

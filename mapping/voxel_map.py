@@ -266,15 +266,15 @@ class VoxelMap:
         Returns:
             ``(found (N,), view)`` where ``view`` has one row per *found* point, in input order.
         """
-        keys = voxel_keys(np.asarray(points, dtype=np.float64).reshape(-1, 3), self.voxel_size_m)
-        pos = np.searchsorted(self._sorted_keys, keys)
-        pos_c = np.minimum(pos, max(self._size - 1, 0))
-        found = (
-            (pos < self._size) & (self._sorted_keys[pos_c] == keys)
-            if self._size
-            else np.zeros(len(keys), bool)
+        return self.query_keys(
+            voxel_keys(np.asarray(points, dtype=np.float64).reshape(-1, 3), self.voxel_size_m)
         )
-        return found, self._view(self._sorted_slots[pos_c[found]], keys[found])
+
+    def query_keys(self, keys: npt.NDArray[np.int64]) -> tuple[npt.NDArray[np.bool_], MapView]:
+        """Like :meth:`query` for packed voxel keys ``(N,)``."""
+        keys = np.asarray(keys, dtype=np.int64)
+        pos, found = self._find(keys)
+        return found, self._view(self._sorted_slots[pos[found]], keys[found])
 
     def merge(self, other: VoxelMap) -> None:
         """Add ``other``'s voxels into this map (exact: additive states are summed)."""
@@ -449,17 +449,19 @@ class VoxelMap:
                 raise ValueError(f"colors must be (N, 3) = ({len(p)}, 3), got {c.shape}")
         return p, m, a, c
 
+    def _find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Insertion positions of ``keys`` in the sorted index and whether each key is present
+        (where present, the position is the key's own)."""
+        pos = np.searchsorted(self._sorted_keys, keys)
+        if not self._size:
+            return pos, np.zeros(len(keys), bool)
+        return pos, self._sorted_keys[np.minimum(pos, self._size - 1)] == keys
+
     def _lookup_or_insert(self, uniq: np.ndarray) -> tuple[np.ndarray, int]:
         """Slots of the sorted unique keys ``uniq``; new keys get new slots."""
-        pos = np.searchsorted(self._sorted_keys, uniq)
-        pos_c = np.minimum(pos, max(self._size - 1, 0))
-        exists = (
-            (pos < self._size) & (self._sorted_keys[pos_c] == uniq)
-            if self._size
-            else np.zeros(len(uniq), bool)
-        )
+        pos, exists = self._find(uniq)
         slots = np.empty(len(uniq), np.int32)
-        slots[exists] = self._sorted_slots[pos_c[exists]]
+        slots[exists] = self._sorted_slots[pos[exists]]
         new = ~exists
         n_new = int(new.sum())
         if n_new:
