@@ -80,6 +80,27 @@ def read_matrix(path: Path, shape: tuple[int, int]) -> npt.NDArray[np.float64]:
     return m
 
 
+def parse_numbers(text: str, n: int, where: str) -> npt.NDArray[np.float64]:
+    """Exactly ``n`` whitespace-separated numbers from ``text`` (``DatasetError`` naming ``where``)."""
+    try:
+        values = np.array([float(v) for v in text.split()])
+    except ValueError:
+        raise DatasetError(f"{where}: non-numeric values") from None
+    if values.size != n:
+        raise DatasetError(f"{where}: expected {n} numbers, got {values.size}")
+    return values
+
+
+def read_rows(path: Path, n: int) -> list[npt.NDArray[np.float64]]:
+    """Every non-blank line of ``path`` as ``n`` numbers (errors name ``path:line``)."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: file not found")
+    lines = path.read_text().splitlines()
+    return [
+        parse_numbers(line, n, f"{path}:{i}") for i, line in enumerate(lines, 1) if line.strip()
+    ]
+
+
 def check_rigid(T: npt.ArrayLike, where: str) -> npt.NDArray[np.float64]:
     """Validate a 4x4 rigid transform and return it with its rotation re-orthonormalised (SVD).
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import BaseSequence, DatasetError, Frame, select_indices
-from .io import check_rigid, intrinsics, read_depth_png, read_rgb, require_dir
+from .io import check_rigid, intrinsics, read_depth_png, read_rgb, read_rows, require_dir
 from .registry import register
 
 _FRAME = re.compile(r"^frame(\d+)\.(jpg|png)$")
@@ -78,20 +78,7 @@ class ReplicaDataset(BaseSequence):
 
     @staticmethod
     def _trajectory(path: Path) -> list[np.ndarray]:
-        if not path.is_file():
-            raise DatasetError(f"{path}: file not found")
-        poses = []
-        for lineno, line in enumerate(path.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                values = np.array([float(v) for v in line.split()])
-            except ValueError:
-                raise DatasetError(f"{path}:{lineno}: non-numeric pose") from None
-            if values.size != 16:
-                raise DatasetError(f"{path}:{lineno}: expected 16 numbers, got {values.size}")
-            poses.append(values.reshape(4, 4))
-        return poses
+        return [row.reshape(4, 4) for row in read_rows(path, 16)]
 
     def __len__(self) -> int:
         return len(self._items)

@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .frame import BaseSequence, DatasetError, Frame, select_indices
-from .io import check_rigid, require_dir
+from .io import check_rigid, parse_numbers, read_rows, require_dir
 from .registry import register
 
 #: The 19 training classes, in order (index = our class id).
@@ -83,32 +83,18 @@ def read_calib_tr(path: Path) -> npt.NDArray[np.float64]:
     for line in path.read_text().splitlines():
         key, _, values = line.partition(":")
         if key.strip() == "Tr":
-            try:
-                m = np.array([float(v) for v in values.split()])
-            except ValueError:
-                raise DatasetError(f"{path}: non-numeric Tr") from None
-            if m.size != 12:
-                raise DatasetError(f"{path}: Tr must have 12 numbers, got {m.size}")
+            m = parse_numbers(values, 12, f"{path} Tr")
             return check_rigid(np.vstack([m.reshape(3, 4), [0, 0, 0, 1]]), f"{path} Tr")
     raise DatasetError(f"{path}: no 'Tr:' line")
 
 
 def read_poses(path: Path) -> list[npt.NDArray[np.float64]]:
     """``poses.txt``: one 3x4 row-major pose per line → list of 4x4 (validated rigid)."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: file not found")
-    out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            m = np.array([float(v) for v in line.split()])
-        except ValueError:
-            raise DatasetError(f"{path}:{lineno}: non-numeric pose") from None
-        if m.size != 12:
-            raise DatasetError(f"{path}:{lineno}: expected 12 numbers, got {m.size}")
-        out.append(check_rigid(np.vstack([m.reshape(3, 4), [0, 0, 0, 1]]), f"{path}:{lineno}"))
-    return out
+    rows = read_rows(path, 12)
+    return [
+        check_rigid(np.vstack([m.reshape(3, 4), [0, 0, 0, 1]]), f"{path} pose {i}")
+        for i, m in enumerate(rows)
+    ]
 
 
 @register("semantickitti")

@@ -16,6 +16,7 @@ from .frame import BaseSequence, DatasetError, Frame, select_indices
 from .io import (
     check_rigid,
     intrinsics,
+    parse_numbers,
     quaternion_to_rotation,
     read_depth_png,
     read_rgb,
@@ -133,10 +134,7 @@ class TumDataset(BaseSequence):
         rgb = read_rgb(self.root / rgb_name)
         depth = read_depth_png(self.root / depth_name, 5000.0, rgb.shape[:2])
         where = f"{self.root / 'groundtruth.txt'} at t={stamp:.4f}"
-        try:
-            values = [float(v) for v in pose_row]
-        except ValueError:
-            raise DatasetError(f"{where}: non-numeric pose") from None
+        values = parse_numbers(" ".join(pose_row), 7, where)
         T = np.eye(4)
         try:
             T[:3, :3] = quaternion_to_rotation(*values[3:7])
