@@ -204,9 +204,7 @@ class MapBuildPipeline:
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
-        self.logger.log_map(
-            self.indices[max(self.start - 1, 0)] if self.indices else 0, self.map.decode()
-        )
+        self.logger.log_map(self.indices[max(self.start - 1, 0)] if self.indices else 0, self.map)
 
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
@@ -276,8 +274,7 @@ class MapBuildPipeline:
         self.logger.log_frame(frame, obs, {"mean_alpha": float(obs.alpha.mean()), "voxels": float(len(self.map)),
                                            "map_mb": self.map.nbytes / 2**20, "frames_per_s": fps})  # fmt: skip
         if st.frames % self.cfg.rerun.map_every == 0:
-            view = self.map.decode()
-            self.logger.log_map(i, view)
+            self.logger.log_map(i, self.map)
         self._tick("log", t)
 
     def _tick(self, stage: str, t: int) -> int:

@@ -28,7 +28,7 @@ class NullLogger:
     def log_frame(self, frame, obs, scalars: dict[str, float]) -> None:
         pass
 
-    def log_map(self, frame_index: int, view) -> None:
+    def log_map(self, frame_index: int, voxel_map) -> None:
         pass
 
     def close(self) -> None:
@@ -92,9 +92,11 @@ class RerunLogger:
             if value is not None and np.isfinite(value):
                 rr.log(f"metrics/{name}", rr.Scalars(float(value)))
 
-    def log_map(self, frame_index: int, view) -> None:
+    def log_map(self, frame_index: int, voxel_map) -> None:
+        """Decode and log the fused map (only this logger pays for the decode)."""
         rr = self.rr
         rr.set_time("frame", sequence=int(frame_index))
+        view = voxel_map.decode()
         if len(view) == 0:
             return
         rr.log("world/map/labels", rr.Points3D(view.centers, class_ids=view.labels, radii=0.02))
