@@ -69,10 +69,16 @@ def encode(rule: str, bpa: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
     """Additive state increments ``(G, D)`` float32 of ``G`` observations ``bpa (G, K+1)``."""
     m = np.asarray(bpa, dtype=np.float32)
     k = m.shape[-1] - 1
-    if rule == "dempster":
+    if rule == "dempster":  # ds.to_additive and ds.log_ignorance, in place (no temporaries)
         out = np.empty((m.shape[0], k + 1), dtype=np.float32)
-        out[:, :k] = ds.to_additive(m)
-        out[:, k] = ds.log_ignorance(m)
+        a = out[:, :k]
+        u = np.maximum(m[:, k], np.float32(ds.EPS_U))
+        np.maximum(m[:, :k], np.float32(0.0), out=a)
+        total = a.sum(axis=1)
+        total += u
+        a /= u[:, None]
+        np.log1p(a, out=a)
+        np.log(u / total, out=out[:, k])
         return out
     if rule == "cumulative":
         return ds.bpa_to_evidence(m).astype(np.float32)

@@ -21,7 +21,10 @@ import numpy.typing as npt
 
 from . import fusion
 from .io import MapFileError, load_npz, save_npz, write_ply
-from .kernels import FrameGrouper, check_bpa_rows
+from .kernels import HAVE_NUMBA, FrameGrouper, check_bpa_rows, dempster_encode
+
+if HAVE_NUMBA:
+    from .kernels import _scatter_add, _sorted_insert, _sorted_lookup
 
 KEY_BITS: Final[int] = 21
 KEY_OFFSET: Final[int] = 1 << (KEY_BITS - 1)
@@ -211,35 +214,35 @@ class VoxelMap:
         if n == 0:
             self.n_integrations += 1
             return IntegrateStats(0, 0, 0)
-        # Group the frame's points by voxel (frame-local hash, compiled), then sort the groups
+        # Group the frame's points by voxel (frame-local hash, compiled); groups come in key order
         if self.policy == "frame_mean":
             blocks = [m]  # validated by the kernel while it sums
         else:
             check_bpa_rows(m)
-            blocks = [fusion.encode(self.fusion, m)]
+            blocks = [self._encode(m)]
         if self._color is not None and c is not None:
             blocks.append(c)
         if self._alpha_sum is not None and a is not None:
             blocks.append(a[:, None])
+        frame_mean = self.policy == "frame_mean"
         uniq, sums, counts = self._grouper.group(
-            p, self.voxel_size_m, blocks, check_first=self.policy == "frame_mean"
+            p, self.voxel_size_m, blocks, check_first=frame_mean, mean_first=frame_mean
         )
-        order = np.argsort(uniq)
-        uniq, counts = uniq[order], counts[order]
-        sums = [s_[order] for s_ in sums]
-
         # Encode per voxel (frame_mean: one source = the mean BPA) or sum per-point encodings
-        if self.policy == "frame_mean":
-            inc = fusion.encode(self.fusion, sums[0] / counts[:, None])
+        if frame_mean:
+            inc = self._encode(sums[0])
             obs = np.ones(len(uniq), np.int32)
         else:
-            inc = sums[0].astype(np.float32)
+            inc = np.asarray(sums[0], np.float32)
             obs = counts.astype(np.int32)
 
         slots, n_new = self._lookup_or_insert(uniq)
-        self._state[slots] += inc
-        old_n = self._n_obs[slots].astype(np.float64)
-        self._n_obs[slots] += obs
+        old_n = self._n_obs[slots].astype(np.float64) if self._color is not None else None
+        if HAVE_NUMBA:
+            _scatter_add(self._state, self._n_obs, slots, inc, obs)
+        else:
+            self._state[slots] += inc
+            self._n_obs[slots] += obs
         extra = iter(sums[1:])
         if self._color is not None and c is not None:
             mean_c = next(extra) / counts[:, None]
@@ -449,6 +452,10 @@ class VoxelMap:
                 raise ValueError(f"colors must be (N, 3) = ({len(p)}, 3), got {c.shape}")
         return p, m, a, c
 
+    def _encode(self, m: np.ndarray) -> np.ndarray:
+        """Additive increments of BPAs ``m (G, K+1)`` under the map's rule."""
+        return dempster_encode(m) if self.fusion == "dempster" else fusion.encode(self.fusion, m)
+
     def _find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Insertion positions of ``keys`` in the sorted index and whether each key is present
         (where present, the position is the key's own)."""
@@ -459,6 +466,22 @@ class VoxelMap:
 
     def _lookup_or_insert(self, uniq: np.ndarray) -> tuple[np.ndarray, int]:
         """Slots of the sorted unique keys ``uniq``; new keys get new slots."""
+        if HAVE_NUMBA:  # one compiled merge walk, one pass to insert the new keys
+            pos = np.empty(len(uniq), np.int64)
+            found = np.empty(len(uniq), np.bool_)
+            n_new = _sorted_lookup(self._sorted_keys, self._size, uniq, pos, found)
+            if not n_new:
+                return self._sorted_slots[pos], 0
+            first = self._size
+            self._reserve(first + n_new)
+            slots = np.empty(len(uniq), np.int32)
+            out_keys = np.empty(first + n_new, np.int64)
+            out_slots = np.empty(first + n_new, np.int32)
+            _sorted_insert(self._sorted_keys, self._sorted_slots, first, uniq, pos, found, slots,
+                           first, out_keys, out_slots)  # fmt: skip
+            self._sorted_keys, self._sorted_slots = out_keys, out_slots
+            self._size += n_new
+            return slots, n_new
         pos, exists = self._find(uniq)
         slots = np.empty(len(uniq), np.int32)
         slots[exists] = self._sorted_slots[pos[exists]]

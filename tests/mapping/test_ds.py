@@ -333,3 +333,16 @@ def test_gradients_flow_through_scale_discount_and_conflict():
         ),
         (alpha.detach().clone().requires_grad_(),),
     )
+
+
+def test_dempster_encoding_equals_the_ds_definitions():
+    """The in-place encoding of ``fusion.encode`` is ``[to_additive, log_ignorance]`` exactly."""
+    from evmap.mapping import fusion
+
+    rng = np.random.default_rng(7)
+    m = ds.evidence_to_bpa(rng.gamma(0.5, 4.0, (500, 6))).astype(np.float32)
+    m[:5, -1] = 0.0  # dogmatic rows take the clamp
+    m[5:10, 0] = -1e-6  # tiny negative masses from rounding are clamped at 0
+    got = fusion.encode("dempster", m)
+    np.testing.assert_allclose(got[:, :-1], ds.to_additive(m), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(got[:, -1], ds.log_ignorance(m), rtol=1e-6, atol=1e-6)
