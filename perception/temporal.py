@@ -15,8 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 
-def warp_previous(
-    prev_values: npt.NDArray,
+def warp_indices(
     prev_depth: npt.NDArray,
     prev_K: npt.NDArray,
     prev_pose: npt.NDArray,
@@ -24,17 +23,18 @@ def warp_previous(
     K: npt.NDArray,
     pose: npt.NDArray,
     depth_tol: float = 0.02,
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
-    """The previous frame's per-pixel values seen from the current frame.
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """For every current pixel, the flat index of its correspondence in the previous frame.
 
     Args:
-        prev_values: ``(H', W')`` values of the previous frame.
-        prev_depth, prev_K, prev_pose: its depth (metres), intrinsics and ``world_from_camera``.
-        depth, K, pose: the current frame's.
-        depth_tol: relative depth agreement needed for a correspondence.
+        prev_depth, prev_K, prev_pose: the previous frame's depth ``(H', W')`` (metres),
+            intrinsics and ``world_from_camera``.
+        depth, K, pose: the current frame's (depth ``(H, W)``).
+        depth_tol: relative depth agreement needed for a correspondence (occlusion test).
 
     Returns:
-        ``(warped (H, W) float32, valid (H, W) bool)``.
+        ``(index (H, W) int64 into the previous frame's H'·W' pixels (0 where invalid),
+        valid (H, W) bool)``.
     """
     h, w = depth.shape
     v, u = np.mgrid[0:h, 0:w]
@@ -53,8 +53,32 @@ def warp_previous(
     pv_i = np.where(ok, pv, 0).astype(np.int64)
     d_prev = prev_depth[pv_i, pu_i]
     ok &= np.isfinite(d_prev) & (np.abs(d_prev - pz) <= depth_tol * np.abs(pz))
-    warped = np.where(ok, prev_values[pv_i, pu_i], np.nan).astype(np.float32)
-    return warped, ok
+    return np.where(ok, pv_i * wp + pu_i, 0), ok
+
+
+def warp_previous(
+    prev_values: npt.NDArray,
+    prev_depth: npt.NDArray,
+    prev_K: npt.NDArray,
+    prev_pose: npt.NDArray,
+    depth: npt.NDArray,
+    K: npt.NDArray,
+    pose: npt.NDArray,
+    depth_tol: float = 0.02,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+    """The previous frame's per-pixel values seen from the current frame (see :func:`warp_indices`).
+
+    Args:
+        prev_values: ``(H', W')`` or ``(H', W', C)`` values of the previous frame.
+
+    Returns:
+        ``(warped (H, W[, C]) float32, NaN where invalid; valid (H, W) bool)``.
+    """
+    idx, ok = warp_indices(prev_depth, prev_K, prev_pose, depth, K, pose, depth_tol)
+    hp, wp = prev_depth.shape
+    flat = np.asarray(prev_values).reshape(hp * wp, -1)[idx]  # (H, W, C)
+    warped = np.where(ok[..., None], flat, np.nan).astype(np.float32)
+    return (warped[..., 0] if np.ndim(prev_values) == 2 else warped), ok
 
 
 @dataclass

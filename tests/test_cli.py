@@ -117,7 +117,7 @@ def test_bad_config_key(tmp_path):
 def test_map_eval_help_lists_experiments():
     res = runner.invoke(eval_app, ["--help"])
     assert res.exit_code == 0
-    for cmd in ("paper-synthetic", "perception", "mapping"):
+    for cmd in ("paper-synthetic", "perception", "mapping", "temporal", "interpret", "uncertainty"):
         assert cmd in res.output
 
 
@@ -131,4 +131,11 @@ def test_map_build_with_temporal_alpha(tmp_path):
     )
     res = runner.invoke(build_app, ["synthetic://room?n_frames=2", "--alpha-temporal", "ema", "--discount", "mask",
                                     "--out", str(tmp_path / "x"), "-q"])  # fmt: skip
-    assert res.exit_code == 2 and "smooths a learned alpha" in res.output
+    assert res.exit_code == 2 and "fuses a learned alpha" in res.output
+    out = tmp_path / "gru"
+    res = runner.invoke(build_app, ["synthetic://room?n_frames=4&width=64&height=48", "--alpha-temporal", "gru",
+                                    "--out", str(out), "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(build_app, ["synthetic://room?n_frames=2&width=64&height=48", "--alpha-temporal", "gru",
+                                    "--alpha-gru-checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "y"), "-q"])  # fmt: skip
+    assert res.exit_code == 2 and "missing.pt" in res.output

@@ -164,7 +164,14 @@ def build(
     alpha_temporal: Annotated[
         str | None,
         typer.Option(
-            help="none | ema: fuse alpha over frames (warped by depth and pose).",
+            help="none | ema | gru: fuse alpha over frames (warped by depth and pose).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    alpha_gru_checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            help="Trained GRU fusion layer of --alpha-temporal gru (default: the shipped one).",
             rich_help_panel="Perception",
         ),
     ] = None,
@@ -240,6 +247,7 @@ def build(
         "perception": {"discount": discount, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
                        "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
                        "alpha_temporal": alpha_temporal,
+                       "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
                        "temperature": temperature, "device": device},
         "mapping": {"voxel_size_m": voxel_size, "fusion": fusion, "policy": policy, "max_voxels": max_voxels},
         "rerun": {"rrd": str(rrd) if rrd else (str(out_dir / "demo.rrd") if demo else None), "spawn": spawn or None},
@@ -287,13 +295,21 @@ def train(
     n_frames: Annotated[int, typer.Option(help="Frames of a synthetic sequence.")] = 80,
     width: Annotated[int, typer.Option(help="Image width of a synthetic sequence.")] = 160,
     height: Annotated[int, typer.Option(help="Image height of a synthetic sequence.")] = 120,
-    mode: Annotated[str, typer.Option(help="joint | alpha_only | segmenter.")] = "joint",
+    mode: Annotated[
+        str,
+        typer.Option(
+            help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen checkpoint)."
+        ),
+    ] = "joint",
     alpha_variant: Annotated[str, typer.Option(help="logistic | cnn | attn.")] = "cnn",
     input_kind: Annotated[
         str, typer.Option(help="rgb | rgbd | dual (RGB and depth branches) | range (LiDAR).")
     ] = "rgb",
     init_checkpoint: Annotated[
-        Path | None, typer.Option(help="Frozen segmenter for alpha_only.")
+        Path | None,
+        typer.Option(
+            help="Frozen segmenter for alpha_only; frozen segmenter + alpha-net for temporal_gru."
+        ),
     ] = None,
     epochs: Annotated[int, typer.Option()] = 40,
     batch_size: Annotated[int, typer.Option()] = 8,
@@ -313,6 +329,11 @@ def train(
 
       map-train --out seg.pt --mode segmenter --corruption-probability 0.3
     """
+
+    if mode == "temporal_gru":
+        _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
+                   corruption_probability, severities, seed, quiet)  # fmt: skip
+        return
 
     def run():
         from evmap.perception.train import TrainConfig
@@ -340,6 +361,41 @@ def train(
     res = guarded("map-train", run)
     typer.echo(f"map-train: wrote {res.checkpoint} in {res.seconds:.0f} s; temperature {res.temperature:.4f}; "
                + ", ".join(f"val {k} {v:.4f}" for k, v in res.val.items()))  # fmt: skip
+
+
+def _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
+               probability, severities, seed, quiet) -> None:  # fmt: skip
+    """``map-train --mode temporal_gru``: fit the GRU α fusion layer and write it to ``out``."""
+
+    def run():
+        import time
+
+        from evmap.perception.temporal_gru import fit_on_sequence, save_alpha_gru
+
+        from .config import DEFAULT_CHECKPOINT
+
+        opts = (
+            {"n_frames": n_frames, "width": width, "height": height}
+            if sequence.startswith("synthetic://")
+            else {}
+        )
+
+        def progress(epoch, total, loss):
+            if not quiet:
+                typer.echo(f"epoch {epoch}/{total} loss={loss:.4f}", err=True)
+
+        t = time.perf_counter()
+        net, meta = fit_on_sequence(init_checkpoint or DEFAULT_CHECKPOINT, sequence, opts,
+                                    tuple(c for c in corruptions.split(",") if c), probability,
+                                    tuple(int(s) for s in severities.split(",")), seed, epochs=epochs,
+                                    progress=progress)  # fmt: skip
+        save_alpha_gru(out, net, meta)
+        return time.perf_counter() - t, meta
+
+    seconds, meta = guarded("map-train", run)
+    typer.echo(
+        f"map-train: wrote the alpha GRU layer {out} in {seconds:.0f} s ({meta['frames']} frames)"
+    )
 
 
 def train_main() -> None:
@@ -398,6 +454,36 @@ def eval_main() -> None:
     eval_app()
 
 
+SeedsOption = Annotated[
+    int,
+    typer.Option(
+        help="Repeat over N seeds (seed, seed+1, ...); writes statistics.json: mean ± std, "
+        "paired t-test and Cohen's d against the baseline variant."
+    ),
+]
+
+
+def _with_seeds(
+    out: Path, seeds: int, seed: int, baseline: str | None, once, variants_of, metric: str
+):
+    """Run ``once(seed, out)`` or, for ``seeds > 1``, over seeds with statistics; returns
+    ``(result of the single run or None, statistics or None)``."""
+    if seeds < 1:
+        _fail("map-eval", "--seeds must be >= 1")
+    if seeds == 1:
+        return guarded("map-eval", lambda: once(seed, out)), None
+    from .seeds import run_seeds, summary_line
+
+    stats = guarded(
+        "map-eval",
+        lambda: run_seeds(lambda s, d: variants_of(once(s, d)), out, seeds, baseline, seed),
+    )
+    typer.echo(
+        f"map-eval: over {seeds} seeds: {summary_line(stats, metric)}; wrote {out}/statistics.json"
+    )
+    return None, stats
+
+
 @eval_app.command("perception")
 def eval_perception(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path(
@@ -412,16 +498,19 @@ def eval_perception(
         int, typer.Option(help="Held-out frames per corruption and severity.")
     ] = 12,
     seed: Annotated[int, typer.Option()] = 0,
+    seeds: SeedsOption = 1,
 ) -> None:
     """alpha-net logistic vs cnn vs attn per corruption type and severity (Tables 3 and 6 in kind)."""
 
-    def run():
+    def once(s, d):
         from .eval_perception import run as run_perception
 
-        return run_perception(out, str(checkpoint) if checkpoint else None, sequence, epochs=epochs,
-                              eval_frames=eval_frames, seed=seed)  # fmt: skip
+        return run_perception(d, str(checkpoint) if checkpoint else None, sequence, epochs=epochs,
+                              eval_frames=eval_frames, seed=s)  # fmt: skip
 
-    r = guarded("map-eval", run)
+    r, _ = _with_seeds(out, seeds, seed, "baseline", once, lambda r: r["mean"], "ece")
+    if r is None:
+        return
     means = "; ".join(f"{n}: mIoU {m['miou']:.3f} ECE {m['ece']:.3f}" for n, m in r["mean"].items())
     typer.echo(f"map-eval: {means}; wrote {out}/results.json")
 
@@ -436,17 +525,23 @@ def eval_mapping(
         Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
     ] = None,
     max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")] = 0,
+    seeds: SeedsOption = 1,
 ) -> None:
     """Maps of one corrupted sequence under each discount and fusion rule (voxel mIoU, ECE, conflict)."""
 
-    def run():
+    def once(s, d):
         from .eval_mapping import run as run_mapping
 
         return run_mapping(
-            out, sequence, str(checkpoint) if checkpoint else None, max_frames=max_frames
+            d, sequence, str(checkpoint) if checkpoint else None, max_frames=max_frames, seed=s
         )
 
-    r = guarded("map-eval", run)
+    r, _ = _with_seeds(
+        out, seeds, seed, "none+dempster", once, lambda r: r["variants"], "voxel_ece"
+    )
+    if r is None:
+        return
     rows = "; ".join(
         f"{n}: mIoU {v.get('voxel_miou', float('nan')):.3f}" for n, v in r["variants"].items()
     )
@@ -522,12 +617,13 @@ def eval_convergence(
     ] = 0.5,
     steps: Annotated[int, typer.Option(help="Observations per voxel.")] = 40,
     seed: Annotated[int, typer.Option()] = 0,
+    seeds: SeedsOption = 1,
 ) -> None:
     """The recursive update of paper 3.5: calibration error against t with the fitted exponential bound."""
     if not 0 < alpha < 1:
         _fail("map-eval", "--alpha must lie in (0, 1)")
 
-    def run():
+    def once(s, out):
         import json
 
         import numpy as np
@@ -535,7 +631,7 @@ def eval_convergence(
 
         from .plots import _plt
 
-        res = convergence_curve(steps=steps, alpha=alpha, seed=seed)
+        res = convergence_curve(steps=steps, alpha=alpha, seed=s)
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(res, indent=2))
         plt = _plt()
@@ -556,7 +652,19 @@ def eval_convergence(
         plt.close(fig)
         return res
 
-    r = guarded("map-eval", run)
+    def variants_of(r):
+        return {
+            "recursive": {
+                "E_final": r["error"][-1],
+                "gamma": r["gamma"],
+                "C": r["C"],
+                "floor": r["floor"],
+            }
+        }
+
+    r, _ = _with_seeds(out, seeds, seed, None, once, variants_of, "gamma")
+    if r is None:
+        return
     typer.echo(f"map-eval: E_0 {r['error'][0]:.4f} -> E_{steps} {r['error'][-1]:.4f}; gamma {r['gamma']:.4f}; "
                f"monotone {r['monotone']}; wrote {out}/convergence.png")  # fmt: skip
 
@@ -572,19 +680,90 @@ def eval_uncertainty(
         int, typer.Option(help="Ensemble members (the checkpoint + trained ones).")
     ] = 3,
     member_epochs: Annotated[int, typer.Option(help="Training epochs per extra member.")] = 15,
+    seed: Annotated[
+        int, typer.Option(help="Seed of the held-out data, dropout masks and members.")
+    ] = 0,
+    seeds: SeedsOption = 1,
 ) -> None:
     """Evidential (with and without alpha-net) vs MC-dropout vs deep ensemble (Table 7 in kind)."""
 
-    def run():
+    def once(s, d):
         from .eval_uncertainty import run as run_unc
 
         return run_unc(
-            out, str(checkpoint) if checkpoint else None, mc_passes, members, member_epochs
+            d, str(checkpoint) if checkpoint else None, mc_passes, members, member_epochs, seed=s
         )
 
-    r = guarded("map-eval", run)
+    r, _ = _with_seeds(out, seeds, seed, "evidential", once, lambda r: r, "auroc_wrong")
+    if r is None:
+        return
     rows = "; ".join(
         f"{n}: ECE {m['ece']:.3f} AUROC {m['auroc_wrong']:.3f} {m['frames_per_s']:.1f} fps"
         for n, m in r.items()
     )
     typer.echo(f"map-eval: {rows}; wrote {out}/results.json")
+
+
+@eval_app.command("temporal")
+def eval_temporal(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/eval-temporal"),
+    sequence: Annotated[
+        str, typer.Option(help="Labelled RGB-D sequence.")
+    ] = "synthetic://room?n_frames=40&width=320&height=240&seed=21",
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
+    ] = None,
+    alpha_gru_checkpoint: Annotated[
+        Path | None, typer.Option(help="GRU fusion layer (default: shipped).")
+    ] = None,
+    max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")] = 0,
+    seeds: SeedsOption = 1,
+) -> None:
+    """Temporal alpha fusion none vs ema vs gru: tECE, alpha-Var, JIT, mIoU along tracks (Table 5 in kind)."""
+
+    def once(s, d):
+        from .eval_temporal import run as run_temporal
+
+        return run_temporal(d, sequence, str(checkpoint) if checkpoint else None,
+                            str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None, seed=s, max_frames=max_frames)  # fmt: skip
+
+    r, _ = _with_seeds(out, seeds, seed, "none", once, lambda r: r["variants"], "tECE")
+    if r is None:
+        return
+    rows = "; ".join(f"{n}: tECE {v['tECE']:.4f} alpha-Var {v['alpha_var']:.5f} JIT map {v['jit_map']:.4f}"
+                     for n, v in r["variants"].items())  # fmt: skip
+    typer.echo(f"map-eval: {rows}; wrote {out}/table.md")
+
+
+@eval_app.command("interpret")
+def eval_interpret(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/interpret"),
+    sequence: Annotated[
+        str, typer.Option(help="Labelled RGB-D sequence.")
+    ] = "synthetic://room?n_frames=40&width=320&height=240&seed=21",
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
+    ] = None,
+    max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
+    worst: Annotated[int, typer.Option(help="Frames in the failure gallery.")] = 4,
+    seed: Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")] = 0,
+) -> None:
+    """alpha by per-pixel conflict with the map (Figure 11) and a failure-case gallery, as PNGs."""
+
+    def run():
+        from .eval_temporal import run_interpret
+
+        return run_interpret(out, sequence, str(checkpoint) if checkpoint else None, seed=seed,
+                             max_frames=max_frames, n_worst=worst)  # fmt: skip
+
+    r = guarded("map-eval", run)
+    means = ", ".join(
+        f"{b['conflict_from']:.2f}-{b['conflict_to']:.2f}: {b['mean_alpha']:.3f}"
+        for b in r["bins"]
+        if b["pixels"]
+    )
+    typer.echo(
+        f"map-eval: mean alpha by conflict {means}; Spearman {r['spearman_alpha_conflict']:.3f}; "
+        f"wrote {out}/alpha_by_conflict.png and {out}/failure_gallery.png"
+    )

@@ -15,6 +15,7 @@ import yaml
 
 #: The checkpoint shipped with evmap (trained by map-train on synthetic://room, see README).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "room_rgb_cnn.pt"
+DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.pt"
 
 
 class ConfigError(ValueError):
@@ -55,8 +56,11 @@ class PerceptionConfig:
     temperature: float | None = None
     """Calibrates the per-pixel probabilities (ê/T); None = the checkpoint's fitted temperature."""
     alpha_temporal: str = "none"
-    """none | ema: fuse α over consecutive frames, warped by depth and pose (§4.9)."""
+    """none | ema | gru: fuse α over consecutive frames, warped by depth and pose (§4.9)."""
     alpha_ema_decay: float = 0.6
+    alpha_gru_checkpoint: str | None = None
+    """The trained GRU fusion layer of ``gru`` (None = the shipped one, trained with the shipped
+    checkpoint)."""
     global_alpha: float = 0.5
     alpha_noisy: float = 0.1
     alpha_clean: float = 0.9
@@ -191,7 +195,10 @@ def validate(cfg: BuildConfig) -> None:
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
         (p.segmenter in ("evmap", "espnet"), "perception.segmenter must be evmap or espnet"),
-        (p.alpha_temporal in ("none", "ema"), "perception.alpha_temporal must be none or ema"),
+        (
+            p.alpha_temporal in ("none", "ema", "gru"),
+            "perception.alpha_temporal must be none, ema or gru",
+        ),
         (0 <= p.alpha_ema_decay < 1, "perception.alpha_ema_decay must lie in [0, 1)"),
         (
             p.segmenter != "espnet" or bool(p.checkpoint),

@@ -31,6 +31,7 @@ def run(
     corruption_probability: float = 0.6,
     max_frames: int | None = None,
     voxel_size_m: float = 0.05,
+    seed: int = 0,
 ) -> dict:
     """Build every variant's map; write ``results.json``, ``table.md`` and ``mapping.png``."""
     from .config import load_config
@@ -42,7 +43,8 @@ def run(
     for name, discount, fusion in VARIANTS:
         cfg = load_config(None, {
             "data": {"sequence": sequence, "corruptions": list(corruptions),
-                     "corruption_probability": corruption_probability, "max_frames": max_frames},
+                     "corruption_probability": corruption_probability, "max_frames": max_frames,
+                     "corruption_seed": seed},
             "perception": {"discount": discount, "checkpoint": checkpoint},
             "mapping": {"fusion": fusion, "voxel_size_m": voxel_size_m},
             "output": {"out_dir": str(out / name)},
@@ -50,7 +52,12 @@ def run(
         m = MapBuildPipeline(cfg).run()
         rows[name] = {**m.get("map_metrics", {}), "voxels": m["voxels"], "frames_per_s": m["frames_per_s"],
                       "mean_alpha": m["mean_alpha"]}  # fmt: skip
-    result = {"sequence": sequence, "corruptions": list(corruptions), "variants": rows}
+    result = {
+        "sequence": sequence,
+        "corruptions": list(corruptions),
+        "seed": seed,
+        "variants": rows,
+    }
     (out / "results.json").write_text(json.dumps(_finite(result), indent=2))
     (out / "table.md").write_text(table(rows))
     bar_table(

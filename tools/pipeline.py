@@ -21,7 +21,14 @@ from evmap.datasets import DatasetError
 from evmap.datasets.io import check_rigid
 from evmap.mapping.io import MapFileError, atomic_write, save_npz
 
-from .config import DEFAULT_CHECKPOINT, BuildConfig, dump_config, resolve_device, to_dict
+from .config import (
+    DEFAULT_ALPHA_GRU,
+    DEFAULT_CHECKPOINT,
+    BuildConfig,
+    dump_config,
+    resolve_device,
+    to_dict,
+)
 from .rerun_logger import make_logger
 
 STAGES = ("load", "perceive", "backproject", "integrate", "log")
@@ -144,15 +151,22 @@ class MapBuildPipeline:
         self.temperature = temperature
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device))  # fmt: skip
-        self.alpha_ema = None
-        if p.alpha_temporal == "ema":
+        self.alpha_ema = None  # the temporal α filter (EMA or GRU), when asked for
+        if p.alpha_temporal != "none":
             if p.discount not in ("scale", "shafer", "linear"):
                 raise PipelineError(
-                    f"alpha_temporal ema smooths a learned alpha; discount {p.discount!r} has none"
+                    f"alpha_temporal {p.alpha_temporal} fuses a learned alpha; discount {p.discount!r} has none"
                 )
-            from evmap.perception.temporal import AlphaEMA
+            if p.alpha_temporal == "ema":
+                from evmap.perception.temporal import AlphaEMA
 
-            self.alpha_ema = AlphaEMA(p.alpha_ema_decay)
+                self.alpha_ema = AlphaEMA(p.alpha_ema_decay)
+            else:
+                from evmap.perception.temporal_gru import AlphaGRUFilter, load_alpha_gru
+
+                self.alpha_ema = AlphaGRUFilter(
+                    load_alpha_gru(p.alpha_gru_checkpoint or DEFAULT_ALPHA_GRU)
+                )
         k = len(self.class_names)
         self.map = VoxelMap(
             m.voxel_size_m,

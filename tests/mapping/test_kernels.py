@@ -56,4 +56,6 @@ def test_compiled_dempster_encoding_equals_fusion_encode():
     m = ds.evidence_to_bpa(rng.gamma(0.5, 4.0, (3000, 9))).astype(np.float32)
     m[:4, -1] = 0.0  # dogmatic rows: u is clamped
     m[4:8, 1] = -1e-6  # rounding negatives are clamped at 0
-    np.testing.assert_allclose(kernels.dempster_encode(m), fusion.encode("dempster", m), rtol=2e-6, atol=1e-7)
+    np.testing.assert_allclose(
+        kernels.dempster_encode(m), fusion.encode("dempster", m), rtol=2e-6, atol=1e-7
+    )

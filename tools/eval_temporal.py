@@ -1,0 +1,367 @@
+"""``map-eval temporal`` (Table 5 in kind) and ``map-eval interpret`` (Figure 11 and a failure
+gallery) on a corrupted labelled RGB-D sequence.
+
+Tracks: pixels of every ``track_every``-th frame on a ``track_stride`` grid (valid depth, labelled)
+are back-projected to world points; a track sees its point in frame ``t`` when the point projects
+inside the image and the frame's depth there agrees within ``depth_tol`` (relative), i.e. the
+surface is not occluded. Along tracks we read α, the probabilities and the label of that pixel, and
+the label of the point's voxel in the map being built (after fusing frame ``t``).
+
+Reported per variant of the temporal α fusion (``none``, ``ema``, ``gru``):
+
+- ``tECE``: mean over frames of the ECE of the tracked pixels' expected probabilities of the
+  discounted evidence (``m_k + u/K``, no temperature: the checkpoint's temperature sharpens the
+  evidence a thousandfold and would hide what α does);
+- ``alpha_var``: mean over tracks of the variance of α along the track;
+- ``jit_pixel``: flip rate of the per-frame predicted label along tracks (discounting by a
+  per-pixel α never changes the argmax, so this is the same for every variant);
+- ``jit_map``: flip rate of the map's label at the track's voxel from frame to frame;
+- ``miou_pixel`` over the tracked observations, and the final map's voxel mIoU / ECE;
+- what α predicts about the segmenter: ``alpha_bce`` (binary cross-entropy of α against the
+  pixel being right, the GRU's training loss) and ``alpha_auroc_wrong`` (AUROC of ``1 − α`` for
+  detecting wrong pixels).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+VARIANTS = ("none", "ema", "gru")
+DEFAULT_SEQUENCE = "synthetic://room?n_frames=40&width=320&height=240&seed=21"
+DEFAULT_CORRUPTIONS = ("gaussian_noise", "motion_blur", "fog", "dark", "overexposure")
+
+
+@dataclass
+class Tracks:
+    """World points ``(P, 3)`` followed through the sequence, with their ground-truth labels."""
+
+    points: npt.NDArray[np.float64]
+    labels: npt.NDArray[np.int64]
+
+
+def make_tracks(frames, stride: int = 8, every: int = 10) -> Tracks:
+    """Seed points from every ``every``-th frame, one per ``stride × stride`` pixels."""
+    pts, labs = [], []
+    for f in frames[::every]:
+        h, w = f.depth_m.shape
+        v, u = np.mgrid[stride // 2 : h : stride, stride // 2 : w : stride]
+        z = f.depth_m[v, u].astype(np.float64)
+        y = f.labels[v, u]
+        ok = np.isfinite(z) & (z > 0) & (y >= 0)
+        u, v, z, y = u[ok], v[ok], z[ok], y[ok]
+        cam = np.stack([(u - f.K[0, 2]) * z / f.K[0, 0], (v - f.K[1, 2]) * z / f.K[1, 1], z], 1)
+        T = f.world_from_sensor
+        pts.append(cam @ T[:3, :3].T + T[:3, 3])
+        labs.append(y.astype(np.int64))
+    return Tracks(np.concatenate(pts), np.concatenate(labs))
+
+
+def observe_tracks(
+    points: npt.NDArray, frame, depth_tol: float = 0.02
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Flat pixel index ``(P,)`` of each point in ``frame`` and whether it is visible there."""
+    T = np.linalg.inv(frame.world_from_sensor)
+    cam = points @ T[:3, :3].T + T[:3, 3]
+    z = cam[:, 2]
+    h, w = frame.depth_m.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.round(frame.K[0, 0] * cam[:, 0] / z + frame.K[0, 2])
+        v = np.round(frame.K[1, 1] * cam[:, 1] / z + frame.K[1, 2])
+    ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    ui, vi = np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64)
+    d = frame.depth_m[vi, ui]
+    ok &= np.isfinite(d) & (np.abs(d - z) <= depth_tol * np.abs(z))
+    return vi * w + ui, ok
+
+
+def load_frames(sequence: str, corruptions, probability: float, seed: int, max_frames: int | None):
+    """The corrupted frames, materialised (the variants revisit them)."""
+    from evmap.datasets import open_sequence
+    from evmap.datasets.corruptions import CorruptedSequence
+
+    base = open_sequence(sequence)
+    seq = CorruptedSequence(base, tuple(corruptions), probability=probability, seed=seed)
+    n = len(seq) if max_frames is None else min(max_frames, len(seq))
+    frames = [seq[i] for i in range(n)]
+    for f in frames:
+        if f.depth_m is None or f.labels is None or f.world_from_sensor is None:
+            raise ValueError(f"frame {f.index}: temporal evaluation needs depth, labels and a pose")
+    return frames, tuple(seq.class_names)
+
+
+def _perceiver(checkpoint: str | None):
+    from evmap.perception.checkpoint import load_checkpoint
+    from evmap.perception.observation import Perceiver
+
+    from .config import DEFAULT_CHECKPOINT
+
+    ck = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
+    if ck.alpha_net is None:
+        raise ValueError(f"{checkpoint}: the checkpoint has no alpha-net")
+    return Perceiver(ck.segmenter, ck.alpha_net, "scale")
+
+
+def _filter(variant: str, gru_checkpoint: str | None, ema_decay: float):
+    if variant == "none":
+        return None
+    if variant == "ema":
+        from evmap.perception.temporal import AlphaEMA
+
+        return AlphaEMA(ema_decay)
+    from evmap.perception.temporal_gru import AlphaGRUFilter, load_alpha_gru
+
+    from .config import DEFAULT_ALPHA_GRU
+
+    return AlphaGRUFilter(load_alpha_gru(gru_checkpoint or DEFAULT_ALPHA_GRU))
+
+
+def expected_probs(bpa: npt.NDArray) -> npt.NDArray[np.float32]:
+    """``m_k + u / K`` of BPAs ``(..., K+1)``: the Dirichlet's expected probabilities."""
+    k = bpa.shape[-1] - 1
+    return (bpa[..., :k] + bpa[..., k:] / k).astype(np.float32)
+
+
+def run_variant(frames, observations, perceiver, tracks: Tracks, variant: str, num_classes: int,
+                gru_checkpoint=None, ema_decay: float = 0.6, voxel_size_m: float = 0.05) -> dict:  # fmt: skip
+    """Track arrays of one temporal variant and its map (see the module docstring)."""
+    from evmap.mapping import metrics
+    from evmap.mapping.backproject import backproject_depth
+    from evmap.mapping.evaluation import VoxelGroundTruth, evaluate_map
+    from evmap.mapping.temporal import alpha_variance, jitter_index, temporal_ece
+    from evmap.mapping.voxel_map import VoxelMap
+
+    filt = _filter(variant, gru_checkpoint, ema_decay)
+    p_n, t_n, k = len(tracks.points), len(frames), num_classes
+    A = np.full((p_n, t_n), np.nan, np.float32)
+    P = np.full((p_n, t_n, k), np.nan, np.float32)
+    L = np.full((p_n, t_n), -1, np.int64)
+    ML = np.full((p_n, t_n), -1, np.int64)
+    vm = VoxelMap(voxel_size_m, k)
+    gt = VoxelGroundTruth(voxel_size_m, k)
+    for t, (f, o) in enumerate(zip(frames, observations)):
+        if filt is not None:
+            o = perceiver.observe(
+                o.evidence, f.noise_mask, filt.update(o.alpha, f.depth_m, f.K, f.world_from_sensor)
+            )
+        idx, vis = observe_tracks(tracks.points, f)
+        flat = idx[vis]
+        A[vis, t] = o.alpha.reshape(-1)[flat]
+        P[vis, t] = expected_probs(o.bpa).reshape(-1, k)[flat]
+        L[vis, t] = o.labels.reshape(-1)[flat]
+        bp = backproject_depth(
+            f.depth_m, f.K, f.world_from_sensor, min_depth_m=0.1, max_depth_m=8.0
+        )
+        vm.integrate(bp.points_world, o.bpa.reshape(-1, k + 1)[bp.pixel_index])
+        gt.add(bp.points_world, f.labels.reshape(-1)[bp.pixel_index])
+        found, view = vm.query(tracks.points)
+        ML[found, t] = view.labels
+    seen = L >= 0
+    y_obs = np.broadcast_to(tracks.labels[:, None], L.shape)[seen]
+    correct = L[seen] == y_obs
+    a_obs = np.clip(A[seen].astype(np.float64), 1e-6, 1 - 1e-6)
+    res = {
+        "tECE": temporal_ece(P, tracks.labels),
+        "alpha_var": alpha_variance(A),
+        "jit_pixel": jitter_index(L),
+        "jit_map": jitter_index(ML),
+        "miou_pixel": metrics.mean_iou(L[seen], y_obs, k)[0],
+        # what α itself predicts: BCE against the segmenter being right, AUROC of 1 − α for wrong pixels
+        "alpha_bce": float(-np.mean(np.where(correct, np.log(a_obs), np.log1p(-a_obs)))),
+        "alpha_auroc_wrong": metrics.auroc(1 - a_obs, ~correct),
+        "mean_alpha": float(np.nanmean(A)),
+        "tracks": int(p_n),
+        "observations": int(seen.sum()),
+    }
+    res.update({f"map_{n}": v for n, v in evaluate_map(vm.decode(), gt).items()
+                if n in ("voxel_miou", "voxel_ece")})  # fmt: skip
+    return res
+
+
+def run(out_dir: str | Path, sequence: str = DEFAULT_SEQUENCE, checkpoint: str | None = None,
+        gru_checkpoint: str | None = None, corruptions=DEFAULT_CORRUPTIONS, probability: float = 0.8,
+        seed: int = 0, max_frames: int | None = None, ema_decay: float = 0.6) -> dict:  # fmt: skip
+    """All variants on one sequence; writes ``results.json`` and ``table.md``."""
+    frames, names = load_frames(sequence, corruptions, probability, seed, max_frames)
+    perceiver = _perceiver(checkpoint)
+    observations = [perceiver.perceive(f) for f in frames]
+    tracks = make_tracks(frames)
+    rows = {v: run_variant(frames, observations, perceiver, tracks, v, len(names), gru_checkpoint, ema_decay)
+            for v in VARIANTS}  # fmt: skip
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {
+        "sequence": sequence,
+        "seed": seed,
+        "corruptions": list(corruptions),
+        "variants": rows,
+    }
+    (out / "results.json").write_text(json.dumps(result, indent=2))
+    (out / "table.md").write_text(table(rows))
+    return result
+
+
+def table(rows: dict[str, dict]) -> str:
+    cols = (
+        "tECE",
+        "alpha_var",
+        "jit_pixel",
+        "jit_map",
+        "miou_pixel",
+        "alpha_bce",
+        "alpha_auroc_wrong",
+        "map_voxel_miou",
+        "map_voxel_ece",
+    )
+    lines = ["| alpha temporal | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, r in rows.items():
+        lines.append(
+            f"| {name} | " + " | ".join(f"{r.get(c, float('nan')):.4f}" for c in cols) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# Interpretability ---------------------------------------------------------------------------------
+
+
+def run_interpret(out_dir: str | Path, sequence: str = DEFAULT_SEQUENCE, checkpoint: str | None = None,
+                  corruptions=DEFAULT_CORRUPTIONS, probability: float = 0.8, seed: int = 0,
+                  max_frames: int | None = None, n_worst: int = 4, voxel_size_m: float = 0.05) -> dict:  # fmt: skip
+    """α against the per-pixel conflict with the map (Figure 11) and the worst frames side by side.
+
+    The conflict of a pixel is ``K = Σ_{i≠j} m_i · b_j`` between its BPA ``m`` (α-discounted) and
+    the current belief ``b`` of its voxel in the α-Net map, before the frame is fused. Two maps
+    are built, without discounting (V1) and with the α-Net; the gallery shows, for the frames where
+    the V1 map's labels rendered at the pixels are most often wrong: RGB, α, ground truth, both
+    maps' labels and the per-pixel ignorance of the discounted evidence.
+    """
+    from evmap.mapping import ds
+    from evmap.mapping.backproject import backproject_depth
+    from evmap.mapping.voxel_map import VoxelMap
+
+    frames, names = load_frames(sequence, corruptions, probability, seed, max_frames)
+    k = len(names)
+    perceiver = _perceiver(checkpoint)
+    maps = {"V1": VoxelMap(voxel_size_m, k), "alpha": VoxelMap(voxel_size_m, k)}
+    conflicts, alphas, noisy = [], [], []
+    kept = []
+    for f in frames:
+        o = perceiver.perceive(f)
+        bp = backproject_depth(
+            f.depth_m, f.K, f.world_from_sensor, min_depth_m=0.1, max_depth_m=8.0
+        )
+        m = o.bpa.reshape(-1, k + 1)[bp.pixel_index]
+        a = o.alpha.reshape(-1)[bp.pixel_index]
+        found, view = maps["alpha"].query(bp.points_world)
+        if found.any():
+            conflicts.append(ds.pairwise_conflict(m[found, :k], view.masses))
+            alphas.append(a[found])
+            nm = (
+                f.noise_mask.reshape(-1)[bp.pixel_index][found]
+                if f.noise_mask is not None
+                else np.zeros(int(found.sum()), bool)
+            )
+            noisy.append(nm)
+        maps["alpha"].integrate(bp.points_world, m)
+        v1 = ds.evidence_to_bpa(o.evidence.reshape(-1, k)[bp.pixel_index]).astype(np.float32)
+        maps["V1"].integrate(bp.points_world, v1)
+        kept.append((f, o, bp))
+    c, a, nz = np.concatenate(conflicts), np.concatenate(alphas), np.concatenate(noisy)
+    edges = np.array([0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0 + 1e-9])
+    bins = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (c >= lo) & (c < hi)
+        bins.append({"conflict_from": float(lo), "conflict_to": float(min(hi, 1.0)), "pixels": int(sel.sum()),
+                     "mean_alpha": float(a[sel].mean()) if sel.any() else float("nan"),
+                     "median_alpha": float(np.median(a[sel])) if sel.any() else float("nan"),
+                     "noisy_fraction": float(nz[sel].mean()) if sel.any() else float("nan")})  # fmt: skip
+    from scipy.stats import spearmanr
+
+    rho = float(spearmanr(c, a).statistic) if len(c) > 2 else float("nan")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _plot_alpha_by_conflict(out / "alpha_by_conflict.png", c, a, edges)
+    worst = _gallery(out / "failure_gallery.png", kept, maps, k, n_worst)
+    result = {"sequence": sequence, "seed": seed, "bins": bins, "spearman_alpha_conflict": rho,
+              "pixels": int(len(c)), "gallery_frames": worst}  # fmt: skip
+    (out / "interpret.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _plot_alpha_by_conflict(path: Path, c, a, edges) -> None:
+    from .plots import _plt
+
+    plt = _plt()
+    groups = [a[(c >= lo) & (c < hi)] for lo, hi in zip(edges[:-1], edges[1:])]
+    labels = [
+        f"{lo:.2f}-{min(hi, 1):.2f}\n(n={len(g)})"
+        for (lo, hi), g in zip(zip(edges[:-1], edges[1:]), groups)
+    ]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.boxplot([g if len(g) else [np.nan] for g in groups], showfliers=False)
+    ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7)
+    ax.set(xlabel="per-pixel conflict with the map", ylabel="alpha", title="alpha by conflict mass")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _gallery(path: Path, kept, maps, k: int, n_worst: int) -> list[dict]:
+    from evmap.mapping.voxel_map import class_palette
+
+    from .plots import _plt
+
+    pal = class_palette(k)
+    scored = []
+    for f, o, bp in kept:
+        y = f.labels.reshape(-1)[bp.pixel_index]
+        _, v1 = maps["V1"].query(bp.points_world)
+        lab = y >= 0
+        err = float((v1.labels[lab] != y[lab]).mean()) if lab.any() else 0.0
+        scored.append((err, f, o, bp))
+    scored.sort(key=lambda s: -s[0])
+    rows = scored[:n_worst]
+    plt = _plt()
+    cols = ("RGB", "alpha", "ground truth", "V1 map labels", "alpha-net map labels", "ignorance u")
+    fig, axes = plt.subplots(
+        len(rows), len(cols), figsize=(2.4 * len(cols), 1.9 * len(rows)), squeeze=False
+    )
+    info = []
+    for r, (err, f, o, bp) in enumerate(rows):
+        h, w = f.depth_m.shape
+
+        def render(vm, bp=bp, h=h, w=w):
+            img = np.zeros((h * w, 3), np.uint8)
+            found, view = vm.query(bp.points_world)
+            img[bp.pixel_index[found]] = pal[view.labels]
+            return img.reshape(h, w, 3), found, view
+
+        gt = np.where((f.labels >= 0)[..., None], pal[np.clip(f.labels, 0, k - 1)], 0).astype(
+            np.uint8
+        )
+        v1_img, _, _ = render(maps["V1"])
+        al_img, found, view = render(maps["alpha"])
+        y = f.labels.reshape(-1)[bp.pixel_index[found]]
+        lab = y >= 0
+        err_alpha = float((view.labels[lab] != y[lab]).mean()) if lab.any() else 0.0
+        panels = (f.rgb, o.alpha, gt, v1_img, al_img, o.bpa[..., -1])
+        for c_, (img, title) in enumerate(zip(panels, cols)):
+            ax = axes[r, c_]
+            ax.imshow(img, vmin=0, vmax=1, cmap="viridis") if img.ndim == 2 else ax.imshow(img)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(title, fontsize=8)
+        axes[r, 0].set_ylabel(
+            f"frame {f.index}\nV1 err {err:.2f}\nalpha err {err_alpha:.2f}", fontsize=7
+        )
+        info.append({"frame": int(f.index), "v1_map_error": err, "alpha_map_error": err_alpha,
+                     "mean_alpha": float(o.alpha.mean())})  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return info
