@@ -1,7 +1,7 @@
 """Fusion rules: each encodes one observation as an additive state vector and decodes fused sums.
 
-All rules share the map's engine (encode → scatter-add → decode), so a map's whole state is a sum:
-fusion order does not matter and maps of the same place merge by adding their states.
+The additive rules share the map's engine (encode → scatter-add → decode), so a map's whole state
+is a sum: fusion order does not matter and maps of the same place merge by adding their states.
 
 - ``dempster`` (default): Dempster's rule in its exact additive form (see ``mapping.ds``); state
   ``[a_1..a_K, log u]`` (K+1); decodes masses, ignorance and the mean conflict per fusion.
@@ -10,6 +10,9 @@ fusion order does not matter and maps of the same place merge by adding their st
 - ``bayes``: sum of log-probabilities with a uniform prior (SemanticFusion / Kimera); state
   ``Σ log p`` (K); ``p = softmax``.
 - ``vote``: argmax counts; state one-hot counts (K); ``p = counts / n``.
+- ``recursive``: the paper's §3.5 update ``m ← α·m + (1 − α)·(m ⊕ o)``, applied by ``VoxelMap``
+  once per frame; state ``[m_1..m_K, u, Σ log(1 − C)]`` (K+2). It is *not* additive: the result
+  depends on the order of the frames and such maps cannot be merged.
 
 Conflict is a Dempster–Shafer quantity and ignorance an evidential one: rules that have no such
 notion decode them as NaN rather than inventing a value.
@@ -25,7 +28,7 @@ import numpy.typing as npt
 
 from . import ds
 
-FUSION_RULES: Final[tuple[str, ...]] = ("dempster", "cumulative", "bayes", "vote")
+FUSION_RULES: Final[tuple[str, ...]] = ("dempster", "cumulative", "bayes", "vote", "recursive")
 #: Probabilities are clamped to at least this before ``log`` in the ``bayes`` rule.
 BAYES_EPS: Final[float] = 1e-6
 
@@ -56,7 +59,7 @@ class Decoded:
 def state_dim(rule: str, num_classes: int) -> int:
     """Length of a rule's additive state vector."""
     check_rule(rule)
-    return num_classes + 1 if rule == "dempster" else num_classes
+    return {"dempster": num_classes + 1, "recursive": num_classes + 2}.get(rule, num_classes)
 
 
 def check_rule(rule: str) -> None:
@@ -88,6 +91,10 @@ def encode(rule: str, bpa: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
         out = np.zeros((m.shape[0], k), dtype=np.float32)
         out[np.arange(m.shape[0]), m[:, :k].argmax(axis=1)] = 1.0
         return out
+    if rule == "recursive":
+        raise ValueError(
+            "the recursive rule has no additive encoding (VoxelMap updates it per frame)"
+        )
     check_rule(rule)
     raise AssertionError  # unreachable
 
@@ -121,6 +128,14 @@ def decode(rule: str, state: npt.NDArray[np.floating], n_obs: npt.NDArray[np.int
         n = np.maximum(s.sum(axis=1, keepdims=True), 1)
         probs = masses = s / n
         u = conflict = total = nan
+    elif rule == "recursive":
+        k = s.shape[1] - 2
+        masses, u = s[:, :k], s[:, k]
+        probs = masses + u[:, None] / k
+        log_nc = s[:, k + 1].astype(np.float64)
+        fusions = np.maximum(np.asarray(n_obs, np.float64) - 1, 1)
+        conflict = np.where(np.asarray(n_obs) > 1, -np.expm1(log_nc / fusions), 0.0)
+        total = -np.expm1(log_nc)
     else:
         check_rule(rule)
         raise AssertionError

@@ -19,7 +19,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from . import fusion
+from . import ds, fusion
 from .io import MapFileError, load_npz, save_npz, write_ply
 from .kernels import HAVE_NUMBA, FrameGrouper, check_bpa_rows, dempster_encode
 
@@ -144,6 +144,8 @@ class VoxelMap:
         fusion_rules.check_rule(fusion)
         if policy not in POLICIES:
             raise ValueError(f"unknown policy {policy!r}, expected one of {POLICIES}")
+        if fusion == "recursive" and policy != "frame_mean":
+            raise ValueError("the recursive rule updates once per frame: use policy frame_mean")
         names = (
             tuple(class_names)
             if class_names is not None
@@ -222,27 +224,32 @@ class VoxelMap:
             blocks = [self._encode(m)]
         if self._color is not None and c is not None:
             blocks.append(c)
-        if self._alpha_sum is not None and a is not None:
+        recursive = self.fusion == "recursive"
+        if (self._alpha_sum is not None or recursive) and a is not None:
             blocks.append(a[:, None])
         frame_mean = self.policy == "frame_mean"
         uniq, sums, counts = self._grouper.group(
             p, self.voxel_size_m, blocks, check_first=frame_mean, mean_first=frame_mean
         )
-        # Encode per voxel (frame_mean: one source = the mean BPA) or sum per-point encodings
-        if frame_mean:
-            inc = self._encode(sums[0])
-            obs = np.ones(len(uniq), np.int32)
-        else:
-            inc = np.asarray(sums[0], np.float32)
-            obs = counts.astype(np.int32)
-
+        first = self._size
         slots, n_new = self._lookup_or_insert(uniq)
         old_n = self._n_obs[slots].astype(np.float64) if self._color is not None else None
-        if HAVE_NUMBA:
-            _scatter_add(self._state, self._n_obs, slots, inc, obs)
+        if recursive:  # order-dependent: the voxels' current BPAs are updated in place
+            alpha_sum = sums[-1][:, 0] if a is not None else None
+            self._update_recursive(slots, first, n_new, sums[0], alpha_sum, counts)
         else:
-            self._state[slots] += inc
-            self._n_obs[slots] += obs
+            # Encode per voxel (frame_mean: one source = the mean BPA) or sum per-point encodings
+            if frame_mean:
+                inc = self._encode(sums[0])
+                obs = np.ones(len(uniq), np.int32)
+            else:
+                inc = np.asarray(sums[0], np.float32)
+                obs = counts.astype(np.int32)
+            if HAVE_NUMBA:
+                _scatter_add(self._state, self._n_obs, slots, inc, obs)
+            else:
+                self._state[slots] += inc
+                self._n_obs[slots] += obs
         extra = iter(sums[1:])
         if self._color is not None and c is not None:
             mean_c = next(extra) / counts[:, None]
@@ -258,6 +265,25 @@ class VoxelMap:
             ).astype(np.float32)
         self.n_integrations += 1
         return IntegrateStats(n, len(uniq), n_new)
+
+    def _update_recursive(self, slots, first, n_new, mean_bpa, alpha_sum, counts) -> None:
+        """§3.5: ``m ← α·m + (1 − α)·(m ⊕ o)`` per voxel, with ``o`` the frame's mean BPA there and
+        ``α`` the mean trust of its pixels (0 without α: plain sequential Dempster). New voxels
+        start vacuous. The last state column sums ``log(1 − C)`` of the Dempster steps."""
+        k = self.num_classes
+        self._state[first : first + n_new] = 0.0
+        self._state[first : first + n_new, k] = 1.0  # vacuous
+        m = self._state[slots, : k + 1].astype(np.float64)
+        fused, conflict = ds.dempster_combine(m, np.asarray(mean_bpa, np.float64))
+        alpha = np.zeros(len(slots)) if alpha_sum is None else np.clip(alpha_sum / counts, 0.0, 1.0)
+        new = alpha[:, None] * m + (1 - alpha[:, None]) * fused
+        self._state[slots, : k + 1] = new.astype(np.float32)
+        # the first observation of a voxel meets the vacuous state: no conflict, no fusion counted
+        had = self._n_obs[slots] > 0
+        self._state[slots, k + 1] += np.where(
+            had, np.log1p(-np.minimum(conflict, 1 - 1e-7)), 0.0
+        ).astype(np.float32)
+        self._n_obs[slots] += 1
 
     def decode(self) -> MapView:
         """All voxels, decoded, ordered by key."""
@@ -280,7 +306,16 @@ class VoxelMap:
         return found, self._view(self._sorted_slots[pos[found]], keys[found])
 
     def merge(self, other: VoxelMap) -> None:
-        """Add ``other``'s voxels into this map (exact: additive states are summed)."""
+        """Add ``other``'s voxels into this map (exact: additive states are summed).
+
+        Raises:
+            ValueError: the maps differ in their settings, or the rule is ``recursive`` (its
+                result depends on the order of the observations, so it has no merge).
+        """
+        if self.fusion == "recursive":
+            raise ValueError(
+                "recursive maps depend on the order of observations and cannot be merged"
+            )
         same = (other.voxel_size_m, other.num_classes, other.fusion, other.policy) == (
             self.voxel_size_m, self.num_classes, self.fusion, self.policy
         )  # fmt: skip
@@ -309,10 +344,7 @@ class VoxelMap:
 
     def copy(self) -> VoxelMap:
         """An independent copy."""
-        out = VoxelMap(self.voxel_size_m, self.num_classes, self.fusion, self.policy, self.class_names,
-                       self.track_colors, self.track_alpha)  # fmt: skip
-        out.merge(self)
-        return out
+        return VoxelMap.from_arrays(self.to_arrays())
 
     # Persistence ----------------------------------------------------------------------------
 

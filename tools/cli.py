@@ -132,7 +132,10 @@ def build(
     ] = None,
     fusion: Annotated[
         str | None,
-        typer.Option(help="dempster | cumulative | bayes | vote.", rich_help_panel="Mapping"),
+        typer.Option(
+            help="dempster | cumulative | bayes | vote | recursive (paper 3.5, order-dependent).",
+            rich_help_panel="Mapping",
+        ),
     ] = None,
     policy: Annotated[
         str | None, typer.Option(help="frame_mean | per_point.", rich_help_panel="Mapping")

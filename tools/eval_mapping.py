@@ -18,6 +18,7 @@ VARIANTS: tuple[tuple[str, str, str], ...] = (
     ("alpha+cumulative", "scale", "cumulative"),
     ("alpha+bayes", "scale", "bayes"),
     ("alpha+vote", "scale", "vote"),
+    ("alpha+recursive", "scale", "recursive"),
 )
 KEYS = ("voxel_miou", "voxel_accuracy", "voxel_ece", "voxel_brier", "mean_conflict_correct",
         "mean_conflict_wrong", "mean_uncertainty_correct", "mean_uncertainty_wrong")  # fmt: skip

@@ -246,3 +246,44 @@ def test_memory_per_voxel():
     m = np.concatenate([m, np.zeros((len(m), 16))], 1)[:, [0, 1, 2, 3] + list(range(5, 21)) + [4]]
     vm.integrate(p, m)
     assert vm.nbytes / len(vm) == 4 * 21 + 16
+
+
+def test_recursive_rule_follows_the_paper_update_frame_by_frame(tmp_path):
+    """m ← α·m + (1 − α)·(m ⊕ o) from a vacuous start, per voxel and frame (paper §3.5)."""
+    from evmap.mapping import ds
+    from evmap.mapping.recursive import recursive_update
+
+    rng = np.random.default_rng(4)
+    k = 3
+    pts = np.array([[0.01, 0.01, 0.01], [0.02, 0.03, 0.01], [1.01, 0.0, 0.0]], np.float32)
+    frames = [(ds.evidence_to_bpa(rng.gamma(1.0, 3.0, (3, k))).astype(np.float32), rng.uniform(0.2, 0.8, 3))
+              for _ in range(4)]  # fmt: skip
+    vm = VoxelMap(0.1, k, fusion="recursive")
+    ref = {0: np.r_[np.zeros(k), 1.0], 1: np.r_[np.zeros(k), 1.0]}
+    log_nc = {0: 0.0, 1: 0.0}
+    for t, (m, a) in enumerate(frames):
+        vm.integrate(pts, m, a.astype(np.float32))
+        groups = {0: [0, 1], 1: [2]}  # points 0 and 1 share a voxel: one source, their means
+        for v, idx in groups.items():
+            o, alpha = m[idx].astype(np.float64).mean(0), a[idx].mean()
+            if t > 0:
+                log_nc[v] += np.log1p(-ds.dempster_combine(ref[v], o)[1])
+            ref[v] = recursive_update(ref[v], o, alpha)
+    found, view = vm.query(pts[[0, 2]])
+    assert found.all()
+    for row, v in enumerate((0, 1)):
+        np.testing.assert_allclose(view.masses[row], ref[v][:k], atol=1e-5)
+        np.testing.assert_allclose(view.uncertainty[row], ref[v][k], atol=1e-5)
+        np.testing.assert_allclose(view.total_conflict[row], -np.expm1(log_nc[v]), atol=1e-5)
+    # order-dependent, unlike the additive rules
+    rev = VoxelMap(0.1, k, fusion="recursive")
+    for m, a in frames[::-1]:
+        rev.integrate(pts, m, a.astype(np.float32))
+    assert not np.allclose(rev.decode().masses, vm.decode().masses, atol=1e-4)
+    with pytest.raises(ValueError, match="cannot be merged"):
+        vm.merge(rev)
+    vm.save(tmp_path / "r.npz")
+    back = VoxelMap.load(tmp_path / "r.npz")
+    np.testing.assert_array_equal(back.decode().masses, vm.copy().decode().masses)
+    with pytest.raises(ValueError, match="frame_mean"):
+        VoxelMap(0.1, k, fusion="recursive", policy="per_point")
