@@ -596,18 +596,34 @@ def eval_segmenter(
     ] = None,
     width: Annotated[int, typer.Option(help="Working width (Cityscapes weights: 1024).")] = 1024,
     height: Annotated[int, typer.Option(help="Working height (512).")] = 512,
+    seed: Annotated[int, typer.Option(help="Seed of the corruption patches.")] = 0,
+    seeds: Annotated[
+        int,
+        typer.Option(
+            help="Repeat over N seeds of the corruption patches (the network is fixed); "
+            "writes statistics.json beside --json, tests against 'none'."
+        ),
+    ] = 1,
 ) -> None:
     """A pretrained segmenter made evidential on a real labelled image, clean and corrupted."""
     if segmenter not in ("espnet", "evmap"):
         _fail("map-eval", f"--segmenter must be espnet or evmap, got {segmenter!r}")
 
-    def run():
+    def once(s, d):
         from .eval_segmenter import run as run_seg
 
-        return run_seg(checkpoint, image, labels, json_out, segmenter,
-                       [str(p) for p in alpha_checkpoint] if alpha_checkpoint else None, (width, height))  # fmt: skip
+        target = json_out if seeds == 1 else Path(d) / "results.json"
+        return run_seg(checkpoint, image, labels, target, segmenter,
+                       [str(p) for p in alpha_checkpoint] if alpha_checkpoint else None, (width, height), seed=s)  # fmt: skip
 
-    r = guarded("map-eval", run)
+    def variants_of(r):
+        from .eval_segmenter import corrupted_means
+
+        return corrupted_means(r)
+
+    r, _ = _with_seeds(json_out.with_suffix(""), seeds, seed, "none", once, variants_of, "ece")
+    if r is None:
+        return
     typer.echo(f"map-eval: pixel accuracy {r['pixel_accuracy']:.4f}, mIoU {r['miou']:.4f}, ECE {r['ece']:.4f} "
                f"(calibrated {r['calibrated']['ece']:.4f}, T {r['temperature']:.3f}); wrote {json_out}")  # fmt: skip
 
@@ -751,16 +767,25 @@ def eval_interpret(
     max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
     worst: Annotated[int, typer.Option(help="Frames in the failure gallery.")] = 4,
     seed: Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")] = 0,
+    seeds: SeedsOption = 1,
 ) -> None:
     """alpha by per-pixel conflict with the map (Figure 11) and a failure-case gallery, as PNGs."""
 
-    def run():
+    def once(s, d):
         from .eval_temporal import run_interpret
 
-        return run_interpret(out, sequence, str(checkpoint) if checkpoint else None, seed=seed,
+        return run_interpret(d, sequence, str(checkpoint) if checkpoint else None, seed=s,
                              max_frames=max_frames, n_worst=worst)  # fmt: skip
 
-    r = guarded("map-eval", run)
+    def variants_of(r):
+        row = {"spearman_alpha_conflict": r["spearman_alpha_conflict"]}
+        row.update({f"mean_alpha_conflict_{b['conflict_from']:.2f}_{b['conflict_to']:.2f}": b["mean_alpha"]
+                    for b in r["bins"]})  # fmt: skip
+        return {"alpha_net": row}
+
+    r, _ = _with_seeds(out, seeds, seed, None, once, variants_of, "spearman_alpha_conflict")
+    if r is None:
+        return
     means = ", ".join(
         f"{b['conflict_from']:.2f}-{b['conflict_to']:.2f}: {b['mean_alpha']:.3f}"
         for b in r["bins"]

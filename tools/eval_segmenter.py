@@ -156,3 +156,14 @@ def _read_labels(path: Path) -> np.ndarray:
         raise DatasetError(f"{path}: file not found") from None
     except OSError as exc:
         raise DatasetError(f"{path}: unreadable label image ({exc})") from None
+
+
+def corrupted_means(result: dict) -> dict[str, dict[str, float]]:
+    """Per variant (``none``, ``temperature``, each α-Net), the mean of every metric over the
+    corruption types and severities (on the corrupted regions)."""
+    rows = [row for sev in result["corruptions"].values() for row in sev.values()]
+    out: dict[str, dict[str, float]] = {}
+    for variant in rows[0]:
+        keys = [k for k, v in rows[0][variant].items() if isinstance(v, float)]
+        out[variant] = {k: float(np.nanmean([r[variant][k] for r in rows])) for k in keys}
+    return out
