@@ -294,9 +294,45 @@ def linearity(frames, k: int, out_png: Path | None) -> dict:
         )
         ax.legend()
         fig.tight_layout()
+        Path(out_png).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out_png, dpi=110)
         plt.close(fig)
     return {"rows": rows}
+
+
+def map_growth(frames, bpas, passes: int, out_png: Path | None = None) -> dict:
+    """Per-frame fusion time while one map grows: every pass replays the frames shifted by 50 m,
+    so each pass adds as many voxels again. Cost linear in frames means a flat curve."""
+    from evmap.mapping.voxel_map import VoxelMap
+
+    k = bpas[0].shape[1] - 1
+    vm = VoxelMap(0.05, k)
+    vm.integrate(frames[0][0], bpas[0])
+    vm = VoxelMap(0.05, k)
+    rows = []
+    for q in range(passes):
+        shift = np.array([50.0 * q, 0.0, 0.0], np.float32)
+        times = []
+        for (p, *_), m in zip(frames, bpas):
+            pts = p + shift
+            t = time.perf_counter()
+            vm.integrate(pts, m)
+            times.append(time.perf_counter() - t)
+        rows.append({"voxels": len(vm), "ms_per_frame": 1e3 * statistics.median(times)})
+    if out_png is not None:
+        from .plots import _plt
+
+        plt = _plt()
+        fig, ax = plt.subplots(figsize=(5, 4))
+        ax.plot([r["voxels"] / 1e6 for r in rows], [r["ms_per_frame"] for r in rows], "o-")
+        ax.set(xlabel="voxels in the map (millions)", ylabel="ms per 640x480 frame (median of a pass)",
+               ylim=(0, None), title=f"fusion cost as the map grows, K={k}")  # fmt: skip
+        fig.tight_layout()
+        Path(out_png).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(out_png, dpi=110)
+        plt.close(fig)
+    first, last = rows[0]["ms_per_frame"], rows[-1]["ms_per_frame"]
+    return {"rows": rows, "final_voxels": len(vm), "last_over_first": last / first}
 
 
 def run(
@@ -341,6 +377,12 @@ def run(
         frames[: max(3, n_frames // 2)],
         20,
         Path(png_dir) / "fusion_linearity.png" if png_dir else None,
+    )
+    res["map_growth"] = map_growth(
+        frames,
+        bpas[20],
+        6 if quick else 30,
+        Path(png_dir) / "fusion_map_growth.png" if png_dir else None,
     )
     from evmap.mapping.voxel_map import VoxelMap
 
@@ -390,6 +432,8 @@ def summary(res: dict) -> str:
         f"bandwidth bound: {res['bound']['frames_per_s']:.0f} frames/s ({res['bound']['bandwidth_gb_per_s']:.1f} GB/s) -> ours at {100 * r['of_bandwidth_bound']:.1f} %",
         f"perception 320x240: {res['perception']['320x240']['frames_per_s']:.1f} frames/s; 640x480: {res['perception']['640x480']['frames_per_s']:.1f}",
         f"end to end 320x240 K20: {res['end_to_end']['frames_per_s']:.1f} frames/s (with rendering+logging {res['end_to_end']['frames_per_s_with_loading_and_logging']:.1f})",
+        f"map growth: {res['map_growth']['rows'][0]['ms_per_frame']:.2f} ms/frame at {res['map_growth']['rows'][0]['voxels']} voxels -> "
+        f"{res['map_growth']['rows'][-1]['ms_per_frame']:.2f} at {res['map_growth']['final_voxels']} (x{res['map_growth']['last_over_first']:.2f})",
         f"memory: {res['memory']['bytes_per_voxel']:.1f} bytes/voxel (target {res['memory']['target_bytes_per_voxel']}), peak RSS {res['memory']['peak_rss_mb']:.0f} MB",
         "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
     ]  # fmt: skip
