@@ -102,3 +102,43 @@ def transform_points(
     return BackProjection(
         world.astype(np.float32), idx, None, int((~finite).sum()), int((finite & ~keep).sum())
     )
+
+
+def project_visible(
+    points_world: npt.ArrayLike,
+    depth_m: npt.ArrayLike,
+    K: npt.ArrayLike,
+    world_from_camera: npt.ArrayLike,
+    depth_tol: float = 0.02,
+    min_depth_m: float = 0.0,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Where world points appear in a depth camera, and whether they are seen (not occluded).
+
+    A point is visible when it lies in front of the camera (``z > min_depth_m``), projects inside
+    the image (nearest pixel) and the image's depth there agrees with ``z`` within ``depth_tol``
+    (relative).
+
+    Args:
+        points_world: ``(N, 3)`` metres (NaN rows are never visible).
+        depth_m: ``(H, W)`` the camera's depth image.
+        K: ``(3, 3)`` intrinsics; world_from_camera: ``(4, 4)`` pose.
+
+    Returns:
+        ``(flat pixel index v·W + u (N,) int64, 0 where not visible; visible (N,) bool)``.
+    """
+    p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    K = np.asarray(K, dtype=np.float64)
+    T = np.asarray(world_from_camera, dtype=np.float64)
+    depth = np.asarray(depth_m)
+    cam = rigid_transform(p[:, 0], p[:, 1], p[:, 2], np.linalg.inv(T))
+    z = cam[:, 2]
+    h, w = depth.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.round(K[0, 0] * cam[:, 0] / z + K[0, 2])
+        v = np.round(K[1, 1] * cam[:, 1] / z + K[1, 2])
+        ok = (z > min_depth_m) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    ui, vi = np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64)
+    d = depth[vi, ui]
+    with np.errstate(invalid="ignore"):
+        ok &= np.isfinite(d) & (np.abs(d - z) <= depth_tol * np.abs(z))
+    return np.where(ok, vi * w + ui, 0), ok

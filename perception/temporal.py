@@ -36,24 +36,18 @@ def warp_indices(
         ``(index (H, W) int64 into the previous frame's H'·W' pixels (0 where invalid),
         valid (H, W) bool)``.
     """
+    from evmap.mapping.backproject import project_visible, rigid_transform
+
     h, w = depth.shape
     v, u = np.mgrid[0:h, 0:w]
     z = depth.astype(np.float64)
     ok = np.isfinite(z) & (z > 0)
-    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
-    rel = np.linalg.inv(prev_pose) @ pose  # previous_from_current
-    prev_cam = cam @ rel[:3, :3].T + rel[:3, 3]
-    pz = prev_cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pu = np.round(prev_K[0, 0] * prev_cam[..., 0] / pz + prev_K[0, 2])
-        pv = np.round(prev_K[1, 1] * prev_cam[..., 1] / pz + prev_K[1, 2])
-    hp, wp = prev_depth.shape
-    ok &= (pz > 0) & (pu >= 0) & (pu < wp) & (pv >= 0) & (pv < hp)
-    pu_i = np.where(ok, pu, 0).astype(np.int64)
-    pv_i = np.where(ok, pv, 0).astype(np.int64)
-    d_prev = prev_depth[pv_i, pu_i]
-    ok &= np.isfinite(d_prev) & (np.abs(d_prev - pz) <= depth_tol * np.abs(pz))
-    return np.where(ok, pv_i * wp + pu_i, 0), ok
+    z = np.where(ok, z, np.nan)  # invalid pixels project nowhere
+    x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
+    world = rigid_transform(x.reshape(-1), y.reshape(-1), z.reshape(-1), np.asarray(pose, np.float64))
+    idx, seen = project_visible(world, prev_depth, prev_K, prev_pose, depth_tol)
+    ok &= seen.reshape(h, w)
+    return np.where(ok, idx.reshape(h, w), 0), ok
 
 
 def warp_previous(

@@ -86,23 +86,14 @@ def pixel_correspondences(
     Pixels of ``a`` are back-projected with their depth and pose, projected into ``b`` and kept
     when ``b``'s depth agrees within 2 % (not occluded).
     """
-    from evmap.mapping.backproject import backproject_depth
+    from evmap.mapping.backproject import backproject_depth, project_visible
 
     bp = backproject_depth(
         frame_a.depth_m, frame_a.K, frame_a.world_from_sensor, min_depth_m=0.05, max_depth_m=100
     )
-    T = frame_b.world_from_sensor
-    cam = (bp.points_world.astype(np.float64) - T[:3, 3]) @ T[:3, :3]
-    z = cam[:, 2]
-    h, w = frame_b.depth_m.shape
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.round(frame_b.K[0, 0] * cam[:, 0] / z + frame_b.K[0, 2])
-        v = np.round(frame_b.K[1, 1] * cam[:, 1] / z + frame_b.K[1, 2])
-    ok = (z > 0.05) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    ui, vi = u[ok].astype(np.int64), v[ok].astype(np.int64)
-    db = frame_b.depth_m[vi, ui]
-    vis = np.abs(db - z[ok]) < 0.02 * z[ok]
-    ia, ib = bp.pixel_index[ok][vis], (vi * w + ui)[vis]
+    idx, vis = project_visible(bp.points_world, frame_b.depth_m, frame_b.K, frame_b.world_from_sensor,
+                               depth_tol=0.02, min_depth_m=0.05)  # fmt: skip
+    ia, ib = bp.pixel_index[vis], idx[vis]
     if len(ia) > max_pairs:
         pick = rng.choice(len(ia), max_pairs, replace=False)
         ia, ib = ia[pick], ib[pick]

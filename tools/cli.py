@@ -457,6 +457,11 @@ def eval_main() -> None:
     eval_app()
 
 
+EvalCheckpointOption = Annotated[
+    Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
+]
+MaxFramesOption = Annotated[int | None, typer.Option("--max-frames", "-n")]
+CorruptionSeedOption = Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")]
 SeedsOption = Annotated[
     int,
     typer.Option(
@@ -524,11 +529,9 @@ def eval_mapping(
     sequence: Annotated[
         str, typer.Option(help="Labelled sequence.")
     ] = "synthetic://room?n_frames=60&width=320&height=240&seed=11",
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
-    ] = None,
-    max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")] = 0,
+    checkpoint: EvalCheckpointOption = None,
+    max_frames: MaxFramesOption = None,
+    seed: CorruptionSeedOption = 0,
     seeds: SeedsOption = 1,
 ) -> None:
     """Maps of one corrupted sequence under each discount and fusion rule (voxel mIoU, ECE, conflict)."""
@@ -729,14 +732,12 @@ def eval_temporal(
     sequence: Annotated[
         str, typer.Option(help="Labelled RGB-D sequence.")
     ] = "synthetic://room?n_frames=40&width=320&height=240&seed=21",
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
-    ] = None,
+    checkpoint: EvalCheckpointOption = None,
     alpha_gru_checkpoint: Annotated[
         Path | None, typer.Option(help="GRU fusion layer (default: shipped).")
     ] = None,
-    max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")] = 0,
+    max_frames: MaxFramesOption = None,
+    seed: CorruptionSeedOption = 0,
     seeds: SeedsOption = 1,
 ) -> None:
     """Temporal alpha fusion none vs ema vs gru: tECE, alpha-Var, JIT, mIoU along tracks (Table 5 in kind)."""
@@ -761,9 +762,7 @@ def eval_interpret(
     sequence: Annotated[
         str, typer.Option(help="Labelled RGB-D sequence.")
     ] = "synthetic://room?n_frames=40&width=320&height=240&seed=21",
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="Segmenter + alpha-net checkpoint.")
-    ] = None,
+    checkpoint: EvalCheckpointOption = None,
     max_frames: Annotated[int | None, typer.Option("--max-frames", "-n")] = None,
     worst: Annotated[int, typer.Option(help="Frames in the failure gallery.")] = 4,
     seed: Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")] = 0,

@@ -65,18 +65,9 @@ def observe_tracks(
     points: npt.NDArray, frame, depth_tol: float = 0.02
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
     """Flat pixel index ``(P,)`` of each point in ``frame`` and whether it is visible there."""
-    T = np.linalg.inv(frame.world_from_sensor)
-    cam = points @ T[:3, :3].T + T[:3, 3]
-    z = cam[:, 2]
-    h, w = frame.depth_m.shape
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.round(frame.K[0, 0] * cam[:, 0] / z + frame.K[0, 2])
-        v = np.round(frame.K[1, 1] * cam[:, 1] / z + frame.K[1, 2])
-    ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    ui, vi = np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64)
-    d = frame.depth_m[vi, ui]
-    ok &= np.isfinite(d) & (np.abs(d - z) <= depth_tol * np.abs(z))
-    return vi * w + ui, ok
+    from evmap.mapping.backproject import project_visible
+
+    return project_visible(points, frame.depth_m, frame.K, frame.world_from_sensor, depth_tol)
 
 
 def load_frames(sequence: str, corruptions, probability: float, seed: int, max_frames: int | None):
