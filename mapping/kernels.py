@@ -413,9 +413,8 @@ class FrameGrouper:
         """
         if not HAVE_NUMBA:
             keys, sums, counts = _group_numpy(points, voxel_size_m, blocks, check_first)
-            if mean_first:
-                sums[0] = (sums[0] / counts[:, None]).astype(np.float32)
-            return keys, sums, counts
+            first = sums[0] / counts[:, None] if mean_first else sums[0]
+            return keys, [first.astype(np.float32), *sums[1:]], counts
         n = len(points)
         pts = points if points.dtype in (np.float32, np.float64) else points.astype(np.float64)
         first = np.ascontiguousarray(blocks[0], dtype=np.float32)

@@ -59,3 +59,34 @@ def test_compiled_dempster_encoding_equals_fusion_encode():
     np.testing.assert_allclose(
         kernels.dempster_encode(m), fusion.encode("dempster", m), rtol=2e-6, atol=1e-7
     )
+
+
+def test_map_without_numba_equals_the_compiled_map(monkeypatch):
+    """The numpy fallback (sort + reduceat, np.insert index, fancy-index scatter) gives the same map."""
+    from evmap.mapping import voxel_map
+
+    rng = np.random.default_rng(11)
+    frames = []
+    for _ in range(4):
+        n = 120_000  # the two-thread path
+        pts = rng.uniform(-2, 2, (n, 3)).astype(np.float32)
+        pts[: n // 2] = np.round(pts[: n // 2], 1)
+        m = ds.evidence_to_bpa(rng.gamma(0.8, 2.0, (n, 5))).astype(np.float32)
+        frames.append((pts, m, rng.uniform(0, 1, n).astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8)))
+
+    def build():
+        vm = voxel_map.VoxelMap(0.1, 5, track_colors=True, track_alpha=True)
+        for f in frames:
+            vm.integrate(*f)
+        return vm.decode()
+
+    fast = build()
+    monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
+    monkeypatch.setattr(voxel_map, "HAVE_NUMBA", False)
+    slow = build()
+    np.testing.assert_array_equal(fast.keys, slow.keys)
+    np.testing.assert_array_equal(fast.n_obs, slow.n_obs)
+    np.testing.assert_allclose(fast.masses, slow.masses, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(fast.conflict, slow.conflict, rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(fast.mean_alpha, slow.mean_alpha, rtol=1e-5, atol=1e-6)
+    assert np.abs(fast.colors.astype(int) - slow.colors).max() <= 1
