@@ -44,7 +44,9 @@ def warp_indices(
     ok = np.isfinite(z) & (z > 0)
     z = np.where(ok, z, np.nan)  # invalid pixels project nowhere
     x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
-    world = rigid_transform(x.reshape(-1), y.reshape(-1), z.reshape(-1), np.asarray(pose, np.float64))
+    world = rigid_transform(
+        x.reshape(-1), y.reshape(-1), z.reshape(-1), np.asarray(pose, np.float64)
+    )
     idx, seen = project_visible(world, prev_depth, prev_K, prev_pose, depth_tol)
     ok &= seen.reshape(h, w)
     return np.where(ok, idx.reshape(h, w), 0), ok

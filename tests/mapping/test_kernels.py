@@ -72,7 +72,14 @@ def test_map_without_numba_equals_the_compiled_map(monkeypatch):
         pts = rng.uniform(-2, 2, (n, 3)).astype(np.float32)
         pts[: n // 2] = np.round(pts[: n // 2], 1)
         m = ds.evidence_to_bpa(rng.gamma(0.8, 2.0, (n, 5))).astype(np.float32)
-        frames.append((pts, m, rng.uniform(0, 1, n).astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8)))
+        frames.append(
+            (
+                pts,
+                m,
+                rng.uniform(0, 1, n).astype(np.float32),
+                rng.integers(0, 256, (n, 3), dtype=np.uint8),
+            )
+        )
 
     def build():
         vm = voxel_map.VoxelMap(0.1, 5, track_colors=True, track_alpha=True)
