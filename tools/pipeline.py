@@ -157,6 +157,10 @@ class MapBuildPipeline:
                 raise PipelineError(
                     f"alpha_temporal {p.alpha_temporal} fuses a learned alpha; discount {p.discount!r} has none"
                 )
+            if self.perceiver.dual:
+                raise PipelineError(
+                    f"alpha_temporal {p.alpha_temporal} needs a single-branch segmenter (this checkpoint is dual)"
+                )
             if p.alpha_temporal == "ema":
                 from evmap.perception.temporal import AlphaEMA
 
@@ -242,11 +246,11 @@ class MapBuildPipeline:
 
                 proj = spherical_projection(frame.points, width=self.range_width)
             obs = self.perceiver.perceive(frame, proj)
-            if (
-                self.alpha_ema is not None
-                and frame.depth_m is not None
-                and obs.evidence is not None
-            ):
+            if self.alpha_ema is not None:
+                if frame.depth_m is None:
+                    raise ValueError(
+                        f"frame {i}: alpha_temporal warps alpha with depth images; this frame has none (LiDAR?)"
+                    )
                 fused = self.alpha_ema.update(
                     obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
                 )
