@@ -191,7 +191,13 @@ def train_alpha_gru(
 ) -> AlphaGRU:
     """Fit an :class:`AlphaGRU` on clips (Adam, one clip per step, shuffled each epoch)."""
     if not clips:
-        raise ValueError("no training clips (need sequences of at least 2 frames)")
+        raise ValueError(
+            "no training clips: clips need at least 2 frames (clip length >= 2, and a sequence that long)"
+        )
+    if hidden < 1 or epochs < 1 or not lr > 0:
+        raise ValueError(
+            f"GRU training needs hidden >= 1, epochs >= 1 and lr > 0 (got {hidden}, {epochs}, {lr})"
+        )
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = AlphaGRU(hidden)

@@ -323,6 +323,12 @@ def train(
     corruption_probability: Annotated[float, typer.Option()] = 0.8,
     severities: Annotated[str, typer.Option(help="Comma-separated severities 1..5.")] = "1,2,3,4,5",
     seed: Annotated[int, typer.Option()] = 0,
+    gru_hidden: Annotated[int, typer.Option(help="temporal_gru: hidden channels.")] = 8,
+    gru_clip_len: Annotated[int, typer.Option(help="temporal_gru: frames per training clip.")] = 6,
+    gru_smooth_weight: Annotated[
+        float, typer.Option(help="temporal_gru: weight of |alpha_t - warp(alpha_t-1)|.")
+    ] = 0.5,
+    gru_lr: Annotated[float, typer.Option(help="temporal_gru: Adam learning rate.")] = 1e-2,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
     show_version: VersionOption = False,
 ) -> None:
@@ -334,8 +340,14 @@ def train(
     """
 
     if mode == "temporal_gru":
+        gru = {
+            "hidden": gru_hidden,
+            "clip_len": gru_clip_len,
+            "smooth_weight": gru_smooth_weight,
+            "lr": gru_lr,
+        }
         _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
-                   corruption_probability, severities, seed, quiet)  # fmt: skip
+                   corruption_probability, severities, seed, quiet, gru)  # fmt: skip
         return
 
     def run():
@@ -367,7 +379,7 @@ def train(
 
 
 def _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
-               probability, severities, seed, quiet) -> None:  # fmt: skip
+               probability, severities, seed, quiet, gru: dict) -> None:  # fmt: skip
     """``map-train --mode temporal_gru``: fit the GRU α fusion layer and write it to ``out``."""
 
     def run():
@@ -391,7 +403,7 @@ def _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, 
         net, meta = fit_on_sequence(init_checkpoint or DEFAULT_CHECKPOINT, sequence, opts,
                                     tuple(c for c in corruptions.split(",") if c), probability,
                                     tuple(int(s) for s in severities.split(",")), seed, epochs=epochs,
-                                    progress=progress)  # fmt: skip
+                                    progress=progress, **gru)  # fmt: skip
         save_alpha_gru(out, net, meta)
         return time.perf_counter() - t, meta
 
