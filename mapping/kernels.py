@@ -8,7 +8,7 @@ frame on two threads), chunk by chunk so that the working set stays in cache:
    is finite and inside the key range;
 2. per point, the frame-local group id from an open-addressing hash table (no sort; a one-entry
    cache skips the lookup for runs of neighbouring pixels in the same voxel), and the BPA row added
-   into that group's sum while its row sum is checked;
+   into that group's sum while its row sum is checked (colour and α, when tracked, ride along);
 3. a vectorised scan of the chunk for negative masses (rows are re-read one by one only when a
    check failed, to name the first bad row).
 
@@ -112,18 +112,23 @@ if HAVE_NUMBA:
 
     @nb.njit(cache=True, nogil=True, fastmath=_FAST)
     def _accumulate(
-        points, voxel_size, values, lo_i, hi_i, table_keys, table_ids, shift,
-        acc, cnt, uniq, gid, want_gid, check, err,
+        points, voxel_size, values, extra1, extra2, lo_i, hi_i, table_keys, table_ids, shift,
+        acc, cnt, uniq, check, err,
     ):  # pragma: no cover  # fmt: skip
         """One pass over points ``lo_i:hi_i``, in chunks that stay in cache: voxel keys, the
         frame-local group id, and the per-group sum of that point's ``values`` row (validated as a
-        BPA when ``check``: masses ``>= −tol`` and summing to 1 within tol; NaN/inf fail the sum).
+        BPA when ``check``: masses ``>= −tol`` and summing to 1 within tol; NaN/inf fail the sum),
+        followed in ``acc`` by the sums of the rows of ``extra1`` and ``extra2`` (``(N, w)`` of any
+        numeric type, or ``(0, 0)`` when absent) as float32.
 
         Groups are numbered in first-seen order, at most ``len(acc)`` of them; ``err`` gets
         ``(2, i)`` for a point not finite or out of range (and returns), ``(3, i)`` for the first
         invalid row, ``(4, i)`` when the group storage is full (the caller grows it and retries).
         """
         d = values.shape[1]
+        w1 = extra1.shape[1] if extra1.shape[0] else 0
+        w2 = extra2.shape[1] if extra2.shape[0] else 0
+        width = d + w1 + w2
         mask = table_keys.shape[0] - 1
         limit = acc.shape[0]
         sum_tol = np.float32(SUM_TOL)
@@ -148,19 +153,21 @@ if HAVE_NUMBA:
                     g, inserted = _find_or_insert(table_keys, table_ids, key, shift, mask, n_groups)
                     if inserted:
                         uniq[n_groups] = key
-                        for j in range(d):
+                        for j in range(width):
                             acc[n_groups, j] = 0.0
                         cnt[n_groups] = 0
                         n_groups += 1
                     last_key = key
-                if want_gid:
-                    gid[i] = g
                 row = acc[g]
                 s = np.float32(0.0)
                 for j in range(d):
                     v = values[i, j]
                     row[j] += v
                     s += v
+                for j in range(w1):
+                    row[d + j] += np.float32(extra1[i, j])
+                for j in range(w2):
+                    row[d + w1 + j] += np.float32(extra2[i, j])
                 cnt[g] += 1
                 n_bad += not (abs(s - np.float32(1.0)) <= sum_tol)
             if check and first_bad < 0 and (n_bad or _has_negative(values, c0, c1)):
@@ -189,7 +196,7 @@ if HAVE_NUMBA:
 
     @nb.njit(cache=True, nogil=True)
     def _merge_half(
-        table_keys, table_ids, shift, n_a, uniq_a, acc_a, cnt_a, n_b, uniq_b, acc_b, cnt_b, remap
+        table_keys, table_ids, shift, n_a, uniq_a, acc_a, cnt_a, n_b, uniq_b, acc_b, cnt_b
     ):  # pragma: no cover
         """Add the groups of a second half into the first half's table, sums and counts."""
         mask = table_keys.shape[0] - 1
@@ -198,7 +205,6 @@ if HAVE_NUMBA:
         for gb in range(n_b):
             key = uniq_b[gb]
             g, inserted = _find_or_insert(table_keys, table_ids, key, shift, mask, n)
-            remap[gb] = g
             if inserted:
                 uniq_a[n] = key
                 for j in range(d):
@@ -212,25 +218,19 @@ if HAVE_NUMBA:
         return n
 
     @nb.njit(cache=True, nogil=True)
-    def _sum_rows(values, gid, acc):  # pragma: no cover
-        """``acc[gid[i]] += values[i]`` (float64 accumulators)."""
-        d = values.shape[1]
-        for i in range(values.shape[0]):
-            g = gid[i]
-            for j in range(d):
-                acc[g, j] += values[i, j]
-
-    @nb.njit(cache=True, nogil=True)
-    def _gather_rows(acc, cnt, order, mean, out, out_cnt):  # pragma: no cover
-        """``out[t] = acc[order[t]]`` (divided by its count when ``mean``), counts likewise."""
+    def _gather_rows(acc, cnt, order, mean_cols, out, out_cnt):  # pragma: no cover
+        """``out[t] = acc[order[t]]``, its first ``mean_cols`` columns divided by its count;
+        counts likewise."""
         d = acc.shape[1]
         for t in range(order.shape[0]):
             g = order[t]
             c = cnt[g]
             out_cnt[t] = c
-            scale = np.float32(1.0) / np.float32(c) if mean else np.float32(1.0)
-            for j in range(d):
+            scale = np.float32(1.0) / np.float32(c)
+            for j in range(mean_cols):
                 out[t, j] = acc[g, j] * scale
+            for j in range(mean_cols, d):
+                out[t, j] = acc[g, j]
 
     @nb.njit(cache=True, nogil=True, fastmath=_FAST)
     def _dempster_ratios(m, eps_u, out):  # pragma: no cover
@@ -363,10 +363,10 @@ class _Half:
         self.uniq = np.empty(n_groups, np.int64)
         self.width = width
 
-    def run(self, points, voxel_size_m, values, lo, hi, gid, want_gid, check) -> int:
+    def run(self, points, voxel_size_m, values, extra1, extra2, lo, hi, check) -> int:
         self.err[:] = -1
-        return _accumulate(points, voxel_size_m, values, lo, hi, self.keys, self.ids, self.shift,
-                           self.acc, self.cnt, self.uniq, gid, want_gid, check, self.err)  # fmt: skip
+        return _accumulate(points, voxel_size_m, values, extra1, extra2, lo, hi, self.keys, self.ids,
+                           self.shift, self.acc, self.cnt, self.uniq, check, self.err)  # fmt: skip
 
 
 class FrameGrouper:
@@ -401,6 +401,8 @@ class FrameGrouper:
     ) -> tuple[npt.NDArray[np.int64], list[npt.NDArray], npt.NDArray[np.int64]]:
         """Group ``points (N, 3)`` by voxel and sum each ``(N, D)`` block per voxel.
 
+        All blocks are summed in the same pass (up to two besides the first, e.g. colours and α;
+        accumulated in float32, exact for integer sums below 2²⁴).
         ``check_first``: validate ``blocks[0]`` as BPA rows (finite, in ``[0, 1]``, summing to 1).
         ``mean_first``: return the per-voxel mean of ``blocks[0]`` instead of its sum.
 
@@ -418,21 +420,23 @@ class FrameGrouper:
         n = len(points)
         pts = points if points.dtype in (np.float32, np.float64) else points.astype(np.float64)
         first = np.ascontiguousarray(blocks[0], dtype=np.float32)
-        want_gid = len(blocks) > 1
-        gid = np.empty(n if want_gid else 0, np.int32)
+        if len(blocks) > 3:
+            raise ValueError("at most two blocks besides the first")
+        extras = [np.ascontiguousarray(b).reshape(n, -1) for b in blocks[1:]]
+        widths = [e.shape[1] for e in extras]
+        extras += [np.zeros((0, 0), np.float32)] * (2 - len(extras))
+        width = first.shape[1] + sum(widths)
         two = n >= self.SPLIT
         cuts = [(0, n // 2), (n // 2, n)] if two else [(0, n)]
         vs = float(voxel_size_m)
         while True:
             a, b = self._halves
             per_half = min(max(self._expected * 2, 1024), max(hi - lo for lo, hi in cuts))
-            a.reserve(2 * per_half if two else per_half, first.shape[1])  # a also takes b's groups
+            a.reserve(2 * per_half if two else per_half, width)  # a also takes b's groups
             if two:
-                b.reserve(per_half, first.shape[1])
-                fut = self._pool().submit(
-                    b.run, pts, vs, first, *cuts[1], gid, want_gid, check_first
-                )
-            n_a = a.run(pts, vs, first, *cuts[0], gid, want_gid, check_first)
+                b.reserve(per_half, width)
+                fut = self._pool().submit(b.run, pts, vs, first, *extras, *cuts[1], check_first)
+            n_a = a.run(pts, vs, first, *extras, *cuts[0], check_first)
             n_b = fut.result() if two else 0
             if two:
                 _clear(b.keys, b.uniq, n_b, b.shift)
@@ -456,22 +460,19 @@ class FrameGrouper:
             )
         n_groups = n_a
         if two:
-            remap = np.empty(n_b, np.int32)
             n_groups = _merge_half(a.keys, a.ids, a.shift, n_a, a.uniq, a.acc, a.cnt,
-                                   n_b, b.uniq, b.acc, b.cnt, remap)  # fmt: skip
-            if want_gid:
-                gid[cuts[1][0] :] = remap[gid[cuts[1][0] :]]
+                                   n_b, b.uniq, b.acc, b.cnt)  # fmt: skip
         _clear(a.keys, a.uniq, n_groups, a.shift)
         self._expected = max(n_a, n_b, 1024)
         order = np.argsort(a.uniq[:n_groups])
-        first_out = np.empty((n_groups, first.shape[1]), np.float32)
+        out = np.empty((n_groups, width), np.float32)
         counts = np.empty(n_groups, np.int64)
-        _gather_rows(a.acc, a.cnt, order, mean_first, first_out, counts)
-        sums = [first_out]
-        for block in blocks[1:]:
-            out = np.zeros((n_groups, block.shape[1]), np.float64)
-            _sum_rows(np.ascontiguousarray(block), gid, out)
-            sums.append(out[order])
+        d = first.shape[1]
+        _gather_rows(a.acc, a.cnt, order, d if mean_first else 0, out, counts)
+        sums, col = [out[:, :d]], d
+        for w in widths:
+            sums.append(out[:, col : col + w].astype(np.float64))
+            col += w
         return a.uniq[order], sums, counts
 
 
