@@ -180,6 +180,40 @@ def clip_loss(net: AlphaGRU, clip: list[GRUStep], smooth_weight: float) -> torch
     return total / len(clip)
 
 
+def ema_clip_loss(decay: float, clip: list[GRUStep], smooth_weight: float) -> float:
+    """:func:`clip_loss` with the EMA ``α̃_t = λ·warp α̃_{t−1} + (1 − λ)·α_t`` in place of the GRU."""
+    total, prev = 0.0, None
+    eps = 1e-6
+    for step in clip:
+        a = step.alpha.astype(np.float64)
+        if prev is not None:
+            warped = prev.reshape(-1)[step.index]
+            fused = np.where(step.valid, decay * warped + (1 - decay) * a, a)
+        else:
+            fused = a
+        lab = step.labelled
+        if lab.any():
+            f = np.clip(fused[lab], eps, 1 - eps)
+            c = step.correct[lab]
+            total += float(-np.mean(c * np.log(f) + (1 - c) * np.log1p(-f)))
+        if prev is not None and smooth_weight > 0 and step.valid.any():
+            total += smooth_weight * float(np.abs(fused - warped)[step.valid].mean())
+        prev = fused
+    return total / len(clip)
+
+
+def fit_ema_decay(
+    clips: list[list[GRUStep]], smooth_weight: float = 0.5, grid: tuple[float, ...] | None = None
+) -> tuple[float, dict[float, float]]:
+    """The EMA decay λ (on a grid in ``[0, 0.95]``) with the lowest mean :func:`ema_clip_loss`;
+    returns ``(λ, {λ: loss})``. The EMA's counterpart of :func:`train_alpha_gru`."""
+    if not clips:
+        raise ValueError("no training clips: clips need at least 2 frames (clip length >= 2, and a sequence that long)")
+    grid = grid or tuple(round(0.05 * i, 2) for i in range(20))
+    losses = {lam: float(np.mean([ema_clip_loss(lam, c, smooth_weight) for c in clips])) for lam in grid}
+    return min(losses, key=losses.get), losses
+
+
 def train_alpha_gru(
     clips: list[list[GRUStep]],
     hidden: int = 8,
@@ -256,6 +290,33 @@ def load_alpha_gru(path: str | Path) -> AlphaGRU:
     return net.eval()
 
 
+def training_clips(
+    checkpoint: str | Path,
+    sequence: str,
+    sequence_options: dict | None,
+    corruptions: tuple[str, ...],
+    probability: float,
+    severities: tuple[int, ...],
+    seed: int,
+    clip_len: int,
+) -> list[list[GRUStep]]:
+    """Clips of a corrupted labelled RGB-D sequence seen by the checkpoint's frozen segmenter and
+    α-Net (the training data of :func:`train_alpha_gru` and :func:`fit_ema_decay`)."""
+    from evmap.datasets import open_sequence
+    from evmap.datasets.corruptions import CorruptedSequence
+
+    from .checkpoint import load_checkpoint
+    from .observation import Perceiver
+
+    ck = load_checkpoint(checkpoint)
+    if ck.alpha_net is None:
+        raise ValueError(f"{checkpoint}: the checkpoint has no alpha-net to fuse over time")
+    base = open_sequence(sequence, **(sequence_options or {}))
+    seq = CorruptedSequence(base, corruptions, severities, probability, seed=seed)
+    perceiver = Perceiver(ck.segmenter, ck.alpha_net, "scale")
+    return make_clips(((f, perceiver.perceive(f)) for f in seq), clip_len)
+
+
 def fit_on_sequence(
     checkpoint: str | Path,
     sequence: str,
@@ -273,19 +334,8 @@ def fit_on_sequence(
 ) -> tuple[AlphaGRU, dict]:
     """Train the layer on a corrupted labelled RGB-D sequence with the checkpoint's segmenter and
     α-Net frozen; returns the layer and its metadata (what it was trained on)."""
-    from evmap.datasets import open_sequence
-    from evmap.datasets.corruptions import CorruptedSequence
-
-    from .checkpoint import load_checkpoint
-    from .observation import Perceiver
-
-    ck = load_checkpoint(checkpoint)
-    if ck.alpha_net is None:
-        raise ValueError(f"{checkpoint}: the checkpoint has no alpha-net to fuse over time")
-    base = open_sequence(sequence, **(sequence_options or {}))
-    seq = CorruptedSequence(base, corruptions, severities, probability, seed=seed)
-    perceiver = Perceiver(ck.segmenter, ck.alpha_net, "scale")
-    clips = make_clips(((f, perceiver.perceive(f)) for f in seq), clip_len)
+    clips = training_clips(checkpoint, sequence, sequence_options, corruptions, probability, severities,
+                           seed, clip_len)  # fmt: skip
     net = train_alpha_gru(clips, hidden, epochs, lr, smooth_weight, seed, progress)
     meta = {"checkpoint": str(checkpoint), "sequence": sequence, "sequence_options": sequence_options or {},
             "corruptions": list(corruptions), "probability": probability, "severities": list(severities),

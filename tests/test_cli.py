@@ -139,3 +139,20 @@ def test_map_build_with_temporal_alpha(tmp_path):
     res = runner.invoke(build_app, ["synthetic://room?n_frames=2&width=64&height=48", "--alpha-temporal", "gru",
                                     "--alpha-gru-checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "y"), "-q"])  # fmt: skip
     assert res.exit_code == 2 and "missing.pt" in res.output
+
+
+def test_map_train_fits_an_ema_decay_that_map_build_uses(tmp_path):
+    from evmap.tools.cli import train_app
+
+    cfg = tmp_path / "ema.yaml"
+    res = runner.invoke(train_app, ["--mode", "temporal_ema", "--out", str(cfg), "--n-frames", "6", "--width", "64",
+                                    "--height", "48"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    decay = yaml.safe_load(cfg.read_text())["perception"]["alpha_ema_decay"]
+    assert 0 <= decay < 1
+    out = tmp_path / "run"
+    res = runner.invoke(build_app, ["synthetic://room?n_frames=3&width=64&height=48", "--config", str(cfg),
+                                    "--out", str(out), "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    used = yaml.safe_load((out / "config.yaml").read_text())["perception"]
+    assert used["alpha_temporal"] == "ema" and used["alpha_ema_decay"] == decay

@@ -301,7 +301,8 @@ def train(
     mode: Annotated[
         str,
         typer.Option(
-            help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen checkpoint)."
+            help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen "
+            "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config)."
         ),
     ] = "joint",
     alpha_variant: Annotated[str, typer.Option(help="logistic | cnn | attn.")] = "cnn",
@@ -324,9 +325,11 @@ def train(
     severities: Annotated[str, typer.Option(help="Comma-separated severities 1..5.")] = "1,2,3,4,5",
     seed: Annotated[int, typer.Option()] = 0,
     gru_hidden: Annotated[int, typer.Option(help="temporal_gru: hidden channels.")] = 8,
-    gru_clip_len: Annotated[int, typer.Option(help="temporal_gru: frames per training clip.")] = 6,
+    gru_clip_len: Annotated[
+        int, typer.Option(help="temporal_gru/ema: frames per training clip.")
+    ] = 6,
     gru_smooth_weight: Annotated[
-        float, typer.Option(help="temporal_gru: weight of |alpha_t - warp(alpha_t-1)|.")
+        float, typer.Option(help="temporal_gru/ema: weight of |alpha_t - warp(alpha_t-1)|.")
     ] = 0.5,
     gru_lr: Annotated[float, typer.Option(help="temporal_gru: Adam learning rate.")] = 1e-2,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
@@ -339,6 +342,10 @@ def train(
       map-train --out seg.pt --mode segmenter --corruption-probability 0.3
     """
 
+    if mode == "temporal_ema":
+        _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
+                 corruption_probability, severities, seed, gru_clip_len, gru_smooth_weight)  # fmt: skip
+        return
     if mode == "temporal_gru":
         gru = {
             "hidden": gru_hidden,
@@ -376,6 +383,45 @@ def train(
     res = guarded("map-train", run)
     typer.echo(f"map-train: wrote {res.checkpoint} in {res.seconds:.0f} s; temperature {res.temperature:.4f}; "
                + ", ".join(f"val {k} {v:.4f}" for k, v in res.val.items()))  # fmt: skip
+
+
+def _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,
+             severities, seed, clip_len, smooth_weight) -> None:  # fmt: skip
+    """``map-train --mode temporal_ema``: pick the EMA decay on training clips (the GRU's
+    objective) and write a map-build config that uses it."""
+
+    def run():
+        import yaml
+        from evmap.mapping.io import atomic_write
+        from evmap.perception.temporal_gru import fit_ema_decay, training_clips
+
+        from .config import DEFAULT_CHECKPOINT
+
+        opts = (
+            {"n_frames": n_frames, "width": width, "height": height}
+            if sequence.startswith("synthetic://")
+            else {}
+        )
+        clips = training_clips(init_checkpoint or DEFAULT_CHECKPOINT, sequence, opts,
+                               tuple(c for c in corruptions.split(",") if c), probability,
+                               tuple(int(s) for s in severities.split(",")), seed, clip_len)  # fmt: skip
+        decay, losses = fit_ema_decay(clips, smooth_weight)
+        text = yaml.safe_dump(
+            {"perception": {"alpha_temporal": "ema", "alpha_ema_decay": float(decay)}}
+        )
+        with atomic_write(out, "w") as fh:
+            fh.write("# map-train --mode temporal_ema: the decay with the lowest clip loss\n")
+            fh.write(
+                "# loss by decay: " + ", ".join(f"{k}: {v:.4f}" for k, v in losses.items()) + "\n"
+            )
+            fh.write(text)
+        return decay, losses
+
+    decay, losses = guarded("map-train", run)
+    typer.echo(
+        f"map-train: EMA decay {decay} (clip loss {losses[decay]:.4f}; no fusion {losses[0.0]:.4f}); "
+        f"wrote {out} (use: map-build … --config {out})"
+    )
 
 
 def _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
@@ -748,6 +794,9 @@ def eval_temporal(
     alpha_gru_checkpoint: Annotated[
         Path | None, typer.Option(help="GRU fusion layer (default: shipped).")
     ] = None,
+    ema_decay: Annotated[
+        float, typer.Option(help="lambda of the ema variant (0 <= lambda < 1).")
+    ] = 0.6,
     max_frames: MaxFramesOption = None,
     seed: CorruptionSeedOption = 0,
     seeds: SeedsOption = 1,
@@ -758,7 +807,8 @@ def eval_temporal(
         from .eval_temporal import run as run_temporal
 
         return run_temporal(d, sequence, str(checkpoint) if checkpoint else None,
-                            str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None, seed=s, max_frames=max_frames)  # fmt: skip
+                            str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None, seed=s, max_frames=max_frames,
+                            ema_decay=ema_decay)  # fmt: skip
 
     r, _ = _with_seeds(out, seeds, seed, "none", once, lambda r: r["variants"], "tECE")
     if r is None:

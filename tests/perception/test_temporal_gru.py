@@ -104,3 +104,31 @@ def test_shipped_gru_layer_loads_and_changes_alpha():
     out = [f.update(a, depth, K, pose) for _ in range(3)]
     assert all(((o >= 0) & (o <= 1)).all() for o in out)
     assert not np.allclose(out[-1], a, atol=1e-3)  # trained: no longer the identity
+
+
+def _static_clip(alphas, correct):
+    h, w = correct[0].shape
+    idx = np.arange(h * w).reshape(h, w)
+    return [GRUStep(a.astype(np.float32), c.astype(np.float32), np.ones((h, w), bool), idx, np.full((h, w), t > 0))
+            for t, (a, c) in enumerate(zip(alphas, correct))]  # fmt: skip
+
+
+def test_ema_decay_fit_knows_when_memory_helps():
+    from evmap.perception.temporal_gru import ema_clip_loss, fit_ema_decay
+
+    rng = np.random.default_rng(5)
+    truth = rng.uniform(size=(8, 8)) < 0.5
+    # a fixed truth seen through per-frame noise: averaging over frames helps
+    noisy = [_static_clip([np.clip(np.where(truth, 0.7, 0.3) + rng.normal(0, 0.25, truth.shape), 0.01, 0.99)
+                           for _ in range(8)], [truth] * 8) for _ in range(3)]  # fmt: skip
+    lam, losses = fit_ema_decay(noisy, smooth_weight=0.0)
+    assert lam >= 0.5 and losses[lam] < losses[0.0]
+    # a truth that changes every frame, seen exactly: memory only hurts
+    flips = [rng.uniform(size=(8, 8)) < 0.5 for _ in range(8)]
+    exact = [_static_clip([np.where(c, 0.9, 0.1) for c in flips], flips)]
+    lam, _ = fit_ema_decay(exact, smooth_weight=0.0)
+    assert lam == 0.0
+    # with no fusion the loss is the plain mean BCE of α against correctness
+    a, c = np.where(flips[0], 0.9, 0.1), flips[0].astype(float)
+    bce = -np.mean(c * np.log(a) + (1 - c) * np.log(1 - a))
+    assert ema_clip_loss(0.0, exact[0][:1], 0.0) == pytest.approx(bce)
