@@ -78,20 +78,22 @@ def load_frames(sequence: str, corruptions, probability: float, seed: int, max_f
     base = open_sequence(sequence)
     seq = CorruptedSequence(base, tuple(corruptions), probability=probability, seed=seed)
     n = len(seq) if max_frames is None else min(max_frames, len(seq))
-    frames = [seq[i] for i in range(n)]
-    for f in frames:
+    frames = []
+    for i in range(n):
+        f = seq[i]
         if f.depth_m is None or f.labels is None or f.world_from_sensor is None:
             raise ValueError(f"frame {f.index}: temporal evaluation needs depth, labels and a pose")
+        frames.append(f)
     return frames, tuple(seq.class_names)
 
 
-def _perceiver(checkpoint: str | None):
+def _perceiver(checkpoint: str | None, num_classes: int):
     from evmap.perception.checkpoint import load_checkpoint
     from evmap.perception.observation import Perceiver
 
     from .config import DEFAULT_CHECKPOINT
 
-    ck = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
+    ck = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT, num_classes)
     if ck.alpha_net is None:
         raise ValueError(f"{checkpoint}: the checkpoint has no alpha-net")
     return Perceiver(ck.segmenter, ck.alpha_net, "scale")
@@ -178,7 +180,7 @@ def run(out_dir: str | Path, sequence: str = DEFAULT_SEQUENCE, checkpoint: str |
         seed: int = 0, max_frames: int | None = None, ema_decay: float = 0.6) -> dict:  # fmt: skip
     """All variants on one sequence; writes ``results.json`` and ``table.md``."""
     frames, names = load_frames(sequence, corruptions, probability, seed, max_frames)
-    perceiver = _perceiver(checkpoint)
+    perceiver = _perceiver(checkpoint, len(names))
     observations = [perceiver.perceive(f) for f in frames]
     tracks = make_tracks(frames)
     rows = {v: run_variant(frames, observations, perceiver, tracks, v, len(names), gru_checkpoint, ema_decay)
@@ -236,7 +238,7 @@ def run_interpret(out_dir: str | Path, sequence: str = DEFAULT_SEQUENCE, checkpo
 
     frames, names = load_frames(sequence, corruptions, probability, seed, max_frames)
     k = len(names)
-    perceiver = _perceiver(checkpoint)
+    perceiver = _perceiver(checkpoint, len(names))
     maps = {"V1": VoxelMap(voxel_size_m, k), "alpha": VoxelMap(voxel_size_m, k)}
     conflicts, alphas, noisy = [], [], []
     kept = []
