@@ -833,7 +833,7 @@ def eval_interpret(
     """alpha by per-pixel conflict with the map (Figure 11) and a failure-case gallery, as PNGs."""
 
     def once(s, d):
-        from .eval_temporal import run_interpret
+        from .eval_interpret import run_interpret
 
         return run_interpret(d, sequence, str(checkpoint) if checkpoint else None, seed=s,
                              max_frames=max_frames, n_worst=worst)  # fmt: skip
