@@ -151,7 +151,7 @@ class MapBuildPipeline:
         self.temperature = temperature
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device))  # fmt: skip
-        self.alpha_ema = None  # the temporal α filter (EMA or GRU), when asked for
+        self.alpha_filter = None  # the temporal α filter (EMA or GRU), when asked for
         if p.alpha_temporal != "none":
             if p.discount not in ("scale", "shafer", "linear"):
                 raise PipelineError(
@@ -164,11 +164,11 @@ class MapBuildPipeline:
             if p.alpha_temporal == "ema":
                 from evmap.perception.temporal import AlphaEMA
 
-                self.alpha_ema = AlphaEMA(p.alpha_ema_decay)
+                self.alpha_filter = AlphaEMA(p.alpha_ema_decay)
             else:
                 from evmap.perception.temporal_gru import AlphaGRUFilter, load_alpha_gru
 
-                self.alpha_ema = AlphaGRUFilter(
+                self.alpha_filter = AlphaGRUFilter(
                     load_alpha_gru(p.alpha_gru_checkpoint or DEFAULT_ALPHA_GRU)
                 )
         k = len(self.class_names)
@@ -246,12 +246,12 @@ class MapBuildPipeline:
 
                 proj = spherical_projection(frame.points, width=self.range_width)
             obs = self.perceiver.perceive(frame, proj)
-            if self.alpha_ema is not None:
+            if self.alpha_filter is not None:
                 if frame.depth_m is None:
                     raise ValueError(
                         f"frame {i}: alpha_temporal warps alpha with depth images; this frame has none (LiDAR?)"
                     )
-                fused = self.alpha_ema.update(
+                fused = self.alpha_filter.update(
                     obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
                 )
                 obs = self.perceiver.observe(obs.evidence, frame.noise_mask, fused)
