@@ -291,6 +291,13 @@ def main() -> None:
 # map-train ---------------------------------------------------------------------------------------
 
 
+def _synthetic_options(sequence: str, n_frames: int, width: int, height: int) -> dict:
+    """map-train's --n-frames/--width/--height, which apply to synthetic sequences only."""
+    if sequence.startswith("synthetic://"):
+        return {"n_frames": n_frames, "width": width, "height": height}
+    return {}
+
+
 @train_app.command()
 def train(
     out: Annotated[Path, typer.Option("--out", help="Checkpoint file to write.")],
@@ -361,11 +368,7 @@ def train(
         from evmap.perception.train import TrainConfig
         from evmap.perception.train import train as run_train
 
-        opts = (
-            {"n_frames": n_frames, "width": width, "height": height}
-            if sequence.startswith("synthetic://")
-            else {}
-        )
+        opts = _synthetic_options(sequence, n_frames, width, height)
         cfg = TrainConfig(sequence=sequence, sequence_options=opts, mode=mode, alpha_variant=None if mode == "segmenter" else alpha_variant,
                           input_kind=input_kind, init_checkpoint=str(init_checkpoint) if init_checkpoint else None,
                           epochs=epochs, batch_size=batch_size, lr=lr,
@@ -397,11 +400,7 @@ def _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruption
 
         from .config import DEFAULT_CHECKPOINT
 
-        opts = (
-            {"n_frames": n_frames, "width": width, "height": height}
-            if sequence.startswith("synthetic://")
-            else {}
-        )
+        opts = _synthetic_options(sequence, n_frames, width, height)
         clips = training_clips(init_checkpoint or DEFAULT_CHECKPOINT, sequence, opts,
                                tuple(c for c in corruptions.split(",") if c), probability,
                                tuple(int(s) for s in severities.split(",")), seed, clip_len)  # fmt: skip
@@ -435,11 +434,7 @@ def _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, 
 
         from .config import DEFAULT_CHECKPOINT
 
-        opts = (
-            {"n_frames": n_frames, "width": width, "height": height}
-            if sequence.startswith("synthetic://")
-            else {}
-        )
+        opts = _synthetic_options(sequence, n_frames, width, height)
 
         def progress(epoch, total, loss):
             if not quiet:
