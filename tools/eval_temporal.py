@@ -118,12 +118,39 @@ def expected_probs(bpa: npt.NDArray) -> npt.NDArray[np.float32]:
     return (bpa[..., :k] + bpa[..., k:] / k).astype(np.float32)
 
 
-def run_variant(frames, observations, perceiver, tracks: Tracks, variant: str, num_classes: int,
-                gru_checkpoint=None, ema_decay: float = 0.6, voxel_size_m: float = 0.05) -> dict:  # fmt: skip
+@dataclass
+class SequenceGeometry:
+    """What every variant shares: each frame's back-projection and where the tracks are seen in
+    it, and the voxel ground truth of the whole sequence."""
+
+    backprojections: list
+    track_views: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]]
+    ground_truth: object
+
+
+def sequence_geometry(
+    frames, tracks: Tracks, num_classes: int, voxel_size_m: float = 0.05
+) -> SequenceGeometry:
+    from evmap.mapping.backproject import backproject_depth
+    from evmap.mapping.evaluation import VoxelGroundTruth
+
+    gt = VoxelGroundTruth(voxel_size_m, num_classes)
+    bps, views = [], []
+    for f in frames:
+        bp = backproject_depth(
+            f.depth_m, f.K, f.world_from_sensor, min_depth_m=0.1, max_depth_m=8.0
+        )
+        gt.add(bp.points_world, f.labels.reshape(-1)[bp.pixel_index])
+        bps.append(bp)
+        views.append(observe_tracks(tracks.points, f))
+    return SequenceGeometry(bps, views, gt)
+
+
+def run_variant(frames, observations, perceiver, tracks: Tracks, geometry: SequenceGeometry, variant: str,
+                num_classes: int, gru_checkpoint=None, ema_decay: float = 0.6, voxel_size_m: float = 0.05) -> dict:  # fmt: skip
     """Track arrays of one temporal variant and its map (see the module docstring)."""
     from evmap.mapping import metrics
-    from evmap.mapping.backproject import backproject_depth
-    from evmap.mapping.evaluation import VoxelGroundTruth, evaluate_map
+    from evmap.mapping.evaluation import evaluate_map
     from evmap.mapping.temporal import alpha_variance, jitter_index, temporal_ece
     from evmap.mapping.voxel_map import VoxelMap
 
@@ -134,22 +161,18 @@ def run_variant(frames, observations, perceiver, tracks: Tracks, variant: str, n
     L = np.full((p_n, t_n), -1, np.int64)
     ML = np.full((p_n, t_n), -1, np.int64)
     vm = VoxelMap(voxel_size_m, k)
-    gt = VoxelGroundTruth(voxel_size_m, k)
-    for t, (f, o) in enumerate(zip(frames, observations)):
+    for t, (f, o, bp, (idx, vis)) in enumerate(
+        zip(frames, observations, geometry.backprojections, geometry.track_views)
+    ):
         if filt is not None:
             o = perceiver.observe(
                 o.evidence, f.noise_mask, filt.update(o.alpha, f.depth_m, f.K, f.world_from_sensor)
             )
-        idx, vis = observe_tracks(tracks.points, f)
         flat = idx[vis]
         A[vis, t] = o.alpha.reshape(-1)[flat]
         P[vis, t] = expected_probs(o.bpa).reshape(-1, k)[flat]
         L[vis, t] = o.labels.reshape(-1)[flat]
-        bp = backproject_depth(
-            f.depth_m, f.K, f.world_from_sensor, min_depth_m=0.1, max_depth_m=8.0
-        )
         vm.integrate(bp.points_world, o.bpa.reshape(-1, k + 1)[bp.pixel_index])
-        gt.add(bp.points_world, f.labels.reshape(-1)[bp.pixel_index])
         found, view = vm.query(tracks.points)
         ML[found, t] = view.labels
     seen = L >= 0
@@ -169,7 +192,7 @@ def run_variant(frames, observations, perceiver, tracks: Tracks, variant: str, n
         "tracks": int(p_n),
         "observations": int(seen.sum()),
     }
-    res.update({f"map_{n}": v for n, v in evaluate_map(vm.decode(), gt).items()
+    res.update({f"map_{n}": v for n, v in evaluate_map(vm.decode(), geometry.ground_truth).items()
                 if n in ("voxel_miou", "voxel_ece")})  # fmt: skip
     return res
 
@@ -182,7 +205,8 @@ def run(out_dir: str | Path, sequence: str = DEFAULT_SEQUENCE, checkpoint: str |
     perceiver = perceiver_for(checkpoint, len(names))
     observations = [perceiver.perceive(f) for f in frames]
     tracks = make_tracks(frames)
-    rows = {v: run_variant(frames, observations, perceiver, tracks, v, len(names), gru_checkpoint, ema_decay)
+    geometry = sequence_geometry(frames, tracks, len(names))
+    rows = {v: run_variant(frames, observations, perceiver, tracks, geometry, v, len(names), gru_checkpoint, ema_decay)
             for v in VARIANTS}  # fmt: skip
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
