@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 from evmap.mapping.temporal import paired_comparison
 
+from .pipeline import _finite
+
 Experiment = Callable[[int, Path], dict[str, dict[str, float]]]
 
 
@@ -82,13 +84,3 @@ def summary_line(stats: dict, metric: str) -> str:
             + (f" (p {p:.3g})" if p is not None else "")
         )
     return "; ".join(parts)
-
-
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
