@@ -5,7 +5,14 @@
 ``synthetic://room``, ``synthetic://street-lidar``.
 """
 
-from .corruptions import CORRUPTIONS, CorruptedSequence, corrupt
+from .corruptions import (
+    CORRUPTIONS,
+    BurstCorruptedSequence,
+    CorruptedSequence,
+    FrameRange,
+    corrupt,
+    parse_frame_range,
+)
 from .frame import BaseSequence, DatasetError, Frame, Sequence
 from .registry import READERS, SYNTHETIC, guess_format, open_sequence, register
 
@@ -14,12 +21,15 @@ __all__ = [
     "READERS",
     "SYNTHETIC",
     "BaseSequence",
+    "BurstCorruptedSequence",
     "CorruptedSequence",
     "DatasetError",
     "Frame",
+    "FrameRange",
     "Sequence",
     "corrupt",
     "guess_format",
     "open_sequence",
+    "parse_frame_range",
     "register",
 ]

@@ -16,7 +16,8 @@ from collections.abc import Sequence as Seq
 
 import numpy as np
 import numpy.typing as npt
-from scipy.ndimage import convolve, gaussian_filter
+from scipy.ndimage import gaussian_filter
+from scipy.signal import fftconvolve
 
 from .frame import BaseSequence, DatasetError, Frame, Sequence
 
@@ -89,7 +90,10 @@ def _rgb_corruption(frame: Frame, kind: str, s: int, rng: np.random.Generator) -
     elif kind == "motion_blur":
         length = max(3, int(round(_BLUR_LENGTH[s] * img.shape[1])) | 1)
         kernel = _motion_kernel(length, rng.uniform(0, np.pi))
-        out = np.stack([convolve(img[..., c], kernel, mode="nearest") for c in range(3)], -1)
+        # = scipy.ndimage.convolve(mode="nearest"), by FFT (the kernel is up to 51x51 at 640x480)
+        r = length // 2
+        padded = np.pad(img, ((r, r), (r, r), (0, 0)), mode="edge")
+        out = fftconvolve(padded, kernel[..., None], mode="valid", axes=(0, 1))
     elif kind == "fog":
         depth = frame.depth_m
         if depth is not None:
@@ -249,3 +253,124 @@ class CorruptedSequence(BaseSequence):
         kind = self.kinds[rng.integers(len(self.kinds))]
         severity = self.severities[rng.integers(len(self.severities))]
         return corrupt(frame, kind, severity, self.region, self.coverage, rng)
+
+
+class BurstCorruptedSequence(BaseSequence):
+    """Corruption in bursts: runs of ``burst_len`` consecutive corrupted frames, one corruption
+    event (kind, severity, region) per burst — the schedule that can hurt a map, since one
+    event covers every view of a surface seen during it.
+
+    ``round(corrupted_fraction · n)`` frames are corrupted, in bursts of ``burst_len`` (the last
+    one shorter when the count does not divide); the sequence is cut into one equal segment per
+    burst and each burst sits at a random offset in its segment, so bursts do not overlap. Patch positions are
+    drawn per frame; frames outside bursts are returned unchanged with an all-False mask.
+
+    Args:
+        base: the sequence to corrupt.
+        kinds: corruptions drawn per burst (see :data:`CORRUPTIONS`).
+        severities: severities drawn per burst (1..5).
+        corrupted_fraction: share of the frames inside bursts (0..1).
+        burst_len: frames per burst (≥ 1).
+        region: ``"patches"``, ``"full"`` or ``"mixed"`` (each burst draws one of the two).
+        coverage: patch coverage.
+        seed: seed of the schedule and of the corruptions.
+
+    Attributes:
+        schedule: per frame ``(kind, severity, region)`` or ``None`` for a clean frame.
+    """
+
+    def __init__(
+        self,
+        base: Sequence,
+        kinds: Seq[str] = RGB_CORRUPTIONS,
+        severities: Seq[int] = (3, 4, 5),
+        corrupted_fraction: float = 0.3,
+        burst_len: int = 10,
+        region: str = "patches",
+        coverage: float = 0.3,
+        seed: int = 0,
+    ) -> None:
+        if not kinds:
+            raise DatasetError("a burst schedule needs at least one corruption kind")
+        if region not in ("patches", "full", "mixed"):
+            raise DatasetError(f"burst region must be patches, full or mixed, got {region!r}")
+        for kind in kinds:
+            _check(kind, 1, "full")
+        for sev in severities:
+            _check(kinds[0], sev, "full")
+        if not 0.0 <= corrupted_fraction <= 1.0:
+            raise DatasetError(f"corrupted fraction must be in [0, 1], got {corrupted_fraction}")
+        if burst_len < 1:
+            raise DatasetError(f"burst length must be >= 1, got {burst_len}")
+        self.base, self.coverage, self.seed = base, coverage, seed
+        self.name, self.class_names = f"{base.name}-bursts", base.class_names
+        n = len(base)
+        rng = np.random.default_rng([seed, 104729])
+        total = int(round(corrupted_fraction * n))
+        lengths = [burst_len] * (total // burst_len) + (
+            [total % burst_len] if total % burst_len else []
+        )
+        self.schedule: list[tuple[str, int, str] | None] = [None] * n
+        segment = n / max(len(lengths), 1)
+        for b, length in enumerate(lengths):
+            # one burst per segment, with a clean gap before the next segment when there is room
+            lo, hi = int(round(b * segment)), int(round((b + 1) * segment))
+            room = hi - lo - length - (1 if b < len(lengths) - 1 else 0)
+            start = lo + int(rng.integers(0, max(room, 0) + 1))
+            event = (
+                str(kinds[rng.integers(len(kinds))]),
+                int(severities[rng.integers(len(severities))]),
+                region if region != "mixed" else ("patches", "full")[rng.integers(2)],
+            )
+            for i in range(start, min(start + length, n)):
+                self.schedule[i] = event
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    @property
+    def corrupted(self) -> npt.NDArray[np.bool_]:
+        """``(n,)`` True for the frames inside a burst."""
+        return np.array([e is not None for e in self.schedule], dtype=bool)
+
+    def _load(self, i: int) -> Frame:
+        frame = self.base[i]
+        event = self.schedule[i]
+        if event is None:
+            empty = np.zeros(frame.shape, dtype=bool) if frame.shape is not None else None
+            return frame.with_(noise_mask=empty)
+        kind, severity, region = event
+        rng = np.random.default_rng([self.seed, i, 15485863])
+        return corrupt(frame, kind, severity, region, self.coverage, rng)
+
+
+class FrameRange(BaseSequence):
+    """Frames ``start:stop`` of another sequence (a held-out split of any reader's frames)."""
+
+    def __init__(self, base: Sequence, start: int = 0, stop: int | None = None) -> None:
+        n = len(base)
+        stop = n if stop is None else stop
+        if not 0 <= start < stop <= n:
+            raise DatasetError(f"{base.name}: frame range {start}:{stop} outside 0:{n}")
+        self.base, self.start, self.stop = base, start, stop
+        self.name, self.class_names = f"{base.name}[{start}:{stop}]", base.class_names
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def _load(self, i: int) -> Frame:
+        return self.base[self.start + i]
+
+
+def parse_frame_range(text: str | None) -> tuple[int, int | None]:
+    """``"100:150"`` → ``(100, 150)``; ``"100:"`` → ``(100, None)``; None → ``(0, None)``."""
+    if not text:
+        return 0, None
+    lo, sep, hi = str(text).partition(":")
+    try:
+        start = int(lo or 0)
+        if not sep:
+            return start, start + 1
+        return start, int(hi) if hi else None
+    except ValueError:
+        raise DatasetError(f"frame range must be START:STOP, got {text!r}") from None

@@ -8,18 +8,29 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
   head; ≈ 1.4k parameters.
 - ``attn`` — the ``cnn`` features gated by channel attention (squeeze-excitation) and a spatial
   attention map; ≈ 2k parameters.
+- ``context`` — fixed local statistics at full resolution (high-pass energy, local contrast),
+  then dilated convolutions at 1/4 resolution (receptive field ≈ 130 px) so that a fogged, dark
+  or over-exposed *region* is told from a dark or bright *object*; ≈ 10k parameters.
+
+``EvidenceAlphaNet`` wraps any variant so that it also sees the segmenter's own confidence
+(``1 − max p`` and the normalised entropy of the expected probabilities, independent of K):
+``forward(x, evidence (B, K, H, W))``; its ``uses_evidence`` attribute tells callers to pass it.
 
 ``DualAlphaNet`` holds one α-Net for the RGB branch and one for the depth branch (paper §4.12).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Final
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-ALPHA_VARIANTS: Final[tuple[str, ...]] = ("logistic", "cnn", "attn")
+ALPHA_VARIANTS: Final[tuple[str, ...]] = ("logistic", "cnn", "attn", "context")
+EVIDENCE_FEATURES: Final[int] = 2
+"""Channels :func:`evidence_features` adds: ``1 − max p`` and ``H(p) / log K``."""
 
 
 class LogisticAlphaNet(nn.Module):
@@ -86,6 +97,92 @@ class AttnAlphaNet(CnnAlphaNet):
         return torch.sigmoid(self.head(f))[:, 0]
 
 
+class ContextAlphaNet(nn.Module):
+    """α from local image statistics in a wide context.
+
+    Full resolution: the input, ``|g − box3(g)|`` (high-pass energy: noise raises it, blur lowers
+    it) and the 5x5 local standard deviation of the grey level ``g`` (contrast: fog and darkness
+    lower it). Then 2x2 average pooling, a 3x3 convolution, 2x2 pooling again and four dilated
+    3x3 convolutions (dilation 1, 2, 4, 8) at 1/4 resolution; upsampled to 1/2, joined with the
+    1/2-resolution features, a 1x1 head, and bilinear upsampling of the logit to the input size.
+    Works at any input size (padded to a multiple of 4 internally).
+    """
+
+    def __init__(self, in_channels: int = 3, hidden: int = 16) -> None:
+        super().__init__()
+        c0 = in_channels + 2
+        self.local = nn.Sequential(nn.Conv2d(c0, hidden, 3, padding=1), nn.ReLU(inplace=True))
+        self.context = nn.Sequential(*[
+            layer for d in (1, 2, 4, 8)
+            for layer in (nn.Conv2d(hidden, hidden, 3, padding=d, dilation=d), nn.ReLU(inplace=True))
+        ])  # fmt: skip
+        self.head = nn.Sequential(
+            nn.Conv2d(2 * hidden, hidden, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1)
+        )
+
+    @staticmethod
+    def statistics(x: torch.Tensor) -> torch.Tensor:
+        """The input with its high-pass energy and local contrast ``(B, C + 2, H, W)``."""
+        g = x[:, :3].mean(1, keepdim=True)
+        high = 4 * (g - F.avg_pool2d(g, 3, 1, 1, count_include_pad=False)).abs()
+        mean = F.avg_pool2d(g, 5, 1, 2, count_include_pad=False)
+        sq = F.avg_pool2d(g * g, 5, 1, 2, count_include_pad=False)
+        std = 4 * (sq - mean * mean).clamp_min(0).sqrt()
+        return torch.cat([x, high, std], 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[-2:]
+        ph, pw = (-h) % 4, (-w) % 4
+        f = self.statistics(x)
+        if ph or pw:
+            f = F.pad(f, (0, pw, 0, ph), mode="replicate")
+        half = self.local(F.avg_pool2d(f, 2))
+        ctx = self.context(F.avg_pool2d(half, 2))
+        ctx = F.interpolate(ctx, size=half.shape[-2:], mode="bilinear", align_corners=False)
+        logit = self.head(torch.cat([half, ctx], 1))
+        logit = F.interpolate(logit, size=f.shape[-2:], mode="bilinear", align_corners=False)
+        return torch.sigmoid(logit[..., :h, :w])[:, 0]
+
+
+def evidence_features(evidence: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, H, W)``: ``1 − max p`` and ``H(p) / log K`` of ``p = (e + 1) / S`` for evidence
+    ``(B, K, H, W)`` — the segmenter's own doubt, in [0, 1] for any K."""
+    k = evidence.shape[1]
+    p = (evidence + 1) / (evidence.sum(1, keepdim=True) + k)
+    entropy = -(p * p.clamp_min(1e-12).log()).sum(1, keepdim=True) / math.log(max(k, 2))
+    return torch.cat([1 - p.amax(1, keepdim=True), entropy], 1)
+
+
+class EvidenceAlphaNet(nn.Module):
+    """An α-Net that sees the image and the segmenter's doubt: ``forward(x, evidence)``.
+
+    Args:
+        variant: the inner α-Net (any of :data:`ALPHA_VARIANTS`).
+        in_channels: image channels of ``x``.
+    """
+
+    uses_evidence: Final[bool] = True
+
+    def __init__(self, variant: str = "context", in_channels: int = 3) -> None:
+        super().__init__()
+        self.image_channels = in_channels
+        self.inner = make_alpha_net(variant, in_channels + EVIDENCE_FEATURES)
+
+    def forward(self, x: torch.Tensor, evidence: torch.Tensor) -> torch.Tensor:
+        if evidence.shape[-2:] != x.shape[-2:]:
+            raise ValueError(
+                f"evidence grid {tuple(evidence.shape[-2:])} differs from the image {tuple(x.shape[-2:])}"
+            )
+        return self.inner(torch.cat([x, evidence_features(evidence.float())], 1))
+
+
+def predict_alpha(alpha_net: nn.Module, x: torch.Tensor, evidence: torch.Tensor) -> torch.Tensor:
+    """α ``(B, H, W)`` of any α-Net: ``evidence (B, K, H, W)`` is passed to those that use it."""
+    if getattr(alpha_net, "uses_evidence", False):
+        return alpha_net(x, evidence)
+    return alpha_net(x)
+
+
 def make_alpha_net(variant: str, in_channels: int = 3) -> nn.Module:
     """An α-Net of the given variant (see :data:`ALPHA_VARIANTS`)."""
     if variant == "logistic":
@@ -94,6 +191,8 @@ def make_alpha_net(variant: str, in_channels: int = 3) -> nn.Module:
         return CnnAlphaNet(in_channels)
     if variant == "attn":
         return AttnAlphaNet(in_channels)
+    if variant == "context":
+        return ContextAlphaNet(in_channels)
     raise ValueError(f"unknown alpha-net variant {variant!r}, expected one of {ALPHA_VARIANTS}")
 
 

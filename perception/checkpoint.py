@@ -157,3 +157,66 @@ def _evmap_version() -> str:
         return version("evmap")
     except PackageNotFoundError:
         return "0+unknown"
+
+
+ALPHA_FORMAT = "evmap-alpha"
+ALPHA_VERSION = 1
+
+
+def save_alpha_checkpoint(
+    path: str | Path,
+    alpha_net: nn.Module,
+    variant: str,
+    image_channels: int = 3,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Write an α-Net on its own (trained for a frozen segmenter that is not stored) atomically.
+
+    ``extra`` records what it was trained for and how (segmenter, target, figures).
+    """
+    from .alpha_net import EvidenceAlphaNet
+
+    payload = {
+        "format": ALPHA_FORMAT,
+        "version": ALPHA_VERSION,
+        "alpha_variant": variant,
+        "image_channels": int(image_channels),
+        "uses_evidence": isinstance(alpha_net, EvidenceAlphaNet),
+        "alpha_net": {k: v.detach().cpu() for k, v in alpha_net.state_dict().items()},
+        "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
+        "extra": extra or {},
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_write(path) as fh:
+        fh.write(buf.getvalue())
+
+
+def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Module, dict[str, Any]]:
+    """The α-Net of an α checkpoint (``save_alpha_checkpoint``) or of a full evmap checkpoint,
+    and its metadata. ``MapFileError`` naming the file on any problem."""
+    from .alpha_net import EvidenceAlphaNet
+
+    path = Path(path)
+    ck = read_torch_file(path, "alpha checkpoint", map_location)
+    if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT:
+        full = load_checkpoint(path, map_location=map_location)
+        if full.alpha_net is None:
+            raise MapFileError(f"{path}: this checkpoint has no alpha-net")
+        return full.alpha_net, {"alpha_variant": full.alpha_variant, **full.meta.get("extra", {})}
+    if not isinstance(ck, dict) or ck.get("format") != ALPHA_FORMAT:
+        raise MapFileError(f"{path}: not an evmap alpha or evmap checkpoint")
+    if ck.get("version") != ALPHA_VERSION or ck.get("alpha_variant") not in ALPHA_VARIANTS:
+        raise MapFileError(f"{path}: unknown alpha checkpoint version or variant")
+    c = int(ck["image_channels"])
+    net = (
+        EvidenceAlphaNet(ck["alpha_variant"], c)
+        if ck.get("uses_evidence")
+        else make_alpha_net(ck["alpha_variant"], c)
+    )
+    try:
+        net.load_state_dict(ck["alpha_net"], strict=True)
+    except (RuntimeError, KeyError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0][:200]
+        raise MapFileError(f"{path}: alpha-net weights do not match ({first})") from None
+    return net.eval(), {"alpha_variant": ck["alpha_variant"], **ck.get("extra", {})}

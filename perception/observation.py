@@ -11,6 +11,7 @@ import torch
 from evmap.mapping import ds
 from torch import nn
 
+from .alpha_net import predict_alpha
 from .calibration import apply_temperature
 from .segmenter import make_input, range_input
 
@@ -103,7 +104,9 @@ class Perceiver:
             evidence = torch.as_tensor(frame.evidence, device=self.device)
         else:
             raise ValueError(f"frame {frame.index}: no segmenter and no evidence in the frame")
-        learned = self.alpha_net(x)[0] if self.alpha_net is not None else None
+        learned = None
+        if self.alpha_net is not None and self.discount in ("scale", "shafer", "linear"):
+            learned = predict_alpha(self.alpha_net, x, evidence.movedim(-1, 0)[None])[0]
         if range_projection is not None and self.segmenter is not None:
             rows = torch.as_tensor(range_projection.rows, device=self.device)
             cols = torch.as_tensor(range_projection.cols, device=self.device)

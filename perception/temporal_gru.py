@@ -208,9 +208,13 @@ def fit_ema_decay(
     """The EMA decay λ (on a grid in ``[0, 0.95]``) with the lowest mean :func:`ema_clip_loss`;
     returns ``(λ, {λ: loss})``. The EMA's counterpart of :func:`train_alpha_gru`."""
     if not clips:
-        raise ValueError("no training clips: clips need at least 2 frames (clip length >= 2, and a sequence that long)")
+        raise ValueError(
+            "no training clips: clips need at least 2 frames (clip length >= 2, and a sequence that long)"
+        )
     grid = grid or tuple(round(0.05 * i, 2) for i in range(20))
-    losses = {lam: float(np.mean([ema_clip_loss(lam, c, smooth_weight) for c in clips])) for lam in grid}
+    losses = {
+        lam: float(np.mean([ema_clip_loss(lam, c, smooth_weight) for c in clips])) for lam in grid
+    }
     return min(losses, key=losses.get), losses
 
 

@@ -312,7 +312,12 @@ def train(
             "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config)."
         ),
     ] = "joint",
-    alpha_variant: Annotated[str, typer.Option(help="logistic | cnn | attn.")] = "cnn",
+    alpha_variant: Annotated[
+        str | None,
+        typer.Option(
+            help="logistic | cnn | attn | context (default: cnn; with --target: context)."
+        ),
+    ] = None,
     input_kind: Annotated[
         str, typer.Option(help="rgb | rgbd | dual (RGB and depth branches) | range (LiDAR).")
     ] = "rgb",
@@ -339,6 +344,57 @@ def train(
         float, typer.Option(help="temporal_gru/ema: weight of |alpha_t - warp(alpha_t-1)|.")
     ] = 0.5,
     gru_lr: Annotated[float, typer.Option(help="temporal_gru: Adam learning rate.")] = 1e-2,
+    target: Annotated[
+        str | None,
+        typer.Option(
+            help="alpha_only: consistency (no labels: label kept under corruption) | mask (no labels: "
+            "the corruption mask) | correctness (labels); writes an alpha checkpoint for a frozen "
+            "--segmenter. Without it alpha_only runs the joint loss on labelled frames.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = None,
+    segmenter: Annotated[
+        str, typer.Option(help="--target: evmap | espnet.", rich_help_panel="Alpha targets")
+    ] = "evmap",
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            help="--target: the segmenter's weights (evmap default: shipped).",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = None,
+    frames: Annotated[
+        str | None,
+        typer.Option(
+            help="--target: START:STOP frames of each sequence.", rich_help_panel="Alpha targets"
+        ),
+    ] = None,
+    extra_sequence: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--also",
+            help="--target: more sequences to train on (repeatable).",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = None,
+    evidence_input: Annotated[
+        bool,
+        typer.Option(
+            help="--target: the alpha-net also sees the segmenter's doubt.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = True,
+    confidence_weight: Annotated[
+        bool,
+        typer.Option(
+            help="--target consistency: weight pixels by the clean confidence.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = False,
+    samples_per_frame: Annotated[
+        int,
+        typer.Option(help="--target: corrupted draws per frame.", rich_help_panel="Alpha targets"),
+    ] = 2,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
     show_version: VersionOption = False,
 ) -> None:
@@ -349,6 +405,19 @@ def train(
       map-train --out seg.pt --mode segmenter --corruption-probability 0.3
     """
 
+    if alpha_variant is None:
+        alpha_variant = "context" if target is not None else "cnn"
+    if target is not None:
+        if mode != "alpha_only":
+            _fail(
+                "map-train",
+                f"--target trains an alpha-net on a frozen segmenter: use --mode alpha_only, not {mode}",
+            )
+        _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
+                            checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
+                            corruption_probability, severities, samples_per_frame, epochs, batch_size,
+                            lr, seed, quiet)  # fmt: skip
+        return
     if mode == "temporal_ema":
         _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
                  corruption_probability, severities, seed, gru_clip_len, gru_smooth_weight)  # fmt: skip
@@ -386,6 +455,41 @@ def train(
     res = guarded("map-train", run)
     typer.echo(f"map-train: wrote {res.checkpoint} in {res.seconds:.0f} s; temperature {res.temperature:.4f}; "
                + ", ".join(f"val {k} {v:.4f}" for k, v in res.val.items()))  # fmt: skip
+
+
+def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, variant, evidence_input,
+                        confidence_weight, corruptions, probability, severities, samples_per_frame,
+                        epochs, batch_size, lr, seed, quiet) -> None:  # fmt: skip
+    """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
+
+    def run():
+        from evmap.perception.trust_train import AlphaTrainConfig, train_alpha
+
+        from .perception_loader import load_segmenter
+
+        seg, names, _, _, path = load_segmenter(segmenter, checkpoint)
+        cfg = AlphaTrainConfig(sequences=list(sequences), frames=frames, target=target, alpha_variant=variant,
+                               evidence_input=evidence_input, confidence_weight=confidence_weight,
+                               corruptions=[c for c in corruptions.split(",") if c],
+                               severities=[int(v) for v in severities.split(",")],
+                               corruption_probability=probability, samples_per_frame=samples_per_frame,
+                               epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)  # fmt: skip
+
+        def progress(what, i, n, record):
+            if quiet:
+                return
+            if what == "epoch":
+                typer.echo(f"epoch {i}/{n} loss={record['loss']:.4f}", err=True)
+            elif i == n or i % 20 == 0:
+                typer.echo(f"{what} {i}/{n}", err=True)
+
+        return train_alpha(cfg, seg, out, f"{segmenter}:{Path(path).name}", progress)
+
+    res = guarded("map-train", run)
+    val = res["figures"]["val"] or res["figures"]["train"]
+    figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
+    typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
+               f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
 
 
 def _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,
@@ -605,6 +709,82 @@ def eval_mapping(
         f"{n}: mIoU {v.get('voxel_miou', float('nan')):.3f}" for n, v in r["variants"].items()
     )
     typer.echo(f"map-eval: {rows}; wrote {out}/table.md")
+
+
+@eval_app.command("robustness")
+def eval_robustness(
+    sequence: Annotated[
+        str, typer.Argument(help="Any sequence the readers open (labels optional).")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/robustness"),
+    segmenter: Annotated[str, typer.Option(help="evmap | espnet.")] = "evmap",
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Segmenter weights (evmap default: shipped).")
+    ] = None,
+    alpha_checkpoint: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="alpha-nets to compare (repeatable; default: the one shipped for the segmenter)."
+        ),
+    ] = None,
+    frames: Annotated[
+        str | None, typer.Option(help="START:STOP frames (e.g. held-out 100:150).")
+    ] = None,
+    kinds: Annotated[
+        str | None, typer.Option(help="Comma-separated corruptions (default: all for the sensor).")
+    ] = None,
+    severities: Annotated[str, typer.Option(help="Comma-separated severities 1..5.")] = "3,4,5",
+    region: Annotated[str, typer.Option(help="patches | full | mixed (per burst).")] = "patches",
+    corrupted_fraction: Annotated[float, typer.Option(help="Share of frames inside bursts.")] = 0.3,
+    burst_len: Annotated[int, typer.Option(help="Consecutive corrupted frames per burst.")] = 10,
+    coverage: Annotated[float, typer.Option(help="Patch coverage of a corrupted frame.")] = 0.3,
+    voxel_size: Annotated[float, typer.Option(help="Voxel edge in metres.")] = 0.05,
+    discount: Annotated[
+        str, typer.Option(help="scale | shafer | linear (how alpha discounts).")
+    ] = "scale",
+    ema_decay: Annotated[float, typer.Option(help="Decay of the alpha+ema variant.")] = 0.6,
+    seed: Annotated[int, typer.Option(help="Seed of the burst schedule and corruptions.")] = 0,
+    seeds: SeedsOption = 1,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """Maps of a sequence corrupted in bursts against its clean map: none / global / oracle mask /
+    alpha-nets (+EMA); agreement, gap closed, voxel ECE, AUROC of 1 - alpha per pixel."""
+
+    def once(s, d):
+        from .eval_robustness import run as run_robustness
+
+        def progress(i, n):
+            if not quiet and (i == n or i % 10 == 0):
+                typer.echo(f"frame {i}/{n}", err=True)
+
+        return run_robustness(d, sequence, segmenter, str(checkpoint) if checkpoint else None,
+                              [str(p) for p in alpha_checkpoint] if alpha_checkpoint else None, frames,
+                              tuple(x for x in kinds.split(",") if x) if kinds else None,
+                              tuple(int(x) for x in severities.split(",")), region, corrupted_fraction,
+                              burst_len, coverage, voxel_size, discount, 0.5, ema_decay, s, progress)  # fmt: skip
+
+    def variants_of(r):
+        rows = {
+            n: {k: v for k, v in row.items() if isinstance(v, (int, float))}
+            for n, row in r["variants"].items()
+        }
+        for name, p in r["pixel"].items():
+            rows.setdefault(f"alpha:{name}", {}).update(
+                {k: v for k, v in p.items() if isinstance(v, float)}
+            )
+        return rows
+
+    r, _ = _with_seeds(out, seeds, seed, "none", once, variants_of, "agreement_corrupted")
+    if r is None:
+        return
+    v = r["variants"]
+    parts = [f"{n}: agreement {row.get('agreement_corrupted', float('nan')):.3f}"
+             + (f" (gap closed {row['gap_closed_corrupted']:.2f})" if n.startswith("alpha") and "gap_closed_corrupted" in row else "")
+             for n, row in v.items() if n != "reference"]  # fmt: skip
+    pix = "; ".join(f"{n}: AUROC corrupted {p.get('auroc_corrupted', float('nan')):.3f}, label changed "
+                    f"{p.get('auroc_label_changed', float('nan')):.3f}, clean alpha {p.get('mean_alpha_clean_frames', float('nan')):.3f}"
+                    for n, p in r["pixel"].items())  # fmt: skip
+    typer.echo(f"map-eval: {'; '.join(parts)}; {pix}; wrote {out}/table.md")
 
 
 # map-bench ---------------------------------------------------------------------------------------

@@ -16,6 +16,12 @@ import yaml
 #: The checkpoint shipped with evmap (trained by map-train on synthetic://room, see README).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "room_rgb_cnn.pt"
 DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.pt"
+#: The α-Nets shipped per segmenter (label-free, trained on real 7-Scenes frames; see README),
+#: used when no ``alpha_checkpoint`` is given (for evmap: only with the shipped checkpoint).
+DEFAULT_ALPHA: dict[str, Path] = {
+    "evmap": Path(__file__).resolve().parent / "data" / "alpha_evmap_room.pt",
+    "espnet": Path(__file__).resolve().parent / "data" / "alpha_espnet.pt",
+}
 
 
 class ConfigError(ValueError):
@@ -50,7 +56,8 @@ class PerceptionConfig:
     checkpoint: str | None = None
     """Segmenter (+ α-Net) checkpoint (None = the shipped one; required for espnet)."""
     alpha_checkpoint: str | None = None
-    """Take the α-Net from this evmap checkpoint (espnet default: the shipped one's)."""
+    """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
+    for an evmap checkpoint other than the shipped one: its own α-Net)."""
     discount: str = "scale"
     """none | global | mask | scale | shafer | linear."""
     temperature: float | None = None

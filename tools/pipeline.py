@@ -23,7 +23,6 @@ from evmap.mapping.io import MapFileError, atomic_write, save_npz
 
 from .config import (
     DEFAULT_ALPHA_GRU,
-    DEFAULT_CHECKPOINT,
     BuildConfig,
     dump_config,
     resolve_device,
@@ -115,7 +114,6 @@ class MapBuildPipeline:
         from evmap.datasets import CorruptedSequence, open_sequence
         from evmap.mapping.evaluation import VoxelGroundTruth
         from evmap.mapping.voxel_map import VoxelMap, class_palette
-        from evmap.perception.checkpoint import load_checkpoint
         from evmap.perception.observation import Perceiver
 
         d, p, m = self.cfg.data, self.cfg.perception, self.cfg.mapping
@@ -126,27 +124,17 @@ class MapBuildPipeline:
         self.sequence = seq
         indices = list(range(0, len(seq), d.stride))
         self.indices = indices[: d.max_frames] if d.max_frames else indices
-        ck_path = Path(p.checkpoint) if p.checkpoint else DEFAULT_CHECKPOINT
-        self.checkpoint_path = ck_path
-        self.range_width = 2048
-        if p.segmenter == "espnet":
-            from evmap.perception.espnet import load_espnet_segmenter
+        from .perception_loader import load_perception
 
-            segmenter, self.class_names = load_espnet_segmenter(ck_path)
-            alpha_net, fitted_t = (
-                load_checkpoint(p.alpha_checkpoint or DEFAULT_CHECKPOINT).alpha_net,
-                1.0,
-            )
-        else:
-            ck = load_checkpoint(ck_path)
-            segmenter, alpha_net, self.class_names, fitted_t = (
-                ck.segmenter,
-                ck.alpha_net,
-                ck.class_names,
-                ck.temperature,
-            )
-            if p.alpha_checkpoint:
-                alpha_net = load_checkpoint(p.alpha_checkpoint).alpha_net
+        loaded = load_perception(p.segmenter, p.checkpoint, p.alpha_checkpoint)
+        segmenter, alpha_net, self.class_names, fitted_t = (
+            loaded.segmenter,
+            loaded.alpha_net,
+            loaded.class_names,
+            loaded.temperature,
+        )
+        self.checkpoint_path, self.alpha_source = loaded.checkpoint, loaded.alpha_source
+        self.range_width = 2048
         temperature = fitted_t if p.temperature is None else p.temperature
         self.temperature = temperature
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
@@ -375,6 +363,7 @@ class MapBuildPipeline:
         out = {
             "sequence": self.cfg.data.sequence,
             "checkpoint": str(self.checkpoint_path),
+            "alpha_checkpoint": self.alpha_source,
             "temperature": self.temperature,
             "frames": st.frames,
             "skipped_frames": st.skipped_frames,

@@ -1,0 +1,308 @@
+"""Training an α-Net on a frozen segmenter, with or without labels (``map-train --mode alpha_only
+--target …``).
+
+Targets (what α is taught to be, per pixel of a training sample):
+
+- ``consistency`` — no labels needed: the sample is a freshly corrupted copy of a frame, and the
+  target is 1 where the segmenter's label on it equals its label on the clean frame, 0 where the
+  corruption changed it (optionally weighted by the clean prediction's confidence);
+- ``mask`` — no labels needed: 0 exactly where the corruption altered the image (the paper's
+  synthetic protocol, applied to real images);
+- ``correctness`` — needs labels: 1 where the segmenter is right on the sample (paper §3.4 L_reg).
+
+Every sample draws its own corruption (kind, severity, full frame or patches, coverage) or stays
+clean (``1 − corruption_probability`` of them), so α also learns to stay high on clean images.
+The segmenter runs once per sample while the samples are made (for a slow network such as
+ESPNet that is the cost of training); the α-Net then trains for ``epochs`` passes over random
+windows of them with a class-balanced binary cross-entropy. A held-out tail of the frames gives the figures stored with
+the checkpoint: AUROC of ``1 − α`` for corrupted pixels and for pixels whose label the corruption
+changed, and the mean α on clean frames.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .alpha_net import EvidenceAlphaNet, count_parameters, evidence_features, make_alpha_net
+from .checkpoint import save_alpha_checkpoint
+from .segmenter import make_input
+
+TARGETS = ("consistency", "mask", "correctness")
+IMAGE_CORRUPTIONS = ("gaussian_noise", "motion_blur", "fog", "dark", "overexposure")
+
+
+@dataclass
+class AlphaTrainConfig:
+    """Everything an α training run depends on (saved in the α checkpoint)."""
+
+    sequences: list[str]
+    """Sequences to train on (folders or ``synthetic://…``), labelled or not."""
+    frames: str | None = None
+    """``START:STOP`` frames of each sequence (None = all)."""
+    target: str = "consistency"
+    alpha_variant: str = "context"
+    evidence_input: bool = True
+    """Give the α-Net the segmenter's doubt (``1 − max p``, normalised entropy) as input."""
+    confidence_weight: bool = False
+    """consistency: weight each pixel by the clean prediction's max probability."""
+    corruptions: list[str] = field(default_factory=lambda: list(IMAGE_CORRUPTIONS))
+    severities: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
+    corruption_probability: float = 0.75
+    full_frame_probability: float = 0.25
+    coverage: tuple[float, float] = (0.15, 0.5)
+    samples_per_frame: int = 2
+    epochs: int = 30
+    batch_size: int = 8
+    crop: int | None = 192
+    """Train on random ``crop × crop`` windows of the samples (the net is fully convolutional)."""
+    lr: float = 3e-3
+    val_fraction: float = 0.1
+    seed: int = 0
+
+
+@dataclass
+class Sample:
+    """One training sample: the (corrupted) image, the segmenter's doubt on it and α's target."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    doubt: np.ndarray  # (2, H, W) float16
+    target: np.ndarray  # (H, W) float32 in {0, 1}
+    weight: np.ndarray  # (H, W) float32, 0 = ignore
+    noise: np.ndarray  # (H, W) bool
+    changed: np.ndarray  # (H, W) bool
+    corrupted: bool
+
+
+def _evidence(segmenter: nn.Module, rgb: np.ndarray) -> torch.Tensor:
+    x = make_input(torch.as_tensor(np.ascontiguousarray(rgb).copy())[None], None, "rgb")
+    with torch.inference_mode():
+        return segmenter(x).float()  # (1, K, H, W)
+
+
+def make_samples(
+    segmenter: nn.Module,
+    frames: list,
+    cfg: AlphaTrainConfig,
+    salt: int,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[Sample]:
+    """``samples_per_frame`` samples of every frame (each with its own corruption draw)."""
+    from evmap.datasets import corrupt
+
+    out: list[Sample] = []
+    total = len(frames) * cfg.samples_per_frame
+    for fi, frame in enumerate(frames):
+        if frame.rgb is None:
+            raise ValueError(f"frame {frame.index}: alpha training needs RGB images")
+        if cfg.target == "correctness" and frame.labels is None:
+            raise ValueError(f"frame {frame.index}: target 'correctness' needs labelled frames")
+        e_clean = _evidence(segmenter, frame.rgb)
+        clean_labels = e_clean.argmax(1)[0].numpy()
+        k = e_clean.shape[1]
+        clean_conf = ((e_clean.amax(1) + 1) / (e_clean.sum(1) + k))[0].numpy()
+        for s in range(cfg.samples_per_frame):
+            rng = np.random.default_rng([cfg.seed, salt, fi, s])
+            corrupted = rng.uniform() < cfg.corruption_probability
+            f = frame
+            if corrupted:
+                kind = cfg.corruptions[rng.integers(len(cfg.corruptions))]
+                severity = cfg.severities[rng.integers(len(cfg.severities))]
+                region = "full" if rng.uniform() < cfg.full_frame_probability else "patches"
+                f = corrupt(frame, kind, severity, region, float(rng.uniform(*cfg.coverage)), rng)
+            noise = f.noise_mask if corrupted else np.zeros(frame.rgb.shape[:2], bool)
+            e = _evidence(segmenter, f.rgb) if corrupted else e_clean
+            labels = e.argmax(1)[0].numpy()
+            changed = labels != clean_labels
+            weight = np.ones(noise.shape, np.float32)
+            if cfg.target == "mask":
+                target = ~noise
+            elif cfg.target == "consistency":
+                target = ~changed
+                if cfg.confidence_weight:
+                    weight = clean_conf.astype(np.float32)
+            else:
+                y = np.asarray(frame.labels)
+                valid = (y >= 0) & (y < k)
+                target = labels == y
+                weight = valid.astype(np.float32)
+            out.append(Sample(f.rgb, evidence_features(e)[0].numpy().astype(np.float16),
+                              target.astype(np.float32), weight, noise, changed, corrupted))  # fmt: skip
+            if progress is not None:
+                progress(len(out), total)
+    return out
+
+
+def _batch(
+    samples: list[Sample], crop: int | None = None, rng: np.random.Generator | None = None
+) -> tuple[torch.Tensor, ...]:
+    """Stacked tensors of samples, each cut to a random ``crop × crop`` window when given."""
+    cuts = []
+    for s in samples:
+        h, w = s.target.shape
+        if crop is None or (h <= crop and w <= crop):
+            cuts.append((slice(None), slice(None)))
+            continue
+        top, left = (
+            int(rng.integers(0, max(h - crop, 0) + 1)),
+            int(rng.integers(0, max(w - crop, 0) + 1)),
+        )
+        cuts.append((slice(top, top + crop), slice(left, left + crop)))
+    x = make_input(
+        torch.as_tensor(np.stack([s.rgb[c] for s, c in zip(samples, cuts)])), None, "rgb"
+    )
+    doubt = torch.as_tensor(
+        np.stack([s.doubt[(slice(None), *c)] for s, c in zip(samples, cuts)])
+    ).float()
+    target = torch.as_tensor(np.stack([s.target[c] for s, c in zip(samples, cuts)]))
+    weight = torch.as_tensor(np.stack([s.weight[c] for s, c in zip(samples, cuts)]))
+    return x, doubt, target, weight
+
+
+def _alpha(net: nn.Module, x: torch.Tensor, doubt: torch.Tensor) -> torch.Tensor:
+    if isinstance(net, EvidenceAlphaNet):
+        return net.inner(torch.cat([x, doubt], 1))
+    return net(x)
+
+
+def alpha_figures(net: nn.Module, samples: list[Sample], max_pixels: int = 400_000) -> dict:
+    """AUROC of ``1 − α`` for corrupted pixels and for changed labels (over the pixels of the
+    corrupted samples), mean α on clean samples and on corrupted pixels, and the α BCE."""
+    from evmap.mapping.metrics import auroc
+
+    rng = np.random.default_rng(0)
+    scores, noise, changed, clean_alpha, bce = [], [], [], [], []
+    with torch.inference_mode():
+        for s in samples:
+            x, doubt, target, weight = _batch([s])
+            a = _alpha(net, x, doubt)[0]
+            bce.append(float(F.binary_cross_entropy(a.clamp(1e-6, 1 - 1e-6), target[0])))
+            a = a.numpy().reshape(-1)
+            if not s.corrupted:
+                clean_alpha.append(float(a.mean()))
+                continue
+            pick = rng.choice(
+                a.size, min(a.size, max_pixels // max(len(samples), 1)), replace=False
+            )
+            scores.append(1 - a[pick])
+            noise.append(s.noise.reshape(-1)[pick])
+            changed.append(s.changed.reshape(-1)[pick])
+    out = {"bce": float(np.mean(bce)) if bce else float("nan"),
+           "mean_alpha_clean_frames": float(np.mean(clean_alpha)) if clean_alpha else float("nan")}  # fmt: skip
+    if scores:
+        sc, nz, ch = np.concatenate(scores), np.concatenate(noise), np.concatenate(changed)
+        out.update(
+            auroc_corrupted=auroc(sc, nz),
+            auroc_label_changed=auroc(sc, ch),
+            mean_alpha_corrupted_pixels=float(1 - sc[nz].mean()) if nz.any() else float("nan"),
+        )
+    return out
+
+
+def split_frames(cfg: AlphaTrainConfig) -> tuple[list, list]:
+    """Training and held-out frames: ``cfg.frames`` of each sequence, the last ``val_fraction``
+    of each held out."""
+    from evmap.datasets import FrameRange, open_sequence, parse_frame_range
+
+    train_frames, val_frames = [], []
+    start, stop = parse_frame_range(cfg.frames)
+    for path in cfg.sequences:
+        seq = open_sequence(path)
+        if cfg.frames:
+            seq = FrameRange(seq, start, stop)
+        frames = [seq[i] for i in range(len(seq))]
+        n_val = max(1, int(round(cfg.val_fraction * len(frames)))) if len(frames) > 1 else 0
+        train_frames += frames[: len(frames) - n_val]
+        val_frames += frames[len(frames) - n_val :]
+    return train_frames, val_frames
+
+
+def train_alpha(
+    cfg: AlphaTrainConfig,
+    segmenter: nn.Module,
+    out_path: str | Path,
+    segmenter_id: str,
+    progress: Callable[[str, int, int, dict], None] | None = None,
+    frames: tuple[list, list] | None = None,
+) -> dict:
+    """Train an α-Net for the frozen ``segmenter`` as ``cfg`` says and save it to ``out_path``.
+
+    ``frames`` = (training frames, held-out frames) replaces ``cfg.sequences`` when given.
+    Returns the held-out figures (see :func:`alpha_figures`), the history and the run time.
+    """
+    if cfg.target not in TARGETS:
+        raise ValueError(f"unknown alpha target {cfg.target!r}, expected one of {TARGETS}")
+    if frames is None and not cfg.sequences:
+        raise ValueError("alpha training needs at least one sequence")
+    t0 = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    segmenter = segmenter.eval()
+    train_frames, val_frames = frames if frames is not None else split_frames(cfg)
+    report = (lambda what: lambda i, n: progress(what, i, n, {})) if progress else (lambda w: None)  # noqa: E731
+    samples = make_samples(segmenter, train_frames, cfg, 0, report("samples"))
+    val = (
+        make_samples(segmenter, val_frames, cfg, 1, report("validation samples"))
+        if val_frames
+        else []
+    )
+
+    net = (
+        EvidenceAlphaNet(cfg.alpha_variant, 3)
+        if cfg.evidence_input
+        else make_alpha_net(cfg.alpha_variant, 3)
+    )
+    # class balance over the whole training set: both targets weigh half
+    w_sum = sum(float((s.weight * s.target).sum()) for s in samples)
+    w_all = sum(float(s.weight.sum()) for s in samples)
+    pos = w_sum / max(w_all, 1e-9)
+    w_pos, w_neg = 0.5 / max(pos, 1e-3), 0.5 / max(1 - pos, 1e-3)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
+    rng = np.random.default_rng(cfg.seed)
+    history = []
+    for epoch in range(cfg.epochs):
+        net.train()
+        order = rng.permutation(len(samples))
+        total, count = 0.0, 0
+        for b in range(0, len(order), cfg.batch_size):
+            x, doubt, target, weight = _batch(
+                [samples[int(i)] for i in order[b : b + cfg.batch_size]]
+            )
+            a = _alpha(net, x, doubt).clamp(1e-6, 1 - 1e-6)
+            w = weight * torch.where(target > 0.5, w_pos, w_neg)
+            loss = (
+                F.binary_cross_entropy(a, target, reduction="none") * w
+            ).sum() / w.sum().clamp_min(1e-9)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total, count = total + float(loss.detach()) * len(x), count + len(x)
+        sched.step()
+        record = {"epoch": epoch + 1, "loss": total / max(count, 1)}
+        history.append(record)
+        if progress is not None:
+            progress("epoch", epoch + 1, cfg.epochs, record)
+    net.eval()
+    figures = {"train": alpha_figures(net, samples), "val": alpha_figures(net, val) if val else {}}
+    seconds = time.perf_counter() - t0
+    extra = {
+        "segmenter": segmenter_id,
+        "train_config": asdict(cfg),
+        "figures": figures,
+        "history": history,
+        "train_frames": len(train_frames),
+        "val_frames": len(val_frames),
+        "samples": len(samples),
+        "seconds": seconds,
+        "parameters": count_parameters(net),
+    }
+    save_alpha_checkpoint(out_path, net, cfg.alpha_variant, 3, extra)
+    return {"figures": figures, "history": history, "seconds": seconds, "path": str(out_path),
+            "parameters": count_parameters(net)}  # fmt: skip

@@ -1,0 +1,134 @@
+"""Label-free α training: a consistency-trained α drops only where the segmenter's output flips;
+α checkpoints round-trip; the Perceiver feeds evidence to α-Nets that use it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from evmap.datasets import Frame
+from evmap.mapping import ds
+from evmap.perception.alpha_net import (
+    ContextAlphaNet,
+    EvidenceAlphaNet,
+    evidence_features,
+    predict_alpha,
+)
+from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
+from evmap.perception.observation import Perceiver
+from evmap.perception.trust_train import AlphaTrainConfig, alpha_figures, make_samples, train_alpha
+from torch import nn
+
+
+class DarkFlipSegmenter(nn.Module):
+    """Two classes: 'bright' where the grey level is above 0.15, 'dark' below. On images whose grey
+    level lies in [0.45, 0.95] only the ``dark`` corruption flips its labels (over-exposure keeps
+    them: it only brightens)."""
+
+    input_kind = "rgb"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        g = x.mean(1)
+        bright = (g > 0.15).float()
+        return torch.stack([8 * bright, 8 * (1 - bright)], 1)
+
+
+def _frames(n: int, seed: int) -> list[Frame]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        base = rng.uniform(0.45, 0.95, (6, 8, 1))
+        img = np.kron(base, np.ones((8, 8, 1))) + rng.normal(0, 0.02, (48, 64, 1))
+        rgb = np.clip(np.repeat(img, 3, -1) * 255, 0, 255).astype(np.uint8)
+        out.append(Frame(index=i, timestamp_s=float(i), rgb=rgb))
+    return out
+
+
+def test_consistency_alpha_drops_only_under_the_flipping_corruption(tmp_path):
+    cfg = AlphaTrainConfig(sequences=[], target="consistency", alpha_variant="context",
+                           evidence_input=False, corruptions=["dark", "overexposure"], severities=[4, 5],
+                           corruption_probability=1.0, full_frame_probability=0.0, coverage=(0.3, 0.4),
+                           samples_per_frame=2, epochs=25, batch_size=8, crop=None, lr=1e-2, seed=0)  # fmt: skip
+    seg = DarkFlipSegmenter()
+    res = train_alpha(cfg, seg, tmp_path / "a.pt", "toy", frames=(_frames(24, 0), _frames(6, 1)))
+    net, meta = load_alpha_net(tmp_path / "a.pt")
+    assert meta["segmenter"] == "toy" and meta["train_config"]["target"] == "consistency"
+    # fresh held-out draws of each corruption alone
+    figures = {}
+    for kind in ("dark", "overexposure"):
+        one = AlphaTrainConfig(**{**cfg.__dict__, "corruptions": [kind], "seed": 5})
+        samples = make_samples(seg, _frames(6, 2), one, salt=9)
+        alpha_in = [float(net(torch.as_tensor(s.rgb).permute(2, 0, 1)[None].float() / 255)[0][torch.as_tensor(s.noise)].mean())
+                    for s in samples]  # fmt: skip
+        figures[kind] = (np.mean(alpha_in), np.mean([s.changed[s.noise].mean() for s in samples]))
+    # the toy segmenter flips every dark pixel and no over-exposed one ...
+    assert figures["dark"][1] > 0.95 and figures["overexposure"][1] == 0.0
+    # ... and α learned exactly that: low in dark patches, high in over-exposed ones
+    assert figures["dark"][0] < 0.2
+    assert figures["overexposure"][0] > 0.8
+    assert res["figures"]["val"]["auroc_label_changed"] > 0.95
+
+
+def test_mask_target_is_the_corruption_mask():
+    cfg = AlphaTrainConfig(sequences=[], target="mask", corruptions=["gaussian_noise"], severities=[3],
+                           corruption_probability=1.0, full_frame_probability=0.0, samples_per_frame=1)  # fmt: skip
+    for s in make_samples(DarkFlipSegmenter(), _frames(3, 0), cfg, salt=0):
+        assert s.corrupted and s.noise.any()
+        assert np.array_equal(s.target, (~s.noise).astype(np.float32))
+
+
+def test_correctness_needs_labels():
+    cfg = AlphaTrainConfig(sequences=[], target="correctness")
+    with pytest.raises(ValueError, match="labelled"):
+        make_samples(DarkFlipSegmenter(), _frames(1, 0), cfg, salt=0)
+
+
+def test_evidence_features_known_values():
+    # classes × pixels: pixel 0 has evidence (0, 8), p = (1/10, 9/10); pixel 1 has (0, 0), p = (1/2, 1/2)
+    e = torch.tensor([[0.0, 0.0], [8.0, 0.0]]).reshape(1, 2, 1, 2)
+    f = evidence_features(e)
+    p0 = np.array([0.1, 0.9])
+    h0 = -(p0 * np.log(p0)).sum() / np.log(2)
+    assert torch.allclose(f[0, :, 0, 0], torch.tensor([0.1, h0], dtype=torch.float32), atol=1e-6)
+    assert torch.allclose(f[0, :, 0, 1], torch.tensor([0.5, 1.0]), atol=1e-6)
+
+
+def test_alpha_checkpoint_round_trip_and_perceiver(tmp_path):
+    torch.manual_seed(0)
+    net = EvidenceAlphaNet("context").eval()
+    save_alpha_checkpoint(tmp_path / "e.pt", net, "context", 3, {"segmenter": "toy"})
+    again, meta = load_alpha_net(tmp_path / "e.pt")
+    x = torch.rand(1, 3, 24, 32)
+    e = torch.rand(1, 2, 24, 32) * 5
+    with torch.inference_mode():
+        assert torch.equal(net(x, e), again(x, e))
+        # the Perceiver passes the segmenter's evidence to it: same α as calling it directly
+        perc = Perceiver(DarkFlipSegmenter(), again, "scale")
+        frame = Frame(
+            index=0, timestamp_s=0.0, rgb=(x[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+        )
+        obs = perc.perceive(frame)
+        xin = torch.as_tensor(frame.rgb).permute(2, 0, 1)[None].float() / 255
+        expected = predict_alpha(again, xin, DarkFlipSegmenter()(xin))[0].numpy()
+    np.testing.assert_allclose(obs.alpha, expected, atol=1e-6)
+    # and discounts by it (scale: ê = α·e)
+    np.testing.assert_allclose(
+        obs.bpa, ds.evidence_to_bpa(obs.evidence * obs.alpha[..., None]), atol=1e-6
+    )
+    plain = ContextAlphaNet()
+    save_alpha_checkpoint(tmp_path / "p.pt", plain, "context")
+    assert not getattr(load_alpha_net(tmp_path / "p.pt")[0], "uses_evidence", False)
+
+
+def test_alpha_figures_perfect_detector():
+    cfg = AlphaTrainConfig(sequences=[], target="mask", corruptions=["dark"], severities=[5],
+                           corruption_probability=1.0, full_frame_probability=0.0, samples_per_frame=1)  # fmt: skip
+    samples = make_samples(DarkFlipSegmenter(), _frames(2, 0), cfg, salt=0)
+
+    class Oracle(nn.Module):  # α = 0 on dark pixels, 1 elsewhere: a perfect detector here
+        def forward(self, x):
+            return (x.mean(1) > 0.15).float()
+
+    fig = alpha_figures(Oracle(), samples)
+    assert fig["auroc_corrupted"] == 1.0 and fig["auroc_label_changed"] == 1.0
+    assert fig["mean_alpha_corrupted_pixels"] == 0.0

@@ -1,0 +1,56 @@
+"""map-eval robustness: gap closed is 0 for none and 1 for the oracle by construction; without
+corruption every variant's map is the reference's; the outputs are written."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from evmap.tools.eval_robustness import gap_closed, run
+
+ROOM = "synthetic://room?n_frames=14&width=64&height=48&seed=3"
+
+
+def test_gap_closed_formula():
+    assert gap_closed(0.9, 0.8, 1.0) == pytest.approx(0.5)
+    assert gap_closed(0.8, 0.8, 1.0) == 0.0 and gap_closed(1.0, 0.8, 1.0) == 1.0
+    assert np.isnan(gap_closed(0.9, 0.8, 0.8))
+
+
+@pytest.fixture(scope="module")
+def burst_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rob")
+    return out, run(out, ROOM, kinds=("gaussian_noise", "dark"), severities=(5,), corrupted_fraction=0.5,
+                    burst_len=4, coverage=0.4, seed=1)  # fmt: skip
+
+
+def test_burst_run(burst_run):
+    out, r = burst_run
+    v = r["variants"]
+    assert r["schedule"]["corrupted_frames"] == 7
+    assert v["none"]["gap_closed_corrupted"] == 0.0 and v["oracle"]["gap_closed_corrupted"] == 1.0
+    assert v["none"]["gap_closed_miou"] == 0.0 and v["oracle"]["gap_closed_miou"] == 1.0
+    # every variant is scored on the same voxels
+    assert len({row["common_voxels"] for name, row in v.items() if name != "reference"}) == 1
+    net = next(iter(r["pixel"]))
+    p = r["pixel"][net]
+    assert 0.0 <= p["auroc_corrupted"] <= 1.0 and 0.0 < p["mean_alpha_clean_frames"] <= 1.0
+    assert set(json.loads((out / "results.json").read_text())["variants"]) == set(v)
+    table = (out / "table.md").read_text()
+    assert (
+        "| oracle |" in table and f"| alpha:{net} |" in table and f"| clean+alpha:{net} |" in table
+    )
+    assert (out / "by_kind.png").is_file() and (out / "worst_frames.png").is_file()
+
+
+def test_no_corruption_every_map_is_the_reference(tmp_path):
+    r = run(tmp_path, ROOM, kinds=("dark",), corrupted_fraction=0.0, seed=0)
+    v = r["variants"]
+    assert r["schedule"]["corrupted_frames"] == 0
+    for name in ("none", "oracle"):
+        assert v[name]["agreement_all"] == 1.0
+        assert v[name]["voxel_ece_vs_reference"] == pytest.approx(
+            v["none"]["voxel_ece_vs_reference"]
+        )
+    assert v["none"]["voxel_miou"] == v["reference"]["voxel_miou"]

@@ -1,0 +1,441 @@
+"""``map-eval robustness SEQUENCE``: does trust change the map where the sensor fails?
+
+One pass over the frames builds, side by side and from the same segmenter outputs:
+
+- the **reference**: the map of the *clean* sequence, undiscounted (so unlabelled recordings work);
+- the variants on the sequence corrupted in **bursts** (``BurstCorruptedSequence``): ``none``
+  (V1), ``global`` (V2, one α for every pixel), ``oracle`` (V3 with the exact corruption mask:
+  α = 0 on corrupted pixels, 1 elsewhere — the map that never fuses them), one ``alpha:NAME``
+  per α-Net and ``alpha:NAME+ema`` (the first α-Net, temporally filtered);
+- ``clean+alpha:NAME``: the α-Net applied to the clean sequence (selectivity: it should agree with
+  the reference on nearly every voxel).
+
+Per variant: agreement of voxel labels with the reference over all common voxels and over the
+voxels seen mostly in corrupted pixels (split by the corruption event that saw them most), voxel
+ECE against the reference labels, ignorance and conflict on agreeing vs disagreeing voxels, and
+**gap closed** = (variant − none) / (oracle − none). With labels (and the segmenter's classes):
+voxel mIoU / ECE against them and the gap closed in mIoU. Per α-Net and per pixel of the
+corrupted frames: AUROC of ``1 − α`` for corrupted pixels and for pixels whose label the
+corruption changed, split by kind and severity; mean α on clean frames and on corrupted pixels.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+CAMERA_KINDS = ("gaussian_noise", "motion_blur", "fog", "dark", "overexposure", "depth_holes",
+                "depth_noise")  # fmt: skip
+LIDAR_KINDS = ("beam_dropout", "lidar_noise")
+PIXELS_PER_FRAME = 20_000
+MAP_KEYS = ("agreement_all", "agreement_corrupted", "gap_closed_corrupted", "gap_closed_all",
+            "voxel_ece_vs_reference", "voxel_miou", "gap_closed_miou", "voxel_ece",
+            "mean_uncertainty_agree", "mean_uncertainty_disagree", "mean_conflict_agree",
+            "mean_conflict_disagree", "mean_alpha")  # fmt: skip
+
+
+@dataclass
+class _Pixels:
+    """Sampled pixels of corrupted frames for one α-Net."""
+
+    score: list = field(default_factory=list)  # 1 − α
+    noise: list = field(default_factory=list)
+    changed: list = field(default_factory=list)
+    event: list = field(default_factory=list)
+    clean_sum: float = 0.0
+    clean_n: int = 0
+
+
+def gap_closed(variant: float, none: float, oracle: float) -> float:
+    """``(variant − none) / (oracle − none)``: 0 for ``none``, 1 for ``oracle`` (NaN without a gap)."""
+    gap = oracle - none
+    if not np.isfinite(gap) or abs(gap) < 1e-12:
+        return float("nan")
+    return float((variant - none) / gap)
+
+
+def compare_maps(view, ref, attribution, n_events: int) -> dict:
+    """Agreement of ``view`` with the reference view ``ref`` on their common voxels that have at
+    least one clean view in the corrupted run.
+
+    ``attribution`` is a ``vote`` map whose class 0 counts clean observations and class ``1 + e``
+    the observations in corrupted pixels of event ``e``.
+    """
+    from evmap.mapping import metrics
+
+    common, iv, ir = np.intersect1d(view.keys, ref.keys, assume_unique=True, return_indices=True)
+    found, att = attribution.query_keys(common)
+    share, clean_views = np.ones(len(common)), np.zeros(len(common))
+    event = np.full(len(common), -1)
+    share[found] = 1 - att.probs[:, 0]
+    clean_views[found] = att.probs[:, 0] * att.n_obs
+    event[found] = att.probs[:, 1:].argmax(1) if n_events else -1
+    # Scored: voxels with at least one clean view in the corrupted run, the same set for every
+    # variant (a voxel seen only in corrupted pixels is vacuous in the oracle map: no label to score)
+    keep = clean_views > 0.5
+    n_unscored = int((~keep).sum())
+    common, iv, ir, share, event = common[keep], iv[keep], ir[keep], share[keep], event[keep]
+    agree = view.labels[iv] == ref.labels[ir]
+    mostly = share > 0.5
+    out = {
+        "common_voxels": int(len(common)),
+        "voxels_without_clean_view": n_unscored,
+        "corrupted_voxels": int(mostly.sum()),
+        "agreement_all": float(agree.mean()) if len(agree) else float("nan"),
+        "agreement_corrupted": float(agree[mostly].mean()) if mostly.any() else float("nan"),
+        "voxel_ece_vs_reference": metrics.expected_calibration_error(view.probs[iv], ref.labels[ir])
+        if len(common)
+        else float("nan"),
+    }
+    for name, values in (("uncertainty", view.uncertainty[iv]), ("conflict", view.conflict[iv])):
+        for tag, sel in (("agree", agree), ("disagree", ~agree)):
+            v = values[sel]
+            ok = v[np.isfinite(v)]
+            out[f"mean_{name}_{tag}"] = float(ok.mean()) if ok.size else float("nan")
+    out["agreement_by_event"] = {
+        int(e): float(agree[mostly & (event == e)].mean())
+        for e in range(n_events)
+        if (mostly & (event == e)).any()
+    }
+    return out
+
+
+def run(
+    out_dir: str | Path,
+    sequence: str,
+    segmenter: str = "evmap",
+    checkpoint: str | None = None,
+    alpha_checkpoints: list[str] | None = None,
+    frames: str | None = None,
+    kinds: tuple[str, ...] | None = None,
+    severities: tuple[int, ...] = (3, 4, 5),
+    region: str = "patches",
+    corrupted_fraction: float = 0.3,
+    burst_len: int = 10,
+    coverage: float = 0.3,
+    voxel_size_m: float = 0.05,
+    discount: str = "scale",
+    global_alpha: float = 0.5,
+    ema_decay: float = 0.6,
+    seed: int = 0,
+    progress=None,
+) -> dict:
+    """Run the benchmark; write ``results.json``, ``table.md``, ``by_kind.png`` and ``worst_frames.png``."""
+    import torch
+    from evmap.datasets import BurstCorruptedSequence, FrameRange, open_sequence, parse_frame_range
+    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.mapping.backproject import backproject_depth, transform_points
+    from evmap.mapping.evaluation import VoxelGroundTruth, evaluate_map
+    from evmap.mapping.voxel_map import VoxelMap
+    from evmap.perception.alpha_net import predict_alpha
+    from evmap.perception.checkpoint import load_alpha_net
+    from evmap.perception.observation import Perceiver
+    from evmap.perception.temporal import AlphaEMA
+
+    from .perception_loader import load_perception
+    from .pipeline import _finite
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    loaded = load_perception(segmenter, checkpoint, (alpha_checkpoints or [None])[0])
+    nets: dict[str, torch.nn.Module] = {}
+    if loaded.alpha_net is not None:
+        nets[Path(loaded.alpha_source).stem] = loaded.alpha_net
+    for path in (alpha_checkpoints or [])[1:]:
+        nets[Path(path).stem] = load_alpha_net(path)[0]
+    base = open_sequence(sequence)
+    if frames:
+        base = FrameRange(base, *parse_frame_range(frames))
+    first = base[0]
+    lidar = first.points is not None and first.depth_m is None
+    kinds = tuple(kinds) if kinds else (LIDAR_KINDS if lidar else CAMERA_KINDS)
+    bursts = BurstCorruptedSequence(base, kinds, severities, corrupted_fraction, burst_len, region,
+                                    coverage, seed)  # fmt: skip
+    events = sorted({e[:2] for e in bursts.schedule if e is not None})
+    event_id = {e: j for j, e in enumerate(events)}
+    k = len(loaded.class_names)
+
+    seg = Perceiver(loaded.segmenter, None, "none")
+    rules = {"none": Perceiver(None, None, "none"),
+             "global": Perceiver(None, None, "global", global_alpha=global_alpha),
+             "oracle": Perceiver(None, None, "mask", alpha_noisy=0.0, alpha_clean=1.0)}  # fmt: skip
+    learned = {name: Perceiver(None, net, discount) for name, net in nets.items()}
+    ema_name = f"alpha:{next(iter(nets))}+ema" if nets and not lidar else None
+    ema = AlphaEMA(ema_decay) if ema_name else None
+
+    def new_map():
+        return VoxelMap(
+            voxel_size_m, k, "dempster", "frame_mean", loaded.class_names, track_alpha=True
+        )
+
+    reference = new_map()
+    maps = {name: new_map() for name in (*rules, *(f"alpha:{n}" for n in nets))}
+    if ema_name:
+        maps[ema_name] = new_map()
+    clean_maps = {f"clean+alpha:{n}": new_map() for n in nets}
+    attribution = VoxelMap(voxel_size_m, len(events) + 1, "vote", "per_point")
+    labelled = first.labels is not None and tuple(base.class_names or ()) == loaded.class_names
+    gt = VoxelGroundTruth(voxel_size_m, k) if labelled else None
+    pixels = {n: _Pixels() for n in nets}
+    rng = np.random.default_rng(seed)
+    strips: list[tuple[float, int, dict]] = []
+
+    def project(frame):
+        if frame.depth_m is not None:
+            return None, backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
+                                           1, 0.1, 8.0)  # fmt: skip
+        proj = spherical_projection(frame.points, width=2048)
+        return proj, transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
+
+    def perceive(frame, proj):
+        """Evidence (grid, K) and every α-Net's α (grid) for one frame."""
+        x = seg._input(frame, proj)
+        e = loaded.segmenter(x)  # (1, K, H, W)
+        alphas = {n: predict_alpha(net, x, e)[0] for n, net in nets.items()}
+        e = e[0].movedim(0, -1)
+        if proj is not None:
+            rows, cols = torch.as_tensor(proj.rows), torch.as_tensor(proj.cols)
+            e = e[rows, cols]
+            alphas = {n: a[rows, cols] for n, a in alphas.items()}
+        return e.float(), {n: a.float().numpy() for n, a in alphas.items()}
+
+    with torch.inference_mode():
+        for i in range(len(base)):
+            clean, frame = base[i], bursts[i]
+            event = bursts.schedule[i]
+            proj_c, bp_c = project(clean)
+            e_c, a_c = perceive(clean, proj_c)
+            if event is None:
+                proj, bp, e_x, a_x = proj_c, bp_c, e_c, a_c
+            else:
+                proj, bp = project(frame)
+                e_x, a_x = perceive(frame, proj)
+            mask = (
+                frame.noise_mask if frame.noise_mask is not None else np.zeros(e_x.shape[:-1], bool)
+            )
+
+            def fuse(m, obs, points=bp, which=bp):
+                m.integrate(points.points_world, obs.bpa.reshape(-1, k + 1)[which.pixel_index],
+                            obs.alpha.reshape(-1)[which.pixel_index])  # fmt: skip
+
+            ref_obs = rules["none"].observe(e_c, None, None)
+            fuse(reference, ref_obs, bp_c, bp_c)
+            if gt is not None:
+                y = clean.labels.reshape(-1) if clean.depth_m is not None else clean.labels
+                gt.add(bp_c.points_world, y[bp_c.pixel_index])
+            for name, rule in rules.items():
+                fuse(maps[name], rule.observe(e_x, mask, None))
+            for name, perc in learned.items():
+                fuse(maps[f"alpha:{name}"], perc.observe(e_x, mask, a_x[name]))
+                fuse(
+                    clean_maps[f"clean+alpha:{name}"],
+                    perc.observe(e_c, None, a_c[name]),
+                    bp_c,
+                    bp_c,
+                )
+            if ema_name:
+                first_net = next(iter(nets))
+                fused = ema.update(a_x[first_net], frame.depth_m, frame.K, frame.world_from_sensor)
+                fuse(maps[ema_name], learned[first_net].observe(e_x, mask, fused))
+            # which observations were corrupted, and by which event
+            flat_mask = mask.reshape(-1)[bp.pixel_index]
+            onehot = np.zeros((len(flat_mask), len(events) + 2), np.float32)
+            onehot[:, 0] = ~flat_mask
+            if event is not None:
+                onehot[flat_mask, 1 + event_id[event[:2]]] = 1
+            attribution.integrate(bp.points_world, onehot)
+            # pixel statistics
+            labels_c, labels_x = ref_obs.labels, e_x.argmax(-1).numpy()
+            same_grid = labels_c.shape == labels_x.shape
+            for name, px in pixels.items():
+                a = a_x[name]
+                if event is None:
+                    px.clean_sum += float(a.sum())
+                    px.clean_n += int(a.size)
+                    continue
+                pick = rng.choice(a.size, min(a.size, PIXELS_PER_FRAME), replace=False)
+                px.score.append(1 - a.reshape(-1)[pick])
+                px.noise.append(mask.reshape(-1)[pick])
+                px.changed.append(
+                    (labels_c != labels_x).reshape(-1)[pick]
+                    if same_grid
+                    else np.zeros(len(pick), bool)
+                )
+                px.event.append(np.full(len(pick), event_id[event[:2]]))
+            if event is not None and same_grid and clean.rgb is not None and nets:
+                changed = float((labels_c != labels_x).mean())
+                strips.append((changed, i, {"rgb": frame.rgb, "alpha": a_x[next(iter(nets))],
+                                            "clean": labels_c, "corrupted": labels_x,
+                                            "event": f"{event[0]}:{event[1]}:{event[2]}"}))  # fmt: skip
+                strips = sorted(strips, key=lambda s: -s[0])[:4]
+            if progress is not None:
+                progress(i + 1, len(base))
+
+    ref_view = reference.decode()
+    variants: dict[str, dict] = {}
+    for name, m in {**maps, **clean_maps}.items():
+        view = m.decode()
+        row = compare_maps(view, ref_view, attribution, len(events))
+        row["voxels"] = len(view)
+        row["mean_alpha"] = (
+            float(np.nanmean(view.mean_alpha)) if view.mean_alpha is not None else float("nan")
+        )
+        if gt is not None:
+            mm = evaluate_map(view, gt)
+            row.update(
+                voxel_miou=mm.get("voxel_miou", float("nan")),
+                voxel_ece=mm.get("voxel_ece", float("nan")),
+            )
+        variants[name] = row
+    if gt is not None:
+        mm = evaluate_map(ref_view, gt)
+        variants["reference"] = {"voxels": len(ref_view), "voxel_miou": mm.get("voxel_miou"),
+                                 "voxel_ece": mm.get("voxel_ece")}  # fmt: skip
+    none, oracle = variants["none"], variants["oracle"]
+    for name, row in variants.items():
+        if name.startswith("clean+") or name == "reference":
+            continue
+        for key, metric in (("gap_closed_corrupted", "agreement_corrupted"), ("gap_closed_all", "agreement_all"),
+                            ("gap_closed_miou", "voxel_miou")):  # fmt: skip
+            if metric in row and row[metric] is not None:
+                row[key] = gap_closed(row[metric], none[metric], oracle[metric])
+        if "agreement_by_event" in row:
+            row["gap_closed_by_event"] = {
+                e: gap_closed(
+                    v,
+                    none["agreement_by_event"].get(e, np.nan),
+                    oracle["agreement_by_event"].get(e, np.nan),
+                )
+                for e, v in row["agreement_by_event"].items()
+            }
+    pixel = {name: _pixel_figures(px, events) for name, px in pixels.items()}
+    result = {
+        "sequence": sequence,
+        "frames": frames,
+        "segmenter": segmenter,
+        "checkpoint": str(loaded.checkpoint),
+        "alpha_nets": {n: s for n, s in zip(nets, [loaded.alpha_source, *(alpha_checkpoints or [])[1:]])},
+        "discount": discount,
+        "schedule": {"kinds": list(kinds), "severities": list(severities), "region": region,
+                     "corrupted_fraction": corrupted_fraction, "burst_len": burst_len, "coverage": coverage,
+                     "seed": seed, "corrupted_frames": int(bursts.corrupted.sum()), "frames": len(base),
+                     "events": [f"{k_}:{s_}" for k_, s_ in events],
+                     "per_frame": [None if e is None else ":".join(map(str, e)) for e in bursts.schedule]},
+        "variants": variants,
+        "pixel": pixel,
+    }  # fmt: skip
+    (out / "results.json").write_text(json.dumps(_finite(result), indent=2))
+    (out / "table.md").write_text(table(result))
+    _plots(out, result, strips, loaded.class_names)
+    return result
+
+
+def _pixel_figures(px: _Pixels, events: list) -> dict:
+    from evmap.mapping.metrics import auroc
+
+    out = {"mean_alpha_clean_frames": px.clean_sum / px.clean_n if px.clean_n else float("nan")}
+    if not px.score:
+        return out
+    s, nz, ch, ev = (np.concatenate(v) for v in (px.score, px.noise, px.changed, px.event))
+    out.update(auroc_corrupted=auroc(s, nz), auroc_label_changed=auroc(s, ch),
+               mean_alpha_corrupted_pixels=float(1 - s[nz].mean()) if nz.any() else float("nan"),
+               mean_alpha_clean_pixels_of_corrupted_frames=float(1 - s[~nz].mean()) if (~nz).any() else float("nan"),
+               label_changed_fraction_corrupted=float(ch[nz].mean()) if nz.any() else float("nan"))  # fmt: skip
+    by = {}
+    for e, (kind, sev) in enumerate(events):
+        sel = ev == e
+        by[f"{kind}:{sev}"] = {"auroc_corrupted": auroc(s[sel], nz[sel]),
+                               "auroc_label_changed": auroc(s[sel], ch[sel]),
+                               "mean_alpha_corrupted_pixels": float(1 - s[sel & nz].mean()) if (sel & nz).any() else float("nan")}  # fmt: skip
+    out["by_event"] = by
+    return out
+
+
+def _f(v) -> str:
+    return f"{v:.3f}" if isinstance(v, (int, float)) and v == v and v is not None else "n/a"
+
+
+def table(result: dict) -> str:
+    """Markdown: map variants, then pixel figures per α-Net, then per corruption event."""
+    sched = result["schedule"]
+    lines = [f"# map-eval robustness: {result['sequence']} {result['frames'] or ''}", "",
+             f"segmenter {result['segmenter']} ({Path(result['checkpoint']).name}), discount {result['discount']}; "
+             f"{sched['corrupted_frames']}/{sched['frames']} frames corrupted in bursts of {sched['burst_len']} "
+             f"({sched['region']}, severities {sched['severities']}), events: {', '.join(sched['events'])}", ""]  # fmt: skip
+    keys = [k for k in MAP_KEYS if any(k in r for r in result["variants"].values())]
+    lines += ["| variant | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    for name, r in result["variants"].items():
+        lines.append(f"| {name} | " + " | ".join(_f(r.get(k)) for k in keys) + " |")
+    pkeys = ["auroc_corrupted", "auroc_label_changed", "mean_alpha_clean_frames",
+             "mean_alpha_corrupted_pixels", "label_changed_fraction_corrupted"]  # fmt: skip
+    lines += [
+        "",
+        "| alpha-net (pixels) | " + " | ".join(pkeys) + " |",
+        "|" + "---|" * (len(pkeys) + 1),
+    ]
+    for name, p in result["pixel"].items():
+        lines.append(f"| {name} | " + " | ".join(_f(p.get(k)) for k in pkeys) + " |")
+    events = result["schedule"]["events"]
+    if events and result["pixel"]:
+        lines += ["", "| event | α-net | AUROC corrupted | AUROC label changed | mean α corrupted | "
+                  "agreement none / oracle / α | gap closed |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+        v = result["variants"]
+        for e, ev in enumerate(events):
+            for name, p in result["pixel"].items():
+                b = p.get("by_event", {}).get(ev, {})
+                a = [
+                    v[n].get("agreement_by_event", {}).get(e)
+                    for n in ("none", "oracle", f"alpha:{name}")
+                ]
+                g = v[f"alpha:{name}"].get("gap_closed_by_event", {}).get(e)
+                lines.append(f"| {ev} | {name} | {_f(b.get('auroc_corrupted'))} | {_f(b.get('auroc_label_changed'))} | "
+                             f"{_f(b.get('mean_alpha_corrupted_pixels'))} | {' / '.join(_f(x) for x in a)} | {_f(g)} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _plots(out: Path, result: dict, strips: list, class_names) -> None:
+    from evmap.mapping.voxel_map import class_palette
+
+    from .plots import _plt
+
+    plt = _plt()
+    events = result["schedule"]["events"]
+    names = [n for n in result["variants"] if not n.startswith("clean+") and n != "reference"]
+    if events:
+        fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(events)), 4))
+        width = 0.8 / max(len(names), 1)
+        for j, n in enumerate(names):
+            by = result["variants"][n].get("agreement_by_event", {})
+            ax.bar(
+                np.arange(len(events)) + j * width,
+                [by.get(e, np.nan) for e in range(len(events))],
+                width,
+                label=n,
+            )
+        ax.set_xticks(np.arange(len(events)) + 0.4 - width / 2, events, rotation=20)
+        ax.set_ylabel("agreement with the clean map (corrupted voxels)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "by_kind.png", dpi=100)
+        plt.close(fig)
+    if strips:
+        palette = class_palette(len(class_names)) / 255.0
+        fig, axes = plt.subplots(len(strips), 4, figsize=(12, 2.6 * len(strips)), squeeze=False)
+        for row, (changed, i, s) in zip(axes, strips):
+            row[0].imshow(s["rgb"])
+            row[0].set_title(f"frame {i} {s['event']}", fontsize=8)
+            im = row[1].imshow(s["alpha"], vmin=0, vmax=1, cmap="viridis")
+            row[1].set_title(f"alpha (mean {float(np.mean(s['alpha'])):.2f})", fontsize=8)
+            fig.colorbar(im, ax=row[1], fraction=0.04)
+            row[2].imshow(palette[s["clean"]])
+            row[2].set_title("labels, clean frame", fontsize=8)
+            row[3].imshow(palette[s["corrupted"]])
+            row[3].set_title(f"labels, corrupted ({100 * changed:.0f}% changed)", fontsize=8)
+            for a in row:
+                a.axis("off")
+        fig.tight_layout()
+        fig.savefig(out / "worst_frames.png", dpi=80)
+        plt.close(fig)
