@@ -70,15 +70,35 @@ class AlphaTrainConfig:
 
 @dataclass
 class Sample:
-    """One training sample: the (corrupted) image, the segmenter's doubt on it and α's target."""
+    """One training sample: the (corrupted) image, the segmenter's doubt on it, and what every
+    target needs (so one set of samples trains α-Nets for several targets)."""
 
     rgb: np.ndarray  # (H, W, 3) uint8
-    doubt: np.ndarray  # (2, H, W) float16
-    target: np.ndarray  # (H, W) float32 in {0, 1}
-    weight: np.ndarray  # (H, W) float32, 0 = ignore
-    noise: np.ndarray  # (H, W) bool
-    changed: np.ndarray  # (H, W) bool
+    doubt: np.ndarray  # (2, H, W) float16, evidence_features of the segmenter's output
+    noise: np.ndarray  # (H, W) bool: the corruption altered the pixel
+    changed: np.ndarray  # (H, W) bool: the segmenter's label differs from the clean frame's
+    clean_conf: np.ndarray  # (H, W) float16: max expected probability on the clean frame
+    correct: np.ndarray | None  # (H, W) bool where labels exist: the label is right
+    labelled: np.ndarray | None  # (H, W) bool: a ground-truth label exists
     corrupted: bool
+
+
+def sample_target(
+    s: Sample, target: str, confidence_weight: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(target (H, W) float32 in {0, 1}, weight (H, W) float32)`` of α for one sample."""
+    weight = np.ones(s.noise.shape, np.float32)
+    if target == "mask":
+        return (~s.noise).astype(np.float32), weight
+    if target == "consistency":
+        if confidence_weight:
+            weight = s.clean_conf.astype(np.float32)
+        return (~s.changed).astype(np.float32), weight
+    if target == "correctness":
+        if s.correct is None:
+            raise ValueError("target 'correctness' needs labelled frames")
+        return s.correct.astype(np.float32), s.labelled.astype(np.float32)
+    raise ValueError(f"unknown alpha target {target!r}, expected one of {TARGETS}")
 
 
 def _evidence(segmenter: nn.Module, rgb: np.ndarray) -> torch.Tensor:
@@ -119,51 +139,55 @@ def make_samples(
                 f = corrupt(frame, kind, severity, region, float(rng.uniform(*cfg.coverage)), rng)
             noise = f.noise_mask if corrupted else np.zeros(frame.rgb.shape[:2], bool)
             e = _evidence(segmenter, f.rgb) if corrupted else e_clean
+            if e.shape[-2:] != noise.shape:
+                raise ValueError(
+                    f"frame {frame.index}: the segmenter's output grid differs from the image"
+                )
             labels = e.argmax(1)[0].numpy()
-            changed = labels != clean_labels
-            weight = np.ones(noise.shape, np.float32)
-            if cfg.target == "mask":
-                target = ~noise
-            elif cfg.target == "consistency":
-                target = ~changed
-                if cfg.confidence_weight:
-                    weight = clean_conf.astype(np.float32)
-            else:
+            correct = labelled = None
+            if frame.labels is not None:
                 y = np.asarray(frame.labels)
-                valid = (y >= 0) & (y < k)
-                target = labels == y
-                weight = valid.astype(np.float32)
-            out.append(Sample(f.rgb, evidence_features(e)[0].numpy().astype(np.float16),
-                              target.astype(np.float32), weight, noise, changed, corrupted))  # fmt: skip
+                labelled = (y >= 0) & (y < k)
+                correct = labels == y
+            out.append(Sample(f.rgb, evidence_features(e)[0].numpy().astype(np.float16), noise,
+                              labels != clean_labels, clean_conf.astype(np.float16), correct, labelled,
+                              corrupted))  # fmt: skip
             if progress is not None:
                 progress(len(out), total)
     return out
 
 
 def _batch(
-    samples: list[Sample], crop: int | None = None, rng: np.random.Generator | None = None
+    samples: list[Sample],
+    target: str,
+    confidence_weight: bool = False,
+    crop: int | None = None,
+    rng: np.random.Generator | None = None,
 ) -> tuple[torch.Tensor, ...]:
-    """Stacked tensors of samples, each cut to a random ``crop × crop`` window when given."""
-    cuts = []
+    """Stacked ``(x, doubt, target, weight)`` of samples, each cut to a random ``crop × crop``
+    window when given."""
+    xs, doubts, targets, weights = [], [], [], []
     for s in samples:
-        h, w = s.target.shape
-        if crop is None or (h <= crop and w <= crop):
-            cuts.append((slice(None), slice(None)))
-            continue
-        top, left = (
-            int(rng.integers(0, max(h - crop, 0) + 1)),
-            int(rng.integers(0, max(w - crop, 0) + 1)),
-        )
-        cuts.append((slice(top, top + crop), slice(left, left + crop)))
-    x = make_input(
-        torch.as_tensor(np.stack([s.rgb[c] for s, c in zip(samples, cuts)])), None, "rgb"
+        t, w = sample_target(s, target, confidence_weight)
+        h, wd = t.shape
+        cut = (slice(None), slice(None))
+        if crop is not None and (h > crop or wd > crop):
+            top, left = (
+                int(rng.integers(0, max(h - crop, 0) + 1)),
+                int(rng.integers(0, max(wd - crop, 0) + 1)),
+            )
+            cut = (slice(top, top + crop), slice(left, left + crop))
+        xs.append(s.rgb[cut])
+        doubts.append(s.doubt[(slice(None), *cut)])
+        targets.append(t[cut])
+        weights.append(w[cut])
+    x = make_input(torch.as_tensor(np.stack(xs)), None, "rgb")
+    return (
+        x,
+        torch.as_tensor(np.stack(doubts)).float(),
+        torch.as_tensor(np.stack(targets)),
+        torch.as_tensor(np.stack(weights)),
     )
-    doubt = torch.as_tensor(
-        np.stack([s.doubt[(slice(None), *c)] for s, c in zip(samples, cuts)])
-    ).float()
-    target = torch.as_tensor(np.stack([s.target[c] for s, c in zip(samples, cuts)]))
-    weight = torch.as_tensor(np.stack([s.weight[c] for s, c in zip(samples, cuts)]))
-    return x, doubt, target, weight
 
 
 def _alpha(net: nn.Module, x: torch.Tensor, doubt: torch.Tensor) -> torch.Tensor:
@@ -172,7 +196,9 @@ def _alpha(net: nn.Module, x: torch.Tensor, doubt: torch.Tensor) -> torch.Tensor
     return net(x)
 
 
-def alpha_figures(net: nn.Module, samples: list[Sample], max_pixels: int = 400_000) -> dict:
+def alpha_figures(
+    net: nn.Module, samples: list[Sample], target: str = "mask", max_pixels: int = 400_000
+) -> dict:
     """AUROC of ``1 − α`` for corrupted pixels and for changed labels (over the pixels of the
     corrupted samples), mean α on clean samples and on corrupted pixels, and the α BCE."""
     from evmap.mapping.metrics import auroc
@@ -181,9 +207,9 @@ def alpha_figures(net: nn.Module, samples: list[Sample], max_pixels: int = 400_0
     scores, noise, changed, clean_alpha, bce = [], [], [], [], []
     with torch.inference_mode():
         for s in samples:
-            x, doubt, target, weight = _batch([s])
+            x, doubt, t, _ = _batch([s], target)
             a = _alpha(net, x, doubt)[0]
-            bce.append(float(F.binary_cross_entropy(a.clamp(1e-6, 1 - 1e-6), target[0])))
+            bce.append(float(F.binary_cross_entropy(a.clamp(1e-6, 1 - 1e-6), t[0])))
             a = a.numpy().reshape(-1)
             if not s.corrupted:
                 clean_alpha.append(float(a.mean()))
@@ -231,11 +257,14 @@ def train_alpha(
     segmenter_id: str,
     progress: Callable[[str, int, int, dict], None] | None = None,
     frames: tuple[list, list] | None = None,
+    samples: tuple[list[Sample], list[Sample]] | None = None,
 ) -> dict:
     """Train an α-Net for the frozen ``segmenter`` as ``cfg`` says and save it to ``out_path``.
 
-    ``frames`` = (training frames, held-out frames) replaces ``cfg.sequences`` when given.
-    Returns the held-out figures (see :func:`alpha_figures`), the history and the run time.
+    ``frames`` = (training frames, held-out frames) replaces ``cfg.sequences`` when given;
+    ``samples`` = (training, held-out) samples of an earlier run (another target) skip making them.
+    Returns the held-out figures (see :func:`alpha_figures`), the history, the run time and the
+    samples (``"samples"``, for reuse).
     """
     if cfg.target not in TARGETS:
         raise ValueError(f"unknown alpha target {cfg.target!r}, expected one of {TARGETS}")
@@ -244,14 +273,22 @@ def train_alpha(
     t0 = time.perf_counter()
     torch.manual_seed(cfg.seed)
     segmenter = segmenter.eval()
-    train_frames, val_frames = frames if frames is not None else split_frames(cfg)
-    report = (lambda what: lambda i, n: progress(what, i, n, {})) if progress else (lambda w: None)  # noqa: E731
-    samples = make_samples(segmenter, train_frames, cfg, 0, report("samples"))
-    val = (
-        make_samples(segmenter, val_frames, cfg, 1, report("validation samples"))
-        if val_frames
-        else []
-    )
+    if samples is None:
+        train_frames, val_frames = frames if frames is not None else split_frames(cfg)
+        report = (
+            (lambda what: lambda i, n: progress(what, i, n, {})) if progress else (lambda w: None)
+        )  # noqa: E731
+        train_samples = make_samples(segmenter, train_frames, cfg, 0, report("samples"))
+        val = (
+            make_samples(segmenter, val_frames, cfg, 1, report("validation samples"))
+            if val_frames
+            else []
+        )
+    else:
+        train_samples, val = samples
+    n_train_frames = len(train_samples) // max(cfg.samples_per_frame, 1)
+    n_val_frames = len(val) // max(cfg.samples_per_frame, 1)
+    samples_used = train_samples
 
     net = (
         EvidenceAlphaNet(cfg.alpha_variant, 3)
@@ -259,8 +296,10 @@ def train_alpha(
         else make_alpha_net(cfg.alpha_variant, 3)
     )
     # class balance over the whole training set: both targets weigh half
-    w_sum = sum(float((s.weight * s.target).sum()) for s in samples)
-    w_all = sum(float(s.weight.sum()) for s in samples)
+    tw = [sample_target(s, cfg.target, cfg.confidence_weight) for s in samples_used]
+    w_sum = sum(float((w * t).sum()) for t, w in tw)
+    w_all = sum(float(w.sum()) for _, w in tw)
+    del tw
     pos = w_sum / max(w_all, 1e-9)
     w_pos, w_neg = 0.5 / max(pos, 1e-3), 0.5 / max(1 - pos, 1e-3)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -269,12 +308,11 @@ def train_alpha(
     history = []
     for epoch in range(cfg.epochs):
         net.train()
-        order = rng.permutation(len(samples))
+        order = rng.permutation(len(samples_used))
         total, count = 0.0, 0
         for b in range(0, len(order), cfg.batch_size):
-            x, doubt, target, weight = _batch(
-                [samples[int(i)] for i in order[b : b + cfg.batch_size]]
-            )
+            x, doubt, target, weight = _batch([samples_used[int(i)] for i in order[b : b + cfg.batch_size]],
+                                              cfg.target, cfg.confidence_weight, cfg.crop, rng)  # fmt: skip
             a = _alpha(net, x, doubt).clamp(1e-6, 1 - 1e-6)
             w = weight * torch.where(target > 0.5, w_pos, w_neg)
             loss = (
@@ -290,19 +328,20 @@ def train_alpha(
         if progress is not None:
             progress("epoch", epoch + 1, cfg.epochs, record)
     net.eval()
-    figures = {"train": alpha_figures(net, samples), "val": alpha_figures(net, val) if val else {}}
+    figures = {"train": alpha_figures(net, samples_used, cfg.target),
+               "val": alpha_figures(net, val, cfg.target) if val else {}}  # fmt: skip
     seconds = time.perf_counter() - t0
     extra = {
         "segmenter": segmenter_id,
         "train_config": asdict(cfg),
         "figures": figures,
         "history": history,
-        "train_frames": len(train_frames),
-        "val_frames": len(val_frames),
-        "samples": len(samples),
+        "train_frames": n_train_frames,
+        "val_frames": n_val_frames,
+        "samples": len(samples_used),
         "seconds": seconds,
         "parameters": count_parameters(net),
     }
     save_alpha_checkpoint(out_path, net, cfg.alpha_variant, 3, extra)
     return {"figures": figures, "history": history, "seconds": seconds, "path": str(out_path),
-            "parameters": count_parameters(net)}  # fmt: skip
+            "parameters": count_parameters(net), "samples": (samples_used, val)}  # fmt: skip

@@ -348,7 +348,8 @@ def train(
         str | None,
         typer.Option(
             help="alpha_only: consistency (no labels: label kept under corruption) | mask (no labels: "
-            "the corruption mask) | correctness (labels); writes an alpha checkpoint for a frozen "
+            "the corruption mask) | correctness (labels), or several comma-separated (one checkpoint "
+            "each, OUT-TARGET.pt, from the same samples); writes alpha checkpoints for a frozen "
             "--segmenter. Without it alpha_only runs the joint loss on labelled frames.",
             rich_help_panel="Alpha targets",
         ),
@@ -463,6 +464,8 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
     """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
 
     def run():
+        import dataclasses
+
         from evmap.perception.trust_train import AlphaTrainConfig, train_alpha
 
         from .perception_loader import load_segmenter
@@ -483,13 +486,23 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
             elif i == n or i % 20 == 0:
                 typer.echo(f"{what} {i}/{n}", err=True)
 
-        return train_alpha(cfg, seg, out, f"{segmenter}:{Path(path).name}", progress)
+        targets = [t for t in target.split(",") if t]
+        results, samples = [], None
+        for t in targets:
+            path_t = out if len(targets) == 1 else out.with_name(f"{out.stem}-{t}{out.suffix}")
+            cfg_t = dataclasses.replace(cfg, target=t)
+            res = train_alpha(
+                cfg_t, seg, path_t, f"{segmenter}:{Path(path).name}", progress, samples=samples
+            )
+            samples = res.pop("samples")  # made once, shared by the next target
+            results.append(res)
+        return results
 
-    res = guarded("map-train", run)
-    val = res["figures"]["val"] or res["figures"]["train"]
-    figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
-    typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
-               f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
+    for res in guarded("map-train", run):
+        val = res["figures"]["val"] or res["figures"]["train"]
+        figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
+        typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
+                   f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
 
 
 def _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,

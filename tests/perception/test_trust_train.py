@@ -16,7 +16,13 @@ from evmap.perception.alpha_net import (
 )
 from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
 from evmap.perception.observation import Perceiver
-from evmap.perception.trust_train import AlphaTrainConfig, alpha_figures, make_samples, train_alpha
+from evmap.perception.trust_train import (
+    AlphaTrainConfig,
+    alpha_figures,
+    make_samples,
+    sample_target,
+    train_alpha,
+)
 from torch import nn
 
 
@@ -48,7 +54,7 @@ def test_consistency_alpha_drops_only_under_the_flipping_corruption(tmp_path):
     cfg = AlphaTrainConfig(sequences=[], target="consistency", alpha_variant="context",
                            evidence_input=False, corruptions=["dark", "overexposure"], severities=[4, 5],
                            corruption_probability=1.0, full_frame_probability=0.0, coverage=(0.3, 0.4),
-                           samples_per_frame=2, epochs=25, batch_size=8, crop=None, lr=1e-2, seed=0)  # fmt: skip
+                           samples_per_frame=2, epochs=15, batch_size=8, crop=None, lr=1e-2, seed=0)  # fmt: skip
     seg = DarkFlipSegmenter()
     res = train_alpha(cfg, seg, tmp_path / "a.pt", "toy", frames=(_frames(24, 0), _frames(6, 1)))
     net, meta = load_alpha_net(tmp_path / "a.pt")
@@ -58,8 +64,9 @@ def test_consistency_alpha_drops_only_under_the_flipping_corruption(tmp_path):
     for kind in ("dark", "overexposure"):
         one = AlphaTrainConfig(**{**cfg.__dict__, "corruptions": [kind], "seed": 5})
         samples = make_samples(seg, _frames(6, 2), one, salt=9)
-        alpha_in = [float(net(torch.as_tensor(s.rgb).permute(2, 0, 1)[None].float() / 255)[0][torch.as_tensor(s.noise)].mean())
-                    for s in samples]  # fmt: skip
+        with torch.inference_mode():
+            alpha_in = [float(net(torch.as_tensor(s.rgb).permute(2, 0, 1)[None].float() / 255)[0][torch.as_tensor(s.noise)].mean())
+                        for s in samples]  # fmt: skip
         figures[kind] = (np.mean(alpha_in), np.mean([s.changed[s.noise].mean() for s in samples]))
     # the toy segmenter flips every dark pixel and no over-exposed one ...
     assert figures["dark"][1] > 0.95 and figures["overexposure"][1] == 0.0
@@ -74,13 +81,21 @@ def test_mask_target_is_the_corruption_mask():
                            corruption_probability=1.0, full_frame_probability=0.0, samples_per_frame=1)  # fmt: skip
     for s in make_samples(DarkFlipSegmenter(), _frames(3, 0), cfg, salt=0):
         assert s.corrupted and s.noise.any()
-        assert np.array_equal(s.target, (~s.noise).astype(np.float32))
+        target, weight = sample_target(s, "mask")
+        assert np.array_equal(target, (~s.noise).astype(np.float32)) and (weight == 1).all()
+        target, _ = sample_target(s, "consistency")
+        assert np.array_equal(target, (~s.changed).astype(np.float32))
 
 
 def test_correctness_needs_labels():
     cfg = AlphaTrainConfig(sequences=[], target="correctness")
     with pytest.raises(ValueError, match="labelled"):
         make_samples(DarkFlipSegmenter(), _frames(1, 0), cfg, salt=0)
+    unlabelled = make_samples(
+        DarkFlipSegmenter(), _frames(1, 0), AlphaTrainConfig(sequences=[]), salt=0
+    )
+    with pytest.raises(ValueError, match="labelled"):
+        sample_target(unlabelled[0], "correctness")
 
 
 def test_evidence_features_known_values():
