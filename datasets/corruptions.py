@@ -71,6 +71,15 @@ def _region(
     return blob_mask(shape, coverage, rng, sigma=max(shape) / 12)
 
 
+def _area(shape, region: str, coverage: float, rng: np.random.Generator, given) -> np.ndarray:
+    if given is None or region == "full":
+        return _region(shape, region, coverage, rng)
+    given = np.asarray(given, dtype=bool)
+    if given.shape != tuple(shape):
+        raise DatasetError(f"corruption area {given.shape} does not match the frame {tuple(shape)}")
+    return given
+
+
 def _merge_mask(frame: Frame, changed: np.ndarray) -> np.ndarray:
     return changed if frame.noise_mask is None else (frame.noise_mask | changed)
 
@@ -118,6 +127,7 @@ def corrupt(
     region: str = "full",
     coverage: float = 0.3,
     seed: int | np.random.Generator = 0,
+    area: np.ndarray | None = None,
 ) -> Frame:
     """Apply one corruption to a frame.
 
@@ -128,6 +138,8 @@ def corrupt(
         region: ``"full"`` or ``"patches"`` (random contiguous regions).
         coverage: fraction of the frame the patches cover.
         seed: random seed or generator.
+        area: for ``region="patches"`` on images, the patch mask ``(H, W)`` to use instead of
+            drawing one (a corruption that stays in one image region over several frames).
 
     Returns:
         the corrupted frame; ``noise_mask`` is True where data was altered; ``meta["corruption"]``
@@ -141,7 +153,7 @@ def corrupt(
     if kind in RGB_CORRUPTIONS:
         if frame.rgb is None:
             raise DatasetError(f"{where}: corruption {kind!r} needs an RGB image")
-        mask = _region(frame.rgb.shape[:2], region, coverage, rng)
+        mask = _area(frame.rgb.shape[:2], region, coverage, rng, area)
         rgb = np.where(mask[..., None], _rgb_corruption(frame, kind, s, rng), frame.rgb)
         return frame.with_(rgb=rgb, noise_mask=_merge_mask(frame, mask), meta=meta)
 
@@ -150,7 +162,7 @@ def corrupt(
             raise DatasetError(f"{where}: corruption {kind!r} needs a depth image")
         depth = frame.depth_m.copy()
         valid = np.isfinite(depth) & (depth > 0)
-        area = _region(depth.shape, region, coverage, rng)
+        area = _area(depth.shape, region, coverage, rng, area)
         if kind == "depth_holes":
             holes = (
                 area
@@ -263,7 +275,10 @@ class BurstCorruptedSequence(BaseSequence):
     ``round(corrupted_fraction · n)`` frames are corrupted, in bursts of ``burst_len`` (the last
     one shorter when the count does not divide); the sequence is cut into one equal segment per
     burst and each burst sits at a random offset in its segment, so bursts do not overlap. Patch positions are
-    drawn per frame; frames outside bursts are returned unchanged with an all-False mask.
+    drawn once per burst and kept for all its frames (a smudge, glare or a failing sensor region
+    stays where it is in the image while the camera moves, so the surfaces seen through it are
+    seen corrupted again and again); the noise itself is drawn per frame. Frames outside bursts
+    are returned unchanged with an all-False mask.
 
     Args:
         base: the sequence to corrupt.
@@ -311,6 +326,7 @@ class BurstCorruptedSequence(BaseSequence):
             [total % burst_len] if total % burst_len else []
         )
         self.schedule: list[tuple[str, int, str] | None] = [None] * n
+        self.burst_of: list[int] = [-1] * n
         segment = n / max(len(lengths), 1)
         for b, length in enumerate(lengths):
             # one burst per segment, with a clean gap before the next segment when there is room
@@ -324,6 +340,7 @@ class BurstCorruptedSequence(BaseSequence):
             )
             for i in range(start, min(start + length, n)):
                 self.schedule[i] = event
+                self.burst_of[i] = b
 
     def __len__(self) -> int:
         return len(self.base)
@@ -340,8 +357,17 @@ class BurstCorruptedSequence(BaseSequence):
             empty = np.zeros(frame.shape, dtype=bool) if frame.shape is not None else None
             return frame.with_(noise_mask=empty)
         kind, severity, region = event
+        area = None
+        if region == "patches" and frame.points is None:
+            burst = self.burst_of[i]
+            area = _region(
+                frame.shape,
+                region,
+                self.coverage,
+                np.random.default_rng([self.seed, burst, 32452843]),
+            )
         rng = np.random.default_rng([self.seed, i, 15485863])
-        return corrupt(frame, kind, severity, region, self.coverage, rng)
+        return corrupt(frame, kind, severity, region, self.coverage, rng, area)
 
 
 class FrameRange(BaseSequence):

@@ -10,7 +10,7 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
   attention map; ≈ 2k parameters.
 - ``context`` — fixed local statistics at full resolution (high-pass energy, local contrast),
   then dilated convolutions at 1/4 resolution (receptive field ≈ 130 px) so that a fogged, dark
-  or over-exposed *region* is told from a dark or bright *object*; ≈ 10k parameters.
+  or over-exposed *region* is told from a dark or bright *object*; ≈ 23k parameters.
 
 ``EvidenceAlphaNet`` wraps any variant so that it also sees the segmenter's own confidence
 (``1 − max p`` and the normalised entropy of the expected probabilities, independent of K):
@@ -108,7 +108,7 @@ class ContextAlphaNet(nn.Module):
     Works at any input size (padded to a multiple of 4 internally).
     """
 
-    def __init__(self, in_channels: int = 3, hidden: int = 16) -> None:
+    def __init__(self, in_channels: int = 3, hidden: int = 24) -> None:
         super().__init__()
         c0 = in_channels + 2
         self.local = nn.Sequential(nn.Conv2d(c0, hidden, 3, padding=1), nn.ReLU(inplace=True))

@@ -1,9 +1,18 @@
-"""Temperature calibration of (discounted) evidence, fitted by NLL on held-out data.
+"""Temperature calibration of the reported probabilities (Guo et al. 2017; paper §4.3.5).
 
-The temperature divides the discounted evidence: ``ê_T = ê / T``, so the calibrated probability is
-``p_T = (ê/T + 1) / (Σ ê/T + K)``. ``T > 1`` weakens overconfident evidence, ``T < 1`` strengthens
-timid evidence. One scalar, fitted once on a held-out split and stored with the checkpoint; the
-perceiver applies it to the per-pixel probabilities it reports (the fused BPAs keep their strength).
+Temperature scaling divides the *logits* of a prediction by ``T``. An evidential prediction's
+logits are taken as ``log p̂`` of its expected probabilities ``p̂ = (ê + 1) / (Σ ê + K)`` (ê the
+discounted evidence), so the calibrated probability is
+
+    p_T = softmax(log p̂ / T)
+
+``T > 1`` softens over-confident predictions, ``T < 1`` sharpens timid ones, ``T = 1`` is the
+identity. One scalar, fitted once by NLL on held-out data and stored with the checkpoint; the
+perceiver applies it to the per-pixel probabilities it reports. The fused BPAs are not tempered,
+so the map's ignorance and conflict keep their evidential meaning.
+
+(Dividing the evidence instead, ``ê / T``, is not temperature scaling: on the paper's §4.1
+protocol it has no interior optimum and drives T to the search bound.)
 """
 
 from __future__ import annotations
@@ -12,21 +21,44 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import minimize_scalar
 
-T_BOUNDS = (1e-4, 1e4)
+T_BOUNDS = (1e-3, 1e3)
 
 
-def apply_temperature(evidence: npt.ArrayLike, temperature: float) -> np.ndarray:
-    """``ê / T`` for evidence ``(..., K)`` (numpy or torch)."""
+def _check(temperature: float) -> float:
     if not (np.isfinite(temperature) and temperature > 0):
         raise ValueError(f"temperature must be a positive number, got {temperature}")
-    return evidence / temperature
+    return float(temperature)
 
 
-def _nll(evidence: np.ndarray, labels: np.ndarray, t: float) -> float:
-    e = evidence / t
-    s = e.sum(1) + e.shape[1]
-    p = (e[np.arange(len(labels)), labels] + 1) / s
-    return float(-np.log(np.maximum(p, 1e-12)).mean())
+def tempered_probability(evidence, temperature: float):
+    """``softmax(log p̂ / T)`` for evidence ``(..., K)`` (numpy or torch, same type out)."""
+    t = _check(temperature)
+    try:
+        import torch
+
+        if isinstance(evidence, torch.Tensor):
+            k = evidence.shape[-1]
+            log_p = torch.log(evidence + 1) - torch.log(evidence.sum(-1, keepdim=True) + k)
+            return torch.softmax(log_p / t, -1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    e = np.asarray(evidence, dtype=np.float64)
+    k = e.shape[-1]
+    z = (np.log1p(e) - np.log(e.sum(-1, keepdims=True) + k)) / t
+    z -= z.max(-1, keepdims=True)
+    p = np.exp(z)
+    return (p / p.sum(-1, keepdims=True)).astype(np.result_type(evidence, np.float32))
+
+
+def _log_p(evidence: np.ndarray) -> np.ndarray:
+    return np.log1p(evidence) - np.log(evidence.sum(1, keepdims=True) + evidence.shape[1])
+
+
+def _nll(log_p: np.ndarray, labels: np.ndarray, t: float) -> float:
+    z = log_p / t
+    m = z.max(1, keepdims=True)
+    lse = m[:, 0] + np.log(np.exp(z - m).sum(1))
+    return float((lse - z[np.arange(len(labels)), labels]).mean())
 
 
 def fit_temperature(
@@ -36,7 +68,7 @@ def fit_temperature(
     max_samples: int = 2_000_000,
     seed: int = 0,
 ) -> float:
-    """The temperature ``T`` minimising the NLL of ``p_T`` on held-out ``(evidence (..., K), labels (...))``.
+    """The ``T`` minimising the NLL of ``softmax(log p̂ / T)`` on held-out ``(evidence (..., K), labels (...))``.
 
     Searches ``log T`` within :data:`T_BOUNDS` (bounded Brent); uses at most ``max_samples``
     randomly chosen samples.
@@ -51,8 +83,9 @@ def fit_temperature(
     if len(y) > max_samples:
         idx = np.random.default_rng(seed).choice(len(y), max_samples, replace=False)
         e, y = e[idx], y[idx]
+    log_p = _log_p(e)
     res = minimize_scalar(
-        lambda log_t: _nll(e, y, float(np.exp(log_t))),
+        lambda log_t: _nll(log_p, y, float(np.exp(log_t))),
         bounds=tuple(np.log(T_BOUNDS)),
         method="bounded",
         options={"xatol": 1e-5},

@@ -44,6 +44,20 @@ class Checkpoint:
         return self.meta.get("alpha_variant")
 
 
+def with_temperature(path: str | Path, out: str | Path, temperature: float, note: dict) -> None:
+    """Copy the checkpoint ``path`` to ``out`` with a new (logit-scaling) temperature; ``note``
+    (how it was fitted) goes into ``extra["calibration"]``."""
+    ck = read_torch_file(Path(path), "checkpoint")
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise MapFileError(f"{path}: not an evmap checkpoint")
+    ck = {**ck, "temperature": float(temperature), "temperature_scaling": "logit",
+          "extra": {**ck.get("extra", {}), "calibration": note}}  # fmt: skip
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    with atomic_write(out) as fh:
+        fh.write(buf.getvalue())
+
+
 def save_checkpoint(
     path: str | Path,
     segmenter: nn.Module,
@@ -68,6 +82,7 @@ def save_checkpoint(
         "width": int(width),
         "alpha_variant": alpha_variant,
         "temperature": float(temperature),
+        "temperature_scaling": "logit",
         "segmenter": {k: v.detach().cpu() for k, v in segmenter.state_dict().items()},
         "alpha_net": None
         if alpha_net is None
@@ -147,7 +162,15 @@ def load_checkpoint(
     if alpha is not None:
         alpha.eval()
     meta = {k: ck[k] for k in ("alpha_variant", "width", "evidence", "versions", "extra")}
-    return Checkpoint(seg, alpha, names, float(ck["temperature"]), meta)
+    temperature = float(ck["temperature"])
+    if ck.get("temperature_scaling") != "logit":
+        # written before temperatures scaled the logits (they divided the evidence): not usable
+        meta["temperature_note"] = (
+            f"{path.name}: its temperature {temperature:g} divided the evidence (older evmap); "
+            "ignored (T = 1): refit it with map-train --mode calibrate"
+        )
+        temperature = 1.0
+    return Checkpoint(seg, alpha, names, temperature, meta)
 
 
 def _evmap_version() -> str:

@@ -12,7 +12,7 @@ from evmap.mapping import ds
 from torch import nn
 
 from .alpha_net import predict_alpha
-from .calibration import apply_temperature
+from .calibration import tempered_probability
 from .segmenter import make_input, range_input
 
 DISCOUNTS: Final[tuple[str, ...]] = ("none", "global", "mask", "scale", "shafer", "linear")
@@ -25,8 +25,8 @@ class Observation:
     Attributes:
         bpa: discounted BPA ``grid + (K+1,)`` float32.
         alpha: trust α ``grid`` float32 in ``[0, 1]``.
-        probs: calibrated probabilities ``grid + (K,)``: the expected probability of the
-            discounted evidence divided by the temperature (the BPA itself is not tempered).
+        probs: calibrated probabilities ``grid + (K,)``: ``softmax(log p̂ / T)`` of the expected
+            probability ``p̂`` of the discounted evidence (the BPA itself is not tempered).
         labels: ``argmax probs`` ``grid`` int32.
         evidence: raw evidence before discounting ``grid + (K,)`` float32, or None.
     """
@@ -51,7 +51,7 @@ class Perceiver:
         alpha_net: an α-Net (needed by ``scale``/``shafer``/``linear``).
         discount: one of :data:`DISCOUNTS`; ``none`` (V1), ``global`` (V2), ``mask`` (V3, α from
             the frame's noise mask), or a formula applied with the learned α (V4).
-        temperature: divides the discounted evidence for the calibrated ``probs`` (1 = off); the BPA
+        temperature: divides the logits ``log p̂`` for the calibrated ``probs`` (1 = off); the BPA
             that is fused keeps its evidential strength, so ignorance stays meaningful.
         global_alpha: α of ``global``.
         alpha_noisy, alpha_clean: α of ``mask``.
@@ -144,8 +144,11 @@ class Perceiver:
         if not np.isfinite(bpa).all():
             raise ValueError("the segmenter produced NaN or inf evidence")
         e_hat = ds.bpa_to_evidence(bpa)
-        tempered = apply_temperature(e_hat, self.temperature) if self.temperature != 1.0 else e_hat
-        probs = ds.expected_probability(tempered).astype(np.float32)
+        probs = (
+            tempered_probability(e_hat, self.temperature)
+            if self.temperature != 1.0
+            else ds.expected_probability(e_hat)
+        ).astype(np.float32)
         alpha = (
             np.ones(bpa.shape[:2], np.float32) if a_rgb is None else a_rgb[0].float().cpu().numpy()
         )
@@ -192,9 +195,12 @@ class Perceiver:
             alpha = a.clamp(0, 1)
             e_hat = ds.discount(e, alpha, mode, validate=False)
         bpa = ds.evidence_to_bpa(e_hat, validate=False)
-        tempered = apply_temperature(e_hat, self.temperature) if self.temperature != 1.0 else e_hat
-        probs = ds.expected_probability(tempered, validate=False)
-        labels = e_hat.argmax(-1).to(torch.int32)  # the argmax of p = (ê/T + 1)/S is that of ê
+        probs = (
+            tempered_probability(e_hat, self.temperature)
+            if self.temperature != 1.0
+            else ds.expected_probability(e_hat, validate=False)
+        )
+        labels = e_hat.argmax(-1).to(torch.int32)  # softmax(log p̂ / T) keeps the argmax of ê
         return Observation(
             bpa.numpy(), alpha.float().numpy(), probs.numpy(), labels.numpy(), e.numpy()
         )

@@ -21,7 +21,7 @@ import torch
 from evmap.mapping import ds, metrics
 
 from .alpha_net import DualAlphaNet, count_parameters, make_alpha_net
-from .calibration import fit_temperature
+from .calibration import fit_temperature, tempered_probability
 from .checkpoint import load_checkpoint, save_checkpoint
 from .dual import DualBranchSegmenter
 from .losses import LossWeights, discounted_probability, total_loss
@@ -214,9 +214,7 @@ def evaluate_frames(
             x, y = _tensors(frames[i : i + 8], kind, range_width)
             out = model.outputs(x)
             a = out["alpha"]
-            probs.append(
-                ds.expected_probability(ds.bpa_to_evidence(out["bpa"]) / temperature).numpy()
-            )
+            probs.append(tempered_probability(ds.bpa_to_evidence(out["bpa"]), temperature).numpy())
             labels.append(y.numpy())
             if a is not None:
                 alphas.append(a.numpy())
@@ -423,3 +421,50 @@ def _jsonable(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return str(obj)
     return obj
+
+
+def recalibrate(
+    checkpoint: str | Path,
+    out_path: str | Path,
+    sequence: str,
+    sequence_options: dict,
+    corruptions: list[str],
+    probability: float,
+    severities: list[int],
+    seed: int = 0,
+) -> dict:
+    """Fit the checkpoint's temperature (logit scaling) anew on the labelled frames of
+    ``sequence``, corrupted as given, and write the checkpoint with it to ``out_path``."""
+    from evmap.datasets import CorruptedSequence, open_sequence
+
+    ck = load_checkpoint(checkpoint)
+    base = open_sequence(sequence, **sequence_options)
+    seq = (
+        CorruptedSequence(base, corruptions, severities, probability, seed=seed)
+        if corruptions
+        else base
+    )
+    frames = [seq[i] for i in range(len(seq))]
+    if any(f.labels is None for f in frames):
+        raise ValueError(f"{sequence}: calibration needs labelled frames")
+    model = _Model(ck.segmenter, ck.alpha_net)
+    evidence, labels = [], []
+    with torch.inference_mode():
+        for i in range(0, len(frames), 8):
+            x, y = _tensors(frames[i : i + 8], ck.input_kind)
+            evidence.append(ds.bpa_to_evidence(model.outputs(x)["bpa"]).numpy())
+            labels.append(y.numpy())
+    e, y = np.concatenate(evidence), np.concatenate(labels)
+    t = fit_temperature(e, y)
+    k = e.shape[-1]
+    valid = (y >= 0) & (y < k)
+    e, y = e[valid], y[valid]
+    before = metrics.expected_calibration_error(ds.expected_probability(e), y)
+    after = metrics.expected_calibration_error(tempered_probability(e, t), y)
+    note = {"sequence": sequence, "sequence_options": sequence_options, "corruptions": list(corruptions),
+            "probability": probability, "severities": list(severities), "seed": seed, "frames": len(frames),
+            "ece_before": before, "ece_after": after}  # fmt: skip
+    from .checkpoint import with_temperature
+
+    with_temperature(checkpoint, out_path, t, note)
+    return {"temperature": t, **note}

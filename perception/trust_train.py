@@ -64,6 +64,9 @@ class AlphaTrainConfig:
     crop: int | None = 192
     """Train on random ``crop × crop`` windows of the samples (the net is fully convolutional)."""
     lr: float = 3e-3
+    balance: bool = False
+    """Weigh both target values equally (else by their frequency: α is then the probability
+    that the pixel is trustworthy, and stays high on clean images)."""
     val_fraction: float = 0.1
     seed: int = 0
 
@@ -295,13 +298,13 @@ def train_alpha(
         if cfg.evidence_input
         else make_alpha_net(cfg.alpha_variant, 3)
     )
-    # class balance over the whole training set: both targets weigh half
+    # optional class balance over the whole training set: both target values weigh half
     tw = [sample_target(s, cfg.target, cfg.confidence_weight) for s in samples_used]
     w_sum = sum(float((w * t).sum()) for t, w in tw)
     w_all = sum(float(w.sum()) for _, w in tw)
     del tw
     pos = w_sum / max(w_all, 1e-9)
-    w_pos, w_neg = 0.5 / max(pos, 1e-3), 0.5 / max(1 - pos, 1e-3)
+    w_pos, w_neg = (0.5 / max(pos, 1e-3), 0.5 / max(1 - pos, 1e-3)) if cfg.balance else (1.0, 1.0)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
     rng = np.random.default_rng(cfg.seed)

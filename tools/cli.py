@@ -309,7 +309,8 @@ def train(
         str,
         typer.Option(
             help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen "
-            "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config)."
+            "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config) | calibrate "
+            "(refit --init-checkpoint's temperature on --sequence; writes a copy)."
         ),
     ] = "joint",
     alpha_variant: Annotated[
@@ -419,6 +420,10 @@ def train(
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
                             lr, seed, quiet)  # fmt: skip
         return
+    if mode == "calibrate":
+        _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
+                   corruption_probability, severities, seed)  # fmt: skip
+        return
     if mode == "temporal_ema":
         _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
                  corruption_probability, severities, seed, gru_clip_len, gru_smooth_weight)  # fmt: skip
@@ -470,7 +475,7 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
 
         from .perception_loader import load_segmenter
 
-        seg, names, _, _, path = load_segmenter(segmenter, checkpoint)
+        seg, names, _, _, path, _ = load_segmenter(segmenter, checkpoint)
         cfg = AlphaTrainConfig(sequences=list(sequences), frames=frames, target=target, alpha_variant=variant,
                                evidence_input=evidence_input, confidence_weight=confidence_weight,
                                corruptions=[c for c in corruptions.split(",") if c],
@@ -503,6 +508,24 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
         figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
         typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
                    f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
+
+
+def _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,
+               severities, seed) -> None:  # fmt: skip
+    """``map-train --mode calibrate``: the temperature (logit scaling) refitted on labelled frames."""
+    if init_checkpoint is None:
+        _fail("map-train", "--mode calibrate needs --init-checkpoint (the checkpoint to calibrate)")
+
+    def run():
+        from evmap.perception.train import recalibrate
+
+        return recalibrate(init_checkpoint, out, sequence, _synthetic_options(sequence, n_frames, width, height),
+                           [c for c in corruptions.split(",") if c], probability,
+                           [int(v) for v in severities.split(",")], seed)  # fmt: skip
+
+    r = guarded("map-train", run)
+    typer.echo(f"map-train: temperature {r['temperature']:.4f} on {r['frames']} frames (ECE {r['ece_before']:.4f} "
+               f"-> {r['ece_after']:.4f}); wrote {out}")  # fmt: skip
 
 
 def _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,

@@ -103,9 +103,12 @@ def _alpha_of(net, frames) -> np.ndarray:
 
 def evaluate(e0, a0, e1, a1, labels, noise, formula="scale", temperature=1.0) -> dict[str, float]:
     """Metrics of discounted evidence ``e0 (N, H, W, K)`` with α ``a0``; view 1 for the conflict."""
-    d0 = ds.discount(e0, a0, formula) / temperature
-    d1 = ds.discount(e1, a1, formula) / temperature
-    p = ds.expected_probability(d0)
+    from evmap.perception.calibration import tempered_probability
+
+    d0 = ds.discount(e0, a0, formula)
+    d1 = ds.discount(e1, a1, formula)
+    # temperature scaling of the logits log p̂ (the BPAs, and so the conflict, stay untempered)
+    p = tempered_probability(d0, temperature) if temperature != 1.0 else ds.expected_probability(d0)
     k = p.shape[-1]
     b0, b1 = ds.evidence_to_bpa(d0)[..., :k], ds.evidence_to_bpa(d1)[..., :k]
 

@@ -31,9 +31,11 @@ def center_sample(
 def scores(evidence: np.ndarray, labels: np.ndarray, alpha: np.ndarray | None = None, temperature: float = 1.0,
            region: np.ndarray | None = None) -> dict[str, float]:  # fmt: skip
     """Metrics of (discounted, tempered) evidence ``(H, W, K)`` against labels ``(H, W)``."""
+    from evmap.perception.calibration import tempered_probability
+
     e = ds.discount(evidence, alpha, "scale") if alpha is not None else evidence
     bpa = ds.evidence_to_bpa(e)
-    p = ds.expected_probability(e / temperature)
+    p = tempered_probability(e, temperature)
     k = p.shape[-1]
     pred = p.argmax(-1)
     valid = (labels != 255) & (labels >= 0)

@@ -50,6 +50,7 @@ def run(
     """Evaluate the four methods; writes ``results.json`` and returns it."""
     import torch
     from evmap.datasets import CorruptedSequence, open_sequence
+    from evmap.perception.calibration import tempered_probability
     from evmap.perception.checkpoint import load_checkpoint
     from evmap.perception.segmenter import make_input
     from evmap.perception.train import TrainConfig, train
@@ -74,7 +75,7 @@ def run(
                 e = e * alpha_net(x)[..., None]
             dt = time.perf_counter() - t
         e = e.numpy().astype(np.float64)
-        return ds.expected_probability(e / ck.temperature), ds.evidence_to_bpa(e)[..., -1], dt
+        return tempered_probability(e, ck.temperature), ds.evidence_to_bpa(e)[..., -1], dt
 
     results = {}
     p, u, dt = evidential(ck.segmenter, None)
@@ -93,7 +94,7 @@ def run(
         seg(x[:1])  # warm-up
         t = time.perf_counter()
         probs = [
-            ds.expected_probability(seg(x).movedim(1, -1) / ck.temperature).numpy()
+            tempered_probability(seg(x).movedim(1, -1), ck.temperature).numpy()
             for _ in range(mc_passes)
         ]
         dt = time.perf_counter() - t
@@ -113,7 +114,7 @@ def run(
         for s, _ in segs:
             s(x[:1])  # warm-up
         t = time.perf_counter()
-        probs = [ds.expected_probability(s(x).movedim(1, -1) / temp).numpy() for s, temp in segs]
+        probs = [tempered_probability(s(x).movedim(1, -1), temp).numpy() for s, temp in segs]
         dt = time.perf_counter() - t
     p = np.mean(probs, axis=0).astype(np.float64)
     results["ensemble"] = {**_scores(p, _entropy(p), y, dt, len(frames)), "members": members}

@@ -24,6 +24,7 @@ class LoadedPerception:
     checkpoint: Path
     alpha_source: str
     """The file the α-Net came from (``"none"`` without one)."""
+    warnings: list[str]
 
 
 def load_segmenter(
@@ -40,10 +41,11 @@ def load_segmenter(
         if checkpoint is None:
             raise ValueError("segmenter 'espnet' needs --checkpoint (ESPNet .pth weights)")
         seg, names = load_espnet_segmenter(checkpoint)
-        return seg, names, 1.0, None, Path(checkpoint)
+        return seg, names, 1.0, None, Path(checkpoint), []
     path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
     ck = load_checkpoint(path)
-    return ck.segmenter, ck.class_names, ck.temperature, ck.alpha_net, path
+    notes = [ck.meta["temperature_note"]] if "temperature_note" in ck.meta else []
+    return ck.segmenter, ck.class_names, ck.temperature, ck.alpha_net, path, notes
 
 
 def load_perception(
@@ -56,7 +58,7 @@ def load_perception(
     """
     from evmap.perception.checkpoint import load_alpha_net
 
-    seg, names, temperature, bundled, path = load_segmenter(kind, checkpoint)
+    seg, names, temperature, bundled, path, notes = load_segmenter(kind, checkpoint)
     if alpha_checkpoint:
         alpha, source = load_alpha_net(alpha_checkpoint)[0], str(alpha_checkpoint)
     elif kind == "evmap" and checkpoint and Path(checkpoint).resolve() != DEFAULT_CHECKPOINT:
@@ -65,4 +67,4 @@ def load_perception(
         alpha, source = load_alpha_net(DEFAULT_ALPHA[kind])[0], str(DEFAULT_ALPHA[kind])
     else:  # a source tree without the shipped α files
         alpha, source = load_alpha_net(DEFAULT_CHECKPOINT)[0], str(DEFAULT_CHECKPOINT)
-    return LoadedPerception(seg, alpha, names, temperature, path, source)
+    return LoadedPerception(seg, alpha, names, temperature, path, source, notes)

@@ -134,6 +134,7 @@ class MapBuildPipeline:
             loaded.temperature,
         )
         self.checkpoint_path, self.alpha_source = loaded.checkpoint, loaded.alpha_source
+        self.stats.warnings.extend(loaded.warnings)
         self.range_width = 2048
         temperature = fitted_t if p.temperature is None else p.temperature
         self.temperature = temperature

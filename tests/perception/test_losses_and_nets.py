@@ -9,7 +9,7 @@ import pytest
 import torch
 from evmap.mapping import ds
 from evmap.perception.alpha_net import DualAlphaNet, count_parameters, make_alpha_net
-from evmap.perception.calibration import fit_temperature
+from evmap.perception.calibration import fit_temperature, tempered_probability
 from evmap.perception.losses import (
     alpha_regulariser,
     conflict_loss,
@@ -121,8 +121,21 @@ def test_temperature_recovers_known_value():
     rng = np.random.default_rng(0)
     e = rng.gamma(1.0, 4.0, (40_000, 5))
     t_true = 2.5
-    p = ds.expected_probability(e / t_true)
+    # labels drawn from softmax(log p̂ / T): temperature scaling of the logits log p̂
+    p = tempered_probability(e, t_true)
     labels = (rng.uniform(size=(len(p), 1)) > p.cumsum(1)).sum(1)
     assert fit_temperature(e, labels) == pytest.approx(t_true, rel=0.05)
+
+
+def test_tempered_probability_known_values():
+    e = np.array([[3.0, 1.0, 0.0]])  # p̂ = (4, 2, 1) / 7
+    for t in (0.5, 1.0, 2.0):
+        w = np.array([4.0, 2.0, 1.0]) ** (1 / t)
+        np.testing.assert_allclose(tempered_probability(e, t), w[None] / w.sum(), rtol=1e-12)
+        torch_p = tempered_probability(torch.tensor(e), t)
+        np.testing.assert_allclose(torch_p.numpy(), w[None] / w.sum(), rtol=1e-9)
+    np.testing.assert_allclose(tempered_probability(e, 1.0), ds.expected_probability(e), rtol=1e-12)
+    with pytest.raises(ValueError, match="positive"):
+        tempered_probability(e, 0.0)
     with pytest.raises(ValueError, match="no labelled"):
-        fit_temperature(e[:3], np.full(3, -1))
+        fit_temperature(np.ones((3, 5)), np.full(3, -1))
