@@ -244,8 +244,8 @@ def split_frames(cfg: AlphaTrainConfig) -> tuple[list, list]:
     start, stop = parse_frame_range(cfg.frames)
     for path in cfg.sequences:
         seq = open_sequence(path)
-        if cfg.frames:
-            seq = FrameRange(seq, start, stop)
+        if cfg.frames:  # the range is cut to each sequence's length
+            seq = FrameRange(seq, min(start, len(seq) - 1), min(stop or len(seq), len(seq)))
         frames = [seq[i] for i in range(len(seq))]
         n_val = max(1, int(round(cfg.val_fraction * len(frames)))) if len(frames) > 1 else 0
         train_frames += frames[: len(frames) - n_val]

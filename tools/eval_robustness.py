@@ -343,7 +343,11 @@ def _pixel_figures(px: _Pixels, events: list) -> dict:
     out.update(auroc_corrupted=auroc(s, nz), auroc_label_changed=auroc(s, ch),
                mean_alpha_corrupted_pixels=float(1 - s[nz].mean()) if nz.any() else float("nan"),
                mean_alpha_clean_pixels_of_corrupted_frames=float(1 - s[~nz].mean()) if (~nz).any() else float("nan"),
-               label_changed_fraction_corrupted=float(ch[nz].mean()) if nz.any() else float("nan"))  # fmt: skip
+               label_changed_fraction_corrupted=float(ch[nz].mean()) if nz.any() else float("nan"),
+               # labels the corruption changed outside its region (the segmenter's wide context):
+               # no α of those pixels' own appearance can see them
+               label_changed_fraction_outside=float(ch[~nz].mean()) if (~nz).any() else float("nan"),
+               changed_outside_share=float((ch & ~nz).sum() / max(ch.sum(), 1)))  # fmt: skip
     by = {}
     for e, (kind, sev) in enumerate(events):
         sel = ev == e
@@ -370,7 +374,7 @@ def table(result: dict) -> str:
     for name, r in result["variants"].items():
         lines.append(f"| {name} | " + " | ".join(_f(r.get(k)) for k in keys) + " |")
     pkeys = ["auroc_corrupted", "auroc_label_changed", "mean_alpha_clean_frames",
-             "mean_alpha_corrupted_pixels", "label_changed_fraction_corrupted"]  # fmt: skip
+             "mean_alpha_corrupted_pixels", "label_changed_fraction_corrupted", "changed_outside_share"]  # fmt: skip
     lines += [
         "",
         "| alpha-net (pixels) | " + " | ".join(pkeys) + " |",

@@ -94,7 +94,9 @@ def test_frame_range(room):
 
 
 def test_patches_stay_put_during_a_burst(room):
-    b = BurstCorruptedSequence(room, kinds=("gaussian_noise",), corrupted_fraction=0.2, burst_len=5, seed=4)
+    b = BurstCorruptedSequence(
+        room, kinds=("gaussian_noise",), corrupted_fraction=0.2, burst_len=5, seed=4
+    )
     burst = [i for i in range(len(room)) if b.burst_of[i] == 0]
     masks = [b[i].noise_mask for i in burst]
     assert len(burst) == 5 and all(np.array_equal(masks[0], m) for m in masks)

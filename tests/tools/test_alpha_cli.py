@@ -1,0 +1,65 @@
+"""map-train --target writes alpha checkpoints that map-build then uses: the map's mean alpha is
+the alpha-net's own mean over the frames (computed here independently), not the default one's."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+from evmap.datasets import open_sequence
+from evmap.perception.alpha_net import predict_alpha
+from evmap.perception.checkpoint import load_alpha_net
+from evmap.tools.cli import build_app, train_app
+from evmap.tools.config import DEFAULT_ALPHA, DEFAULT_CHECKPOINT
+from evmap.tools.perception_loader import load_perception
+from typer.testing import CliRunner
+
+runner = CliRunner()
+ROOM = "synthetic://room?n_frames=5&width=64&height=48&seed=2"
+
+
+def test_map_train_target_then_map_build(tmp_path):
+    out = tmp_path / "alpha.pt"
+    res = runner.invoke(train_app, ["--out", str(out), "--mode", "alpha_only", "--target", "mask,consistency",
+                                    "--sequence", ROOM, "--epochs", "2", "--samples-per-frame", "1", "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    paths = {t: tmp_path / f"alpha-{t}.pt" for t in ("mask", "consistency")}
+    assert (
+        all(p.is_file() for p in paths.values())
+        and res.output.count("wrote the alpha checkpoint") == 2
+    )
+    net, meta = load_alpha_net(paths["consistency"])
+    assert (
+        meta["train_config"]["target"] == "consistency"
+        and meta["segmenter"] == "evmap:room_rgb_cnn.pt"
+    )
+    assert meta["train_frames"] == 4 and meta["val_frames"] == 1
+
+    run = tmp_path / "run"
+    res = runner.invoke(
+        build_app, [ROOM, "--out", str(run), "--alpha-checkpoint", str(paths["consistency"]), "-q"]
+    )
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["alpha_checkpoint"] == str(paths["consistency"])
+    # the α the map-build run used is this α-Net's, on the shipped segmenter's evidence
+    seg = load_perception("evmap", None, None).segmenter
+    total, count = 0.0, 0
+    with torch.inference_mode():
+        for f in open_sequence(ROOM):
+            x = torch.as_tensor(f.rgb).permute(2, 0, 1)[None].float() / 255
+            a = predict_alpha(net, x, seg(x))
+            total, count = total + float(a.sum()), count + a.numel()
+    assert abs(metrics["mean_alpha"] - total / count) < 1e-5
+
+
+def test_default_alpha_per_segmenter(tmp_path):
+    shipped = load_perception("evmap", None, None)
+    expected = DEFAULT_ALPHA["evmap"] if DEFAULT_ALPHA["evmap"].is_file() else DEFAULT_CHECKPOINT
+    assert shipped.alpha_source == str(expected)
+    # a user's own evmap checkpoint keeps its bundled α-Net
+    import shutil
+
+    own = tmp_path / "own.pt"
+    shutil.copy(DEFAULT_CHECKPOINT, own)
+    assert load_perception("evmap", own, None).alpha_source == str(own)
