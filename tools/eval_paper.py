@@ -289,9 +289,13 @@ def report(r: dict) -> str:
         "- Conflict K: the paper does not define how it measured it on single images; ours is the mean pairwise "
         "conflict between two independent views of each image. Discounting lowers it (less committed mass "
         "conflicts less); the paper reports it rising and calls higher better.",
-        "- Temperature: ours divides the discounted evidence (ê/T) before fusion; the paper does not state its "
-        "parameterisation, so its T values are not comparable in kind, and its two accounts of calibrated ECE "
-        "(Table 2 vs §4.3.5) disagree with each other.",
+        f"- Temperature: scaling of the logits log p̂ (softmax(log p̂ / T), Guo et al. 2017), fitted by NLL on the "
+        f"calibration split; the BPAs (and so the conflict) stay untempered. V1's T = {r['calibrated']['V1']['temperature']:.4f} "
+        f"(paper 0.4614). V4 + T reaches ECE {r['calibrated']['V4']['ece']:.4f} (paper 0.0759) with α on noisy pixels "
+        f"{a['mean_noisy']:.4f} (paper 0.0005): after temperature scaling what is left of the noisy pixels' miscalibration "
+        "grows with the α they keep, so V4 + T approaches the paper's figure only when α_noisy is near 0 "
+        "(`--epochs`/`--lr` train the logistic α-Net longer). The paper's two accounts of calibrated ECE (Table 2 vs "
+        "§4.3.5) disagree with each other.",
     ]  # fmt: skip
     return "\n".join(lines) + "\n"
 
