@@ -16,7 +16,8 @@ ECE against the reference labels, ignorance and conflict on agreeing vs disagree
 **gap closed** = (variant − none) / (oracle − none). With labels (and the segmenter's classes):
 voxel mIoU / ECE against them and the gap closed in mIoU. Per α-Net and per pixel of the
 corrupted frames: AUROC of ``1 − α`` for corrupted pixels and for pixels whose label the
-corruption changed, split by kind and severity; mean α on clean frames and on corrupted pixels.
+corruption changed (negatives: all other pixels, clean frames included), split by kind and
+severity; mean α on clean frames and on corrupted pixels.
 """
 
 from __future__ import annotations
@@ -255,7 +256,6 @@ def run(
                 if event is None:
                     px.clean_sum += float(a.sum())
                     px.clean_n += int(a.size)
-                    continue
                 pick = rng.choice(a.size, min(a.size, PIXELS_PER_FRAME), replace=False)
                 px.score.append(1 - a.reshape(-1)[pick])
                 px.noise.append(mask.reshape(-1)[pick])
@@ -264,7 +264,7 @@ def run(
                     if same_grid
                     else np.zeros(len(pick), bool)
                 )
-                px.event.append(np.full(len(pick), event_id[event[:2]]))
+                px.event.append(np.full(len(pick), -1 if event is None else event_id[event[:2]]))
             if event is not None and same_grid and clean.rgb is not None and nets:
                 changed = float((labels_c != labels_x).mean())
                 strips.append((changed, i, {"rgb": frame.rgb, "alpha": a_x[next(iter(nets))],
@@ -340,17 +340,19 @@ def _pixel_figures(px: _Pixels, events: list) -> dict:
     if not px.score:
         return out
     s, nz, ch, ev = (np.concatenate(v) for v in (px.score, px.noise, px.changed, px.event))
+    # positives: corrupted pixels (or changed labels); negatives: every other pixel of all frames
+    in_corrupted = (ev >= 0) & ~nz
     out.update(auroc_corrupted=auroc(s, nz), auroc_label_changed=auroc(s, ch),
                mean_alpha_corrupted_pixels=float(1 - s[nz].mean()) if nz.any() else float("nan"),
-               mean_alpha_clean_pixels_of_corrupted_frames=float(1 - s[~nz].mean()) if (~nz).any() else float("nan"),
+               mean_alpha_clean_pixels_of_corrupted_frames=float(1 - s[in_corrupted].mean())
+               if in_corrupted.any() else float("nan"),
                label_changed_fraction_corrupted=float(ch[nz].mean()) if nz.any() else float("nan"),
                # labels the corruption changed outside its region (the segmenter's wide context):
                # no α of those pixels' own appearance can see them
-               label_changed_fraction_outside=float(ch[~nz].mean()) if (~nz).any() else float("nan"),
                changed_outside_share=float((ch & ~nz).sum() / max(ch.sum(), 1)))  # fmt: skip
     by = {}
     for e, (kind, sev) in enumerate(events):
-        sel = ev == e
+        sel = (ev == e) | (ev < 0)  # this event's frames and the clean frames
         by[f"{kind}:{sev}"] = {"auroc_corrupted": auroc(s[sel], nz[sel]),
                                "auroc_label_changed": auroc(s[sel], ch[sel]),
                                "mean_alpha_corrupted_pixels": float(1 - s[sel & nz].mean()) if (sel & nz).any() else float("nan")}  # fmt: skip
