@@ -16,11 +16,12 @@ import yaml
 #: The checkpoint shipped with evmap (trained by map-train on synthetic://room, see README).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "room_rgb_cnn.pt"
 DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.pt"
-#: The α-Nets shipped per segmenter (label-free, trained on real 7-Scenes frames; see README),
-#: used when no ``alpha_checkpoint`` is given (for evmap: only with the shipped checkpoint).
+#: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
+#: shipped checkpoint). One RGB-only net trained label-free with the ``mask`` target on real
+#: 7-Scenes frames serves both: it does not look at the segmenter, so it suits any (see README).
 DEFAULT_ALPHA: dict[str, Path] = {
-    "evmap": Path(__file__).resolve().parent / "data" / "alpha_evmap_room.pt",
-    "espnet": Path(__file__).resolve().parent / "data" / "alpha_espnet.pt",
+    "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
+    "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
 }
 
 

@@ -65,13 +65,11 @@ def test_default_alpha_per_segmenter(tmp_path):
     assert load_perception("evmap", own, None).alpha_source == str(own)
 
 
-def test_espnet_gets_its_own_shipped_alpha(shared_data):
+def test_espnet_gets_the_shipped_alpha(shared_data):
     weights = shared_data.parent / "models" / "espnet" / "espnet_p_2_q_8.pth"
     loaded = load_perception("espnet", weights, None)
     assert loaded.alpha_source == str(DEFAULT_ALPHA["espnet"]) and loaded.class_names[0] == "road"
-    meta = load_alpha_net(DEFAULT_ALPHA["espnet"])[1]
-    assert (
-        meta["segmenter"] == "espnet:espnet_p_2_q_8.pth"
-        and meta["train_config"]["target"] == "mask"
-    )
-    assert load_alpha_net(DEFAULT_ALPHA["evmap"])[1]["segmenter"] == "evmap:room_rgb_cnn.pt"
+    net, meta = load_alpha_net(DEFAULT_ALPHA["espnet"])
+    # the shipped α is RGB-only (it does not look at the segmenter) and was trained on the mask
+    assert meta["train_config"]["target"] == "mask" and not meta["train_config"]["evidence_input"]
+    assert not getattr(net, "uses_evidence", False)
