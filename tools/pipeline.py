@@ -23,6 +23,7 @@ from evmap.mapping.io import MapFileError, atomic_write, save_npz
 
 from .config import (
     DEFAULT_ALPHA_GRU,
+    DEFAULT_CHECKPOINT,
     BuildConfig,
     dump_config,
     resolve_device,
@@ -126,7 +127,10 @@ class MapBuildPipeline:
         self.indices = indices[: d.max_frames] if d.max_frames else indices
         from .perception_loader import load_perception
 
-        loaded = load_perception(p.segmenter, p.checkpoint, p.alpha_checkpoint)
+        alpha_ck = p.alpha_checkpoint
+        if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
+            alpha_ck = str(DEFAULT_CHECKPOINT)  # the shipped GRU layer was trained on its α-Net
+        loaded = load_perception(p.segmenter, p.checkpoint, alpha_ck)
         segmenter, alpha_net, self.class_names, fitted_t = (
             loaded.segmenter,
             loaded.alpha_net,

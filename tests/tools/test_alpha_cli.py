@@ -73,3 +73,14 @@ def test_espnet_gets_the_shipped_alpha(shared_data):
     # the shipped α is RGB-only (it does not look at the segmenter) and was trained on the mask
     assert meta["train_config"]["target"] == "mask" and not meta["train_config"]["evidence_input"]
     assert not getattr(net, "uses_evidence", False)
+
+
+def test_gru_filter_keeps_the_alpha_it_was_trained_on(tmp_path):
+    run = tmp_path / "gru"
+    res = runner.invoke(
+        build_app, [ROOM, "--out", str(run), "--alpha-temporal", "gru", "-n", "2", "-q"]
+    )
+    assert res.exit_code == 0, res.output
+    assert json.loads((run / "metrics.json").read_text())["alpha_checkpoint"] == str(
+        DEFAULT_CHECKPOINT
+    )
