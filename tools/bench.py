@@ -173,12 +173,14 @@ def bandwidth_bound(k: int) -> dict:
 
 
 def bench_perception(k: int, reps: int) -> dict:
-    """Segmenter + cnn α-Net frames/s at 320x240 and 640x480 (K classes, untrained weights)."""
+    """Segmenter (K classes, untrained weights) + the shipped α-Net frames/s at 320x240 and 640x480."""
     import torch
-    from evmap.perception.alpha_net import make_alpha_net
+    from evmap.perception.checkpoint import load_alpha_net
     from evmap.perception.segmenter import make_segmenter
 
-    seg, alpha = make_segmenter("rgb", k).eval(), make_alpha_net("cnn").eval()
+    from .config import DEFAULT_ALPHA
+
+    seg, alpha = make_segmenter("rgb", k).eval(), load_alpha_net(DEFAULT_ALPHA["evmap"])[0]
     out = {}
     for w, h in ((320, 240), (640, 480)):
         x = torch.rand(1, 3, h, w)
@@ -217,7 +219,8 @@ def write_recording(folder: Path, n_frames: int, width: int, height: int, num_cl
 
 
 def bench_end_to_end(k: int, n_frames: int) -> dict:
-    """``map-build`` on a recorded 320x240 RGB-D sequence with a K-class checkpoint (untrained weights).
+    """``map-build`` on a recorded 320x240 RGB-D sequence with a K-class checkpoint (untrained weights)
+    and the shipped α-Net.
 
     The sequence is rendered and written to disk first, so the run reads real files (PNG decoding
     included) and the renderer's own thread pool does not compete with the mapper.
@@ -226,7 +229,7 @@ def bench_end_to_end(k: int, n_frames: int) -> dict:
     from evmap.perception.checkpoint import save_checkpoint
     from evmap.perception.segmenter import make_segmenter
 
-    from .config import load_config
+    from .config import DEFAULT_ALPHA, load_config
     from .pipeline import MapBuildPipeline
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -237,7 +240,8 @@ def bench_end_to_end(k: int, n_frames: int) -> dict:
 
         def config(out: str, frames: int | None):
             return load_config(None, {"data": {"sequence": str(Path(tmp) / "seq"), "max_frames": frames},
-                                      "perception": {"checkpoint": str(ck), "device": "cpu"},
+                                      "perception": {"checkpoint": str(ck), "device": "cpu",
+                                                     "alpha_checkpoint": str(DEFAULT_ALPHA["evmap"])},
                                       "output": {"out_dir": str(Path(tmp) / out)}})  # fmt: skip
 
         MapBuildPipeline(config("warmup", 3)).run()  # JIT caches, torch's first-call set-up
