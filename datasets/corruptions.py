@@ -351,7 +351,11 @@ class BurstCorruptedSequence(BaseSequence):
         return np.array([e is not None for e in self.schedule], dtype=bool)
 
     def _load(self, i: int) -> Frame:
-        frame = self.base[i]
+        return self.corrupt_frame(i, self.base[i])
+
+    def corrupt_frame(self, i: int, frame: Frame) -> Frame:
+        """Frame ``i`` of the base sequence, already loaded, as the schedule corrupts it (for
+        callers that need the clean and the corrupted frame without reading it twice)."""
         event = self.schedule[i]
         if event is None:
             empty = np.zeros(frame.shape, dtype=bool) if frame.shape is not None else None

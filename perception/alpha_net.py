@@ -173,7 +173,11 @@ class EvidenceAlphaNet(nn.Module):
             raise ValueError(
                 f"evidence grid {tuple(evidence.shape[-2:])} differs from the image {tuple(x.shape[-2:])}"
             )
-        return self.inner(torch.cat([x, evidence_features(evidence.float())], 1))
+        return self.from_features(x, evidence_features(evidence.float()))
+
+    def from_features(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """α from the image and already computed :func:`evidence_features` ``(B, 2, H, W)``."""
+        return self.inner(torch.cat([x, features], 1))
 
 
 def predict_alpha(alpha_net: nn.Module, x: torch.Tensor, evidence: torch.Tensor) -> torch.Tensor:

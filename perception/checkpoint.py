@@ -44,6 +44,14 @@ class Checkpoint:
         return self.meta.get("alpha_variant")
 
 
+def _write_payload(path: str | Path, payload: dict) -> None:
+    """``torch.save`` a checkpoint dict to ``path`` atomically."""
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_write(path) as fh:
+        fh.write(buf.getvalue())
+
+
 def with_temperature(path: str | Path, out: str | Path, temperature: float, note: dict) -> None:
     """Copy the checkpoint ``path`` to ``out`` with a new (logit-scaling) temperature; ``note``
     (how it was fitted) goes into ``extra["calibration"]``."""
@@ -52,10 +60,7 @@ def with_temperature(path: str | Path, out: str | Path, temperature: float, note
         raise MapFileError(f"{path}: not an evmap checkpoint")
     ck = {**ck, "temperature": float(temperature), "temperature_scaling": "logit",
           "extra": {**ck.get("extra", {}), "calibration": note}}  # fmt: skip
-    buf = io.BytesIO()
-    torch.save(ck, buf)
-    with atomic_write(out) as fh:
-        fh.write(buf.getvalue())
+    _write_payload(out, ck)
 
 
 def save_checkpoint(
@@ -95,10 +100,7 @@ def save_checkpoint(
         },  # fmt: skip
         "extra": extra or {},
     }
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    with atomic_write(path) as fh:
-        fh.write(buf.getvalue())
+    _write_payload(path, payload)
 
 
 def read_torch_file(path: Path, what: str, map_location: str = "cpu") -> Any:
@@ -209,10 +211,7 @@ def save_alpha_checkpoint(
         "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
         "extra": extra or {},
     }
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    with atomic_write(path) as fh:
-        fh.write(buf.getvalue())
+    _write_payload(path, payload)
 
 
 def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Module, dict[str, Any]]:

@@ -22,7 +22,7 @@ from evmap.mapping import ds, metrics
 
 from .alpha_net import DualAlphaNet, count_parameters, make_alpha_net
 from .calibration import fit_temperature, tempered_probability
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, save_checkpoint, with_temperature
 from .dual import DualBranchSegmenter
 from .losses import LossWeights, discounted_probability, total_loss
 from .segmenter import INPUT_CHANNELS, make_input, make_segmenter, range_input
@@ -464,7 +464,5 @@ def recalibrate(
     note = {"sequence": sequence, "sequence_options": sequence_options, "corruptions": list(corruptions),
             "probability": probability, "severities": list(severities), "seed": seed, "frames": len(frames),
             "ece_before": before, "ece_after": after}  # fmt: skip
-    from .checkpoint import with_temperature
-
     with_temperature(checkpoint, out_path, t, note)
     return {"temperature": t, **note}

@@ -130,7 +130,8 @@ def make_samples(
         e_clean = _evidence(segmenter, frame.rgb)
         clean_labels = e_clean.argmax(1)[0].numpy()
         k = e_clean.shape[1]
-        clean_conf = ((e_clean.amax(1) + 1) / (e_clean.sum(1) + k))[0].numpy()
+        doubt_clean = evidence_features(e_clean)[0].numpy()
+        clean_conf = 1 - doubt_clean[0]  # max expected probability
         for s in range(cfg.samples_per_frame):
             rng = np.random.default_rng([cfg.seed, salt, fi, s])
             corrupted = rng.uniform() < cfg.corruption_probability
@@ -152,7 +153,8 @@ def make_samples(
                 y = np.asarray(frame.labels)
                 labelled = (y >= 0) & (y < k)
                 correct = labels == y
-            out.append(Sample(f.rgb, evidence_features(e)[0].numpy().astype(np.float16), noise,
+            doubt = evidence_features(e)[0].numpy() if corrupted else doubt_clean
+            out.append(Sample(f.rgb, doubt.astype(np.float16), noise,
                               labels != clean_labels, clean_conf.astype(np.float16), correct, labelled,
                               corrupted))  # fmt: skip
             if progress is not None:
@@ -195,7 +197,7 @@ def _batch(
 
 def _alpha(net: nn.Module, x: torch.Tensor, doubt: torch.Tensor) -> torch.Tensor:
     if isinstance(net, EvidenceAlphaNet):
-        return net.inner(torch.cat([x, doubt], 1))
+        return net.from_features(x, doubt)
     return net(x)
 
 

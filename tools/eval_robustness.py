@@ -136,9 +136,11 @@ def run(
     from evmap.perception.observation import Perceiver
     from evmap.perception.temporal import AlphaEMA
 
+    from .config import MappingConfig
     from .perception_loader import load_perception
     from .pipeline import _finite
 
+    depth_range = MappingConfig()  # map-build's depth limits
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     loaded = load_perception(segmenter, checkpoint, (alpha_checkpoints or [None])[0])
@@ -187,7 +189,7 @@ def run(
     def project(frame):
         if frame.depth_m is not None:
             return None, backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
-                                           1, 0.1, 8.0)  # fmt: skip
+                                           1, depth_range.min_depth_m, depth_range.max_depth_m)  # fmt: skip
         proj = spherical_projection(frame.points, width=2048)
         return proj, transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
 
@@ -205,7 +207,8 @@ def run(
 
     with torch.inference_mode():
         for i in range(len(base)):
-            clean, frame = base[i], bursts[i]
+            clean = base[i]
+            frame = bursts.corrupt_frame(i, clean)
             event = bursts.schedule[i]
             proj_c, bp_c = project(clean)
             e_c, a_c = perceive(clean, proj_c)
