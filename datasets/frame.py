@@ -44,7 +44,11 @@ class Frame:
     noise_mask: npt.NDArray[np.bool_] | None = None
     """True where a corruption altered the sample, ``(H, W)`` or ``(N,)``."""
     evidence: npt.NDArray[np.float32] | None = None
-    """Pre-computed evidence ``(H, W, K)`` or ``(N, K)`` float32 (synthetic://paper only)."""
+    """Pre-computed evidence ``(H, W, K)`` or ``(N, K)`` float32 (synthetic://paper, or read from
+    ``map-build --predictions``)."""
+    trust: npt.NDArray[np.float32] | None = None
+    """Pre-computed trust α ``(H, W)`` or ``(N,)`` float32 in ``[0, 1]`` (a predictions file's
+    ``alpha``); used instead of the α-Net's when present."""
     meta: dict[str, object] = field(default_factory=dict)
     """Free-form provenance (source file names, corruption applied)."""
 
@@ -94,7 +98,7 @@ class Frame:
                 self.world_from_sensor,
             )
         grid = self.shape
-        for name in ("labels", "noise_mask"):
+        for name in ("labels", "noise_mask", "trust"):
             arr = getattr(self, name)
             if arr is not None and grid is not None:
                 _expect(arr.shape == grid, where, f"{name} must have shape {grid}", arr)

@@ -56,6 +56,8 @@ class Perceiver:
         global_alpha: α of ``global``.
         alpha_noisy, alpha_clean: α of ``mask``.
         device: torch device.
+        alpha_input_kind: the α-Net's input kind when there is no segmenter (precomputed
+            evidence): ``rgb`` or ``range``.
     """
 
     def __init__(
@@ -68,6 +70,7 @@ class Perceiver:
         alpha_noisy: float = 0.1,
         alpha_clean: float = 0.9,
         device: str = "cpu",
+        alpha_input_kind: str = "rgb",
     ) -> None:
         if discount not in DISCOUNTS:
             raise ValueError(f"unknown discount {discount!r}, expected one of {DISCOUNTS}")
@@ -79,6 +82,7 @@ class Perceiver:
         self.segmenter = segmenter.to(self.device).eval() if segmenter is not None else None
         self.alpha_net = alpha_net.to(self.device).eval() if alpha_net is not None else None
         self.discount, self.temperature = discount, float(temperature)
+        self.alpha_input_kind = alpha_input_kind
         from .dual import DualBranchSegmenter
 
         self.dual = isinstance(segmenter, DualBranchSegmenter)
@@ -90,14 +94,26 @@ class Perceiver:
 
     @property
     def input_kind(self) -> str:
-        return getattr(self.segmenter, "input_kind", "rgb")
+        """What the networks read: the segmenter's input kind, else ``alpha_input_kind``."""
+        if self.segmenter is not None:
+            return getattr(self.segmenter, "input_kind", "rgb")
+        return self.alpha_input_kind
 
     @torch.inference_mode()
     def perceive(self, frame, range_projection=None) -> Observation:
-        """Observation of one ``Frame``; LiDAR frames need their ``RangeProjection``."""
-        x = self._input(frame, range_projection)
+        """Observation of one ``Frame``; LiDAR frames need their ``RangeProjection``.
+
+        Without a segmenter the frame's ``evidence`` is used (precomputed predictions); a frame's
+        ``trust`` replaces the α-Net's α.
+        """
+        learned_mode = self.discount in ("scale", "shafer", "linear")
+        needs_net = self.segmenter is not None or (
+            learned_mode and frame.trust is None and self.alpha_net is not None
+        )
+        x = self._input(frame, range_projection) if needs_net else None
         if self.dual:
             return self._perceive_dual(x, frame)
+        on_image = self.segmenter is not None  # evidence on the range image, not per point
         if self.segmenter is not None:
             evidence = self.segmenter(x)[0].movedim(0, -1)  # (H, W, K)
         elif frame.evidence is not None:
@@ -105,18 +121,34 @@ class Perceiver:
         else:
             raise ValueError(f"frame {frame.index}: no segmenter and no evidence in the frame")
         learned = None
-        if self.alpha_net is not None and self.discount in ("scale", "shafer", "linear"):
-            learned = predict_alpha(self.alpha_net, x, evidence.movedim(-1, 0)[None])[0]
-        if range_projection is not None and self.segmenter is not None:
-            rows = torch.as_tensor(range_projection.rows, device=self.device)
-            cols = torch.as_tensor(range_projection.cols, device=self.device)
-            evidence = evidence[rows, cols]
-            learned = learned[rows, cols] if learned is not None else None
+        if learned_mode and frame.trust is not None:
+            learned = torch.as_tensor(frame.trust, device=self.device)
+        elif learned_mode and self.alpha_net is not None:
+            ev = evidence
+            if range_projection is not None and not on_image:  # per-point evidence onto the image
+                ev = self._points_to_image(evidence, range_projection)
+            learned = predict_alpha(self.alpha_net, x, ev.movedim(-1, 0)[None])[0]
+            if range_projection is not None:
+                learned = learned[self._rows_cols(range_projection)]
+        if range_projection is not None and on_image:
+            evidence = evidence[self._rows_cols(range_projection)]
         return self.observe(
             evidence.float().cpu(),
             frame.noise_mask,
             None if learned is None else learned.float().cpu(),
         )
+
+    def _rows_cols(self, proj) -> tuple[torch.Tensor, torch.Tensor]:
+        return (
+            torch.as_tensor(proj.rows, device=self.device),
+            torch.as_tensor(proj.cols, device=self.device),
+        )
+
+    def _points_to_image(self, evidence: torch.Tensor, proj) -> torch.Tensor:
+        """Per-point evidence ``(N, K)`` on the range image ``(H, W, K)`` (0 where no point)."""
+        img = torch.zeros((*proj.index.shape, evidence.shape[-1]), dtype=evidence.dtype, device=self.device)
+        img[self._rows_cols(proj)] = evidence
+        return img
 
     def _perceive_dual(self, x: torch.Tensor, frame) -> Observation:
         """Two branches, each discounted (learned α per branch, or the global / mask α for both),

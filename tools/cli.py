@@ -112,6 +112,16 @@ class _Progress:
 # map-build ---------------------------------------------------------------------------------------
 
 
+def _floats(option: str, text: str | None) -> list[float] | None:
+    """``"0.485,0.456,0.406"`` → floats (one-line error otherwise)."""
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        _fail("map-build", f"{option}: expected comma-separated numbers, got {text!r}")
+
+
 @build_app.command()
 def build(
     sequence: Annotated[
@@ -158,7 +168,78 @@ def build(
         ),
     ] = None,
     segmenter: Annotated[
-        str | None, typer.Option(help="evmap | espnet.", rich_help_panel="Perception")
+        str | None,
+        typer.Option(
+            help="evmap | espnet | onnx (--checkpoint net.onnx --classes names.txt).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    backend: Annotated[
+        str | None,
+        typer.Option(
+            help="auto | torch | onnx: runtime of torch networks on CPU (auto: the faster, see map-bench).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    classes: Annotated[
+        Path | None,
+        typer.Option(
+            help="Class names, one per line (onnx networks without metadata, predictions).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    evidence: Annotated[
+        str | None,
+        typer.Option(
+            help="exp | softplus: logits to evidence (onnx, espnet, predictions; default exp, or the model's).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    onnx_layout: Annotated[
+        str | None, typer.Option(help="nchw | nhwc (default: metadata, else nchw).", rich_help_panel="ONNX")
+    ] = None,
+    onnx_color: Annotated[
+        str | None, typer.Option(help="rgb | bgr (default: metadata, else rgb).", rich_help_panel="ONNX")
+    ] = None,
+    onnx_scale: Annotated[
+        float | None,
+        typer.Option(help="The net sees (scale*x - mean)/std, x in [0, 1] (default 1).", rich_help_panel="ONNX"),
+    ] = None,
+    onnx_mean: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated channel means (default: ImageNet's).", rich_help_panel="ONNX"),
+    ] = None,
+    onnx_std: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated channel stds (default: ImageNet's).", rich_help_panel="ONNX"),
+    ] = None,
+    onnx_output: Annotated[
+        str | None, typer.Option(help="logits | probabilities (default logits).", rich_help_panel="ONNX")
+    ] = None,
+    predictions: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder of precomputed per-frame predictions (.npy/.npz/.png) instead of a network.",
+            rich_help_panel="Predictions",
+        ),
+    ] = None,
+    prediction_kind: Annotated[
+        str | None,
+        typer.Option(
+            help="auto | evidence | logits | probabilities | labels: what .npy float arrays hold.",
+            rich_help_panel="Predictions",
+        ),
+    ] = None,
+    label_confidence: Annotated[
+        float | None,
+        typer.Option(help="Expected probability of a predicted label (default 0.9).", rich_help_panel="Predictions"),
+    ] = None,
+    save_predictions: Annotated[
+        Path | None,
+        typer.Option(
+            help="Write each frame's evidence and alpha here (a --predictions folder).",
+            rich_help_panel="Predictions",
+        ),
     ] = None,
     alpha_checkpoint: Annotated[
         Path | None,
@@ -245,13 +326,21 @@ def build(
     if corrupt:
         data["corruptions"] = [c.strip() for c in corrupt.split(",") if c.strip()]
     out_dir = out or (Path("runs/demo") if demo else None)
+    if predictions and segmenter not in (None, "predictions"):
+        _fail("map-build", f"--predictions replaces the network; drop --segmenter {segmenter}")
     overrides = {
         "data": data,
         "perception": {"discount": discount, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
                        "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
-                       "temperature": temperature, "device": device},
+                       "temperature": temperature, "device": device, "backend": backend,
+                       "classes": str(classes) if classes else None, "evidence": evidence,
+                       "onnx_layout": onnx_layout, "onnx_color": onnx_color, "onnx_scale": onnx_scale,
+                       "onnx_mean": _floats("--onnx-mean", onnx_mean), "onnx_std": _floats("--onnx-std", onnx_std),
+                       "onnx_output": onnx_output, "predictions": str(predictions) if predictions else None,
+                       "prediction_kind": prediction_kind, "label_confidence": label_confidence,
+                       "save_predictions": str(save_predictions) if save_predictions else None},
         "mapping": {"voxel_size_m": voxel_size, "fusion": fusion, "policy": policy, "max_voxels": max_voxels},
         "rerun": {"rrd": str(rrd) if rrd else (str(out_dir / "demo.rrd") if demo else None), "spawn": spawn or None},
         "output": {"out_dir": str(out_dir) if out_dir else None, "checkpoint_every": checkpoint_every},
@@ -293,6 +382,8 @@ def main() -> None:
 
 def _synthetic_options(sequence: str, n_frames: int, width: int, height: int) -> dict:
     """map-train's --n-frames/--width/--height, which apply to synthetic sequences only."""
+    if sequence.startswith("synthetic://street-lidar"):
+        return {"n_frames": n_frames}  # a scan's size is the LiDAR's (64 beams x azimuth steps)
     if sequence.startswith("synthetic://"):
         return {"n_frames": n_frames, "width": width, "height": height}
     return {}

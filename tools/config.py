@@ -15,6 +15,9 @@ import yaml
 
 #: The checkpoint shipped with evmap (trained by map-train on synthetic://room, see README).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "room_rgb_cnn.pt"
+#: The LiDAR checkpoint shipped with evmap (range-image FastFCN + α-Net, trained on
+#: synthetic://street-lidar with LiDAR corruptions; SemanticKITTI class names), used for scans.
+DEFAULT_RANGE_CHECKPOINT = Path(__file__).resolve().parent / "data" / "street_range_cnn.pt"
 DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.pt"
 #: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
 #: shipped checkpoint). One RGB-only net trained label-free with the ``mask`` target on real
@@ -53,9 +56,40 @@ class PerceptionConfig:
     """Segmenter, α-Net and discounting."""
 
     segmenter: str = "evmap"
-    """evmap (a map-train checkpoint) | espnet (pretrained ESPNet weights given as checkpoint)."""
+    """evmap (a map-train checkpoint) | espnet (pretrained ESPNet weights given as checkpoint) |
+    onnx (any segmentation network as an .onnx checkpoint) | predictions (set by ``predictions``)."""
     checkpoint: str | None = None
-    """Segmenter (+ α-Net) checkpoint (None = the shipped one; required for espnet)."""
+    """Segmenter (+ α-Net) checkpoint (None = the shipped one: the room model for camera frames,
+    the street range model for LiDAR scans; required for espnet and onnx)."""
+    backend: str = "auto"
+    """auto | torch | onnx: runtime of the torch networks on CPU (auto = onnxruntime for ESPNet
+    and the α-Nets, torch for FastFCN; see map-bench)."""
+    classes: str | None = None
+    """Class-name file (one per line) of an onnx network or of predictions (None = the model's
+    metadata, or ``classes.txt`` in the predictions folder)."""
+    evidence: str | None = None
+    """exp | softplus: evidence rule of onnx / espnet logits and of predictions (None = the
+    model's metadata, else exp)."""
+    onnx_layout: str | None = None
+    """nchw | nhwc (None = the model's metadata, else nchw)."""
+    onnx_color: str | None = None
+    """rgb | bgr (None = metadata, else rgb)."""
+    onnx_scale: float | None = None
+    """The network sees (scale·x − mean)/std, x in [0, 1] (None = metadata, else 1)."""
+    onnx_mean: list[float] | None = None
+    """Per-channel mean (None = metadata, else ImageNet's)."""
+    onnx_std: list[float] | None = None
+    """Per-channel std (None = metadata, else ImageNet's)."""
+    onnx_output: str | None = None
+    """logits | probabilities (None = metadata, else logits)."""
+    predictions: str | None = None
+    """Folder of precomputed per-frame predictions (.npy/.npz/.png) used instead of a network."""
+    prediction_kind: str = "auto"
+    """auto | evidence | logits | probabilities | labels: what .npy float arrays hold."""
+    label_confidence: float = 0.9
+    """Expected probability of a predicted label (label images and integer arrays)."""
+    save_predictions: str | None = None
+    """Write each frame's evidence and α to this folder (a predictions folder for a later run)."""
     alpha_checkpoint: str | None = None
     """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
@@ -202,7 +236,25 @@ def validate(cfg: BuildConfig) -> None:
         (m.pixel_stride >= 1, "mapping.pixel_stride must be >= 1"),
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
-        (p.segmenter in ("evmap", "espnet"), "perception.segmenter must be evmap or espnet"),
+        (
+            p.segmenter in ("evmap", "espnet", "onnx", "predictions"),
+            "perception.segmenter must be evmap, espnet, onnx or predictions",
+        ),
+        (p.backend in ("auto", "torch", "onnx"), "perception.backend must be auto, torch or onnx"),
+        (
+            p.segmenter != "onnx" or bool(p.checkpoint),
+            "perception.segmenter onnx needs --checkpoint (the .onnx file)",
+        ),
+        (
+            p.segmenter != "predictions" or bool(p.predictions),
+            "perception.segmenter predictions needs --predictions DIR",
+        ),
+        (p.evidence in (None, "exp", "softplus"), "perception.evidence must be exp or softplus"),
+        (
+            p.prediction_kind in ("auto", "evidence", "logits", "probabilities", "labels"),
+            "perception.prediction_kind must be auto, evidence, logits, probabilities or labels",
+        ),
+        (0 < p.label_confidence < 1, "perception.label_confidence must lie in (0, 1)"),
         (
             p.alpha_temporal in ("none", "ema", "gru"),
             "perception.alpha_temporal must be none, ema or gru",

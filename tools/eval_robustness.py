@@ -137,23 +137,24 @@ def run(
     from evmap.perception.temporal import AlphaEMA
 
     from .config import MappingConfig
-    from .perception_loader import load_perception
+    from .perception_loader import SegmenterOptions, load_perception
     from .pipeline import _finite
 
     depth_range = MappingConfig()  # map-build's depth limits
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    loaded = load_perception(segmenter, checkpoint, (alpha_checkpoints or [None])[0])
-    nets: dict[str, torch.nn.Module] = {}
-    if loaded.alpha_net is not None:
-        nets[Path(loaded.alpha_source).stem] = loaded.alpha_net
-    for path in (alpha_checkpoints or [])[1:]:
-        nets[Path(path).stem] = load_alpha_net(path)[0]
     base = open_sequence(sequence)
     if frames:
         base = FrameRange(base, *parse_frame_range(frames))
     first = base[0]
     lidar = first.points is not None and first.depth_m is None
+    loaded = load_perception(segmenter, checkpoint, (alpha_checkpoints or [None])[0],
+                             SegmenterOptions(lidar=lidar))  # fmt: skip
+    nets: dict[str, torch.nn.Module] = {}
+    if loaded.alpha_net is not None:
+        nets[Path(loaded.alpha_source).stem] = loaded.alpha_net
+    for path in (alpha_checkpoints or [])[1:]:
+        nets[Path(path).stem] = load_alpha_net(path)[0]
     kinds = tuple(kinds) if kinds else (LIDAR_KINDS if lidar else CAMERA_KINDS)
     bursts = BurstCorruptedSequence(base, kinds, severities, corrupted_fraction, burst_len, region,
                                     coverage, seed)  # fmt: skip

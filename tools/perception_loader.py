@@ -1,23 +1,47 @@
-"""One place that turns the perception options (segmenter kind, checkpoint, α checkpoint) into
-modules, with the shipped defaults: used by map-build, map-train's α targets and map-eval."""
+"""One place that turns the perception options (segmenter kind, checkpoint, α checkpoint, runtime)
+into modules, with the shipped defaults: used by map-build, map-train's α targets and map-eval.
+
+Shipped defaults: the room checkpoint for camera frames, the street range checkpoint for LiDAR
+scans (``lidar=True``), and per segmenter the α-Net of :data:`DEFAULT_ALPHA`. ``backend``
+``auto`` runs ESPNet and the α-Nets through onnxruntime (exported once into the cache; measured
+faster on CPU by ``map-bench``) and FastFCN in torch.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from torch import nn
 
-from .config import DEFAULT_ALPHA, DEFAULT_CHECKPOINT
+from .config import DEFAULT_ALPHA, DEFAULT_CHECKPOINT, DEFAULT_RANGE_CHECKPOINT
 
-SEGMENTERS = ("evmap", "espnet")
+SEGMENTERS = ("evmap", "espnet", "onnx", "predictions")
+BACKENDS = ("auto", "torch", "onnx")
+
+
+@dataclass
+class SegmenterOptions:
+    """What the user said about the network beyond its kind and file."""
+
+    backend: str = "auto"
+    """auto | torch | onnx: the runtime of torch networks on CPU (ONNX files always use onnxruntime)."""
+    classes: str | None = None
+    """Class-name file (one per line) of an ONNX network or of precomputed predictions."""
+    evidence: str | None = None
+    """exp | softplus: overrides the evidence rule (ONNX networks, predictions)."""
+    onnx: dict = field(default_factory=dict)
+    """:class:`evmap.perception.onnx_runtime.OnnxInputSpec` fields given as options."""
+    lidar: bool = False
+    """The frames are LiDAR scans (picks the shipped range checkpoint)."""
 
 
 @dataclass
 class LoadedPerception:
-    """A segmenter, its α-Net (or None), class names, fitted temperature and provenance."""
+    """A segmenter (None for precomputed predictions), its α-Net (or None), class names, fitted
+    temperature and provenance."""
 
-    segmenter: nn.Module
+    segmenter: nn.Module | None
     alpha_net: nn.Module | None
     class_names: tuple[str, ...]
     temperature: float
@@ -27,44 +51,110 @@ class LoadedPerception:
     warnings: list[str]
 
 
+def _use_onnx(backend: str, default: bool) -> bool:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}, expected one of {BACKENDS}")
+    return backend == "onnx" or (backend == "auto" and default)
+
+
 def load_segmenter(
-    kind: str, checkpoint: str | Path | None
-) -> tuple[nn.Module, tuple[str, ...], float, nn.Module | None, Path]:
-    """``(segmenter, class names, temperature, bundled α-Net or None, checkpoint path)``."""
+    kind: str, checkpoint: str | Path | None, options: SegmenterOptions | None = None
+) -> tuple[nn.Module | None, tuple[str, ...], float, nn.Module | None, Path, list[str]]:
+    """``(segmenter, class names, temperature, bundled α-Net or None, checkpoint path, notes)``."""
     from evmap.perception.checkpoint import load_checkpoint
 
+    opts = options or SegmenterOptions()
     if kind not in SEGMENTERS:
         raise ValueError(f"unknown segmenter {kind!r}, expected one of {SEGMENTERS}")
+    if kind == "predictions":
+        names = _class_file(opts.classes)
+        return None, names, 1.0, None, Path(opts.classes or "-"), []
+    if kind == "onnx":
+        from evmap.perception.onnx_runtime import load_onnx_segmenter
+
+        if checkpoint is None:
+            raise ValueError("segmenter 'onnx' needs --checkpoint (the .onnx file)")
+        names = _class_file(opts.classes) or None
+        overrides = {**opts.onnx, "evidence": opts.evidence}
+        seg, names, t, notes = load_onnx_segmenter(checkpoint, names, overrides)
+        return seg, names, t, None, Path(checkpoint), notes
     if kind == "espnet":
         from evmap.perception.espnet import load_espnet_segmenter
 
         if checkpoint is None:
             raise ValueError("segmenter 'espnet' needs --checkpoint (ESPNet .pth weights)")
-        seg, names = load_espnet_segmenter(checkpoint)
+        seg, names = load_espnet_segmenter(checkpoint, evidence=opts.evidence or "exp")
+        _accelerate(seg, opts.backend, default=True)
         return seg, names, 1.0, None, Path(checkpoint), []
-    path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+    default = DEFAULT_RANGE_CHECKPOINT if opts.lidar else DEFAULT_CHECKPOINT
+    path = Path(checkpoint) if checkpoint else default
     ck = load_checkpoint(path)
     notes = [ck.meta["temperature_note"]] if "temperature_note" in ck.meta else []
+    _accelerate(ck.segmenter, opts.backend, default=False)
     return ck.segmenter, ck.class_names, ck.temperature, ck.alpha_net, path, notes
 
 
+def _class_file(path: str | None) -> tuple[str, ...]:
+    if not path:
+        return ()
+    from evmap.perception.onnx_runtime import read_class_names
+
+    return read_class_names(path)
+
+
+def _accelerate(seg: nn.Module, backend: str, default: bool) -> None:
+    """Run ``seg``'s logit network through onnxruntime when the backend asks for it."""
+    from evmap.perception.onnx_runtime import OnnxAccelerated
+    from evmap.perception.segmenter import EvidentialSegmenter
+
+    if _use_onnx(backend, default) and isinstance(seg, EvidentialSegmenter):
+        seg.net = OnnxAccelerated(seg.net, "segmenter")
+
+
+def _alpha_file(path: str | Path) -> nn.Module:
+    from evmap.perception.checkpoint import load_alpha_net
+
+    if str(path).endswith(".onnx"):
+        from evmap.perception.onnx_runtime import OnnxAlphaNet
+
+        return OnnxAlphaNet(path)
+    return load_alpha_net(path)[0]
+
+
 def load_perception(
-    kind: str, checkpoint: str | Path | None, alpha_checkpoint: str | Path | None
+    kind: str,
+    checkpoint: str | Path | None,
+    alpha_checkpoint: str | Path | None,
+    options: SegmenterOptions | None = None,
 ) -> LoadedPerception:
     """Segmenter and α-Net as map-build uses them.
 
-    The α-Net is ``alpha_checkpoint``'s when given; otherwise the one shipped for ``kind``
-    (:data:`DEFAULT_ALPHA`), except that a user's own evmap checkpoint keeps its bundled α-Net.
+    The α-Net is ``alpha_checkpoint``'s when given (an evmap α or full checkpoint, or an ``.onnx``
+    α-Net); otherwise the shipped LiDAR checkpoint's for scans, the one shipped for ``kind``
+    (:data:`DEFAULT_ALPHA`) for images, except that a user's own evmap checkpoint keeps its
+    bundled α-Net.
     """
-    from evmap.perception.checkpoint import load_alpha_net
-
-    seg, names, temperature, bundled, path, notes = load_segmenter(kind, checkpoint)
+    opts = options or SegmenterOptions()
+    seg, names, temperature, bundled, path, notes = load_segmenter(kind, checkpoint, opts)
+    own = kind == "evmap" and checkpoint and Path(checkpoint).resolve() != DEFAULT_CHECKPOINT
     if alpha_checkpoint:
-        alpha, source = load_alpha_net(alpha_checkpoint)[0], str(alpha_checkpoint)
-    elif kind == "evmap" and checkpoint and Path(checkpoint).resolve() != DEFAULT_CHECKPOINT:
+        alpha, source = _alpha_file(alpha_checkpoint), str(alpha_checkpoint)
+    elif own or (kind == "evmap" and opts.lidar):
         alpha, source = bundled, str(path) if bundled is not None else "none"
-    elif DEFAULT_ALPHA[kind].is_file():
-        alpha, source = load_alpha_net(DEFAULT_ALPHA[kind])[0], str(DEFAULT_ALPHA[kind])
-    else:  # a source tree without the shipped α files
-        alpha, source = load_alpha_net(DEFAULT_CHECKPOINT)[0], str(DEFAULT_CHECKPOINT)
+    elif opts.lidar:  # an image network's α cannot read scans: the shipped range α-Net
+        from evmap.perception.checkpoint import load_checkpoint
+
+        alpha = load_checkpoint(DEFAULT_RANGE_CHECKPOINT).alpha_net
+        source = str(DEFAULT_RANGE_CHECKPOINT)
+    else:
+        shipped = DEFAULT_ALPHA.get(kind, DEFAULT_ALPHA["evmap"])
+        if not shipped.is_file():  # a source tree without the shipped α files
+            shipped = DEFAULT_CHECKPOINT
+        alpha, source = _alpha_file(shipped), str(shipped)
+    from evmap.perception.alpha_net import DualAlphaNet
+    from evmap.perception.onnx_runtime import OnnxAccelerated, OnnxAlphaNet
+
+    plain = alpha is not None and not isinstance(alpha, (DualAlphaNet, OnnxAlphaNet))
+    if plain and _use_onnx(opts.backend, True):
+        alpha = OnnxAccelerated(alpha, "alpha", len(names))
     return LoadedPerception(seg, alpha, names, temperature, path, source, notes)

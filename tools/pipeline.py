@@ -125,25 +125,50 @@ class MapBuildPipeline:
         self.sequence = seq
         indices = list(range(0, len(seq), d.stride))
         self.indices = indices[: d.max_frames] if d.max_frames else indices
-        from .perception_loader import load_perception
+        from .perception_loader import SegmenterOptions, load_perception
 
+        first = seq[self.indices[0]] if self.indices else None
+        lidar = first is not None and first.points is not None and first.depth_m is None
+        kind = "predictions" if p.predictions else p.segmenter
+        classes = p.classes
+        if kind == "predictions" and not classes and (Path(p.predictions) / "classes.txt").is_file():
+            classes = str(Path(p.predictions) / "classes.txt")
+        if kind == "predictions" and not classes:
+            raise PipelineError(
+                f"{p.predictions}: give the class names (--classes FILE, or classes.txt in the folder)"
+            )
+        onnx = {"layout": p.onnx_layout, "color": p.onnx_color, "scale": p.onnx_scale, "output": p.onnx_output,
+                "mean": tuple(p.onnx_mean) if p.onnx_mean else None,
+                "std": tuple(p.onnx_std) if p.onnx_std else None}  # fmt: skip
+        opts = SegmenterOptions(p.backend, classes, p.evidence, onnx, lidar)
         alpha_ck = p.alpha_checkpoint
         if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
             alpha_ck = str(DEFAULT_CHECKPOINT)  # the shipped GRU layer was trained on its α-Net
-        loaded = load_perception(p.segmenter, p.checkpoint, alpha_ck)
+        loaded = load_perception(kind, p.checkpoint, alpha_ck, opts)
         segmenter, alpha_net, self.class_names, fitted_t = (
             loaded.segmenter,
             loaded.alpha_net,
             loaded.class_names,
             loaded.temperature,
         )
+        self.predictions = None
+        if kind == "predictions":
+            from evmap.perception.predictions import PredictionFolder
+
+            self.predictions = PredictionFolder(p.predictions, len(self.class_names), p.prediction_kind,
+                                                p.evidence or "exp", p.label_confidence)  # fmt: skip
+        self.save_predictions = Path(p.save_predictions) if p.save_predictions else None
+        if self.save_predictions is not None:
+            with atomic_write(self.save_predictions / "classes.txt", "w") as fh:
+                fh.write("\n".join(self.class_names) + "\n")
         self.checkpoint_path, self.alpha_source = loaded.checkpoint, loaded.alpha_source
         self.stats.warnings.extend(loaded.warnings)
         self.range_width = 2048
         temperature = fitted_t if p.temperature is None else p.temperature
         self.temperature = temperature
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
-                                   p.alpha_noisy, p.alpha_clean, resolve_device(p.device))  # fmt: skip
+                                   p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
+                                   "range" if lidar else "rgb")  # fmt: skip
         self.alpha_filter = None  # the temporal α filter (EMA or GRU), when asked for
         if p.alpha_temporal != "none":
             if p.discount not in ("scale", "shafer", "linear"):
@@ -175,10 +200,16 @@ class MapBuildPipeline:
             track_alpha=True,
         )
         seq_names = tuple(getattr(seq, "class_names", ()) or ())
-        self.gt = VoxelGroundTruth(m.voxel_size_m, k) if seq_names == self.class_names else None
-        if seq_names and seq_names != self.class_names:
+        self.label_map = label_lookup(seq_names, self.class_names)
+        self.gt = VoxelGroundTruth(m.voxel_size_m, k) if self.label_map is not None else None
+        if seq_names and self.label_map is None:
             self.stats.warnings.append(
                 "sequence classes differ from the checkpoint's: no map metrics"
+            )
+        elif seq_names and seq_names != self.class_names:
+            self.stats.warnings.append(
+                f"map metrics over the checkpoint's {k} classes; the sequence's other "
+                f"{len(seq_names) - k} classes are ignored"
             )
         self.palette = class_palette(k)
         self.start = 0
@@ -232,6 +263,9 @@ class MapBuildPipeline:
             check_rigid(frame.world_from_sensor, f"frame {i}")
             if frame.depth_m is None and frame.points is None:
                 raise DatasetError(f"frame {i}: no depth image or LiDAR points")
+            if self.predictions is not None:
+                evidence, trust = self.predictions.read(frame)
+                frame = frame.with_(evidence=evidence, trust=trust)
             t = self._tick("load", t)
             proj = None
             if frame.points is not None:
@@ -248,6 +282,11 @@ class MapBuildPipeline:
                     obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
                 )
                 obs = self.perceiver.observe(obs.evidence, frame.noise_mask, fused)
+            if self.save_predictions is not None:
+                from evmap.perception.predictions import frame_keys, write_prediction
+
+                name = frame_keys(frame)[0]
+                write_prediction(self.save_predictions / f"{name}.npz", obs.evidence, obs.alpha)
             t = self._tick("perceive", t)
             k1 = len(self.class_names) + 1
             if frame.depth_m is not None:
@@ -262,7 +301,7 @@ class MapBuildPipeline:
             t = self._tick("backproject", t)
             self.map.integrate(bp.points_world, bpa, alpha, bp.colors)
             if self.gt is not None and flat_labels is not None:
-                self.gt.add(bp.points_world, flat_labels[bp.pixel_index])
+                self.gt.add(bp.points_world, _mapped(self.label_map, flat_labels[bp.pixel_index]))
             t = self._tick("integrate", t)
         except (DatasetError, ValueError) as exc:
             msg = (
@@ -362,6 +401,12 @@ class MapBuildPipeline:
         from evmap.mapping.evaluation import evaluate_map
 
         st = self.stats
+        from evmap.perception.onnx_runtime import OnnxAccelerated
+
+        for net in (self.perceiver.segmenter, self.perceiver.alpha_net):
+            for mod in net.modules() if net is not None else ():
+                if isinstance(mod, OnnxAccelerated):
+                    st.warnings.extend(n for n in mod.notes if n not in st.warnings)
         view = self.map.decode()
         conflict = view.conflict[view.n_obs > 1]
         busy_s = sum(st.stage_ns.values()) / 1e9
@@ -400,6 +445,25 @@ class MapBuildPipeline:
         with atomic_write(self.out / "metrics.json", "w") as fh:
             json.dump(_finite(out), fh, indent=2)
         return out
+
+
+def label_lookup(seq_names: tuple[str, ...], model_names: tuple[str, ...]) -> np.ndarray | None:
+    """Sequence label → model class id, as a table indexed by ``label + 1`` (−1 = ignore).
+
+    Identity when the class lists agree; by name when every model class is one of the sequence's
+    (the others become −1); None when the sequence has no classes or they do not fit.
+    """
+    if not seq_names or not set(model_names) <= set(seq_names):
+        return None
+    index = {name: j for j, name in enumerate(model_names)}
+    return np.array([-1] + [index.get(name, -1) for name in seq_names], np.int64)
+
+
+def _mapped(lut: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Labels through a :func:`label_lookup` table; labels outside it (255, −1) become −1."""
+    lab = labels.astype(np.int64)
+    ok = (lab >= 0) & (lab < len(lut) - 1)
+    return np.where(ok, lut[np.where(ok, lab + 1, 0)], -1)
 
 
 def _stats_dict(st: RunStats) -> dict:

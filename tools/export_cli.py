@@ -1,0 +1,119 @@
+"""``map-export onnx``: evmap's networks (FastFCN + α-Net, ESPNet, the LiDAR model) as ONNX files
+that ``map-build --segmenter onnx`` and ``--alpha-checkpoint`` read, or any onnxruntime user."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .cli import VersionOption, _fail, guarded
+
+export_app = typer.Typer(
+    add_completion=False,
+    rich_markup_mode=None,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """``"480x640,240x320"`` → ``[(480, 640), (240, 320)]`` (height × width)."""
+    sizes = []
+    for part in text.split(","):
+        try:
+            h, w = (int(v) for v in part.strip().lower().split("x"))
+        except ValueError:
+            raise ValueError(
+                f"--size: expected HEIGHTxWIDTH[,HEIGHTxWIDTH…], got {text!r}"
+            ) from None
+        if h < 16 or w < 16:
+            raise ValueError(f"--size: {h}x{w} is too small (at least 16x16)")
+        sizes.append((h, w))
+    return sizes
+
+
+def export_onnx(segmenter: str, checkpoint: Path | None, out: Path, sizes: list[tuple[int, int]],
+                lidar: bool = False) -> list[Path]:  # fmt: skip
+    """Write ``<name>_<H>x<W>.onnx`` (and ``alpha_<H>x<W>.onnx`` when the α-Net applies) per size
+    plus ``classes.txt`` into ``out``; returns the files written."""
+    from evmap.mapping.io import atomic_write
+    from evmap.perception.onnx_export import export_alpha_net, export_segmenter
+
+    from .perception_loader import SegmenterOptions, load_perception
+
+    loaded = load_perception(
+        segmenter, checkpoint, None, SegmenterOptions(backend="torch", lidar=lidar)
+    )
+    seg, alpha, names = loaded.segmenter, loaded.alpha_net, loaded.class_names
+    kind = seg.input_kind
+    if kind not in ("rgb", "range"):
+        raise ValueError(
+            f"{loaded.checkpoint}: input kind {kind!r} cannot be exported (rgb | range)"
+        )
+    stem = "espnet" if segmenter == "espnet" else Path(loaded.checkpoint).stem
+    written = []
+    for h, w in sizes:
+        written.append(export_segmenter(seg, names, out / f"{stem}_{h}x{w}.onnx", (h, w),
+                                        loaded.temperature, str(loaded.checkpoint)))  # fmt: skip
+        if alpha is not None and not hasattr(
+            alpha, "rgb"
+        ):  # a dual α-Net has two inputs per branch
+            c = 5 if kind == "range" else 3
+            written.append(export_alpha_net(alpha, out / f"alpha-{Path(loaded.alpha_source).stem}_{h}x{w}.onnx", (h, w), len(names),
+                                            c, loaded.alpha_source))  # fmt: skip
+    with atomic_write(out / "classes.txt", "w") as fh:
+        fh.write("\n".join(names) + "\n")
+    return [*written, out / "classes.txt"]
+
+
+@export_app.callback()
+def _root(show_version: VersionOption = False) -> None:
+    """Export evmap's networks."""
+
+
+@export_app.command("onnx")
+def onnx(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")],
+    segmenter: Annotated[str, typer.Option(help="evmap | espnet.")] = "evmap",
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(help="evmap checkpoint (default: the shipped one) or ESPNet .pth weights."),
+    ] = None,
+    size: Annotated[
+        str | None,
+        typer.Option(
+            help="Input size(s) HEIGHTxWIDTH, comma-separated (default 480x640; --lidar 64x2048)."
+        ),
+    ] = None,
+    lidar: Annotated[
+        bool, typer.Option("--lidar", help="The shipped LiDAR range model (64xW range images).")
+    ] = False,
+) -> None:
+    """Write a segmenter (and its alpha-net) as ONNX with evmap metadata (classes, evidence rule,
+    input normalisation, temperature).
+
+    Example: map-export onnx --out onnx/ --size 240x320,480x640
+    then: map-build SEQ --segmenter onnx --checkpoint onnx/room_rgb_cnn_480x640.onnx
+          --alpha-checkpoint onnx/alpha-alpha_rgb_mask_480x640.onnx
+    """
+    if segmenter not in ("evmap", "espnet"):
+        _fail("map-export", f"--segmenter must be evmap or espnet, got {segmenter!r}")
+    files = guarded(
+        "map-export",
+        lambda: export_onnx(
+            segmenter,
+            checkpoint,
+            out,
+            parse_sizes(size or ("64x2048" if lidar else "480x640")),
+            lidar,
+        ),
+    )
+    for f in files:
+        typer.echo(f"map-export: wrote {f}")
+
+
+def main() -> None:
+    """Console entry point of ``map-export``."""
+    export_app()
