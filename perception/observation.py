@@ -146,7 +146,9 @@ class Perceiver:
 
     def _points_to_image(self, evidence: torch.Tensor, proj) -> torch.Tensor:
         """Per-point evidence ``(N, K)`` on the range image ``(H, W, K)`` (0 where no point)."""
-        img = torch.zeros((*proj.index.shape, evidence.shape[-1]), dtype=evidence.dtype, device=self.device)
+        img = torch.zeros(
+            (*proj.index.shape, evidence.shape[-1]), dtype=evidence.dtype, device=self.device
+        )
         img[self._rows_cols(proj)] = evidence
         return img
 

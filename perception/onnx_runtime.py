@@ -97,6 +97,8 @@ def make_session(path: str | Path, threads: int | None = None):
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads or torch.get_num_threads())
     opts.log_severity_level = 3
+    # no busy-waiting between runs: torch runs on the same cores right after each call
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     wanted = ("CUDAExecutionProvider", "CPUExecutionProvider")
     providers = [p for p in wanted if p in ort.get_available_providers()]
     try:

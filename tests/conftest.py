@@ -32,3 +32,19 @@ def backend(request):
     import torch
 
     return (lambda x: torch.as_tensor(x)), (lambda x: x.detach().numpy())
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _onnx_cache(tmp_path_factory):
+    """Networks exported for onnxruntime go to a per-session folder, not the user's cache."""
+    if "EVMAP_CACHE_DIR" not in os.environ:
+        os.environ["EVMAP_CACHE_DIR"] = str(tmp_path_factory.mktemp("onnx-cache"))
+    yield
+
+
+@pytest.fixture(scope="session")
+def shared_models() -> Path:
+    path = shared_data_dir().parent / "models"
+    if not path.is_dir():
+        pytest.skip(f"pretrained models folder {path} is absent")
+    return path

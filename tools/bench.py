@@ -201,6 +201,86 @@ def bench_perception(k: int, reps: int) -> dict:
     return out
 
 
+def _network_list(models: Path | None, h: int, w: int) -> list[tuple[str, str, str | None]]:
+    """``(name, segmenter kind, checkpoint)`` of the networks benchmarked at ``h × w``."""
+    nets: list[tuple[str, str, str | None]] = [("fastfcn", "evmap", None)]
+    if models is not None:
+        espnet = models / "espnet" / "espnet_p_2_q_8.pth"
+        v2 = models / "espnetv2-voc" / f"espnetv2_s2_voc_{h}x{w}.onnx"
+        if espnet.is_file():
+            nets.append(("espnet", "espnet", str(espnet)))
+        if v2.is_file():
+            nets.append(("espnetv2", "onnx", str(v2)))
+    return nets
+
+
+def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
+    """Real networks at 320x240 and 640x480, torch vs onnxruntime, in the same run.
+
+    Per network, size and runtime: perception (segmenter + shipped α-Net + discounting, one
+    ``Perceiver.perceive`` of a rendered frame) and end-to-end ``map-build`` (perceive,
+    back-project, integrate) on a recorded RGB-D sequence of that size. ESPNetv2 exists only as
+    ONNX (no torch row). ``auto`` is the runtime map-build picks by default.
+    """
+    from evmap.datasets import open_sequence
+    from evmap.perception.observation import Perceiver
+
+    from .config import load_config
+    from .perception_loader import SegmenterOptions, load_perception
+    from .pipeline import MapBuildPipeline
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for w, h in ((320, 240), (640, 480)):
+            seq_dir = Path(tmp) / f"seq{w}"
+            write_recording(seq_dir, n_frames, w, h, 6)
+            frame = open_sequence("synthetic://room", n_frames=2, width=w, height=h)[1]
+            for name, kind, ck in _network_list(models, h, w):
+                for runtime in ("torch", "onnx"):
+                    if kind == "onnx" and runtime == "torch":
+                        continue
+                    loaded = load_perception(kind, ck, None, SegmenterOptions(backend=runtime))
+                    perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", device="cpu")
+                    dt = _median_time(lambda p=perc, f=frame: p.perceive(f), reps, warmup=2)
+
+                    def config(
+                        out: str,
+                        frames: int | None,
+                        kind=kind,
+                        ck=ck,
+                        runtime=runtime,
+                        seq_dir=seq_dir,
+                    ):
+                        return load_config(None, {"data": {"sequence": str(seq_dir), "max_frames": frames},
+                                                  "perception": {"segmenter": kind, "checkpoint": ck, "device": "cpu",
+                                                                 "backend": runtime},
+                                                  "output": {"out_dir": str(Path(tmp) / out)}})  # fmt: skip
+
+                    MapBuildPipeline(config("warmup", 2)).run()
+                    m = MapBuildPipeline(config("out", None)).run()
+                    st = m["stage_seconds"]
+                    core = st["perceive"] + st["backproject"] + st["integrate"]
+                    rows.append({"network": name, "size": f"{w}x{h}", "runtime": runtime,
+                                 "perception_frames_per_s": 1 / dt, "perception_ms": 1e3 * dt,
+                                 "end_to_end_frames_per_s": m["frames"] / core,
+                                 "end_to_end_ms_per_frame": m["stage_ms_per_frame"]})  # fmt: skip
+    faster = {}
+    for r in rows:
+        key = (r["network"], r["size"])
+        if (
+            key not in faster
+            or r["end_to_end_frames_per_s"] > faster[key]["end_to_end_frames_per_s"]
+        ):
+            faster[key] = r
+    from .perception_loader import default_runtime
+
+    auto = {
+        f"{n} {s}": {"fastest": r["runtime"], "auto": default_runtime(n)}
+        for (n, s), r in faster.items()
+    }
+    return {"rows": rows, "auto": auto, "models": str(models) if models else None}
+
+
 def write_recording(folder: Path, n_frames: int, width: int, height: int, num_classes: int) -> None:
     """Render ``synthetic://room`` once and store it as a 7-Scenes recording (PNG colour, 16-bit mm depth)."""
     from evmap.datasets import open_sequence
@@ -340,8 +420,9 @@ def map_growth(frames, bpas, passes: int, out_png: Path | None = None) -> dict:
 
 
 def run(
-    quick: bool = False, json_path: str | Path | None = None, png_dir: str | Path | None = None
-) -> dict:
+    quick: bool = False, json_path: str | Path | None = None, png_dir: str | Path | None = None,
+    models: Path | None = None, networks: bool = True,
+) -> dict:  # fmt: skip
     """Run everything; returns the JSON-shaped results."""
     n_frames = 6 if quick else 15
     reps = 2 if quick else 5
@@ -377,6 +458,8 @@ def run(
     res["bound"] = bandwidth_bound(20)
     res["perception"] = bench_perception(20, reps)
     res["end_to_end"] = bench_end_to_end(20, 10 if quick else 30)
+    if networks:
+        res["networks"] = bench_networks(models, reps, 4 if quick else 10)
     res["linearity"] = linearity(
         frames[: max(3, n_frames // 2)],
         20,
@@ -423,6 +506,18 @@ def run(
     return res
 
 
+def _network_lines(nets: dict | None) -> list[str]:
+    if not nets:
+        return []
+    lines = ["networks (perception frames/s | end-to-end frames/s):"]
+    for r in nets["rows"]:
+        lines.append(f"  {r['network']:9s} {r['size']:8s} {r['runtime']:6s} {r['perception_frames_per_s']:6.1f} | "
+                     f"{r['end_to_end_frames_per_s']:6.1f}")  # fmt: skip
+    lines.append("  default runtime: " + ", ".join(f"{k} auto={v['auto']} (fastest {v['fastest']})"
+                                                  for k, v in nets["auto"].items()))  # fmt: skip
+    return lines
+
+
 def summary(res: dict) -> str:
     """Human-readable lines for the terminal."""
     f, b, r = res["fusion"], res["baselines"], res["ratios"]
@@ -439,6 +534,7 @@ def summary(res: dict) -> str:
         f"map growth: {res['map_growth']['rows'][0]['ms_per_frame']:.2f} ms/frame at {res['map_growth']['rows'][0]['voxels']} voxels -> "
         f"{res['map_growth']['rows'][-1]['ms_per_frame']:.2f} at {res['map_growth']['final_voxels']} (x{res['map_growth']['last_over_first']:.2f})",
         f"memory: {res['memory']['bytes_per_voxel']:.1f} bytes/voxel (target {res['memory']['target_bytes_per_voxel']}), peak RSS {res['memory']['peak_rss_mb']:.0f} MB",
+        *_network_lines(res.get("networks")),
         "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
     ]  # fmt: skip
     return "\n".join(lines)

@@ -196,25 +196,35 @@ def build(
         ),
     ] = None,
     onnx_layout: Annotated[
-        str | None, typer.Option(help="nchw | nhwc (default: metadata, else nchw).", rich_help_panel="ONNX")
+        str | None,
+        typer.Option(help="nchw | nhwc (default: metadata, else nchw).", rich_help_panel="ONNX"),
     ] = None,
     onnx_color: Annotated[
-        str | None, typer.Option(help="rgb | bgr (default: metadata, else rgb).", rich_help_panel="ONNX")
+        str | None,
+        typer.Option(help="rgb | bgr (default: metadata, else rgb).", rich_help_panel="ONNX"),
     ] = None,
     onnx_scale: Annotated[
         float | None,
-        typer.Option(help="The net sees (scale*x - mean)/std, x in [0, 1] (default 1).", rich_help_panel="ONNX"),
+        typer.Option(
+            help="The net sees (scale*x - mean)/std, x in [0, 1] (default 1).",
+            rich_help_panel="ONNX",
+        ),
     ] = None,
     onnx_mean: Annotated[
         str | None,
-        typer.Option(help="Comma-separated channel means (default: ImageNet's).", rich_help_panel="ONNX"),
+        typer.Option(
+            help="Comma-separated channel means (default: ImageNet's).", rich_help_panel="ONNX"
+        ),
     ] = None,
     onnx_std: Annotated[
         str | None,
-        typer.Option(help="Comma-separated channel stds (default: ImageNet's).", rich_help_panel="ONNX"),
+        typer.Option(
+            help="Comma-separated channel stds (default: ImageNet's).", rich_help_panel="ONNX"
+        ),
     ] = None,
     onnx_output: Annotated[
-        str | None, typer.Option(help="logits | probabilities (default logits).", rich_help_panel="ONNX")
+        str | None,
+        typer.Option(help="logits | probabilities (default logits).", rich_help_panel="ONNX"),
     ] = None,
     predictions: Annotated[
         Path | None,
@@ -232,7 +242,10 @@ def build(
     ] = None,
     label_confidence: Annotated[
         float | None,
-        typer.Option(help="Expected probability of a predicted label (default 0.9).", rich_help_panel="Predictions"),
+        typer.Option(
+            help="Expected probability of a predicted label (default 0.9).",
+            rich_help_panel="Predictions",
+        ),
     ] = None,
     save_predictions: Annotated[
         Path | None,
@@ -928,18 +941,58 @@ def bench(
     png_dir: Annotated[
         Path | None, typer.Option("--png-dir", help="Write the linearity plot here.")
     ] = None,
+    models: Annotated[
+        Path | None,
+        typer.Option(
+            help="Pretrained models folder (ESPNet, ESPNetv2); default ../shared/models if present."
+        ),
+    ] = None,
+    networks: Annotated[
+        bool, typer.Option(help="Benchmark the real networks, torch vs onnxruntime.")
+    ] = True,
     show_version: VersionOption = False,
 ) -> None:
     """Measure fusion, perception and end-to-end throughput against baselines run alongside."""
     from .bench import run, summary
 
-    res = guarded("map-bench", lambda: run(quick, json_out, png_dir))
+    if models is None and Path("../shared/models").is_dir():
+        models = Path("../shared/models")
+    res = guarded("map-bench", lambda: run(quick, json_out, png_dir, models, networks))
     typer.echo(summary(res))
 
 
 def bench_main() -> None:
     """Console entry point of ``map-bench``."""
     bench_app()
+
+
+@eval_app.command("lidar")
+def eval_lidar(
+    sequence: Annotated[
+        str,
+        typer.Argument(
+            help="A labelled LiDAR sequence (SemanticKITTI folder, synthetic://street-lidar)."
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/eval-lidar"),
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Range checkpoint (default: the shipped LiDAR one).")
+    ] = None,
+) -> None:
+    """Per-point mIoU, ECE, IoU per class and alpha under LiDAR corruptions of a range checkpoint."""
+
+    def once():
+        from .eval_lidar import run
+
+        return run(sequence, out, str(checkpoint) if checkpoint else None)
+
+    r = guarded("map-eval", once)
+    per = ", ".join(f"{n} {v:.2f}" for n, v in r["iou_per_class"].items() if v == v)
+    typer.echo(f"map-eval: {r['points']} points, accuracy {r['point_accuracy']:.3f}, mIoU {r['miou']:.3f}, "
+               f"ECE {r['ece']:.3f} (IoU: {per}); wrote {out}/results.json")  # fmt: skip
+    for kind, c in r["corrupted"].items():
+        typer.echo(f"map-eval: {kind} severity {c['severity']}: accuracy {c['point_accuracy']:.3f}, mean alpha "
+                   f"{c['mean_alpha_altered']:.3f} on altered points vs {c['mean_alpha_other']:.3f}")  # fmt: skip
 
 
 @eval_app.command("segmenter")

@@ -51,6 +51,12 @@ class LoadedPerception:
     warnings: list[str]
 
 
+def default_runtime(network: str) -> str:
+    """What ``backend auto`` runs a network with: ``fastfcn`` → torch; ``espnet`` and the α-Nets
+    → onnx; ONNX files → onnx."""
+    return "torch" if network == "fastfcn" else "onnx"
+
+
 def _use_onnx(backend: str, default: bool) -> bool:
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}, expected one of {BACKENDS}")

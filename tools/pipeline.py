@@ -131,7 +131,11 @@ class MapBuildPipeline:
         lidar = first is not None and first.points is not None and first.depth_m is None
         kind = "predictions" if p.predictions else p.segmenter
         classes = p.classes
-        if kind == "predictions" and not classes and (Path(p.predictions) / "classes.txt").is_file():
+        if (
+            kind == "predictions"
+            and not classes
+            and (Path(p.predictions) / "classes.txt").is_file()
+        ):
             classes = str(Path(p.predictions) / "classes.txt")
         if kind == "predictions" and not classes:
             raise PipelineError(

@@ -1,0 +1,101 @@
+"""``map-eval lidar``: a range-image checkpoint on labelled LiDAR scans, per point.
+
+The checkpoint's classes are matched to the sequence's by name (SemanticKITTI's 19 classes → the
+shipped model's 8; points of the other classes are left out). Per point: accuracy, mIoU over the
+classes present in the labels, IoU per class, ECE of the tempered probabilities, mean ignorance on
+correct and wrong points, predicted vs true class shares. Then each LiDAR corruption (whole scan,
+severity 3): accuracy, and the α-Net's mean α on the points it altered vs the rest with AUROC.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
+        kinds: tuple[str, ...] = ("beam_dropout", "lidar_noise"), severity: int = 3) -> dict:  # fmt: skip
+    """Evaluate, write ``results.json`` and return it."""
+    from evmap.datasets import corrupt, open_sequence
+    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.mapping import metrics
+    from evmap.perception.observation import Perceiver
+
+    from .perception_loader import SegmenterOptions, load_perception
+    from .pipeline import _finite, _mapped, label_lookup
+
+    seq = open_sequence(sequence)
+    loaded = load_perception(
+        "evmap", checkpoint, None, SegmenterOptions(backend="torch", lidar=True)
+    )
+    if loaded.segmenter.input_kind != "range":
+        raise ValueError(f"{loaded.checkpoint}: not a range-image (LiDAR) checkpoint")
+    names = loaded.class_names
+    lut = label_lookup(tuple(seq.class_names or ()), names)
+    if lut is None:
+        raise ValueError(f"{sequence}: its classes do not contain the checkpoint's {names}")
+    k = len(names)
+    perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", loaded.temperature)
+    plain = Perceiver(loaded.segmenter, None, "none", loaded.temperature)
+
+    def perceive(frame):
+        proj = spherical_projection(frame.points, width=2048)
+        return perc.perceive(frame, proj), plain.perceive(frame, proj)
+
+    probs, labels, ign = [], [], []
+    corrupted = {kind: {"correct": 0, "n": 0, "alpha": [], "mask": []} for kind in kinds}
+    for i in range(len(seq)):
+        frame = seq[i]
+        y = _mapped(lut, frame.labels)
+        obs, raw = perceive(frame)
+        keep = y >= 0
+        probs.append(raw.probs[keep])
+        labels.append(y[keep])
+        ign.append(raw.uncertainty[keep])
+        for kind in kinds:
+            bad = corrupt(frame, kind, severity, "full", seed=i)
+            y_bad = _mapped(lut, bad.labels)
+            o_bad, r_bad = perceive(bad)
+            sel = y_bad >= 0
+            c = corrupted[kind]
+            c["correct"] += int((r_bad.labels[sel] == y_bad[sel]).sum())
+            c["n"] += int(sel.sum())
+            c["alpha"].append(o_bad.alpha)
+            c["mask"].append(
+                bad.noise_mask if bad.noise_mask is not None else np.zeros(len(y_bad), bool)
+            )
+    p, y, u = np.concatenate(probs), np.concatenate(labels), np.concatenate(ign)
+    pred = p.argmax(-1)
+    miou, per_class = metrics.mean_iou(pred, y, k, present="gt")
+    correct = pred == y
+    res = {
+        "sequence": sequence,
+        "checkpoint": str(loaded.checkpoint),
+        "temperature": loaded.temperature,
+        "class_names": list(names),
+        "points": int(len(y)),
+        "point_accuracy": float(correct.mean()),
+        "miou": float(miou),
+        "iou_per_class": {n: float(v) for n, v in zip(names, per_class)},
+        "ece": metrics.expected_calibration_error(p, y),
+        "mean_ignorance_correct": float(u[correct].mean()) if correct.any() else float("nan"),
+        "mean_ignorance_wrong": float(u[~correct].mean()) if (~correct).any() else float("nan"),
+        "true_share": {n: float((y == j).mean()) for j, n in enumerate(names)},
+        "predicted_share": {n: float((pred == j).mean()) for j, n in enumerate(names)},
+        "corrupted": {},
+    }
+    for kind, c in corrupted.items():
+        a, m = np.concatenate(c["alpha"]), np.concatenate(c["mask"])
+        res["corrupted"][kind] = {
+            "severity": severity,
+            "point_accuracy": c["correct"] / max(c["n"], 1),
+            "mean_alpha_altered": float(a[m].mean()) if m.any() else float("nan"),
+            "mean_alpha_other": float(a[~m].mean()) if (~m).any() else float("nan"),
+            "auroc_altered": metrics.auroc(1 - a, m) if m.any() and (~m).any() else float("nan"),
+        }
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(_finite(res), indent=2))
+    return res
