@@ -220,7 +220,8 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
     Per network, size and runtime: perception (segmenter + shipped α-Net + discounting, one
     ``Perceiver.perceive`` of a rendered frame) and end-to-end ``map-build`` (perceive,
     back-project, integrate) on a recorded RGB-D sequence of that size. ESPNetv2 exists only as
-    ONNX (no torch row). ``auto`` is the runtime map-build picks by default.
+    ONNX (no torch row). ``auto`` (FastFCN only: torch segmenter, onnxruntime α-Net) is what
+    map-build does by default; for ESPNet its default equals the ``onnx`` row.
     """
     from evmap.datasets import open_sequence
     from evmap.perception.observation import Perceiver
@@ -236,9 +237,8 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
             write_recording(seq_dir, n_frames, w, h, 6)
             frame = open_sequence("synthetic://room", n_frames=2, width=w, height=h)[1]
             for name, kind, ck in _network_list(models, h, w):
-                for runtime in ("torch", "onnx"):
-                    if kind == "onnx" and runtime == "torch":
-                        continue
+                runtimes = {"fastfcn": ("torch", "onnx", "auto"), "espnet": ("torch", "onnx")}
+                for runtime in runtimes.get(name, ("onnx",)):
                     loaded = load_perception(kind, ck, None, SegmenterOptions(backend=runtime))
                     perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", device="cpu")
                     dt = _median_time(lambda p=perc, f=frame: p.perceive(f), reps, warmup=2)
@@ -275,7 +275,7 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
     from .perception_loader import default_runtime
 
     auto = {
-        f"{n} {s}": {"fastest": r["runtime"], "auto": default_runtime(n)}
+        f"{n} {s}": {"fastest": r["runtime"], "default": default_runtime(n)}
         for (n, s), r in faster.items()
     }
     return {"rows": rows, "auto": auto, "models": str(models) if models else None}
@@ -513,7 +513,7 @@ def _network_lines(nets: dict | None) -> list[str]:
     for r in nets["rows"]:
         lines.append(f"  {r['network']:9s} {r['size']:8s} {r['runtime']:6s} {r['perception_frames_per_s']:6.1f} | "
                      f"{r['end_to_end_frames_per_s']:6.1f}")  # fmt: skip
-    lines.append("  default runtime: " + ", ".join(f"{k} auto={v['auto']} (fastest {v['fastest']})"
+    lines.append("  map-build default: " + ", ".join(f"{k} {v['default']} (fastest {v['fastest']})"
                                                   for k, v in nets["auto"].items()))  # fmt: skip
     return lines
 

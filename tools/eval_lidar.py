@@ -4,7 +4,7 @@ The checkpoint's classes are matched to the sequence's by name (SemanticKITTI's 
 shipped model's 8; points of the other classes are left out). Per point: accuracy, mIoU over the
 classes present in the labels, IoU per class, ECE of the tempered probabilities, mean ignorance on
 correct and wrong points, predicted vs true class shares. Then each LiDAR corruption (whole scan,
-severity 3): accuracy, and the α-Net's mean α on the points it altered vs the rest with AUROC.
+severity 3, in sectors of the scan): accuracy, and the α-Net's mean α on the points it altered vs the rest with AUROC.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         labels.append(y[keep])
         ign.append(raw.uncertainty[keep])
         for kind in kinds:
-            bad = corrupt(frame, kind, severity, "full", seed=i)
+            bad = corrupt(frame, kind, severity, "patches", seed=i)
             y_bad = _mapped(lut, bad.labels)
             o_bad, r_bad = perceive(bad)
             sel = y_bad >= 0

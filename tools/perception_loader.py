@@ -52,9 +52,9 @@ class LoadedPerception:
 
 
 def default_runtime(network: str) -> str:
-    """What ``backend auto`` runs a network with: ``fastfcn`` → torch; ``espnet`` and the α-Nets
-    → onnx; ONNX files → onnx."""
-    return "torch" if network == "fastfcn" else "onnx"
+    """The map-bench row ``backend auto`` corresponds to: ``auto`` for FastFCN (torch segmenter,
+    onnxruntime α-Net), ``onnx`` for ESPNet and ONNX files (everything in onnxruntime)."""
+    return "auto" if network == "fastfcn" else "onnx"
 
 
 def _use_onnx(backend: str, default: bool) -> bool:
