@@ -130,7 +130,10 @@ class SemanticKittiDataset(BaseSequence):
         scans = sorted(scan_dir.glob("*.bin"))
         if not scans:
             raise DatasetError(f"{scan_dir}: no .bin scans found")
-        if (root / "poses.txt").is_file():
+        self.has_poses = (root / "poses.txt").is_file()
+        """False for a folder without ``poses.txt``: the scans then sit at the identity (map-build
+        poses them with KISS-ICP)."""
+        if self.has_poses:
             cam_poses = read_poses(root / "poses.txt")
             tr = read_calib_tr(root / "calib.txt")
             if len(cam_poses) < len(scans):

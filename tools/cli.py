@@ -293,6 +293,14 @@ def build(
             help="Comma-separated corruptions to apply on the fly.", rich_help_panel="Data"
         ),
     ] = None,
+    poses: Annotated[
+        str | None,
+        typer.Option(
+            help="auto | sequence | kiss-icp | FILE (KITTI format): auto = the sequence's, or KISS-ICP "
+            "for pose-less LiDAR (written to OUT/poses.txt).",
+            rich_help_panel="Data",
+        ),
+    ] = None,
     checkpoint_every: Annotated[
         int | None,
         typer.Option(help="Checkpoint map + cursor every N frames.", rich_help_panel="Durability"),
@@ -333,6 +341,7 @@ def build(
         "sequence": DEMO_SEQUENCE if demo else sequence,
         "max_frames": max_frames,
         "stride": stride,
+        "poses": poses,
     }
     if demo:
         data.update(corruptions=DEMO_CORRUPTIONS, corruption_probability=0.5)

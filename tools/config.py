@@ -44,6 +44,9 @@ class DataConfig:
     """Stop after this many frames (None = all)."""
     stride: int = 1
     """Use every ``stride``-th frame."""
+    poses: str = "auto"
+    """auto | sequence | kiss-icp | a KITTI-format pose file: auto = the sequence's own poses,
+    or KISS-ICP odometry for LiDAR scans without any (the poses are written to OUT/poses.txt)."""
     corruptions: list[str] = field(default_factory=list)
     """Corruptions applied on the fly (empty = none)."""
     corruption_probability: float = 0.5

@@ -129,6 +129,7 @@ class MapBuildPipeline:
 
         first = seq[self.indices[0]] if self.indices else None
         lidar = first is not None and first.points is not None and first.depth_m is None
+        self.sequence = seq = self._posed(seq, lidar)
         kind = "predictions" if p.predictions else p.segmenter
         classes = p.classes
         if (
@@ -210,7 +211,12 @@ class MapBuildPipeline:
             self.stats.warnings.append(
                 "sequence classes differ from the checkpoint's: no map metrics"
             )
-        elif seq_names and seq_names != self.class_names:
+        elif (
+            seq_names
+            and seq_names != self.class_names
+            and first is not None
+            and first.labels is not None
+        ):
             self.stats.warnings.append(
                 f"map metrics over the checkpoint's {k} classes; the sequence's other "
                 f"{len(seq_names) - k} classes are ignored"
@@ -221,6 +227,40 @@ class MapBuildPipeline:
             self._load_checkpoint()
         self.logger = make_logger(self.cfg.rerun.rrd, self.cfg.rerun.spawn)
         self.logger.log_static(self.class_names, self.palette)
+
+    def _posed(self, seq, lidar: bool):
+        """``seq`` with the poses ``data.poses`` asks for (KISS-ICP ones are written to
+        ``OUT/poses.txt``, one line per frame used)."""
+        from evmap.datasets.odometry import (
+            PosedSequence,
+            kiss_icp_poses,
+            read_kitti_poses,
+            write_kitti_poses,
+        )
+
+        how = self.cfg.data.poses
+        if how == "sequence" or (how == "auto" and (not lidar or getattr(seq, "has_poses", True))):
+            return seq
+        if how not in ("auto", "kiss-icp"):
+            poses = read_kitti_poses(how)
+            if len(poses) != len(self.indices):
+                raise PipelineError(
+                    f"{how}: {len(poses)} poses for the {len(self.indices)} frames used"
+                )
+            return PosedSequence(seq, dict(zip(self.indices, poses)))
+        if not lidar:
+            raise PipelineError(
+                "poses kiss-icp: KISS-ICP poses LiDAR scans; this sequence has camera frames"
+            )
+        scans = (seq[i].points for i in self.indices)
+        t = time.perf_counter()
+        poses = kiss_icp_poses(scans, max_range_m=100.0)
+        write_kitti_poses(self.out / "poses.txt", poses)
+        self.stats.warnings.append(
+            f"no poses in the sequence: {len(poses)} scans posed by KISS-ICP in "
+            f"{time.perf_counter() - t:.1f} s, written to {self.out / 'poses.txt'} (reuse: --poses FILE)"
+        )
+        return PosedSequence(seq, dict(zip(self.indices, poses)))
 
     def _run_pipeline(self) -> None:
         import torch
