@@ -2,6 +2,7 @@
 
 from . import (  # noqa: F401
     replica,
+    rosbag,
     semantickitti,
     sevenscenes,
     synthetic_paper,

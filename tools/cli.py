@@ -293,6 +293,48 @@ def build(
             help="Comma-separated corruptions to apply on the fly.", rich_help_panel="Data"
         ),
     ] = None,
+    rgb_topic: Annotated[
+        str | None, typer.Option(help="Bags: colour image topic.", rich_help_panel="Bags")
+    ] = None,
+    depth_topic: Annotated[
+        str | None, typer.Option(help="Bags: depth image topic.", rich_help_panel="Bags")
+    ] = None,
+    camera_info_topic: Annotated[
+        str | None, typer.Option(help="Bags: CameraInfo topic.", rich_help_panel="Bags")
+    ] = None,
+    pointcloud_topic: Annotated[
+        str | None, typer.Option(help="Bags: PointCloud2 topic.", rich_help_panel="Bags")
+    ] = None,
+    pose_topic: Annotated[
+        str | None,
+        typer.Option(
+            help="Bags: Odometry/PoseStamped topic (default: /tf).", rich_help_panel="Bags"
+        ),
+    ] = None,
+    world_frame: Annotated[
+        str | None,
+        typer.Option(
+            help="Bags: tf frame of the map (default: the tf root).", rich_help_panel="Bags"
+        ),
+    ] = None,
+    sensor_frame: Annotated[
+        str | None,
+        typer.Option(
+            help="Bags: tf frame of the sensor (default: its frame_id).", rich_help_panel="Bags"
+        ),
+    ] = None,
+    sync_tolerance: Annotated[
+        float | None,
+        typer.Option(help="Bags: time association tolerance in s (0.02).", rich_help_panel="Bags"),
+    ] = None,
+    list_topics: Annotated[
+        bool,
+        typer.Option(
+            "--list-topics",
+            help="Bags: print topics, types and counts, and exit.",
+            rich_help_panel="Bags",
+        ),
+    ] = False,
     poses: Annotated[
         str | None,
         typer.Option(
@@ -336,12 +378,28 @@ def build(
     """
     from .config import load_config
 
+    if list_topics:
+        if not sequence:
+            _fail("map-build", "--list-topics needs a bag (SEQUENCE)")
+        from evmap.datasets.rosbag import list_topics as topics
+
+        for topic, msgtype, count in guarded("map-build", lambda: topics(sequence)):
+            typer.echo(f"{topic}  {msgtype}  {count}")
+        raise typer.Exit()
     demo = sequence == "demo"
     data = {
         "sequence": DEMO_SEQUENCE if demo else sequence,
         "max_frames": max_frames,
         "stride": stride,
         "poses": poses,
+        "rgb_topic": rgb_topic,
+        "depth_topic": depth_topic,
+        "camera_info_topic": camera_info_topic,
+        "pointcloud_topic": pointcloud_topic,
+        "pose_topic": pose_topic,
+        "world_frame": world_frame,
+        "sensor_frame": sensor_frame,
+        "sync_tolerance_s": sync_tolerance,
     }
     if demo:
         data.update(corruptions=DEMO_CORRUPTIONS, corruption_probability=0.5)

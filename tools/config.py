@@ -47,6 +47,19 @@ class DataConfig:
     poses: str = "auto"
     """auto | sequence | kiss-icp | a KITTI-format pose file: auto = the sequence's own poses,
     or KISS-ICP odometry for LiDAR scans without any (the poses are written to OUT/poses.txt)."""
+    rgb_topic: str | None = None
+    """Bags: colour image topic (None = the only one)."""
+    depth_topic: str | None = None
+    camera_info_topic: str | None = None
+    pointcloud_topic: str | None = None
+    pose_topic: str | None = None
+    """Bags: Odometry / PoseStamped topic (None = the only one, else /tf)."""
+    world_frame: str | None = None
+    """Bags: tf frame of the map (None = the root of the tf tree)."""
+    sensor_frame: str | None = None
+    """Bags: tf frame of the sensor (None = the messages' frame_id)."""
+    sync_tolerance_s: float = 0.02
+    """Bags: time association tolerance of depth and poses to a frame."""
     corruptions: list[str] = field(default_factory=list)
     """Corruptions applied on the fly (empty = none)."""
     corruption_probability: float = 0.5

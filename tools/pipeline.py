@@ -118,11 +118,15 @@ class MapBuildPipeline:
         from evmap.perception.observation import Perceiver
 
         d, p, m = self.cfg.data, self.cfg.perception, self.cfg.mapping
-        seq = open_sequence(d.sequence, format=d.format)
+        seq = open_sequence(d.sequence, format=d.format, **bag_options(d))
         if d.corruptions:
             seq = CorruptedSequence(seq, d.corruptions, probability=d.corruption_probability,
                                     region=d.corruption_region, seed=d.corruption_seed)  # fmt: skip
         self.sequence = seq
+        if getattr(seq, "skipped", 0):
+            self.stats.warnings.append(
+                f"{seq.skipped} frames of {d.sequence} have no pose within {d.sync_tolerance_s:g} s: skipped"
+            )
         indices = list(range(0, len(seq), d.stride))
         self.indices = indices[: d.max_frames] if d.max_frames else indices
         from .perception_loader import SegmenterOptions, load_perception
@@ -489,6 +493,19 @@ class MapBuildPipeline:
         with atomic_write(self.out / "metrics.json", "w") as fh:
             json.dump(_finite(out), fh, indent=2)
         return out
+
+
+def bag_options(d) -> dict:
+    """The reader options of a bag recording (``{}`` for anything else)."""
+    from evmap.datasets.rosbag import is_bag
+
+    if d.format not in (None, "rosbag") or str(d.sequence).startswith("synthetic://"):
+        return {}
+    if d.format is None and not is_bag(Path(d.sequence)):
+        return {}
+    return {"rgb_topic": d.rgb_topic, "depth_topic": d.depth_topic, "camera_info_topic": d.camera_info_topic,
+            "pointcloud_topic": d.pointcloud_topic, "pose_topic": d.pose_topic, "world_frame": d.world_frame,
+            "sensor_frame": d.sensor_frame, "tolerance_s": d.sync_tolerance_s}  # fmt: skip
 
 
 def label_lookup(seq_names: tuple[str, ...], model_names: tuple[str, ...]) -> np.ndarray | None:

@@ -1,0 +1,198 @@
+"""Bags (ROS 1, ROS 2 sqlite3 and mcap) written from real 7-Scenes frames and synthetic scans give
+the folder reader's map; poses through tf chains and odometry with interpolation; bad bags fail in
+one line."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from evmap.datasets import DatasetError, open_sequence
+from evmap.datasets.rosbag import interpolate_pose
+from evmap.mapping.voxel_map import VoxelMap
+from evmap.tools.cli import build_app
+from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bagwriter import write_lidar_bag, write_rgbd_bag  # noqa: E402
+
+runner = CliRunner()
+N = 3
+BAG_NAMES = {"ros1": "rec.bag", "sqlite3": "rec_db3", "mcap": "rec_mcap"}
+
+
+@pytest.fixture(scope="module")
+def kitchen(shared_data):
+    path = shared_data / "7scenes-redkitchen-seq01"
+    return path, [open_sequence(str(path))[i] for i in range(N)]
+
+
+@pytest.fixture(scope="module")
+def folder_map(kitchen, tmp_path_factory):
+    out = tmp_path_factory.mktemp("folder")
+    res = runner.invoke(
+        build_app, [str(kitchen[0]), "--out", str(out), "-n", str(N), "--backend", "torch", "-q"]
+    )
+    assert res.exit_code == 0, res.output
+    return VoxelMap.load(out / "map.npz").decode()
+
+
+def _same_map(a, b, atol=1e-5):
+    assert np.array_equal(a.keys, b.keys) and np.array_equal(a.n_obs, b.n_obs)
+    np.testing.assert_allclose(a.probs, b.probs, atol=atol)
+    np.testing.assert_allclose(a.uncertainty, b.uncertainty, atol=atol)
+
+
+@pytest.mark.parametrize(
+    "storage, compressed, poses, color",
+    [("ros1", False, "tf", "rgb8"), ("sqlite3", True, "odometry", "rgb8"), ("mcap", False, "odometry", "bgr8"),
+     ("mcap", True, "tf", "rgb8")],
+)  # fmt: skip
+def test_rgbd_bag_gives_the_folder_map(
+    kitchen, folder_map, tmp_path, storage, compressed, poses, color
+):
+    bag = tmp_path / BAG_NAMES[storage]
+    write_rgbd_bag(bag, storage, kitchen[1], compressed, poses, color)
+    seq = open_sequence(str(bag))
+    assert len(seq) == N and seq.skipped == 0
+    np.testing.assert_allclose(seq[1].world_from_sensor, kitchen[1][1].world_from_sensor, atol=1e-9)
+    np.testing.assert_array_equal(seq[2].rgb, kitchen[1][2].rgb)
+    out = tmp_path / "out"
+    res = runner.invoke(build_app, [str(bag), "--out", str(out), "--backend", "torch", "-q"])
+    assert res.exit_code == 0, res.output
+    _same_map(VoxelMap.load(out / "map.npz").decode(), folder_map)
+
+
+def test_lidar_bag_gives_the_synthetic_map_and_posesless_bag_uses_kiss_icp(tmp_path):
+    uri = "synthetic://street-lidar?n_frames=2&azimuth_steps=512"
+    frames = list(open_sequence(uri))
+    write_lidar_bag(tmp_path / "scans", "mcap", frames)
+    bag = tmp_path / "scans"
+    a, b = tmp_path / "synthetic", tmp_path / "bag"
+    assert runner.invoke(build_app, [uri, "--out", str(a), "-q"]).exit_code == 0
+    res = runner.invoke(build_app, [str(bag), "--out", str(b), "-q"])
+    assert res.exit_code == 0, res.output
+    _same_map(VoxelMap.load(a / "map.npz").decode(), VoxelMap.load(b / "map.npz").decode(), 1e-6)
+    write_lidar_bag(tmp_path / "noposes.bag", "ros1", frames, with_poses=False)
+    res = runner.invoke(
+        build_app, [str(tmp_path / "noposes.bag"), "--out", str(tmp_path / "np"), "-q"]
+    )
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "np" / "poses.txt").read_text().count("\n") == 2
+
+
+def test_interpolation_lerps_and_slerps():
+    a, b = np.eye(4), np.eye(4)
+    b[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    b[:3, 3] = [2.0, 0.0, -4.0]
+    mid = interpolate_pose([0, 10], [a, b], 5, 0)
+    np.testing.assert_allclose(
+        Rotation.from_matrix(mid[:3, :3]).as_euler("xyz", degrees=True), [0, 0, 45], atol=1e-9
+    )
+    np.testing.assert_allclose(mid[:3, 3], [1.0, 0.0, -2.0])
+    assert interpolate_pose([0, 10], [a, b], 13, 2) is None
+    np.testing.assert_allclose(interpolate_pose([0, 10], [a, b], 12, 2), b)
+
+
+def test_list_topics(kitchen, tmp_path):
+    write_rgbd_bag(tmp_path / "rec.bag", "ros1", kitchen[1][:1])
+    res = runner.invoke(build_app, [str(tmp_path / "rec.bag"), "--list-topics"])
+    assert res.exit_code == 0
+    assert (
+        "/camera/depth/image_raw  sensor_msgs/msg/Image  1" in res.output
+        and "/tf_static" in res.output
+    )
+
+
+def test_bad_bags_fail_in_one_line(kitchen, tmp_path):
+    frames = kitchen[1][:2]
+    write_rgbd_bag(tmp_path / "ok.bag", "ros1", frames)
+    data = (tmp_path / "ok.bag").read_bytes()
+    (tmp_path / "cut.bag").write_bytes(data[: len(data) // 3])
+    res = runner.invoke(build_app, [str(tmp_path / "cut.bag"), "--out", str(tmp_path / "o1"), "-q"])
+    assert res.exit_code == 2 and "cut.bag" in res.output and "Traceback" not in res.output
+    res = runner.invoke(
+        build_app, [str(tmp_path / "ok.bag"), "--rgb-topic", "/nope", "--out", str(tmp_path / "o2")]
+    )
+    assert res.exit_code == 2 and "topic /nope not in the bag" in res.output
+    res = runner.invoke(
+        build_app,
+        [
+            str(tmp_path / "ok.bag"),
+            "--world-frame",
+            "elsewhere",
+            "--out",
+            str(tmp_path / "o3"),
+            "-q",
+        ],
+    )
+    assert res.exit_code == 2 and "no frame has a pose" in res.output
+
+    from bagwriter import BagWriter
+
+    K = frames[0].K
+    with BagWriter(
+        tmp_path / "yuv.bag", "ros1"
+    ) as w:  # unknown encoding; then colour/depth sizes differ
+        w.write("/cam/info", "sensor_msgs/msg/CameraInfo", 1, w.camera_info(1, "camera", K, 4, 4))
+        w.write(
+            "/cam/image",
+            "sensor_msgs/msg/Image",
+            1,
+            w.image(1, "camera", np.zeros((4, 4, 2), np.uint8), "yuv422"),
+        )
+        w.write(
+            "/cam/depth",
+            "sensor_msgs/msg/Image",
+            1,
+            w.image(1, "camera", np.zeros((4, 4), np.uint16), "16UC1"),
+        )
+        w.write("/odom", "nav_msgs/msg/Odometry", 1, w.odometry(1, "map", "camera", np.eye(4)))
+    res = runner.invoke(build_app, [str(tmp_path / "yuv.bag"), "--out", str(tmp_path / "o4"), "-q"])
+    assert res.exit_code == 2 and "/cam/image: unsupported image encoding 'yuv422'" in res.output
+    with BagWriter(tmp_path / "sizes.bag", "ros1") as w:
+        w.write("/cam/info", "sensor_msgs/msg/CameraInfo", 1, w.camera_info(1, "camera", K, 4, 4))
+        w.write(
+            "/cam/image",
+            "sensor_msgs/msg/Image",
+            1,
+            w.image(1, "camera", np.zeros((4, 6, 3), np.uint8), "rgb8"),
+        )
+        w.write(
+            "/cam/depth",
+            "sensor_msgs/msg/Image",
+            1,
+            w.image(1, "camera", np.zeros((4, 4), np.uint16), "16UC1"),
+        )
+        w.write("/odom", "nav_msgs/msg/Odometry", 1, w.odometry(1, "map", "camera", np.eye(4)))
+    with pytest.raises(DatasetError, match=r"frame 0: colour 6x4 and depth 4x4 differ"):
+        open_sequence(str(tmp_path / "sizes.bag"))[0]
+    with BagWriter(tmp_path / "noinfo.bag", "ros1") as w:
+        w.write(
+            "/cam/depth",
+            "sensor_msgs/msg/Image",
+            1,
+            w.image(1, "camera", np.zeros((4, 4), np.uint16), "16UC1"),
+        )
+    with pytest.raises(DatasetError, match="no CameraInfo topic"):
+        open_sequence(str(tmp_path / "noinfo.bag"))
+    with BagWriter(tmp_path / "distorted.bag", "ros1") as w:
+        w.write(
+            "/cam/info",
+            "sensor_msgs/msg/CameraInfo",
+            1,
+            w.camera_info(1, "camera", K, 4, 4, d=(0.1, 0, 0, 0, 0)),
+        )
+        w.write(
+            "/cam/depth",
+            "sensor_msgs/msg/Image",
+            1,
+            w.image(1, "camera", np.zeros((4, 4), np.uint16), "16UC1"),
+        )
+    with pytest.raises(
+        DatasetError, match="/cam/info: distortion model 'plumb_bob' with non-zero coefficients"
+    ):
+        open_sequence(str(tmp_path / "distorted.bag"))
