@@ -368,34 +368,45 @@ class RosbagSequence(BaseSequence):
     def __len__(self) -> int:
         return len(self.items)
 
-    def _read(self, topic: str, t: int):
-        conn = self._conns[topic]
-        for c, _, raw in self.reader.messages(connections=[conn], start=t, stop=t + 1):
-            try:
-                return self.reader.deserialize(raw, c.msgtype)
-            except Exception as exc:
-                raise DatasetError(
-                    f"{self.path}: {topic} at {t} ns: undecodable message ({type(exc).__name__})"
-                ) from None
-        raise DatasetError(f"{self.path}: {topic}: no message at {t} ns")
+    def _read(self, *wanted: tuple[str, int]) -> list:
+        """The messages ``(topic, bag time ns)`` asked for, in one pass over the bag's index."""
+        conns = list({topic: self._conns[topic] for topic, _ in wanted}.values())
+        times = [t for _, t in wanted]
+        found: dict[tuple[str, int], object] = {}
+        for c, t, raw in self.reader.messages(
+            connections=conns, start=min(times), stop=max(times) + 1
+        ):
+            if (c.topic, t) in wanted and (c.topic, t) not in found:
+                try:
+                    found[(c.topic, t)] = self.reader.deserialize(raw, c.msgtype)
+                except Exception as exc:
+                    raise DatasetError(
+                        f"{self.path}: {c.topic} at {t} ns: undecodable message ({type(exc).__name__})"
+                    ) from None
+        missing = [w for w in wanted if w not in found]
+        if missing:
+            raise DatasetError(f"{self.path}: {missing[0][0]}: no message at {missing[0][1]} ns")
+        return [found[w] for w in wanted]
 
     def _load(self, i: int) -> Frame:
         stamp, t, pose = self.items[i]
         meta = {"source": f"{self.path}#{stamp}", "stamp_ns": stamp}
         if self.lidar:
-            msg = self._read(self.cloud_topic, t)
+            (msg,) = self._read((self.cloud_topic, t))
             pts, inten = decode_cloud(msg, f"{self.path}: {self.cloud_topic}")
             return Frame(index=i, timestamp_s=stamp / 1e9, points=pts, intensity=inten,
                          world_from_sensor=pose.copy(), meta=meta)  # fmt: skip
-        rgb = None
-        if self.rgb_topic is not None:
-            rgb = decode_color(self._read(self.rgb_topic, t), f"{self.path}: {self.rgb_topic}")
         d_t = self._nearest_depth(stamp, t)
         if d_t is None:
             raise DatasetError(
                 f"{self.path}: frame {i}: no depth image within {self.tol / 1e9:g} s of {stamp} ns"
             )
-        depth = decode_depth(self._read(self.depth_topic, d_t), f"{self.path}: {self.depth_topic}")
+        if self.rgb_topic is not None:
+            color_msg, depth_msg = self._read((self.rgb_topic, t), (self.depth_topic, d_t))
+            rgb = decode_color(color_msg, f"{self.path}: {self.rgb_topic}")
+        else:
+            rgb, (depth_msg,) = None, self._read((self.depth_topic, d_t))
+        depth = decode_depth(depth_msg, f"{self.path}: {self.depth_topic}")
         if rgb is not None and rgb.shape[:2] != depth.shape:
             raise DatasetError(
                 f"{self.path}: frame {i}: colour {rgb.shape[1]}x{rgb.shape[0]} and depth "
@@ -463,7 +474,8 @@ def _raw_image(msg, where: str) -> np.ndarray:
             f"{where}: image data of {len(data)} bytes is too short for {w}x{h} {msg.encoding}"
         )
     rows = data[: msg.step * h].reshape(h, msg.step)[:, :row]
-    return np.ascontiguousarray(rows).view(dt).reshape(h, w, c).astype(dt.newbyteorder("="))
+    img = np.ascontiguousarray(rows).view(dt).reshape(h, w, c)  # a copy only when rows are padded
+    return img.astype(dt.newbyteorder("="), copy=False)
 
 
 def decode_color(msg, where: str) -> npt.NDArray[np.uint8]:
@@ -483,6 +495,8 @@ def decode_color(msg, where: str) -> npt.NDArray[np.uint8]:
         raise DatasetError(f"{where}: {msg.encoding!r} is not a colour encoding")
     if msg.encoding == "mono8":
         return np.repeat(img, 3, axis=2)
+    if msg.encoding == "rgb8":
+        return img
     img = img[..., :3]
     return np.ascontiguousarray(img[..., ::-1] if msg.encoding.startswith("bgr") else img)
 
@@ -494,7 +508,9 @@ def decode_depth(msg, where: str) -> npt.NDArray[np.float32]:
     img = _raw_image(msg, where)[..., 0]
     if msg.encoding == "32FC1":
         return np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    return img.astype(np.float32) / 1000.0
+    out = img.astype(np.float32)
+    out /= np.float32(1000.0)  # as the folder readers divide (bit-identical depth)
+    return out
 
 
 def _compressed_depth(msg, where: str) -> npt.NDArray[np.float32]:

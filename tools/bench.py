@@ -281,6 +281,36 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
     return {"rows": rows, "auto": auto, "models": str(models) if models else None}
 
 
+def bench_bag_reading(n_frames: int) -> dict:
+    """ms to read one 640x480 RGB-D frame (raw rgb8 + 16UC1, poses by Odometry) from a ROS 1 bag,
+    a ROS 2 sqlite3 bag and an MCAP bag, and from the same frames as a 7-Scenes folder (PNG)."""
+    from evmap.datasets import open_sequence
+    from evmap.datasets.bagwrite import write_rgbd_bag
+
+    frames = list(open_sequence("synthetic://room", n_frames=n_frames, width=640, height=480))
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {
+            "ros1": Path(tmp) / "rec.bag",
+            "sqlite3": Path(tmp) / "rec_db3",
+            "mcap": Path(tmp) / "rec_mcap",
+        }
+        for storage, path in paths.items():
+            write_rgbd_bag(path, storage, frames, poses="odometry")
+        write_recording(Path(tmp) / "folder", n_frames, 640, 480, 6)
+        for name, path in {**paths, "folder": Path(tmp) / "folder"}.items():
+            seq = open_sequence(str(path))
+            times = []
+            for i in range(len(seq)):
+                t = time.perf_counter()
+                seq[i]
+                times.append(time.perf_counter() - t)
+            out[name] = {"ms_per_frame": 1e3 * statistics.median(times)}
+            if hasattr(seq, "close"):
+                seq.close()
+    return out
+
+
 def write_recording(folder: Path, n_frames: int, width: int, height: int, num_classes: int) -> None:
     """Render ``synthetic://room`` once and store it as a 7-Scenes recording (PNG colour, 16-bit mm depth)."""
     from evmap.datasets import open_sequence
@@ -458,6 +488,9 @@ def run(
     res["bound"] = bandwidth_bound(20)
     res["perception"] = bench_perception(20, reps)
     res["end_to_end"] = bench_end_to_end(20, 10 if quick else 30)
+    res["bag_reading"] = bench_bag_reading(6 if quick else 15)
+    for row in res["bag_reading"].values():
+        row["of_fusion_time"] = row["ms_per_frame"] / res["fusion"]["K20"]["ms_per_frame"]
     if networks:
         res["networks"] = bench_networks(models, reps, 4 if quick else 10)
     res["linearity"] = linearity(
@@ -499,6 +532,9 @@ def run(
         "within_2x_open3d_tsdf": res["ratios"]["vs_open3d_tsdf"] >= 0.5,
         "memory_le_4(K+1)+16": res["memory"]["bytes_per_voxel"] <= 4 * 21 + 16,
         "end_to_end_15_fps_320x240_K20": res["end_to_end"]["frames_per_s"] >= 15,
+        "bag_read_lt_10%_of_fusion": all(
+            r["of_fusion_time"] < 0.1 for k, r in res["bag_reading"].items() if k != "folder"
+        ),
     }
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
@@ -534,6 +570,10 @@ def summary(res: dict) -> str:
         f"map growth: {res['map_growth']['rows'][0]['ms_per_frame']:.2f} ms/frame at {res['map_growth']['rows'][0]['voxels']} voxels -> "
         f"{res['map_growth']['rows'][-1]['ms_per_frame']:.2f} at {res['map_growth']['final_voxels']} (x{res['map_growth']['last_over_first']:.2f})",
         f"memory: {res['memory']['bytes_per_voxel']:.1f} bytes/voxel (target {res['memory']['target_bytes_per_voxel']}), peak RSS {res['memory']['peak_rss_mb']:.0f} MB",
+        "reading a 640x480 RGB-D frame: " + ", ".join(
+            f"{k} {r['ms_per_frame']:.2f} ms ({100 * r['of_fusion_time']:.0f} % of fusion)"
+            for k, r in res["bag_reading"].items()
+        ),
         *_network_lines(res.get("networks")),
         "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
     ]  # fmt: skip

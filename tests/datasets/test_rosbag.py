@@ -4,20 +4,16 @@ one line."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 from evmap.datasets import DatasetError, open_sequence
+from evmap.datasets.bagwrite import BagWriter, write_lidar_bag, write_rgbd_bag
 from evmap.datasets.rosbag import interpolate_pose
 from evmap.mapping.voxel_map import VoxelMap
 from evmap.tools.cli import build_app
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-sys.path.insert(0, str(Path(__file__).parent))
-from bagwriter import write_lidar_bag, write_rgbd_bag  # noqa: E402
 
 runner = CliRunner()
 N = 3
@@ -130,8 +126,6 @@ def test_bad_bags_fail_in_one_line(kitchen, tmp_path):
         ],
     )
     assert res.exit_code == 2 and "no frame has a pose" in res.output
-
-    from bagwriter import BagWriter
 
     K = frames[0].K
     with BagWriter(

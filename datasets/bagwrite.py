@@ -1,4 +1,8 @@
-"""Write ROS 1 / ROS 2 (sqlite3, mcap) bags from frames with rosbags' writers, for the tests."""
+"""Write frames as ROS 1 / ROS 2 (sqlite3, mcap) bags with rosbags' writers: used by the tests and
+map-bench to make recordings, and by anyone converting a dataset folder into a bag.
+
+``write_rgbd_bag`` / ``write_lidar_bag`` write whole sequences; ``BagWriter`` builds single
+messages (Image, CompressedImage, CameraInfo, TFMessage, Odometry, PointCloud2)."""
 
 from __future__ import annotations
 
