@@ -14,7 +14,6 @@ from evmap.tools.cli import build_app
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-
 runner = CliRunner()
 N = 3
 BAG_NAMES = {"ros1": "rec.bag", "sqlite3": "rec_db3", "mcap": "rec_mcap"}
