@@ -158,10 +158,11 @@ def compressed_depth_bytes(depth_mm: np.ndarray) -> bytes:
 
 
 def write_rgbd_bag(path: Path, storage: str, frames, compressed: bool = False, poses: str = "tf",
-                   color: str = "rgb8") -> None:  # fmt: skip
+                   color: str = "rgb8", step_pad: int = 0) -> None:  # fmt: skip
     """An RGB-D recording of ``frames``: colour, 16UC1 depth, CameraInfo and poses by ``tf``
     (a chain map → odom → base_link → camera with a static last link, each dynamic sample 5 ms
-    before and after the frame) or ``odometry`` (map → camera, same times)."""
+    before and after the frame), ``odometry`` (map → camera, same times) or ``posestamped``;
+    colour rows padded by ``step_pad`` bytes."""
     base_from_cam = np.eye(4)
     base_from_cam[:3, :3] = Rotation.from_euler("xyz", [-90, 0, -90], degrees=True).as_matrix()
     base_from_cam[:3, 3] = [0.1, 0.0, 0.3]
@@ -207,7 +208,7 @@ def write_rgbd_bag(path: Path, storage: str, frames, compressed: bool = False, p
                     "/camera/color/image_raw",
                     "sensor_msgs/msg/Image",
                     t,
-                    w.image(t, "camera", rgb, color, step_pad=8),
+                    w.image(t, "camera", rgb, color, step_pad),
                 )
                 w.write("/camera/depth/image_raw", "sensor_msgs/msg/Image", t + 2_000_000,
                         w.image(t + 2_000_000, "camera", mm, "16UC1"))  # fmt: skip

@@ -3,6 +3,7 @@
 from . import (  # noqa: F401
     replica,
     rosbag,
+    scan_folder,
     semantickitti,
     sevenscenes,
     synthetic_paper,

@@ -206,6 +206,7 @@ class RosbagSequence(BaseSequence):
             ) from None
         self.topics = {t: (info.msgtype, info.msgcount) for t, info in self.reader.topics.items()}
         self._conns = {c.topic: c for c in self.reader.connections}
+        self._stream, self._stream_at = None, None
         try:
             self._index(rgb_topic, depth_topic, camera_info_topic, pointcloud_topic, pose_topic, world_frame,
                         sensor_frame)  # fmt: skip
@@ -288,6 +289,8 @@ class RosbagSequence(BaseSequence):
                 (_stamp_ns(m.header), t) for t, m in self._messages(self.depth_topic)
             )
         self._poses(pose, world, sensor or self.frames[0][2])
+        self._frame_topics = [t for t in (self.cloud_topic if self.lidar else None, self.rgb_topic,
+                                          None if self.lidar else self.depth_topic) if t]  # fmt: skip
 
     def _intrinsics(self, topic: str) -> np.ndarray:
         _, msg = next(self._messages(topic))
@@ -369,24 +372,54 @@ class RosbagSequence(BaseSequence):
         return len(self.items)
 
     def _read(self, *wanted: tuple[str, int]) -> list:
-        """The messages ``(topic, bag time ns)`` asked for, in one pass over the bag's index."""
-        conns = list({topic: self._conns[topic] for topic, _ in wanted}.values())
+        """The messages ``(topic, bag time ns)`` asked for. Frames read in order come from one
+        stream over the bag (each chunk read once); a jump back reads a time window."""
         times = [t for _, t in wanted]
-        found: dict[tuple[str, int], object] = {}
-        for c, t, raw in self.reader.messages(
-            connections=conns, start=min(times), stop=max(times) + 1
-        ):
-            if (c.topic, t) in wanted and (c.topic, t) not in found:
-                try:
-                    found[(c.topic, t)] = self.reader.deserialize(raw, c.msgtype)
-                except Exception as exc:
-                    raise DatasetError(
-                        f"{self.path}: {c.topic} at {t} ns: undecodable message ({type(exc).__name__})"
-                    ) from None
-        missing = [w for w in wanted if w not in found]
-        if missing:
-            raise DatasetError(f"{self.path}: {missing[0][0]}: no message at {missing[0][1]} ns")
-        return [found[w] for w in wanted]
+        raws = (
+            self._from_stream(wanted)
+            if self._stream_at is not None and min(times) >= self._stream_at
+            else None
+        )
+        if raws is None:
+            self._close_stream()
+            conns = list({topic: self._conns[topic] for topic, _ in wanted}.values())
+            raws = {(c.topic, t): (c, raw) for c, t, raw in self.reader.messages(
+                connections=conns, start=min(times), stop=max(times) + 1) if (c.topic, t) in wanted}  # fmt: skip
+            self._stream_at = max(times) + 1  # the next frame streams from here
+        out = []
+        for topic, t in wanted:
+            if (topic, t) not in raws:
+                raise DatasetError(f"{self.path}: {topic}: no message at {t} ns")
+            c, raw = raws[(topic, t)]
+            try:
+                out.append(self.reader.deserialize(raw, c.msgtype))
+            except Exception as exc:
+                raise DatasetError(
+                    f"{self.path}: {topic} at {t} ns: undecodable message ({type(exc).__name__})"
+                ) from None
+        return out
+
+    def _from_stream(self, wanted) -> dict | None:
+        if self._stream is None:
+            conns = [self._conns[t] for t in self._frame_topics]
+            self._stream = self.reader.messages(connections=conns, start=self._stream_at)
+        need, got = set(wanted), {}
+        last = max(t for _, t in wanted)
+        for c, t, raw in self._stream:
+            if (c.topic, t) in need:
+                got[(c.topic, t)] = (c, raw)
+                if len(got) == len(need):
+                    self._stream_at = t + 1
+                    return got
+            if t > last:
+                break
+        self._close_stream()
+        return None  # not found in order: fall back to a window
+
+    def _close_stream(self) -> None:
+        if self._stream is not None:
+            self._stream.close()
+        self._stream = None
 
     def _load(self, i: int) -> Frame:
         stamp, t, pose = self.items[i]
@@ -426,6 +459,7 @@ class RosbagSequence(BaseSequence):
         return self.depth_index[best][1] if abs(stamps[best] - stamp) <= self.tol else None
 
     def close(self) -> None:
+        self._close_stream()
         self.reader.close()
 
 

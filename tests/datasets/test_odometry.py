@@ -68,3 +68,32 @@ def test_map_build_poses_real_scans_and_reuses_the_poses(shared_data, tmp_path):
         [scans, "--out", str(tmp_path / "c"), "--poses", str(tmp_path / "nope.txt"), "-q"],
     )
     assert res.exit_code == 2 and "nope.txt: pose file not found" in res.output
+
+
+def test_pcd_and_ply_scan_folders_map_like_the_bin_folder(shared_data, tmp_path):
+    import open3d as o3d
+
+    scans = open_sequence(str(shared_data / "kitti-raw-scans"))
+    for suffix in ("pcd", "ply"):
+        folder = tmp_path / suffix
+        folder.mkdir()
+        for i in range(3):
+            f = scans[i]
+            pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(f.points))
+            pc.point["intensity"] = o3d.core.Tensor(f.intensity[:, None])
+            o3d.t.io.write_point_cloud(str(folder / f"{i:06d}.{suffix}"), pc)
+    runner = CliRunner()
+    maps = {}
+    for name, path in (
+        ("bin", shared_data / "kitti-raw-scans"),
+        ("pcd", tmp_path / "pcd"),
+        ("ply", tmp_path / "ply"),
+    ):
+        res = runner.invoke(
+            build_app, [str(path), "--out", str(tmp_path / f"out-{name}"), "-n", "3", "-q"]
+        )
+        assert res.exit_code == 0, res.output
+        maps[name] = VoxelMap.load(tmp_path / f"out-{name}" / "map.npz").decode()
+    for name in ("pcd", "ply"):
+        assert np.array_equal(maps[name].keys, maps["bin"].keys)
+        np.testing.assert_allclose(maps[name].probs, maps["bin"].probs, atol=1e-5)

@@ -44,13 +44,15 @@ def _same_map(a, b, atol=1e-5):
 @pytest.mark.parametrize(
     "storage, compressed, poses, color",
     [("ros1", False, "tf", "rgb8"), ("sqlite3", True, "odometry", "rgb8"), ("mcap", False, "odometry", "bgr8"),
-     ("mcap", True, "tf", "rgb8")],
+     ("mcap", True, "tf", "rgb8"), ("ros1", True, "posestamped", "rgb8")],
 )  # fmt: skip
 def test_rgbd_bag_gives_the_folder_map(
     kitchen, folder_map, tmp_path, storage, compressed, poses, color
 ):
     bag = tmp_path / BAG_NAMES[storage]
-    write_rgbd_bag(bag, storage, kitchen[1], compressed, poses, color)
+    write_rgbd_bag(
+        bag, storage, kitchen[1], compressed, poses, color, step_pad=8 if storage == "ros1" else 0
+    )
     seq = open_sequence(str(bag))
     assert len(seq) == N and seq.skipped == 0
     np.testing.assert_allclose(seq[1].world_from_sensor, kitchen[1][1].world_from_sensor, atol=1e-9)
