@@ -49,8 +49,14 @@ class SevenScenesDataset(BaseSequence):
         self.name = root.name
         seq_dirs = self._sequence_dirs(root, seq)
         self._items: list[tuple[Path, str, str, np.ndarray]] = []
+        self.warnings: list[str] = []
+        """Things a user should know (e.g. intrinsics assumed), for the run's log."""
         for d in seq_dirs:
-            k = np.asarray(K, dtype=np.float64) if K is not None else self._intrinsics(d)
+            k = (
+                np.asarray(K, dtype=np.float64)
+                if K is not None
+                else self._intrinsics(d, self.warnings)
+            )
             for color in sorted(p for p in d.iterdir() if _FRAME.match(p.name)):
                 stem = color.name.split(".color.")[0]
                 self._items.append((d, stem, color.suffix, k))
@@ -83,13 +89,17 @@ class SevenScenesDataset(BaseSequence):
         return subs or [root]
 
     @staticmethod
-    def _intrinsics(seq_dir: Path) -> np.ndarray:
+    def _intrinsics(seq_dir: Path, warnings: list[str]) -> np.ndarray:
         for candidate in (
             seq_dir / "camera-intrinsics.txt",
             seq_dir.parent / "camera-intrinsics.txt",
         ):
             if candidate.is_file():
                 return read_matrix(candidate, (3, 3))
+        warnings.append(
+            f"{seq_dir}: no camera-intrinsics.txt; using the 7-Scenes Kinect intrinsics (fx = fy = 585, "
+            "cx = 320, cy = 240) — right for 7-Scenes, wrong for any other camera"
+        )
         return DEFAULT_K.copy()
 
     def __len__(self) -> int:

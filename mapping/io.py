@@ -27,6 +27,7 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; outputs follow the umask like open()
         with os.fdopen(fd, mode) as fh:
             yield fh
             fh.flush()
@@ -42,6 +43,12 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def arrays_checksum(arrays: Mapping[str, np.ndarray]) -> str:
@@ -94,14 +101,23 @@ _PLY_TYPES = {
 }
 
 
-def write_ply(path: str | Path, fields: Mapping[str, np.ndarray]) -> None:
+def write_ply(
+    path: str | Path, fields: Mapping[str, np.ndarray], comments: list[str] | None = None
+) -> None:
     """Write a binary little-endian PLY with one ``vertex`` element (atomic).
 
-    ``fields`` maps property names to ``(N,)`` arrays of float32/float64/uint8/int32/int16, in order.
+    ``fields`` maps property names to ``(N,)`` arrays of float32/float64/uint8/int32/int16, in order;
+    ``comments`` become ``comment`` header lines (one line each, ASCII).
     """
     cols = {k: np.asarray(v) for k, v in fields.items()}
     n = len(next(iter(cols.values())))
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header = ["ply", "format binary_little_endian 1.0"]
+    for c in comments or []:
+        text = " ".join(str(c).split())
+        if not text.isascii():
+            raise ValueError(f"PLY comment {text!r} is not ASCII")
+        header.append(f"comment {text}")
+    header.append(f"element vertex {n}")
     dtype = []
     for name, a in cols.items():
         if a.shape != (n,):

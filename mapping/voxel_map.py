@@ -424,10 +424,14 @@ class VoxelMap:
     def to_ply(
         self, path: str | Path, with_probs: bool = False, palette: np.ndarray | None = None
     ) -> int:
-        """Write voxel centres with ``red green blue label belief uncertainty conflict n_obs``.
+        """Write voxel centres with ``red green blue label belief ignorance conflict n_obs`` (and
+        ``mean_alpha`` when α is tracked).
 
         Colour is the tracked mean colour, else the class colour from ``palette (K, 3) uint8``
-        (default :func:`class_palette`). ``with_probs`` adds ``prob_0 … prob_{K−1}``.
+        (default :func:`palette_for` the class names). ``with_probs`` adds ``prob_0 … prob_{K−1}``. The header
+        says what the file holds: ``comment evmap …`` lines with the class names (index order),
+        voxel size, fusion rule and policy, and the units (x, y, z in metres at voxel centres;
+        belief, ignorance, conflict, mean α in [0, 1]).
 
         Returns:
             the number of voxels written.
@@ -437,9 +441,7 @@ class VoxelMap:
             rgb = v.colors
         else:
             pal = (
-                class_palette(self.num_classes)
-                if palette is None
-                else np.asarray(palette, np.uint8)
+                palette_for(self.class_names) if palette is None else np.asarray(palette, np.uint8)
             )
             rgb = pal[v.labels] if len(v) else np.zeros((0, 3), np.uint8)
         fields: dict[str, np.ndarray] = {
@@ -448,13 +450,24 @@ class VoxelMap:
             "z": v.centers[:, 2].astype(np.float32),
             "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2],
             "label": v.labels.astype(np.int32),
-            "belief": v.belief, "uncertainty": v.uncertainty, "conflict": v.conflict,
+            "belief": v.belief, "ignorance": v.uncertainty, "conflict": v.conflict,
             "n_obs": v.n_obs.astype(np.int32),
         }  # fmt: skip
+        if v.mean_alpha is not None:
+            fields["mean_alpha"] = np.asarray(v.mean_alpha, np.float32)
         if with_probs:
             for k in range(self.num_classes):
                 fields[f"prob_{k}"] = v.probs[:, k]
-        write_ply(path, fields)
+        names = [n.replace(" ", "_") for n in self.class_names]
+        comments = [
+            "evmap fused evidential voxel map",
+            f"evmap classes {len(names)} " + " ".join(f"{i}:{n}" for i, n in enumerate(names)),
+            f"evmap voxel_size_m {self.voxel_size_m:g}",
+            f"evmap fusion {self.fusion} policy {self.policy}",
+            "evmap units x y z metres (voxel centres); belief ignorance conflict mean_alpha in [0, 1]; "
+            "label = class index; n_obs = fused observations",
+        ]
+        write_ply(path, fields, comments)
         return len(v)
 
     # Private interface ------------------------------------------------------------------------
@@ -555,6 +568,53 @@ class VoxelMap:
             mean_alpha = (self._alpha_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
         return MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.uncertainty,
                        d.conflict, d.total_conflict, n_obs, colors, mean_alpha)  # fmt: skip
+
+
+#: Colours of known class sets, by class name: indoor rooms (distinct hues, floor and wall muted so
+#: objects stand out), driving (Cityscapes / SemanticKITTI conventions) and PASCAL VOC (its own map).
+NAMED_COLOURS: dict[str, tuple[int, int, int]] = {
+    # indoor
+    "floor": (166, 118, 29), "wall": (178, 178, 200), "ceiling": (240, 228, 170), "table": (214, 39, 40),
+    "chair": (31, 119, 180), "object": (44, 160, 44), "sofa": (148, 103, 189), "bed": (140, 86, 75),
+    "cabinet": (227, 119, 194), "window": (23, 190, 207), "door": (188, 189, 34),
+    # driving (Cityscapes / SemanticKITTI)
+    "road": (128, 64, 128), "sidewalk": (244, 35, 232), "building": (70, 70, 70), "car": (0, 0, 142),
+    "vegetation": (107, 142, 35), "trunk": (135, 60, 0), "terrain": (152, 251, 152), "pole": (153, 153, 153),
+    "person": (220, 20, 60), "bicycle": (119, 11, 32), "motorcycle": (0, 0, 230), "truck": (0, 0, 70),
+    "fence": (190, 153, 153), "traffic-sign": (220, 220, 0), "traffic sign": (220, 220, 0),
+    "traffic light": (250, 170, 30), "sky": (70, 130, 180), "rider": (255, 0, 0),
+    "bus": (0, 60, 100), "train": (0, 80, 100), "parking": (250, 170, 160), "other-ground": (81, 0, 81),
+    "other-vehicle": (0, 0, 110), "bicyclist": (255, 40, 200), "motorcyclist": (150, 30, 90),
+}  # fmt: skip
+VOC_NAMES = ("background", "aeroplane", "bicycle", "bird", "boat", "bottle", "bus", "car", "cat", "chair",
+             "cow", "diningtable", "dog", "horse", "motorbike", "person", "pottedplant", "sheep", "sofa",
+             "train", "tvmonitor")  # fmt: skip
+
+
+def voc_palette(n: int = 21) -> npt.NDArray[np.uint8]:
+    """PASCAL VOC's colour map (the bit-interleaving of the class index)."""
+    out = np.zeros((n, 3), np.uint8)
+    for i in range(n):
+        c, r, g, b = i, 0, 0, 0
+        for j in range(8):
+            r |= ((c >> 0) & 1) << (7 - j)
+            g |= ((c >> 1) & 1) << (7 - j)
+            b |= ((c >> 2) & 1) << (7 - j)
+            c >>= 3
+        out[i] = (r, g, b)
+    return out
+
+
+def palette_for(class_names: tuple[str, ...] | list[str]) -> npt.NDArray[np.uint8]:
+    """Colours ``(K, 3)`` uint8 for a class set: VOC's map for the VOC classes, the named colours
+    of :data:`NAMED_COLOURS` where known (indoor, driving), :func:`class_palette` for the rest."""
+    names = tuple(class_names)
+    if names == VOC_NAMES:
+        return voc_palette(len(names))
+    fallback = class_palette(len(names))
+    return np.array(
+        [NAMED_COLOURS.get(n.lower(), tuple(fallback[i])) for i, n in enumerate(names)], np.uint8
+    )
 
 
 def class_palette(n: int) -> npt.NDArray[np.uint8]:

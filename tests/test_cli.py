@@ -48,10 +48,10 @@ def test_map_build_synthetic_room_end_to_end(tmp_path):
     labels = pc.point["label"].numpy().ravel()
     assert labels.min() >= 0 and labels.max() < 6
     ents = _entities(out / "run.rrd")
-    assert "Image:buffer" in ents["/trust/alpha"]
+    assert "DepthImage:buffer" in ents["/trust/alpha"]
     assert (
-        "Points3D:positions" in ents["/world/map/labels"]
-        and "Points3D:class_ids" in ents["/world/map/labels"]
+        "Points3D:positions" in ents["/world/map/class"]
+        and "Points3D:class_ids" in ents["/world/map/class"]
     )
     assert "Transform3D:translation" in ents["/world/camera"]
     assert any("Pinhole" in c for c in ents["/world/camera/image"])
@@ -73,7 +73,7 @@ def test_map_build_real_7scenes(shared_data, tmp_path):
     assert len(v) == metrics["voxels"] and (v.n_obs >= 1).all()
     # the kitchen lies within a few metres of the first camera
     assert np.abs(v.centers).max() < 10
-    assert "Image:buffer" in _entities(out / "k.rrd")["/trust/alpha"]
+    assert "DepthImage:buffer" in _entities(out / "k.rrd")["/trust/alpha"]
 
 
 def test_dump_config_and_overrides(tmp_path):

@@ -137,6 +137,19 @@ def build(
     ] = False,
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording (headless).")] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open a live rerun viewer.")] = False,
+    rerun_depth: Annotated[
+        bool,
+        typer.Option(
+            "--rerun-depth", help="Also log depth images to rerun.", rich_help_panel="Rerun"
+        ),
+    ] = False,
+    rerun_every: Annotated[
+        int | None,
+        typer.Option(
+            help="Log the per-frame images every N-th frame (lighter recordings).",
+            rich_help_panel="Rerun",
+        ),
+    ] = None,
     voxel_size: Annotated[
         float | None, typer.Option(help="Voxel edge in metres.", rich_help_panel="Mapping")
     ] = None,
@@ -422,7 +435,8 @@ def build(
                        "prediction_kind": prediction_kind, "label_confidence": label_confidence,
                        "save_predictions": str(save_predictions) if save_predictions else None},
         "mapping": {"voxel_size_m": voxel_size, "fusion": fusion, "policy": policy, "max_voxels": max_voxels},
-        "rerun": {"rrd": str(rrd) if rrd else (str(out_dir / "demo.rrd") if demo else None), "spawn": spawn or None},
+        "rerun": {"rrd": str(rrd) if rrd else (str(out_dir / "demo.rrd") if demo else None), "spawn": spawn or None,
+                  "log_depth": rerun_depth or None, "image_every": rerun_every},
         "output": {"out_dir": str(out_dir) if out_dir else None, "checkpoint_every": checkpoint_every},
     }  # fmt: skip
     cfg = guarded("map-build", lambda: load_config(config, overrides))

@@ -150,7 +150,11 @@ class RerunConfig:
     spawn: bool = False
     """Open a live viewer."""
     map_every: int = 10
-    """Log the fused map every N frames (and at the end)."""
+    """Log the fused map (class layer) every N frames; every layer at the end."""
+    image_every: int = 1
+    """Log the per-frame images every N-th frame (lighter recordings)."""
+    log_depth: bool = False
+    """Also log the depth images (rerun then shows them as a point cloud too)."""
 
 
 @dataclass
@@ -292,6 +296,7 @@ def validate(cfg: BuildConfig) -> None:
         (cfg.data.stride >= 1, "data.stride must be >= 1"),
         (cfg.data.max_frames is None or cfg.data.max_frames >= 1, "data.max_frames must be >= 1"),
         (cfg.rerun.map_every >= 1, "rerun.map_every must be >= 1"),
+        (cfg.rerun.image_every >= 1, "rerun.image_every must be >= 1"),
         (cfg.output.checkpoint_every >= 0, "output.checkpoint_every must be >= 0"),
     ]
     for ok, msg in checks:

@@ -114,7 +114,7 @@ class MapBuildPipeline:
     def _open(self) -> None:
         from evmap.datasets import CorruptedSequence, open_sequence
         from evmap.mapping.evaluation import VoxelGroundTruth
-        from evmap.mapping.voxel_map import VoxelMap, class_palette
+        from evmap.mapping.voxel_map import VoxelMap, palette_for
         from evmap.perception.observation import Perceiver
 
         d, p, m = self.cfg.data, self.cfg.perception, self.cfg.mapping
@@ -123,6 +123,7 @@ class MapBuildPipeline:
             seq = CorruptedSequence(seq, d.corruptions, probability=d.corruption_probability,
                                     region=d.corruption_region, seed=d.corruption_seed)  # fmt: skip
         self.sequence = seq
+        self.stats.warnings.extend(getattr(seq, "warnings", []))
         if getattr(seq, "skipped", 0):
             self.stats.warnings.append(
                 f"{seq.skipped} frames of {d.sequence} have no pose within {d.sync_tolerance_s:g} s: skipped"
@@ -225,11 +226,12 @@ class MapBuildPipeline:
                 f"map metrics over the checkpoint's {k} classes; the sequence's other "
                 f"{len(seq_names) - k} classes are ignored"
             )
-        self.palette = class_palette(k)
+        self.palette = palette_for(self.class_names)
         self.start = 0
         if self.resume:
             self._load_checkpoint()
-        self.logger = make_logger(self.cfg.rerun.rrd, self.cfg.rerun.spawn)
+        r = self.cfg.rerun
+        self.logger = make_logger(r.rrd, r.spawn, r.log_depth, r.image_every)
         self.logger.log_static(self.class_names, self.palette)
 
     def _posed(self, seq, lidar: bool):
@@ -294,7 +296,9 @@ class MapBuildPipeline:
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
-        self.logger.log_map(self.indices[max(self.start - 1, 0)] if self.indices else 0, self.map)
+        self.logger.log_map(
+            self.indices[max(self.start - 1, 0)] if self.indices else 0, self.map, final=True
+        )
 
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
@@ -404,8 +408,12 @@ class MapBuildPipeline:
         from evmap.mapping.voxel_map import VoxelMap
 
         path = self._ck_dir / "checkpoint.npz"
-        if not path.is_file():
-            raise PipelineError(f"{path}: no checkpoint to resume from")
+        if not path.is_file():  # killed before the first checkpoint: nothing to resume
+            self.stats.warnings.append(
+                f"--resume: no checkpoint in {self._ck_dir} yet; started from the first frame"
+            )
+            self.resumed = False
+            return
         arrays = load_npz(path)
         try:
             cursor = json.loads(str(arrays["cursor"]))
@@ -434,6 +442,7 @@ class MapBuildPipeline:
             if hasattr(self.stats, key) and key not in ("stage_ns", "warnings"):
                 setattr(self.stats, key, value)
         self.start = start
+        self.resumed = True
 
     # Outputs --------------------------------------------------------------------------------------
 

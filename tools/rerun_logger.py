@@ -1,14 +1,23 @@
 """Visual logging: ``RerunLogger`` (rerun-sdk) and ``NullLogger`` share one interface; pick once.
 
+A default blueprint comes with the recording: a large 3D view with one map layer per tab (class,
+ignorance, conflict, mean α — switching is one click), the camera frustum and its trajectory;
+beside it RGB, labels over RGB, α and ignorance side by side, a legend, and one plot per scalar.
+
 Entity layout (world z up for synthetic scenes; the camera sub-tree uses OpenCV's RDF):
 
-- ``world`` — class annotation context (static);
-- ``world/camera`` — pose (``Transform3D``) per frame; ``world/camera/image`` — pinhole;
-  ``…/image/rgb``, ``…/image/depth``, ``…/image/labels`` (segmentation);
-- ``trust/alpha`` and ``trust/uncertainty`` — the α trust map and the ignorance map as images;
-- ``world/map/labels``, ``world/map/conflict``, ``world/map/uncertainty`` — the fused voxels,
-  logged every N frames only; ``world/lidar`` — LiDAR points per frame;
-- ``metrics/*`` — scalars: mean α, mean conflict, voxels, frames/s.
+- ``world`` — class annotation context (static); ``legend`` — class colours and scales (markdown);
+- ``world/camera`` — pose per frame; ``world/camera/image`` — pinhole; ``…/image/rgb`` (JPEG),
+  ``…/image/labels`` (segmentation), ``…/image/depth`` (millimetres; only with ``log_depth``);
+- ``world/trajectory`` — the camera centres so far;
+- ``trust/alpha``, ``trust/ignorance`` — values, not pictures: depth images of the value
+  quantised to 1/255 (``meter`` = 255, so hovering shows the value itself, in the viewer's "m"),
+  with the viridis colour map over the stated range [0, 1], at half resolution (2×2 means);
+- ``world/map/class``, ``world/map/ignorance``, ``world/map/conflict``, ``world/map/alpha`` — the
+  fused voxels as points of radius voxel/2 (colours from viridis over the stated ranges, the value
+  itself attached for hovering), class every ``map_every`` frames, all layers at the end;
+  ``world/lidar`` — LiDAR points per frame;
+- ``metrics/*`` — scalars: mean α, mean conflict, voxels, frames/s (over the last 10 frames).
 """
 
 from __future__ import annotations
@@ -17,6 +26,9 @@ from pathlib import Path
 
 import numpy as np
 from evmap.mapping.backproject import rigid_transform
+
+#: Stated ranges of the colour maps (value → viridis).
+RANGES = {"alpha": (0.0, 1.0), "ignorance": (0.0, 1.0), "conflict": (0.0, 0.5)}
 
 
 class NullLogger:
@@ -28,62 +40,169 @@ class NullLogger:
     def log_frame(self, frame, obs, scalars: dict[str, float]) -> None:
         pass
 
-    def log_map(self, frame_index: int, voxel_map) -> None:
+    def log_map(self, frame_index: int, voxel_map, final: bool = False) -> None:
         pass
 
     def close(self) -> None:
         pass
 
 
-def _heat(values: np.ndarray) -> np.ndarray:
-    """A [0, 1] map as an RGB image (dark blue → yellow) for viewing."""
-    v = np.clip(np.nan_to_num(values, nan=0.0), 0, 1)[..., None]
-    lo, hi = np.array([30, 20, 90], float), np.array([250, 230, 40], float)
-    return (lo + (hi - lo) * v).astype(np.uint8)
+def viridis(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """RGB ``(..., 3)`` uint8 of ``values`` through viridis over ``[lo, hi]`` (NaN → grey)."""
+    from matplotlib import colormaps
+
+    v = np.asarray(values, float)
+    t = np.clip((np.nan_to_num(v, nan=lo) - lo) / max(hi - lo, 1e-9), 0, 1)
+    rgb = (colormaps["viridis"](t)[..., :3] * 255).astype(np.uint8)
+    rgb[np.isnan(v)] = 128
+    return rgb
+
+
+def _half(values: np.ndarray) -> np.ndarray:
+    """2×2 mean pooling (the trust maps are logged at half resolution: a quarter of the bytes; the
+    α-Nets themselves see the image at a quarter of its resolution)."""
+    h, w = (values.shape[0] // 2) * 2, (values.shape[1] // 2) * 2
+    v = np.asarray(values[:h, :w], np.float32)
+    return 0.25 * (v[0::2, 0::2] + v[1::2, 0::2] + v[0::2, 1::2] + v[1::2, 1::2])
+
+
+def legend_markdown(class_names, palette) -> str:
+    """The legend panel: class colours and the colour-map ranges."""
+    rows = [f"| <span style='color:#{c[0]:02x}{c[1]:02x}{c[2]:02x}'>███</span> | {i} | {n} |"
+            for i, (n, c) in enumerate(zip(class_names, palette))]  # fmt: skip
+    scales = ", ".join(f"{k} {lo:g} → {hi:g}" for k, (lo, hi) in RANGES.items())
+    return ("## Classes\n\n| colour | id | class |\n|---|---|---|\n" + "\n".join(rows)
+            + f"\n\n## Scales (viridis, dark → yellow)\n\n{scales}. Hover a pixel or voxel for its value.\n")  # fmt: skip
+
+
+def default_blueprint(log_depth: bool = False):
+    """The layout described in the module docstring."""
+    import rerun.blueprint as rrb
+
+    common = ["world/camera/**", "world/trajectory", "world/lidar"]
+    if not log_depth:
+        common = [*common, "- world/camera/image/depth"]
+    layers = [rrb.Spatial3DView(name=f"map: {layer}", origin="world", contents=[f"world/map/{layer}", *common])
+              for layer in ("class", "ignorance", "conflict", "alpha")]  # fmt: skip
+    images = [
+        rrb.Spatial2DView(name="RGB", origin="world/camera/image", contents=["$origin/rgb"]),
+        rrb.Spatial2DView(
+            name="labels over RGB",
+            origin="world/camera/image",
+            contents=["$origin/rgb", "$origin/labels"],
+        ),  # fmt: skip
+        rrb.Spatial2DView(name="trust α", origin="trust/alpha"),
+        rrb.Spatial2DView(name="ignorance", origin="trust/ignorance"),
+    ]
+    if log_depth:
+        images.append(
+            rrb.Spatial2DView(name="depth", origin="world/camera/image", contents=["$origin/depth"])
+        )
+    plots = [
+        rrb.TimeSeriesView(name=n, origin=f"metrics/{n}")
+        for n in ("frames_per_s", "voxels", "mean_alpha", "mean_conflict")
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Tabs(*layers), rrb.Horizontal(*plots), row_shares=[4, 1]),
+            rrb.Vertical(
+                rrb.Grid(*images),
+                rrb.TextDocumentView(name="legend", origin="legend"),
+                row_shares=[3, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
 
 
 class RerunLogger:
-    """Logs to a ``.rrd`` file (``rrd``) and/or a spawned viewer (``spawn``)."""
+    """Logs to a ``.rrd`` file (``rrd``) and/or a spawned viewer (``spawn``).
 
-    def __init__(
-        self, rrd: str | Path | None = None, spawn: bool = False, application_id: str = "evmap"
-    ) -> None:
+    Args:
+        rrd: recording file (headless).
+        spawn: open a viewer.
+        log_depth: also log depth images (rerun then also shows them as a point cloud).
+        every: log per-frame images every N-th frame (lighter recordings).
+        jpeg_quality: of the RGB images.
+    """
+
+    def __init__(self, rrd: str | Path | None = None, spawn: bool = False, application_id: str = "evmap",
+                 log_depth: bool = False, every: int = 1, jpeg_quality: int = 85) -> None:  # fmt: skip
         import rerun as rr
 
-        self.rr = rr
+        self.rr, self.log_depth, self.every, self.quality = (
+            rr,
+            log_depth,
+            max(int(every), 1),
+            jpeg_quality,
+        )
         rr.init(application_id, spawn=spawn)
         if rrd is not None:
             Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-            rr.save(str(rrd))
+            rr.save(str(rrd), default_blueprint=default_blueprint(log_depth))
+        else:
+            rr.send_blueprint(default_blueprint(log_depth))
+        self.trajectory: list[np.ndarray] = []
+        self.times: list[float] = []
+        self.voxel_size = 0.05
+        self._last_map = None
 
     def log_static(self, class_names, palette) -> None:
         rr = self.rr
         rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         ctx = [(i, name, tuple(int(c) for c in palette[i])) for i, name in enumerate(class_names)]
         rr.log("world", rr.AnnotationContext(ctx), static=True)
-        rr.log("trust", rr.AnnotationContext(ctx), static=True)
+        rr.log("legend", rr.TextDocument(legend_markdown(class_names, palette), media_type=rr.MediaType.MARKDOWN),
+               static=True)  # fmt: skip
 
     def log_frame(self, frame, obs, scalars: dict[str, float]) -> None:
+        import time
+
         rr = self.rr
         rr.set_time("frame", sequence=int(frame.index))
+        self.times.append(time.perf_counter())
+        if len(self.times) > 1:  # frames/s over the last 10 frames, not a mean since start-up
+            window = self.times[-11:]
+            scalars = {
+                **scalars,
+                "frames_per_s": (len(window) - 1) / max(window[-1] - window[0], 1e-9),
+            }
         if frame.world_from_sensor is not None:
             T = frame.world_from_sensor
             rr.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        if frame.K is not None and frame.rgb is not None:
+            self.trajectory.append(T[:3, 3].astype(np.float32))
+            rr.log(
+                "world/trajectory",
+                rr.LineStrips3D([np.array(self.trajectory)], colors=[(255, 140, 0)], radii=0.01),
+            )
+        full = int(frame.index) % self.every == 0
+        if frame.K is not None and frame.rgb is not None and full:
             h, w = frame.rgb.shape[:2]
             rr.log("world/camera/image", rr.Pinhole(image_from_camera=frame.K, resolution=[w, h],
-                                                    camera_xyz=rr.ViewCoordinates.RDF))  # fmt: skip
-        if frame.rgb is not None:
-            rr.log("world/camera/image/rgb", rr.Image(frame.rgb))
-        if frame.depth_m is not None:
+                                                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.4))  # fmt: skip
+        if frame.rgb is not None and full:
             rr.log(
-                "world/camera/image/depth", rr.DepthImage(np.nan_to_num(frame.depth_m), meter=1.0)
+                "world/camera/image/rgb", rr.Image(frame.rgb).compress(jpeg_quality=self.quality)
             )
-        if obs is not None and obs.labels.ndim == 2:
-            rr.log("world/camera/image/labels", rr.SegmentationImage(obs.labels))
-            rr.log("trust/alpha", rr.Image(_heat(obs.alpha)))
-            rr.log("trust/uncertainty", rr.Image(_heat(obs.uncertainty)))
-        if frame.points is not None and obs is not None and obs.labels.ndim == 1:
+        if frame.depth_m is not None and self.log_depth and full:
+            mm = np.round(np.nan_to_num(frame.depth_m) * 1000).clip(0, 65535).astype(np.uint16)
+            rr.log("world/camera/image/depth", rr.DepthImage(mm, meter=1000.0))
+        if obs is not None and obs.labels.ndim == 2 and full:
+            rr.log(
+                "world/camera/image/labels",
+                rr.SegmentationImage(
+                    obs.labels.astype(np.uint8 if obs.labels.max() < 256 else np.uint16)
+                ),
+            )
+            for name, values in (("alpha", obs.alpha), ("ignorance", obs.uncertainty)):
+                lo, hi = RANGES[name]
+                q = np.round(np.clip(np.nan_to_num(_half(values)), 0, 1) * 255).astype(np.uint8)
+                rr.log(
+                    f"trust/{name}",
+                    rr.DepthImage(q, meter=255.0, colormap="viridis", depth_range=[lo, hi]),
+                )
+        if frame.points is not None and obs is not None and obs.labels.ndim == 1 and full:
             T = frame.world_from_sensor if frame.world_from_sensor is not None else np.eye(4)
             p = frame.points
             pts = rigid_transform(p[:, 0], p[:, 1], p[:, 2], T)
@@ -92,26 +211,47 @@ class RerunLogger:
             if value is not None and np.isfinite(value):
                 rr.log(f"metrics/{name}", rr.Scalars(float(value)))
 
-    def log_map(self, frame_index: int, voxel_map) -> None:
-        """Decode and log the fused map (only this logger pays for the decode)."""
+    def log_map(self, frame_index: int, voxel_map, final: bool = False) -> None:
+        """Decode and log the fused map (only this logger pays for the decode): the class layer,
+        and at the end every layer. Logging the same state twice is skipped."""
         rr = self.rr
+        state = (len(voxel_map), frame_index, final)
+        if state == self._last_map:
+            return
+        self._last_map = state
         rr.set_time("frame", sequence=int(frame_index))
         view = voxel_map.decode()
         if len(view) == 0:
             return
-        rr.log("world/map/labels", rr.Points3D(view.centers, class_ids=view.labels, radii=0.02))
+        r = voxel_map.voxel_size_m / 2
+        pts = view.centers.astype(np.float32)
         rr.log(
-            "world/map/conflict", rr.Points3D(view.centers, colors=_heat(view.conflict), radii=0.02)
+            "world/map/class", rr.Points3D(pts, class_ids=view.labels.astype(np.uint16), radii=r)
         )
-        rr.log(
-            "world/map/uncertainty",
-            rr.Points3D(view.centers, colors=_heat(view.uncertainty), radii=0.02),
-        )
+        if not final:
+            return
+        layers = {
+            "ignorance": view.uncertainty,
+            "conflict": view.conflict,
+            "alpha": view.mean_alpha,
+        }
+        for name, values in layers.items():
+            if values is None:
+                continue
+            lo, hi = RANGES[name]
+            rr.log(f"world/map/{name}", rr.Points3D(pts, colors=viridis(values, lo, hi), radii=r),
+                   rr.AnyValues(**{name: np.asarray(values, np.float32)}))  # fmt: skip
 
     def close(self) -> None:
         self.rr.disconnect()
 
 
-def make_logger(rrd: str | Path | None, spawn: bool) -> NullLogger | RerunLogger:
+def make_logger(
+    rrd: str | Path | None, spawn: bool, log_depth: bool = False, every: int = 1
+) -> NullLogger | RerunLogger:
     """``RerunLogger`` when a recording or viewer is asked for, else ``NullLogger``."""
-    return RerunLogger(rrd, spawn) if (rrd or spawn) else NullLogger()
+    return (
+        RerunLogger(rrd, spawn, log_depth=log_depth, every=every)
+        if (rrd or spawn)
+        else NullLogger()
+    )

@@ -181,8 +181,12 @@ def test_ply_round_trip_keeps_every_field(tmp_path):
     np.testing.assert_array_equal(attrs["colors"].numpy(), v.colors)
     np.testing.assert_array_equal(attrs["label"].numpy().ravel(), v.labels)
     np.testing.assert_array_equal(attrs["n_obs"].numpy().ravel(), v.n_obs)
-    for name in ("belief", "uncertainty", "conflict"):
-        np.testing.assert_allclose(attrs[name].numpy().ravel(), getattr(v, name), rtol=1e-7)
+    for name, field in (
+        ("belief", "belief"),
+        ("ignorance", "uncertainty"),
+        ("conflict", "conflict"),
+    ):
+        np.testing.assert_allclose(attrs[name].numpy().ravel(), getattr(v, field), rtol=1e-7)
     for k in range(K):
         np.testing.assert_allclose(attrs[f"prob_{k}"].numpy().ravel(), v.probs[:, k], rtol=1e-7)
 

@@ -95,7 +95,7 @@ def test_skip_bad_frames_turns_errors_into_warnings(shared_data, tmp_path):
     assert res.exit_code == 0, res.output
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["frames"] == 2 and metrics["skipped_frames"] == 1
-    assert "frame-000001.depth.png" in metrics["warnings"][0]
+    assert any("frame-000001.depth.png" in w for w in metrics["warnings"])
 
 
 def test_nan_and_negative_depth_are_dropped_and_counted(shared_data, tmp_path):

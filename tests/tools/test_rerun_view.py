@@ -1,0 +1,58 @@
+"""The rerun recording explains the map: a blueprint, trust maps as values, voxels of radius
+voxel/2, one layer per tab, a legend, no depth unless asked, and a small file."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from evmap.datasets import open_sequence
+from evmap.perception.observation import Perceiver
+from evmap.tools.cli import build_app
+from evmap.tools.perception_loader import load_perception
+from evmap.tools.rerun_logger import _half
+from rerun.chunk import RrdReader
+from typer.testing import CliRunner
+
+ROOM = "synthetic://room?n_frames=10&width=320&height=240&seed=7"
+
+
+def _chunks(rrd):
+    out: dict[str, list] = {}
+    for chunk in RrdReader(str(rrd)).stream():
+        out.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    return out
+
+
+def test_recording_layout_values_and_size(tmp_path):
+    rrd = tmp_path / "run.rrd"
+    res = CliRunner().invoke(build_app, [ROOM, "--out", str(tmp_path), "--rrd", str(rrd), "-q"])
+    assert res.exit_code == 0, res.output
+    assert [e.kind for e in RrdReader(str(rrd)).blueprints()] == ["blueprint"]
+    ch = _chunks(rrd)
+    assert "/world/camera/image/depth" not in ch  # no depth cloud unless asked
+    # α as values: the first frame's α-map, 2×2-pooled, quantised to 1/255, meter 255
+    batch = ch["/trust/alpha"][0]
+    fmt = batch.column("DepthImage:format")[0].as_py()[0]
+    assert (fmt["width"], fmt["height"]) == (160, 120)
+    assert batch.column("DepthImage:meter")[0].as_py()[0] == 255.0
+    logged = np.asarray(batch.column("DepthImage:buffer")[0].as_py()[0], np.uint8).reshape(120, 160)
+    loaded = load_perception("evmap", None, None)
+    frame = open_sequence(ROOM)[0]
+    with torch.inference_mode():
+        obs = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", loaded.temperature).perceive(
+            frame
+        )
+    expected = np.round(np.clip(_half(obs.alpha), 0, 1) * 255)
+    assert (
+        np.abs(logged.astype(int) - expected).max() <= 1 and logged.std() > 2
+    )  # structure, not flat
+    # voxels of radius voxel/2; every layer at the end, with the value attached
+    radii = ch["/world/map/class"][-1].column("Points3D:radii")[0].as_py()
+    assert np.allclose(radii, 0.025)
+    assert "ignorance" in ch["/world/map/ignorance"][-1].schema.names
+    assert "floor" in str(ch["/legend"][0].column("TextDocument:text")[0].as_py())
+    # per-frame logging (images, trust maps, pose, scalars; uncompressed) ≤ 0.15 MiB a 320×240
+    # frame; the map snapshots come on top (the 60-frame demo file: ≈ 0.12 MiB a frame in all)
+    per_frame = sum(b.nbytes for path, batches in ch.items() if not path.startswith("/world/map")
+                    for b in batches)  # fmt: skip
+    assert per_frame / 10 / 2**20 <= 0.15
