@@ -87,26 +87,59 @@ def guarded(prog: str, fn: Callable[[], object]) -> object:
 
 
 class _Progress:
-    """A one-line progress bar on stderr with frames/s."""
+    """Progress on stderr: a rich bar with frames/s, map size and ETA on a terminal; a plain line
+    every 5 % (with ETA) otherwise."""
 
     def __init__(self, enabled: bool = True) -> None:
         self.enabled = enabled
         self.tty = sys.stderr.isatty()
         self._last = -1
+        self._bar = None
 
     def __call__(self, done: int, total: int, rate: float, map_mb: float = 0.0) -> None:
         if not self.enabled or total <= 0:
             return
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        if self.tty:
+            self._rich(done, total, rate, map_mb)
+            return
         step = done * 20 // total
-        if not self.tty and step == self._last and done != total:
+        if step == self._last and done != total:
             return
         self._last = step
         bar = "#" * step + "-" * (20 - step)
-        line = f"[{bar}] {done}/{total} frames {rate:.1f} frames/s map {map_mb:.1f} MB"
-        sys.stderr.write(("\r" + line) if self.tty else line + "\n")
-        if self.tty and done == total:
-            sys.stderr.write("\n")
+        eta_s = f"ETA {eta:.0f} s" if eta == eta else "ETA ?"
+        sys.stderr.write(
+            f"[{bar}] {done}/{total} frames {rate:.1f} frames/s map {map_mb:.1f} MB {eta_s}\n"
+        )
         sys.stderr.flush()
+
+    def _rich(self, done: int, total: int, rate: float, map_mb: float) -> None:
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeRemainingColumn,
+        )
+
+        if self._bar is None:
+            self._bar = Progress(TextColumn("map-build"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
+                                 console=Console(stderr=True), transient=False)  # fmt: skip
+            self._bar.start()
+            self._task = self._bar.add_task("frames", total=total, info="")
+        self._bar.update(
+            self._task, completed=done, info=f"{rate:.1f} frames/s, map {map_mb:.1f} MB"
+        )
+        if done >= total:
+            self.close()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            self._bar = None
 
 
 # map-build ---------------------------------------------------------------------------------------
@@ -450,10 +483,14 @@ def build(
 
     from .pipeline import MapBuildPipeline
 
+    progress = _Progress(not quiet)
     pipeline = MapBuildPipeline(
-        cfg, resume=resume, skip_bad_frames=skip_bad_frames, progress=_Progress(not quiet)
+        cfg, resume=resume, skip_bad_frames=skip_bad_frames, progress=progress
     )
-    metrics = guarded("map-build", pipeline.run)
+    try:
+        metrics = guarded("map-build", pipeline.run)
+    finally:
+        progress.close()
     summary = (
         f"map-build: {metrics['frames']} frames, {metrics['voxels']} voxels, {metrics['frames_per_s']:.1f} frames/s, "
         f"mean alpha {metrics['mean_alpha']:.3f}, mean conflict {metrics['mean_conflict']:.3f} -> {cfg.output.out_dir}"
@@ -464,6 +501,16 @@ def build(
     typer.echo(summary)
     for warning in metrics["warnings"]:
         typer.echo(f"map-build: warning: {warning}", err=True)
+    out_dir = Path(cfg.output.out_dir)
+    files = [
+        f
+        for f in ("map.npz", "map.ply", "metrics.json", "config.yaml", "poses.txt")
+        if (out_dir / f).is_file()
+    ]
+    typer.echo(f"map-build: wrote {', '.join(str(out_dir / f) for f in files)}")
+    if cfg.rerun.rrd:
+        typer.echo(f"map-build: open the recording with: rerun {cfg.rerun.rrd}")
+    typer.echo(f"map-build: inspect the map with: map-info {out_dir / 'map.npz'}")
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ beside it RGB, labels over RGB, α and ignorance side by side, a legend, and one
 
 Entity layout (world z up for synthetic scenes; the camera sub-tree uses OpenCV's RDF):
 
-- ``world`` — class annotation context (static); ``legend`` — class colours and scales (markdown);
+- ``world`` — class annotation context (static); ``legend`` — class colours and scales (an image);
 - ``world/camera`` — pose per frame; ``world/camera/image`` — pinhole; ``…/image/rgb`` (JPEG),
   ``…/image/labels`` (segmentation), ``…/image/depth`` (millimetres; only with ``log_depth``);
 - ``world/trajectory`` — the camera centres so far;
@@ -66,23 +66,52 @@ def _half(values: np.ndarray) -> np.ndarray:
     return 0.25 * (v[0::2, 0::2] + v[1::2, 0::2] + v[0::2, 1::2] + v[1::2, 1::2])
 
 
-def legend_markdown(class_names, palette) -> str:
-    """The legend panel: class colours and the colour-map ranges."""
-    rows = [f"| <span style='color:#{c[0]:02x}{c[1]:02x}{c[2]:02x}'>███</span> | {i} | {n} |"
-            for i, (n, c) in enumerate(zip(class_names, palette))]  # fmt: skip
-    scales = ", ".join(f"{k} {lo:g} → {hi:g}" for k, (lo, hi) in RANGES.items())
-    return ("## Classes\n\n| colour | id | class |\n|---|---|---|\n" + "\n".join(rows)
-            + f"\n\n## Scales (viridis, dark → yellow)\n\n{scales}. Hover a pixel or voxel for its value.\n")  # fmt: skip
+def legend_image(class_names, palette) -> np.ndarray:
+    """The legend panel as an RGB image ``(H, W, 3)``: a swatch and name per class, and a viridis
+    bar per scale with its stated range."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = len(class_names)
+    fig, ax = plt.subplots(figsize=(4.2, 0.28 * (k + 5) + 0.3), dpi=100)
+    ax.set_axis_off()
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, k + 5)
+    for i, (name, c) in enumerate(zip(class_names, palette)):
+        y = k + 4 - i
+        ax.add_patch(plt.Rectangle((0.02, y - 0.4), 0.1, 0.8, color=np.asarray(c) / 255.0))
+        ax.text(0.16, y, f"{i}  {name}", va="center", fontsize=9)
+    grad = np.linspace(0, 1, 128)[None]
+    for j, (name, (lo, hi)) in enumerate(RANGES.items()):
+        y = 3 - j
+        ax.imshow(grad, extent=(0.3, 0.85, y - 0.35, y + 0.35), cmap="viridis", aspect="auto")
+        ax.text(0.02, y, name, va="center", fontsize=9)
+        ax.text(0.27, y, f"{lo:g}", va="center", ha="right", fontsize=8)
+        ax.text(0.87, y, f"{hi:g}", va="center", fontsize=8)
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return img
 
 
-def default_blueprint(log_depth: bool = False):
-    """The layout described in the module docstring."""
+def default_blueprint(log_depth: bool = False, bounds: tuple[np.ndarray, np.ndarray] | None = None):
+    """The layout described in the module docstring; with the map's ``bounds`` (min, max corner,
+    metres) the 3D views look down on the map from above one long side."""
     import rerun.blueprint as rrb
 
     common = ["world/camera/**", "world/trajectory", "world/lidar"]
     if not log_depth:
         common = [*common, "- world/camera/image/depth"]
-    layers = [rrb.Spatial3DView(name=f"map: {layer}", origin="world", contents=[f"world/map/{layer}", *common])
+    eye = None
+    if bounds is not None:
+        lo, hi = (np.asarray(b, float) for b in bounds)
+        c, size = (lo + hi) / 2, float(np.max(hi - lo))
+        eye = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, look_target=[c[0], c[1], lo[2]],
+                                position=[c[0], c[1] - 0.6 * size, hi[2] + 1.1 * size], eye_up=[0, 0, 1])  # fmt: skip
+    layers = [rrb.Spatial3DView(name=f"map: {layer}", origin="world", contents=[f"world/map/{layer}", *common],
+                                eye_controls=eye)
               for layer in ("class", "ignorance", "conflict", "alpha")]  # fmt: skip
     images = [
         rrb.Spatial2DView(name="RGB", origin="world/camera/image", contents=["$origin/rgb"]),
@@ -107,7 +136,7 @@ def default_blueprint(log_depth: bool = False):
             rrb.Vertical(rrb.Tabs(*layers), rrb.Horizontal(*plots), row_shares=[4, 1]),
             rrb.Vertical(
                 rrb.Grid(*images),
-                rrb.TextDocumentView(name="legend", origin="legend"),
+                rrb.Spatial2DView(name="legend", origin="legend"),
                 row_shares=[3, 1],
             ),
             column_shares=[3, 2],
@@ -153,8 +182,7 @@ class RerunLogger:
         rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         ctx = [(i, name, tuple(int(c) for c in palette[i])) for i, name in enumerate(class_names)]
         rr.log("world", rr.AnnotationContext(ctx), static=True)
-        rr.log("legend", rr.TextDocument(legend_markdown(class_names, palette), media_type=rr.MediaType.MARKDOWN),
-               static=True)  # fmt: skip
+        rr.log("legend", rr.Image(legend_image(class_names, palette)), static=True)
 
     def log_frame(self, frame, obs, scalars: dict[str, float]) -> None:
         import time
@@ -200,7 +228,9 @@ class RerunLogger:
                 q = np.round(np.clip(np.nan_to_num(_half(values)), 0, 1) * 255).astype(np.uint8)
                 rr.log(
                     f"trust/{name}",
-                    rr.DepthImage(q, meter=255.0, colormap="viridis", depth_range=[lo, hi]),
+                    rr.DepthImage(
+                        q, meter=255.0, colormap="viridis", depth_range=[255 * lo, 255 * hi]
+                    ),
                 )
         if frame.points is not None and obs is not None and obs.labels.ndim == 1 and full:
             T = frame.world_from_sensor if frame.world_from_sensor is not None else np.eye(4)
@@ -225,9 +255,14 @@ class RerunLogger:
             return
         r = voxel_map.voxel_size_m / 2
         pts = view.centers.astype(np.float32)
+        if final:  # look down on the finished map
+            rr.send_blueprint(default_blueprint(self.log_depth, (pts.min(0), pts.max(0))))
         rr.log(
             "world/map/class", rr.Points3D(pts, class_ids=view.labels.astype(np.uint16), radii=r)
         )
+        seen = view.conflict[view.n_obs > 1]
+        if seen.size and np.isfinite(seen).any():  # the map's mean conflict, as in metrics.json
+            rr.log("metrics/mean_conflict", rr.Scalars(float(np.nanmean(seen))))
         if not final:
             return
         layers = {

@@ -27,7 +27,9 @@ def test_recording_layout_values_and_size(tmp_path):
     rrd = tmp_path / "run.rrd"
     res = CliRunner().invoke(build_app, [ROOM, "--out", str(tmp_path), "--rrd", str(rrd), "-q"])
     assert res.exit_code == 0, res.output
-    assert [e.kind for e in RrdReader(str(rrd)).blueprints()] == ["blueprint"]
+    assert {e.kind for e in RrdReader(str(rrd)).blueprints()} == {
+        "blueprint"
+    }  # default + the top-down one
     ch = _chunks(rrd)
     assert "/world/camera/image/depth" not in ch  # no depth cloud unless asked
     # α as values: the first frame's α-map, 2×2-pooled, quantised to 1/255, meter 255
@@ -50,9 +52,9 @@ def test_recording_layout_values_and_size(tmp_path):
     radii = ch["/world/map/class"][-1].column("Points3D:radii")[0].as_py()
     assert np.allclose(radii, 0.025)
     assert "ignorance" in ch["/world/map/ignorance"][-1].schema.names
-    assert "floor" in str(ch["/legend"][0].column("TextDocument:text")[0].as_py())
+    assert "Image:buffer" in ch["/legend"][0].schema.names
     # per-frame logging (images, trust maps, pose, scalars; uncompressed) ≤ 0.15 MiB a 320×240
-    # frame; the map snapshots come on top (the 60-frame demo file: ≈ 0.12 MiB a frame in all)
-    per_frame = sum(b.nbytes for path, batches in ch.items() if not path.startswith("/world/map")
-                    for b in batches)  # fmt: skip
+    # frame; the map snapshots and the static legend image come on top (the 60-frame demo file: ≈ 0.12 MiB a frame in all)
+    per_frame = sum(b.nbytes for path, batches in ch.items()
+                    if not path.startswith(("/world/map", "/legend")) for b in batches)  # fmt: skip
     assert per_frame / 10 / 2**20 <= 0.15
