@@ -30,7 +30,8 @@ def test_installed_package_is_evmap_only(tmp_path):
 
 
 def test_map_build_version_and_help():
-    exe = shutil.which("map-build", path=str(REPO_ROOT / ".venv" / "bin")) or shutil.which(
+    # the console script of the interpreter running the tests, whatever environment that is
+    exe = shutil.which("map-build", path=str(Path(sys.executable).parent)) or shutil.which(
         "map-build"
     )
     assert exe, "map-build console script is not installed"

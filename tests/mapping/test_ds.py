@@ -251,11 +251,15 @@ def test_additive_stays_finite_after_1e5_confident_sources_float32():
 
 def test_dogmatic_source_is_clamped():
     m = np.array([1.0, 0.0, 0.0])  # u = 0: no additive form without clamping
+    assert (
+        ds.EPS_U == 1e-6
+    )  # the documented clamp (module docstring: a_k <= log(1 + 1/EPS_U) ≈ 13.8)
     a = ds.to_additive(m)
-    np.testing.assert_allclose(a, [np.log1p(1 / ds.EPS_U), 0.0])
+    np.testing.assert_allclose(a, [np.log1p(1e6), 0.0])
+    assert 13.81 < a[0] < 13.82
     dec = ds.from_additive(a)
-    np.testing.assert_allclose(dec, [1 / (1 + ds.EPS_U), 0.0, ds.EPS_U / (1 + ds.EPS_U)])
-    np.testing.assert_allclose(ds.log_ignorance(m), np.log(ds.EPS_U / (1 + ds.EPS_U)))
+    np.testing.assert_allclose(dec, [1 / (1 + 1e-6), 0.0, 1e-6 / (1 + 1e-6)])
+    np.testing.assert_allclose(ds.log_ignorance(m), np.log(1e-6 / (1 + 1e-6)))
 
 
 def test_fused_conflict_single_and_agreeing_sources():

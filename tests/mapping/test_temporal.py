@@ -77,3 +77,24 @@ def test_alpha_ema_keeps_alpha_of_a_static_scene_under_pure_rotation():
         f1.world_from_sensor,
     )
     assert ok.mean() > 0.8
+
+
+def test_alpha_ema_blends_the_warped_history_by_its_decay():
+    """With α changing over time on a static camera, the EMA is λ·history + (1 − λ)·current per
+    pixel: frame 0 α = a0, frame 1 α = a1 gives λ·a0 + (1 − λ)·a1, frame 2 gives λ·that + (1 − λ)·a2."""
+    from evmap.datasets.synthetic_room import RoomDataset
+    from evmap.perception.temporal import AlphaEMA
+
+    f = RoomDataset(n_frames=1, width=64, height=48)[0]
+    rng = np.random.default_rng(0)
+    a = [rng.uniform(0, 1, f.depth_m.shape).astype(np.float32) for _ in range(3)]
+    ema = AlphaEMA(decay=0.6)
+    out = [ema.update(x, f.depth_m, f.K, f.world_from_sensor) for x in a]
+    valid = f.depth_m > 0
+    np.testing.assert_allclose(out[0], a[0])
+    np.testing.assert_allclose(out[1][valid], (0.6 * a[0] + 0.4 * a[1])[valid], atol=1e-5)
+    np.testing.assert_allclose(
+        out[2][valid], (0.6 * (0.6 * a[0] + 0.4 * a[1]) + 0.4 * a[2])[valid], atol=1e-5
+    )
+    ema.reset()
+    np.testing.assert_allclose(ema.update(a[2], f.depth_m, f.K, f.world_from_sensor), a[2])

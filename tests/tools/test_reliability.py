@@ -206,34 +206,65 @@ FUZZ = settings(
 )
 
 
+def _valid_frames():
+    """Mostly valid frames: finite points anywhere in ±50 m (both signs), BPA rows on the simplex."""
+    n = st.integers(1, 40)
+    return n.flatmap(lambda k: st.tuples(
+        hnp.arrays(np.float64, (k, 3), elements=st.floats(-50, 50, allow_nan=False, width=32)),
+        hnp.arrays(np.float64, (k, 4), elements=st.floats(0.001, 1.0, allow_nan=False)),
+    ))  # fmt: skip
+
+
+@FUZZ
+@given(frame=_valid_frames())
+def test_integrate_valid_frames_fuses_every_point(frame):
+    points, raw = frame
+    masses = (raw / raw.sum(1, keepdims=True)).astype(np.float32)
+    vm = VoxelMap(0.05, 3)
+    vm.integrate(points, masses)  # must not reject a valid frame
+    v = vm.decode()
+    assert len(v) == len(np.unique(np.floor(points / 0.05).astype(np.int64), axis=0))
+    assert v.n_obs.sum() == len(v)  # frame_mean: one source per voxel
+    assert np.isfinite(v.probs).all() and np.allclose(v.masses.sum(1) + v.uncertainty, 1, atol=1e-4)
+    found, view = vm.query(points)
+    assert found.all()
+    assert (np.abs(view.centers - points) <= 0.025 + 1e-6).all()
+
+
 @FUZZ
 @given(
     points=hnp.arrays(
         np.float64,
-        st.tuples(st.integers(0, 40), st.sampled_from([3, 2])),
+        st.tuples(st.integers(1, 40), st.sampled_from([3, 2])),
         elements=st.floats(allow_nan=True, allow_infinity=True, width=32),
     ),  # fmt: skip
-    masses=st.one_of(
-        hnp.arrays(
-            np.float32,
-            st.tuples(st.integers(0, 40), st.sampled_from([4, 3])),
-            elements=st.one_of(st.floats(-2, 2, width=32), st.just(float("nan"))),
-        ),  # fmt: skip
-        st.integers(0, 40).map(lambda n: np.full((n, 4), 0.25, np.float32)),
-    ),
+    masses=hnp.arrays(
+        np.float32,
+        st.tuples(st.integers(1, 40), st.sampled_from([4, 3])),
+        elements=st.one_of(st.floats(-2, 2, width=32), st.just(float("nan"))),
+    ),  # fmt: skip
 )
 def test_integrate_with_hostile_arrays(points, masses):
+    """Mostly invalid frames: rejected in one line with the map unchanged, or — when they happen to
+    be valid — fused consistently."""
     vm = VoxelMap(0.05, 3)
     vm.integrate(np.zeros((1, 3)), np.full((1, 4), 0.25))
     before = vm.to_arrays()
+    valid = (
+        points.shape[1] == 3 and masses.shape == (len(points), 4) and np.isfinite(points).all()
+        and np.isfinite(masses).all() and (masses >= 0).all() and np.allclose(masses.sum(1), 1, atol=1e-3)
+        and (np.abs(points) < 1e6).all()
+    )  # fmt: skip
     try:
         vm.integrate(points, masses)
     except ValueError as exc:
+        assert not valid, f"a valid frame was rejected: {exc}"
         assert str(exc) and "\n" not in str(exc)
         after = vm.to_arrays()
         for key in ("keys", "state", "n_obs"):
             np.testing.assert_array_equal(after[key], before[key])
         return
+    assert valid, "an invalid frame was accepted"
     v = vm.decode()
     assert np.isfinite(v.probs).all() and np.isfinite(v.uncertainty).all()
     assert np.allclose(v.masses.sum(1) + v.uncertainty, 1, atol=1e-4)

@@ -1,0 +1,107 @@
+"""Map bookkeeping with known answers: merge of every tracked field equals fusing everything in one
+map (any rule, both policies, negative and mixed-sign coordinates, numpy and compiled paths), and
+evaluate_map on a hand-made map and ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from evmap.mapping import kernels, voxel_map
+from evmap.mapping.evaluation import VoxelGroundTruth, evaluate_map
+from evmap.mapping.voxel_map import VoxelMap, voxel_keys
+
+K = 4
+
+
+def _frames(seed: int, n: int = 4, points: int = 3000):
+    """Frames of points in [-2.3, 1.7)³ (mixed signs), random BPAs, colours and α."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        p = rng.uniform(-2.3, 1.7, (points, 3))
+        e = rng.gamma(1.0, 2.0, (points, K))
+        s = e.sum(1, keepdims=True) + K
+        m = np.concatenate([e / s, K / s], 1).astype(np.float32)
+        out.append(
+            (p, m, rng.uniform(0, 1, points), rng.integers(0, 256, (points, 3), dtype=np.uint8))
+        )
+    return out
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def path(request, monkeypatch):
+    if request.param == "numpy":
+        monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
+        monkeypatch.setattr(voxel_map, "HAVE_NUMBA", False)
+    return request.param
+
+
+@pytest.mark.parametrize("fusion", ["dempster", "cumulative", "bayes", "vote"])
+@pytest.mark.parametrize("policy", ["frame_mean", "per_point"])
+def test_merge_of_every_field_equals_one_map(path, fusion, policy):
+    frames = _frames(1)
+
+    def build(fs):
+        vm = VoxelMap(0.25, K, fusion, policy, track_colors=True, track_alpha=True)
+        for p, m, a, c in fs:
+            vm.integrate(p, m, a, c)
+        return vm
+
+    whole, a, b = build(frames), build(frames[:2]), build(frames[2:])
+    a.merge(b)
+    wa, ma = whole.to_arrays(), a.to_arrays()
+    assert np.array_equal(wa["keys"], ma["keys"])
+    np.testing.assert_allclose(ma["state"], wa["state"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(ma["n_obs"], wa["n_obs"])
+    np.testing.assert_allclose(ma["alpha_sum"], wa["alpha_sum"], rtol=1e-5)
+    # colours are running means rounded to uint8 after each frame / merge
+    assert np.abs(ma["color"].astype(int) - wa["color"].astype(int)).max() <= 1
+    assert a.n_integrations == whole.n_integrations == 4
+    va, vw = a.decode(), whole.decode()
+    np.testing.assert_allclose(va.mean_alpha, vw.mean_alpha, rtol=1e-5)
+    np.testing.assert_allclose(va.probs, vw.probs, atol=1e-5)
+
+
+def test_keys_and_centres_with_negative_and_mixed_sign_coordinates(path):
+    v = 0.1
+    pts = np.array(
+        [[-0.05, 0.05, -0.0001], [-0.15, -0.95, 3.0], [0.0, -0.0, 0.0999], [-1e-9, 1e-9, -0.15]]
+    )
+    vm = VoxelMap(v, 2)
+    vm.integrate(pts, np.tile([0.5, 0.25, 0.25], (4, 1)).astype(np.float32))
+    centres = vm.decode().centers
+    expected = (
+        np.floor(pts / v) + 0.5
+    ) * v  # the voxel holding each point, by floor (not truncation)
+    np.testing.assert_allclose(np.sort(centres, 0), np.sort(expected, 0), atol=1e-9)
+    keys = voxel_keys(pts, v)
+    assert len(set(keys.tolist())) == 4 and set(keys.tolist()) == set(vm.decode().keys.tolist())
+    found, view = vm.query(pts)
+    assert found.all() and np.allclose(view.centers, expected)
+
+
+def test_evaluate_map_known_answer():
+    """Three voxels: two right (low conflict and ignorance), one wrong (high); one without labels."""
+    vm = VoxelMap(1.0, 2)
+    a, b = np.array([[0.7, 0.1, 0.2]]), np.array([[0.1, 0.6, 0.3]])
+    p0, p1, p2, p3 = ([[0.5, 0.5, 0.5]], [[1.5, 0.5, 0.5]], [[2.5, 0.5, 0.5]], [[3.5, 0.5, 0.5]])
+    vm.integrate(np.array(p0), a)  # class 0, right, one source
+    vm.integrate(np.array(p1), b)  # class 1, right
+    vm.integrate(np.array(p2), a)  # class 0 but labelled 1: wrong, and disputed by a second source
+    vm.integrate(np.array(p2), b * 0 + np.array([[0.0, 0.45, 0.55]]))
+    vm.integrate(np.array(p3), a)  # no ground truth here
+    gt = VoxelGroundTruth(1.0, 2)
+    gt.add(np.array(p0 + p1 + p2), np.array([0, 1, 1]))
+    view = vm.decode()
+    r = evaluate_map(view, gt)
+    assert r["voxels_with_ground_truth"] == 3
+    assert r["voxel_accuracy"] == pytest.approx(2 / 3)
+    # IoU: class 0 = 1 / 2 (voxel 0 right, voxel 2 predicted 0 but is 1), class 1 = 1 / 2
+    assert r["voxel_miou"] == pytest.approx(0.5)
+    wrong = view.labels[2] != 1
+    assert wrong and r["mean_conflict_wrong"] == pytest.approx(float(view.conflict[2]), abs=1e-6)
+    assert r["mean_uncertainty_correct"] == pytest.approx(
+        float(np.mean(view.uncertainty[:2])), abs=1e-6
+    )
+    assert r["mean_uncertainty_wrong"] == pytest.approx(float(view.uncertainty[2]), abs=1e-6)
+    assert r["mean_conflict_wrong"] > 0.05 > r["mean_conflict_correct"]
