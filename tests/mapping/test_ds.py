@@ -350,3 +350,11 @@ def test_dempster_encoding_equals_the_ds_definitions():
     got = fusion.encode("dempster", m)
     np.testing.assert_allclose(got[:, :-1], ds.to_additive(m), rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(got[:, -1], ds.log_ignorance(m), rtol=1e-6, atol=1e-6)
+
+
+def test_global_discount_needs_one_scalar_alpha_and_combination_needs_one_k():
+    with pytest.raises(ValueError, match="needs one scalar alpha"):
+        ds.discount(np.ones((2, 3)), np.array([0.5, 0.5]), "global")
+    np.testing.assert_allclose(ds.discount(np.ones((2, 3)), np.float64(0.5), "global"), np.full((2, 3), 0.5))
+    with pytest.raises(ValueError, match=r"disagree on K\+1: 4 vs 3"):
+        ds.dempster_combine(np.array([0.2, 0.3, 0.1, 0.4]), np.array([0.5, 0.2, 0.3]))
