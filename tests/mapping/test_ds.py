@@ -358,3 +358,10 @@ def test_global_discount_needs_one_scalar_alpha_and_combination_needs_one_k():
     np.testing.assert_allclose(ds.discount(np.ones((2, 3)), np.float64(0.5), "global"), np.full((2, 3), 0.5))
     with pytest.raises(ValueError, match=r"disagree on K\+1: 4 vs 3"):
         ds.dempster_combine(np.array([0.2, 0.3, 0.1, 0.4]), np.array([0.5, 0.2, 0.3]))
+
+
+def test_empty_inputs_validate_and_convert(backend):
+    to, back = backend
+    e = to(np.zeros((0, 3)))
+    assert back(ds.evidence_to_bpa(e)).shape == (0, 4)
+    assert back(ds.discount(e, to(np.zeros(0)), "scale")).shape == (0, 3)
