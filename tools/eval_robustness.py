@@ -148,6 +148,14 @@ def run(
         base = FrameRange(base, *parse_frame_range(frames))
     first = base[0]
     lidar = first.points is not None and first.depth_m is None
+    if lidar and not getattr(
+        base, "has_poses", True
+    ):  # pose-less scans: KISS-ICP, as map-build does
+        from evmap.datasets.odometry import PosedSequence, kiss_icp_poses
+
+        poses = kiss_icp_poses(base[i].points for i in range(len(base)))
+        base = PosedSequence(base, dict(enumerate(poses)))
+        first = base[0]
     loaded = load_perception(segmenter, checkpoint, (alpha_checkpoints or [None])[0],
                              SegmenterOptions(lidar=lidar))  # fmt: skip
     nets: dict[str, torch.nn.Module] = {}

@@ -355,7 +355,9 @@ def test_dempster_encoding_equals_the_ds_definitions():
 def test_global_discount_needs_one_scalar_alpha_and_combination_needs_one_k():
     with pytest.raises(ValueError, match="needs one scalar alpha"):
         ds.discount(np.ones((2, 3)), np.array([0.5, 0.5]), "global")
-    np.testing.assert_allclose(ds.discount(np.ones((2, 3)), np.float64(0.5), "global"), np.full((2, 3), 0.5))
+    np.testing.assert_allclose(
+        ds.discount(np.ones((2, 3)), np.float64(0.5), "global"), np.full((2, 3), 0.5)
+    )
     with pytest.raises(ValueError, match=r"disagree on K\+1: 4 vs 3"):
         ds.dempster_combine(np.array([0.2, 0.3, 0.1, 0.4]), np.array([0.5, 0.2, 0.3]))
 
