@@ -81,27 +81,56 @@ def test_keys_and_centres_with_negative_and_mixed_sign_coordinates(path):
 
 
 def test_evaluate_map_known_answer():
-    """Three voxels: two right (low conflict and ignorance), one wrong (high); one without labels."""
+    """Four labelled voxels: three right (low conflict and ignorance), one wrong and disputed; one
+    voxel without labels."""
     vm = VoxelMap(1.0, 2)
     a, b = np.array([[0.7, 0.1, 0.2]]), np.array([[0.1, 0.6, 0.3]])
-    p0, p1, p2, p3 = ([[0.5, 0.5, 0.5]], [[1.5, 0.5, 0.5]], [[2.5, 0.5, 0.5]], [[3.5, 0.5, 0.5]])
-    vm.integrate(np.array(p0), a)  # class 0, right, one source
-    vm.integrate(np.array(p1), b)  # class 1, right
-    vm.integrate(np.array(p2), a)  # class 0 but labelled 1: wrong, and disputed by a second source
-    vm.integrate(np.array(p2), b * 0 + np.array([[0.0, 0.45, 0.55]]))
-    vm.integrate(np.array(p3), a)  # no ground truth here
+    p = [[[x + 0.5, 0.5, 0.5]] for x in range(5)]
+    vm.integrate(np.array(p[0]), a)  # class 0, right
+    vm.integrate(np.array(p[1]), b)  # class 1, right
+    vm.integrate(
+        np.array(p[2]), a
+    )  # class 0 but labelled 1: wrong, and disputed by a second source
+    vm.integrate(np.array(p[2]), np.array([[0.0, 0.45, 0.55]]))
+    vm.integrate(np.array(p[3]), b)  # class 1, right
+    vm.integrate(np.array(p[4]), a)  # no ground truth here
     gt = VoxelGroundTruth(1.0, 2)
-    gt.add(np.array(p0 + p1 + p2), np.array([0, 1, 1]))
+    gt.add(np.array(p[0] + p[1] + p[2] + p[3]), np.array([0, 1, 1, 1]))
     view = vm.decode()
     r = evaluate_map(view, gt)
-    assert r["voxels_with_ground_truth"] == 3
-    assert r["voxel_accuracy"] == pytest.approx(2 / 3)
-    # IoU: class 0 = 1 / 2 (voxel 0 right, voxel 2 predicted 0 but is 1), class 1 = 1 / 2
-    assert r["voxel_miou"] == pytest.approx(0.5)
-    wrong = view.labels[2] != 1
-    assert wrong and r["mean_conflict_wrong"] == pytest.approx(float(view.conflict[2]), abs=1e-6)
+    assert r["voxels_with_ground_truth"] == 4
+    assert r["voxel_accuracy"] == pytest.approx(3 / 4)
+    # IoU: class 0 = 1 / 2 (voxel 0 right, voxel 2 predicted 0 but is 1), class 1 = 2 / 3
+    assert isinstance(r["voxel_miou"], float) and r["voxel_miou"] == pytest.approx(
+        (1 / 2 + 2 / 3) / 2
+    )
+    assert view.labels[2] != 1
+    assert r["mean_conflict_wrong"] == pytest.approx(float(view.conflict[2]), abs=1e-6)
     assert r["mean_uncertainty_correct"] == pytest.approx(
-        float(np.mean(view.uncertainty[:2])), abs=1e-6
+        float(np.mean(view.uncertainty[[0, 1, 3]])), abs=1e-6
     )
     assert r["mean_uncertainty_wrong"] == pytest.approx(float(view.uncertainty[2]), abs=1e-6)
     assert r["mean_conflict_wrong"] > 0.05 > r["mean_conflict_correct"]
+    assert gt.labels_for(view.keys).tolist() == [0, 1, 1, 1, -1]  # −1 where no ground truth fell
+
+
+def test_evaluate_map_ece_uses_15_bins_and_ground_truth_ignores_out_of_range_labels():
+    from evmap.mapping import metrics
+
+    rng = np.random.default_rng(3)
+    pts = np.stack([np.arange(300) + 0.5, np.full(300, 0.5), np.full(300, 0.5)], 1)
+    e = rng.gamma(1.0, 3.0, (300, 3))
+    m = np.concatenate([e / (e.sum(1, keepdims=True) + 3), 3 / (e.sum(1, keepdims=True) + 3)], 1)
+    vm = VoxelMap(1.0, 3)
+    vm.integrate(pts, m)
+    y = rng.integers(0, 3, 300)
+    gt = VoxelGroundTruth(1.0, 3)
+    gt.add(pts, y)
+    view = vm.decode()
+    r = evaluate_map(view, gt)
+    assert r["voxel_ece"] == pytest.approx(metrics.expected_calibration_error(view.probs, y, 15))
+    assert r["voxel_ece"] != pytest.approx(metrics.expected_calibration_error(view.probs, y, 14))
+    # labels outside 0..K−1 (−1, K, 255) are not counted
+    g2 = VoxelGroundTruth(1.0, 3)
+    g2.add(pts[:5], np.array([-1, 3, 255, 2, 0]))
+    assert g2.labels_for(vm.decode().keys[:5]).tolist() == [-1, -1, -1, 2, 0]

@@ -367,3 +367,16 @@ def test_empty_inputs_validate_and_convert(backend):
     e = to(np.zeros((0, 3)))
     assert back(ds.evidence_to_bpa(e)).shape == (0, 4)
     assert back(ds.discount(e, to(np.zeros(0)), "scale")).shape == (0, 3)
+
+
+def test_mask_discount_with_a_numpy_mask_on_torch_evidence_and_validation_by_default():
+    import torch
+
+    e = torch.tensor([[2.0, 4.0], [2.0, 4.0]])
+    out = ds.discount(
+        e, None, "mask", noise_mask=np.array([True, False]), alpha_noisy=0.25, alpha_clean=1.0
+    )
+    assert isinstance(out, torch.Tensor)
+    np.testing.assert_allclose(out.numpy(), [[0.5, 1.0], [2.0, 4.0]])
+    with pytest.raises(ValueError, match=">= 0"):
+        ds.expected_probability(np.array([1.0, -0.5]))
