@@ -17,7 +17,7 @@ PY=.venv/bin/python
 
 declare -A MODULE=(
   [ds]="mapping/ds.py|tests/mapping/test_ds.py"
-  [fusion]="mapping/fusion.py|tests/mapping/test_ds.py tests/mapping/test_voxel_map.py tests/mapping/test_bookkeeping.py tests/mapping/test_recursive.py"
+  [fusion]="mapping/fusion.py|tests/mapping/test_fusion_decode.py tests/mapping/test_ds.py tests/mapping/test_voxel_map.py tests/mapping/test_bookkeeping.py tests/mapping/test_recursive.py"
   [voxel_map]="mapping/voxel_map.py|tests/mapping/test_voxel_map.py tests/mapping/test_bookkeeping.py tests/mapping/test_kernels.py"
   [kernels]="mapping/kernels.py|tests/mapping/test_kernels.py tests/mapping/test_voxel_map.py tests/mapping/test_bookkeeping.py"
   [evaluation]="mapping/evaluation.py|tests/mapping/test_bookkeeping.py tests/mapping/test_metrics.py"
