@@ -123,10 +123,11 @@ class MapBuildPipeline:
             seq = CorruptedSequence(seq, d.corruptions, probability=d.corruption_probability,
                                     region=d.corruption_region, seed=d.corruption_seed)  # fmt: skip
         self.sequence = seq
-        self.stats.warnings.extend(getattr(seq, "warnings", []))
-        if getattr(seq, "skipped", 0):
+        self.reader = reader = _innermost(seq)
+        self.stats.warnings.extend(getattr(reader, "warnings", []))
+        if getattr(reader, "skipped", 0):
             self.stats.warnings.append(
-                f"{seq.skipped} frames of {d.sequence} have no pose within {d.sync_tolerance_s:g} s: skipped"
+                f"{reader.skipped} frames of {d.sequence} have no pose within {d.sync_tolerance_s:g} s: skipped"
             )
         indices = list(range(0, len(seq), d.stride))
         self.indices = indices[: d.max_frames] if d.max_frames else indices
@@ -172,6 +173,8 @@ class MapBuildPipeline:
             with atomic_write(self.save_predictions / "classes.txt", "w") as fh:
                 fh.write("\n".join(self.class_names) + "\n")
         self.checkpoint_path, self.alpha_source = loaded.checkpoint, loaded.alpha_source
+        if kind == "predictions":  # no network: metrics.json names the predictions folder
+            self.checkpoint_path = Path(p.predictions)
         self.stats.warnings.extend(loaded.warnings)
         self.range_width = 2048
         temperature = fitted_t if p.temperature is None else p.temperature
@@ -245,7 +248,9 @@ class MapBuildPipeline:
         )
 
         how = self.cfg.data.poses
-        if how == "sequence" or (how == "auto" and (not lidar or getattr(seq, "has_poses", True))):
+        if how == "sequence" or (
+            how == "auto" and (not lidar or getattr(self.reader, "has_poses", True))
+        ):
             return seq
         if how not in ("auto", "kiss-icp"):
             poses = read_kitti_poses(how)
@@ -258,7 +263,7 @@ class MapBuildPipeline:
             raise PipelineError(
                 "poses kiss-icp: KISS-ICP poses LiDAR scans; this sequence has camera frames"
             )
-        scans = (seq[i].points for i in self.indices)
+        scans = (self.reader[i].points for i in self.indices)  # odometry on the clean scans
         t = time.perf_counter()
         poses = kiss_icp_poses(scans, max_range_m=100.0)
         write_kitti_poses(self.out / "poses.txt", poses)
@@ -502,6 +507,13 @@ class MapBuildPipeline:
         with atomic_write(self.out / "metrics.json", "w") as fh:
             json.dump(_finite(out), fh, indent=2)
         return out
+
+
+def _innermost(seq):
+    """The reader under wrappers such as ``CorruptedSequence`` (which keep it as ``base``)."""
+    while hasattr(seq, "base"):
+        seq = seq.base
+    return seq
 
 
 def bag_options(d) -> dict:

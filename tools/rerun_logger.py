@@ -22,6 +22,7 @@ Entity layout (world z up for synthetic scenes; the camera sub-tree uses OpenCV'
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -174,7 +175,6 @@ class RerunLogger:
             rr.send_blueprint(default_blueprint(log_depth))
         self.trajectory: list[np.ndarray] = []
         self.times: list[float] = []
-        self.voxel_size = 0.05
         self._last_map = None
 
     def log_static(self, class_names, palette) -> None:
@@ -185,8 +185,6 @@ class RerunLogger:
         rr.log("legend", rr.Image(legend_image(class_names, palette)), static=True)
 
     def log_frame(self, frame, obs, scalars: dict[str, float]) -> None:
-        import time
-
         rr = self.rr
         rr.set_time("frame", sequence=int(frame.index))
         self.times.append(time.perf_counter())

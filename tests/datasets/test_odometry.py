@@ -97,3 +97,17 @@ def test_pcd_and_ply_scan_folders_map_like_the_bin_folder(shared_data, tmp_path)
     for name in ("pcd", "ply"):
         assert np.array_equal(maps[name].keys, maps["bin"].keys)
         np.testing.assert_allclose(maps[name].probs, maps["bin"].probs, atol=1e-5)
+
+
+def test_corrupted_poseless_scans_are_still_posed_from_the_clean_scans(shared_data, tmp_path):
+    scans = str(shared_data / "kitti-raw-scans")
+    runner = CliRunner()
+    res = runner.invoke(build_app, [scans, "--out", str(tmp_path / "clean"), "-n", "3", "-q"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(
+        build_app,
+        [scans, "--out", str(tmp_path / "noisy"), "-n", "3", "--corrupt", "lidar_noise", "-q"],
+    )
+    assert res.exit_code == 0, res.output
+    a, b = (read_kitti_poses(tmp_path / d / "poses.txt") for d in ("clean", "noisy"))
+    np.testing.assert_allclose(a, b)
