@@ -106,3 +106,43 @@ def test_map_info(tmp_path):
     assert "built with (config.yaml)" in res.output and "synthetic://room" in res.output
     res = runner.invoke(info_app, [str(tmp_path / "nope.npz")])
     assert res.exit_code == 2 and "nope.npz" in res.output
+
+
+CITYSCAPES = {  # the published Cityscapes colours (cityscapesScripts labels.py), train ids 0–18
+    "road": (128, 64, 128), "sidewalk": (244, 35, 232), "building": (70, 70, 70), "wall": (102, 102, 156),
+    "fence": (190, 153, 153), "pole": (153, 153, 153), "traffic light": (250, 170, 30),
+    "traffic sign": (220, 220, 0), "vegetation": (107, 142, 35), "terrain": (152, 251, 152),
+    "sky": (70, 130, 180), "person": (220, 20, 60), "rider": (255, 0, 0), "car": (0, 0, 142),
+    "truck": (0, 0, 70), "bus": (0, 60, 100), "train": (0, 80, 100), "motorcycle": (0, 0, 230),
+    "bicycle": (119, 11, 32),
+}  # fmt: skip
+
+
+def test_palettes_match_the_published_colour_maps():
+    from evmap.mapping.voxel_map import NAMED_COLOURS, VOC_NAMES, class_palette
+
+    assert class_palette(19).tolist() == [list(c) for c in CITYSCAPES.values()]
+    driving = [n for n in CITYSCAPES if n != "wall"]  # "wall" is an indoor class here
+    assert palette_for(driving).tolist() == [list(CITYSCAPES[n]) for n in driving]
+    voc = voc_palette()
+    assert len(voc) == 21 and palette_for(VOC_NAMES).tolist() == voc.tolist()
+    # PASCAL VOC: aeroplane, boat (blue bit), person, tvmonitor
+    assert voc[1].tolist() == [128, 0, 0] and voc[4].tolist() == [0, 0, 128]
+    assert voc[15].tolist() == [192, 128, 128] and voc[20].tolist() == [0, 64, 128]
+    every = palette_for(tuple(NAMED_COLOURS))  # every named colour is a valid RGB triple
+    assert every.tolist() == [list(c) for c in NAMED_COLOURS.values()]
+
+
+def test_map_files_with_mismatched_arrays_are_refused(tmp_path):
+    from evmap.mapping.io import MapFileError
+
+    vm = VoxelMap(0.1, 2)
+    vm.integrate(
+        np.array([[0.05, 0.05, 0.05], [1.0, 1.0, 1.0]]), np.tile([0.5, 0.25, 0.25], (2, 1))
+    )
+    arrays = vm.to_arrays()
+    arrays["n_obs"] = np.concatenate([arrays["n_obs"], [1]]).astype(arrays["n_obs"].dtype)
+    import pytest
+
+    with pytest.raises(MapFileError):
+        VoxelMap.from_arrays(arrays, "bad")
