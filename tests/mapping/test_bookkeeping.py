@@ -134,3 +134,10 @@ def test_evaluate_map_ece_uses_15_bins_and_ground_truth_ignores_out_of_range_lab
     g2 = VoxelGroundTruth(1.0, 3)
     g2.add(pts[:5], np.array([-1, 3, 255, 2, 0]))
     assert g2.labels_for(vm.decode().keys[:5]).tolist() == [-1, -1, -1, 2, 0]
+
+
+def test_out_of_range_points_are_counted_in_the_error():
+    far = 1e12
+    pts = np.array([[0.0, 0.0, 0.0], [far, 0.0, 0.0], [0.0, -far, 0.0]])
+    with pytest.raises(ValueError, match=r"^2 points lie outside the voxel key range"):
+        voxel_keys(pts, 0.1)
