@@ -58,3 +58,39 @@ def test_range_input_uses_the_remission_and_zeros_without_it():
     torch.testing.assert_close(seg.x, expected)
     Perceiver(seg, None, "none").perceive(f.with_(intensity=None), proj)
     assert float(seg.x[0, 4].abs().max()) == 0.0 and torch.equal(seg.x[0, :4], expected[0, :4])
+
+
+def test_dual_branch_global_and_mask_discounts_apply_to_both_branches():
+    torch.manual_seed(1)
+    seg = DualBranchSegmenter(3).eval()
+    f = open_sequence("synthetic://room?n_frames=1&width=32&height=24")[0]
+    mask = np.zeros((24, 32), bool)
+    mask[:, :10] = True
+    f = f.with_(noise_mask=mask)
+    x = torch.cat([torch.tensor(f.rgb).permute(2, 0, 1)[None].float() / 255,
+                   torch.tensor(f.depth_m)[None, None] / 5.0], 1)  # fmt: skip
+    with torch.inference_mode():
+        e_rgb, e_d = (e[0].movedim(0, -1).numpy() for e in seg(x))
+    g = Perceiver(seg, None, "global", global_alpha=0.5).perceive(f)
+    expected, _ = ds.dempster_combine(
+        ds.evidence_to_bpa(0.5 * e_rgb), ds.evidence_to_bpa(0.5 * e_d)
+    )
+    np.testing.assert_allclose(g.bpa, expected, atol=1e-5)
+    p = Perceiver(seg, None, "mask", alpha_noisy=0.2, alpha_clean=1.0).perceive(f)
+    a = np.where(mask, 0.2, 1.0)[..., None]
+    expected, _ = ds.dempster_combine(ds.evidence_to_bpa(a * e_rgb), ds.evidence_to_bpa(a * e_d))
+    np.testing.assert_allclose(p.bpa, expected, atol=1e-5)
+    clean = Perceiver(seg, None, "mask", alpha_noisy=0.2, alpha_clean=1.0).perceive(
+        f.with_(noise_mask=None)
+    )
+    np.testing.assert_allclose(clean.bpa, Perceiver(seg, None, "none").perceive(f).bpa, atol=1e-6)
+
+
+def test_mask_defaults_and_range_input_errors():
+    import pytest
+
+    p = Perceiver(None, None, "mask")
+    assert (p.alpha_noisy, p.alpha_clean) == (0.1, 0.9)  # the paper's V3 values
+    f = open_sequence("synthetic://street-lidar?n_frames=1&azimuth_steps=64")[0]
+    with pytest.raises(ValueError, match="needs LiDAR points and their projection"):
+        Perceiver(_RecordInput(), None, "none").perceive(f, None)
