@@ -129,40 +129,24 @@ def test_bad_bags_fail_in_one_line(kitchen, tmp_path):
     assert res.exit_code == 2 and "no frame has a pose" in res.output
 
     K = frames[0].K
-    with BagWriter(
-        tmp_path / "yuv.bag", "ros1"
-    ) as w:  # unknown encoding; then colour/depth sizes differ
-        w.write("/cam/info", "sensor_msgs/msg/CameraInfo", 1, w.camera_info(1, "camera", K, 4, 4))
-        w.write(
-            "/cam/image",
-            "sensor_msgs/msg/Image",
-            1,
-            w.image(1, "camera", np.zeros((4, 4, 2), np.uint8), "yuv422"),
-        )
-        w.write(
-            "/cam/depth",
-            "sensor_msgs/msg/Image",
-            1,
-            w.image(1, "camera", np.zeros((4, 4), np.uint16), "16UC1"),
-        )
-        w.write("/odom", "nav_msgs/msg/Odometry", 1, w.odometry(1, "map", "camera", np.eye(4)))
+
+    def tiny_bag(path, image, encoding):
+        """CameraInfo, one colour image as given, a 4×4 depth image and an odometry pose."""
+        with BagWriter(path, "ros1") as w:
+            w.write(
+                "/cam/info", "sensor_msgs/msg/CameraInfo", 1, w.camera_info(1, "camera", K, 4, 4)
+            )
+            w.write("/cam/image", "sensor_msgs/msg/Image", 1, w.image(1, "camera", image, encoding))
+            depth = w.image(1, "camera", np.zeros((4, 4), np.uint16), "16UC1")
+            w.write("/cam/depth", "sensor_msgs/msg/Image", 1, depth)
+            w.write("/odom", "nav_msgs/msg/Odometry", 1, w.odometry(1, "map", "camera", np.eye(4)))
+
+    tiny_bag(tmp_path / "yuv.bag", np.zeros((4, 4, 2), np.uint8), "yuv422")  # unknown encoding
     res = runner.invoke(build_app, [str(tmp_path / "yuv.bag"), "--out", str(tmp_path / "o4"), "-q"])
     assert res.exit_code == 2 and "/cam/image: unsupported image encoding 'yuv422'" in res.output
-    with BagWriter(tmp_path / "sizes.bag", "ros1") as w:
-        w.write("/cam/info", "sensor_msgs/msg/CameraInfo", 1, w.camera_info(1, "camera", K, 4, 4))
-        w.write(
-            "/cam/image",
-            "sensor_msgs/msg/Image",
-            1,
-            w.image(1, "camera", np.zeros((4, 6, 3), np.uint8), "rgb8"),
-        )
-        w.write(
-            "/cam/depth",
-            "sensor_msgs/msg/Image",
-            1,
-            w.image(1, "camera", np.zeros((4, 4), np.uint16), "16UC1"),
-        )
-        w.write("/odom", "nav_msgs/msg/Odometry", 1, w.odometry(1, "map", "camera", np.eye(4)))
+    tiny_bag(
+        tmp_path / "sizes.bag", np.zeros((4, 6, 3), np.uint8), "rgb8"
+    )  # colour/depth sizes differ
     with pytest.raises(DatasetError, match=r"frame 0: colour 6x4 and depth 4x4 differ"):
         open_sequence(str(tmp_path / "sizes.bag"))[0]
     with BagWriter(tmp_path / "noinfo.bag", "ros1") as w:
