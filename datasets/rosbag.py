@@ -234,14 +234,18 @@ class RosbagSequence(BaseSequence):
             )
         return candidates[0] if candidates else None
 
+    def _decode(self, conn, t: int, raw):
+        """One message, or ``DatasetError`` naming the topic and time when it is corrupt."""
+        try:
+            return self.reader.deserialize(raw, conn.msgtype)
+        except Exception as exc:  # rosbags raises its own types for truncated / bad records
+            raise DatasetError(
+                f"{self.path}: {conn.topic} at {t} ns: undecodable message ({type(exc).__name__})"
+            ) from None
+
     def _messages(self, topic: str):
         for conn, t, raw in self.reader.messages(connections=[self._conns[topic]]):
-            try:
-                yield t, self.reader.deserialize(raw, conn.msgtype)
-            except Exception as exc:  # a corrupt message: name the topic and time
-                raise DatasetError(
-                    f"{self.path}: {topic} at {t} ns: undecodable message ({type(exc).__name__})"
-                ) from None
+            yield t, self._decode(conn, t, raw)
 
     def _index(self, rgb, depth, info, cloud, pose, world, sensor) -> None:
         images = self._of_type(IMAGE, COMPRESSED)
@@ -390,13 +394,8 @@ class RosbagSequence(BaseSequence):
         for topic, t in wanted:
             if (topic, t) not in raws:
                 raise DatasetError(f"{self.path}: {topic}: no message at {t} ns")
-            c, raw = raws[(topic, t)]
-            try:
-                out.append(self.reader.deserialize(raw, c.msgtype))
-            except Exception as exc:
-                raise DatasetError(
-                    f"{self.path}: {topic} at {t} ns: undecodable message ({type(exc).__name__})"
-                ) from None
+            conn, raw = raws[(topic, t)]
+            out.append(self._decode(conn, t, raw))
         return out
 
     def _from_stream(self, wanted) -> dict | None:
