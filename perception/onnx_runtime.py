@@ -156,12 +156,14 @@ class OnnxLogits(nn.Module):
         path: the ``.onnx`` file.
         spec: how to feed it (see :class:`OnnxInputSpec`).
         threads: onnxruntime intra-op threads (None = torch's).
+        session: an onnxruntime session of ``path`` already made (None = make one).
     """
 
-    def __init__(self, path: str | Path, spec: OnnxInputSpec, threads: int | None = None) -> None:
+    def __init__(self, path: str | Path, spec: OnnxInputSpec, threads: int | None = None,
+                 session=None) -> None:  # fmt: skip
         super().__init__()
         self.path, self.spec = Path(path), spec.check(str(path))
-        self.session = make_session(path, threads)
+        self.session = session if session is not None else make_session(path, threads)
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         if len(inputs) != 1:
             raise MapFileError(f"{path}: expected one input tensor, found {len(inputs)}")
@@ -241,8 +243,8 @@ def load_onnx_segmenter(
         ``(segmenter, class names, temperature, notes)``: the temperature is the model's
         ``evmap.temperature`` (1 without), notes are warnings for the run's log.
     """
-    probe = make_session(path, 1)
-    meta = model_metadata(probe)
+    session = make_session(path, threads)  # one load: its metadata says how to feed it
+    meta = model_metadata(session)
     spec = spec_from_metadata(meta)
     notes: list[str] = []
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
@@ -252,7 +254,7 @@ def load_onnx_segmenter(
             "reading logits (set the --onnx-* options if the network wants otherwise)"
         )
     spec = replace(spec, **given)
-    logits = OnnxLogits(path, spec, threads)
+    logits = OnnxLogits(path, spec, threads, session)
     k = logits.num_classes
     if class_names is None and "evmap.classes" in meta:
         class_names = tuple(json.loads(meta["evmap.classes"]))
