@@ -17,6 +17,10 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
 ``forward(x, evidence (B, K, H, W))``; its ``uses_evidence`` attribute tells callers to pass it.
 
 ``DualAlphaNet`` holds one α-Net for the RGB branch and one for the depth branch (paper §4.12).
+
+``OperatingPoint`` re-maps a trained α monotonically, ``α' = σ(scale · logit α + shift)``, to the
+trust a deployment wants on clean frames (fitted by :func:`evmap.perception.trust_train.fit_operating_point`);
+a monotone map leaves every ranking figure (AUROC) unchanged.
 """
 
 from __future__ import annotations
@@ -215,6 +219,33 @@ class DualAlphaNet(nn.Module):
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         valid = (depth > 0).float()
         return self.rgb(rgb), self.depth(torch.cat([depth, valid], 1))
+
+
+class OperatingPoint(nn.Module):
+    """``α' = σ(scale · logit(α) + shift)`` of an inner α-Net (same call signature as the inner net).
+
+    Args:
+        inner: any α-Net (``uses_evidence`` is passed through).
+        scale: slope on the logit; > 1 sharpens, < 1 softens (must be > 0: the map stays monotone).
+        shift: offset on the logit; > 0 raises every α.
+    """
+
+    def __init__(self, inner: nn.Module, scale: float, shift: float) -> None:
+        super().__init__()
+        if not (math.isfinite(scale) and math.isfinite(shift) and scale > 0):
+            raise ValueError(f"operating point needs a finite scale > 0 and a finite shift, got {scale}, {shift}")
+        self.inner = inner
+        self.uses_evidence = bool(getattr(inner, "uses_evidence", False))
+        self.scale, self.shift = float(scale), float(shift)
+
+    def forward(self, x: torch.Tensor, evidence: torch.Tensor | None = None) -> torch.Tensor:
+        a = self.inner(x, evidence) if self.uses_evidence else self.inner(x)
+        return apply_operating_point(a, self.scale, self.shift)
+
+
+def apply_operating_point(alpha: torch.Tensor, scale: float, shift: float) -> torch.Tensor:
+    """``σ(scale · logit(α) + shift)`` elementwise, with α clamped to ``[1e-6, 1 − 1e-6]``."""
+    return torch.sigmoid(scale * torch.logit(alpha.clamp(1e-6, 1 - 1e-6)) + shift)
 
 
 def count_parameters(module: nn.Module) -> int:

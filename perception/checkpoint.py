@@ -100,6 +100,8 @@ def save_checkpoint(
         },  # fmt: skip
         "extra": extra or {},
     }
+    if point is not None:
+        payload["operating_point"] = point
     _write_payload(path, payload)
 
 
@@ -197,10 +199,16 @@ def save_alpha_checkpoint(
 ) -> None:
     """Write an α-Net on its own (trained for a frozen segmenter that is not stored) atomically.
 
-    ``extra`` records what it was trained for and how (segmenter, target, figures).
+    ``extra`` records what it was trained for and how (segmenter, target, figures). An
+    :class:`~evmap.perception.alpha_net.OperatingPoint` is stored as its inner net plus
+    ``operating_point = {scale, shift}``, and :func:`load_alpha_net` wraps it again.
     """
-    from .alpha_net import EvidenceAlphaNet
+    from .alpha_net import EvidenceAlphaNet, OperatingPoint
 
+    point = None
+    if isinstance(alpha_net, OperatingPoint):
+        point = {"scale": alpha_net.scale, "shift": alpha_net.shift}
+        alpha_net = alpha_net.inner
     payload = {
         "format": ALPHA_FORMAT,
         "version": ALPHA_VERSION,
@@ -211,13 +219,15 @@ def save_alpha_checkpoint(
         "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
         "extra": extra or {},
     }
+    if point is not None:
+        payload["operating_point"] = point
     _write_payload(path, payload)
 
 
 def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Module, dict[str, Any]]:
     """The α-Net of an α checkpoint (``save_alpha_checkpoint``) or of a full evmap checkpoint,
     and its metadata. ``MapFileError`` naming the file on any problem."""
-    from .alpha_net import EvidenceAlphaNet
+    from .alpha_net import EvidenceAlphaNet, OperatingPoint
 
     path = Path(path)
     ck = read_torch_file(path, "alpha checkpoint", map_location)
@@ -241,4 +251,12 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
     except (RuntimeError, KeyError, TypeError) as exc:
         first = str(exc).strip().splitlines()[0][:200]
         raise MapFileError(f"{path}: alpha-net weights do not match ({first})") from None
-    return net.eval(), {"alpha_variant": ck["alpha_variant"], **ck.get("extra", {})}
+    meta = {"alpha_variant": ck["alpha_variant"], **ck.get("extra", {})}
+    point = ck.get("operating_point")
+    if point is not None:
+        try:
+            net = OperatingPoint(net, float(point["scale"]), float(point["shift"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise MapFileError(f"{path}: bad operating point {point!r} ({exc})") from None
+        meta["operating_point"] = dict(point)
+    return net.eval(), meta

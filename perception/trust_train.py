@@ -24,6 +24,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from dataclasses import fields as dataclasses_fields
 from pathlib import Path
 
 import numpy as np
@@ -249,7 +250,7 @@ def split_frames(cfg: AlphaTrainConfig) -> tuple[list, list]:
         if cfg.frames:  # the range is cut to each sequence's length
             seq = FrameRange(seq, min(start, len(seq) - 1), min(stop or len(seq), len(seq)))
         frames = [seq[i] for i in range(len(seq))]
-        n_val = max(1, int(round(cfg.val_fraction * len(frames)))) if len(frames) > 1 else 0
+        n_val = max(1, int(round(cfg.val_fraction * len(frames)))) if len(frames) > 1 and cfg.val_fraction > 0 else 0
         train_frames += frames[: len(frames) - n_val]
         val_frames += frames[len(frames) - n_val :]
     return train_frames, val_frames
@@ -350,3 +351,114 @@ def train_alpha(
     save_alpha_checkpoint(out_path, net, cfg.alpha_variant, 3, extra)
     return {"figures": figures, "history": history, "seconds": seconds, "path": str(out_path),
             "parameters": count_parameters(net), "samples": (samples_used, val)}  # fmt: skip
+
+
+def fit_operating_point(
+    clean_alpha: np.ndarray,
+    corrupted_alpha: np.ndarray,
+    clean_target: float = 0.95,
+    scales: np.ndarray | None = None,
+) -> dict:
+    """The monotone re-map ``α' = σ(scale · logit α + shift)`` that keeps the mean α' of clean
+    pixels at ``clean_target`` and, among the ``scales`` tried, gives corrupted pixels the least
+    mean α'.
+
+    Args:
+        clean_alpha: α of pixels of clean frames, any shape.
+        corrupted_alpha: α of corrupted pixels, any shape.
+        clean_target: mean α' wanted on clean pixels, in (0, 1).
+        scales: slopes to try (default 15 values from 0.5 to 4, geometric).
+
+    Returns:
+        ``{"scale", "shift", "clean_target", "mean_alpha_clean", "mean_alpha_corrupted",
+        "before": {"mean_alpha_clean", "mean_alpha_corrupted"}}``.
+    """
+    if not 0 < clean_target < 1:
+        raise ValueError(f"clean_target must lie in (0, 1), got {clean_target}")
+    clean = np.asarray(clean_alpha, np.float64).reshape(-1)
+    bad = np.asarray(corrupted_alpha, np.float64).reshape(-1)
+    if clean.size == 0 or bad.size == 0:
+        raise ValueError("fitting an operating point needs clean and corrupted pixels")
+    lc = np.log(np.clip(clean, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(clean, 1e-6, 1 - 1e-6))
+    lb = np.log(np.clip(bad, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(bad, 1e-6, 1 - 1e-6))
+
+    def mean_sigmoid(z: np.ndarray) -> float:
+        return float(np.mean(0.5 * (1 + np.tanh(0.5 * z))))
+
+    best = None
+    for scale in np.geomspace(0.5, 4.0, 15) if scales is None else scales:
+        lo, hi = -30.0, 30.0  # mean σ(scale·lc + shift) rises with shift: bisection
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if mean_sigmoid(scale * lc + mid) < clean_target else (lo, mid)
+        shift = 0.5 * (lo + hi)
+        corrupted = mean_sigmoid(scale * lb + shift)
+        if best is None or corrupted < best[2]:
+            best = (float(scale), float(shift), corrupted)
+    scale, shift, corrupted = best
+    return {"scale": scale, "shift": shift, "clean_target": float(clean_target),
+            "mean_alpha_clean": mean_sigmoid(scale * lc + shift), "mean_alpha_corrupted": corrupted,
+            "before": {"mean_alpha_clean": float(clean.mean()), "mean_alpha_corrupted": float(bad.mean())}}  # fmt: skip
+
+
+def operating_point_pixels(
+    net: nn.Module, segmenter: nn.Module, frames: list, cfg: AlphaTrainConfig, salt: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(α of the pixels of the clean frames, α of the corrupted pixels of corrupted copies)``:
+    every frame once clean and ``cfg.samples_per_frame`` times corrupted as ``cfg`` draws it."""
+    import dataclasses
+
+    clean_cfg = dataclasses.replace(cfg, corruption_probability=0.0, samples_per_frame=1)
+    bad_cfg = dataclasses.replace(cfg, corruption_probability=1.0)
+    clean, bad = [], []
+    with torch.inference_mode():
+        for s in make_samples(segmenter, frames, clean_cfg, salt) + make_samples(segmenter, frames, bad_cfg, salt + 1):
+            x, doubt, _, _ = _batch([s], "mask")
+            a = _alpha(net, x, doubt)[0].numpy()
+            (bad.append(a[s.noise]) if s.corrupted else clean.append(a.reshape(-1)))
+    return np.concatenate(clean), np.concatenate(bad) if bad else np.zeros(0)
+
+
+def calibrate_alpha_checkpoint(
+    path: str | Path,
+    out: str | Path,
+    segmenter: nn.Module,
+    segmenter_id: str,
+    frames: list | None = None,
+    clean_target: float = 0.95,
+    samples_per_frame: int | None = None,
+) -> dict:
+    """Fit an operating point (:func:`fit_operating_point`) for the α-Net of ``path`` and write
+    it with the net to ``out``.
+
+    ``frames`` default to the checkpoint's own held-out frames (the last ``val_fraction`` of the
+    sequences of its ``train_config``), corrupted as it was trained. Returns the fit (see
+    :func:`fit_operating_point`) plus ``frames`` and ``path``.
+    """
+    from .alpha_net import OperatingPoint
+    from .checkpoint import load_alpha_net
+
+    net, meta = load_alpha_net(path)
+    inner = net.inner if isinstance(net, OperatingPoint) else net
+    known = {f.name for f in dataclasses_fields(AlphaTrainConfig)}
+    trained = {k: v for k, v in (meta.get("train_config") or {}).items() if k in known}
+    if isinstance(trained.get("coverage"), list):
+        trained["coverage"] = tuple(trained["coverage"])
+    cfg = AlphaTrainConfig(**{"sequences": [], **trained})
+    if samples_per_frame is not None:
+        cfg.samples_per_frame = samples_per_frame
+    if frames is None:
+        if not cfg.sequences:
+            raise ValueError(f"{path}: no training sequences recorded; give the frames to fit on")
+        frames = split_frames(cfg)[1]
+    if not frames:
+        raise ValueError("fitting an operating point needs at least one frame")
+    clean, bad = operating_point_pixels(inner, segmenter.eval(), frames, cfg)
+    fit = fit_operating_point(clean, bad, clean_target)
+    extra = {k: v for k, v in meta.items() if k not in ("alpha_variant", "operating_point")}
+    extra["operating_point_fit"] = {**fit, "segmenter": segmenter_id, "frames": len(frames)}
+    from .checkpoint import save_alpha_checkpoint
+
+    save_alpha_checkpoint(out, OperatingPoint(inner, fit["scale"], fit["shift"]),
+                          meta["alpha_variant"], 3, extra)  # fmt: skip
+    return {**fit, "frames": len(frames), "path": str(out)}

@@ -38,13 +38,13 @@ if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split(
     || fail "could not install torch==$TORCH_VERSION; install the CPU wheel of torch $TORCH_VERSION into $VENV by hand"
 fi
 
-# 4. evmap itself, editable, with the test extras (reinstalled when pyproject.toml changes)
+# 4. evmap itself, editable, with the test and distributed (Ray) extras (reinstalled when pyproject.toml changes)
 stamp="$VENV/.evmap-installed"
 want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || ! "$VENV/bin/python" -c "import evmap.mapping" 2>/dev/null; then
   say "installing evmap and its dependencies into $VENV"
-  $PIP install -q -e ".[test]" 2>&1 | grep -v '^WARNING: Location' >&2 || true
-  "$VENV/bin/python" -c "import evmap.mapping, torch" 2>/dev/null || fail "pip install -e '.[test]' failed (see above)"
+  $PIP install -q -e ".[test,distributed]" 2>&1 | grep -v '^WARNING: Location' >&2 || true
+  "$VENV/bin/python" -c "import evmap.mapping, torch" 2>/dev/null || fail "pip install -e '.[test,distributed]' failed (see above)"
   echo "$want" > "$stamp"
 fi
 "$VENV/bin/python" -c "import open3d" 2>/dev/null \

@@ -96,12 +96,14 @@ class _Progress:
         self._last = -1
         self._bar = None
 
-    def __call__(self, done: int, total: int, rate: float, map_mb: float = 0.0) -> None:
+    def __call__(
+        self, done: int, total: int, rate: float, map_mb: float = 0.0, detail: str = ""
+    ) -> None:
         if not self.enabled or total <= 0:
             return
         eta = (total - done) / rate if rate > 0 else float("nan")
         if self.tty:
-            self._rich(done, total, rate, map_mb)
+            self._rich(done, total, rate, map_mb, detail)
             return
         step = done * 20 // total
         if step == self._last and done != total:
@@ -109,12 +111,12 @@ class _Progress:
         self._last = step
         bar = "#" * step + "-" * (20 - step)
         eta_s = f"ETA {eta:.0f} s" if eta == eta else "ETA ?"
-        sys.stderr.write(
-            f"[{bar}] {done}/{total} frames {rate:.1f} frames/s map {map_mb:.1f} MB {eta_s}\n"
-        )
+        size = f" map {map_mb:.1f} MB" if map_mb else ""
+        sys.stderr.write(f"[{bar}] {done}/{total} frames {rate:.1f} frames/s{size} {eta_s}"
+                         + (f" | {detail}" if detail else "") + "\n")  # fmt: skip
         sys.stderr.flush()
 
-    def _rich(self, done: int, total: int, rate: float, map_mb: float) -> None:
+    def _rich(self, done: int, total: int, rate: float, map_mb: float, detail: str = "") -> None:
         from rich.console import Console
         from rich.progress import (
             BarColumn,
@@ -130,9 +132,8 @@ class _Progress:
                                  console=Console(stderr=True), transient=False)  # fmt: skip
             self._bar.start()
             self._task = self._bar.add_task("frames", total=total, info="")
-        self._bar.update(
-            self._task, completed=done, info=f"{rate:.1f} frames/s, map {map_mb:.1f} MB"
-        )
+        info = f"{rate:.1f} frames/s" + (f", map {map_mb:.1f} MB" if map_mb else "")
+        self._bar.update(self._task, completed=done, info=info + (f" | {detail}" if detail else ""))
         if done >= total:
             self.close()
 
@@ -157,10 +158,12 @@ def _floats(option: str, text: str | None) -> list[float] | None:
 
 @build_app.command()
 def build(
-    sequence: Annotated[
-        str | None,
+    sequences: Annotated[
+        list[str] | None,
         typer.Argument(
-            help="Sequence folder, synthetic://… URI, or 'demo' (the embedded default)."
+            metavar="SEQUENCE...",
+            help="Sequence folder, bag, synthetic://… URI, or 'demo' (the embedded default); "
+            "several with --workers.",
         ),
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", "--out-dir", help="Output folder.")] = None,
@@ -409,6 +412,32 @@ def build(
             rich_help_panel="Durability",
         ),
     ] = False,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Perceive and fuse chunks of frames on N Ray workers and merge the sub-maps exactly.",
+            rich_help_panel="Distributed",
+        ),
+    ] = None,
+    ray_address: Annotated[
+        str | None,
+        typer.Option(
+            help="Ray cluster to join (default: a local one).", rich_help_panel="Distributed"
+        ),
+    ] = None,
+    chunk_frames: Annotated[
+        int | None,
+        typer.Option(
+            help="Frames per chunk (default frames / (4 x workers)).", rich_help_panel="Distributed"
+        ),
+    ] = None,
+    warmup_frames: Annotated[
+        int,
+        typer.Option(
+            help="Temporal alpha: frames perceived before each chunk, not fused.",
+            rich_help_panel="Distributed",
+        ),
+    ] = 5,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
     show_version: VersionOption = False,
 ) -> None:
@@ -424,6 +453,17 @@ def build(
     """
     from .config import load_config
 
+    sequence = sequences[0] if sequences else None
+    if sequences and len(sequences) > 1 and workers is None:
+        _fail(
+            "map-build",
+            f"{len(sequences)} sequences: mapping several into one map needs --workers N",
+        )
+    if workers is not None and checkpoint_every:
+        _fail(
+            "map-build",
+            "--checkpoint-every is for one process; --workers writes every finished chunk",
+        )
     if list_topics:
         if not sequence:
             _fail("map-build", "--list-topics needs a bag (SEQUENCE)")
@@ -484,11 +524,20 @@ def build(
     from .pipeline import MapBuildPipeline
 
     progress = _Progress(not quiet)
-    pipeline = MapBuildPipeline(
-        cfg, resume=resume, skip_bad_frames=skip_bad_frames, progress=progress
-    )
+    if workers is not None:
+        from .distributed import DistributedOptions, build_distributed
+
+        opts = DistributedOptions(
+            workers, ray_address, chunk_frames, warmup_frames, resume, skip_bad_frames
+        )
+        seqs = [cfg.data.sequence] + list(sequences[1:] if sequences else [])
+        run = lambda: build_distributed(cfg, seqs, opts, progress)  # noqa: E731
+    else:
+        run = MapBuildPipeline(
+            cfg, resume=resume, skip_bad_frames=skip_bad_frames, progress=progress
+        ).run
     try:
-        metrics = guarded("map-build", pipeline.run)
+        metrics = guarded("map-build", run)
     finally:
         progress.close()
     summary = (
@@ -542,7 +591,9 @@ def train(
         typer.Option(
             help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen "
             "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config) | calibrate "
-            "(refit --init-checkpoint's temperature on --sequence; writes a copy)."
+            "(refit --init-checkpoint's temperature on --sequence; writes a copy) | alpha_calibrate "
+            "(fit --init-checkpoint alpha's operating point so that clean frames keep --clean-alpha; "
+            "on its own held-out frames, or on --sequence/--also with --frames)."
         ),
     ] = "joint",
     alpha_variant: Annotated[
@@ -629,6 +680,13 @@ def train(
         int,
         typer.Option(help="--target: corrupted draws per frame.", rich_help_panel="Alpha targets"),
     ] = 2,
+    clean_alpha: Annotated[
+        float,
+        typer.Option(
+            help="alpha_calibrate: mean alpha wanted on clean frames.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = 0.95,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
     show_version: VersionOption = False,
 ) -> None:
@@ -651,6 +709,10 @@ def train(
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
                             lr, seed, quiet)  # fmt: skip
+        return
+    if mode == "alpha_calibrate":
+        _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
+                         checkpoint, clean_alpha, samples_per_frame)  # fmt: skip
         return
     if mode == "calibrate":
         _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
@@ -740,6 +802,38 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
         figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
         typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
                    f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
+
+
+def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,
+                     samples_per_frame) -> None:  # fmt: skip
+    """``map-train --mode alpha_calibrate``: an α checkpoint's operating point (clean frames keep
+    ``clean_alpha``, corrupted pixels get as little as the re-map allows)."""
+    if init_checkpoint is None:
+        _fail(
+            "map-train",
+            "--mode alpha_calibrate needs --init-checkpoint (the alpha checkpoint to calibrate)",
+        )
+
+    def run():
+        from evmap.perception.trust_train import (
+            AlphaTrainConfig,
+            calibrate_alpha_checkpoint,
+            split_frames,
+        )
+
+        from .perception_loader import load_segmenter
+
+        seg, _, _, _, path, _ = load_segmenter(segmenter, checkpoint)
+        # the user's frames (all of them: nothing is trained here), else the checkpoint's held-out ones
+        chosen = (split_frames(AlphaTrainConfig(sequences=list(sequences), frames=frames, val_fraction=0.0))[0]
+                  if frames else None)  # fmt: skip
+        return calibrate_alpha_checkpoint(init_checkpoint, out, seg, f"{segmenter}:{Path(path).name}",
+                                          chosen, clean_alpha, samples_per_frame)  # fmt: skip
+
+    r = guarded("map-train", run)
+    typer.echo(f"map-train: alpha operating point scale {r['scale']:.3f} shift {r['shift']:.3f} on {r['frames']} frames; "
+               f"mean alpha on clean frames {r['before']['mean_alpha_clean']:.3f} -> {r['mean_alpha_clean']:.3f}, "
+               f"on corrupted pixels {r['before']['mean_alpha_corrupted']:.3f} -> {r['mean_alpha_corrupted']:.3f}; wrote {out}")  # fmt: skip
 
 
 def _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,

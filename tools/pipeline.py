@@ -66,6 +66,8 @@ class MapBuildPipeline:
         resume: bool = False,
         skip_bad_frames: bool = False,
         progress: Callable[[int, int, float, float], None] | None = None,
+        perception_cache: dict | None = None,
+        poses_name: str = "poses.txt",
     ) -> None:
         self.cfg, self.resume, self.skip_bad_frames, self.progress = (
             cfg,
@@ -73,6 +75,12 @@ class MapBuildPipeline:
             skip_bad_frames,
             progress,
         )
+        # networks loaded by an earlier pipeline of the same process (a distributed worker maps
+        # several sequences with one copy of the model); KISS-ICP poses go to OUT/poses_name
+        self.perception_cache = perception_cache
+        self.poses_name = poses_name
+        self.poses_file: Path | None = None
+        self.extra_metrics: dict = {}  # fields a wrapper (the distributed build) adds to metrics.json
         self.out = Path(cfg.output.out_dir)
         self.stats = RunStats()
         self._stop_signal: int | None = None
@@ -113,11 +121,10 @@ class MapBuildPipeline:
 
     def _open(self) -> None:
         from evmap.datasets import CorruptedSequence, open_sequence
-        from evmap.mapping.evaluation import VoxelGroundTruth
-        from evmap.mapping.voxel_map import VoxelMap, palette_for
+        from evmap.mapping.voxel_map import palette_for
         from evmap.perception.observation import Perceiver
 
-        d, p, m = self.cfg.data, self.cfg.perception, self.cfg.mapping
+        d, p = self.cfg.data, self.cfg.perception
         seq = open_sequence(d.sequence, format=d.format, **bag_options(d))
         if d.corruptions:
             seq = CorruptedSequence(seq, d.corruptions, probability=d.corruption_probability,
@@ -155,7 +162,11 @@ class MapBuildPipeline:
         alpha_ck = p.alpha_checkpoint
         if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
             alpha_ck = str(DEFAULT_CHECKPOINT)  # the shipped GRU layer was trained on its α-Net
-        loaded = load_perception(kind, p.checkpoint, alpha_ck, opts)
+        key = (kind, p.checkpoint, alpha_ck, repr(opts))
+        cache = self.perception_cache if self.perception_cache is not None else {}
+        if key not in cache:
+            cache[key] = load_perception(kind, p.checkpoint, alpha_ck, opts)
+        loaded = cache[key]
         segmenter, alpha_net, self.class_names, fitted_t = (
             loaded.segmenter,
             loaded.alpha_net,
@@ -182,39 +193,12 @@ class MapBuildPipeline:
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
                                    "range" if lidar else "rgb")  # fmt: skip
-        self.alpha_filter = None  # the temporal α filter (EMA or GRU), when asked for
-        if p.alpha_temporal != "none":
-            if p.discount not in ("scale", "shafer", "linear"):
-                raise PipelineError(
-                    f"alpha_temporal {p.alpha_temporal} fuses a learned alpha; discount {p.discount!r} has none"
-                )
-            if self.perceiver.dual:
-                raise PipelineError(
-                    f"alpha_temporal {p.alpha_temporal} needs a single-branch segmenter (this checkpoint is dual)"
-                )
-            if p.alpha_temporal == "ema":
-                from evmap.perception.temporal import AlphaEMA
-
-                self.alpha_filter = AlphaEMA(p.alpha_ema_decay)
-            else:
-                from evmap.perception.temporal_gru import AlphaGRUFilter, load_alpha_gru
-
-                self.alpha_filter = AlphaGRUFilter(
-                    load_alpha_gru(p.alpha_gru_checkpoint or DEFAULT_ALPHA_GRU)
-                )
+        self.alpha_filter = self._make_alpha_filter()
         k = len(self.class_names)
-        self.map = VoxelMap(
-            m.voxel_size_m,
-            k,
-            m.fusion,
-            m.policy,
-            self.class_names,
-            track_colors=True,
-            track_alpha=True,
-        )
+        self.map = self.new_map()
         seq_names = tuple(getattr(seq, "class_names", ()) or ())
         self.label_map = label_lookup(seq_names, self.class_names)
-        self.gt = VoxelGroundTruth(m.voxel_size_m, k) if self.label_map is not None else None
+        self.gt = self.new_ground_truth()
         if seq_names and self.label_map is None:
             self.stats.warnings.append(
                 "sequence classes differ from the checkpoint's: no map metrics"
@@ -236,6 +220,43 @@ class MapBuildPipeline:
         r = self.cfg.rerun
         self.logger = make_logger(r.rrd, r.spawn, r.log_depth, r.image_every)
         self.logger.log_static(self.class_names, self.palette)
+
+    def new_map(self):
+        """An empty map with this run's settings (voxel size, classes, rule, policy, tracking)."""
+        from evmap.mapping.voxel_map import VoxelMap
+
+        m = self.cfg.mapping
+        return VoxelMap(m.voxel_size_m, len(self.class_names), m.fusion, m.policy,
+                        self.class_names, track_colors=True, track_alpha=True)  # fmt: skip
+
+    def new_ground_truth(self):
+        """Empty ground-truth counts (None when the sequence has no usable labels)."""
+        from evmap.mapping.evaluation import VoxelGroundTruth
+
+        if self.label_map is None:
+            return None
+        return VoxelGroundTruth(self.cfg.mapping.voxel_size_m, len(self.class_names))
+
+    def _make_alpha_filter(self):
+        """The temporal α filter (EMA or GRU) in its initial state, or None."""
+        p = self.cfg.perception
+        if p.alpha_temporal == "none":
+            return None
+        if p.discount not in ("scale", "shafer", "linear"):
+            raise PipelineError(
+                f"alpha_temporal {p.alpha_temporal} fuses a learned alpha; discount {p.discount!r} has none"
+            )
+        if self.perceiver.dual:
+            raise PipelineError(
+                f"alpha_temporal {p.alpha_temporal} needs a single-branch segmenter (this checkpoint is dual)"
+            )
+        if p.alpha_temporal == "ema":
+            from evmap.perception.temporal import AlphaEMA
+
+            return AlphaEMA(p.alpha_ema_decay)
+        from evmap.perception.temporal_gru import AlphaGRUFilter, load_alpha_gru
+
+        return AlphaGRUFilter(load_alpha_gru(p.alpha_gru_checkpoint or DEFAULT_ALPHA_GRU))
 
     def _posed(self, seq, lidar: bool):
         """``seq`` with the poses ``data.poses`` asks for (KISS-ICP ones are written to
@@ -266,10 +287,11 @@ class MapBuildPipeline:
         scans = (self.reader[i].points for i in self.indices)  # odometry on the clean scans
         t = time.perf_counter()
         poses = kiss_icp_poses(scans, max_range_m=100.0)
-        write_kitti_poses(self.out / "poses.txt", poses)
+        self.poses_file = self.out / self.poses_name
+        write_kitti_poses(self.poses_file, poses)
         self.stats.warnings.append(
             f"no poses in the sequence: {len(poses)} scans posed by KISS-ICP in "
-            f"{time.perf_counter() - t:.1f} s, written to {self.out / 'poses.txt'} (reuse: --poses FILE)"
+            f"{time.perf_counter() - t:.1f} s, written to {self.poses_file} (reuse: --poses FILE)"
         )
         return PosedSequence(seq, dict(zip(self.indices, poses)))
 
@@ -308,7 +330,9 @@ class MapBuildPipeline:
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
 
-    def _process(self, i: int) -> None:
+    def _process(self, i: int, fuse: bool = True) -> None:
+        """Perceive frame ``i`` and fuse it; ``fuse=False`` (a warm-up frame of a distributed
+        chunk) only advances the temporal α filter."""
         from evmap.mapping.backproject import backproject_depth, transform_points
 
         st, m = self.stats, self.cfg.mapping
@@ -339,6 +363,8 @@ class MapBuildPipeline:
                     obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
                 )
                 obs = self.perceiver.observe(obs.evidence, frame.noise_mask, fused)
+            if not fuse:
+                return
             if self.save_predictions is not None:
                 from evmap.perception.predictions import frame_keys, write_prediction
 
@@ -504,6 +530,7 @@ class MapBuildPipeline:
         }
         if self.gt is not None:
             out["map_metrics"] = evaluate_map(view, self.gt)
+        out.update(self.extra_metrics)
         with atomic_write(self.out / "metrics.json", "w") as fh:
             json.dump(_finite(out), fh, indent=2)
         return out

@@ -147,3 +147,66 @@ def test_alpha_figures_perfect_detector():
     fig = alpha_figures(Oracle(), samples)
     assert fig["auroc_corrupted"] == 1.0 and fig["auroc_label_changed"] == 1.0
     assert fig["mean_alpha_corrupted_pixels"] == 0.0
+
+
+def test_operating_point_fit_known_answer():
+    from evmap.perception.trust_train import fit_operating_point
+
+    # clean α all 0.5 (logit 0): σ(s·0 + c) = 0.9 for every slope s, so c = logit 0.9; corrupted α 0.1
+    # (logit −ln 9) then get σ(−s·ln 9 + ln 9), least at the largest slope tried
+    fit = fit_operating_point(np.full(100, 0.5), np.full(50, 0.1), 0.9, scales=np.array([1.0, 2.0, 3.0]))
+    assert fit["scale"] == 3.0
+    assert fit["shift"] == pytest.approx(np.log(9), abs=1e-9)
+    assert fit["mean_alpha_clean"] == pytest.approx(0.9, abs=1e-9)
+    assert fit["mean_alpha_corrupted"] == pytest.approx(1 / (1 + np.exp(2 * np.log(9))), abs=1e-9)
+    assert fit["before"] == {"mean_alpha_clean": 0.5, "mean_alpha_corrupted": pytest.approx(0.1)}
+    # a spread of clean α: the mean constraint is met exactly whatever slope wins
+    rng = np.random.default_rng(0)
+    fit = fit_operating_point(rng.uniform(0.2, 1, 1000), rng.uniform(0, 0.5, 1000), 0.95)
+    assert fit["mean_alpha_clean"] == pytest.approx(0.95, abs=1e-6)
+    with pytest.raises(ValueError, match="clean_target"):
+        fit_operating_point(np.ones(3), np.zeros(3), 1.0)
+
+
+def test_operating_point_round_trip_keeps_ranking(tmp_path):
+    from evmap.mapping.metrics import auroc
+    from evmap.perception.alpha_net import OperatingPoint, apply_operating_point
+
+    torch.manual_seed(1)
+    inner = EvidenceAlphaNet("context").eval()
+    save_alpha_checkpoint(tmp_path / "op.pt", OperatingPoint(inner, 2.5, 1.25), "context", 3)
+    net, meta = load_alpha_net(tmp_path / "op.pt")
+    assert isinstance(net, OperatingPoint) and net.uses_evidence
+    assert meta["operating_point"] == {"scale": 2.5, "shift": 1.25}
+    x, e = torch.rand(1, 3, 24, 32), torch.rand(1, 2, 24, 32) * 5
+    with torch.inference_mode():
+        raw = inner(x, e)
+        a = predict_alpha(net, x, e)
+    logit = torch.log(raw) - torch.log1p(-raw)
+    torch.testing.assert_close(a, torch.sigmoid(2.5 * logit + 1.25), atol=1e-5, rtol=0)
+    torch.testing.assert_close(apply_operating_point(torch.tensor([0.5]), 3.0, 0.0), torch.tensor([0.5]))
+    # monotone: the AUROC of 1 − α for any labels is unchanged
+    y = (torch.rand(raw.shape) > 0.5).numpy().reshape(-1)
+    assert auroc(1 - a.numpy().reshape(-1), y) == pytest.approx(auroc(1 - raw.numpy().reshape(-1), y), abs=1e-9)
+    with pytest.raises(ValueError, match="scale > 0"):
+        OperatingPoint(inner, 0.0, 1.0)
+
+
+def test_calibrate_alpha_checkpoint_meets_the_clean_target(tmp_path):
+    from evmap.perception.alpha_net import OperatingPoint
+    from evmap.perception.trust_train import calibrate_alpha_checkpoint, operating_point_pixels
+
+    cfg = AlphaTrainConfig(sequences=[], target="mask", alpha_variant="context", evidence_input=False,
+                           corruptions=["dark"], severities=[4], corruption_probability=0.8,
+                           full_frame_probability=0.0, samples_per_frame=1, epochs=2, crop=None, seed=0)  # fmt: skip
+    seg = DarkFlipSegmenter()
+    train_alpha(cfg, seg, tmp_path / "a.pt", "toy", frames=(_frames(6, 0), _frames(2, 1)))
+    fit_frames = _frames(4, 3)
+    r = calibrate_alpha_checkpoint(tmp_path / "a.pt", tmp_path / "b.pt", seg, "toy", fit_frames, 0.93)
+    net, meta = load_alpha_net(tmp_path / "b.pt")
+    assert isinstance(net, OperatingPoint) and meta["operating_point_fit"]["frames"] == 4
+    assert meta["train_config"]["target"] == "mask"  # what it was trained with is kept
+    # on the frames it was fitted on, the written net's clean α averages the target
+    clean, _ = operating_point_pixels(net, seg, fit_frames, cfg)
+    assert clean.mean() == pytest.approx(0.93, abs=2e-3)
+    assert r["mean_alpha_clean"] == pytest.approx(0.93, abs=1e-6)

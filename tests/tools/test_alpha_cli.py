@@ -84,3 +84,35 @@ def test_gru_filter_keeps_the_alpha_it_was_trained_on(tmp_path):
     assert json.loads((run / "metrics.json").read_text())["alpha_checkpoint"] == str(
         DEFAULT_CHECKPOINT
     )
+
+
+def test_map_train_alpha_calibrate_on_held_out_and_on_given_frames(tmp_path):
+    from evmap.perception.alpha_net import OperatingPoint
+
+    raw = tmp_path / "alpha.pt"
+    res = runner.invoke(train_app, ["--out", str(raw), "--mode", "alpha_only", "--target", "mask",
+                                    "--sequence", ROOM, "--epochs", "1", "--samples-per-frame", "1", "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    # default: the checkpoint's own held-out frame (the last of ROOM's five)
+    cal = tmp_path / "cal.pt"
+    res = runner.invoke(train_app, ["--out", str(cal), "--mode", "alpha_calibrate", "--init-checkpoint", str(raw),
+                                    "--clean-alpha", "0.9", "--samples-per-frame", "1"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "on 1 frames" in res.output and "-> 0.900" in res.output
+    net, meta = load_alpha_net(cal)
+    assert isinstance(net, OperatingPoint) and meta["operating_point_fit"]["clean_target"] == 0.9
+    # given frames: all of them (nothing is held out when nothing is trained)
+    res = runner.invoke(train_app, ["--out", str(tmp_path / "cal2.pt"), "--mode", "alpha_calibrate",
+                                    "--init-checkpoint", str(cal), "--sequence", ROOM, "--frames", "0:3",
+                                    "--clean-alpha", "0.8", "--samples-per-frame", "1"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "on 3 frames" in res.output
+    again, _ = load_alpha_net(tmp_path / "cal2.pt")
+    assert isinstance(again.inner, type(net.inner))  # refitted on the raw net, not stacked
+    # map-build's mean α on the fitting frames is the target
+    run = tmp_path / "run"
+    res = runner.invoke(build_app, [ROOM, "--out", str(run), "-n", "3", "--alpha-checkpoint", str(tmp_path / "cal2.pt"), "-q"])
+    assert res.exit_code == 0, res.output
+    assert abs(json.loads((run / "metrics.json").read_text())["mean_alpha"] - 0.8) < 2e-3
+    res = runner.invoke(train_app, ["--out", str(cal), "--mode", "alpha_calibrate"])
+    assert res.exit_code == 2 and "needs --init-checkpoint" in res.output

@@ -1,0 +1,478 @@
+"""Distributed ``map-build`` on Ray: chunks of frames perceived and fused by worker actors, sub-maps
+merged exactly by a tree reduction.
+
+The additive Dempster state of :class:`~evmap.mapping.voxel_map.VoxelMap` makes a map the sum of
+the maps of any partition of its observations, so a build splits into chunks (consecutive frames
+of one sequence), each fused into its own sub-map by a :class:`ChunkWorker` actor (the networks
+loaded once per worker, torch threads set per worker), and the sub-maps are summed pairwise in
+``⌈log₂ C⌉`` rounds of Ray tasks. The result equals the one-process map up to the order of float
+additions (probabilities agree to ~1e-6); ground-truth counts and run counters merge the same way.
+
+- Order-dependent rules (``fusion: recursive``) are refused.
+- A temporal α filter (EMA, GRU) restarts at each chunk: the ``warmup`` frames before the chunk are
+  perceived to build the filter's state but not fused, so the α of a chunk's first frames equals
+  the one-process α only as far as the filter forgets its older history within ``warmup`` frames.
+- Every finished chunk is written atomically to ``OUT/chunks/chunk-NNNNN.npz`` (with the
+  fingerprint of the settings it was made with); ``resume=True`` reuses the chunks that match, so a
+  driver that died loses only the chunks in flight. On a multi-node cluster OUT must be a shared
+  filesystem for that.
+- A worker process that dies mid-chunk is restarted by Ray and the chunk retried from its start
+  (``max_restarts`` / ``max_task_retries``); a chunk's result does not depend on the attempt.
+- Progress comes from a small :class:`ProgressBoard` actor that the workers report to; rerun
+  logging stays in the driver (a snapshot of the merged map as chunks finish), never in workers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import BuildConfig, to_dict
+from .pipeline import MapBuildPipeline, PipelineError, RunStats, _stats_dict
+
+KILL_ONCE_ENV = "EVMAP_TEST_KILL_ONCE"
+"""Fault-injection hook for the tests: a marker path; the worker of chunk 0 kills its own process
+(SIGKILL) after its first fused frame when the marker does not exist yet (and creates it)."""
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Positions ``[start, stop)`` of sequence ``sequence``'s frame list, fused by one task; the
+    ``warmup`` positions before ``start`` are perceived (temporal α state) but not fused."""
+
+    id: int
+    sequence: int
+    start: int
+    stop: int
+    warmup: int = 0
+
+    @property
+    def frames(self) -> int:
+        return self.stop - self.start
+
+
+@dataclass
+class DistributedOptions:
+    """How a distributed build runs (``map-build --workers …``)."""
+
+    workers: int = 2
+    ray_address: str | None = None
+    """``None`` starts (or reuses) a local Ray cluster; else ``ray.init(address=…)``."""
+    chunk_frames: int | None = None
+    """Frames per chunk (default ``⌈frames / (4 · workers)⌉``)."""
+    warmup_frames: int = 5
+    """Temporal α only: frames perceived before each chunk to build the filter's state."""
+    resume: bool = False
+    skip_bad_frames: bool = False
+    threads_per_worker: int | None = None
+    """torch threads of each worker (default: the machine's cores shared out)."""
+
+
+def plan_chunks(lengths: list[int], chunk_frames: int, warmup: int = 0) -> list[Chunk]:
+    """Chunks of ``chunk_frames`` consecutive positions over sequences of ``lengths`` frames, in
+    order; each chunk's warm-up is cut to the frames its sequence has before it."""
+    if chunk_frames < 1:
+        raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}")
+    out: list[Chunk] = []
+    for s, n in enumerate(lengths):
+        for start in range(0, n, chunk_frames):
+            out.append(Chunk(len(out), s, start, min(start + chunk_frames, n), min(warmup, start)))
+    return out
+
+
+# Sub-map results: plain arrays (``map/…``, ``gt/…``, ``stats``, ``chunks``), as in checkpoints ------
+
+
+def result_arrays(
+    voxel_map, gt, stats: RunStats, chunk_ids: list[int], meta: dict | None = None
+) -> dict:
+    """A chunk's (or a merge's) result as the plain arrays a ``.npz`` and Ray both carry."""
+    arrays = {f"map/{k}": v for k, v in voxel_map.to_arrays().items()}
+    if gt is not None:
+        arrays.update({f"gt/{k}": v for k, v in gt.counts.to_arrays().items()})
+    arrays["stats"] = np.array(json.dumps(_stats_dict(stats)))
+    arrays["chunks"] = np.array(sorted(chunk_ids), np.int64)
+    arrays["meta"] = np.array(json.dumps(meta or {}))
+    return arrays
+
+
+def _part(arrays: dict, prefix: str) -> dict:
+    return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+
+
+def _stats_from(text: str) -> RunStats:
+    d = json.loads(text)
+    st = RunStats()
+    for key, value in d.items():
+        if hasattr(st, key):
+            setattr(st, key, value)
+    return st
+
+
+def merge_stats(a: RunStats, b: RunStats) -> RunStats:
+    """Counters summed, stage times summed, warnings of both (each once, in order)."""
+    out = RunStats()
+    for f in dataclasses.fields(RunStats):
+        if f.name == "stage_ns":
+            out.stage_ns = {
+                k: a.stage_ns.get(k, 0) + b.stage_ns.get(k, 0) for k in a.stage_ns | b.stage_ns
+            }
+        elif f.name == "warnings":
+            out.warnings = list(dict.fromkeys([*a.warnings, *b.warnings]))
+        else:
+            setattr(out, f.name, getattr(a, f.name) + getattr(b, f.name))
+    return out
+
+
+def merge_results(a: dict, b: dict) -> dict:
+    """The result of fusing both results' observations: maps and ground-truth counts merged
+    exactly (:meth:`VoxelMap.merge`), stats summed."""
+    from evmap.mapping.voxel_map import VoxelMap
+
+    ma = VoxelMap.from_arrays(_part(a, "map/"), "sub-map")
+    ma.merge(VoxelMap.from_arrays(_part(b, "map/"), "sub-map"))
+    out = {f"map/{k}": v for k, v in ma.to_arrays().items()}
+    ga, gb = _part(a, "gt/"), _part(b, "gt/")
+    if ga or gb:
+        counts = VoxelMap.from_arrays(ga or gb, "ground truth")
+        if ga and gb:
+            counts.merge(VoxelMap.from_arrays(gb, "ground truth"))
+        out.update({f"gt/{k}": v for k, v in counts.to_arrays().items()})
+    stats = merge_stats(_stats_from(str(a["stats"])), _stats_from(str(b["stats"])))
+    out["stats"] = np.array(json.dumps(_stats_dict(stats)))
+    out["chunks"] = np.union1d(a["chunks"], b["chunks"]).astype(np.int64)
+    out["meta"] = a["meta"]
+    return out
+
+
+def fingerprint(cfg: BuildConfig, sequences: list[str], chunk: Chunk) -> str:
+    """What a chunk's result depends on: the settings (not outputs, logging or worker count),
+    the sequences and the chunk's frames."""
+    d = to_dict(cfg)
+    d.pop("rerun", None)
+    d.pop("output", None)
+    d["data"].pop("sequence", None)
+    d["data"].pop("poses", None)  # a KISS-ICP pose file is a function of the rest
+    text = json.dumps([d, sequences, dataclasses.asdict(chunk)], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# Ray actors --------------------------------------------------------------------------------------
+
+
+class ProgressBoard:
+    """Latest report of every worker: ``{worker: {chunk, done, frames, fps, voxels, pid}}``."""
+
+    def __init__(self) -> None:
+        self.reports: dict[int, dict] = {}
+
+    def report(self, worker: int, report: dict) -> None:
+        self.reports[worker] = report
+
+    def snapshot(self) -> dict[int, dict]:
+        return dict(self.reports)
+
+
+class ChunkWorker:
+    """Perceives and fuses chunks: one pipeline per sequence, the networks loaded once."""
+
+    def __init__(self, worker: int, cfgs: list[BuildConfig], skip_bad_frames: bool, threads: int,
+                 board, chunk_dir: str, prints: list[str]) -> None:  # fmt: skip
+        import torch
+
+        torch.set_num_threads(max(1, threads))
+        self.worker, self.cfgs, self.skip_bad_frames = worker, cfgs, skip_bad_frames
+        self.board, self.chunk_dir, self.prints = board, Path(chunk_dir), prints
+        self.cache: dict = {}
+        self.pipes: dict[int, MapBuildPipeline] = {}
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def _pipe(self, s: int) -> MapBuildPipeline:
+        if s not in self.pipes:
+            pipe = MapBuildPipeline(
+                self.cfgs[s], skip_bad_frames=self.skip_bad_frames, perception_cache=self.cache
+            )
+            pipe._open()
+            self.pipes[s] = pipe
+        return self.pipes[s]
+
+    def run(self, chunk: Chunk, fingerprint_: str) -> dict:
+        """Fuse ``chunk`` into a fresh sub-map, write it to the chunk folder and return it."""
+        import torch
+        from evmap.mapping.io import save_npz
+
+        pipe = self._pipe(chunk.sequence)
+        pipe.map, pipe.gt, pipe.stats = pipe.new_map(), pipe.new_ground_truth(), RunStats()
+        pipe.alpha_filter = pipe._make_alpha_filter()  # each chunk starts the filter afresh
+        kill = os.environ.get(KILL_ONCE_ENV)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            for pos in range(chunk.start - chunk.warmup, chunk.start):
+                pipe._process(pipe.indices[pos], fuse=False)
+            for pos in range(chunk.start, chunk.stop):
+                pipe._process(pipe.indices[pos])
+                done = pos - chunk.start + 1
+                if kill and chunk.id == 0 and not Path(kill).exists():
+                    Path(kill).write_text(str(os.getpid()))
+                    os.kill(os.getpid(), signal.SIGKILL)
+                self.board.report.remote(self.worker, {
+                    "chunk": chunk.id, "done": done, "frames": chunk.frames, "pid": os.getpid(),
+                    "fps": done / max(time.perf_counter() - t0, 1e-9), "voxels": len(pipe.map)})  # fmt: skip
+        meta = {"fingerprint": fingerprint_, "chunk": dataclasses.asdict(chunk),
+                "checkpoint": str(pipe.checkpoint_path), "alpha_source": pipe.alpha_source}  # fmt: skip
+        arrays = result_arrays(pipe.map, pipe.gt, pipe.stats, [chunk.id], meta)
+        save_npz(self.chunk_dir / f"chunk-{chunk.id:05d}.npz", arrays)
+        return arrays
+
+
+def _merge_task(a: dict, b: dict) -> dict:
+    return merge_results(a, b)
+
+
+# The driver ---------------------------------------------------------------------------------------
+
+
+def _init_ray(opts: DistributedOptions) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    kwargs = {"include_dashboard": False, "logging_level": logging.ERROR, "log_to_driver": False}
+    if opts.ray_address:
+        ray.init(address=opts.ray_address, **kwargs)
+    else:
+        ray.init(num_cpus=max(opts.workers, os.cpu_count() or 1), **kwargs)
+
+
+def _load_chunk(path: Path, expected: str) -> dict | None:
+    """A finished chunk's arrays when the file is intact and made with the same settings."""
+    from evmap.mapping.io import MapFileError, load_npz
+
+    try:
+        arrays = load_npz(path)
+        meta = json.loads(str(arrays["meta"]))
+    except (MapFileError, KeyError, OSError, ValueError):
+        return None
+    return arrays if meta.get("fingerprint") == expected else None
+
+
+def tree_merge(refs: list):
+    """Merge results pairwise in rounds (``⌈log₂ n⌉`` of them), as Ray tasks; returns one ref."""
+    import ray
+
+    merge = ray.remote(num_cpus=1)(_merge_task)
+    while len(refs) > 1:
+        nxt = [merge.remote(refs[i], refs[i + 1]) for i in range(0, len(refs) - 1, 2)]
+        if len(refs) % 2:
+            nxt.append(refs[-1])
+        refs = nxt
+    return refs[0]
+
+
+def build_distributed(
+    cfg: BuildConfig,
+    sequences: list[str],
+    opts: DistributedOptions,
+    progress: Callable[..., None] | None = None,
+) -> dict:
+    """Build one map of ``sequences`` with ``opts.workers`` Ray actors; writes what ``map-build``
+    writes (``map.npz``, ``map.ply``, ``metrics.json``, ``config.yaml``) and returns the metrics.
+
+    ``progress(done, total, frames_per_s, map_mb, detail)`` receives the frames fused so far and a
+    line per worker. Raises :class:`PipelineError` (one line) when a chunk fails; the chunks
+    finished before it are merged and exported first.
+    """
+    import ray
+
+    if opts.workers < 1:
+        raise PipelineError(f"--workers must be >= 1, got {opts.workers}")
+    if cfg.mapping.fusion == "recursive":
+        raise PipelineError(
+            "fusion recursive depends on the order of the frames: it cannot be split over workers"
+        )
+    if cfg.mapping.max_voxels:
+        raise PipelineError(
+            "--max-voxels bounds a one-process map; a distributed build does not take it"
+        )
+    out = Path(cfg.output.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    # the driver opens every sequence (frame lists, KISS-ICP poses once) with one copy of the model
+    cache: dict = {}
+    shells, worker_cfgs = [], []
+    for s, seq in enumerate(sequences):
+        c = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, sequence=seq))
+        if s:
+            c = dataclasses.replace(c, rerun=dataclasses.replace(c.rerun, rrd=None, spawn=False))
+        pipe = MapBuildPipeline(c, perception_cache=cache,
+                                poses_name="poses.txt" if len(sequences) == 1 else f"poses-{s}.txt")  # fmt: skip
+        pipe._open()
+        shells.append(pipe)
+        data = dataclasses.replace(
+            c.data, poses=str(pipe.poses_file) if pipe.poses_file else c.data.poses
+        )
+        worker_cfgs.append(
+            dataclasses.replace(
+                c, data=data, rerun=dataclasses.replace(c.rerun, rrd=None, spawn=False)
+            )
+        )
+    main = shells[0]
+    main._write_config()
+    lengths = [len(p.indices) for p in shells]
+    total = sum(lengths)
+    if total == 0:
+        raise PipelineError(f"{', '.join(sequences)}: no frames to map")
+    size = opts.chunk_frames or max(1, math.ceil(total / (4 * opts.workers)))
+    warmup = opts.warmup_frames if cfg.perception.alpha_temporal != "none" else 0
+    chunks = plan_chunks(lengths, size, warmup)
+    prints = [fingerprint(cfg, sequences, ch) for ch in chunks]
+
+    chunk_dir = out / "chunks"
+    chunk_dir.mkdir(exist_ok=True)
+    done_results: dict[int, object] = {}
+    reused = 0
+    for ch, fp in zip(chunks, prints):
+        path = chunk_dir / f"chunk-{ch.id:05d}.npz"
+        if opts.resume:
+            arrays = _load_chunk(path, fp) if path.is_file() else None
+            if arrays is not None:
+                done_results[ch.id] = arrays
+                reused += 1
+                continue
+        path.unlink(missing_ok=True)
+    for stale in chunk_dir.glob("chunk-*.npz"):  # chunks of an earlier, longer plan
+        if int(stale.stem.split("-")[1]) >= len(chunks):
+            stale.unlink()
+
+    _init_ray(opts)
+    threads = opts.threads_per_worker or max(1, (os.cpu_count() or 1) // opts.workers)
+    env = {k: os.environ[k] for k in (KILL_ONCE_ENV, "EVMAP_CACHE_DIR") if k in os.environ}
+    board = ray.remote(num_cpus=0)(ProgressBoard).remote()
+    actor = ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)(ChunkWorker)
+    todo = [ch for ch in chunks if ch.id not in done_results]
+    n_workers = min(opts.workers, max(len(todo), 1))
+    workers = [
+        actor.options(runtime_env={"env_vars": env} if env else None).remote(
+            w, worker_cfgs, opts.skip_bad_frames, threads, board, str(chunk_dir), prints)
+        for w in range(n_workers)
+    ] if todo else []  # fmt: skip
+
+    error: str | None = None
+    interrupted = False
+    frames_done = sum(ch.frames for ch in chunks if ch.id in done_results)
+    running: dict = {}  # ref -> (chunk, worker index)
+    queue = list(todo)
+    preview = main.new_map() if main.cfg.rerun.rrd or main.cfg.rerun.spawn else None
+    try:
+        for w in range(len(workers)):
+            if queue:
+                ch = queue.pop(0)
+                running[workers[w].run.remote(ch, prints[ch.id])] = (ch, w)
+        while running:
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
+            for ref in ready:
+                ch, w = running.pop(ref)
+                try:
+                    arrays = ray.get(ref)
+                except ray.exceptions.RayTaskError as exc:
+                    cause = exc.cause if getattr(exc, "cause", None) is not None else exc
+                    error = error or " ".join(str(cause).split())[:500]
+                    continue
+                except ray.exceptions.RayActorError as exc:
+                    error = (
+                        error
+                        or f"chunk {ch.id}: worker {w} died and could not be restarted ({type(exc).__name__})"
+                    )
+                    continue
+                done_results[ch.id] = ref
+                frames_done += ch.frames
+                if preview is not None:
+                    from evmap.mapping.voxel_map import VoxelMap
+
+                    preview.merge(VoxelMap.from_arrays(_part(arrays, "map/"), "sub-map"))
+                    main.logger.log_map(frames_done, preview)  # time axis: frames fused so far
+                if queue and error is None:
+                    nxt = queue.pop(0)
+                    running[workers[w].run.remote(nxt, prints[nxt.id])] = (nxt, w)
+            if progress is not None:
+                reports = ray.get(board.snapshot.remote())
+                live = sum(
+                    r["done"]
+                    for r in reports.values()
+                    if r["chunk"] in {c.id for c, _ in running.values()}
+                )
+                rate = (frames_done + live) / max(time.perf_counter() - t0, 1e-9)
+                detail = "; ".join(f"w{w} chunk {r['chunk']} {r['done']}/{r['frames']} {r['fps']:.1f} f/s "
+                                   f"{r['voxels']} vox" for w, r in sorted(reports.items()))  # fmt: skip
+                progress(frames_done + live, total, rate, 0.0, detail)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        for wk in workers:
+            ray.kill(wk)
+
+    finished = [done_results[ch.id] for ch in chunks if ch.id in done_results]
+    if finished:
+        merged = ray.get(
+            tree_merge([r if isinstance(r, ray.ObjectRef) else ray.put(r) for r in finished])
+        )
+    else:
+        merged = result_arrays(main.new_map(), main.new_ground_truth(), RunStats(), [])
+    from evmap.mapping.voxel_map import VoxelMap
+
+    main.map = VoxelMap.from_arrays(_part(merged, "map/"), "merged map")
+    if main.gt is not None and _part(merged, "gt/"):
+        main.gt.counts = VoxelMap.from_arrays(_part(merged, "gt/"), "merged ground truth")
+    stats = _stats_from(str(merged["stats"]))
+    for (
+        pipe
+    ) in shells:  # warnings of opening (KISS-ICP, intrinsics) come from the driver's pipelines
+        stats.warnings = list(dict.fromkeys([*pipe.stats.warnings, *stats.warnings]))
+    main.stats = stats
+    main.logger.log_map(frames_done, main.map, final=True)
+    main.logger.close()
+    main._export()
+    wall = time.perf_counter() - t0
+    busy = sum(stats.stage_ns.values()) / 1e9
+    main.extra_metrics = {
+        "sequence": sequences[0] if len(sequences) == 1 else ", ".join(sequences),
+        "sequences": list(sequences),
+        "frames_per_s": stats.frames / wall if wall else 0.0,
+        "worker_frames_per_s": stats.frames / busy if busy else 0.0,
+        "distributed": {
+            "workers": n_workers,
+            "chunks": len(chunks),
+            "chunk_frames": size,
+            "chunks_fused": len(finished) - reused,
+            "chunks_reused": reused,
+            "chunks_missing": len(chunks) - len(finished),
+            "warmup_frames": warmup,
+            "threads_per_worker": threads,
+        },  # fmt: skip
+    }
+    metrics = main._write_metrics(wall, interrupted, error)
+    if interrupted:
+        from .pipeline import Interrupted
+
+        raise Interrupted(
+            f"interrupted; map of the {len(finished)} finished chunks saved to {out} (--resume continues)"
+        )
+    if error is not None:
+        raise PipelineError(
+            f"{error} (map of the {len(finished)} chunks finished before it saved to {out}; --resume continues)"
+        )
+    return metrics
