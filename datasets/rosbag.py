@@ -541,9 +541,8 @@ def decode_depth(msg, where: str) -> npt.NDArray[np.float32]:
     img = _raw_image(msg, where)[..., 0]
     if msg.encoding == "32FC1":
         return np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    out = img.astype(np.float32)
-    out /= np.float32(1000.0)  # as the folder readers divide (bit-identical depth)
-    return out
+    # one pass: cast and divide as the folder readers do (bit-identical depth)
+    return np.divide(img, np.float32(1000.0), dtype=np.float32)
 
 
 def _compressed_depth(msg, where: str) -> npt.NDArray[np.float32]:

@@ -233,7 +233,9 @@ class OperatingPoint(nn.Module):
     def __init__(self, inner: nn.Module, scale: float, shift: float) -> None:
         super().__init__()
         if not (math.isfinite(scale) and math.isfinite(shift) and scale > 0):
-            raise ValueError(f"operating point needs a finite scale > 0 and a finite shift, got {scale}, {shift}")
+            raise ValueError(
+                f"operating point needs a finite scale > 0 and a finite shift, got {scale}, {shift}"
+            )
         self.inner = inner
         self.uses_evidence = bool(getattr(inner, "uses_evidence", False))
         self.scale, self.shift = float(scale), float(shift)

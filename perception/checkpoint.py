@@ -100,8 +100,6 @@ def save_checkpoint(
         },  # fmt: skip
         "extra": extra or {},
     }
-    if point is not None:
-        payload["operating_point"] = point
     _write_payload(path, payload)
 
 

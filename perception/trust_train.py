@@ -250,7 +250,11 @@ def split_frames(cfg: AlphaTrainConfig) -> tuple[list, list]:
         if cfg.frames:  # the range is cut to each sequence's length
             seq = FrameRange(seq, min(start, len(seq) - 1), min(stop or len(seq), len(seq)))
         frames = [seq[i] for i in range(len(seq))]
-        n_val = max(1, int(round(cfg.val_fraction * len(frames)))) if len(frames) > 1 and cfg.val_fraction > 0 else 0
+        n_val = (
+            max(1, int(round(cfg.val_fraction * len(frames))))
+            if len(frames) > 1 and cfg.val_fraction > 0
+            else 0
+        )
         train_frames += frames[: len(frames) - n_val]
         val_frames += frames[len(frames) - n_val :]
     return train_frames, val_frames
@@ -412,7 +416,9 @@ def operating_point_pixels(
     bad_cfg = dataclasses.replace(cfg, corruption_probability=1.0)
     clean, bad = [], []
     with torch.inference_mode():
-        for s in make_samples(segmenter, frames, clean_cfg, salt) + make_samples(segmenter, frames, bad_cfg, salt + 1):
+        for s in make_samples(segmenter, frames, clean_cfg, salt) + make_samples(
+            segmenter, frames, bad_cfg, salt + 1
+        ):
             x, doubt, _, _ = _batch([s], "mask")
             a = _alpha(net, x, doubt)[0].numpy()
             (bad.append(a[s.noise]) if s.corrupted else clean.append(a.reshape(-1)))

@@ -578,3 +578,91 @@ def summary(res: dict) -> str:
         "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
     ]  # fmt: skip
     return "\n".join(lines)
+
+
+def bench_workers(counts: list[int], sequence: str | None = None, max_frames: int | None = None,
+                  segmenter: str = "evmap", checkpoint: str | None = None) -> dict:  # fmt: skip
+    """``map-bench --workers 1,2``: the same map built by the one-process pipeline and by the
+    distributed build with each worker count, end to end (the Ray cluster is started before the
+    clock; worker start-up — imports, model load — is inside it), plus the merge cost per voxel
+    (a tree merge of the run's chunk maps, timed in this process) and each worker's peak memory.
+
+    The default run is perception-bound: the real 7-Scenes kitchen at 640×480 (150 frames) when
+    ``../shared/data`` is there, else 60 rendered room frames at 640×480.
+    """
+    import logging
+    import tempfile
+
+    import ray
+    from evmap.mapping.io import load_npz
+
+    from .config import load_config
+    from .distributed import DistributedOptions, build_distributed, merge_results
+    from .pipeline import MapBuildPipeline
+
+    if sequence is None:
+        real = Path("../shared/data/7scenes-redkitchen-seq01")
+        sequence = (
+            str(real) if real.is_dir() else "synthetic://room?n_frames=60&width=640&height=480"
+        )
+    t = time.perf_counter()
+    if not ray.is_initialized():
+        ray.init(num_cpus=max(max(counts), os.cpu_count() or 1), include_dashboard=False,
+                 logging_level=logging.ERROR, log_to_driver=False)  # fmt: skip
+    ray_init_s = time.perf_counter() - t
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+
+        def cfg(name):
+            return load_config(None, {"data": {"sequence": sequence, "max_frames": max_frames},
+                                      "perception": {"segmenter": segmenter, "checkpoint": checkpoint},
+                                      "output": {"out_dir": str(Path(tmp) / name)}})  # fmt: skip
+
+        t = time.perf_counter()
+        one = MapBuildPipeline(cfg("one")).run()
+        base = time.perf_counter() - t
+        rows.append({"workers": 0, "label": "one process", "seconds": base, "frames": one["frames"],
+                     "frames_per_s": one["frames"] / base, "voxels": one["voxels"], "speedup": 1.0})  # fmt: skip
+        merge = None
+        for w in counts:
+            t = time.perf_counter()
+            m = build_distributed(cfg(f"w{w}"), [sequence], DistributedOptions(workers=w))
+            wall = time.perf_counter() - t
+            d = m["distributed"]
+            rows.append({"workers": w, "label": f"{w} worker(s)", "seconds": wall, "frames": m["frames"],
+                         "frames_per_s": m["frames"] / wall, "voxels": m["voxels"], "speedup": base / wall,
+                         "chunks": d["chunks"], "threads_per_worker": d["threads_per_worker"],
+                         "worker_peak_rss_mb": d["worker_peak_rss_mb"],
+                         "worker_busy_frames_per_s": m["worker_frames_per_s"]})  # fmt: skip
+            chunks = sorted((Path(tmp) / f"w{w}" / "chunks").glob("chunk-*.npz"))
+            if merge is None and len(chunks) > 1:
+                parts = [load_npz(c) for c in chunks]
+                inputs = sum(len(p["map/keys"]) for p in parts)
+                t = time.perf_counter()
+                while len(parts) > 1:
+                    parts = [merge_results(parts[i], parts[i + 1]) if i + 1 < len(parts) else parts[i]
+                             for i in range(0, len(parts), 2)]  # fmt: skip
+                s = time.perf_counter() - t
+                merge = {"chunk_maps": len(chunks), "input_voxels": inputs, "seconds": s,
+                         "ns_per_input_voxel": 1e9 * s / max(inputs, 1), "output_voxels": len(parts[0]["map/keys"])}  # fmt: skip
+    return {"sequence": sequence, "segmenter": segmenter, "ray_init_s": ray_init_s, "rows": rows,
+            "merge": merge, "cores": os.cpu_count()}  # fmt: skip
+
+
+def workers_summary(res: dict) -> str:
+    """Terminal lines of :func:`bench_workers`."""
+    lines = [f"distributed map-build of {res['sequence']} ({res['segmenter']}; {res['cores']} cores; "
+             f"Ray start {res['ray_init_s']:.1f} s, outside the times):"]  # fmt: skip
+    for r in res["rows"]:
+        extra = ""
+        if r["workers"]:
+            rss = ", ".join(f"{v:.0f}" for v in r["worker_peak_rss_mb"].values() if v)
+            extra = (f"; {r['chunks']} chunks, {r['threads_per_worker']} torch threads/worker, worker busy "
+                     f"{r['worker_busy_frames_per_s']:.1f} frames/s, peak RSS/worker {rss} MB")  # fmt: skip
+        lines.append(f"  {r['label']:13s} {r['seconds']:7.1f} s  {r['frames_per_s']:5.2f} frames/s  "
+                     f"x{r['speedup']:.2f}  {r['voxels']} voxels{extra}")  # fmt: skip
+    if res["merge"]:
+        m = res["merge"]
+        lines.append(f"  merge: {m['chunk_maps']} chunk maps, {m['input_voxels']} voxels in -> {m['output_voxels']} "
+                     f"in {m['seconds'] * 1e3:.0f} ms ({m['ns_per_input_voxel']:.0f} ns per input voxel)")  # fmt: skip
+    return "\n".join(lines)

@@ -30,6 +30,7 @@ import json
 import logging
 import math
 import os
+import resource
 import signal
 import time
 from collections.abc import Callable
@@ -228,9 +229,11 @@ class ChunkWorker:
                 if kill and chunk.id == 0 and not Path(kill).exists():
                     Path(kill).write_text(str(os.getpid()))
                     os.kill(os.getpid(), signal.SIGKILL)
+                rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 self.board.report.remote(self.worker, {
                     "chunk": chunk.id, "done": done, "frames": chunk.frames, "pid": os.getpid(),
-                    "fps": done / max(time.perf_counter() - t0, 1e-9), "voxels": len(pipe.map)})  # fmt: skip
+                    "fps": done / max(time.perf_counter() - t0, 1e-9), "voxels": len(pipe.map),
+                    "peak_rss_mb": rss_mb})  # fmt: skip
         meta = {"fingerprint": fingerprint_, "chunk": dataclasses.asdict(chunk),
                 "checkpoint": str(pipe.checkpoint_path), "alpha_source": pipe.alpha_source}  # fmt: skip
         arrays = result_arrays(pipe.map, pipe.gt, pipe.stats, [chunk.id], meta)
@@ -422,6 +425,7 @@ def build_distributed(
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        reports = ray.get(board.snapshot.remote()) if workers else {}
         for wk in workers:
             ray.kill(wk)
 
@@ -462,6 +466,9 @@ def build_distributed(
             "chunks_missing": len(chunks) - len(finished),
             "warmup_frames": warmup,
             "threads_per_worker": threads,
+            "worker_peak_rss_mb": {
+                str(w): r.get("peak_rss_mb") for w, r in sorted(reports.items())
+            },
         },  # fmt: skip
     }
     metrics = main._write_metrics(wall, interrupted, error)

@@ -154,7 +154,9 @@ def test_operating_point_fit_known_answer():
 
     # clean α all 0.5 (logit 0): σ(s·0 + c) = 0.9 for every slope s, so c = logit 0.9; corrupted α 0.1
     # (logit −ln 9) then get σ(−s·ln 9 + ln 9), least at the largest slope tried
-    fit = fit_operating_point(np.full(100, 0.5), np.full(50, 0.1), 0.9, scales=np.array([1.0, 2.0, 3.0]))
+    fit = fit_operating_point(
+        np.full(100, 0.5), np.full(50, 0.1), 0.9, scales=np.array([1.0, 2.0, 3.0])
+    )
     assert fit["scale"] == 3.0
     assert fit["shift"] == pytest.approx(np.log(9), abs=1e-9)
     assert fit["mean_alpha_clean"] == pytest.approx(0.9, abs=1e-9)
@@ -184,10 +186,14 @@ def test_operating_point_round_trip_keeps_ranking(tmp_path):
         a = predict_alpha(net, x, e)
     logit = torch.log(raw) - torch.log1p(-raw)
     torch.testing.assert_close(a, torch.sigmoid(2.5 * logit + 1.25), atol=1e-5, rtol=0)
-    torch.testing.assert_close(apply_operating_point(torch.tensor([0.5]), 3.0, 0.0), torch.tensor([0.5]))
+    torch.testing.assert_close(
+        apply_operating_point(torch.tensor([0.5]), 3.0, 0.0), torch.tensor([0.5])
+    )
     # monotone: the AUROC of 1 − α for any labels is unchanged
     y = (torch.rand(raw.shape) > 0.5).numpy().reshape(-1)
-    assert auroc(1 - a.numpy().reshape(-1), y) == pytest.approx(auroc(1 - raw.numpy().reshape(-1), y), abs=1e-9)
+    assert auroc(1 - a.numpy().reshape(-1), y) == pytest.approx(
+        auroc(1 - raw.numpy().reshape(-1), y), abs=1e-9
+    )
     with pytest.raises(ValueError, match="scale > 0"):
         OperatingPoint(inner, 0.0, 1.0)
 
@@ -202,7 +208,9 @@ def test_calibrate_alpha_checkpoint_meets_the_clean_target(tmp_path):
     seg = DarkFlipSegmenter()
     train_alpha(cfg, seg, tmp_path / "a.pt", "toy", frames=(_frames(6, 0), _frames(2, 1)))
     fit_frames = _frames(4, 3)
-    r = calibrate_alpha_checkpoint(tmp_path / "a.pt", tmp_path / "b.pt", seg, "toy", fit_frames, 0.93)
+    r = calibrate_alpha_checkpoint(
+        tmp_path / "a.pt", tmp_path / "b.pt", seg, "toy", fit_frames, 0.93
+    )
     net, meta = load_alpha_net(tmp_path / "b.pt")
     assert isinstance(net, OperatingPoint) and meta["operating_point_fit"]["frames"] == 4
     assert meta["train_config"]["target"] == "mask"  # what it was trained with is kept

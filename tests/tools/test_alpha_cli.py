@@ -111,7 +111,10 @@ def test_map_train_alpha_calibrate_on_held_out_and_on_given_frames(tmp_path):
     assert isinstance(again.inner, type(net.inner))  # refitted on the raw net, not stacked
     # map-build's mean α on the fitting frames is the target
     run = tmp_path / "run"
-    res = runner.invoke(build_app, [ROOM, "--out", str(run), "-n", "3", "--alpha-checkpoint", str(tmp_path / "cal2.pt"), "-q"])
+    res = runner.invoke(
+        build_app,
+        [ROOM, "--out", str(run), "-n", "3", "--alpha-checkpoint", str(tmp_path / "cal2.pt"), "-q"],
+    )
     assert res.exit_code == 0, res.output
     assert abs(json.loads((run / "metrics.json").read_text())["mean_alpha"] - 0.8) < 2e-3
     res = runner.invoke(train_app, ["--out", str(cal), "--mode", "alpha_calibrate"])
