@@ -632,7 +632,8 @@ def bench_workers(counts: list[int], sequence: str | None = None, max_frames: in
             rows.append({"workers": w, "label": f"{w} worker(s)", "seconds": wall, "frames": m["frames"],
                          "frames_per_s": m["frames"] / wall, "voxels": m["voxels"], "speedup": base / wall,
                          "chunks": d["chunks"], "threads_per_worker": d["threads_per_worker"],
-                         "worker_peak_rss_mb": d["worker_peak_rss_mb"],
+                         "worker_peak_rss_mb": d["worker_peak_rss_mb"], "worker_start_s": d["worker_start_s"],
+                         "after_start_frames_per_s": m["frames"] / max(wall - d["worker_start_s"], 1e-9),
                          "worker_busy_frames_per_s": m["worker_frames_per_s"]})  # fmt: skip
             chunks = sorted((Path(tmp) / f"w{w}" / "chunks").glob("chunk-*.npz"))
             if merge is None and len(chunks) > 1:
@@ -657,8 +658,9 @@ def workers_summary(res: dict) -> str:
         extra = ""
         if r["workers"]:
             rss = ", ".join(f"{v:.0f}" for v in r["worker_peak_rss_mb"].values() if v)
-            extra = (f"; {r['chunks']} chunks, {r['threads_per_worker']} torch threads/worker, worker busy "
-                     f"{r['worker_busy_frames_per_s']:.1f} frames/s, peak RSS/worker {rss} MB")  # fmt: skip
+            extra = (f"; {r['chunks']} chunks, {r['threads_per_worker']} torch threads/worker, workers started in "
+                     f"{r['worker_start_s']:.1f} s, then {r['after_start_frames_per_s']:.2f} frames/s; busy "
+                     f"{r['worker_busy_frames_per_s']:.1f} frames/s per worker, peak RSS/worker {rss} MB")  # fmt: skip
         lines.append(f"  {r['label']:13s} {r['seconds']:7.1f} s  {r['frames_per_s']:5.2f} frames/s  "
                      f"x{r['speedup']:.2f}  {r['voxels']} voxels{extra}")  # fmt: skip
     if res["merge"]:

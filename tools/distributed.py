@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import BuildConfig, to_dict
-from .pipeline import MapBuildPipeline, PipelineError, RunStats, _stats_dict
+from .pipeline import MapBuildPipeline, PipelineError, RunStats
 
 KILL_ONCE_ENV = "EVMAP_TEST_KILL_ONCE"
 """Fault-injection hook for the tests: a marker path; the worker of chunk 0 kills its own process
@@ -102,7 +102,7 @@ def result_arrays(
     arrays = {f"map/{k}": v for k, v in voxel_map.to_arrays().items()}
     if gt is not None:
         arrays.update({f"gt/{k}": v for k, v in gt.counts.to_arrays().items()})
-    arrays["stats"] = np.array(json.dumps(_stats_dict(stats)))
+    arrays["stats"] = np.array(json.dumps(dataclasses.asdict(stats)))
     arrays["chunks"] = np.array(sorted(chunk_ids), np.int64)
     arrays["meta"] = np.array(json.dumps(meta or {}))
     return arrays
@@ -151,7 +151,7 @@ def merge_results(a: dict, b: dict) -> dict:
             counts.merge(VoxelMap.from_arrays(gb, "ground truth"))
         out.update({f"gt/{k}": v for k, v in counts.to_arrays().items()})
     stats = merge_stats(_stats_from(str(a["stats"])), _stats_from(str(b["stats"])))
-    out["stats"] = np.array(json.dumps(_stats_dict(stats)))
+    out["stats"] = np.array(json.dumps(dataclasses.asdict(stats)))
     out["chunks"] = np.union1d(a["chunks"], b["chunks"]).astype(np.int64)
     out["meta"] = a["meta"]
     return out
@@ -189,12 +189,14 @@ class ChunkWorker:
     """Perceives and fuses chunks: one pipeline per sequence, the networks loaded once."""
 
     def __init__(self, worker: int, cfgs: list[BuildConfig], skip_bad_frames: bool, threads: int,
-                 board, chunk_dir: str, prints: list[str]) -> None:  # fmt: skip
+                 board: str, chunk_dir: str) -> None:  # fmt: skip
+        import ray
         import torch
 
         torch.set_num_threads(max(1, threads))
         self.worker, self.cfgs, self.skip_bad_frames = worker, cfgs, skip_bad_frames
-        self.board, self.chunk_dir, self.prints = board, Path(chunk_dir), prints
+        # the board by name, not as a handle argument: a restarted actor finds it again
+        self.board, self.chunk_dir = ray.get_actor(board), Path(chunk_dir)
         self.cache: dict = {}
         self.pipes: dict[int, MapBuildPipeline] = {}
 
@@ -364,16 +366,20 @@ def build_distributed(
     _init_ray(opts)
     threads = opts.threads_per_worker or max(1, (os.cpu_count() or 1) // opts.workers)
     env = {k: os.environ[k] for k in (KILL_ONCE_ENV, "EVMAP_CACHE_DIR") if k in os.environ}
-    board = ray.remote(num_cpus=0)(ProgressBoard).remote()
+    board_name = f"evmap-progress-{os.getpid()}-{time.time_ns()}"
+    board = ray.remote(num_cpus=0)(ProgressBoard).options(name=board_name).remote()
     actor = ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)(ChunkWorker)
     todo = [ch for ch in chunks if ch.id not in done_results]
     n_workers = min(opts.workers, max(len(todo), 1))
     workers = [
         actor.options(runtime_env={"env_vars": env} if env else None).remote(
-            w, worker_cfgs, opts.skip_bad_frames, threads, board, str(chunk_dir), prints)
+            w, worker_cfgs, opts.skip_bad_frames, threads, board_name, str(chunk_dir))
         for w in range(n_workers)
     ] if todo else []  # fmt: skip
 
+    t_start = time.perf_counter()
+    ray.get([wk.pid.remote() for wk in workers])  # constructors done: imports, networks, pipelines
+    worker_start_s = time.perf_counter() - t_start
     error: str | None = None
     interrupted = False
     frames_done = sum(ch.frames for ch in chunks if ch.id in done_results)
@@ -428,6 +434,7 @@ def build_distributed(
         reports = ray.get(board.snapshot.remote()) if workers else {}
         for wk in workers:
             ray.kill(wk)
+        ray.kill(board)
 
     finished = [done_results[ch.id] for ch in chunks if ch.id in done_results]
     if finished:
@@ -466,6 +473,7 @@ def build_distributed(
             "chunks_missing": len(chunks) - len(finished),
             "warmup_frames": warmup,
             "threads_per_worker": threads,
+            "worker_start_s": worker_start_s,
             "worker_peak_rss_mb": {
                 str(w): r.get("peak_rss_mb") for w, r in sorted(reports.items())
             },

@@ -48,14 +48,44 @@ def map_summary(path: str | Path) -> dict:
     return out
 
 
+def compare_maps(a: str | Path, b: str | Path) -> dict:
+    """How two maps differ: voxel sets, observation counts, and the largest difference of the
+    class probabilities, ignorance and conflict over their common voxels."""
+    from evmap.mapping.voxel_map import VoxelMap
+
+    va, vb = VoxelMap.load(a).decode(), VoxelMap.load(b).decode()
+    common, ia, ib = np.intersect1d(va.keys, vb.keys, return_indices=True)
+
+    def worst(x, y):
+        return float(np.abs(x[ia] - y[ib]).max()) if len(common) else 0.0
+
+    return {"voxels": [len(va), len(vb)], "common_voxels": len(common),
+            "same_voxels": len(common) == len(va) == len(vb),
+            "same_n_obs": bool(len(common) and np.array_equal(va.n_obs[ia], vb.n_obs[ib])),
+            "max_abs_diff_probs": worst(va.probs, vb.probs),
+            "max_abs_diff_ignorance": worst(va.uncertainty, vb.uncertainty),
+            "max_abs_diff_conflict": worst(np.nan_to_num(va.conflict), np.nan_to_num(vb.conflict)),
+            "same_labels": float(np.mean(va.labels[ia] == vb.labels[ib])) if len(common) else 0.0}  # fmt: skip
+
+
 @info_app.command()
 def info(
     path: Annotated[
         Path, typer.Argument(help="A map.npz written by map-build (or VoxelMap.save).")
     ],
+    compare: Annotated[
+        Path | None, typer.Option(help="Another map.npz: print how the two differ, and exit.")
+    ] = None,
     show_version: VersionOption = False,
 ) -> None:
     """Print voxels, bounds, class histogram, mean ignorance / conflict / alpha and the build config."""
+    if compare is not None:
+        c = guarded("map-info", lambda: compare_maps(path, compare))
+        typer.echo(f"{path} vs {compare}: {c['voxels'][0]} and {c['voxels'][1]} voxels, {c['common_voxels']} common "
+                   f"(same voxels: {'yes' if c['same_voxels'] else 'no'}; same n_obs: {'yes' if c['same_n_obs'] else 'no'}); "
+                   f"max |diff| probabilities {c['max_abs_diff_probs']:.2e}, ignorance {c['max_abs_diff_ignorance']:.2e}, "
+                   f"conflict {c['max_abs_diff_conflict']:.2e}; same label on {100 * c['same_labels']:.2f} % of common voxels")  # fmt: skip
+        return
     s = guarded("map-info", lambda: map_summary(path))
     typer.echo(f"{s['path']}: {s['voxels']} voxels of {s['voxel_size_m']:g} m, fusion {s['fusion']} "
                f"({s['policy']}), {s['bytes'] / 2**20:.1f} MiB")  # fmt: skip

@@ -185,3 +185,14 @@ def test_map_merge_exact_and_transformed(tmp_path, reference):
         merge_app, [str(one), str(tmp_path / "coarse.npz"), "--out", str(tmp_path / "bad")]
     )
     assert res.exit_code == 2 and "coarse.npz: voxel size" in res.output
+
+
+def test_kitchen_workers_2_equals_workers_1(tmp_path, shared_data):
+    from evmap.tools.info_cli import compare_maps
+
+    kitchen = str(shared_data / "7scenes-redkitchen-seq01")
+    for w in ("1", "2"):
+        _build(tmp_path / f"w{w}", kitchen, "-n", "6", "--workers", w, "--chunk-frames", "2")
+    c = compare_maps(tmp_path / "w1" / "map.npz", tmp_path / "w2" / "map.npz")
+    assert c["same_voxels"] and c["same_n_obs"] and c["voxels"][0] > 1000
+    assert c["max_abs_diff_probs"] <= 1e-5 and c["same_labels"] == 1.0
