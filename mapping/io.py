@@ -101,6 +101,41 @@ _PLY_TYPES = {
 }
 
 
+def _ply_layout(
+    fields: Mapping[str, np.ndarray], comments: list[str] | None, n_total: int
+) -> tuple[bytes, list]:
+    """The PLY header for ``n_total`` vertices with ``fields``' properties, and the record dtype."""
+    header = ["ply", "format binary_little_endian 1.0"]
+    for c in comments or []:
+        text = " ".join(str(c).split())
+        if not text.isascii():
+            raise ValueError(f"PLY comment {text!r} is not ASCII")
+        header.append(f"comment {text}")
+    header.append(f"element vertex {n_total}")
+    dtype = []
+    for name, a in fields.items():
+        if a.dtype not in _PLY_TYPES:
+            raise ValueError(f"PLY field {name!r} has unsupported dtype {a.dtype}")
+        header.append(f"property {_PLY_TYPES[a.dtype]} {name}")
+        dtype.append((name, a.dtype.newbyteorder("<")))
+    header.append("end_header")
+    return ("\n".join(header) + "\n").encode("ascii"), dtype
+
+
+def _ply_records(cols: Mapping[str, np.ndarray], dtype: list) -> bytes:
+    n = len(next(iter(cols.values())))
+    if [(name, np.dtype(t).newbyteorder("=")) for name, t in dtype] != [
+        (name, a.dtype.newbyteorder("=")) for name, a in cols.items()
+    ]:
+        raise ValueError("PLY parts differ in their fields")
+    rec = np.empty(n, dtype=dtype)
+    for name, a in cols.items():
+        if a.shape != (n,):
+            raise ValueError(f"PLY field {name!r} has shape {a.shape}, expected ({n},)")
+        rec[name] = a
+    return rec.tobytes()
+
+
 def write_ply(
     path: str | Path, fields: Mapping[str, np.ndarray], comments: list[str] | None = None
 ) -> None:
@@ -111,25 +146,28 @@ def write_ply(
     """
     cols = {k: np.asarray(v) for k, v in fields.items()}
     n = len(next(iter(cols.values())))
-    header = ["ply", "format binary_little_endian 1.0"]
-    for c in comments or []:
-        text = " ".join(str(c).split())
-        if not text.isascii():
-            raise ValueError(f"PLY comment {text!r} is not ASCII")
-        header.append(f"comment {text}")
-    header.append(f"element vertex {n}")
-    dtype = []
-    for name, a in cols.items():
-        if a.shape != (n,):
-            raise ValueError(f"PLY field {name!r} has shape {a.shape}, expected ({n},)")
-        if a.dtype not in _PLY_TYPES:
-            raise ValueError(f"PLY field {name!r} has unsupported dtype {a.dtype}")
-        header.append(f"property {_PLY_TYPES[a.dtype]} {name}")
-        dtype.append((name, a.dtype.newbyteorder("<")))
-    header.append("end_header")
-    rec = np.empty(n, dtype=dtype)
-    for name, a in cols.items():
-        rec[name] = a
+    header, dtype = _ply_layout(cols, comments, n)
+    body = _ply_records(cols, dtype)
     with atomic_write(path) as fh:
-        fh.write(("\n".join(header) + "\n").encode("ascii"))
-        fh.write(rec.tobytes())
+        fh.write(header)
+        fh.write(body)
+
+
+def write_ply_parts(path: str | Path, parts, n_total: int) -> int:
+    """Write one PLY from ``parts``, an iterable of ``(fields, comments)`` with the same fields
+    (the first part's comments make the header), one part in memory at a time (atomic).
+    ``n_total`` must be the sum of the parts' lengths; returns it."""
+    written, dtype = 0, None
+    with atomic_write(path) as fh:
+        for fields, comments in parts:
+            cols = {k: np.asarray(v) for k, v in fields.items()}
+            if dtype is None:
+                header, dtype = _ply_layout(cols, comments, n_total)
+                fh.write(header)
+            fh.write(_ply_records(cols, dtype))
+            written += len(next(iter(cols.values())))
+        if dtype is None:
+            raise ValueError("no PLY parts to write")
+        if written != n_total:
+            raise ValueError(f"PLY parts hold {written} vertices, the header says {n_total}")
+    return written

@@ -375,7 +375,12 @@ class VoxelMap:
 
     @classmethod
     def load(cls, path: str | Path) -> VoxelMap:
-        """Load a map saved by :meth:`save` (``MapFileError`` if corrupt or of another version)."""
+        """Load a map saved by :meth:`save` (``MapFileError`` if corrupt or of another version), or
+        a tiled map (its folder or ``index.json``; see :mod:`evmap.mapping.tiles`) as one map."""
+        from .tiles import is_tiled, load_tiled
+
+        if is_tiled(path):
+            return load_tiled(path)
         z = load_npz(path)
         return cls.from_arrays(z, str(path))
 
@@ -436,6 +441,14 @@ class VoxelMap:
         Returns:
             the number of voxels written.
         """
+        fields, comments = self.ply_fields(with_probs, palette)
+        write_ply(path, fields, comments)
+        return len(next(iter(fields.values())))
+
+    def ply_fields(
+        self, with_probs: bool = False, palette: np.ndarray | None = None
+    ) -> tuple[dict[str, np.ndarray], list[str]]:
+        """The ``(fields, header comments)`` :meth:`to_ply` writes."""
         v = self.decode()
         if v.colors is not None:
             rgb = v.colors
@@ -467,8 +480,7 @@ class VoxelMap:
             "evmap units x y z metres (voxel centres); belief ignorance conflict mean_alpha in [0, 1]; "
             "label = class index; n_obs = fused observations",
         ]
-        write_ply(path, fields, comments)
-        return len(v)
+        return fields, comments
 
     # Private interface ------------------------------------------------------------------------
 

@@ -439,6 +439,23 @@ def build(
             rich_help_panel="Distributed",
         ),
     ] = 5,
+    shards: Annotated[
+        int,
+        typer.Option(
+            help="Hold the map in S shard actors owning spatial tiles; write a tiled map (OUT/tiles).",
+            rich_help_panel="Distributed",
+        ),
+    ] = 0,
+    tile_size: Annotated[
+        float, typer.Option(help="--shards: tile edge in metres.", rich_help_panel="Distributed")
+    ] = 5.0,
+    max_voxels_per_shard: Annotated[
+        int,
+        typer.Option(
+            help="--shards: voxels a shard keeps in memory before spilling tiles to disk.",
+            rich_help_panel="Distributed",
+        ),
+    ] = 5_000_000,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
     show_version: VersionOption = False,
 ) -> None:
@@ -460,6 +477,8 @@ def build(
             "map-build",
             f"{len(sequences)} sequences: mapping several into one map needs --workers N",
         )
+    if shards and workers is None:
+        _fail("map-build", "--shards holds the map in Ray actors: give --workers N too")
     if workers is not None and checkpoint_every:
         _fail(
             "map-build",
@@ -528,9 +547,8 @@ def build(
     if workers is not None:
         from .distributed import DistributedOptions, build_distributed
 
-        opts = DistributedOptions(
-            workers, ray_address, chunk_frames, warmup_frames, resume, skip_bad_frames
-        )
+        opts = DistributedOptions(workers, ray_address, chunk_frames, warmup_frames, resume, skip_bad_frames,
+                                  shards=shards, tile_size_m=tile_size, max_voxels_per_shard=max_voxels_per_shard)  # fmt: skip
         seqs = [cfg.data.sequence] + list(sequences[1:] if sequences else [])
         run = lambda: build_distributed(cfg, seqs, opts, progress)  # noqa: E731
     else:
@@ -554,13 +572,21 @@ def build(
     out_dir = Path(cfg.output.out_dir)
     files = [
         f
-        for f in ("map.npz", "map.ply", "metrics.json", "config.yaml", "poses.txt")
+        for f in (
+            "map.npz",
+            "tiles/index.json",
+            "map.ply",
+            "metrics.json",
+            "config.yaml",
+            "poses.txt",
+        )
         if (out_dir / f).is_file()
     ]
     typer.echo(f"map-build: wrote {', '.join(str(out_dir / f) for f in files)}")
     if cfg.rerun.rrd:
         typer.echo(f"map-build: open the recording with: rerun {cfg.rerun.rrd}")
-    typer.echo(f"map-build: inspect the map with: map-info {out_dir / 'map.npz'}")
+    inspect = out_dir / ("map.npz" if (out_dir / "map.npz").is_file() else "tiles")
+    typer.echo(f"map-build: inspect the map with: map-info {inspect}")
 
 
 def main() -> None:

@@ -31,6 +31,7 @@ import logging
 import math
 import os
 import resource
+import shutil
 import signal
 import time
 from collections.abc import Callable
@@ -78,6 +79,13 @@ class DistributedOptions:
     skip_bad_frames: bool = False
     threads_per_worker: int | None = None
     """torch threads of each worker (default: the machine's cores shared out)."""
+    shards: int = 0
+    """> 0: the map is held by this many shard actors, each owning spatial tiles, and written as
+    a tiled map (``OUT/tiles``) — for maps larger than one node."""
+    tile_size_m: float = 5.0
+    """Edge of a tile in metres (rounded to whole voxels)."""
+    max_voxels_per_shard: int = 5_000_000
+    """A shard holding more voxels spills its largest tiles to disk (merged into the tile files)."""
 
 
 def plan_chunks(lengths: list[int], chunk_frames: int, warmup: int = 0) -> list[Chunk]:
@@ -189,14 +197,17 @@ class ChunkWorker:
     """Perceives and fuses chunks: one pipeline per sequence, the networks loaded once."""
 
     def __init__(self, worker: int, cfgs: list[BuildConfig], skip_bad_frames: bool, threads: int,
-                 board: str, chunk_dir: str) -> None:  # fmt: skip
+                 board: str, chunk_dir: str, shards: list[str] | None = None,
+                 tile_voxels: int = 0) -> None:  # fmt: skip
         import ray
         import torch
 
         torch.set_num_threads(max(1, threads))
         self.worker, self.cfgs, self.skip_bad_frames = worker, cfgs, skip_bad_frames
-        # the board by name, not as a handle argument: a restarted actor finds it again
+        # actors by name, not as handle arguments: a restarted worker finds them again
         self.board, self.chunk_dir = ray.get_actor(board), Path(chunk_dir)
+        self.shards = [ray.get_actor(n) for n in shards or []]
+        self.tile_voxels = tile_voxels
         self.cache: dict = {}
         self.pipes: dict[int, MapBuildPipeline] = {}
 
@@ -240,11 +251,111 @@ class ChunkWorker:
                 "checkpoint": str(pipe.checkpoint_path), "alpha_source": pipe.alpha_source}  # fmt: skip
         arrays = result_arrays(pipe.map, pipe.gt, pipe.stats, [chunk.id], meta)
         save_npz(self.chunk_dir / f"chunk-{chunk.id:05d}.npz", arrays)
+        if self.shards:  # the map goes to the shards; the driver gets the counters only
+            route(arrays, chunk.id, self.shards, self.tile_voxels)
+            return _without_map(arrays)
         return arrays
 
 
 def _merge_task(a: dict, b: dict) -> dict:
     return merge_results(a, b)
+
+
+def shard_of(tile: tuple[int, int, int], shards: int) -> int:
+    """The shard that owns ``tile`` (a fixed spatial hash, the same in every process)."""
+    tx, ty, tz = tile
+    return ((tx * 73856093) ^ (ty * 19349663) ^ (tz * 83492791)) % shards
+
+
+class ShardActor:
+    """Owns the tiles :func:`shard_of` assigns it: merges the pieces workers send, keeps at most
+    ``max_voxels`` voxels in memory (the largest tiles spill to their files on disk, merged with
+    what is there), and at the end writes every tile to ``folder``. A chunk's pieces are applied
+    once: a retried chunk sends them again and they are ignored."""
+
+    def __init__(self, shard: int, folder: str, max_voxels: int) -> None:
+        self.shard, self.folder, self.max_voxels = shard, Path(folder), int(max_voxels)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.tiles: dict = {}
+        self.on_disk: set = set()
+        self.applied: set[int] = set()
+        self.peak_voxels = 0
+        self.spills = 0
+
+    def add(self, chunk_id: int, pieces: dict) -> int:
+        """Merge one chunk's pieces ``{tile: map arrays}``; returns the voxels now in memory."""
+        from evmap.mapping.voxel_map import VoxelMap
+
+        if chunk_id in self.applied:
+            return self.in_memory()
+        for tile, arrays in pieces.items():
+            vm = VoxelMap.from_arrays(arrays, f"tile {tile}")
+            if tile in self.tiles:
+                self.tiles[tile].merge(vm)
+            else:
+                self.tiles[tile] = vm
+        self.applied.add(chunk_id)
+        n = self.in_memory()
+        self.peak_voxels = max(self.peak_voxels, n)
+        if n > self.max_voxels:  # spill the largest tiles until half the bound is free
+            for tile in sorted(self.tiles, key=lambda t: -len(self.tiles[t])):
+                self._spill(tile)
+                if self.in_memory() <= self.max_voxels // 2:
+                    break
+        return self.in_memory()
+
+    def in_memory(self) -> int:
+        return sum(len(vm) for vm in self.tiles.values())
+
+    def _spill(self, tile) -> None:
+        from evmap.mapping.tiles import merge_into_file, tile_name
+
+        merge_into_file(self.folder / tile_name(tile), self.tiles.pop(tile))
+        self.on_disk.add(tile)
+        self.spills += 1
+
+    def finish(self) -> dict:
+        """Write every tile; returns the index entries and the sums the run's metrics need."""
+        from evmap.mapping.tiles import tile_entry, tile_name
+        from evmap.mapping.voxel_map import VoxelMap
+
+        for tile in list(self.tiles):
+            self._spill(tile)
+        entries, sums = (
+            [],
+            {"uncertainty": 0.0, "voxels": 0, "conflict": 0.0, "conflict_n": 0, "bytes": 0},
+        )
+        for tile in sorted(self.on_disk):
+            vm = VoxelMap.load(self.folder / tile_name(tile))
+            entries.append(tile_entry(tile, vm))
+            v = vm.decode()
+            busy = v.n_obs > 1
+            sums["uncertainty"] += float(np.nansum(v.uncertainty))
+            sums["voxels"] += len(v)
+            sums["conflict"] += float(np.nansum(v.conflict[busy]))
+            sums["conflict_n"] += int(busy.sum())
+            sums["bytes"] += vm.nbytes
+        return {
+            "entries": entries,
+            "sums": sums,
+            "peak_voxels": self.peak_voxels,
+            "spills": self.spills,
+        }
+
+
+def route(arrays: dict, chunk_id: int, shards: list, tile_voxels: int) -> None:
+    """Send a chunk result's map to the shards that own its tiles (blocks until applied)."""
+    import ray
+    from evmap.mapping.tiles import split_by_tile
+
+    pieces: dict[int, dict] = {}
+    for tile, piece in split_by_tile(_part(arrays, "map/"), tile_voxels).items():
+        pieces.setdefault(shard_of(tile, len(shards)), {})[tile] = piece
+    ray.get([shards[s].add.remote(chunk_id, p) for s, p in pieces.items()])
+
+
+def _without_map(arrays: dict) -> dict:
+    return {k: v for k, v in arrays.items() if not k.startswith(("map/", "gt/"))}
 
 
 # The driver ---------------------------------------------------------------------------------------
@@ -371,9 +482,30 @@ def build_distributed(
     actor = ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)(ChunkWorker)
     todo = [ch for ch in chunks if ch.id not in done_results]
     n_workers = min(opts.workers, max(len(todo), 1))
+    shard_names, shards, tile_voxels = [], [], 0
+    tiles_dir = out / "tiles"
+    if opts.shards:
+        if opts.shards < 1 or opts.max_voxels_per_shard < 1 or not opts.tile_size_m > 0:
+            raise PipelineError("--shards, --max-voxels-per-shard and --tile-size must be positive")
+        tile_voxels = max(1, round(opts.tile_size_m / cfg.mapping.voxel_size_m))
+        if tiles_dir.is_dir():
+            shutil.rmtree(tiles_dir)  # tiles are rebuilt from the chunks (finished ones are reused)
+        shard_actor = ray.remote(num_cpus=0, scheduling_strategy="SPREAD")(ShardActor)
+        for i in range(opts.shards):
+            shard_names.append(f"evmap-shard-{os.getpid()}-{time.time_ns()}-{i}")
+            shards.append(
+                shard_actor.options(name=shard_names[-1]).remote(
+                    i, str(tiles_dir), opts.max_voxels_per_shard
+                )
+            )
+        for cid, arrays in list(
+            done_results.items()
+        ):  # chunks reused from disk go to their shards too
+            route(arrays, cid, shards, tile_voxels)
+            done_results[cid] = _without_map(arrays)
     workers = [
         actor.options(runtime_env={"env_vars": env} if env else None).remote(
-            w, worker_cfgs, opts.skip_bad_frames, threads, board_name, str(chunk_dir))
+            w, worker_cfgs, opts.skip_bad_frames, threads, board_name, str(chunk_dir), shard_names, tile_voxels)
         for w in range(n_workers)
     ] if todo else []  # fmt: skip
 
@@ -385,7 +517,10 @@ def build_distributed(
     frames_done = sum(ch.frames for ch in chunks if ch.id in done_results)
     running: dict = {}  # ref -> (chunk, worker index)
     queue = list(todo)
-    preview = main.new_map() if main.cfg.rerun.rrd or main.cfg.rerun.spawn else None
+    logging_on = main.cfg.rerun.rrd or main.cfg.rerun.spawn
+    preview = (
+        main.new_map() if logging_on and not shards else None
+    )  # a sharded map never meets one node
     try:
         for w in range(len(workers)):
             if queue:
@@ -437,26 +572,33 @@ def build_distributed(
         ray.kill(board)
 
     finished = [done_results[ch.id] for ch in chunks if ch.id in done_results]
-    if finished:
-        merged = ray.get(
-            tree_merge([r if isinstance(r, ray.ObjectRef) else ray.put(r) for r in finished])
-        )
-    else:
-        merged = result_arrays(main.new_map(), main.new_ground_truth(), RunStats(), [])
     from evmap.mapping.voxel_map import VoxelMap
 
-    main.map = VoxelMap.from_arrays(_part(merged, "map/"), "merged map")
-    if main.gt is not None and _part(merged, "gt/"):
-        main.gt.counts = VoxelMap.from_arrays(_part(merged, "gt/"), "merged ground truth")
-    stats = _stats_from(str(merged["stats"]))
-    for (
-        pipe
-    ) in shells:  # warnings of opening (KISS-ICP, intrinsics) come from the driver's pipelines
+    sharded = {}
+    if shards:
+        stats = RunStats()
+        for r in ray.get([r for r in finished if isinstance(r, ray.ObjectRef)]) + [
+            r for r in finished if not isinstance(r, ray.ObjectRef)
+        ]:
+            stats = merge_stats(stats, _stats_from(str(r["stats"])))
+        sharded = _finish_shards(shards, tiles_dir, main, tile_voxels, stats.frames, opts)
+    else:
+        if finished:
+            refs = [r if isinstance(r, ray.ObjectRef) else ray.put(r) for r in finished]
+            merged = ray.get(tree_merge(refs))
+        else:
+            merged = result_arrays(main.new_map(), main.new_ground_truth(), RunStats(), [])
+        main.map = VoxelMap.from_arrays(_part(merged, "map/"), "merged map")
+        if main.gt is not None and _part(merged, "gt/"):
+            main.gt.counts = VoxelMap.from_arrays(_part(merged, "gt/"), "merged ground truth")
+        stats = _stats_from(str(merged["stats"]))
+    for pipe in shells:  # warnings of opening (KISS-ICP, intrinsics): the driver's pipelines
         stats.warnings = list(dict.fromkeys([*pipe.stats.warnings, *stats.warnings]))
     main.stats = stats
-    main.logger.log_map(frames_done, main.map, final=True)
+    if not shards:
+        main.logger.log_map(frames_done, main.map, final=True)
+        main._export()
     main.logger.close()
-    main._export()
     wall = time.perf_counter() - t0
     busy = sum(stats.stage_ns.values()) / 1e9
     main.extra_metrics = {
@@ -478,6 +620,7 @@ def build_distributed(
                 str(w): r.get("peak_rss_mb") for w, r in sorted(reports.items())
             },
         },  # fmt: skip
+        **sharded,
     }
     metrics = main._write_metrics(wall, interrupted, error)
     if interrupted:
@@ -491,3 +634,39 @@ def build_distributed(
             f"{error} (map of the {len(finished)} chunks finished before it saved to {out}; --resume continues)"
         )
     return metrics
+
+
+def _finish_shards(shards: list, tiles_dir: Path, main: MapBuildPipeline, tile_voxels: int,
+                   frames: int, opts: DistributedOptions) -> dict:  # fmt: skip
+    """Write the shards' tiles, the index and a PLY streamed tile by tile; the metrics fields of a
+    sharded run (the map itself never meets one node, so no map metrics)."""
+    import ray
+    from evmap.mapping.tiles import write_index, write_tiled_ply
+
+    done = ray.get([s.finish.remote() for s in shards])
+    for s in shards:
+        ray.kill(s)
+    entries = [e for d in done for e in d["entries"]]
+    sums = {k: sum(d["sums"][k] for d in done) for k in done[0]["sums"]} if done else {}
+    main.map = main.new_map()  # empty: the figures below come from the tiles
+    main.gt = None
+    index = write_index(tiles_dir, main.map, tile_voxels, frames, entries)
+    n = sum(e["voxels"] for e in entries)
+    if n:
+        write_tiled_ply(tiles_dir, main.out / "map.ply", main.cfg.output.ply_with_probs)
+    return {
+        "voxels": n,
+        "map_bytes": sums.get("bytes", 0),
+        "mean_uncertainty": sums["uncertainty"] / n if n else float("nan"),
+        "mean_conflict": sums["conflict"] / sums["conflict_n"] if sums.get("conflict_n") else 0.0,
+        "tiles": {
+            "index": str(index),
+            "count": len(entries),
+            "tile_voxels": tile_voxels,
+            "tile_size_m": tile_voxels * main.cfg.mapping.voxel_size_m,
+            "shards": len(shards),
+            "max_voxels_per_shard": opts.max_voxels_per_shard,
+            "shard_peak_voxels": [d["peak_voxels"] for d in done],
+            "shard_spills": [d["spills"] for d in done],
+        },  # fmt: skip
+    }

@@ -196,3 +196,57 @@ def test_kitchen_workers_2_equals_workers_1(tmp_path, shared_data):
     c = compare_maps(tmp_path / "w1" / "map.npz", tmp_path / "w2" / "map.npz")
     assert c["same_voxels"] and c["same_n_obs"] and c["voxels"][0] > 1000
     assert c["max_abs_diff_probs"] <= 1e-5 and c["same_labels"] == 1.0
+
+
+def test_sharded_build_with_tiny_tiles_equals_the_unsharded_map(tmp_path, reference):
+    from evmap.mapping.tiles import iter_tiles, read_index
+
+    out = tmp_path / "s"
+    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "3", "--shards", "2", "--tile-size", "0.2",
+               "--max-voxels-per-shard", "300")  # fmt: skip
+    t = m["tiles"]
+    assert (
+        t["tile_voxels"] == 4 and t["shards"] == 2 and min(t["shard_spills"]) > 0
+    )  # the bound made them spill
+    folder, index = read_index(out / "tiles")
+    assert index["voxels"] == m["voxels"] == len(VoxelMap.load(reference[0] / "map.npz"))
+    assert not (out / "map.npz").exists()  # the map never met one process
+    # every tile holds exactly the voxels of its cube, and tiles do not overlap
+    seen = 0
+    for entry, vm in zip(index["tiles"], iter_tiles(out / "tiles")):
+        ijk = np.floor(vm.decode().centers / vm.voxel_size_m).astype(int)
+        assert (np.floor_divide(ijk, 4) == entry["tile"]).all() and len(vm) == entry["voxels"]
+        seen += len(vm)
+    assert seen == index["voxels"]
+    # loaded as one map it is the one-process map, and the streamed PLY holds every voxel
+    _same_map(VoxelMap.load(reference[0] / "map.npz"), VoxelMap.load(out / "tiles"))
+    import open3d as o3d
+
+    cloud = o3d.io.read_point_cloud(str(out / "map.ply"))
+    assert len(cloud.points) == index["voxels"]
+    ref = VoxelMap.load(reference[0] / "map.npz").decode().centers
+    np.testing.assert_allclose(
+        np.sort(np.asarray(cloud.points), axis=0), np.sort(ref, axis=0), atol=1e-5
+    )
+    assert m["frames"] == 8 and "map_metrics" not in m
+
+
+def test_split_by_tile_round_trip_with_negative_coordinates():
+    from evmap.mapping.tiles import split_by_tile
+
+    rng = np.random.default_rng(0)
+    vm = VoxelMap(0.1, 3, track_colors=True, track_alpha=True)
+    pts = rng.uniform(-2, 2, (500, 3))
+    bpa = rng.dirichlet(np.ones(4), 500).astype(np.float32)
+    vm.integrate(pts, bpa, rng.uniform(0, 1, 500), rng.integers(0, 255, (500, 3), dtype=np.uint8))
+    pieces = split_by_tile(vm.to_arrays(), 5)
+    assert len(pieces) > 8  # the cube [-2, 2)³ at 0.5 m tiles spans 8 tiles per axis
+    again = None
+    for tile, arrays in pieces.items():
+        part = VoxelMap.from_arrays(arrays)
+        ijk = np.floor(part.decode().centers / 0.1).astype(int)
+        assert (np.floor_divide(ijk, 5) == tile).all()
+        again = part if again is None else (again.merge(part) or again)
+    again.n_integrations = vm.n_integrations
+    _same_map(vm, again)
+    np.testing.assert_array_equal(vm.to_arrays()["color"], again.to_arrays()["color"])
