@@ -387,7 +387,7 @@ def linearity(frames, k: int, out_png: Path | None) -> dict:
             }
         )
     if out_png is not None:
-        from .plots import _plt
+        from .experiments.plots import _plt
 
         plt = _plt()
         fig, ax = plt.subplots(figsize=(5, 4))
@@ -434,7 +434,7 @@ def map_growth(frames, bpas, passes: int, out_png: Path | None = None) -> dict:
             times.append(time.perf_counter() - t)
         rows.append({"voxels": len(vm), "ms_per_frame": 1e3 * statistics.median(times)})
     if out_png is not None:
-        from .plots import _plt
+        from .experiments.plots import _plt
 
         plt = _plt()
         fig, ax = plt.subplots(figsize=(5, 4))

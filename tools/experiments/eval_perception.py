@@ -38,7 +38,7 @@ def run(
     from evmap.perception.checkpoint import load_checkpoint, save_checkpoint
     from evmap.perception.train import TrainConfig, evaluate_frames, train
 
-    from .config import DEFAULT_CHECKPOINT
+    from ..config import DEFAULT_CHECKPOINT
     from .plots import bar_table
 
     out = Path(out_dir)

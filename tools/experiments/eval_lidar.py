@@ -23,8 +23,8 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     from evmap.mapping import metrics
     from evmap.perception.observation import Perceiver
 
-    from .perception_loader import SegmenterOptions, load_perception
-    from .pipeline import _finite, _mapped, label_lookup
+    from ..perception_loader import SegmenterOptions, load_perception
+    from ..pipeline import _finite, _mapped, label_lookup
 
     seq = open_sequence(sequence)
     loaded = load_perception(

@@ -136,9 +136,9 @@ def run(
     from evmap.perception.observation import Perceiver
     from evmap.perception.temporal import AlphaEMA
 
-    from .config import MappingConfig
-    from .perception_loader import SegmenterOptions, load_perception
-    from .pipeline import _finite
+    from ..config import MappingConfig
+    from ..perception_loader import SegmenterOptions, load_perception
+    from ..pipeline import _finite
 
     depth_range = MappingConfig()  # map-build's depth limits
     out = Path(out_dir)

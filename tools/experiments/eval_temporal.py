@@ -90,7 +90,7 @@ def perceiver_for(checkpoint: str | None, num_classes: int):
     from evmap.perception.checkpoint import load_checkpoint
     from evmap.perception.observation import Perceiver
 
-    from .config import DEFAULT_CHECKPOINT
+    from ..config import DEFAULT_CHECKPOINT
 
     ck = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT, num_classes)
     if ck.alpha_net is None:
@@ -107,7 +107,7 @@ def _filter(variant: str, gru_checkpoint: str | None, ema_decay: float):
         return AlphaEMA(ema_decay)
     from evmap.perception.temporal_gru import AlphaGRUFilter, load_alpha_gru
 
-    from .config import DEFAULT_ALPHA_GRU
+    from ..config import DEFAULT_ALPHA_GRU
 
     return AlphaGRUFilter(load_alpha_gru(gru_checkpoint or DEFAULT_ALPHA_GRU))
 

@@ -55,7 +55,7 @@ def run(
     from evmap.perception.segmenter import make_input
     from evmap.perception.train import TrainConfig, train
 
-    from .config import DEFAULT_CHECKPOINT
+    from ..config import DEFAULT_CHECKPOINT
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

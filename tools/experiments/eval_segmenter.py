@@ -90,7 +90,7 @@ def run(
     from evmap.perception.checkpoint import load_checkpoint
     from evmap.perception.segmenter import make_input
 
-    from .config import DEFAULT_CHECKPOINT
+    from ..config import DEFAULT_CHECKPOINT
 
     if segmenter == "espnet":
         from evmap.perception.espnet import load_espnet_segmenter

@@ -35,8 +35,8 @@ def run(
     seed: int = 0,
 ) -> dict:
     """Build every variant's map; write ``results.json``, ``table.md`` and ``mapping.png``."""
-    from .config import load_config
-    from .pipeline import MapBuildPipeline, _finite
+    from ..config import load_config
+    from ..pipeline import MapBuildPipeline, _finite
     from .plots import bar_table
 
     out = Path(out_dir)

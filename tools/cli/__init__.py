@@ -1,0 +1,14 @@
+"""Command-line entry points (typer), one module per command group: ``map-build``
+(:mod:`.build`), ``map-train`` (:mod:`.train`), ``map-eval`` (:mod:`.evaluate`), ``map-bench``
+(:mod:`.bench`); what they share (one-line errors with exit code 2, ``--version``, progress) is
+in :mod:`.common`. ``map-export``, ``map-info`` and ``map-merge`` live in ``evmap.tools.*_cli``.
+"""
+
+from .bench import bench_app, bench_main
+from .build import build_app, main
+from .common import DEMO_CORRUPTIONS, DEMO_SEQUENCE, VersionOption, _fail, guarded
+from .evaluate import eval_app, eval_main
+from .train import train_app, train_main
+
+__all__ = ["DEMO_CORRUPTIONS", "DEMO_SEQUENCE", "VersionOption", "_fail", "bench_app", "bench_main",
+           "build_app", "eval_app", "eval_main", "guarded", "main", "train_app", "train_main"]  # fmt: skip

@@ -1,0 +1,98 @@
+"""``map-bench``: throughput against baselines measured in the same run; ``--workers`` for the distributed build."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import (
+    VersionOption,
+    _fail,
+    guarded,
+)
+
+# map-bench ---------------------------------------------------------------------------------------
+
+bench_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
+
+
+@bench_app.command()
+def bench(
+    quick: Annotated[bool, typer.Option("--quick", help="Fewer frames and repetitions.")] = False,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the results as JSON.")
+    ] = None,
+    png_dir: Annotated[
+        Path | None, typer.Option("--png-dir", help="Write the linearity plot here.")
+    ] = None,
+    models: Annotated[
+        Path | None,
+        typer.Option(
+            help="Pretrained models folder (ESPNet, ESPNetv2); default ../shared/models if present."
+        ),
+    ] = None,
+    networks: Annotated[
+        bool, typer.Option(help="Benchmark the real networks, torch vs onnxruntime.")
+    ] = True,
+    workers: Annotated[
+        str | None,
+        typer.Option(
+            help="Only the distributed build: e.g. 1,2 worker counts against one process, same run.",
+            rich_help_panel="Distributed",
+        ),
+    ] = None,
+    sequence: Annotated[
+        str | None,
+        typer.Option(
+            help="--workers: sequence (default: the 7-Scenes kitchen).",
+            rich_help_panel="Distributed",
+        ),
+    ] = None,
+    max_frames: Annotated[
+        int | None, typer.Option(help="--workers: frames to map.", rich_help_panel="Distributed")
+    ] = None,
+    segmenter: Annotated[
+        str, typer.Option(help="--workers: evmap | espnet | onnx.", rich_help_panel="Distributed")
+    ] = "evmap",
+    checkpoint: Annotated[
+        str | None,
+        typer.Option(help="--workers: the segmenter's weights.", rich_help_panel="Distributed"),
+    ] = None,
+    show_version: VersionOption = False,
+) -> None:
+    """Measure fusion, perception and end-to-end throughput against baselines run alongside."""
+    from ..bench import run, summary
+
+    if workers is not None:
+        from ..bench import bench_workers, workers_summary
+
+        try:
+            counts = [int(w) for w in workers.split(",") if w.strip()]
+        except ValueError:
+            _fail(
+                "map-bench",
+                f"--workers {workers!r}: expected comma-separated worker counts such as 1,2",
+            )
+        if not counts or min(counts) < 1:
+            _fail("map-bench", "--workers: counts must be >= 1")
+        res = guarded(
+            "map-bench", lambda: bench_workers(counts, sequence, max_frames, segmenter, checkpoint)
+        )
+        if json_out:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(json.dumps(res, indent=2))
+        typer.echo(workers_summary(res))
+        return
+
+    if models is None and Path("../shared/models").is_dir():
+        models = Path("../shared/models")
+    res = guarded("map-bench", lambda: run(quick, json_out, png_dir, models, networks))
+    typer.echo(summary(res))
+
+
+def bench_main() -> None:
+    """Console entry point of ``map-bench``."""
+    bench_app()

@@ -1,0 +1,375 @@
+"""``map-train``: the segmenter, the α-Nets (with or without labels), temperatures, operating points, temporal α."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import (
+    DEMO_CORRUPTIONS,
+    VersionOption,
+    _fail,
+    guarded,
+)
+
+train_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
+
+
+# map-train ---------------------------------------------------------------------------------------
+
+
+def _synthetic_options(sequence: str, n_frames: int, width: int, height: int) -> dict:
+    """map-train's --n-frames/--width/--height, which apply to synthetic sequences only."""
+    if sequence.startswith("synthetic://street-lidar"):
+        return {"n_frames": n_frames}  # a scan's size is the LiDAR's (64 beams x azimuth steps)
+    if sequence.startswith("synthetic://"):
+        return {"n_frames": n_frames, "width": width, "height": height}
+    return {}
+
+
+@train_app.command()
+def train(
+    out: Annotated[Path, typer.Option("--out", help="Checkpoint file to write.")],
+    sequence: Annotated[str, typer.Option(help="Training sequence.")] = "synthetic://room",
+    n_frames: Annotated[int, typer.Option(help="Frames of a synthetic sequence.")] = 80,
+    width: Annotated[int, typer.Option(help="Image width of a synthetic sequence.")] = 160,
+    height: Annotated[int, typer.Option(help="Image height of a synthetic sequence.")] = 120,
+    mode: Annotated[
+        str,
+        typer.Option(
+            help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen "
+            "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config) | calibrate "
+            "(refit --init-checkpoint's temperature on --sequence; writes a copy) | alpha_calibrate "
+            "(fit --init-checkpoint alpha's operating point so that clean frames keep --clean-alpha; "
+            "on its own held-out frames, or on --sequence/--also with --frames)."
+        ),
+    ] = "joint",
+    alpha_variant: Annotated[
+        str | None,
+        typer.Option(
+            help="logistic | cnn | attn | context (default: cnn; with --target: context)."
+        ),
+    ] = None,
+    input_kind: Annotated[
+        str, typer.Option(help="rgb | rgbd | dual (RGB and depth branches) | range (LiDAR).")
+    ] = "rgb",
+    init_checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            help="Frozen segmenter for alpha_only; frozen segmenter + alpha-net for temporal_gru."
+        ),
+    ] = None,
+    epochs: Annotated[int, typer.Option()] = 40,
+    batch_size: Annotated[int, typer.Option()] = 8,
+    lr: Annotated[float, typer.Option()] = 3e-3,
+    corruptions: Annotated[
+        str, typer.Option(help="Comma-separated corruptions drawn per frame.")
+    ] = ",".join(DEMO_CORRUPTIONS),
+    corruption_probability: Annotated[float, typer.Option()] = 0.8,
+    severities: Annotated[str, typer.Option(help="Comma-separated severities 1..5.")] = "1,2,3,4,5",
+    seed: Annotated[int, typer.Option()] = 0,
+    gru_hidden: Annotated[int, typer.Option(help="temporal_gru: hidden channels.")] = 8,
+    gru_clip_len: Annotated[
+        int, typer.Option(help="temporal_gru/ema: frames per training clip.")
+    ] = 6,
+    gru_smooth_weight: Annotated[
+        float, typer.Option(help="temporal_gru/ema: weight of |alpha_t - warp(alpha_t-1)|.")
+    ] = 0.5,
+    gru_lr: Annotated[float, typer.Option(help="temporal_gru: Adam learning rate.")] = 1e-2,
+    target: Annotated[
+        str | None,
+        typer.Option(
+            help="alpha_only: consistency (no labels: label kept under corruption) | mask (no labels: "
+            "the corruption mask) | correctness (labels), or several comma-separated (one checkpoint "
+            "each, OUT-TARGET.pt, from the same samples); writes alpha checkpoints for a frozen "
+            "--segmenter. Without it alpha_only runs the joint loss on labelled frames.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = None,
+    segmenter: Annotated[
+        str, typer.Option(help="--target: evmap | espnet.", rich_help_panel="Alpha targets")
+    ] = "evmap",
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            help="--target: the segmenter's weights (evmap default: shipped).",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = None,
+    frames: Annotated[
+        str | None,
+        typer.Option(
+            help="--target: START:STOP frames of each sequence.", rich_help_panel="Alpha targets"
+        ),
+    ] = None,
+    extra_sequence: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--also",
+            help="--target: more sequences to train on (repeatable).",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = None,
+    evidence_input: Annotated[
+        bool,
+        typer.Option(
+            help="--target: the alpha-net also sees the segmenter's doubt.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = True,
+    confidence_weight: Annotated[
+        bool,
+        typer.Option(
+            help="--target consistency: weight pixels by the clean confidence.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = False,
+    samples_per_frame: Annotated[
+        int,
+        typer.Option(help="--target: corrupted draws per frame.", rich_help_panel="Alpha targets"),
+    ] = 2,
+    clean_alpha: Annotated[
+        float,
+        typer.Option(
+            help="alpha_calibrate: mean alpha wanted on clean frames.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = 0.95,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    show_version: VersionOption = False,
+) -> None:
+    """Train the evidential segmenter and/or the alpha-net; fits and stores a temperature.
+
+    Example (the shipped checkpoint is made by the two commands in README):
+
+      map-train --out seg.pt --mode segmenter --corruption-probability 0.3
+    """
+
+    if alpha_variant is None:
+        alpha_variant = "context" if target is not None else "cnn"
+    if target is not None:
+        if mode != "alpha_only":
+            _fail(
+                "map-train",
+                f"--target trains an alpha-net on a frozen segmenter: use --mode alpha_only, not {mode}",
+            )
+        _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
+                            checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
+                            corruption_probability, severities, samples_per_frame, epochs, batch_size,
+                            lr, seed, quiet)  # fmt: skip
+        return
+    if mode == "alpha_calibrate":
+        _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
+                         checkpoint, clean_alpha, samples_per_frame)  # fmt: skip
+        return
+    if mode == "calibrate":
+        _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
+                   corruption_probability, severities, seed)  # fmt: skip
+        return
+    if mode == "temporal_ema":
+        _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
+                 corruption_probability, severities, seed, gru_clip_len, gru_smooth_weight)  # fmt: skip
+        return
+    if mode == "temporal_gru":
+        gru = {
+            "hidden": gru_hidden,
+            "clip_len": gru_clip_len,
+            "smooth_weight": gru_smooth_weight,
+            "lr": gru_lr,
+        }
+        _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
+                   corruption_probability, severities, seed, quiet, gru)  # fmt: skip
+        return
+
+    def run():
+        from evmap.perception.train import TrainConfig
+        from evmap.perception.train import train as run_train
+
+        opts = _synthetic_options(sequence, n_frames, width, height)
+        cfg = TrainConfig(sequence=sequence, sequence_options=opts, mode=mode, alpha_variant=None if mode == "segmenter" else alpha_variant,
+                          input_kind=input_kind, init_checkpoint=str(init_checkpoint) if init_checkpoint else None,
+                          epochs=epochs, batch_size=batch_size, lr=lr,
+                          corruptions=[c for c in corruptions.split(",") if c],
+                          corruption_probability=corruption_probability, seed=seed,
+                          severities=[int(s) for s in severities.split(",")])  # fmt: skip
+
+        def progress(epoch, total, record):
+            if not quiet:
+                vals = " ".join(f"{k}={v:.3f}" for k, v in record.items() if k != "epoch")
+                typer.echo(f"epoch {epoch}/{total} {vals}", err=True)
+
+        return run_train(cfg, out, progress)
+
+    res = guarded("map-train", run)
+    typer.echo(f"map-train: wrote {res.checkpoint} in {res.seconds:.0f} s; temperature {res.temperature:.4f}; "
+               + ", ".join(f"val {k} {v:.4f}" for k, v in res.val.items()))  # fmt: skip
+
+
+def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, variant, evidence_input,
+                        confidence_weight, corruptions, probability, severities, samples_per_frame,
+                        epochs, batch_size, lr, seed, quiet) -> None:  # fmt: skip
+    """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
+
+    def run():
+        import dataclasses
+
+        from evmap.perception.trust_train import AlphaTrainConfig, train_alpha
+
+        from ..perception_loader import load_segmenter
+
+        seg, names, _, _, path, _ = load_segmenter(segmenter, checkpoint)
+        cfg = AlphaTrainConfig(sequences=list(sequences), frames=frames, target=target, alpha_variant=variant,
+                               evidence_input=evidence_input, confidence_weight=confidence_weight,
+                               corruptions=[c for c in corruptions.split(",") if c],
+                               severities=[int(v) for v in severities.split(",")],
+                               corruption_probability=probability, samples_per_frame=samples_per_frame,
+                               epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)  # fmt: skip
+
+        def progress(what, i, n, record):
+            if quiet:
+                return
+            if what == "epoch":
+                typer.echo(f"epoch {i}/{n} loss={record['loss']:.4f}", err=True)
+            elif i == n or i % 20 == 0:
+                typer.echo(f"{what} {i}/{n}", err=True)
+
+        targets = [t for t in target.split(",") if t]
+        results, samples = [], None
+        for t in targets:
+            path_t = out if len(targets) == 1 else out.with_name(f"{out.stem}-{t}{out.suffix}")
+            cfg_t = dataclasses.replace(cfg, target=t)
+            res = train_alpha(
+                cfg_t, seg, path_t, f"{segmenter}:{Path(path).name}", progress, samples=samples
+            )
+            samples = res.pop("samples")  # made once, shared by the next target
+            results.append(res)
+        return results
+
+    for res in guarded("map-train", run):
+        val = res["figures"]["val"] or res["figures"]["train"]
+        figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
+        typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
+                   f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
+
+
+def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,
+                     samples_per_frame) -> None:  # fmt: skip
+    """``map-train --mode alpha_calibrate``: an α checkpoint's operating point (clean frames keep
+    ``clean_alpha``, corrupted pixels get as little as the re-map allows)."""
+    if init_checkpoint is None:
+        _fail(
+            "map-train",
+            "--mode alpha_calibrate needs --init-checkpoint (the alpha checkpoint to calibrate)",
+        )
+
+    def run():
+        from evmap.perception.trust_train import (
+            AlphaTrainConfig,
+            calibrate_alpha_checkpoint,
+            split_frames,
+        )
+
+        from ..perception_loader import load_segmenter
+
+        seg, _, _, _, path, _ = load_segmenter(segmenter, checkpoint)
+        # the user's frames (all of them: nothing is trained here), else the checkpoint's held-out ones
+        chosen = (split_frames(AlphaTrainConfig(sequences=list(sequences), frames=frames, val_fraction=0.0))[0]
+                  if frames else None)  # fmt: skip
+        return calibrate_alpha_checkpoint(init_checkpoint, out, seg, f"{segmenter}:{Path(path).name}",
+                                          chosen, clean_alpha, samples_per_frame)  # fmt: skip
+
+    r = guarded("map-train", run)
+    typer.echo(f"map-train: alpha operating point scale {r['scale']:.3f} shift {r['shift']:.3f} on {r['frames']} frames; "
+               f"mean alpha on clean frames {r['before']['mean_alpha_clean']:.3f} -> {r['mean_alpha_clean']:.3f}, "
+               f"on corrupted pixels {r['before']['mean_alpha_corrupted']:.3f} -> {r['mean_alpha_corrupted']:.3f}; wrote {out}")  # fmt: skip
+
+
+def _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,
+               severities, seed) -> None:  # fmt: skip
+    """``map-train --mode calibrate``: the temperature (logit scaling) refitted on labelled frames."""
+    if init_checkpoint is None:
+        _fail("map-train", "--mode calibrate needs --init-checkpoint (the checkpoint to calibrate)")
+
+    def run():
+        from evmap.perception.train import recalibrate
+
+        return recalibrate(init_checkpoint, out, sequence, _synthetic_options(sequence, n_frames, width, height),
+                           [c for c in corruptions.split(",") if c], probability,
+                           [int(v) for v in severities.split(",")], seed)  # fmt: skip
+
+    r = guarded("map-train", run)
+    typer.echo(f"map-train: temperature {r['temperature']:.4f} on {r['frames']} frames (ECE {r['ece_before']:.4f} "
+               f"-> {r['ece_after']:.4f}); wrote {out}")  # fmt: skip
+
+
+def _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,
+             severities, seed, clip_len, smooth_weight) -> None:  # fmt: skip
+    """``map-train --mode temporal_ema``: pick the EMA decay on training clips (the GRU's
+    objective) and write a map-build config that uses it."""
+
+    def run():
+        import yaml
+        from evmap.mapping.io import atomic_write
+        from evmap.perception.temporal_gru import fit_ema_decay, training_clips
+
+        from ..config import DEFAULT_CHECKPOINT
+
+        opts = _synthetic_options(sequence, n_frames, width, height)
+        clips = training_clips(init_checkpoint or DEFAULT_CHECKPOINT, sequence, opts,
+                               tuple(c for c in corruptions.split(",") if c), probability,
+                               tuple(int(s) for s in severities.split(",")), seed, clip_len)  # fmt: skip
+        decay, losses = fit_ema_decay(clips, smooth_weight)
+        text = yaml.safe_dump(
+            {"perception": {"alpha_temporal": "ema", "alpha_ema_decay": float(decay)}}
+        )
+        with atomic_write(out, "w") as fh:
+            fh.write("# map-train --mode temporal_ema: the decay with the lowest clip loss\n")
+            fh.write(
+                "# loss by decay: " + ", ".join(f"{k}: {v:.4f}" for k, v in losses.items()) + "\n"
+            )
+            fh.write(text)
+        return decay, losses
+
+    decay, losses = guarded("map-train", run)
+    typer.echo(
+        f"map-train: EMA decay {decay} (clip loss {losses[decay]:.4f}; no fusion {losses[0.0]:.4f}); "
+        f"wrote {out} (use: map-build … --config {out})"
+    )
+
+
+def _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
+               probability, severities, seed, quiet, gru: dict) -> None:  # fmt: skip
+    """``map-train --mode temporal_gru``: fit the GRU α fusion layer and write it to ``out``."""
+
+    def run():
+        import time
+
+        from evmap.perception.temporal_gru import fit_on_sequence, save_alpha_gru
+
+        from ..config import DEFAULT_CHECKPOINT
+
+        opts = _synthetic_options(sequence, n_frames, width, height)
+
+        def progress(epoch, total, loss):
+            if not quiet:
+                typer.echo(f"epoch {epoch}/{total} loss={loss:.4f}", err=True)
+
+        t = time.perf_counter()
+        net, meta = fit_on_sequence(init_checkpoint or DEFAULT_CHECKPOINT, sequence, opts,
+                                    tuple(c for c in corruptions.split(",") if c), probability,
+                                    tuple(int(s) for s in severities.split(",")), seed, epochs=epochs,
+                                    progress=progress, **gru)  # fmt: skip
+        save_alpha_gru(out, net, meta)
+        return time.perf_counter() - t, meta
+
+    seconds, meta = guarded("map-train", run)
+    typer.echo(
+        f"map-train: wrote the alpha GRU layer {out} in {seconds:.0f} s ({meta['frames']} frames)"
+    )
+
+
+def train_main() -> None:
+    """Console entry point of ``map-train``."""
+    train_app()
