@@ -18,6 +18,7 @@ intensity / reflectivity field of any numeric type, any point layout.
 from __future__ import annotations
 
 import io
+import struct
 from bisect import bisect_left
 from collections import defaultdict
 from dataclasses import dataclass
@@ -204,6 +205,7 @@ class RosbagSequence(BaseSequence):
             raise DatasetError(
                 f"{self.path}: not a readable bag ({' '.join(str(exc).split())[:200]})"
             ) from None
+        _memory_map_sqlite(self.reader)
         self.topics = {t: (info.msgtype, info.msgcount) for t, info in self.reader.topics.items()}
         self._conns = {c.topic: c for c in self.reader.connections}
         self._stream, self._stream_at = None, None
@@ -234,8 +236,13 @@ class RosbagSequence(BaseSequence):
             )
         return candidates[0] if candidates else None
 
-    def _decode(self, conn, t: int, raw):
-        """One message, or ``DatasetError`` naming the topic and time when it is corrupt."""
+    def _decode(self, conn, t: int, raw, pixels_only: bool = False):
+        """One message, or ``DatasetError`` naming the topic and time when it is corrupt.
+        ``pixels_only``: an ``Image`` may come back as a :class:`CdrImage` (no header)."""
+        if pixels_only and conn.msgtype == IMAGE and self.reader.is2:
+            fast = image_from_cdr(raw)
+            if fast is not None:
+                return fast
         try:
             return self.reader.deserialize(raw, conn.msgtype)
         except Exception as exc:  # rosbags raises its own types for truncated / bad records
@@ -395,7 +402,7 @@ class RosbagSequence(BaseSequence):
             if (topic, t) not in raws:
                 raise DatasetError(f"{self.path}: {topic}: no message at {t} ns")
             conn, raw = raws[(topic, t)]
-            out.append(self._decode(conn, t, raw))
+            out.append(self._decode(conn, t, raw, pixels_only=True))
         return out
 
     def _from_stream(self, wanted) -> dict | None:
@@ -462,6 +469,20 @@ class RosbagSequence(BaseSequence):
         self.reader.close()
 
 
+def _memory_map_sqlite(reader, size: int = 1 << 30) -> None:
+    """Let sqlite read a ROS 2 ``.db3`` through a memory map (``PRAGMA mmap_size``): image blobs
+    span hundreds of pages, and reading them by ``read()`` calls costs ≈ 15 % of a frame's read.
+    Reaches into rosbags' reader objects; where they differ (another rosbags) it does nothing."""
+    for sub in getattr(reader, "readers", []):
+        for storage in getattr(getattr(sub, "storage", None), "storages", []):
+            conn = getattr(storage, "dbconn", None)
+            if conn is not None:
+                try:
+                    list(conn.execute(f"PRAGMA mmap_size={int(size)}"))
+                except Exception:  # a read-only or exotic build of sqlite: keep the default
+                    pass
+
+
 def list_topics(path: str | Path) -> list[tuple[str, str, int]]:
     """``(topic, message type, count)`` of a bag."""
     from rosbags.highlevel import AnyReader
@@ -482,6 +503,52 @@ def _looks_like_depth(msg) -> bool:
     if msg.__msgtype__ == COMPRESSED:
         return "compresseddepth" in msg.format.lower().replace(" ", "")
     return msg.encoding in DEPTH_ENCODINGS
+
+
+@dataclass(frozen=True)
+class CdrImage:
+    """The fields of a ``sensor_msgs/msg/Image`` that decoding reads (``data`` is a view of the
+    message bytes, not a copy)."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: np.ndarray
+    __msgtype__ = IMAGE  # a class attribute, as on rosbags' message classes
+
+
+def image_from_cdr(raw: bytes) -> CdrImage | None:
+    """A ROS 2 ``Image`` read straight from its little-endian CDR bytes (the bag-reading hot path:
+    rosbags' generic deserializer costs as much as the copy of the pixels); None when the
+    message is not plain little-endian CDR or does not parse, so the caller falls back to rosbags."""
+    buf = memoryview(raw)
+    if len(buf) < 4 or bytes(buf[:2]) != b"\x00\x01":  # CDR_LE encapsulation
+        return None
+
+    def align(pos: int, n: int) -> int:  # alignment counts from the end of the 4-byte header
+        return 4 + ((pos - 4 + n - 1) // n) * n
+
+    try:
+        pos = 4 + 8  # header.stamp: int32 sec, uint32 nanosec
+        (n,) = struct.unpack_from("<I", buf, pos)
+        pos = align(pos + 4 + n, 4)  # header.frame_id (length includes the NUL)
+        height, width = struct.unpack_from("<II", buf, pos)
+        (n,) = struct.unpack_from("<I", buf, pos + 8)
+        encoding = bytes(buf[pos + 12 : pos + 12 + n]).rstrip(b"\x00").decode("ascii")
+        pos = pos + 12 + n
+        is_bigendian = buf[pos]
+        pos = align(pos + 1, 4)
+        step, n = struct.unpack_from("<II", buf, pos)
+        pos += 8
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
+    if pos + n > len(buf):
+        return None
+    return CdrImage(
+        height, width, encoding, is_bigendian, step, np.frombuffer(raw, np.uint8, n, pos)
+    )
 
 
 def _raw_image(msg, where: str) -> np.ndarray:

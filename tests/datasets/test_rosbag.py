@@ -175,3 +175,30 @@ def test_bad_bags_fail_in_one_line(kitchen, tmp_path):
         DatasetError, match="/cam/info: distortion model 'plumb_bob' with non-zero coefficients"
     ):
         open_sequence(str(tmp_path / "distorted.bag"))
+
+
+@pytest.mark.parametrize(
+    "frame_id", ["", "c", "cam", "camera_optical", "camera_color_optical_frame"]
+)
+@pytest.mark.parametrize("encoding, dtype, channels", [("rgb8", np.uint8, 3), ("mono8", np.uint8, 1),
+                                                       ("16UC1", np.uint16, 1), ("32FC1", np.float32, 1)])  # fmt: skip
+def test_fast_cdr_image_equals_rosbags(frame_id, encoding, dtype, channels):
+    from evmap.datasets.bagwrite import typestore
+    from evmap.datasets.rosbag import decode_color, decode_depth, image_from_cdr
+
+    ts = typestore("sqlite3")
+    rng = np.random.default_rng(len(frame_id))
+    arr = rng.integers(1, 200, (5, 7, channels)).astype(dtype)  # odd sizes: padded strings and rows
+    w = BagWriter.__new__(BagWriter)
+    w.storage, w.ts = "sqlite3", ts
+    for pad in (0, 3):
+        msg = w.image(1_700_000_123_456_789, frame_id, arr, encoding, step_pad=pad)
+        raw = ts.serialize_cdr(msg, "sensor_msgs/msg/Image")
+        fast, ref = image_from_cdr(raw), ts.deserialize_cdr(raw, "sensor_msgs/msg/Image")
+        assert (fast.height, fast.width, fast.encoding, fast.is_bigendian, fast.step) == (
+            ref.height, ref.width, ref.encoding, ref.is_bigendian, ref.step)  # fmt: skip
+        np.testing.assert_array_equal(fast.data, ref.data)
+        decode = decode_color if encoding in ("rgb8", "mono8") else decode_depth
+        np.testing.assert_array_equal(decode(fast, "t"), decode(ref, "t"))
+    # not little-endian CDR, or cut short: left to rosbags
+    assert image_from_cdr(b"\x00\x00" + raw[2:]) is None and image_from_cdr(raw[:30]) is None
