@@ -405,127 +405,184 @@ def build_distributed(
     progress: Callable[..., None] | None = None,
 ) -> dict:
     """Build one map of ``sequences`` with ``opts.workers`` Ray actors; writes what ``map-build``
-    writes (``map.npz``, ``map.ply``, ``metrics.json``, ``config.yaml``) and returns the metrics.
+    writes (``map.npz`` or the tiled ``tiles/``, ``map.ply``, ``metrics.json``, ``config.yaml``)
+    and returns the metrics.
 
     ``progress(done, total, frames_per_s, map_mb, detail)`` receives the frames fused so far and a
     line per worker. Raises :class:`PipelineError` (one line) when a chunk fails; the chunks
     finished before it are merged and exported first.
     """
-    import ray
+    return DistributedBuild(cfg, sequences, opts, progress).run()
 
-    if opts.workers < 1:
-        raise PipelineError(f"--workers must be >= 1, got {opts.workers}")
-    if cfg.mapping.fusion == "recursive":
-        raise PipelineError(
-            "fusion recursive depends on the order of the frames: it cannot be split over workers"
-        )
-    if cfg.mapping.max_voxels:
-        raise PipelineError(
-            "--max-voxels bounds a one-process map; a distributed build does not take it"
-        )
-    out = Path(cfg.output.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
 
-    # the driver opens every sequence (frame lists, KISS-ICP poses once) with one copy of the model
-    cache: dict = {}
-    shells, worker_cfgs = [], []
-    for s, seq in enumerate(sequences):
-        c = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, sequence=seq))
-        if s:
-            c = dataclasses.replace(c, rerun=dataclasses.replace(c.rerun, rrd=None, spawn=False))
-        pipe = MapBuildPipeline(c, perception_cache=cache,
-                                poses_name="poses.txt" if len(sequences) == 1 else f"poses-{s}.txt")  # fmt: skip
-        pipe._open()
-        shells.append(pipe)
-        data = dataclasses.replace(
-            c.data, poses=str(pipe.poses_file) if pipe.poses_file else c.data.poses
-        )
-        worker_cfgs.append(
-            dataclasses.replace(
-                c, data=data, rerun=dataclasses.replace(c.rerun, rrd=None, spawn=False)
+class DistributedBuild:
+    """One distributed run; ``run()`` reads as its table of contents."""
+
+    def __init__(self, cfg: BuildConfig, sequences: list[str], opts: DistributedOptions,
+                 progress: Callable[..., None] | None = None) -> None:  # fmt: skip
+        self.cfg, self.sequences, self.opts, self.progress = cfg, list(sequences), opts, progress
+        self.out = Path(cfg.output.out_dir)
+        self.done: dict[
+            int, object
+        ] = {}  # chunk id -> result (a Ray ref, or arrays read from disk)
+        self.reused = 0
+        self.error: str | None = None
+        self.interrupted = False
+        self.workers: list = []
+        self.shards: list = []
+        self.shard_names: list[str] = []
+        self.tile_voxels = 0
+        self.reports: dict = {}
+        self.worker_start_s = 0.0
+
+    def run(self) -> dict:
+        self._check()
+        t0 = time.perf_counter()
+        self._open()
+        self._plan()
+        self._reuse_finished_chunks()
+        self._start_actors()
+        try:
+            self._fuse_chunks(t0)
+        except KeyboardInterrupt:
+            self.interrupted = True
+        finally:
+            self._stop_actors()
+        extra = self._collect()
+        return self._write(time.perf_counter() - t0, extra)
+
+    # Steps ----------------------------------------------------------------------------------------
+
+    def _check(self) -> None:
+        o, m = self.opts, self.cfg.mapping
+        if o.workers < 1:
+            raise PipelineError(f"--workers must be >= 1, got {o.workers}")
+        if m.fusion == "recursive":
+            raise PipelineError(
+                "fusion recursive depends on the order of the frames: it cannot be split over workers"
             )
-        )
-    main = shells[0]
-    main._write_config()
-    lengths = [len(p.indices) for p in shells]
-    total = sum(lengths)
-    if total == 0:
-        raise PipelineError(f"{', '.join(sequences)}: no frames to map")
-    size = opts.chunk_frames or max(1, math.ceil(total / (4 * opts.workers)))
-    warmup = opts.warmup_frames if cfg.perception.alpha_temporal != "none" else 0
-    chunks = plan_chunks(lengths, size, warmup)
-    prints = [fingerprint(cfg, sequences, ch) for ch in chunks]
-
-    chunk_dir = out / "chunks"
-    chunk_dir.mkdir(exist_ok=True)
-    done_results: dict[int, object] = {}
-    reused = 0
-    for ch, fp in zip(chunks, prints):
-        path = chunk_dir / f"chunk-{ch.id:05d}.npz"
-        if opts.resume:
-            arrays = _load_chunk(path, fp) if path.is_file() else None
-            if arrays is not None:
-                done_results[ch.id] = arrays
-                reused += 1
-                continue
-        path.unlink(missing_ok=True)
-    for stale in chunk_dir.glob("chunk-*.npz"):  # chunks of an earlier, longer plan
-        if int(stale.stem.split("-")[1]) >= len(chunks):
-            stale.unlink()
-
-    _init_ray(opts)
-    threads = opts.threads_per_worker or max(1, (os.cpu_count() or 1) // opts.workers)
-    env = {k: os.environ[k] for k in (KILL_ONCE_ENV, "EVMAP_CACHE_DIR") if k in os.environ}
-    board_name = f"evmap-progress-{os.getpid()}-{time.time_ns()}"
-    board = ray.remote(num_cpus=0)(ProgressBoard).options(name=board_name).remote()
-    actor = ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)(ChunkWorker)
-    todo = [ch for ch in chunks if ch.id not in done_results]
-    n_workers = min(opts.workers, max(len(todo), 1))
-    shard_names, shards, tile_voxels = [], [], 0
-    tiles_dir = out / "tiles"
-    if opts.shards:
-        if opts.shards < 1 or opts.max_voxels_per_shard < 1 or not opts.tile_size_m > 0:
+        if m.max_voxels:
+            raise PipelineError(
+                "--max-voxels bounds a one-process map; a distributed build does not take it"
+            )
+        if o.shards and (o.shards < 1 or o.max_voxels_per_shard < 1 or not o.tile_size_m > 0):
             raise PipelineError("--shards, --max-voxels-per-shard and --tile-size must be positive")
-        tile_voxels = max(1, round(opts.tile_size_m / cfg.mapping.voxel_size_m))
-        if tiles_dir.is_dir():
-            shutil.rmtree(tiles_dir)  # tiles are rebuilt from the chunks (finished ones are reused)
-        shard_actor = ray.remote(num_cpus=0, scheduling_strategy="SPREAD")(ShardActor)
-        for i in range(opts.shards):
-            shard_names.append(f"evmap-shard-{os.getpid()}-{time.time_ns()}-{i}")
-            shards.append(
-                shard_actor.options(name=shard_names[-1]).remote(
-                    i, str(tiles_dir), opts.max_voxels_per_shard
-                )
-            )
-        for cid, arrays in list(
-            done_results.items()
-        ):  # chunks reused from disk go to their shards too
-            route(arrays, cid, shards, tile_voxels)
-            done_results[cid] = _without_map(arrays)
-    workers = [
-        actor.options(runtime_env={"env_vars": env} if env else None).remote(
-            w, worker_cfgs, opts.skip_bad_frames, threads, board_name, str(chunk_dir), shard_names, tile_voxels)
-        for w in range(n_workers)
-    ] if todo else []  # fmt: skip
 
-    t_start = time.perf_counter()
-    ray.get([wk.pid.remote() for wk in workers])  # constructors done: imports, networks, pipelines
-    worker_start_s = time.perf_counter() - t_start
-    error: str | None = None
-    interrupted = False
-    frames_done = sum(ch.frames for ch in chunks if ch.id in done_results)
-    running: dict = {}  # ref -> (chunk, worker index)
-    queue = list(todo)
-    logging_on = main.cfg.rerun.rrd or main.cfg.rerun.spawn
-    preview = (
-        main.new_map() if logging_on and not shards else None
-    )  # a sharded map never meets one node
-    try:
-        for w in range(len(workers)):
-            if queue:
+    def _open(self) -> None:
+        """The driver opens every sequence (frame lists; KISS-ICP poses once, written for the
+        workers) with one copy of the networks; the first pipeline writes the outputs."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        cache: dict = {}
+        self.shells, self.worker_cfgs = [], []
+        quiet = dataclasses.replace(self.cfg.rerun, rrd=None, spawn=False)
+        for s, seq in enumerate(self.sequences):
+            c = dataclasses.replace(self.cfg, data=dataclasses.replace(self.cfg.data, sequence=seq))
+            if s:
+                c = dataclasses.replace(c, rerun=quiet)
+            name = "poses.txt" if len(self.sequences) == 1 else f"poses-{s}.txt"
+            pipe = MapBuildPipeline(c, perception_cache=cache, poses_name=name)
+            pipe._open()
+            self.shells.append(pipe)
+            poses = str(pipe.poses_file) if pipe.poses_file else c.data.poses
+            self.worker_cfgs.append(
+                dataclasses.replace(c, data=dataclasses.replace(c.data, poses=poses), rerun=quiet)
+            )
+        self.main = self.shells[0]
+        self.main._write_config()
+
+    def _plan(self) -> None:
+        lengths = [len(p.indices) for p in self.shells]
+        self.total = sum(lengths)
+        if self.total == 0:
+            raise PipelineError(f"{', '.join(self.sequences)}: no frames to map")
+        self.size = self.opts.chunk_frames or max(
+            1, math.ceil(self.total / (4 * self.opts.workers))
+        )
+        self.warmup = self.opts.warmup_frames if self.cfg.perception.alpha_temporal != "none" else 0
+        self.chunks = plan_chunks(lengths, self.size, self.warmup)
+        self.prints = [fingerprint(self.cfg, self.sequences, ch) for ch in self.chunks]
+        self.chunk_dir = self.out / "chunks"
+        self.chunk_dir.mkdir(exist_ok=True)
+
+    def _reuse_finished_chunks(self) -> None:
+        """``--resume``: chunk files made with the same settings are reused; others are removed."""
+        for ch, fp in zip(self.chunks, self.prints):
+            path = self.chunk_dir / f"chunk-{ch.id:05d}.npz"
+            arrays = _load_chunk(path, fp) if self.opts.resume and path.is_file() else None
+            if arrays is not None:
+                self.done[ch.id] = arrays
+                self.reused += 1
+            else:
+                path.unlink(missing_ok=True)
+        for stale in self.chunk_dir.glob("chunk-*.npz"):  # chunks of an earlier, longer plan
+            if int(stale.stem.split("-")[1]) >= len(self.chunks):
+                stale.unlink()
+
+    def _start_actors(self) -> None:
+        import ray
+
+        o = self.opts
+        _init_ray(o)
+        self.threads = o.threads_per_worker or max(1, (os.cpu_count() or 1) // o.workers)
+        self.board_name = f"evmap-progress-{os.getpid()}-{time.time_ns()}"
+        self.board = ray.remote(num_cpus=0)(ProgressBoard).options(name=self.board_name).remote()
+        if o.shards:
+            self._start_shards()
+        self.todo = [ch for ch in self.chunks if ch.id not in self.done]
+        env = {k: os.environ[k] for k in (KILL_ONCE_ENV, "EVMAP_CACHE_DIR") if k in os.environ}
+        actor = ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)(ChunkWorker)
+        n = min(o.workers, len(self.todo))
+        self.workers = [actor.options(runtime_env={"env_vars": env} if env else None).remote(
+            w, self.worker_cfgs, o.skip_bad_frames, self.threads, self.board_name, str(self.chunk_dir),
+            self.shard_names, self.tile_voxels) for w in range(n)]  # fmt: skip
+        t = time.perf_counter()
+        try:  # constructors done: imports, networks, pipelines
+            ray.get([wk.pid.remote() for wk in self.workers])
+        except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as exc:
+            self._stop_actors()
+            raise PipelineError(
+                f"a worker could not start ({' '.join(str(exc).split())[:300]})"
+            ) from None
+        self.worker_start_s = time.perf_counter() - t
+
+    def _start_shards(self) -> None:
+        import ray
+
+        o = self.opts
+        self.tile_voxels = max(1, round(o.tile_size_m / self.cfg.mapping.voxel_size_m))
+        self.tiles_dir = self.out / "tiles"
+        if self.tiles_dir.is_dir():
+            shutil.rmtree(
+                self.tiles_dir
+            )  # tiles are rebuilt from the chunks (finished ones reused)
+        shard_actor = ray.remote(num_cpus=0, scheduling_strategy="SPREAD")(ShardActor)
+        for i in range(o.shards):
+            self.shard_names.append(f"evmap-shard-{os.getpid()}-{time.time_ns()}-{i}")
+            self.shards.append(shard_actor.options(name=self.shard_names[-1]).remote(
+                i, str(self.tiles_dir), o.max_voxels_per_shard))  # fmt: skip
+        for cid, arrays in list(self.done.items()):  # reused chunks go to their shards too
+            route(arrays, cid, self.shards, self.tile_voxels)
+            self.done[cid] = _without_map(arrays)
+
+    def _fuse_chunks(self, t0: float) -> None:
+        """Keep every worker busy with the next chunk; on a failure, finish the running ones."""
+        import ray
+
+        frames_done = sum(ch.frames for ch in self.chunks if ch.id in self.done)
+        running: dict = {}  # ref -> (chunk, worker index)
+        queue = list(self.todo)
+        logging_on = self.main.cfg.rerun.rrd or self.main.cfg.rerun.spawn
+        preview = (
+            self.main.new_map() if logging_on and not self.shards else None
+        )  # sharded: never on one node
+
+        def submit(w: int) -> None:
+            if queue and self.error is None:
                 ch = queue.pop(0)
-                running[workers[w].run.remote(ch, prints[ch.id])] = (ch, w)
+                running[self.workers[w].run.remote(ch, self.prints[ch.id])] = (ch, w)
+
+        for w in range(len(self.workers)):
+            submit(w)
         while running:
             ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
             for ref in ready:
@@ -534,106 +591,120 @@ def build_distributed(
                     arrays = ray.get(ref)
                 except ray.exceptions.RayTaskError as exc:
                     cause = exc.cause if getattr(exc, "cause", None) is not None else exc
-                    error = error or " ".join(str(cause).split())[:500]
+                    self.error = self.error or " ".join(str(cause).split())[:500]
                     continue
                 except ray.exceptions.RayActorError as exc:
-                    error = (
-                        error
+                    self.error = (
+                        self.error
                         or f"chunk {ch.id}: worker {w} died and could not be restarted ({type(exc).__name__})"
                     )
                     continue
-                done_results[ch.id] = ref
+                self.done[ch.id] = ref
                 frames_done += ch.frames
                 if preview is not None:
                     from evmap.mapping.voxel_map import VoxelMap
 
                     preview.merge(VoxelMap.from_arrays(_part(arrays, "map/"), "sub-map"))
-                    main.logger.log_map(frames_done, preview)  # time axis: frames fused so far
-                if queue and error is None:
-                    nxt = queue.pop(0)
-                    running[workers[w].run.remote(nxt, prints[nxt.id])] = (nxt, w)
-            if progress is not None:
-                reports = ray.get(board.snapshot.remote())
-                live = sum(
-                    r["done"]
-                    for r in reports.values()
-                    if r["chunk"] in {c.id for c, _ in running.values()}
-                )
-                rate = (frames_done + live) / max(time.perf_counter() - t0, 1e-9)
-                detail = "; ".join(f"w{w} chunk {r['chunk']} {r['done']}/{r['frames']} {r['fps']:.1f} f/s "
-                                   f"{r['voxels']} vox" for w, r in sorted(reports.items()))  # fmt: skip
-                progress(frames_done + live, total, rate, 0.0, detail)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        reports = ray.get(board.snapshot.remote()) if workers else {}
-        for wk in workers:
+                    self.main.logger.log_map(frames_done, preview)  # time axis: frames fused so far
+                submit(w)
+            if self.progress is not None:
+                self._report(frames_done, {c.id for c, _ in running.values()}, t0)
+        self.frames_done = frames_done
+
+    def _report(self, frames_done: int, running: set[int], t0: float) -> None:
+        import ray
+
+        reports = ray.get(self.board.snapshot.remote())
+        live = sum(r["done"] for r in reports.values() if r["chunk"] in running)
+        rate = (frames_done + live) / max(time.perf_counter() - t0, 1e-9)
+        detail = "; ".join(f"w{w} chunk {r['chunk']} {r['done']}/{r['frames']} {r['fps']:.1f} f/s "
+                           f"{r['voxels']} vox" for w, r in sorted(reports.items()))  # fmt: skip
+        self.progress(frames_done + live, self.total, rate, 0.0, detail)
+
+    def _stop_actors(self) -> None:
+        import ray
+
+        if self.workers:
+            self.reports = ray.get(self.board.snapshot.remote())
+        for wk in self.workers:
             ray.kill(wk)
-        ray.kill(board)
+        self.workers = []
+        ray.kill(self.board)
 
-    finished = [done_results[ch.id] for ch in chunks if ch.id in done_results]
-    from evmap.mapping.voxel_map import VoxelMap
+    def _collect(self) -> dict:
+        """Merge the finished chunks (tree of Ray tasks, or the shards' tiles); the run's stats."""
+        import ray
+        from evmap.mapping.voxel_map import VoxelMap
 
-    sharded = {}
-    if shards:
-        stats = RunStats()
-        for r in ray.get([r for r in finished if isinstance(r, ray.ObjectRef)]) + [
-            r for r in finished if not isinstance(r, ray.ObjectRef)
-        ]:
-            stats = merge_stats(stats, _stats_from(str(r["stats"])))
-        sharded = _finish_shards(shards, tiles_dir, main, tile_voxels, stats.frames, opts)
-    else:
-        if finished:
-            refs = [r if isinstance(r, ray.ObjectRef) else ray.put(r) for r in finished]
-            merged = ray.get(tree_merge(refs))
+        main = self.main
+        self.finished = [self.done[ch.id] for ch in self.chunks if ch.id in self.done]
+        extra = {}
+        if self.shards:
+            stats = RunStats()
+            for r in self.finished:
+                r = ray.get(r) if isinstance(r, ray.ObjectRef) else r
+                stats = merge_stats(stats, _stats_from(str(r["stats"])))
+            extra = _finish_shards(
+                self.shards, self.tiles_dir, main, self.tile_voxels, stats.frames, self.opts
+            )
         else:
-            merged = result_arrays(main.new_map(), main.new_ground_truth(), RunStats(), [])
-        main.map = VoxelMap.from_arrays(_part(merged, "map/"), "merged map")
-        if main.gt is not None and _part(merged, "gt/"):
-            main.gt.counts = VoxelMap.from_arrays(_part(merged, "gt/"), "merged ground truth")
-        stats = _stats_from(str(merged["stats"]))
-    for pipe in shells:  # warnings of opening (KISS-ICP, intrinsics): the driver's pipelines
-        stats.warnings = list(dict.fromkeys([*pipe.stats.warnings, *stats.warnings]))
-    main.stats = stats
-    if not shards:
-        main.logger.log_map(frames_done, main.map, final=True)
-        main._export()
-    main.logger.close()
-    wall = time.perf_counter() - t0
-    busy = sum(stats.stage_ns.values()) / 1e9
-    main.extra_metrics = {
-        "sequence": sequences[0] if len(sequences) == 1 else ", ".join(sequences),
-        "sequences": list(sequences),
-        "frames_per_s": stats.frames / wall if wall else 0.0,
-        "worker_frames_per_s": stats.frames / busy if busy else 0.0,
-        "distributed": {
-            "workers": n_workers,
-            "chunks": len(chunks),
-            "chunk_frames": size,
-            "chunks_fused": len(finished) - reused,
-            "chunks_reused": reused,
-            "chunks_missing": len(chunks) - len(finished),
-            "warmup_frames": warmup,
-            "threads_per_worker": threads,
-            "worker_start_s": worker_start_s,
-            "worker_peak_rss_mb": {
-                str(w): r.get("peak_rss_mb") for w, r in sorted(reports.items())
-            },
-        },  # fmt: skip
-        **sharded,
-    }
-    metrics = main._write_metrics(wall, interrupted, error)
-    if interrupted:
-        from .pipeline import Interrupted
+            if self.finished:
+                refs = [r if isinstance(r, ray.ObjectRef) else ray.put(r) for r in self.finished]
+                merged = ray.get(tree_merge(refs))
+            else:
+                merged = result_arrays(main.new_map(), main.new_ground_truth(), RunStats(), [])
+            main.map = VoxelMap.from_arrays(_part(merged, "map/"), "merged map")
+            if main.gt is not None and _part(merged, "gt/"):
+                main.gt.counts = VoxelMap.from_arrays(_part(merged, "gt/"), "merged ground truth")
+            stats = _stats_from(str(merged["stats"]))
+        for (
+            pipe
+        ) in self.shells:  # warnings of opening (KISS-ICP, intrinsics): the driver's pipelines
+            stats.warnings = list(dict.fromkeys([*pipe.stats.warnings, *stats.warnings]))
+        main.stats = stats
+        return extra
 
-        raise Interrupted(
-            f"interrupted; map of the {len(finished)} finished chunks saved to {out} (--resume continues)"
-        )
-    if error is not None:
-        raise PipelineError(
-            f"{error} (map of the {len(finished)} chunks finished before it saved to {out}; --resume continues)"
-        )
-    return metrics
+    def _write(self, wall: float, extra: dict) -> dict:
+        main, st = self.main, self.main.stats
+        if not self.shards:
+            main.logger.log_map(getattr(self, "frames_done", 0), main.map, final=True)
+            main._export()
+        main.logger.close()
+        busy = sum(st.stage_ns.values()) / 1e9
+        rss = {str(w): r.get("peak_rss_mb") for w, r in sorted(self.reports.items())}
+        main.extra_metrics = {
+            "sequence": self.sequences[0]
+            if len(self.sequences) == 1
+            else ", ".join(self.sequences),
+            "sequences": self.sequences,
+            "frames_per_s": st.frames / wall if wall else 0.0,
+            "worker_frames_per_s": st.frames / busy if busy else 0.0,
+            "distributed": {
+                "workers": len(self.reports) or min(self.opts.workers, len(self.todo)),
+                "chunks": len(self.chunks),
+                "chunk_frames": self.size,
+                "chunks_fused": len(self.finished) - self.reused,
+                "chunks_reused": self.reused,
+                "chunks_missing": len(self.chunks) - len(self.finished),
+                "warmup_frames": self.warmup,
+                "threads_per_worker": self.threads,
+                "worker_start_s": self.worker_start_s,
+                "worker_peak_rss_mb": rss,
+            },  # fmt: skip
+            **extra,
+        }
+        metrics = main._write_metrics(wall, self.interrupted, self.error)
+        n = len(self.finished)
+        if self.interrupted:
+            from .pipeline import Interrupted
+
+            raise Interrupted(
+                f"interrupted; map of the {n} finished chunks saved to {self.out} (--resume continues)"
+            )
+        if self.error is not None:
+            raise PipelineError(f"{self.error} (map of the {n} chunks finished before it saved to "
+                                f"{self.out}; --resume continues)")  # fmt: skip
+        return metrics
 
 
 def _finish_shards(shards: list, tiles_dir: Path, main: MapBuildPipeline, tile_voxels: int,

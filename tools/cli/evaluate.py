@@ -35,7 +35,9 @@ def eval_paper(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path(
         "runs/paper-synthetic"
     ),
-    epochs: Annotated[int, typer.Option(help="alpha-net training epochs (paper: 120).")] = 120,
+    epochs: Annotated[
+        int, typer.Option(help="alpha-net training epochs (paper: 120 at lr 1e-4; here lr 5e-2).")
+    ] = 600,
     lr: Annotated[
         float, typer.Option(help="alpha-net learning rate (paper: 1e-4; see the report).")
     ] = 5e-2,

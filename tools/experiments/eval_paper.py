@@ -39,7 +39,9 @@ class PaperExperimentConfig:
     num_classes: int = 4
     noise_fraction: float = 0.3
     seed: int = 0
-    epochs: int = 120
+    epochs: int = 600
+    """α-Net epochs (paper: 120 at lr 1e-4). At lr 5e-2, 120 epochs leave α ≈ 0.10 on noisy pixels;
+    600 bring it to ≈ 0.007 — what V4 + T needs (see the report)."""
     batch_size: int = 64
     lr: float = 5e-2
     paper_lr: float = 1e-4
