@@ -52,15 +52,15 @@ def rebinned(vm: VoxelMap, target_from_map: npt.ArrayLike) -> VoxelMap:
         np.add.at(out, inverse, a)
         return out
 
-    n_obs = summed(z["n_obs"].astype(np.int64)).astype(np.int32)
-    z = dict(z, keys=keys, state=summed(z["state"]).astype(np.float32), n_obs=n_obs)
+    w = z["n_obs"].astype(np.float64)[:, None]
+    out = dict(z, keys=keys, state=summed(z["state"]).astype(np.float32),
+               n_obs=summed(z["n_obs"].astype(np.int64)).astype(np.int32))  # fmt: skip
     if "alpha_sum" in z:
-        z["alpha_sum"] = summed(z["alpha_sum"]).astype(np.float32)
+        out["alpha_sum"] = summed(z["alpha_sum"]).astype(np.float32)
     if "color" in z:  # the observation-weighted mean colour of the voxels that land together
-        w = vm.to_arrays()["n_obs"].astype(np.float64)[:, None]
         colour = summed(z["color"].astype(np.float64) * w) / np.maximum(summed(w), 1e-9)
-        z["color"] = np.clip(np.round(colour), 0, 255).astype(np.uint8)
-    return VoxelMap.from_arrays(z, "re-binned map")
+        out["color"] = np.clip(np.round(colour), 0, 255).astype(np.uint8)
+    return VoxelMap.from_arrays(out, "re-binned map")
 
 
 def merge_maps(

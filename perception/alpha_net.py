@@ -11,6 +11,9 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
 - ``context`` — fixed local statistics at full resolution (high-pass energy, local contrast),
   then dilated convolutions at 1/4 resolution (receptive field ≈ 130 px) so that a fogged, dark
   or over-exposed *region* is told from a dark or bright *object*; ≈ 23k parameters.
+- ``context_dir`` — ``context`` that also sees the gradient energy in four directions and their
+  anisotropy: motion blur removes the gradients along its direction only, a smooth surface has
+  none in any direction.
 
 ``EvidenceAlphaNet`` wraps any variant so that it also sees the segmenter's own confidence
 (``1 − max p`` and the normalised entropy of the expected probabilities, independent of K):
@@ -32,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-ALPHA_VARIANTS: Final[tuple[str, ...]] = ("logistic", "cnn", "attn", "context")
+ALPHA_VARIANTS: Final[tuple[str, ...]] = ("logistic", "cnn", "attn", "context", "context_dir")
 EVIDENCE_FEATURES: Final[int] = 2
 """Channels :func:`evidence_features` adds: ``1 − max p`` and ``H(p) / log K``."""
 
@@ -112,9 +115,10 @@ class ContextAlphaNet(nn.Module):
     Works at any input size (padded to a multiple of 4 internally).
     """
 
-    def __init__(self, in_channels: int = 3, hidden: int = 24) -> None:
+    def __init__(self, in_channels: int = 3, hidden: int = 24, directional: bool = False) -> None:
         super().__init__()
-        c0 = in_channels + 2
+        self.directional = directional
+        c0 = in_channels + 2 + (DIRECTIONAL_FEATURES if directional else 0)
         self.local = nn.Sequential(nn.Conv2d(c0, hidden, 3, padding=1), nn.ReLU(inplace=True))
         self.context = nn.Sequential(*[
             layer for d in (1, 2, 4, 8)
@@ -125,19 +129,21 @@ class ContextAlphaNet(nn.Module):
         )
 
     @staticmethod
-    def statistics(x: torch.Tensor) -> torch.Tensor:
-        """The input with its high-pass energy and local contrast ``(B, C + 2, H, W)``."""
+    def statistics(x: torch.Tensor, directional: bool = False) -> torch.Tensor:
+        """The input with its high-pass energy and local contrast ``(B, C + 2, H, W)``; with
+        ``directional`` also :func:`directional_energy` (``C + 7`` channels)."""
         g = x[:, :3].mean(1, keepdim=True)
         high = 4 * (g - F.avg_pool2d(g, 3, 1, 1, count_include_pad=False)).abs()
         mean = F.avg_pool2d(g, 5, 1, 2, count_include_pad=False)
         sq = F.avg_pool2d(g * g, 5, 1, 2, count_include_pad=False)
         std = 4 * (sq - mean * mean).clamp_min(0).sqrt()
-        return torch.cat([x, high, std], 1)
+        parts = [x, high, std] + ([directional_energy(g)] if directional else [])
+        return torch.cat(parts, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
         ph, pw = (-h) % 4, (-w) % 4
-        f = self.statistics(x)
+        f = self.statistics(x, self.directional)
         if ph or pw:
             f = F.pad(f, (0, pw, 0, ph), mode="replicate")
         half = self.local(F.avg_pool2d(f, 2))
@@ -146,6 +152,23 @@ class ContextAlphaNet(nn.Module):
         logit = self.head(torch.cat([half, ctx], 1))
         logit = F.interpolate(logit, size=f.shape[-2:], mode="bilinear", align_corners=False)
         return torch.sigmoid(logit[..., :h, :w])[:, 0]
+
+
+DIRECTIONAL_FEATURES: Final[int] = 5
+
+
+def directional_energy(g: torch.Tensor) -> torch.Tensor:
+    """``(B, 5, H, W)`` of a grey image ``g (B, 1, H, W)``: the mean absolute difference to the
+    neighbour at 0°, 45°, 90° and 135° over 5x5 windows (×4), and their anisotropy
+    ``(max − min) / (max + min + 0.01)`` in [0, 1) — high where one direction has lost its detail."""
+    p = F.pad(g, (1, 1, 1, 1), mode="replicate")
+    h, w = g.shape[-2:]
+    c = p[..., 1 : h + 1, 1 : w + 1]
+    diffs = [(c - p[..., 1 : h + 1, 2 : w + 2]).abs(), (c - p[..., 2 : h + 2, 2 : w + 2]).abs(),
+             (c - p[..., 2 : h + 2, 1 : w + 1]).abs(), (c - p[..., 2 : h + 2, 0:w]).abs()]  # fmt: skip
+    e = 4 * F.avg_pool2d(torch.cat(diffs, 1), 5, 1, 2, count_include_pad=False)
+    hi, lo = e.amax(1, keepdim=True), e.amin(1, keepdim=True)
+    return torch.cat([e, (hi - lo) / (hi + lo + 0.01)], 1)
 
 
 def evidence_features(evidence: torch.Tensor) -> torch.Tensor:
@@ -201,6 +224,8 @@ def make_alpha_net(variant: str, in_channels: int = 3) -> nn.Module:
         return AttnAlphaNet(in_channels)
     if variant == "context":
         return ContextAlphaNet(in_channels)
+    if variant == "context_dir":
+        return ContextAlphaNet(in_channels, directional=True)
     raise ValueError(f"unknown alpha-net variant {variant!r}, expected one of {ALPHA_VARIANTS}")
 
 

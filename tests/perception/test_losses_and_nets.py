@@ -101,6 +101,32 @@ def test_alpha_net_sizes_and_ranges():
     assert ar.shape == ad.shape == (2, 24, 32)
 
 
+def test_directional_energy_known_answers(tmp_path):
+    from evmap.perception.alpha_net import directional_energy
+    from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
+
+    # horizontal stripes of period 2: every neighbour but the one at 0° differs by 1
+    g = torch.zeros(1, 1, 20, 20)
+    g[..., ::2, :] = 1
+    e = directional_energy(g)[0, :, 10, 10]
+    torch.testing.assert_close(e[:4], torch.tensor([0.0, 4.0, 4.0, 4.0]))
+    assert e[4].item() == pytest.approx(4 / 4.01)
+    # a flat image has no gradient and no anisotropy; a checkerboard is isotropic along the axes
+    assert directional_energy(torch.full((1, 1, 8, 8), 0.3)).abs().max().item() == 0.0
+    board = (torch.arange(12)[:, None] + torch.arange(12)[None]) % 2
+    e = directional_energy(board.float()[None, None])[0, :, 6, 6]
+    torch.testing.assert_close(e[:4], torch.tensor([4.0, 0.0, 4.0, 0.0]))
+    # the variant sees 5 more channels, keeps its size in and out, and round-trips as a checkpoint
+    net = make_alpha_net("context_dir").eval()
+    assert count_parameters(net) - count_parameters(make_alpha_net("context")) == 5 * 9 * 24
+    save_alpha_checkpoint(tmp_path / "d.pt", net, "context_dir")
+    again, meta = load_alpha_net(tmp_path / "d.pt")
+    x = torch.rand(1, 3, 30, 42)
+    with torch.inference_mode():
+        torch.testing.assert_close(again(x), net(x))
+    assert meta["alpha_variant"] == "context_dir" and again(x).shape == (1, 30, 42)
+
+
 def test_evidential_wrapper_and_segmenter():
     class Const(torch.nn.Module):
         def forward(self, x):
