@@ -97,3 +97,42 @@ def test_map_without_numba_equals_the_compiled_map(monkeypatch):
     np.testing.assert_allclose(fast.conflict, slow.conflict, rtol=1e-3, atol=1e-5)
     np.testing.assert_allclose(fast.mean_alpha, slow.mean_alpha, rtol=1e-5, atol=1e-6)
     assert np.abs(fast.colors.astype(int) - slow.colors).max() <= 1
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_key_range_edges_on_every_axis(compiled):
+    """Points just inside the key range are keyed; one just outside, on any axis and side, is
+    named by its index (the compiled kernel checks in a branch-free pass, then finds the point)."""
+    vs = 0.5
+    lim = kernels.KEY_OFFSET * vs  # |coordinate| at which keys run out
+    group = (
+        kernels.FrameGrouper().group
+        if compiled
+        else (lambda p, v, c: kernels._group_numpy(p, v, c, True))
+    )
+    m = np.full((6, 3), 1 / 3, np.float32)
+    inside = np.zeros((6, 3))
+    inside[:, :] = [0.25, 0.25, 0.25]
+    inside[1] = [-lim, -lim, -lim]  # the lowest voxel
+    inside[2] = [lim - vs / 2, lim - vs / 2, lim - vs / 2]  # inside the highest voxel
+    keys, _, counts = group(inside, vs, [m])
+    assert len(keys) == 3 and counts.sum() == 6
+    for axis in range(3):
+        for value in (lim, lim + 3 * vs, -lim - vs / 2):
+            p = inside.copy()
+            p[4, axis] = value
+            with pytest.raises(ValueError, match="point 4 lies outside"):
+                group(p, vs, [m])
+
+
+def test_first_bad_row_is_named_when_several_chunks_hold_bad_rows():
+    n = 3 * kernels._CHUNK + 7  # one thread, four chunks
+    pts = np.zeros((n, 3), np.float32)
+    m = np.full((n, 3), 1 / 3, np.float32)
+    for bad in (10, kernels._CHUNK + 5, 3 * kernels._CHUNK + 1):
+        m[bad] = [0.5, 0.5, 0.5]
+    with pytest.raises(ValueError, match="bpa row 10: masses must sum to 1"):
+        kernels.FrameGrouper().group(pts, 0.05, [m])
+    m[10] = 1 / 3  # the next one is named once the first is fixed
+    with pytest.raises(ValueError, match=f"bpa row {kernels._CHUNK + 5}:"):
+        kernels.FrameGrouper().group(pts, 0.05, [m])
