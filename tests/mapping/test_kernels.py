@@ -136,3 +136,13 @@ def test_first_bad_row_is_named_when_several_chunks_hold_bad_rows():
     m[10] = 1 / 3  # the next one is named once the first is fixed
     with pytest.raises(ValueError, match=f"bpa row {kernels._CHUNK + 5}:"):
         kernels.FrameGrouper().group(pts, 0.05, [m])
+
+
+def test_at_most_two_extra_blocks():
+    pts = np.zeros((4, 3), np.float32)
+    m = np.full((4, 3), 1 / 3, np.float32)
+    extra = np.ones((4, 1), np.float32)
+    keys, sums, _ = kernels.FrameGrouper().group(pts, 0.05, [m, extra, extra])
+    assert len(sums) == 3 and sums[2][0, 0] == 4.0
+    with pytest.raises(ValueError, match="at most two blocks besides the first"):
+        kernels.FrameGrouper().group(pts, 0.05, [m, extra, extra, extra])
