@@ -123,6 +123,9 @@ def test_key_range_edges_on_every_axis(compiled):
             p[4, axis] = value
             with pytest.raises(ValueError, match="point 4 lies outside"):
                 group(p, vs, [m])
+            # alone in its frame (no in-range point to send the chunk to the exact check)
+            with pytest.raises(ValueError, match="point 0 lies outside"):
+                group(p[4:5], vs, [m[4:5]])
 
 
 def test_first_bad_row_is_named_when_several_chunks_hold_bad_rows():
