@@ -22,7 +22,7 @@ declare -A MODULE=(
   [kernels]="mapping/kernels.py|tests/mapping/test_kernels.py tests/mapping/test_voxel_map.py tests/mapping/test_bookkeeping.py"
   [evaluation]="mapping/evaluation.py|tests/mapping/test_bookkeeping.py tests/mapping/test_metrics.py"
   [observation]="perception/observation.py|tests/perception/test_observation.py tests/tools/test_option_wiring.py tests/perception/test_predictions.py tests/perception/test_losses_and_nets.py"
-  [pipeline]="tools/pipeline.py|tests/tools/test_option_wiring.py tests/tools/test_outputs.py tests/test_cli.py"
+  [pipeline]="tools/pipeline.py|tests/tools/test_option_wiring.py tests/tools/test_outputs.py tests/test_cli.py tests/tools/test_pipeline_effects.py tests/tools/test_rerun_view.py"
 )
 names=${1:-"ds fusion voxel_map kernels evaluation observation pipeline"}
 sample=${2:-0}

@@ -52,6 +52,8 @@ def test_recording_layout_values_and_size(tmp_path):
     radii = ch["/world/map/class"][-1].column("Points3D:radii")[0].as_py()
     assert np.allclose(radii, 0.025)
     assert "ignorance" in ch["/world/map/ignorance"][-1].schema.names
+    # the finished map is logged at the last frame fused (frame 9 of 10)
+    assert ch["/world/map/ignorance"][-1].column("frame").to_pylist() == [9]
     assert "Image:buffer" in ch["/legend"][0].schema.names
     # per-frame logging (images, trust maps, pose, scalars; uncompressed) ≤ 0.15 MiB a 320×240
     # frame; the map snapshots and the static legend image come on top (the 60-frame demo file: ≈ 0.12 MiB a frame in all)

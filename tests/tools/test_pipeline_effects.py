@@ -1,0 +1,108 @@
+"""Known answers for map-build's bookkeeping that the mutation run of tools/pipeline.py found
+unguarded: label mapping, the checkpoint cursor, stage times, mean α, the LiDAR range limits, the
+depth-or-points check and the API's default of stopping on a bad frame."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from evmap.tools.cli import build_app
+from evmap.tools.config import load_config
+from evmap.tools.pipeline import MapBuildPipeline, PipelineError, _mapped, label_lookup
+from PIL import Image
+from typer.testing import CliRunner
+
+runner = CliRunner()
+
+
+def test_label_mapping_by_name_known_answers():
+    lut = label_lookup(("road", "car", "tree", "sky"), ("car", "road", "sky"))
+    assert lut.tolist() == [-1, 1, 0, -1, 2]  # index label + 1; "tree" has no model class
+    labels = np.array([-1, 0, 1, 2, 3, 4, 255, 7])
+    assert _mapped(lut, labels).tolist() == [-1, 1, 0, -1, 2, -1, -1, -1]
+    ident = label_lookup(("a", "b"), ("a", "b"))
+    assert _mapped(ident, np.array([0, 1, 2, -1])).tolist() == [0, 1, -1, -1]
+    assert label_lookup((), ("a",)) is None and label_lookup(("a",), ("a", "b")) is None
+
+
+def _scene(tmp_path, n=4, alpha=(0.5, 0.25, 1.0, 0.75)):
+    """n 2×2 RGB-D frames with precomputed evidence and α (as in test_option_wiring)."""
+    seq, pred = tmp_path / "seq", tmp_path / "pred"
+    seq.mkdir()
+    pred.mkdir()
+    np.savetxt(seq / "camera-intrinsics.txt", [[1000, 0, -10], [0, 1000, -10], [0, 0, 1]])
+    for i in range(n):
+        stem = seq / f"frame-{i:06d}"
+        Image.fromarray(np.full((2, 2, 3), 128, np.uint8)).save(f"{stem}.color.png")
+        Image.fromarray(np.full((2, 2), 1000, np.uint16)).save(f"{stem}.depth.png")
+        np.savetxt(f"{stem}.pose.txt", np.eye(4))
+        np.savez(pred / f"frame-{i:06d}.npz", evidence=np.full((2, 2, 3), [4.0, 1.0, 0.0], np.float32),
+                 alpha=np.full((2, 2), alpha[i % len(alpha)], np.float32))  # fmt: skip
+    (pred / "classes.txt").write_text("a\nb\nc\n")
+    return seq, pred
+
+
+def test_cursor_stage_times_and_mean_alpha(tmp_path):
+    seq, pred = _scene(tmp_path)
+    out = tmp_path / "out"
+    res = runner.invoke(build_app, [str(seq), "--predictions", str(pred), "--voxel-size", "0.1", "--out", str(out),
+                                    "--checkpoint-every", "1", "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    # every frame's cursor moved one past it: after 4 frames the next position is 4
+    assert json.loads((out / "checkpoint" / "cursor.json").read_text())["next_position"] == 4
+    assert m["frames"] == 4 and m["mean_alpha"] == pytest.approx(
+        np.mean([0.5, 0.25, 1.0, 0.75]), abs=1e-7
+    )
+    for stage, seconds in m["stage_seconds"].items():  # seconds, not whole seconds
+        assert seconds == pytest.approx(m["stage_ms_per_frame"][stage] * 4 / 1e3, rel=1e-9)
+    assert sum(m["stage_seconds"].values()) > 0
+
+
+def test_api_stops_on_a_bad_frame_by_default(tmp_path):
+    seq, pred = _scene(tmp_path, n=3)
+    (seq / "frame-000001.depth.png").unlink()
+    cfg = load_config(None, {"data": {"sequence": str(seq)}, "mapping": {"voxel_size_m": 0.1},
+                             "perception": {"predictions": str(pred)}, "output": {"out_dir": str(tmp_path / "o")}})  # fmt: skip
+    with pytest.raises(PipelineError, match="frame-000001.depth.png"):
+        MapBuildPipeline(cfg).run()
+    assert MapBuildPipeline(cfg, skip_bad_frames=True).run()["skipped_frames"] == 1
+
+
+def test_lidar_range_limits_and_points_without_depth(tmp_path):
+    # one scan, no poses (the reader's identity): points at 0.3 m and 100.5 m fall outside
+    # [0.5, 100] m, those at 0.6, 50 and 99.5 m are mapped
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    xyz = [[0.3, 0, 0], [0.6, 0, 0], [0, 50.0, 0], [0, 0, 99.5], [100.5, 0, 0]]
+    np.hstack([np.array(xyz, np.float32), np.full((5, 1), 0.5, np.float32)]).tofile(
+        scans / "000000.bin"
+    )
+    out = tmp_path / "out"
+    res = runner.invoke(
+        build_app,
+        [str(scans), "--poses", "sequence", "--voxel-size", "0.5", "--out", str(out), "-q"],
+    )
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert (m["points"], m["out_of_range_points"], m["voxels"]) == (3, 2, 3)
+
+
+def test_a_frame_without_depth_or_points_is_one_line(tmp_path, monkeypatch):
+    from evmap.datasets.frame import Frame
+
+    seq, pred = _scene(tmp_path, n=2)
+    cfg = load_config(None, {"data": {"sequence": str(seq)}, "mapping": {"voxel_size_m": 0.1},
+                             "perception": {"predictions": str(pred)}, "output": {"out_dir": str(tmp_path / "o")}})  # fmt: skip
+    pipe = MapBuildPipeline(cfg)
+    pipe._open()
+    good = pipe.sequence[0]
+    blind = Frame(index=0, timestamp_s=0.0, rgb=good.rgb, K=good.K, world_from_sensor=good.world_from_sensor,
+                  meta=good.meta)  # fmt: skip
+    monkeypatch.setattr(pipe, "sequence", {0: blind})
+    with pytest.raises(PipelineError, match="frame 0: no depth image or LiDAR points"):
+        pipe._process(0)
+    shutil.rmtree(tmp_path / "o", ignore_errors=True)
