@@ -106,3 +106,86 @@ def test_a_frame_without_depth_or_points_is_one_line(tmp_path, monkeypatch):
     with pytest.raises(PipelineError, match="frame 0: no depth image or LiDAR points"):
         pipe._process(0)
     shutil.rmtree(tmp_path / "o", ignore_errors=True)
+
+
+def test_progress_rate_checkpoint_cadence_resume_and_throughput(tmp_path):
+    import time
+
+    seq, pred = _scene(tmp_path)
+    out = tmp_path / "o"
+    cfg = load_config(None, {"data": {"sequence": str(seq)}, "mapping": {"voxel_size_m": 0.1},
+                             "perception": {"predictions": str(pred)},
+                             "output": {"out_dir": str(out), "checkpoint_every": 3}})  # fmt: skip
+    seen = []
+
+    def progress(done, total, rate, map_mb):
+        cursor = out / "checkpoint" / "cursor.json"
+        at = json.loads(cursor.read_text())["next_position"] if cursor.is_file() else None
+        seen.append((done, total, rate, at, time.perf_counter()))
+
+    t0 = time.perf_counter()
+    m = MapBuildPipeline(cfg, progress=progress).run()
+    # a checkpoint every 3 frames: after frame 3 the cursor says 3, and not before
+    assert [(d, t, at) for d, t, _, at, _ in seen] == [
+        (1, 4, None),
+        (2, 4, None),
+        (3, 4, 3),
+        (4, 4, 3),
+    ]
+    for (
+        done,
+        _,
+        rate,
+        _,
+        when,
+    ) in seen:  # frames per second since the start, at least done / elapsed
+        assert rate >= done / (when - t0) * (1 - 1e-9)
+    # frames/s is the frames over the time spent in the stages
+    assert m["frames_per_s"] == pytest.approx(
+        m["frames"] / sum(m["stage_seconds"].values()), rel=1e-9
+    )
+    # resuming a finished run adds nothing (the checkpoint matches this configuration)
+    again = MapBuildPipeline(cfg, resume=True).run()
+    assert again["frames"] == 4
+    from evmap.mapping.voxel_map import VoxelMap
+
+    assert VoxelMap.load(out / "map.npz").n_integrations == 4
+
+
+def test_default_alpha_source_and_map_snapshots(tmp_path):
+    from evmap.tools.config import DEFAULT_ALPHA
+    from rerun.chunk import RrdReader
+
+    room = "synthetic://room?n_frames=4&width=64&height=48&seed=2"
+    (tmp_path / "c.yaml").write_text("rerun:\n  map_every: 2\n")
+    out, rrd = tmp_path / "o", tmp_path / "run.rrd"
+    res = runner.invoke(
+        build_app,
+        [room, "--out", str(out), "--rrd", str(rrd), "--config", str(tmp_path / "c.yaml"), "-q"],
+    )
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "metrics.json").read_text())["alpha_checkpoint"] == str(
+        DEFAULT_ALPHA["evmap"]
+    )
+    frames = sorted({f for c in RrdReader(str(rrd)).stream() if c.entity_path == "/world/map/class"
+                     for f in c.to_record_batch().column("frame").to_pylist()})  # fmt: skip
+    assert frames == [1, 3]  # a snapshot every 2 frames fused (the last one is also the final map)
+
+
+def test_poses_from_a_file_move_the_scan(tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    pts = np.array([[0, 50.0, 0, 0.5], [0, 0, 20.0, 0.5]], np.float32)
+    pts.tofile(scans / "000000.bin")
+    poses = tmp_path / "poses.txt"
+    np.savetxt(poses, [[1, 0, 0, 10.0, 0, 1, 0, 0, 0, 0, 1, 0]])  # KITTI: the 3x4 rows
+    out = tmp_path / "out"
+    res = runner.invoke(
+        build_app,
+        [str(scans), "--poses", str(poses), "--voxel-size", "0.5", "--out", str(out), "-q"],
+    )
+    assert res.exit_code == 0, res.output
+    from evmap.mapping.voxel_map import VoxelMap
+
+    centres = VoxelMap.load(out / "map.npz").decode().centers
+    np.testing.assert_allclose(np.sort(centres[:, 0]), [10.25, 10.25])  # moved 10 m along x
