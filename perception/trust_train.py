@@ -383,11 +383,12 @@ def fit_operating_point(
     bad = np.asarray(corrupted_alpha, np.float64).reshape(-1)
     if clean.size == 0 or bad.size == 0:
         raise ValueError("fitting an operating point needs clean and corrupted pixels")
-    lc = np.log(np.clip(clean, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(clean, 1e-6, 1 - 1e-6))
-    lb = np.log(np.clip(bad, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(bad, 1e-6, 1 - 1e-6))
+    from scipy.special import expit, logit
+
+    lc, lb = logit(np.clip(clean, 1e-6, 1 - 1e-6)), logit(np.clip(bad, 1e-6, 1 - 1e-6))
 
     def mean_sigmoid(z: np.ndarray) -> float:
-        return float(np.mean(0.5 * (1 + np.tanh(0.5 * z))))
+        return float(np.mean(expit(z)))
 
     best = None
     for scale in np.geomspace(0.5, 4.0, 15) if scales is None else scales:

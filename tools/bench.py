@@ -590,14 +590,16 @@ def bench_workers(counts: list[int], sequence: str | None = None, max_frames: in
     The default run is perception-bound: the real 7-Scenes kitchen at 640×480 (150 frames) when
     ``../shared/data`` is there, else 60 rendered room frames at 640×480.
     """
-    import logging
-    import tempfile
-
-    import ray
     from evmap.mapping.io import load_npz
 
     from .config import load_config
-    from .distributed import DistributedOptions, build_distributed, merge_results
+    from .distributed import (
+        DistributedOptions,
+        build_distributed,
+        init_ray,
+        merge_results,
+        pairwise,
+    )
     from .pipeline import MapBuildPipeline
 
     if sequence is None:
@@ -606,9 +608,7 @@ def bench_workers(counts: list[int], sequence: str | None = None, max_frames: in
             str(real) if real.is_dir() else "synthetic://room?n_frames=60&width=640&height=480"
         )
     t = time.perf_counter()
-    if not ray.is_initialized():
-        ray.init(num_cpus=max(max(counts), os.cpu_count() or 1), include_dashboard=False,
-                 logging_level=logging.ERROR, log_to_driver=False)  # fmt: skip
+    init_ray(DistributedOptions(workers=max(counts)))
     ray_init_s = time.perf_counter() - t
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -640,12 +640,10 @@ def bench_workers(counts: list[int], sequence: str | None = None, max_frames: in
                 parts = [load_npz(c) for c in chunks]
                 inputs = sum(len(p["map/keys"]) for p in parts)
                 t = time.perf_counter()
-                while len(parts) > 1:
-                    parts = [merge_results(parts[i], parts[i + 1]) if i + 1 < len(parts) else parts[i]
-                             for i in range(0, len(parts), 2)]  # fmt: skip
+                merged = pairwise(parts, merge_results)  # the same tree, in this process
                 s = time.perf_counter() - t
                 merge = {"chunk_maps": len(chunks), "input_voxels": inputs, "seconds": s,
-                         "ns_per_input_voxel": 1e9 * s / max(inputs, 1), "output_voxels": len(parts[0]["map/keys"])}  # fmt: skip
+                         "ns_per_input_voxel": 1e9 * s / max(inputs, 1), "output_voxels": len(merged["map/keys"])}  # fmt: skip
     return {"sequence": sequence, "segmenter": segmenter, "ray_init_s": ray_init_s, "rows": rows,
             "merge": merge, "cores": os.cpu_count()}  # fmt: skip
 

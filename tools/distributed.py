@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import BuildConfig, to_dict
-from .pipeline import MapBuildPipeline, PipelineError, RunStats
+from .pipeline import MapBuildPipeline, PipelineError, RunStats, map_arrays, part, restore_stats
 
 KILL_ONCE_ENV = "EVMAP_TEST_KILL_ONCE"
 """Fault-injection hook for the tests: a marker path; the worker of chunk 0 kills its own process
@@ -107,26 +107,15 @@ def result_arrays(
     voxel_map, gt, stats: RunStats, chunk_ids: list[int], meta: dict | None = None
 ) -> dict:
     """A chunk's (or a merge's) result as the plain arrays a ``.npz`` and Ray both carry."""
-    arrays = {f"map/{k}": v for k, v in voxel_map.to_arrays().items()}
-    if gt is not None:
-        arrays.update({f"gt/{k}": v for k, v in gt.counts.to_arrays().items()})
+    arrays = map_arrays(voxel_map, gt)
     arrays["stats"] = np.array(json.dumps(dataclasses.asdict(stats)))
     arrays["chunks"] = np.array(sorted(chunk_ids), np.int64)
     arrays["meta"] = np.array(json.dumps(meta or {}))
     return arrays
 
 
-def _part(arrays: dict, prefix: str) -> dict:
-    return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
-
-
 def _stats_from(text: str) -> RunStats:
-    d = json.loads(text)
-    st = RunStats()
-    for key, value in d.items():
-        if hasattr(st, key):
-            setattr(st, key, value)
-    return st
+    return restore_stats(RunStats(), json.loads(text))
 
 
 def merge_stats(a: RunStats, b: RunStats) -> RunStats:
@@ -149,10 +138,10 @@ def merge_results(a: dict, b: dict) -> dict:
     exactly (:meth:`VoxelMap.merge`), stats summed."""
     from evmap.mapping.voxel_map import VoxelMap
 
-    ma = VoxelMap.from_arrays(_part(a, "map/"), "sub-map")
-    ma.merge(VoxelMap.from_arrays(_part(b, "map/"), "sub-map"))
-    out = {f"map/{k}": v for k, v in ma.to_arrays().items()}
-    ga, gb = _part(a, "gt/"), _part(b, "gt/")
+    ma = VoxelMap.from_arrays(part(a, "map/"), "sub-map")
+    ma.merge(VoxelMap.from_arrays(part(b, "map/"), "sub-map"))
+    out = map_arrays(ma)
+    ga, gb = part(a, "gt/"), part(b, "gt/")
     if ga or gb:
         counts = VoxelMap.from_arrays(ga or gb, "ground truth")
         if ga and gb:
@@ -279,6 +268,7 @@ class ShardActor:
         self.tiles: dict = {}
         self.on_disk: set = set()
         self.applied: set[int] = set()
+        self.in_memory = 0  # voxels of the tiles in self.tiles
         self.peak_voxels = 0
         self.spills = 0
 
@@ -287,30 +277,31 @@ class ShardActor:
         from evmap.mapping.voxel_map import VoxelMap
 
         if chunk_id in self.applied:
-            return self.in_memory()
+            return self.in_memory
         for tile, arrays in pieces.items():
             vm = VoxelMap.from_arrays(arrays, f"tile {tile}")
             if tile in self.tiles:
+                before = len(self.tiles[tile])
                 self.tiles[tile].merge(vm)
+                self.in_memory += len(self.tiles[tile]) - before
             else:
                 self.tiles[tile] = vm
+                self.in_memory += len(vm)
         self.applied.add(chunk_id)
-        n = self.in_memory()
-        self.peak_voxels = max(self.peak_voxels, n)
-        if n > self.max_voxels:  # spill the largest tiles until half the bound is free
+        self.peak_voxels = max(self.peak_voxels, self.in_memory)
+        if self.in_memory > self.max_voxels:  # spill the largest tiles until half the bound is free
             for tile in sorted(self.tiles, key=lambda t: -len(self.tiles[t])):
                 self._spill(tile)
-                if self.in_memory() <= self.max_voxels // 2:
+                if self.in_memory <= self.max_voxels // 2:
                     break
-        return self.in_memory()
-
-    def in_memory(self) -> int:
-        return sum(len(vm) for vm in self.tiles.values())
+        return self.in_memory
 
     def _spill(self, tile) -> None:
         from evmap.mapping.tiles import merge_into_file, tile_name
 
-        merge_into_file(self.folder / tile_name(tile), self.tiles.pop(tile))
+        vm = self.tiles.pop(tile)
+        self.in_memory -= len(vm)
+        merge_into_file(self.folder / tile_name(tile), vm)
         self.on_disk.add(tile)
         self.spills += 1
 
@@ -349,7 +340,7 @@ def route(arrays: dict, chunk_id: int, shards: list, tile_voxels: int) -> None:
     from evmap.mapping.tiles import split_by_tile
 
     pieces: dict[int, dict] = {}
-    for tile, piece in split_by_tile(_part(arrays, "map/"), tile_voxels).items():
+    for tile, piece in split_by_tile(part(arrays, "map/"), tile_voxels).items():
         pieces.setdefault(shard_of(tile, len(shards)), {})[tile] = piece
     ray.get([shards[s].add.remote(chunk_id, p) for s, p in pieces.items()])
 
@@ -361,7 +352,9 @@ def _without_map(arrays: dict) -> dict:
 # The driver ---------------------------------------------------------------------------------------
 
 
-def _init_ray(opts: DistributedOptions) -> None:
+def init_ray(opts: DistributedOptions) -> None:
+    """Join ``opts.ray_address``, or start a local cluster of ``max(workers, cores)`` CPUs, unless
+    Ray already runs in this process."""
     import ray
 
     if ray.is_initialized():
@@ -385,17 +378,22 @@ def _load_chunk(path: Path, expected: str) -> dict | None:
     return arrays if meta.get("fingerprint") == expected else None
 
 
+def pairwise(items: list, combine: Callable):
+    """A tree reduction: ``combine`` neighbours pairwise in rounds (``⌈log₂ n⌉`` of them), an odd
+    last item going up as it is; returns the one item left."""
+    while len(items) > 1:
+        nxt = [combine(items[i], items[i + 1]) for i in range(0, len(items) - 1, 2)]
+        if len(items) % 2:
+            nxt.append(items[-1])
+        items = nxt
+    return items[0]
+
+
 def tree_merge(refs: list):
-    """Merge results pairwise in rounds (``⌈log₂ n⌉`` of them), as Ray tasks; returns one ref."""
+    """Merge results (Ray refs) by :func:`pairwise` rounds of Ray tasks; returns one ref."""
     import ray
 
-    merge = ray.remote(num_cpus=1)(_merge_task)
-    while len(refs) > 1:
-        nxt = [merge.remote(refs[i], refs[i + 1]) for i in range(0, len(refs) - 1, 2)]
-        if len(refs) % 2:
-            nxt.append(refs[-1])
-        refs = nxt
-    return refs[0]
+    return pairwise(refs, ray.remote(num_cpus=1)(_merge_task).remote)
 
 
 def build_distributed(
@@ -434,6 +432,7 @@ class DistributedBuild:
         self.tile_voxels = 0
         self.reports: dict = {}
         self.worker_start_s = 0.0
+        self.frames_done = 0
 
     def run(self) -> dict:
         self._check()
@@ -522,7 +521,7 @@ class DistributedBuild:
         import ray
 
         o = self.opts
-        _init_ray(o)
+        init_ray(o)
         self.threads = o.threads_per_worker or max(1, (os.cpu_count() or 1) // o.workers)
         self.board_name = f"evmap-progress-{os.getpid()}-{time.time_ns()}"
         self.board = ray.remote(num_cpus=0)(ProgressBoard).options(name=self.board_name).remote()
@@ -604,7 +603,7 @@ class DistributedBuild:
                 if preview is not None:
                     from evmap.mapping.voxel_map import VoxelMap
 
-                    preview.merge(VoxelMap.from_arrays(_part(arrays, "map/"), "sub-map"))
+                    preview.merge(VoxelMap.from_arrays(part(arrays, "map/"), "sub-map"))
                     self.main.logger.log_map(frames_done, preview)  # time axis: frames fused so far
                 submit(w)
             if self.progress is not None:
@@ -653,9 +652,9 @@ class DistributedBuild:
                 merged = ray.get(tree_merge(refs))
             else:
                 merged = result_arrays(main.new_map(), main.new_ground_truth(), RunStats(), [])
-            main.map = VoxelMap.from_arrays(_part(merged, "map/"), "merged map")
-            if main.gt is not None and _part(merged, "gt/"):
-                main.gt.counts = VoxelMap.from_arrays(_part(merged, "gt/"), "merged ground truth")
+            main.map = VoxelMap.from_arrays(part(merged, "map/"), "merged map")
+            if main.gt is not None and part(merged, "gt/"):
+                main.gt.counts = VoxelMap.from_arrays(part(merged, "gt/"), "merged ground truth")
             stats = _stats_from(str(merged["stats"]))
         for (
             pipe
@@ -667,7 +666,7 @@ class DistributedBuild:
     def _write(self, wall: float, extra: dict) -> dict:
         main, st = self.main, self.main.stats
         if not self.shards:
-            main.logger.log_map(getattr(self, "frames_done", 0), main.map, final=True)
+            main.logger.log_map(self.frames_done, main.map, final=True)
             main._export()
         main.logger.close()
         busy = sum(st.stage_ns.values()) / 1e9

@@ -426,9 +426,7 @@ class MapBuildPipeline:
         any point leaves a consistent checkpoint (``cursor.json`` is a readable copy for people)."""
         cursor = {"next_position": self.start, "indices": len(self.indices), "stats": _stats_dict(self.stats),
                   "sequence": self.cfg.data.sequence}  # fmt: skip
-        arrays = {f"map/{k}": v for k, v in self.map.to_arrays().items()}
-        if self.gt is not None:
-            arrays.update({f"gt/{k}": v for k, v in self.gt.counts.to_arrays().items()})
+        arrays = map_arrays(self.map, self.gt)
         arrays["cursor"] = np.array(json.dumps(cursor))
         save_npz(self._ck_dir / "checkpoint.npz", arrays)
         with atomic_write(self._ck_dir / "cursor.json", "w") as fh:
@@ -456,10 +454,7 @@ class MapBuildPipeline:
                 f"{path}: checkpoint is of {cursor.get('sequence')!r}, not {self.cfg.data.sequence!r}"
             )
 
-        def part(prefix: str) -> dict:
-            return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
-
-        loaded = VoxelMap.from_arrays(part("map/"), str(path))
+        loaded = VoxelMap.from_arrays(part(arrays, "map/"), str(path))
         if (loaded.class_names, loaded.fusion, loaded.voxel_size_m) != (
             self.class_names,
             self.map.fusion,
@@ -468,10 +463,11 @@ class MapBuildPipeline:
             raise MapFileError(f"{path}: checkpoint map does not match this configuration")
         self.map = loaded
         if self.gt is not None and "gt/keys" in arrays:
-            self.gt.counts = VoxelMap.from_arrays(part("gt/"), str(path))
-        for key, value in cursor.get("stats", {}).items():
-            if hasattr(self.stats, key) and key not in ("stage_ns", "warnings"):
-                setattr(self.stats, key, value)
+            self.gt.counts = VoxelMap.from_arrays(part(arrays, "gt/"), str(path))
+        stats = cursor.get("stats", {})  # counters only: this run's stage times and warnings stay
+        restore_stats(
+            self.stats, {k: v for k, v in stats.items() if k not in ("stage_ns", "warnings")}
+        )
         self.start = start
         self.resumed = True
 
@@ -573,6 +569,28 @@ def _mapped(lut: np.ndarray, labels: np.ndarray) -> np.ndarray:
     lab = labels.astype(np.int64)
     ok = (lab >= 0) & (lab < len(lut) - 1)
     return np.where(ok, lut[np.where(ok, lab + 1, 0)], -1)
+
+
+def map_arrays(voxel_map, gt=None) -> dict:
+    """A map and its ground-truth counts as one flat dict of arrays (``map/…``, ``gt/…``), as
+    checkpoints and distributed sub-map results store them; :func:`part` takes them apart."""
+    arrays = {f"map/{k}": v for k, v in voxel_map.to_arrays().items()}
+    if gt is not None:
+        arrays.update({f"gt/{k}": v for k, v in gt.counts.to_arrays().items()})
+    return arrays
+
+
+def part(arrays: dict, prefix: str) -> dict:
+    """The entries of ``arrays`` under ``prefix`` (``"map/"``, ``"gt/"``), without it."""
+    return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+
+
+def restore_stats(st: RunStats, values: dict) -> RunStats:
+    """``st`` with the :class:`RunStats` fields named in ``values`` set (others ignored)."""
+    for key, value in values.items():
+        if hasattr(st, key):
+            setattr(st, key, value)
+    return st
 
 
 def _stats_dict(st: RunStats) -> dict:

@@ -250,3 +250,10 @@ def test_split_by_tile_round_trip_with_negative_coordinates():
     again.n_integrations = vm.n_integrations
     _same_map(vm, again)
     np.testing.assert_array_equal(vm.to_arrays()["color"], again.to_arrays()["color"])
+
+
+def test_pairwise_is_a_tree_in_rounds():
+    from evmap.tools.distributed import pairwise
+
+    assert pairwise(list("abcde"), lambda a, b: f"({a}{b})") == "(((ab)(cd))e)"
+    assert pairwise(["x"], lambda a, b: a + b) == "x"
