@@ -34,8 +34,9 @@ class BagWriter:
     """``with BagWriter(path, storage) as w: w.write(topic, msgtype, t_ns, **fields)`` — fields are
     built into messages of the storage's typestore (ROS 1 names differ: ``K``/``D``, ``seq``)."""
 
-    def __init__(self, path: Path, storage: str) -> None:
+    def __init__(self, path: Path, storage: str, compression: str = "none") -> None:
         self.path, self.storage, self.ts = Path(path), storage, typestore(storage)
+        self.compression = compression  # ROS 2: none | storage (zstd chunks in MCAP) | message
         self.conns: dict[str, object] = {}
 
     def __enter__(self):
@@ -48,6 +49,12 @@ class BagWriter:
 
             plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
             self.w = Writer(self.path, version=9, storage_plugin=plugin)
+            if self.compression != "none":
+                from rosbags.rosbag2 import CompressionFormat, CompressionMode
+
+                self.w.set_compression(
+                    CompressionMode[self.compression.upper()], CompressionFormat.ZSTD
+                )
         self.w.open()
         return self
 
@@ -158,15 +165,16 @@ def compressed_depth_bytes(depth_mm: np.ndarray) -> bytes:
 
 
 def write_rgbd_bag(path: Path, storage: str, frames, compressed: bool = False, poses: str = "tf",
-                   color: str = "rgb8", step_pad: int = 0) -> None:  # fmt: skip
+                   color: str = "rgb8", step_pad: int = 0, compression: str = "none") -> None:  # fmt: skip
     """An RGB-D recording of ``frames``: colour, 16UC1 depth, CameraInfo and poses by ``tf``
     (a chain map → odom → base_link → camera with a static last link, each dynamic sample 5 ms
     before and after the frame), ``odometry`` (map → camera, same times) or ``posestamped``;
-    colour rows padded by ``step_pad`` bytes."""
+    colour rows padded by ``step_pad`` bytes; ``compression`` (ROS 2): ``none``, ``storage``
+    (zstd-compressed MCAP chunks) or ``message`` (each message zstd-compressed)."""
     base_from_cam = np.eye(4)
     base_from_cam[:3, :3] = Rotation.from_euler("xyz", [-90, 0, -90], degrees=True).as_matrix()
     base_from_cam[:3, 3] = [0.1, 0.0, 0.3]
-    with BagWriter(path, storage) as w:
+    with BagWriter(path, storage, compression) as w:
         f0 = frames[0]
         h, wd = f0.depth_m.shape
         w.write(

@@ -17,6 +17,7 @@ intensity / reflectivity field of any numeric type, any point layout.
 
 from __future__ import annotations
 
+import heapq
 import io
 import struct
 from bisect import bisect_left
@@ -206,6 +207,7 @@ class RosbagSequence(BaseSequence):
                 f"{self.path}: not a readable bag ({' '.join(str(exc).split())[:200]})"
             ) from None
         _memory_map_sqlite(self.reader)
+        self._mcap = _mcap_maps(self.reader)
         self.topics = {t: (info.msgtype, info.msgcount) for t, info in self.reader.topics.items()}
         self._conns = {c.topic: c for c in self.reader.connections}
         self._stream, self._stream_at = None, None
@@ -213,7 +215,7 @@ class RosbagSequence(BaseSequence):
             self._index(rgb_topic, depth_topic, camera_info_topic, pointcloud_topic, pose_topic, world_frame,
                         sensor_frame)  # fmt: skip
         except DatasetError:
-            self.reader.close()
+            self.close()
             raise
 
     # Opening --------------------------------------------------------------------------------------
@@ -244,14 +246,29 @@ class RosbagSequence(BaseSequence):
             if fast is not None:
                 return fast
         try:
-            return self.reader.deserialize(raw, conn.msgtype)
+            return self.reader.deserialize(bytes(raw), conn.msgtype)
         except Exception as exc:  # rosbags raises its own types for truncated / bad records
             raise DatasetError(
                 f"{self.path}: {conn.topic} at {t} ns: undecodable message ({type(exc).__name__})"
             ) from None
 
+    def _raw_messages(self, conns: list, start: int | None = None, stop: int | None = None):
+        """``(connection, bag time ns, raw bytes or view)`` in time order: through the MCAP
+        memory maps when the bag is MCAP (:mod:`evmap.datasets.mcap_map`), else rosbags."""
+        if self._mcap is None:
+            yield from self.reader.messages(connections=conns, start=start, stop=stop)
+            return
+        topics = {c.topic: c for c in conns}
+        streams = [
+            m.messages(
+                {x.id: topics[x.topic] for x in m.connections if x.topic in topics}, start, stop
+            )
+            for m in self._mcap
+        ]
+        yield from streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda m: m[1])
+
     def _messages(self, topic: str):
-        for conn, t, raw in self.reader.messages(connections=[self._conns[topic]]):
+        for conn, t, raw in self._raw_messages([self._conns[topic]]):
             yield t, self._decode(conn, t, raw)
 
     def _index(self, rgb, depth, info, cloud, pose, world, sensor) -> None:
@@ -394,8 +411,8 @@ class RosbagSequence(BaseSequence):
         if raws is None:
             self._close_stream()
             conns = list({topic: self._conns[topic] for topic, _ in wanted}.values())
-            raws = {(c.topic, t): (c, raw) for c, t, raw in self.reader.messages(
-                connections=conns, start=min(times), stop=max(times) + 1) if (c.topic, t) in wanted}  # fmt: skip
+            raws = {(c.topic, t): (c, raw) for c, t, raw in self._raw_messages(
+                conns, start=min(times), stop=max(times) + 1) if (c.topic, t) in wanted}  # fmt: skip
             self._stream_at = max(times) + 1  # the next frame streams from here
         out = []
         for topic, t in wanted:
@@ -408,7 +425,7 @@ class RosbagSequence(BaseSequence):
     def _from_stream(self, wanted) -> dict | None:
         if self._stream is None:
             conns = [self._conns[t] for t in self._frame_topics]
-            self._stream = self.reader.messages(connections=conns, start=self._stream_at)
+            self._stream = self._raw_messages(conns, start=self._stream_at)
         need, got = set(wanted), {}
         last = max(t for _, t in wanted)
         for c, t, raw in self._stream:
@@ -466,7 +483,31 @@ class RosbagSequence(BaseSequence):
 
     def close(self) -> None:
         self._close_stream()
+        for m in self._mcap or ():
+            m.close()
         self.reader.close()
+
+
+def _mcap_maps(reader) -> list | None:
+    """:class:`~evmap.datasets.mcap_map.McapMap` of every storage file of a ROS 2 / MCAP bag
+    whose storages are all indexed MCAP files without per-message compression, else None."""
+    from .mcap_map import McapMap
+
+    subs = getattr(reader, "readers", [])
+    if len(subs) != 1:
+        return None
+    top = getattr(subs[0], "storage", None)  # a ROS 2 folder's reader, or the bare file's own
+    storages = [top] if McapMap.usable(top) else list(getattr(top, "storages", None) or [])
+    try:
+        compression = subs[0].compression_mode
+    except Exception:  # not a rosbags ROS 2 reader
+        return None
+    if not storages or compression == "message" or not all(McapMap.usable(s) for s in storages):
+        return None
+    try:
+        return [McapMap(s) for s in storages]
+    except (OSError, ValueError):  # no memory map on this file system: rosbags' reader
+        return None
 
 
 def _memory_map_sqlite(reader, size: int = 1 << 30) -> None:

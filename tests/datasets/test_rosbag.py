@@ -202,3 +202,67 @@ def test_fast_cdr_image_equals_rosbags(frame_id, encoding, dtype, channels):
         np.testing.assert_array_equal(decode(fast, "t"), decode(ref, "t"))
     # not little-endian CDR, or cut short: left to rosbags
     assert image_from_cdr(b"\x00\x00" + raw[2:]) is None and image_from_cdr(raw[:30]) is None
+
+
+def _mcap_records(path):
+    """``(topic, time, payload bytes)`` of every message of an MCAP bag through rosbags."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([path]) as r:
+        return [(c.topic, t, bytes(raw)) for c, t, raw in r.messages()]
+
+
+@pytest.mark.parametrize("compression", ["none", "storage", "message"])
+def test_mcap_memory_map_reads_what_rosbags_reads(tmp_path, compression):
+    """The memory-mapped MCAP path (plain and zstd chunks) yields rosbags' messages and frames,
+    in the same order; per-message compression falls back to rosbags' reader."""
+    from evmap.datasets.rosbag import RosbagSequence
+
+    frames = list(open_sequence("synthetic://room", n_frames=4, width=64, height=48))
+    write_rgbd_bag(tmp_path / "rec", "mcap", frames, poses="odometry", compression=compression)
+    seq = RosbagSequence(tmp_path / "rec")
+    assert (seq._mcap is None) == (compression == "message")
+    want = _mcap_records(tmp_path / "rec")
+    conns = list(seq._conns.values())
+    got = [(c.topic, t, bytes(raw)) for c, t, raw in seq._raw_messages(conns)]
+    assert got == want
+    window = [(c.topic, t) for c, t, _ in seq._raw_messages(conns, want[3][1], want[9][1])]
+    assert window == [(topic, t) for topic, t, _ in want if want[3][1] <= t < want[9][1]]
+    for f, g in zip([seq[i] for i in range(len(seq))], frames):
+        np.testing.assert_array_equal(f.rgb, g.rgb)
+        np.testing.assert_allclose(f.depth_m, g.depth_m, atol=6e-4)  # mm quantisation
+    seq.close()
+
+
+def test_mcap_memory_map_checks_crc_and_truncation(tmp_path):
+    import zlib
+
+    from evmap.datasets.rosbag import RosbagSequence
+
+    frames = list(open_sequence("synthetic://room", n_frames=2, width=32, height=24))
+    write_rgbd_bag(tmp_path / "rec", "mcap", frames, poses="odometry")
+    (path,) = (tmp_path / "rec").glob("*.mcap")
+    seq = RosbagSequence(tmp_path / "rec")
+    chunk = seq._mcap[0].chunks[0]
+    seq.close()
+    data = bytearray(path.read_bytes())
+    base = chunk.chunk_start_offset
+    at = base + 9 + 40 + len(chunk.compression)
+    records = bytes(data[at : at + chunk.uncompressed_size])
+    data[base + 33 : base + 37] = zlib.crc32(records).to_bytes(4, "little")  # a real CRC: reads
+    path.write_bytes(bytes(data))
+    seq = RosbagSequence(tmp_path / "rec")
+    np.testing.assert_array_equal(seq[0].rgb, frames[0].rgb)
+    seq.close()
+    data[at + 40] ^= 0xFF  # one flipped byte inside the chunk
+    path.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=r"rec\.mcap: chunk at byte \d+: checksum mismatch"):
+        RosbagSequence(tmp_path / "rec")
+    data[at + 40] ^= 0xFF
+    data[base + 33 : base + 37] = bytes(4)  # no CRC, and a first record longer than the chunk
+    data[at + 1 : at + 9] = (10 * chunk.uncompressed_size).to_bytes(8, "little")
+    path.write_bytes(bytes(data))
+    with pytest.raises(
+        DatasetError, match=r"rec\.mcap: chunk at byte \d+: malformed record at byte 0"
+    ):
+        RosbagSequence(tmp_path / "rec")
