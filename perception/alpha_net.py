@@ -23,12 +23,16 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
 
 ``OperatingPoint`` re-maps a trained α monotonically, ``α' = σ(scale · logit α + shift)``, to the
 trust a deployment wants on clean frames (fitted by :func:`evmap.perception.trust_train.fit_operating_point`);
-a monotone map leaves every ranking figure (AUROC) unchanged.
+a monotone map leaves every ranking figure (AUROC) unchanged. Its optional :class:`FrameContext`
+then lowers α over a whole frame whose share of distrusted pixels is high: a segmenter that pools
+context over the image changes its labels outside a corrupted region too (fitted per segmenter by
+:func:`evmap.perception.trust_train.fit_frame_context`).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Final
 
 import torch
@@ -246,16 +250,47 @@ class DualAlphaNet(nn.Module):
         return self.rgb(rgb), self.depth(torch.cat([depth, valid], 1))
 
 
+@dataclass(frozen=True)
+class FrameContext:
+    """Frame-level trust: with ``c = 1 − mean α'`` over a frame's pixels (``α'`` after the
+    operating point), every logit of the frame moves by ``lift − weight · σ(slope · (c − center))``.
+
+    ``weight = 0`` is the identity (``lift`` is then 0 too). ``lift`` re-centres clean frames on
+    the operating point's clean target; ``center`` is the distrusted share at which half the
+    ``weight`` applies.
+    """
+
+    weight: float = 0.0
+    center: float = 0.0
+    slope: float = 40.0
+    lift: float = 0.0
+
+    def __post_init__(self) -> None:
+        values = (self.weight, self.center, self.slope, self.lift)
+        if not all(math.isfinite(v) for v in values) or self.weight < 0 or self.slope <= 0:
+            raise ValueError(
+                f"frame context needs finite values, weight >= 0, slope > 0; got {values}"
+            )
+
+    def offset(self, distrusted: torch.Tensor) -> torch.Tensor:
+        """The logit offset for frames whose distrusted share is ``distrusted`` (any shape)."""
+        return self.lift - self.weight * torch.sigmoid(self.slope * (distrusted - self.center))
+
+
 class OperatingPoint(nn.Module):
-    """``α' = σ(scale · logit(α) + shift)`` of an inner α-Net (same call signature as the inner net).
+    """``α' = σ(scale · logit(α) + shift)`` of an inner α-Net (same call signature as the inner
+    net), then the optional :class:`FrameContext`.
 
     Args:
         inner: any α-Net (``uses_evidence`` is passed through).
         scale: slope on the logit; > 1 sharpens, < 1 softens (must be > 0: the map stays monotone).
         shift: offset on the logit; > 0 raises every α.
+        frame: frame-level trust (None: none, so the map is monotone per pixel).
     """
 
-    def __init__(self, inner: nn.Module, scale: float, shift: float) -> None:
+    def __init__(
+        self, inner: nn.Module, scale: float, shift: float, frame: FrameContext | None = None
+    ) -> None:
         super().__init__()
         if not (math.isfinite(scale) and math.isfinite(shift) and scale > 0):
             raise ValueError(
@@ -264,15 +299,39 @@ class OperatingPoint(nn.Module):
         self.inner = inner
         self.uses_evidence = bool(getattr(inner, "uses_evidence", False))
         self.scale, self.shift = float(scale), float(shift)
+        self.frame = frame if frame is not None and frame.weight > 0 else None
 
     def forward(self, x: torch.Tensor, evidence: torch.Tensor | None = None) -> torch.Tensor:
         a = self.inner(x, evidence) if self.uses_evidence else self.inner(x)
-        return apply_operating_point(a, self.scale, self.shift)
+        return apply_operating_point(a, self.scale, self.shift, self.frame)
+
+    def extra_repr(self) -> str:
+        return f"scale={self.scale!r}, shift={self.shift!r}, frame={self.frame!r}"
+
+    def state(self) -> dict:
+        """What a checkpoint stores: ``{scale, shift}`` plus ``frame`` when there is one."""
+        point = {"scale": self.scale, "shift": self.shift}
+        if self.frame is not None:
+            f = self.frame
+            point["frame"] = {
+                "weight": f.weight,
+                "center": f.center,
+                "slope": f.slope,
+                "lift": f.lift,
+            }
+        return point
 
 
-def apply_operating_point(alpha: torch.Tensor, scale: float, shift: float) -> torch.Tensor:
-    """``σ(scale · logit(α) + shift)`` elementwise, with α clamped to ``[1e-6, 1 − 1e-6]``."""
-    return torch.sigmoid(scale * torch.logit(alpha.clamp(1e-6, 1 - 1e-6)) + shift)
+def apply_operating_point(
+    alpha: torch.Tensor, scale: float, shift: float, frame: FrameContext | None = None
+) -> torch.Tensor:
+    """``σ(scale · logit(α) + shift)`` elementwise, with α clamped to ``[1e-6, 1 − 1e-6]``; with
+    ``frame``, each frame of ``alpha (B, H, W)`` then gets its :meth:`FrameContext.offset`."""
+    z = scale * torch.logit(alpha.clamp(1e-6, 1 - 1e-6)) + shift
+    if frame is not None and frame.weight > 0:
+        distrusted = 1 - torch.sigmoid(z).mean(dim=(-2, -1), keepdim=True)
+        z = z + frame.offset(distrusted)
+    return torch.sigmoid(z)
 
 
 def count_parameters(module: nn.Module) -> int:

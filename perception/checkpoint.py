@@ -199,13 +199,13 @@ def save_alpha_checkpoint(
 
     ``extra`` records what it was trained for and how (segmenter, target, figures). An
     :class:`~evmap.perception.alpha_net.OperatingPoint` is stored as its inner net plus
-    ``operating_point = {scale, shift}``, and :func:`load_alpha_net` wraps it again.
+    ``operating_point = {scale, shift[, frame]}``, and :func:`load_alpha_net` wraps it again.
     """
     from .alpha_net import EvidenceAlphaNet, OperatingPoint
 
     point = None
     if isinstance(alpha_net, OperatingPoint):
-        point = {"scale": alpha_net.scale, "shift": alpha_net.shift}
+        point = alpha_net.state()
         alpha_net = alpha_net.inner
     payload = {
         "format": ALPHA_FORMAT,
@@ -225,7 +225,7 @@ def save_alpha_checkpoint(
 def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Module, dict[str, Any]]:
     """The α-Net of an α checkpoint (``save_alpha_checkpoint``) or of a full evmap checkpoint,
     and its metadata. ``MapFileError`` naming the file on any problem."""
-    from .alpha_net import EvidenceAlphaNet, OperatingPoint
+    from .alpha_net import EvidenceAlphaNet, FrameContext, OperatingPoint
 
     path = Path(path)
     ck = read_torch_file(path, "alpha checkpoint", map_location)
@@ -253,8 +253,12 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
     point = ck.get("operating_point")
     if point is not None:
         try:
-            net = OperatingPoint(net, float(point["scale"]), float(point["shift"]))
-        except (KeyError, TypeError, ValueError) as exc:
+            frame = point.get("frame")
+            frame = (
+                None if frame is None else FrameContext(**{k: float(v) for k, v in frame.items()})
+            )
+            net = OperatingPoint(net, float(point["scale"]), float(point["shift"]), frame)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise MapFileError(f"{path}: bad operating point {point!r} ({exc})") from None
         meta["operating_point"] = dict(point)
     return net.eval(), meta

@@ -324,10 +324,13 @@ def cache_dir() -> Path:
 
 
 def module_digest(module: nn.Module) -> str:
-    """A digest of a module's class and weights (names, shapes, values)."""
+    """A digest of a module's class, structure (``repr``: every submodule's settings, e.g. an
+    :class:`~evmap.perception.alpha_net.OperatingPoint`'s scale and shift) and weights (names,
+    shapes, values)."""
     import hashlib
 
     h = hashlib.sha256(type(module).__qualname__.encode())
+    h.update(repr(module).encode())
     for name, t in module.state_dict().items():
         h.update(name.encode())
         h.update(str(tuple(t.shape)).encode())

@@ -406,24 +406,103 @@ def fit_operating_point(
             "before": {"mean_alpha_clean": float(clean.mean()), "mean_alpha_corrupted": float(bad.mean())}}  # fmt: skip
 
 
-def operating_point_pixels(
+def operating_point_samples(
     net: nn.Module, segmenter: nn.Module, frames: list, cfg: AlphaTrainConfig, salt: int = 2
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(α of the pixels of the clean frames, α of the corrupted pixels of corrupted copies)``:
-    every frame once clean and ``cfg.samples_per_frame`` times corrupted as ``cfg`` draws it."""
+) -> list[tuple[np.ndarray, Sample]]:
+    """``(α (H, W), sample)`` of every frame once clean and ``cfg.samples_per_frame`` times
+    corrupted as ``cfg`` draws it (clean samples first)."""
     import dataclasses
 
     clean_cfg = dataclasses.replace(cfg, corruption_probability=0.0, samples_per_frame=1)
     bad_cfg = dataclasses.replace(cfg, corruption_probability=1.0)
-    clean, bad = [], []
+    out = []
     with torch.inference_mode():
         for s in make_samples(segmenter, frames, clean_cfg, salt) + make_samples(
             segmenter, frames, bad_cfg, salt + 1
         ):
             x, doubt, _, _ = _batch([s], "mask")
-            a = _alpha(net, x, doubt)[0].numpy()
-            (bad.append(a[s.noise]) if s.corrupted else clean.append(a.reshape(-1)))
+            out.append((_alpha(net, x, doubt)[0].numpy(), s))
+    return out
+
+
+def operating_point_pixels(
+    net: nn.Module, segmenter: nn.Module, frames: list, cfg: AlphaTrainConfig, salt: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(α of the pixels of the clean frames, α of the corrupted pixels of corrupted copies)``
+    of :func:`operating_point_samples`."""
+    rows = operating_point_samples(net, segmenter, frames, cfg, salt)
+    clean = [a.reshape(-1) for a, s in rows if not s.corrupted]
+    bad = [a[s.noise] for a, s in rows if s.corrupted]
     return np.concatenate(clean), np.concatenate(bad) if bad else np.zeros(0)
+
+
+FRAME_WEIGHTS = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+FRAME_CENTERS = tuple(np.round(np.arange(0.05, 0.951, 0.05), 2))
+
+
+def fit_frame_context(
+    rows: list[tuple[np.ndarray, Sample]],
+    clean_target: float,
+    weights: tuple[float, ...] = FRAME_WEIGHTS,
+    centers: tuple[float, ...] = FRAME_CENTERS,
+    slope: float = 40.0,
+    stride: int = 4,
+) -> dict:
+    """The :class:`~evmap.perception.alpha_net.FrameContext` that best finds both the corrupted
+    pixels and the pixels whose label the corruption changed, keeping clean frames at
+    ``clean_target``.
+
+    Args:
+        rows: ``(α' (H, W), sample)`` with α' already through the operating point (clean and
+            corrupted samples of the same frames, :func:`operating_point_samples`).
+        clean_target: mean α wanted over the pixels of the clean rows (each candidate's ``lift``
+            is bisected to it).
+        weights, centers: the grid searched (``weight = 0`` is no frame context).
+        slope: fixed steepness of the frame-level step.
+        stride: pixel subsampling for the AUROCs.
+
+    Returns:
+        ``{"weight", "center", "slope", "lift", "score", "auroc_corrupted", "auroc_changed",
+        "before": {"auroc_corrupted", "auroc_changed"}}``; score = the sum of the two AUROCs of
+        ``1 − α`` over all pixels of all rows.
+    """
+    from evmap.mapping.metrics import auroc
+    from scipy.special import expit, logit
+
+    if not any(s.corrupted for _, s in rows) or all(s.corrupted for _, s in rows):
+        raise ValueError("fitting a frame context needs clean and corrupted samples")
+    z = [logit(np.clip(a[::stride, ::stride].astype(np.float64), 1e-6, 1 - 1e-6)) for a, _ in rows]
+    share = np.array([1 - float(np.mean(a)) for a, _ in rows])  # c of each row, full resolution
+    clean = np.array([not s.corrupted for _, s in rows])
+    noise = np.concatenate([s.noise[::stride, ::stride].ravel() for _, s in rows])
+    changed = np.concatenate([s.changed[::stride, ::stride].ravel() for _, s in rows])
+
+    def alphas(step: np.ndarray, lift: float, only: np.ndarray | None = None) -> list:
+        pick = range(len(rows)) if only is None else np.flatnonzero(only)
+        return [expit(z[i] + lift - step[i]) for i in pick]
+
+    def figures(step: np.ndarray, lift: float) -> tuple[float, float]:
+        score = 1 - np.concatenate([a.ravel() for a in alphas(step, lift)])
+        return auroc(score, noise), auroc(score, changed)
+
+    best = None
+    for weight in weights:
+        for center in centers if weight > 0 else centers[:1]:
+            step = weight * expit(slope * (share - center))
+            lo, hi = -30.0, 30.0  # mean α of the clean rows rises with the lift: bisection
+            for _ in range(40 if weight > 0 else 0):
+                mid = 0.5 * (lo + hi)
+                mean = np.concatenate([a.ravel() for a in alphas(step, mid, clean)]).mean()
+                lo, hi = (mid, hi) if mean < clean_target else (lo, mid)
+            lift = 0.5 * (lo + hi) if weight > 0 else 0.0
+            corrupted, flipped = figures(step, lift)
+            if best is None or corrupted + flipped > best[0] + 1e-9:
+                best = (corrupted + flipped, weight, center, lift, corrupted, flipped)
+    score, weight, center, lift, corrupted, flipped = best
+    before = figures(np.zeros(len(rows)), 0.0)
+    return {"weight": float(weight), "center": float(center), "slope": float(slope), "lift": float(lift),
+            "score": float(score), "auroc_corrupted": corrupted, "auroc_changed": flipped,
+            "before": {"auroc_corrupted": before[0], "auroc_changed": before[1]}}  # fmt: skip
 
 
 def calibrate_alpha_checkpoint(
@@ -434,15 +513,22 @@ def calibrate_alpha_checkpoint(
     frames: list | None = None,
     clean_target: float = 0.95,
     samples_per_frame: int | None = None,
+    frame_context: bool = False,
 ) -> dict:
     """Fit an operating point (:func:`fit_operating_point`) for the α-Net of ``path`` and write
-    it with the net to ``out``.
+    it with the net to ``out``; with ``frame_context`` also its
+    :class:`~evmap.perception.alpha_net.FrameContext` for ``segmenter``
+    (:func:`fit_frame_context`: the pixels whose label the segmenter changes are this
+    segmenter's).
 
     ``frames`` default to the checkpoint's own held-out frames (the last ``val_fraction`` of the
     sequences of its ``train_config``), corrupted as it was trained. Returns the fit (see
-    :func:`fit_operating_point`) plus ``frames`` and ``path``.
+    :func:`fit_operating_point`) plus ``frames``, ``path`` and ``frame`` (the frame-context fit
+    or None).
     """
-    from .alpha_net import OperatingPoint
+    from scipy.special import expit, logit
+
+    from .alpha_net import FrameContext, OperatingPoint
     from .checkpoint import load_alpha_net
 
     net, meta = load_alpha_net(path)
@@ -460,12 +546,29 @@ def calibrate_alpha_checkpoint(
         frames = split_frames(cfg)[1]
     if not frames:
         raise ValueError("fitting an operating point needs at least one frame")
-    clean, bad = operating_point_pixels(inner, segmenter.eval(), frames, cfg)
-    fit = fit_operating_point(clean, bad, clean_target)
+    rows = operating_point_samples(inner, segmenter.eval(), frames, cfg)
+    clean = np.concatenate([a.reshape(-1) for a, s in rows if not s.corrupted])
+    bad = [a[s.noise] for a, s in rows if s.corrupted]
+    fit = fit_operating_point(clean, np.concatenate(bad) if bad else np.zeros(0), clean_target)
+    frame = None
+    if frame_context:
+        mapped = [(expit(fit["scale"] * logit(np.clip(a.astype(np.float64), 1e-6, 1 - 1e-6)) + fit["shift"]), s)
+                  for a, s in rows]  # fmt: skip
+        frame = fit_frame_context(mapped, clean_target)
     extra = {k: v for k, v in meta.items() if k not in ("alpha_variant", "operating_point")}
-    extra["operating_point_fit"] = {**fit, "segmenter": segmenter_id, "frames": len(frames)}
+    extra["operating_point_fit"] = {
+        **fit,
+        "segmenter": segmenter_id,
+        "frames": len(frames),
+        "frame": frame,
+    }
     from .checkpoint import save_alpha_checkpoint
 
-    save_alpha_checkpoint(out, OperatingPoint(inner, fit["scale"], fit["shift"]),
+    context = (
+        None
+        if frame is None
+        else FrameContext(frame["weight"], frame["center"], frame["slope"], frame["lift"])
+    )
+    save_alpha_checkpoint(out, OperatingPoint(inner, fit["scale"], fit["shift"], context),
                           meta["alpha_variant"], 3, extra)  # fmt: skip
-    return {**fit, "frames": len(frames), "path": str(out)}
+    return {**fit, "frames": len(frames), "path": str(out), "frame": frame}

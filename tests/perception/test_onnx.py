@@ -103,6 +103,25 @@ def test_onnx_backend_runs_the_torch_net_through_onnxruntime(exported):
     assert isinstance(fast.sessions[(H, W)], OnnxLogits) and fast.notes == []
 
 
+def test_onnx_cache_tells_operating_points_of_one_net_apart(exported):
+    """Two α checkpoints that share their inner net but not their operating point are two
+    exports: the runtime cache is keyed by the settings too, not by the weights alone."""
+    from evmap.perception.alpha_net import FrameContext, OperatingPoint
+    from evmap.perception.onnx_runtime import module_digest
+
+    _, alpha, _, _ = exported
+    inner = alpha.inner
+    nets = [OperatingPoint(inner, 1.0, 0.0), OperatingPoint(inner, 1.0, 2.0),
+            OperatingPoint(inner, 1.0, 2.0, FrameContext(4.0, 0.1, 40.0, 1.0))]  # fmt: skip
+    assert len({module_digest(n) for n in nets}) == 3
+    x = _room_input()
+    with torch.inference_mode():
+        for net in nets:
+            torch.testing.assert_close(
+                OnnxAccelerated(net, "alpha", 6)(x), net(x), atol=5e-4, rtol=0
+            )
+
+
 def _softmax_model(path, layout: str, k: int = 3) -> None:
     """A hand-made network: probabilities = softmax of the input over its channel axis."""
     axis = 1 if layout == "nchw" else 3

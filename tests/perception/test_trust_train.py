@@ -218,3 +218,73 @@ def test_calibrate_alpha_checkpoint_meets_the_clean_target(tmp_path):
     clean, _ = operating_point_pixels(net, seg, fit_frames, cfg)
     assert clean.mean() == pytest.approx(0.93, abs=2e-3)
     assert r["mean_alpha_clean"] == pytest.approx(0.93, abs=1e-6)
+
+
+def test_frame_context_known_answer_and_round_trip(tmp_path):
+    from evmap.perception.alpha_net import FrameContext, OperatingPoint, apply_operating_point
+
+    # α 0.5 everywhere (logit 0) through scale 1, shift 0: c = 0.5, and at center 0.5 the offset
+    # is lift − weight/2, the same on every pixel of the frame
+    ctx = FrameContext(weight=4.0, center=0.5, slope=40.0, lift=1.0)
+    a = apply_operating_point(torch.full((2, 3, 5), 0.5), 1.0, 0.0, ctx)
+    torch.testing.assert_close(a, torch.full((2, 3, 5), 1 / (1 + np.exp(1.0))))
+    # each frame of a batch gets its own offset: a frame of α 0.99 is hardly moved
+    both = torch.stack([torch.full((3, 5), 0.99), torch.full((3, 5), 0.5)])
+    out = apply_operating_point(both, 1.0, 0.0, ctx)
+    z = np.log(99) + 1.0 - 4.0 / (1 + np.exp(-40 * (0.01 - 0.5)))
+    assert out[0, 0, 0].item() == pytest.approx(1 / (1 + np.exp(-z)), abs=1e-6)
+    assert out[1, 0, 0].item() == pytest.approx(1 / (1 + np.exp(1.0)), abs=1e-6)
+    torch.manual_seed(0)
+    inner = ContextAlphaNet().eval()
+    save_alpha_checkpoint(tmp_path / "f.pt", OperatingPoint(inner, 2.0, 0.5, ctx), "context", 3)
+    net, meta = load_alpha_net(tmp_path / "f.pt")
+    assert meta["operating_point"]["frame"] == {
+        "weight": 4.0,
+        "center": 0.5,
+        "slope": 40.0,
+        "lift": 1.0,
+    }
+    x = torch.rand(1, 3, 24, 32)
+    with torch.inference_mode():
+        torch.testing.assert_close(net(x), apply_operating_point(inner(x), 2.0, 0.5, ctx))
+    # weight 0 is no frame context at all
+    assert OperatingPoint(inner, 1.0, 0.0, FrameContext()).frame is None
+    with pytest.raises(ValueError, match="weight >= 0"):
+        FrameContext(weight=-1.0)
+
+
+def _row(alpha, noise, changed, corrupted):
+    from evmap.perception.trust_train import Sample
+
+    h, w = alpha.shape
+    z16 = np.zeros((2, h, w), np.float16)
+    return alpha, Sample(
+        np.zeros((h, w, 3), np.uint8), z16, noise, changed, z16[0], None, None, corrupted
+    )
+
+
+def test_frame_context_fit_known_answers():
+    from evmap.perception.trust_train import fit_frame_context
+
+    h, w = 16, 16
+    patch = np.zeros((h, w), bool)
+    patch[:8] = True  # half the frame corrupted
+    clean = [_row(np.full((h, w), 0.95), np.zeros((h, w), bool), np.zeros((h, w), bool), False)] * 4
+    bad_alpha = np.where(patch, 0.2, 0.95)
+    # the segmenter changes every label of a corrupted frame, inside the patch and out: only a
+    # frame-level drop can find the changed labels outside it
+    spread = [_row(bad_alpha, patch, np.ones((h, w), bool), True)] * 4
+    fit = fit_frame_context(clean + spread, 0.95, stride=1)
+    assert fit["weight"] > 0 and fit["before"]["auroc_changed"] < 0.9
+    assert fit["auroc_changed"] == pytest.approx(1.0)
+    assert fit["auroc_corrupted"] >= fit["before"]["auroc_corrupted"]
+    # labels change only inside the patch and α already ranks them perfectly: nothing to gain,
+    # so no frame context
+    local = [_row(bad_alpha, patch, patch, True)] * 4
+    fit = fit_frame_context(clean + local, 0.95, stride=1)
+    assert fit["weight"] == 0.0 and fit["lift"] == 0.0
+    assert fit["auroc_corrupted"] == pytest.approx(1.0) and fit["auroc_changed"] == pytest.approx(
+        1.0
+    )
+    with pytest.raises(ValueError, match="clean and corrupted"):
+        fit_frame_context(spread, 0.95)

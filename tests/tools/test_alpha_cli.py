@@ -104,11 +104,13 @@ def test_map_train_alpha_calibrate_on_held_out_and_on_given_frames(tmp_path):
     # given frames: all of them (nothing is held out when nothing is trained)
     res = runner.invoke(train_app, ["--out", str(tmp_path / "cal2.pt"), "--mode", "alpha_calibrate",
                                     "--init-checkpoint", str(cal), "--sequence", ROOM, "--frames", "0:3",
-                                    "--clean-alpha", "0.8", "--samples-per-frame", "1"])  # fmt: skip
+                                    "--clean-alpha", "0.8", "--samples-per-frame", "1", "--frame-context"])  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert "on 3 frames" in res.output
-    again, _ = load_alpha_net(tmp_path / "cal2.pt")
+    assert "on 3 frames" in res.output and "frame context weight" in res.output
+    again, meta2 = load_alpha_net(tmp_path / "cal2.pt")
     assert isinstance(again.inner, type(net.inner))  # refitted on the raw net, not stacked
+    frame = meta2["operating_point_fit"]["frame"]  # the fit is stored whatever weight it chose
+    assert (again.frame is None) == (frame["weight"] == 0)
     # map-build's mean α on the fitting frames is the target
     run = tmp_path / "run"
     res = runner.invoke(

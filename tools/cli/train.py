@@ -137,6 +137,14 @@ def train(
             rich_help_panel="Alpha targets",
         ),
     ] = 0.95,
+    frame_context: Annotated[
+        bool,
+        typer.Option(
+            help="alpha_calibrate: also fit the frame-level trust for --segmenter (a frame with many "
+            "distrusted pixels is distrusted as a whole).",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
     show_version: VersionOption = False,
 ) -> None:
@@ -162,7 +170,7 @@ def train(
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
-                         checkpoint, clean_alpha, samples_per_frame)  # fmt: skip
+                         checkpoint, clean_alpha, samples_per_frame, frame_context)  # fmt: skip
         return
     if mode == "calibrate":
         _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
@@ -255,7 +263,7 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
 
 
 def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,
-                     samples_per_frame) -> None:  # fmt: skip
+                     samples_per_frame, frame_context=False) -> None:  # fmt: skip
     """``map-train --mode alpha_calibrate``: an α checkpoint's operating point (clean frames keep
     ``clean_alpha``, corrupted pixels get as little as the re-map allows)."""
     if init_checkpoint is None:
@@ -278,12 +286,17 @@ def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpo
         chosen = (split_frames(AlphaTrainConfig(sequences=list(sequences), frames=frames, val_fraction=0.0))[0]
                   if frames else None)  # fmt: skip
         return calibrate_alpha_checkpoint(init_checkpoint, out, seg, f"{segmenter}:{Path(path).name}",
-                                          chosen, clean_alpha, samples_per_frame)  # fmt: skip
+                                          chosen, clean_alpha, samples_per_frame, frame_context)  # fmt: skip
 
     r = guarded("map-train", run)
     typer.echo(f"map-train: alpha operating point scale {r['scale']:.3f} shift {r['shift']:.3f} on {r['frames']} frames; "
                f"mean alpha on clean frames {r['before']['mean_alpha_clean']:.3f} -> {r['mean_alpha_clean']:.3f}, "
                f"on corrupted pixels {r['before']['mean_alpha_corrupted']:.3f} -> {r['mean_alpha_corrupted']:.3f}; wrote {out}")  # fmt: skip
+    f = r.get("frame")
+    if f is not None:
+        typer.echo(f"map-train: frame context weight {f['weight']:g} center {f['center']:g} lift {f['lift']:.3f}; "
+                   f"AUROC corrupted {f['before']['auroc_corrupted']:.3f} -> {f['auroc_corrupted']:.3f}, "
+                   f"label changed {f['before']['auroc_changed']:.3f} -> {f['auroc_changed']:.3f}")  # fmt: skip
 
 
 def _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions, probability,
