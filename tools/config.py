@@ -21,10 +21,12 @@ DEFAULT_RANGE_CHECKPOINT = Path(__file__).resolve().parent / "data" / "street_ra
 DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.pt"
 #: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
 #: shipped checkpoint). One RGB-only net trained label-free with the ``mask`` target on real
-#: 7-Scenes frames serves both: it does not look at the segmenter, so it suits any (see README).
+#: 7-Scenes frames (it does not look at the segmenter, so it suits any), with an operating point
+#: per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97) whose clean map still agrees
+#: with the undiscounted one on ≥ 99.5 % of the voxels of the training frames (see README).
 DEFAULT_ALPHA: dict[str, Path] = {
     "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
-    "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
+    "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask_espnet.pt",
 }
 
 

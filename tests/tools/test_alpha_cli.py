@@ -73,6 +73,15 @@ def test_espnet_gets_the_shipped_alpha(shared_data):
     # the shipped α is RGB-only (it does not look at the segmenter) and was trained on the mask
     assert meta["train_config"]["target"] == "mask" and not meta["train_config"]["evidence_input"]
     assert not getattr(net, "uses_evidence", False)
+    # the same net as evmap's, with ESPNet's own operating point (fitted with ESPNet)
+    evmap_net, evmap_meta = load_alpha_net(DEFAULT_ALPHA["evmap"])
+    assert meta["operating_point_fit"]["segmenter"].startswith("espnet:")
+    assert (
+        meta["operating_point_fit"]["clean_target"],
+        evmap_meta["operating_point_fit"]["clean_target"],
+    ) == (0.95, 0.92)
+    for a, b in zip(net.inner.state_dict().values(), evmap_net.inner.state_dict().values()):
+        assert torch.equal(a, b)
 
 
 def test_gru_filter_keeps_the_alpha_it_was_trained_on(tmp_path):
