@@ -36,7 +36,7 @@ class BagWriter:
 
     def __init__(self, path: Path, storage: str, compression: str = "none") -> None:
         self.path, self.storage, self.ts = Path(path), storage, typestore(storage)
-        self.compression = compression  # ROS 2: none | storage (zstd chunks in MCAP) | message
+        self.compression = compression  # ROS 1: none | bz2 | lz4; ROS 2: none | storage | message
         self.conns: dict[str, object] = {}
 
     def __enter__(self):
@@ -44,6 +44,8 @@ class BagWriter:
             from rosbags.rosbag1 import Writer
 
             self.w = Writer(self.path)
+            if self.compression != "none":  # bz2 | lz4 chunks
+                self.w.set_compression(Writer.CompressionFormat[self.compression.upper()])
         else:
             from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -169,8 +171,9 @@ def write_rgbd_bag(path: Path, storage: str, frames, compressed: bool = False, p
     """An RGB-D recording of ``frames``: colour, 16UC1 depth, CameraInfo and poses by ``tf``
     (a chain map → odom → base_link → camera with a static last link, each dynamic sample 5 ms
     before and after the frame), ``odometry`` (map → camera, same times) or ``posestamped``;
-    colour rows padded by ``step_pad`` bytes; ``compression`` (ROS 2): ``none``, ``storage``
-    (zstd-compressed MCAP chunks) or ``message`` (each message zstd-compressed)."""
+    colour rows padded by ``step_pad`` bytes; ``compression``: ``none``; ROS 1 ``bz2`` or ``lz4``
+    chunks; ROS 2 ``storage`` (zstd-compressed MCAP chunks) or ``message`` (each message
+    zstd-compressed)."""
     base_from_cam = np.eye(4)
     base_from_cam[:3, :3] = Rotation.from_euler("xyz", [-90, 0, -90], degrees=True).as_matrix()
     base_from_cam[:3, 3] = [0.1, 0.0, 0.3]

@@ -207,7 +207,7 @@ class RosbagSequence(BaseSequence):
                 f"{self.path}: not a readable bag ({' '.join(str(exc).split())[:200]})"
             ) from None
         _memory_map_sqlite(self.reader)
-        self._mcap = _mcap_maps(self.reader)
+        self._maps = _bag_maps(self.reader)
         self.topics = {t: (info.msgtype, info.msgcount) for t, info in self.reader.topics.items()}
         self._conns = {c.topic: c for c in self.reader.connections}
         self._stream, self._stream_at = None, None
@@ -241,8 +241,8 @@ class RosbagSequence(BaseSequence):
     def _decode(self, conn, t: int, raw, pixels_only: bool = False):
         """One message, or ``DatasetError`` naming the topic and time when it is corrupt.
         ``pixels_only``: an ``Image`` may come back as a :class:`CdrImage` (no header)."""
-        if pixels_only and conn.msgtype == IMAGE and self.reader.is2:
-            fast = image_from_cdr(raw)
+        if pixels_only and conn.msgtype == IMAGE:
+            fast = image_from_cdr(raw) if self.reader.is2 else image_from_ros1(raw)
             if fast is not None:
                 return fast
         try:
@@ -253,9 +253,9 @@ class RosbagSequence(BaseSequence):
             ) from None
 
     def _raw_messages(self, conns: list, start: int | None = None, stop: int | None = None):
-        """``(connection, bag time ns, raw bytes or view)`` in time order: through the MCAP
-        memory maps when the bag is MCAP (:mod:`evmap.datasets.mcap_map`), else rosbags."""
-        if self._mcap is None:
+        """``(connection, bag time ns, raw bytes or view)`` in time order: through memory maps
+        for ROS 1 and MCAP bags (:mod:`evmap.datasets.bagmap`), else rosbags."""
+        if self._maps is None:
             yield from self.reader.messages(connections=conns, start=start, stop=stop)
             return
         topics = {c.topic: c for c in conns}
@@ -263,7 +263,7 @@ class RosbagSequence(BaseSequence):
             m.messages(
                 {x.id: topics[x.topic] for x in m.connections if x.topic in topics}, start, stop
             )
-            for m in self._mcap
+            for m in self._maps
         ]
         yield from streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda m: m[1])
 
@@ -483,30 +483,30 @@ class RosbagSequence(BaseSequence):
 
     def close(self) -> None:
         self._close_stream()
-        for m in self._mcap or ():
+        for m in self._maps or ():
             m.close()
         self.reader.close()
 
 
-def _mcap_maps(reader) -> list | None:
-    """:class:`~evmap.datasets.mcap_map.McapMap` of every storage file of a ROS 2 / MCAP bag
-    whose storages are all indexed MCAP files without per-message compression, else None."""
-    from .mcap_map import McapMap
+def _bag_maps(reader) -> list | None:
+    """Memory maps (:mod:`evmap.datasets.bagmap`) of a one-bag ``AnyReader``: the ROS 1 bag, or
+    every storage file of a ROS 2 / MCAP bag whose storages are all indexed MCAP files without
+    per-message compression; None where rosbags' own reader must read (sqlite3, unindexed MCAP)."""
+    from .bagmap import McapMap, Ros1Map
 
     subs = getattr(reader, "readers", [])
     if len(subs) != 1:
         return None
-    top = getattr(subs[0], "storage", None)  # a ROS 2 folder's reader, or the bare file's own
-    storages = [top] if McapMap.usable(top) else list(getattr(top, "storages", None) or [])
     try:
-        compression = subs[0].compression_mode
-    except Exception:  # not a rosbags ROS 2 reader
-        return None
-    if not storages or compression == "message" or not all(McapMap.usable(s) for s in storages):
-        return None
-    try:
+        if Ros1Map.usable(subs[0]):
+            return [Ros1Map(subs[0])]
+        top = subs[0].storage  # a ROS 2 folder's reader, or the bare .mcap file's own
+        storages = [top] if McapMap.usable(top) else list(getattr(top, "storages", None) or [])
+        if (not storages or subs[0].compression_mode == "message"
+                or not all(McapMap.usable(s) for s in storages)):  # fmt: skip
+            return None
         return [McapMap(s) for s in storages]
-    except (OSError, ValueError):  # no memory map on this file system: rosbags' reader
+    except (OSError, ValueError, AttributeError):  # no memory map here, or another rosbags
         return None
 
 
@@ -586,6 +586,29 @@ def image_from_cdr(raw: bytes) -> CdrImage | None:
     except (struct.error, IndexError, UnicodeDecodeError):
         return None
     if pos + n > len(buf):
+        return None
+    return CdrImage(
+        height, width, encoding, is_bigendian, step, np.frombuffer(raw, np.uint8, n, pos)
+    )
+
+
+def image_from_ros1(raw: bytes) -> CdrImage | None:
+    """A ROS 1 ``Image`` read straight from its serialized bytes (little-endian, unaligned:
+    header seq, stamp, frame_id, then height, width, encoding, is_bigendian, step, data); None
+    when it does not parse, so the caller falls back to rosbags."""
+    buf = memoryview(raw)
+    try:
+        (n,) = struct.unpack_from("<I", buf, 12)  # after seq, stamp.secs, stamp.nsecs
+        pos = 16 + n
+        height, width, n = struct.unpack_from("<III", buf, pos)
+        encoding = bytes(buf[pos + 12 : pos + 12 + n]).decode("ascii")
+        pos += 12 + n
+        is_bigendian = buf[pos]
+        step, n = struct.unpack_from("<II", buf, pos + 1)
+        pos += 9
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
+    if pos + n != len(buf):
         return None
     return CdrImage(
         height, width, encoding, is_bigendian, step, np.frombuffer(raw, np.uint8, n, pos)

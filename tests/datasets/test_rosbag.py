@@ -182,56 +182,94 @@ def test_bad_bags_fail_in_one_line(kitchen, tmp_path):
 )
 @pytest.mark.parametrize("encoding, dtype, channels", [("rgb8", np.uint8, 3), ("mono8", np.uint8, 1),
                                                        ("16UC1", np.uint16, 1), ("32FC1", np.float32, 1)])  # fmt: skip
-def test_fast_cdr_image_equals_rosbags(frame_id, encoding, dtype, channels):
+def test_fast_image_parsers_equal_rosbags(frame_id, encoding, dtype, channels):
+    """ROS 2 (CDR) and ROS 1 ``Image`` bytes read straight give rosbags' deserialized fields."""
     from evmap.datasets.bagwrite import typestore
-    from evmap.datasets.rosbag import decode_color, decode_depth, image_from_cdr
+    from evmap.datasets.rosbag import decode_color, decode_depth, image_from_cdr, image_from_ros1
 
-    ts = typestore("sqlite3")
     rng = np.random.default_rng(len(frame_id))
     arr = rng.integers(1, 200, (5, 7, channels)).astype(dtype)  # odd sizes: padded strings and rows
-    w = BagWriter.__new__(BagWriter)
-    w.storage, w.ts = "sqlite3", ts
-    for pad in (0, 3):
-        msg = w.image(1_700_000_123_456_789, frame_id, arr, encoding, step_pad=pad)
-        raw = ts.serialize_cdr(msg, "sensor_msgs/msg/Image")
-        fast, ref = image_from_cdr(raw), ts.deserialize_cdr(raw, "sensor_msgs/msg/Image")
-        assert (fast.height, fast.width, fast.encoding, fast.is_bigendian, fast.step) == (
-            ref.height, ref.width, ref.encoding, ref.is_bigendian, ref.step)  # fmt: skip
-        np.testing.assert_array_equal(fast.data, ref.data)
-        decode = decode_color if encoding in ("rgb8", "mono8") else decode_depth
-        np.testing.assert_array_equal(decode(fast, "t"), decode(ref, "t"))
-    # not little-endian CDR, or cut short: left to rosbags
-    assert image_from_cdr(b"\x00\x00" + raw[2:]) is None and image_from_cdr(raw[:30]) is None
+    for storage, fast_parse in (("sqlite3", image_from_cdr), ("ros1", image_from_ros1)):
+        ts = typestore(storage)
+        ser, de = (
+            (ts.serialize_cdr, ts.deserialize_cdr)
+            if storage == "sqlite3"
+            else (ts.serialize_ros1, ts.deserialize_ros1)
+        )
+        w = BagWriter.__new__(BagWriter)
+        w.storage, w.ts = storage, ts
+        for pad in (0, 3):
+            msg = w.image(1_700_000_123_456_789, frame_id, arr, encoding, step_pad=pad)
+            raw = ser(msg, "sensor_msgs/msg/Image")
+            fast, ref = fast_parse(raw), de(raw, "sensor_msgs/msg/Image")
+            assert (fast.height, fast.width, fast.encoding, fast.is_bigendian, fast.step) == (
+                ref.height, ref.width, ref.encoding, ref.is_bigendian, ref.step)  # fmt: skip
+            np.testing.assert_array_equal(fast.data, ref.data)
+            decode = decode_color if encoding in ("rgb8", "mono8") else decode_depth
+            np.testing.assert_array_equal(decode(fast, "t"), decode(ref, "t"))
+        assert fast_parse(raw[:30]) is None  # cut short: left to rosbags
+        if storage == "sqlite3":  # not little-endian CDR: left to rosbags
+            assert image_from_cdr(b"\x00\x00" + raw[2:]) is None
+        else:  # ROS 1 has no padding: trailing bytes mean it is not an Image
+            assert image_from_ros1(bytes(raw) + b"\x00") is None
 
 
-def _mcap_records(path):
-    """``(topic, time, payload bytes)`` of every message of an MCAP bag through rosbags."""
+def _rosbags_records(path):
+    """``(topic, time, payload bytes)`` of every message of a bag through rosbags."""
     from rosbags.highlevel import AnyReader
 
     with AnyReader([path]) as r:
         return [(c.topic, t, bytes(raw)) for c, t, raw in r.messages()]
 
 
-@pytest.mark.parametrize("compression", ["none", "storage", "message"])
-def test_mcap_memory_map_reads_what_rosbags_reads(tmp_path, compression):
-    """The memory-mapped MCAP path (plain and zstd chunks) yields rosbags' messages and frames,
-    in the same order; per-message compression falls back to rosbags' reader."""
+@pytest.mark.parametrize("storage, compression", [("mcap", "none"), ("mcap", "storage"), ("mcap", "message"),
+                                                  ("ros1", "none"), ("ros1", "bz2"), ("ros1", "lz4"), ("sqlite3", "none")])  # fmt: skip
+def test_memory_mapped_bags_read_what_rosbags_reads(tmp_path, storage, compression):
+    """The memory-mapped paths (ROS 1 plain, bz2 and lz4 chunks; MCAP plain and zstd chunks) yield rosbags' messages and
+    frames, in the same order; per-message compression and sqlite3 stay with rosbags' reader."""
     from evmap.datasets.rosbag import RosbagSequence
 
     frames = list(open_sequence("synthetic://room", n_frames=4, width=64, height=48))
-    write_rgbd_bag(tmp_path / "rec", "mcap", frames, poses="odometry", compression=compression)
-    seq = RosbagSequence(tmp_path / "rec")
-    assert (seq._mcap is None) == (compression == "message")
-    want = _mcap_records(tmp_path / "rec")
+    path = tmp_path / BAG_NAMES[storage]
+    write_rgbd_bag(path, storage, frames, poses="tf", compression=compression)
+    seq = RosbagSequence(path)
+    mapped = storage == "ros1" or (storage == "mcap" and compression != "message")
+    assert (seq._maps is not None) == mapped
+    want = _rosbags_records(path)
     conns = list(seq._conns.values())
     got = [(c.topic, t, bytes(raw)) for c, t, raw in seq._raw_messages(conns)]
     assert got == want
-    window = [(c.topic, t) for c, t, _ in seq._raw_messages(conns, want[3][1], want[9][1])]
-    assert window == [(topic, t) for topic, t, _ in want if want[3][1] <= t < want[9][1]]
+    lo, hi = want[3][1], want[9][1]
+    window = [(c.topic, t) for c, t, _ in seq._raw_messages(conns, lo, hi)]
+    assert window == [(topic, t) for topic, t, _ in want if lo <= t < hi]
     for f, g in zip([seq[i] for i in range(len(seq))], frames):
         np.testing.assert_array_equal(f.rgb, g.rgb)
         np.testing.assert_allclose(f.depth_m, g.depth_m, atol=6e-4)  # mm quantisation
+        np.testing.assert_allclose(f.world_from_sensor, g.world_from_sensor, atol=1e-9)
     seq.close()
+
+
+def test_ros1_memory_map_names_a_corrupt_record(tmp_path):
+    from evmap.datasets.rosbag import RosbagSequence
+
+    frames = list(open_sequence("synthetic://room", n_frames=2, width=32, height=24))
+    write_rgbd_bag(tmp_path / "rec.bag", "ros1", frames, poses="odometry")
+    seq = RosbagSequence(tmp_path / "rec.bag")
+    m = seq._maps[0]
+    entry = next(iter(m.indexes.values()))[0]
+    seq.close()
+    data = bytearray((tmp_path / "rec.bag").read_bytes())
+    # the first indexed message record (uncompressed chunk): its header length made to overrun
+    start = entry.chunk_pos
+    (hlen,) = np.frombuffer(bytes(data[start : start + 4]), "<u4")
+    data_at = start + 4 + int(hlen) + 4  # uncompressed chunk data
+    msg_at = data_at + entry.offset
+    data[msg_at : msg_at + 4] = (10**6).to_bytes(4, "little")
+    (tmp_path / "bad.bag").write_bytes(bytes(data))
+    with pytest.raises(
+        DatasetError, match=r"bad\.bag: message at \d+ ns \(chunk at byte \d+\): malformed record"
+    ):
+        RosbagSequence(tmp_path / "bad.bag")
 
 
 def test_mcap_memory_map_checks_crc_and_truncation(tmp_path):
@@ -243,7 +281,7 @@ def test_mcap_memory_map_checks_crc_and_truncation(tmp_path):
     write_rgbd_bag(tmp_path / "rec", "mcap", frames, poses="odometry")
     (path,) = (tmp_path / "rec").glob("*.mcap")
     seq = RosbagSequence(tmp_path / "rec")
-    chunk = seq._mcap[0].chunks[0]
+    chunk = seq._maps[0].chunks[0]
     seq.close()
     data = bytearray(path.read_bytes())
     base = chunk.chunk_start_offset
