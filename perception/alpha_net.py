@@ -117,11 +117,25 @@ class ContextAlphaNet(nn.Module):
     3x3 convolutions (dilation 1, 2, 4, 8) at 1/4 resolution; upsampled to 1/2, joined with the
     1/2-resolution features, a 1x1 head, and bilinear upsampling of the logit to the input size.
     Works at any input size (padded to a multiple of 4 internally).
+
+    ``range_input``: the input is a LiDAR range image (``range / RANGE_NORM_M``, x, y, z,
+    remission; :func:`evmap.perception.segmenter.range_input`), and the two statistics are those of
+    the log range along each ring instead: the second difference to the left and right neighbours
+    (range jitter raises it, a smooth surface keeps it near 0; 0 next to empty pixels) and its
+    mean over 7 neighbours.
     """
 
-    def __init__(self, in_channels: int = 3, hidden: int = 24, directional: bool = False) -> None:
+    def __init__(
+        self,
+        in_channels: int = 3,
+        hidden: int = 24,
+        directional: bool = False,
+        range_input: bool = False,
+    ) -> None:
         super().__init__()
-        self.directional = directional
+        if range_input and directional:
+            raise ValueError("the directional statistics are for images, not range images")
+        self.directional, self.range_input = directional, range_input
         c0 = in_channels + 2 + (DIRECTIONAL_FEATURES if directional else 0)
         self.local = nn.Sequential(nn.Conv2d(c0, hidden, 3, padding=1), nn.ReLU(inplace=True))
         self.context = nn.Sequential(*[
@@ -132,10 +146,18 @@ class ContextAlphaNet(nn.Module):
             nn.Conv2d(2 * hidden, hidden, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1)
         )
 
+    def extra_repr(self) -> str:
+        return f"directional={self.directional}, range_input={self.range_input}"
+
     @staticmethod
-    def statistics(x: torch.Tensor, directional: bool = False) -> torch.Tensor:
+    def statistics(
+        x: torch.Tensor, directional: bool = False, range_input: bool = False
+    ) -> torch.Tensor:
         """The input with its high-pass energy and local contrast ``(B, C + 2, H, W)``; with
-        ``directional`` also :func:`directional_energy` (``C + 7`` channels)."""
+        ``directional`` also :func:`directional_energy` (``C + 7`` channels); with
+        ``range_input`` the ring roughness of the range instead (see the class)."""
+        if range_input:
+            return torch.cat([x, *ring_roughness(x[:, :1])], 1)
         g = x[:, :3].mean(1, keepdim=True)
         high = 4 * (g - F.avg_pool2d(g, 3, 1, 1, count_include_pad=False)).abs()
         mean = F.avg_pool2d(g, 5, 1, 2, count_include_pad=False)
@@ -147,7 +169,7 @@ class ContextAlphaNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
         ph, pw = (-h) % 4, (-w) % 4
-        f = self.statistics(x, self.directional)
+        f = self.statistics(x, self.directional, self.range_input)
         if ph or pw:
             f = F.pad(f, (0, pw, 0, ph), mode="replicate")
         half = self.local(F.avg_pool2d(f, 2))
@@ -159,6 +181,21 @@ class ContextAlphaNet(nn.Module):
 
 
 DIRECTIONAL_FEATURES: Final[int] = 5
+
+
+def ring_roughness(scaled_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(B, 1, H, W)`` twice, of a range channel ``range / RANGE_NORM_M`` (0 = no return):
+    ``20 · |g − (g_left + g_right) / 2|`` with ``g = log(1 + range in m)`` (a relative second
+    difference along the ring; 0 where a neighbour is empty), and its mean over 1×7 pixels."""
+    from .segmenter import RANGE_NORM_M
+
+    r = scaled_range * RANGE_NORM_M
+    g = torch.log1p(r.clamp_min(0))
+    valid = (r > 0).to(g.dtype)
+    gp, vp = F.pad(g, (1, 1, 0, 0), mode="replicate"), F.pad(valid, (1, 1, 0, 0), mode="replicate")
+    ok = valid * vp[..., :-2] * vp[..., 2:]
+    second = 20 * (g - 0.5 * (gp[..., :-2] + gp[..., 2:])).abs() * ok
+    return second, F.avg_pool2d(second, (1, 7), 1, (0, 3), count_include_pad=False)
 
 
 def directional_energy(g: torch.Tensor) -> torch.Tensor:
@@ -190,14 +227,17 @@ class EvidenceAlphaNet(nn.Module):
     Args:
         variant: the inner α-Net (any of :data:`ALPHA_VARIANTS`).
         in_channels: image channels of ``x``.
+        range_input: ``x`` is a LiDAR range image (see :class:`ContextAlphaNet`).
     """
 
     uses_evidence: Final[bool] = True
 
-    def __init__(self, variant: str = "context", in_channels: int = 3) -> None:
+    def __init__(
+        self, variant: str = "context", in_channels: int = 3, range_input: bool = False
+    ) -> None:
         super().__init__()
-        self.image_channels = in_channels
-        self.inner = make_alpha_net(variant, in_channels + EVIDENCE_FEATURES)
+        self.image_channels, self.range_input = in_channels, range_input
+        self.inner = make_alpha_net(variant, in_channels + EVIDENCE_FEATURES, range_input)
 
     def forward(self, x: torch.Tensor, evidence: torch.Tensor) -> torch.Tensor:
         if evidence.shape[-2:] != x.shape[-2:]:
@@ -218,8 +258,13 @@ def predict_alpha(alpha_net: nn.Module, x: torch.Tensor, evidence: torch.Tensor)
     return alpha_net(x)
 
 
-def make_alpha_net(variant: str, in_channels: int = 3) -> nn.Module:
-    """An α-Net of the given variant (see :data:`ALPHA_VARIANTS`)."""
+def make_alpha_net(variant: str, in_channels: int = 3, range_input: bool = False) -> nn.Module:
+    """An α-Net of the given variant (see :data:`ALPHA_VARIANTS`); ``range_input``: for LiDAR
+    range images (``context`` only)."""
+    if range_input and variant != "context":
+        raise ValueError(f"alpha-net variant {variant!r} has no range-image form; use 'context'")
+    if range_input:
+        return ContextAlphaNet(in_channels, range_input=True)
     if variant == "logistic":
         return LogisticAlphaNet(in_channels)
     if variant == "cnn":

@@ -212,6 +212,7 @@ def save_alpha_checkpoint(
         "version": ALPHA_VERSION,
         "alpha_variant": variant,
         "image_channels": int(image_channels),
+        "input_kind": "range" if getattr(alpha_net, "range_input", False) else "rgb",
         "uses_evidence": isinstance(alpha_net, EvidenceAlphaNet),
         "alpha_net": {k: v.detach().cpu() for k, v in alpha_net.state_dict().items()},
         "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
@@ -239,10 +240,11 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
     if ck.get("version") != ALPHA_VERSION or ck.get("alpha_variant") not in ALPHA_VARIANTS:
         raise MapFileError(f"{path}: unknown alpha checkpoint version or variant")
     c = int(ck["image_channels"])
+    range_kind = ck.get("input_kind") == "range"
     net = (
-        EvidenceAlphaNet(ck["alpha_variant"], c)
+        EvidenceAlphaNet(ck["alpha_variant"], c, range_kind)
         if ck.get("uses_evidence")
-        else make_alpha_net(ck["alpha_variant"], c)
+        else make_alpha_net(ck["alpha_variant"], c, range_input=range_kind)
     )
     try:
         net.load_state_dict(ck["alpha_net"], strict=True)

@@ -85,23 +85,25 @@ class Sample:
     correct: np.ndarray | None  # (H, W) bool where labels exist: the label is right
     labelled: np.ndarray | None  # (H, W) bool: a ground-truth label exists
     corrupted: bool
+    inputs: np.ndarray | None = None  # (5, H, W) float32 range-image input of a LiDAR sample
+    valid: np.ndarray | None = None  # (H, W) bool: the pixel holds a point (LiDAR samples)
 
 
 def sample_target(
     s: Sample, target: str, confidence_weight: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(target (H, W) float32 in {0, 1}, weight (H, W) float32)`` of α for one sample."""
-    weight = np.ones(s.noise.shape, np.float32)
+    weight = np.ones(s.noise.shape, np.float32) if s.valid is None else s.valid.astype(np.float32)
     if target == "mask":
         return (~s.noise).astype(np.float32), weight
     if target == "consistency":
         if confidence_weight:
-            weight = s.clean_conf.astype(np.float32)
+            weight = weight * s.clean_conf.astype(np.float32)
         return (~s.changed).astype(np.float32), weight
     if target == "correctness":
         if s.correct is None:
             raise ValueError("target 'correctness' needs labelled frames")
-        return s.correct.astype(np.float32), s.labelled.astype(np.float32)
+        return s.correct.astype(np.float32), weight * s.labelled.astype(np.float32)
     raise ValueError(f"unknown alpha target {target!r}, expected one of {TARGETS}")
 
 
@@ -109,6 +111,34 @@ def _evidence(segmenter: nn.Module, rgb: np.ndarray) -> torch.Tensor:
     x = make_input(torch.as_tensor(np.ascontiguousarray(rgb).copy())[None], None, "rgb")
     with torch.inference_mode():
         return segmenter(x).float()  # (1, K, H, W)
+
+
+RANGE_WIDTH = 2048  # range-image width of LiDAR samples (map-build's)
+
+
+def _range_view(frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(inputs (5, H, W) float32, valid (H, W) bool, noise (H, W) bool)`` of a LiDAR frame: its
+    range image as the range segmenter sees it, where it holds a point, and where that point was
+    altered (``noise_mask``)."""
+    from evmap.datasets.semantickitti import range_image_channels, spherical_projection
+
+    from .segmenter import range_input
+
+    proj = spherical_projection(frame.points, width=RANGE_WIDTH)
+    remission = (
+        frame.intensity if frame.intensity is not None else np.zeros(len(frame.points), np.float32)
+    )
+    ch = range_input(torch.as_tensor(range_image_channels(frame.points, remission, proj))[None])[0]
+    valid = proj.index >= 0
+    noise = np.zeros(valid.shape, bool)
+    if frame.noise_mask is not None:
+        noise[valid] = np.asarray(frame.noise_mask)[proj.index[valid]]
+    return ch.numpy(), valid, noise
+
+
+def _range_evidence(segmenter: nn.Module, inputs: np.ndarray) -> torch.Tensor:
+    with torch.inference_mode():
+        return segmenter(torch.as_tensor(inputs)[None]).float()
 
 
 def make_samples(
@@ -124,11 +154,20 @@ def make_samples(
     out: list[Sample] = []
     total = len(frames) * cfg.samples_per_frame
     for fi, frame in enumerate(frames):
-        if frame.rgb is None:
-            raise ValueError(f"frame {frame.index}: alpha training needs RGB images")
-        if cfg.target == "correctness" and frame.labels is None:
-            raise ValueError(f"frame {frame.index}: target 'correctness' needs labelled frames")
-        e_clean = _evidence(segmenter, frame.rgb)
+        lidar = frame.rgb is None and frame.points is not None
+        if frame.rgb is None and not lidar:
+            raise ValueError(
+                f"frame {frame.index}: alpha training needs RGB images or LiDAR points"
+            )
+        if cfg.target == "correctness" and (frame.labels is None or lidar):
+            raise ValueError(f"frame {frame.index}: target 'correctness' needs labelled camera frames "
+                             "(scans: use mask or consistency)")  # fmt: skip
+        if lidar:
+            x_clean, valid_clean, _ = _range_view(frame)
+            e_clean = _range_evidence(segmenter, x_clean)
+        else:
+            x_clean, valid_clean = None, None
+            e_clean = _evidence(segmenter, frame.rgb)
         clean_labels = e_clean.argmax(1)[0].numpy()
         k = e_clean.shape[1]
         doubt_clean = evidence_features(e_clean)[0].numpy()
@@ -142,22 +181,33 @@ def make_samples(
                 severity = cfg.severities[rng.integers(len(cfg.severities))]
                 region = "full" if rng.uniform() < cfg.full_frame_probability else "patches"
                 f = corrupt(frame, kind, severity, region, float(rng.uniform(*cfg.coverage)), rng)
-            noise = f.noise_mask if corrupted else np.zeros(frame.rgb.shape[:2], bool)
-            e = _evidence(segmenter, f.rgb) if corrupted else e_clean
+            if lidar:
+                x, valid, noise = (
+                    _range_view(f)
+                    if corrupted
+                    else (x_clean, valid_clean, np.zeros(valid_clean.shape, bool))
+                )
+                e = _range_evidence(segmenter, x) if corrupted else e_clean
+            else:
+                x, valid = None, None
+                noise = f.noise_mask if corrupted else np.zeros(frame.rgb.shape[:2], bool)
+                e = _evidence(segmenter, f.rgb) if corrupted else e_clean
             if e.shape[-2:] != noise.shape:
                 raise ValueError(
                     f"frame {frame.index}: the segmenter's output grid differs from the image"
                 )
             labels = e.argmax(1)[0].numpy()
             correct = labelled = None
-            if frame.labels is not None:
+            if frame.labels is not None and not lidar:
                 y = np.asarray(frame.labels)
                 labelled = (y >= 0) & (y < k)
                 correct = labels == y
             doubt = evidence_features(e)[0].numpy() if corrupted else doubt_clean
-            out.append(Sample(f.rgb, doubt.astype(np.float16), noise,
-                              labels != clean_labels, clean_conf.astype(np.float16), correct, labelled,
-                              corrupted))  # fmt: skip
+            changed = labels != clean_labels
+            if lidar:  # a pixel that lost or gained its point has no label to compare
+                changed &= valid & valid_clean
+            out.append(Sample(None if lidar else f.rgb, doubt.astype(np.float16), noise, changed,
+                              clean_conf.astype(np.float16), correct, labelled, corrupted, x, valid))  # fmt: skip
             if progress is not None:
                 progress(len(out), total)
     return out
@@ -183,11 +233,12 @@ def _batch(
                 int(rng.integers(0, max(wd - crop, 0) + 1)),
             )
             cut = (slice(top, top + crop), slice(left, left + crop))
-        xs.append(s.rgb[cut])
+        xs.append(s.rgb[cut] if s.inputs is None else s.inputs[(slice(None), *cut)])
         doubts.append(s.doubt[(slice(None), *cut)])
         targets.append(t[cut])
         weights.append(w[cut])
-    x = make_input(torch.as_tensor(np.stack(xs)), None, "rgb")
+    x = torch.as_tensor(np.stack(xs))
+    x = make_input(x, None, "rgb") if samples[0].inputs is None else x.float()
     return (
         x,
         torch.as_tensor(np.stack(doubts)).float(),
@@ -217,11 +268,12 @@ def alpha_figures(
             a = _alpha(net, x, doubt)[0]
             bce.append(float(F.binary_cross_entropy(a.clamp(1e-6, 1 - 1e-6), t[0])))
             a = a.numpy().reshape(-1)
+            where = np.arange(a.size) if s.valid is None else np.flatnonzero(s.valid.reshape(-1))
             if not s.corrupted:
-                clean_alpha.append(float(a.mean()))
+                clean_alpha.append(float(a[where].mean()))
                 continue
             pick = rng.choice(
-                a.size, min(a.size, max_pixels // max(len(samples), 1)), replace=False
+                where, min(where.size, max_pixels // max(len(samples), 1)), replace=False
             )
             scores.append(1 - a[pick])
             noise.append(s.noise.reshape(-1)[pick])
@@ -300,10 +352,12 @@ def train_alpha(
     n_val_frames = len(val) // max(cfg.samples_per_frame, 1)
     samples_used = train_samples
 
+    ranged = samples_used[0].inputs is not None if samples_used else False
+    channels = samples_used[0].inputs.shape[0] if ranged else 3
     net = (
-        EvidenceAlphaNet(cfg.alpha_variant, 3)
+        EvidenceAlphaNet(cfg.alpha_variant, channels, ranged)
         if cfg.evidence_input
-        else make_alpha_net(cfg.alpha_variant, 3)
+        else make_alpha_net(cfg.alpha_variant, channels, ranged)
     )
     # optional class balance over the whole training set: both target values weigh half
     tw = [sample_target(s, cfg.target, cfg.confidence_weight) for s in samples_used]
@@ -352,7 +406,7 @@ def train_alpha(
         "seconds": seconds,
         "parameters": count_parameters(net),
     }
-    save_alpha_checkpoint(out_path, net, cfg.alpha_variant, 3, extra)
+    save_alpha_checkpoint(out_path, net, cfg.alpha_variant, channels, extra)
     return {"figures": figures, "history": history, "seconds": seconds, "path": str(out_path),
             "parameters": count_parameters(net), "samples": (samples_used, val)}  # fmt: skip
 

@@ -24,6 +24,10 @@ DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.p
 #: 7-Scenes frames (it does not look at the segmenter, so it suits any), with an operating point
 #: per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97) whose clean map still agrees
 #: with the undiscounted one on ≥ 99.5 % of the voxels of the training frames (see README).
+#: The α-Net used on scans when no ``alpha_checkpoint`` is given (with the shipped range
+#: checkpoint or any other range segmenter): a range-image ``context`` α-Net trained label-free
+#: with the ``mask`` target on real KITTI scans (see README).
+DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_mask.pt"
 DEFAULT_ALPHA: dict[str, Path] = {
     "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
     "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask_espnet.pt",

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from torch import nn
 
-from .config import DEFAULT_ALPHA, DEFAULT_CHECKPOINT, DEFAULT_RANGE_CHECKPOINT
+from .config import DEFAULT_ALPHA, DEFAULT_ALPHA_RANGE, DEFAULT_CHECKPOINT, DEFAULT_RANGE_CHECKPOINT
 
 SEGMENTERS = ("evmap", "espnet", "onnx", "predictions")
 BACKENDS = ("auto", "torch", "onnx")
@@ -136,18 +136,21 @@ def load_perception(
     """Segmenter and α-Net as map-build uses them.
 
     The α-Net is ``alpha_checkpoint``'s when given (an evmap α or full checkpoint, or an ``.onnx``
-    α-Net); otherwise the shipped LiDAR checkpoint's for scans, the one shipped for ``kind``
-    (:data:`DEFAULT_ALPHA`) for images, except that a user's own evmap checkpoint keeps its
-    bundled α-Net.
+    α-Net); otherwise the shipped range α-Net :data:`DEFAULT_ALPHA_RANGE` for scans, the one
+    shipped for ``kind`` (:data:`DEFAULT_ALPHA`) for images, except that a user's own evmap
+    checkpoint keeps its bundled α-Net.
     """
     opts = options or SegmenterOptions()
     seg, names, temperature, bundled, path, notes = load_segmenter(kind, checkpoint, opts)
-    own = kind == "evmap" and checkpoint and Path(checkpoint).resolve() != DEFAULT_CHECKPOINT
+    shipped_ck = Path(path).resolve() in (DEFAULT_CHECKPOINT, DEFAULT_RANGE_CHECKPOINT)
+    own = kind == "evmap" and checkpoint and not shipped_ck
     if alpha_checkpoint:
         alpha, source = _alpha_file(alpha_checkpoint), str(alpha_checkpoint)
-    elif own or (kind == "evmap" and opts.lidar):
+    elif own:
         alpha, source = bundled, str(path) if bundled is not None else "none"
-    elif opts.lidar:  # an image network's α cannot read scans: the shipped range α-Net
+    elif opts.lidar and DEFAULT_ALPHA_RANGE.is_file():  # label-free, finds range jitter
+        alpha, source = _alpha_file(DEFAULT_ALPHA_RANGE), str(DEFAULT_ALPHA_RANGE)
+    elif opts.lidar:  # a source tree without it: the shipped range checkpoint's own α-Net
         from evmap.perception.checkpoint import load_checkpoint
 
         alpha = load_checkpoint(DEFAULT_RANGE_CHECKPOINT).alpha_net

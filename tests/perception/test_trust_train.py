@@ -288,3 +288,49 @@ def test_frame_context_fit_known_answers():
     )
     with pytest.raises(ValueError, match="clean and corrupted"):
         fit_frame_context(spread, 0.95)
+
+
+def test_range_alpha_learns_range_jitter_label_free(tmp_path):
+    """LiDAR samples: the range image the range segmenter sees, the exact pixels of jittered
+    points, and a mask-trained range α-Net that finds jitter on a scan it did not see."""
+    from evmap.datasets import corrupt, open_sequence
+    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.perception.checkpoint import load_checkpoint
+    from evmap.tools.config import DEFAULT_RANGE_CHECKPOINT
+
+    seg = load_checkpoint(DEFAULT_RANGE_CHECKPOINT).segmenter.eval()
+    scans = open_sequence("synthetic://street-lidar?n_frames=3&seed=2")
+    cfg = AlphaTrainConfig(sequences=[], target="mask", evidence_input=False, corruptions=["lidar_noise"],
+                           severities=[4, 5], corruption_probability=0.75, full_frame_probability=0.0,
+                           samples_per_frame=6, epochs=40, crop=192, seed=0)  # fmt: skip
+    train = make_samples(seg, [scans[0], scans[1]], cfg, 0)
+    # the noise pixels are exactly the pixels whose (nearest) point was jittered: redraw the
+    # corruption of each sample of the first scan as make_samples draws it
+    checked = 0
+    for k, s in enumerate(train[: cfg.samples_per_frame]):
+        assert s.rgb is None and s.inputs.shape == (5, 64, 2048) and s.valid.mean() > 0.3
+        rng = np.random.default_rng([cfg.seed, 0, 0, k])
+        if not rng.uniform() < cfg.corruption_probability:
+            assert not s.corrupted and not s.noise.any()
+            continue
+        kind, sev = cfg.corruptions[rng.integers(1)], cfg.severities[rng.integers(2)]
+        region = "full" if rng.uniform() < cfg.full_frame_probability else "patches"
+        f = corrupt(scans[0], kind, sev, region, float(rng.uniform(*cfg.coverage)), rng)
+        proj = spherical_projection(f.points, width=2048)
+        full = proj.index >= 0
+        want = np.zeros(full.shape, bool)
+        want[full] = f.noise_mask[proj.index[full]]
+        np.testing.assert_array_equal(s.noise, want)
+        np.testing.assert_array_equal(s.valid, full)
+        checked += 1
+    assert checked > 0
+    res = train_alpha(
+        cfg, seg, tmp_path / "r.pt", "range", frames=([scans[0], scans[1]], [scans[2]])
+    )
+    val = res["figures"]["val"]
+    assert val["auroc_corrupted"] > 0.95 and val["mean_alpha_clean_frames"] > 0.9
+    net, meta = load_alpha_net(tmp_path / "r.pt")  # written as a range α-Net, read back as one
+    assert net.range_input and meta["train_config"]["corruptions"] == ["lidar_noise"]
+    x = torch.as_tensor(train[0].inputs)[None]
+    with torch.inference_mode():
+        assert net(x).shape == (1, 64, 2048)
