@@ -323,6 +323,11 @@ class VoxelMap:
             raise ValueError(
                 "maps differ in voxel size, classes, fusion rule or policy; cannot merge"
             )
+        if other.class_names != self.class_names:  # same K, other meaning: summing would mix them
+            raise ValueError(
+                f"maps differ in their class names ({', '.join(other.class_names[:3])}, … vs "
+                f"{', '.join(self.class_names[:3])}, …); cannot merge"
+            )
         keys, slots_o = other._sorted_keys, other._sorted_slots
         if not len(keys):
             return

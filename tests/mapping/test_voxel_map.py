@@ -121,6 +121,13 @@ def test_merge_of_two_half_maps_equals_joint_map():
     np.testing.assert_allclose(vm.mean_alpha, vj.mean_alpha, atol=1e-5)
     with pytest.raises(ValueError, match="cannot merge"):
         h1.merge(VoxelMap(0.2, K))
+    # same K, other classes: their evidence means other things, so they are not summed
+    other = VoxelMap(0.1, K, class_names=tuple(f"other_{k}" for k in range(K)))
+    other.integrate(*frames[0][:2])
+    before = h1.to_arrays()
+    with pytest.raises(ValueError, match="differ in their class names"):
+        h1.merge(other)
+    np.testing.assert_array_equal(h1.to_arrays()["state"], before["state"])  # left as it was
 
 
 def test_save_load_integrate_more_equals_uninterrupted(tmp_path):
