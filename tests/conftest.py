@@ -1,13 +1,17 @@
-"""Shared fixtures: the real data in ../shared (overridable by EVMAP_SHARED_DATA)."""
+"""Shared fixtures: the real data in ../shared (overridable by EVMAP_SHARED_DATA); the helper
+modules beside this file (``tiny_scenes``) importable from any test module."""
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(Path(__file__).parent) not in sys.path:  # --import-mode=importlib adds no test folder itself
+    sys.path.append(str(Path(__file__).parent))
 
 
 def shared_data_dir() -> Path:

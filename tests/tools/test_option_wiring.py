@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from evmap.mapping.voxel_map import VoxelMap
 from evmap.tools.cli import build_app
-from PIL import Image
+from tiny_scenes import write_tiny_scene
 from typer.testing import CliRunner
 
 runner = CliRunner()
@@ -22,19 +22,7 @@ K = 3
 
 def _scene(tmp_path):
     """A 7-Scenes folder (2 frames of 2×2 pixels at 1 m, all in one 0.1 m voxel) + predictions."""
-    seq, pred = tmp_path / "seq", tmp_path / "pred"
-    seq.mkdir()
-    pred.mkdir()
-    np.savetxt(seq / "camera-intrinsics.txt", [[1000, 0, -10], [0, 1000, -10], [0, 0, 1]])
-    for i, (e, a) in enumerate(((E1, A[0]), (E2, A[1]))):
-        stem = seq / f"frame-{i:06d}"
-        Image.fromarray(np.full((2, 2, 3), 128, np.uint8)).save(f"{stem}.color.png")
-        Image.fromarray(np.full((2, 2), 1000, np.uint16)).save(f"{stem}.depth.png")
-        np.savetxt(f"{stem}.pose.txt", np.eye(4))
-        np.savez(pred / f"frame-{i:06d}.npz", evidence=np.tile(e, (2, 2, 1)).astype(np.float32),
-                 alpha=np.full((2, 2), a, np.float32))  # fmt: skip
-    (pred / "classes.txt").write_text("a\nb\nc\n")
-    return seq, pred
+    return write_tiny_scene(tmp_path, [E1, E2], list(A))
 
 
 def _run(tmp_path, *options, name="out"):

@@ -12,7 +12,7 @@ import pytest
 from evmap.tools.cli import build_app
 from evmap.tools.config import load_config
 from evmap.tools.pipeline import MapBuildPipeline, PipelineError, _mapped, label_lookup
-from PIL import Image
+from tiny_scenes import write_tiny_scene
 from typer.testing import CliRunner
 
 runner = CliRunner()
@@ -30,19 +30,9 @@ def test_label_mapping_by_name_known_answers():
 
 def _scene(tmp_path, n=4, alpha=(0.5, 0.25, 1.0, 0.75)):
     """n 2×2 RGB-D frames with precomputed evidence and α (as in test_option_wiring)."""
-    seq, pred = tmp_path / "seq", tmp_path / "pred"
-    seq.mkdir()
-    pred.mkdir()
-    np.savetxt(seq / "camera-intrinsics.txt", [[1000, 0, -10], [0, 1000, -10], [0, 0, 1]])
-    for i in range(n):
-        stem = seq / f"frame-{i:06d}"
-        Image.fromarray(np.full((2, 2, 3), 128, np.uint8)).save(f"{stem}.color.png")
-        Image.fromarray(np.full((2, 2), 1000, np.uint16)).save(f"{stem}.depth.png")
-        np.savetxt(f"{stem}.pose.txt", np.eye(4))
-        np.savez(pred / f"frame-{i:06d}.npz", evidence=np.full((2, 2, 3), [4.0, 1.0, 0.0], np.float32),
-                 alpha=np.full((2, 2), alpha[i % len(alpha)], np.float32))  # fmt: skip
-    (pred / "classes.txt").write_text("a\nb\nc\n")
-    return seq, pred
+    return write_tiny_scene(
+        tmp_path, [np.array([4.0, 1.0, 0.0])] * n, [alpha[i % len(alpha)] for i in range(n)]
+    )
 
 
 def test_cursor_stage_times_and_mean_alpha(tmp_path):
