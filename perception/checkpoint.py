@@ -251,7 +251,7 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
     except (RuntimeError, KeyError, TypeError) as exc:
         first = str(exc).strip().splitlines()[0][:200]
         raise MapFileError(f"{path}: alpha-net weights do not match ({first})") from None
-    meta = {"alpha_variant": ck["alpha_variant"], **ck.get("extra", {})}
+    meta = {"alpha_variant": ck["alpha_variant"], "image_channels": c, **ck.get("extra", {})}
     point = ck.get("operating_point")
     if point is not None:
         try:

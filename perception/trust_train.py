@@ -609,7 +609,11 @@ def calibrate_alpha_checkpoint(
         mapped = [(expit(fit["scale"] * logit(np.clip(a.astype(np.float64), 1e-6, 1 - 1e-6)) + fit["shift"]), s)
                   for a, s in rows]  # fmt: skip
         frame = fit_frame_context(mapped, clean_target)
-    extra = {k: v for k, v in meta.items() if k not in ("alpha_variant", "operating_point")}
+    extra = {
+        k: v
+        for k, v in meta.items()
+        if k not in ("alpha_variant", "operating_point", "image_channels")
+    }
     extra["operating_point_fit"] = {
         **fit,
         "segmenter": segmenter_id,
@@ -624,5 +628,5 @@ def calibrate_alpha_checkpoint(
         else FrameContext(frame["weight"], frame["center"], frame["slope"], frame["lift"])
     )
     save_alpha_checkpoint(out, OperatingPoint(inner, fit["scale"], fit["shift"], context),
-                          meta["alpha_variant"], 3, extra)  # fmt: skip
+                          meta["alpha_variant"], meta.get("image_channels", 3), extra)  # fmt: skip
     return {**fit, "frames": len(frames), "path": str(out), "frame": frame}

@@ -334,3 +334,12 @@ def test_range_alpha_learns_range_jitter_label_free(tmp_path):
     x = torch.as_tensor(train[0].inputs)[None]
     with torch.inference_mode():
         assert net(x).shape == (1, 64, 2048)
+    # its operating point can be fitted on scans too, and it stays a range α-Net
+    from evmap.perception.trust_train import calibrate_alpha_checkpoint
+
+    r = calibrate_alpha_checkpoint(
+        tmp_path / "r.pt", tmp_path / "rc.pt", seg, "range", [scans[2]], 0.97, 2
+    )
+    cal, meta = load_alpha_net(tmp_path / "rc.pt")
+    assert cal.inner.range_input and meta["image_channels"] == 5
+    assert r["mean_alpha_clean"] == pytest.approx(0.97, abs=1e-6)
