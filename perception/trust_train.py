@@ -12,6 +12,9 @@ Targets (what α is taught to be, per pixel of a training sample):
 
 Every sample draws its own corruption (kind, severity, full frame or patches, coverage) or stays
 clean (``1 − corruption_probability`` of them), so α also learns to stay high on clean images.
+Camera frames give RGB samples; LiDAR scans give range-image samples (the 5-channel input of a
+range segmenter, 64 × 2048, with the exact pixels of altered points and pixels without a point
+weighted 0), for a range-image α-Net (``ContextAlphaNet(range_input=True)``).
 The segmenter runs once per sample while the samples are made (for a slow network such as
 ESPNet that is the cost of training); the α-Net then trains for ``epochs`` passes over random
 windows of them with a class-balanced binary cross-entropy. A held-out tail of the frames gives the figures stored with
