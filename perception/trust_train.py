@@ -449,11 +449,10 @@ def fit_operating_point(
 
     best = None
     for scale in np.geomspace(0.5, 4.0, 15) if scales is None else scales:
-        lo, hi = -30.0, 30.0  # mean σ(scale·lc + shift) rises with shift: bisection
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if mean_sigmoid(scale * lc + mid) < clean_target else (lo, mid)
-        shift = 0.5 * (lo + hi)
+        # mean σ(scale·lc + shift) rises with shift
+        shift = _bisect_increasing(
+            lambda b, scale=scale: mean_sigmoid(scale * lc + b), clean_target, 60
+        )
         corrupted = mean_sigmoid(scale * lb + shift)
         if best is None or corrupted < best[2]:
             best = (float(scale), float(shift), corrupted)
@@ -487,10 +486,24 @@ def operating_point_pixels(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(α of the pixels of the clean frames, α of the corrupted pixels of corrupted copies)``
     of :func:`operating_point_samples`."""
-    rows = operating_point_samples(net, segmenter, frames, cfg, salt)
+    return _split_pixels(operating_point_samples(net, segmenter, frames, cfg, salt))
+
+
+def _split_pixels(rows: list[tuple[np.ndarray, Sample]]) -> tuple[np.ndarray, np.ndarray]:
+    """``(α of every pixel of the clean rows, α of the corrupted pixels of the corrupted rows)``."""
     clean = [a.reshape(-1) for a, s in rows if not s.corrupted]
     bad = [a[s.noise] for a, s in rows if s.corrupted]
     return np.concatenate(clean), np.concatenate(bad) if bad else np.zeros(0)
+
+
+def _bisect_increasing(
+    mean_at, target: float, steps: int, lo: float = -30.0, hi: float = 30.0
+) -> float:
+    """The ``x`` in ``[lo, hi]`` where the increasing ``mean_at(x)`` reaches ``target`` (bisection)."""
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mean_at(mid) < target else (lo, mid)
+    return 0.5 * (lo + hi)
 
 
 FRAME_WEIGHTS = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
@@ -546,12 +559,11 @@ def fit_frame_context(
     for weight in weights:
         for center in centers if weight > 0 else centers[:1]:
             step = weight * expit(slope * (share - center))
-            lo, hi = -30.0, 30.0  # mean α of the clean rows rises with the lift: bisection
-            for _ in range(40 if weight > 0 else 0):
-                mid = 0.5 * (lo + hi)
-                mean = np.concatenate([a.ravel() for a in alphas(step, mid, clean)]).mean()
-                lo, hi = (mid, hi) if mean < clean_target else (lo, mid)
-            lift = 0.5 * (lo + hi) if weight > 0 else 0.0
+
+            def clean_mean(lift: float, step=step) -> float:  # rises with the lift
+                return float(np.concatenate([a.ravel() for a in alphas(step, lift, clean)]).mean())
+
+            lift = _bisect_increasing(clean_mean, clean_target, 40) if weight > 0 else 0.0
             corrupted, flipped = figures(step, lift)
             if best is None or corrupted + flipped > best[0] + 1e-9:
                 best = (corrupted + flipped, weight, center, lift, corrupted, flipped)
@@ -583,9 +595,7 @@ def calibrate_alpha_checkpoint(
     :func:`fit_operating_point`) plus ``frames``, ``path`` and ``frame`` (the frame-context fit
     or None).
     """
-    from scipy.special import expit, logit
-
-    from .alpha_net import FrameContext, OperatingPoint
+    from .alpha_net import FrameContext, OperatingPoint, apply_operating_point
     from .checkpoint import load_alpha_net
 
     net, meta = load_alpha_net(path)
@@ -604,14 +614,15 @@ def calibrate_alpha_checkpoint(
     if not frames:
         raise ValueError("fitting an operating point needs at least one frame")
     rows = operating_point_samples(inner, segmenter.eval(), frames, cfg)
-    clean = np.concatenate([a.reshape(-1) for a, s in rows if not s.corrupted])
-    bad = [a[s.noise] for a, s in rows if s.corrupted]
-    fit = fit_operating_point(clean, np.concatenate(bad) if bad else np.zeros(0), clean_target)
+    fit = fit_operating_point(*_split_pixels(rows), clean_target)
     frame = None
     if frame_context:
-        mapped = [(expit(fit["scale"] * logit(np.clip(a.astype(np.float64), 1e-6, 1 - 1e-6)) + fit["shift"]), s)
-                  for a, s in rows]  # fmt: skip
-        frame = fit_frame_context(mapped, clean_target)
+
+        def mapped(a: np.ndarray) -> np.ndarray:
+            t = torch.as_tensor(a, dtype=torch.float64)
+            return apply_operating_point(t, fit["scale"], fit["shift"]).numpy()
+
+        frame = fit_frame_context([(mapped(a), s) for a, s in rows], clean_target)
     extra = {
         k: v
         for k, v in meta.items()
