@@ -52,6 +52,20 @@ def _decompressor(name: str):
     return False
 
 
+def _inflate(raw: memoryview, name: str, where: str) -> memoryview:
+    """A chunk's records: ``raw`` itself when uncompressed, else decompressed once;
+    ``DatasetError`` naming ``where`` for an unknown compression or corrupt data."""
+    decompress = _decompressor(name)
+    if decompress is None:
+        return raw
+    if decompress is False:
+        raise DatasetError(f"{where}: unsupported compression {name!r}")
+    try:
+        return memoryview(decompress(raw))
+    except Exception as exc:  # bz2 / lz4 / zstd errors on corrupt data
+        raise DatasetError(f"{where}: cannot decompress ({type(exc).__name__})") from None
+
+
 class _FileMap:
     """A file mapped read-only into memory (``_view``)."""
 
@@ -132,16 +146,11 @@ class McapMap(_FileMap):
             (crc,) = struct.unpack_from("<I", self._view, base + 9 + 24)
             at = base + 9 + 40 + len(name.encode())
             raw = self._view[at : at + chunk.compressed_size]
-            if len(raw) != chunk.compressed_size:
-                raise DatasetError(f"{where}: truncated file")
-            decompress = _decompressor(name)
-            records = raw if decompress is None else memoryview(decompress(raw))
         except struct.error:
             raise DatasetError(f"{where}: truncated file") from None
-        except DatasetError:
-            raise
-        except Exception as exc:  # lz4 / zstd errors on corrupt data
-            raise DatasetError(f"{where}: cannot decompress ({type(exc).__name__})") from None
+        if len(raw) != chunk.compressed_size:
+            raise DatasetError(f"{where}: truncated file")
+        records = _inflate(raw, name, where)
         if len(records) != chunk.uncompressed_size:
             raise DatasetError(
                 f"{where}: {len(records)} bytes where the index says {chunk.uncompressed_size}"
@@ -240,14 +249,7 @@ class Ros1Map(_FileMap):
                 raise DatasetError(f"{where}: truncated file") from None
             if len(raw) != size:
                 raise DatasetError(f"{where}: truncated file")
-            decompress = _decompressor(name)
-            if decompress is False:
-                raise DatasetError(f"{where}: unsupported compression {name!r}")
-            try:
-                records = raw if decompress is None else memoryview(decompress(raw))
-            except Exception as exc:
-                raise DatasetError(f"{where}: cannot decompress ({type(exc).__name__})") from None
-            self._chunk = (pos, records)
+            self._chunk = (pos, _inflate(raw, name, where))
         return self._chunk[1]
 
     def _payload(self, entry, cid: int) -> memoryview:
