@@ -13,7 +13,7 @@ from torch import nn
 
 from .alpha_net import predict_alpha
 from .calibration import tempered_probability
-from .segmenter import make_input, range_input
+from .segmenter import make_input, scan_input
 
 DISCOUNTS: Final[tuple[str, ...]] = ("none", "global", "mask", "scale", "shafer", "linear")
 
@@ -245,15 +245,7 @@ class Perceiver:
                 raise ValueError(
                     f"frame {frame.index}: a range segmenter needs LiDAR points and their projection"
                 )
-            from evmap.datasets.semantickitti import range_image_channels
-
-            remission = (
-                frame.intensity
-                if frame.intensity is not None
-                else np.zeros(len(frame.points), np.float32)
-            )
-            ch = range_image_channels(frame.points, remission, range_projection)
-            return range_input(torch.as_tensor(ch, device=self.device)[None])
+            return scan_input(frame, range_projection, self.device)
         if frame.rgb is None:
             raise ValueError(f"frame {frame.index}: the segmenter needs an RGB image")
         rgb = torch.tensor(frame.rgb, device=self.device)[None]

@@ -199,6 +199,20 @@ def make_input(
     return x
 
 
+def scan_input(frame, projection, device: str = "cpu") -> torch.Tensor:
+    """The range network input ``(1, 5, H, W)`` of a LiDAR ``frame`` (points, optional intensity)
+    on its ``projection`` (:func:`evmap.datasets.semantickitti.spherical_projection`): range,
+    x, y, z and remission (0 without intensities), scaled by :func:`range_input`."""
+    import numpy as np
+    from evmap.datasets.semantickitti import range_image_channels
+
+    remission = (
+        frame.intensity if frame.intensity is not None else np.zeros(len(frame.points), np.float32)
+    )
+    ch = range_image_channels(frame.points, remission, projection)
+    return range_input(torch.as_tensor(ch, device=device)[None])
+
+
 def range_input(channels: torch.Tensor) -> torch.Tensor:
     """Scale a ``(B, 5, H, W)`` range image (range, x, y, z in metres; remission) for the network."""
     x = channels.float().clone()

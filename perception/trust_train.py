@@ -123,15 +123,12 @@ def _range_view(frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(inputs (5, H, W) float32, valid (H, W) bool, noise (H, W) bool)`` of a LiDAR frame: its
     range image as the range segmenter sees it, where it holds a point, and where that point was
     altered (``noise_mask``)."""
-    from evmap.datasets.semantickitti import range_image_channels, spherical_projection
+    from evmap.datasets.semantickitti import spherical_projection
 
-    from .segmenter import range_input
+    from .segmenter import scan_input
 
     proj = spherical_projection(frame.points, width=RANGE_WIDTH)
-    remission = (
-        frame.intensity if frame.intensity is not None else np.zeros(len(frame.points), np.float32)
-    )
-    ch = range_input(torch.as_tensor(range_image_channels(frame.points, remission, proj))[None])[0]
+    ch = scan_input(frame, proj)[0]
     valid = proj.index >= 0
     noise = np.zeros(valid.shape, bool)
     if frame.noise_mask is not None:
