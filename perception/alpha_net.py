@@ -39,7 +39,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-ALPHA_VARIANTS: Final[tuple[str, ...]] = ("logistic", "cnn", "attn", "context", "context_dir")
+ALPHA_VARIANTS: Final[tuple[str, ...]] = (
+    "logistic",
+    "cnn",
+    "attn",
+    "context",
+    "context_dir",
+    "context_wide",
+)
 EVIDENCE_FEATURES: Final[int] = 2
 """Channels :func:`evidence_features` adds: ``1 − max p`` and ``H(p) / log K``."""
 
@@ -116,7 +123,8 @@ class ContextAlphaNet(nn.Module):
     lower it). Then 2x2 average pooling, a 3x3 convolution, 2x2 pooling again and four dilated
     3x3 convolutions (dilation 1, 2, 4, 8) at 1/4 resolution; upsampled to 1/2, joined with the
     1/2-resolution features, a 1x1 head, and bilinear upsampling of the logit to the input size.
-    Works at any input size (padded to a multiple of 4 internally).
+    Works at any input size (padded to a multiple of 4 internally). ``hidden`` channels: 24
+    (variant ``context``, 23k parameters) or 32 (``context_wide``, 41k).
 
     ``range_input``: the input is a LiDAR range image (``range / RANGE_NORM_M``, x, y, z,
     remission; :func:`evmap.perception.segmenter.range_input`), and the two statistics are those of
@@ -135,7 +143,7 @@ class ContextAlphaNet(nn.Module):
         super().__init__()
         if range_input and directional:
             raise ValueError("the directional statistics are for images, not range images")
-        self.directional, self.range_input = directional, range_input
+        self.directional, self.range_input, self.hidden = directional, range_input, hidden
         c0 = in_channels + 2 + (DIRECTIONAL_FEATURES if directional else 0)
         self.local = nn.Sequential(nn.Conv2d(c0, hidden, 3, padding=1), nn.ReLU(inplace=True))
         self.context = nn.Sequential(*[
@@ -147,7 +155,9 @@ class ContextAlphaNet(nn.Module):
         )
 
     def extra_repr(self) -> str:
-        return f"directional={self.directional}, range_input={self.range_input}"
+        return (
+            f"hidden={self.hidden}, directional={self.directional}, range_input={self.range_input}"
+        )
 
     @staticmethod
     def statistics(
@@ -160,10 +170,7 @@ class ContextAlphaNet(nn.Module):
             return torch.cat([x, *ring_roughness(x[:, :1])], 1)
         g = x[:, :3].mean(1, keepdim=True)
         high = 4 * (g - F.avg_pool2d(g, 3, 1, 1, count_include_pad=False)).abs()
-        mean = F.avg_pool2d(g, 5, 1, 2, count_include_pad=False)
-        sq = F.avg_pool2d(g * g, 5, 1, 2, count_include_pad=False)
-        std = 4 * (sq - mean * mean).clamp_min(0).sqrt()
-        parts = [x, high, std] + ([directional_energy(g)] if directional else [])
+        parts = [x, high, 4 * local_std(g, 2)] + ([directional_energy(g)] if directional else [])
         return torch.cat(parts, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -181,6 +188,29 @@ class ContextAlphaNet(nn.Module):
 
 
 DIRECTIONAL_FEATURES: Final[int] = 5
+
+
+def local_std(g: torch.Tensor, r: int) -> torch.Tensor:
+    """Standard deviation of ``g (B, 1, H, W)`` over the ``(2r + 1)²`` window of every pixel,
+    the window cut at the image border; ``(B, 1, H, W)``.
+
+    From the differences to the window's centre pixel, ``var = mean(d²) − mean(d)²``: the same
+    value as ``E[g²] − E[g]²`` but without its cancellation, which in float32 leaves errors of
+    ~1e-7 in the variance of flat regions — ~1e-3 after the square root, enough for torch and
+    onnxruntime (different summation orders) to disagree on α by 0.01.
+    """
+    h, w = g.shape[-2:]
+    k = 2 * r + 1
+    gp = F.pad(g, (r, r, r, r))
+    mp = F.pad(torch.ones_like(g), (r, r, r, r))
+    s2 = torch.zeros_like(g)
+    for dy in range(k):
+        for dx in range(k):
+            d = gp[..., dy : dy + h, dx : dx + w] - g
+            s2 = s2 + d * d * mp[..., dy : dy + h, dx : dx + w]
+    n = F.avg_pool2d(mp, k, 1, 0) * (k * k)  # pixels in each cut window
+    m1 = F.avg_pool2d(g, k, 1, r, count_include_pad=False) - g  # mean(d): small, squared below
+    return (s2 / n - m1 * m1).clamp_min(0).sqrt()
 
 
 def ring_roughness(scaled_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -275,6 +305,8 @@ def make_alpha_net(variant: str, in_channels: int = 3, range_input: bool = False
         return ContextAlphaNet(in_channels)
     if variant == "context_dir":
         return ContextAlphaNet(in_channels, directional=True)
+    if variant == "context_wide":
+        return ContextAlphaNet(in_channels, hidden=32)
     raise ValueError(f"unknown alpha-net variant {variant!r}, expected one of {ALPHA_VARIANTS}")
 
 

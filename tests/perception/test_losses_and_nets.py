@@ -125,6 +125,44 @@ def test_directional_energy_known_answers(tmp_path):
     with torch.inference_mode():
         torch.testing.assert_close(again(x), net(x))
     assert meta["alpha_variant"] == "context_dir" and again(x).shape == (1, 30, 42)
+    # context_wide: the same net with 32 channels instead of 24 (local 5·32·9+32, four dilated
+    # 32·32·9+32, head 64·32+32 and 32+1), round-tripped with its width
+    wide = make_alpha_net("context_wide").eval()
+    assert count_parameters(wide) == 1472 + 4 * 9248 + 2080 + 33 == 40577
+    save_alpha_checkpoint(tmp_path / "w.pt", wide, "context_wide")
+    again, meta = load_alpha_net(tmp_path / "w.pt")
+    with torch.inference_mode():
+        torch.testing.assert_close(again(x), wide(x))
+    assert meta["alpha_variant"] == "context_wide" and again.hidden == 32
+
+
+def test_local_std_known_answers_and_float32_stability():
+    import copy
+
+    from evmap.datasets import open_sequence
+    from evmap.perception.alpha_net import local_std
+    from evmap.perception.checkpoint import load_alpha_net
+    from evmap.tools.config import DEFAULT_ALPHA
+
+    # a 0/1 checkerboard: 13 of one value in a full 5x5 window, 5 of 9 in the corner's cut window
+    board = ((torch.arange(9)[:, None] + torch.arange(11)[None]) % 2).double()[None, None]
+    std = local_std(board, 2)[0, 0]
+    assert std[4, 5].item() == pytest.approx(math.sqrt(13 / 25 * 12 / 25))
+    assert std[0, 0].item() == pytest.approx(math.sqrt(5 / 9 * 4 / 9))
+    assert std[0, 5].item() == pytest.approx(math.sqrt(8 / 15 * 7 / 15))  # 3 rows x 5 columns
+    # a bright flat region with a faint texture: in float32, E[g²] − E[g]² loses ~1e-3 of the
+    # standard deviation (8e-4 here); the differences to the window's centre keep it to 1e-6
+    torch.manual_seed(0)
+    g = 0.9 + 1e-4 * torch.rand(1, 1, 120, 160, dtype=torch.float64)
+    assert (local_std(g.float(), 2).double() - local_std(g, 2)).abs().max().item() < 1e-5
+    # so the shipped α-Net in float32 equals itself in float64 on a frame with flat walls
+    # (it differed by 0.0036 with the cancelling formula)
+    net = load_alpha_net(DEFAULT_ALPHA["evmap"])[0].eval()
+    rgb = open_sequence("synthetic://room?n_frames=1&width=320&height=240&seed=11")[0].rgb
+    x = torch.as_tensor(rgb).permute(2, 0, 1)[None].float() / 255
+    with torch.inference_mode():
+        a32, a64 = net(x), copy.deepcopy(net).double()(x.double())
+    assert (a32.double() - a64).abs().max().item() < 1e-4
 
 
 def test_evidential_wrapper_and_segmenter():

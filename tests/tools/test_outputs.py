@@ -34,6 +34,22 @@ def test_atomic_writes_honour_the_umask(tmp_path):
         os.umask(old)
 
 
+def test_atomic_write_into_a_pipe_keeps_the_pipe(tmp_path):
+    import stat
+    import threading
+
+    fifo = tmp_path / "out.fifo"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
+    reader.start()
+    with atomic_write(fifo) as fh:  # a rename over it would replace the pipe by a regular file
+        fh.write(b"map bytes")
+    reader.join(10)
+    assert got == [b"map bytes"] and stat.S_ISFIFO(fifo.stat().st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.fifo"]  # no temporary left
+
+
 def test_seven_scenes_without_intrinsics_warns(shared_data, tmp_path):
     src = shared_data / "7scenes-redkitchen-seq01"
     d = tmp_path / "seq"
