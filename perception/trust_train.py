@@ -72,6 +72,10 @@ class AlphaTrainConfig:
     """Weigh both target values equally (else by their frequency: α is then the probability
     that the pixel is trustworthy, and stays high on clean images)."""
     val_fraction: float = 0.1
+    val_gap: int = 0
+    """Frames left out between the training frames and the held-out tail of each sequence, so
+    that the held-out frames are not near-copies of the last training views (a hand-held camera
+    at 30 Hz moves millimetres per frame)."""
     seed: int = 0
 
 
@@ -292,9 +296,11 @@ def alpha_figures(
 
 def split_frames(cfg: AlphaTrainConfig) -> tuple[list, list]:
     """Training and held-out frames: ``cfg.frames`` of each sequence, the last ``val_fraction``
-    of each held out."""
+    of each held out and the ``val_gap`` frames before those in neither."""
     from evmap.datasets import FrameRange, open_sequence, parse_frame_range
 
+    if cfg.val_gap < 0:
+        raise ValueError(f"val_gap must be 0 or more frames, got {cfg.val_gap}")
     train_frames, val_frames = [], []
     start, stop = parse_frame_range(cfg.frames)
     for path in cfg.sequences:
@@ -307,7 +313,11 @@ def split_frames(cfg: AlphaTrainConfig) -> tuple[list, list]:
             if len(frames) > 1 and cfg.val_fraction > 0
             else 0
         )
-        train_frames += frames[: len(frames) - n_val]
+        gap = cfg.val_gap if n_val else 0
+        if len(frames) - n_val - gap < 1:
+            raise ValueError(f"{path}: {len(frames)} frames leave none to train on after "
+                             f"{n_val} held out and a gap of {gap}")  # fmt: skip
+        train_frames += frames[: len(frames) - n_val - gap]
         val_frames += frames[len(frames) - n_val :]
     return train_frames, val_frames
 

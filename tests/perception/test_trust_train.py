@@ -76,6 +76,19 @@ def test_consistency_alpha_drops_only_under_the_flipping_corruption(tmp_path):
     assert res["figures"]["val"]["auroc_label_changed"] > 0.95
 
 
+def test_held_out_split_with_a_gap():
+    from evmap.perception.trust_train import AlphaTrainConfig, split_frames
+
+    cfg = AlphaTrainConfig(sequences=["synthetic://room?n_frames=10&width=32&height=24&seed=1"],
+                           val_fraction=0.2, val_gap=3)  # fmt: skip
+    train, val = split_frames(cfg)
+    assert [f.index for f in train] == [0, 1, 2, 3, 4] and [f.index for f in val] == [8, 9]
+    with pytest.raises(ValueError, match="leave none to train on"):
+        split_frames(AlphaTrainConfig(sequences=cfg.sequences, val_fraction=0.2, val_gap=8))
+    with pytest.raises(ValueError, match="val_gap must be 0 or more"):
+        split_frames(AlphaTrainConfig(sequences=cfg.sequences, val_gap=-1))
+
+
 def test_mask_target_is_the_corruption_mask():
     cfg = AlphaTrainConfig(sequences=[], target="mask", corruptions=["gaussian_noise"], severities=[3],
                            corruption_probability=1.0, full_frame_probability=0.0, samples_per_frame=1)  # fmt: skip

@@ -130,6 +130,15 @@ def train(
         int,
         typer.Option(help="--target: corrupted draws per frame.", rich_help_panel="Alpha targets"),
     ] = 2,
+    val_gap: Annotated[
+        int,
+        typer.Option(
+            help="--target: frames of each sequence left out between the training frames and "
+            "the held-out last 10 % (so those are new views, not near-copies of the last "
+            "training frames).",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = 0,
     clean_alpha: Annotated[
         float,
         typer.Option(
@@ -166,7 +175,7 @@ def train(
         _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
-                            lr, seed, quiet)  # fmt: skip
+                            lr, seed, quiet, val_gap)  # fmt: skip
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
@@ -217,7 +226,7 @@ def train(
 
 def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, variant, evidence_input,
                         confidence_weight, corruptions, probability, severities, samples_per_frame,
-                        epochs, batch_size, lr, seed, quiet) -> None:  # fmt: skip
+                        epochs, batch_size, lr, seed, quiet, val_gap=0) -> None:  # fmt: skip
     """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
 
     def run():
@@ -233,7 +242,8 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
                                corruptions=[c for c in corruptions.split(",") if c],
                                severities=[int(v) for v in severities.split(",")],
                                corruption_probability=probability, samples_per_frame=samples_per_frame,
-                               epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)  # fmt: skip
+                               epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                               val_gap=val_gap)  # fmt: skip
 
         def progress(what, i, n, record):
             if quiet:
