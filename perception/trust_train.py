@@ -72,6 +72,9 @@ class AlphaTrainConfig:
     """Weigh both target values equally (else by their frequency: α is then the probability
     that the pixel is trustworthy, and stays high on clean images)."""
     val_fraction: float = 0.1
+    augment: bool = False
+    """Mirror training windows and scale their brightness (see :func:`_batch`), so that mild
+    exposure changes and new views are not taken for corruption."""
     val_gap: int = 0
     """Frames left out between the training frames and the held-out tail of each sequence, so
     that the held-out frames are not near-copies of the last training views (a hand-held camera
@@ -223,10 +226,13 @@ def _batch(
     confidence_weight: bool = False,
     crop: int | None = None,
     rng: np.random.Generator | None = None,
+    augment: bool = False,
 ) -> tuple[torch.Tensor, ...]:
     """Stacked ``(x, doubt, target, weight)`` of samples, each cut to a random ``crop × crop``
-    window when given."""
+    window when given; ``augment`` (RGB samples): each one mirrored left-right with its targets
+    (probability 1/2) and its image scaled by a gain drawn log-uniformly in [0.8, 1.25]."""
     xs, doubts, targets, weights = [], [], [], []
+    rgb = samples[0].inputs is None
     for s in samples:
         t, w = sample_target(s, target, confidence_weight)
         h, wd = t.shape
@@ -237,12 +243,17 @@ def _batch(
                 int(rng.integers(0, max(wd - crop, 0) + 1)),
             )
             cut = (slice(top, top + crop), slice(left, left + crop))
-        xs.append(s.rgb[cut] if s.inputs is None else s.inputs[(slice(None), *cut)])
-        doubts.append(s.doubt[(slice(None), *cut)])
-        targets.append(t[cut])
-        weights.append(w[cut])
+        parts = [s.rgb[cut] if rgb else s.inputs[(slice(None), *cut)], s.doubt[(slice(None), *cut)],
+                 t[cut], w[cut]]  # fmt: skip
+        if augment and rgb and rng.uniform() < 0.5:  # the image's columns are axis 1, the rest's -1
+            parts = [parts[0][:, ::-1], *(a[..., ::-1] for a in parts[1:])]
+        for store, a in zip((xs, doubts, targets, weights), parts, strict=True):
+            store.append(np.ascontiguousarray(a))
     x = torch.as_tensor(np.stack(xs))
-    x = make_input(x, None, "rgb") if samples[0].inputs is None else x.float()
+    x = make_input(x, None, "rgb") if rgb else x.float()
+    if augment and rgb:
+        gain = np.exp(rng.uniform(np.log(0.8), np.log(1.25), len(samples)))
+        x = (x * torch.as_tensor(gain, dtype=x.dtype)[:, None, None, None]).clamp(0, 1)
     return (
         x,
         torch.as_tensor(np.stack(doubts)).float(),
@@ -386,7 +397,8 @@ def train_alpha(
         total, count = 0.0, 0
         for b in range(0, len(order), cfg.batch_size):
             x, doubt, target, weight = _batch([samples_used[int(i)] for i in order[b : b + cfg.batch_size]],
-                                              cfg.target, cfg.confidence_weight, cfg.crop, rng)  # fmt: skip
+                                              cfg.target, cfg.confidence_weight, cfg.crop, rng,
+                                              cfg.augment)  # fmt: skip
             a = _alpha(net, x, doubt).clamp(1e-6, 1 - 1e-6)
             w = weight * torch.where(target > 0.5, w_pos, w_neg)
             loss = (

@@ -89,6 +89,31 @@ def test_held_out_split_with_a_gap():
         split_frames(AlphaTrainConfig(sequences=cfg.sequences, val_gap=-1))
 
 
+def test_augmented_batches_keep_images_and_targets_together():
+    from evmap.perception.trust_train import Sample, _batch
+
+    h, w = 6, 8
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:, :3] = 200  # the corrupted columns are the bright ones
+    noise = np.zeros((h, w), bool)
+    noise[:, :3] = True
+    doubt = np.broadcast_to(np.arange(w, dtype=np.float16), (2, h, w)).copy()
+    s = Sample(rgb, doubt, noise, noise, np.ones((h, w), np.float16), None, None, True)
+    x, d, t, _ = _batch([s] * 64, "mask", rng=np.random.default_rng(0), augment=True)
+    bright = x[:, 0] > 0
+    assert torch.equal(bright, t == 0)  # each mirrored image with its own mask
+    flipped = bright[:, 0, -1]
+    assert 0 < int(flipped.sum()) < 64  # both orientations drawn
+    assert torch.equal(d[flipped, 0, 0, 0], torch.full((int(flipped.sum()),), float(w - 1)))
+    gains = x[:, 0][bright].reshape(64, -1)[:, 0] / (200 / 255)
+    assert 0.8 - 1e-6 <= float(gains.min()) < 0.9 and 1.1 < float(gains.max()) <= 1.25 + 1e-6
+    # without augment the batch is the samples as they are
+    x0, _, t0, _ = _batch([s], "mask")
+    assert torch.equal(x0[0, 0] > 0, torch.as_tensor(noise)) and torch.equal(
+        t0[0] == 0, x0[0, 0] > 0
+    )
+
+
 def test_mask_target_is_the_corruption_mask():
     cfg = AlphaTrainConfig(sequences=[], target="mask", corruptions=["gaussian_noise"], severities=[3],
                            corruption_probability=1.0, full_frame_probability=0.0, samples_per_frame=1)  # fmt: skip

@@ -130,6 +130,13 @@ def train(
         int,
         typer.Option(help="--target: corrupted draws per frame.", rich_help_panel="Alpha targets"),
     ] = 2,
+    augment: Annotated[
+        bool,
+        typer.Option(
+            help="--target: mirror training windows and scale their brightness by 0.8-1.25.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = False,
     val_gap: Annotated[
         int,
         typer.Option(
@@ -175,7 +182,7 @@ def train(
         _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
-                            lr, seed, quiet, val_gap)  # fmt: skip
+                            lr, seed, quiet, val_gap, augment)  # fmt: skip
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
@@ -226,7 +233,7 @@ def train(
 
 def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, variant, evidence_input,
                         confidence_weight, corruptions, probability, severities, samples_per_frame,
-                        epochs, batch_size, lr, seed, quiet, val_gap=0) -> None:  # fmt: skip
+                        epochs, batch_size, lr, seed, quiet, val_gap=0, augment=False) -> None:  # fmt: skip
     """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
 
     def run():
@@ -243,7 +250,7 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
                                severities=[int(v) for v in severities.split(",")],
                                corruption_probability=probability, samples_per_frame=samples_per_frame,
                                epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                               val_gap=val_gap)  # fmt: skip
+                               val_gap=val_gap, augment=augment)  # fmt: skip
 
         def progress(what, i, n, record):
             if quiet:
