@@ -156,7 +156,7 @@ def test_local_std_known_answers_and_float32_stability():
     g = 0.9 + 1e-4 * torch.rand(1, 1, 120, 160, dtype=torch.float64)
     assert (local_std(g.float(), 2).double() - local_std(g, 2)).abs().max().item() < 1e-5
     # so the shipped α-Net in float32 equals itself in float64 on a frame with flat walls
-    # (it differed by 0.0036 with the cancelling formula)
+    # (it differed by 0.008 with the cancelling formula)
     net = load_alpha_net(DEFAULT_ALPHA["evmap"])[0].eval()
     rgb = open_sequence("synthetic://room?n_frames=1&width=320&height=240&seed=11")[0].rgb
     x = torch.as_tensor(rgb).permute(2, 0, 1)[None].float() / 255
