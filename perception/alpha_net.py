@@ -32,7 +32,7 @@ context over the image changes its labels outside a corrupted region too (fitted
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Final
 
 import torch
@@ -389,13 +389,7 @@ class OperatingPoint(nn.Module):
         """What a checkpoint stores: ``{scale, shift}`` plus ``frame`` when there is one."""
         point = {"scale": self.scale, "shift": self.shift}
         if self.frame is not None:
-            f = self.frame
-            point["frame"] = {
-                "weight": f.weight,
-                "center": f.center,
-                "slope": f.slope,
-                "lift": f.lift,
-            }
+            point["frame"] = asdict(self.frame)
         return point
 
 
