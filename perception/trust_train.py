@@ -509,8 +509,10 @@ def operating_point_pixels(
 
 
 def _split_pixels(rows: list[tuple[np.ndarray, Sample]]) -> tuple[np.ndarray, np.ndarray]:
-    """``(α of every pixel of the clean rows, α of the corrupted pixels of the corrupted rows)``."""
-    clean = [a.reshape(-1) for a, s in rows if not s.corrupted]
+    """``(α of the pixels of the clean rows, α of the corrupted pixels of the corrupted rows)``;
+    of a LiDAR row only the pixels that hold a point count (as in :func:`alpha_figures` and the
+    training loss), so a scan's empty pixels do not pull the clean mean."""
+    clean = [a.reshape(-1) if s.valid is None else a[s.valid] for a, s in rows if not s.corrupted]
     bad = [a[s.noise] for a, s in rows if s.corrupted]
     return np.concatenate(clean), np.concatenate(bad) if bad else np.zeros(0)
 

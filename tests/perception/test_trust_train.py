@@ -381,3 +381,28 @@ def test_range_alpha_learns_range_jitter_label_free(tmp_path):
     cal, meta = load_alpha_net(tmp_path / "rc.pt")
     assert cal.inner.range_input and meta["image_channels"] == 5
     assert r["mean_alpha_clean"] == pytest.approx(0.97, abs=1e-6)
+
+
+def test_operating_point_pixels_of_scans_count_only_points():
+    """A scan's empty pixels are no evidence of trust: the clean pixels an operating point is
+    fitted to are those that hold a point (the mask of a corrupted row is its own)."""
+    import dataclasses
+
+    from evmap.perception.trust_train import _split_pixels
+
+    h, w = 4, 6
+    valid = np.zeros((h, w), bool)
+    valid[:, :2] = True  # 8 of 24 pixels hold a point
+    alpha = np.where(valid, 0.9, 0.1)
+    clean_row = _row(alpha, np.zeros((h, w), bool), np.zeros((h, w), bool), False)
+    clean_row = (clean_row[0], dataclasses.replace(clean_row[1], valid=valid))
+    noise = np.zeros((h, w), bool)
+    noise[0, 0] = noise[1, 1] = True
+    bad_row = _row(np.where(noise, 0.3, 0.9), noise, noise, True)
+    bad_row = (bad_row[0], dataclasses.replace(bad_row[1], valid=valid))
+    clean, bad = _split_pixels([clean_row, bad_row])
+    np.testing.assert_array_equal(clean, np.full(8, 0.9))
+    np.testing.assert_array_equal(bad, [0.3, 0.3])
+    # camera rows (no valid mask) keep every pixel
+    clean, _ = _split_pixels([_row(alpha, np.zeros((h, w), bool), np.zeros((h, w), bool), False)])
+    assert clean.size == h * w and clean.mean() == pytest.approx((8 * 0.9 + 16 * 0.1) / 24)
