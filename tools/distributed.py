@@ -307,24 +307,18 @@ class ShardActor:
 
     def finish(self) -> dict:
         """Write every tile; returns the index entries and the sums the run's metrics need."""
+        from evmap.mapping.evaluation import summary_sums
         from evmap.mapping.tiles import tile_entry, tile_name
         from evmap.mapping.voxel_map import VoxelMap
 
         for tile in list(self.tiles):
             self._spill(tile)
-        entries, sums = (
-            [],
-            {"uncertainty": 0.0, "voxels": 0, "conflict": 0.0, "conflict_n": 0, "bytes": 0},
-        )
+        entries, sums = [], {"bytes": 0}
         for tile in sorted(self.on_disk):
             vm = VoxelMap.load(self.folder / tile_name(tile))
             entries.append(tile_entry(tile, vm))
-            v = vm.decode()
-            busy = v.n_obs > 1
-            sums["uncertainty"] += float(np.nansum(v.uncertainty))
-            sums["voxels"] += len(v)
-            sums["conflict"] += float(np.nansum(v.conflict[busy]))
-            sums["conflict_n"] += int(busy.sum())
+            for k, v in summary_sums(vm.decode()).items():
+                sums[k] = sums.get(k, 0) + v
             sums["bytes"] += vm.nbytes
         return {
             "entries": entries,
@@ -711,13 +705,15 @@ def _finish_shards(shards: list, tiles_dir: Path, main: MapBuildPipeline, tile_v
     """Write the shards' tiles, the index and a PLY streamed tile by tile; the metrics fields of a
     sharded run (the map itself never meets one node, so no map metrics)."""
     import ray
+    from evmap.mapping.evaluation import summary_from_sums
     from evmap.mapping.tiles import write_index, write_tiled_ply
 
     done = ray.get([s.finish.remote() for s in shards])
     for s in shards:
         ray.kill(s)
     entries = [e for d in done for e in d["entries"]]
-    sums = {k: sum(d["sums"][k] for d in done) for k in done[0]["sums"]} if done else {}
+    keys = {k for d in done for k in d["sums"]}
+    sums = {k: sum(d["sums"].get(k, 0) for d in done) for k in keys}
     main.map = main.new_map()  # empty: the figures below come from the tiles
     main.gt = None
     index = write_index(tiles_dir, main.map, tile_voxels, frames, entries)
@@ -727,8 +723,7 @@ def _finish_shards(shards: list, tiles_dir: Path, main: MapBuildPipeline, tile_v
     return {
         "voxels": n,
         "map_bytes": sums.get("bytes", 0),
-        "mean_uncertainty": sums["uncertainty"] / n if n else float("nan"),
-        "mean_conflict": sums["conflict"] / sums["conflict_n"] if sums.get("conflict_n") else 0.0,
+        **summary_from_sums({"uncertainty": 0.0, "conflict": 0.0, **sums}),
         "tiles": {
             "index": str(index),
             "count": len(entries),

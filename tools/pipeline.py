@@ -482,7 +482,7 @@ class MapBuildPipeline:
             fh.write(dump_config(self.cfg))
 
     def _write_metrics(self, wall_s: float, interrupted: bool, error: str | None = None) -> dict:
-        from evmap.mapping.evaluation import evaluate_map
+        from evmap.mapping.evaluation import evaluate_map, summary_from_sums, summary_sums
 
         st = self.stats
         from evmap.perception.onnx_runtime import OnnxAccelerated
@@ -492,7 +492,7 @@ class MapBuildPipeline:
                 if isinstance(mod, OnnxAccelerated):
                     st.warnings.extend(n for n in mod.notes if n not in st.warnings)
         view = self.map.decode()
-        conflict = view.conflict[view.n_obs > 1]
+        summary = summary_from_sums(summary_sums(view))
         busy_s = sum(st.stage_ns.values()) / 1e9
         out = {
             "sequence": self.cfg.data.sequence,
@@ -514,12 +514,8 @@ class MapBuildPipeline:
                 s: ns / 1e6 / max(st.frames, 1) for s, ns in st.stage_ns.items()
             },
             "mean_alpha": st.alpha_sum / st.alpha_count if st.alpha_count else float("nan"),
-            "mean_conflict": float(np.nanmean(conflict))
-            if conflict.size and np.isfinite(conflict).any()
-            else 0.0,
-            "mean_uncertainty": float(np.nanmean(view.uncertainty))
-            if len(view) and np.isfinite(view.uncertainty).any()
-            else float("nan"),
+            "mean_conflict": summary["mean_conflict"],
+            "mean_uncertainty": summary["mean_uncertainty"],
             "map_bytes": self.map.nbytes,
             "warnings": st.warnings[:50],
             "config": to_dict(self.cfg),

@@ -141,3 +141,25 @@ def test_out_of_range_points_are_counted_in_the_error():
     pts = np.array([[0.0, 0.0, 0.0], [far, 0.0, 0.0], [0.0, -far, 0.0]])
     with pytest.raises(ValueError, match=r"^2 points lie outside the voxel key range"):
         voxel_keys(pts, 0.1)
+
+
+def test_summary_sums_of_parts_give_the_whole_maps_figures():
+    """Mean ignorance over voxels with a finite one, mean conflict over voxels seen twice: the
+    key-wise sum of two parts' sums gives the figures of the whole, by hand."""
+    from types import SimpleNamespace
+
+    from evmap.mapping.evaluation import summary_from_sums, summary_sums
+
+    a = SimpleNamespace(uncertainty=np.array([0.2, np.nan, 0.4]), conflict=np.array([0.1, 0.5, 0.3]),
+                        n_obs=np.array([2, 3, 1]))  # fmt: skip
+    b = SimpleNamespace(
+        uncertainty=np.array([0.6]), conflict=np.array([np.nan]), n_obs=np.array([4])
+    )
+    sa, sb = summary_sums(a), summary_sums(b)
+    assert sa == {"uncertainty": pytest.approx(0.6), "uncertainty_n": 2,
+                  "conflict": pytest.approx(0.6), "conflict_n": 2}  # fmt: skip
+    whole = summary_from_sums({k: sa[k] + sb[k] for k in sa})
+    assert whole["mean_uncertainty"] == pytest.approx((0.2 + 0.4 + 0.6) / 3)
+    assert whole["mean_conflict"] == pytest.approx((0.1 + 0.5) / 2)
+    empty = summary_from_sums({"uncertainty": 0.0, "conflict": 0.0})
+    assert np.isnan(empty["mean_uncertainty"]) and empty["mean_conflict"] == 0.0
