@@ -18,6 +18,7 @@ additions (probabilities agree to ~1e-6); ground-truth counts and run counters m
   filesystem for that.
 - A worker process that dies mid-chunk is restarted by Ray and the chunk retried from its start
   (``max_restarts`` / ``max_task_retries``); a chunk's result does not depend on the attempt.
+  A shard process that dies is restarted too and rebuilds its tiles from the chunk files.
 - Progress comes from a small :class:`ProgressBoard` actor that the workers report to; rerun
   logging stays in the driver (a snapshot of the merged map as chunks finish), never in workers.
 """
@@ -46,6 +47,8 @@ from .pipeline import MapBuildPipeline, PipelineError, RunStats, map_arrays, par
 KILL_ONCE_ENV = "EVMAP_TEST_KILL_ONCE"
 """Fault-injection hook for the tests: a marker path; the worker of chunk 0 kills its own process
 (SIGKILL) after its first fused frame when the marker does not exist yet (and creates it)."""
+KILL_SHARD_ONCE_ENV = "EVMAP_TEST_KILL_SHARD_ONCE"
+"""The same for the shards: shard 0 kills its process once it has applied two chunks."""
 
 
 @dataclass(frozen=True)
@@ -260,10 +263,19 @@ class ShardActor:
     """Owns the tiles :func:`shard_of` assigns it: merges the pieces workers send, keeps at most
     ``max_voxels`` voxels in memory (the largest tiles spill to their files on disk, merged with
     what is there), and at the end writes every tile to ``folder``. A chunk's pieces are applied
-    once: a retried chunk sends them again and they are ignored."""
+    once: a retried chunk sends them again and they are ignored.
 
-    def __init__(self, shard: int, folder: str, max_voxels: int) -> None:
+    With ``chunk_dir``, a shard starts from the finished chunks already there: it deletes its own
+    tile files and applies its pieces of every chunk file. A shard process that dies and is
+    restarted by Ray (``max_restarts``) so rebuilds exactly the state it lost — every chunk is
+    written to its file before its pieces are sent — and the calls in flight are retried on it
+    (``max_task_retries``), their chunks then already applied. The first start uses the same path
+    for the chunks a ``--resume`` reuses."""
+
+    def __init__(self, shard: int, folder: str, max_voxels: int, shards: int = 1,
+                 tile_voxels: int = 0, chunk_dir: str | None = None) -> None:  # fmt: skip
         self.shard, self.folder, self.max_voxels = shard, Path(folder), int(max_voxels)
+        self.n_shards, self.tile_voxels = int(shards), int(tile_voxels)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.tiles: dict = {}
         self.on_disk: set = set()
@@ -271,6 +283,38 @@ class ShardActor:
         self.in_memory = 0  # voxels of the tiles in self.tiles
         self.peak_voxels = 0
         self.spills = 0
+        self.replayed = 0
+        if chunk_dir is not None:
+            self._rebuild(Path(chunk_dir))
+
+    def ready(self) -> int:
+        """The chunks taken from their files at the start (the call returns once they are)."""
+        return self.replayed
+
+    def _mine(self, tile: tuple[int, int, int]) -> bool:
+        return shard_of(tile, self.n_shards) == self.shard
+
+    def _rebuild(self, chunk_dir: Path) -> None:
+        """Delete this shard's tile files, then apply its pieces of every readable chunk file."""
+        from evmap.mapping.io import MapFileError, load_npz
+        from evmap.mapping.tiles import split_by_tile
+
+        for path in self.folder.glob("tile_*.npz"):
+            try:
+                tile = tuple(int(v) for v in path.stem.split("_")[1:4])
+            except ValueError:
+                continue
+            if len(tile) == 3 and self._mine(tile):
+                path.unlink()
+        for path in sorted(chunk_dir.glob("chunk-*.npz")):
+            try:
+                arrays = load_npz(path)
+                chunk_id = int(json.loads(str(arrays["meta"]))["chunk"]["id"])
+            except (MapFileError, KeyError, OSError, ValueError):
+                continue  # a chunk that is not finished: its worker sends it when it is
+            pieces = split_by_tile(part(arrays, "map/"), self.tile_voxels)
+            self.add(chunk_id, {t: p for t, p in pieces.items() if self._mine(t)})
+            self.replayed += 1
 
     def add(self, chunk_id: int, pieces: dict) -> int:
         """Merge one chunk's pieces ``{tile: map arrays}``; returns the voxels now in memory."""
@@ -289,6 +333,10 @@ class ShardActor:
                 self.in_memory += len(vm)
         self.applied.add(chunk_id)
         self.peak_voxels = max(self.peak_voxels, self.in_memory)
+        kill = os.environ.get(KILL_SHARD_ONCE_ENV)
+        if kill and self.shard == 0 and len(self.applied) >= 2 and not Path(kill).exists():
+            Path(kill).write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)
         if self.in_memory > self.max_voxels:  # spill the largest tiles until half the bound is free
             for tile in sorted(self.tiles, key=lambda t: -len(self.tiles[t])):
                 self._spill(tile)
@@ -325,6 +373,7 @@ class ShardActor:
             "sums": sums,
             "peak_voxels": self.peak_voxels,
             "spills": self.spills,
+            "replayed": self.replayed,
         }
 
 
@@ -548,13 +597,18 @@ class DistributedBuild:
             shutil.rmtree(
                 self.tiles_dir
             )  # tiles are rebuilt from the chunks (finished ones reused)
-        shard_actor = ray.remote(num_cpus=0, scheduling_strategy="SPREAD")(ShardActor)
+        shard_actor = ray.remote(num_cpus=0, scheduling_strategy="SPREAD", max_restarts=2,
+                                 max_task_retries=2)(ShardActor)  # fmt: skip
+        env = {k: os.environ[k] for k in (KILL_SHARD_ONCE_ENV,) if k in os.environ}
         for i in range(o.shards):
             self.shard_names.append(f"evmap-shard-{os.getpid()}-{time.time_ns()}-{i}")
-            self.shards.append(shard_actor.options(name=self.shard_names[-1]).remote(
-                i, str(self.tiles_dir), o.max_voxels_per_shard))  # fmt: skip
-        for cid, arrays in list(self.done.items()):  # reused chunks go to their shards too
-            route(arrays, cid, self.shards, self.tile_voxels)
+            self.shards.append(shard_actor.options(
+                name=self.shard_names[-1], runtime_env={"env_vars": env} if env else None).remote(
+                i, str(self.tiles_dir), o.max_voxels_per_shard, o.shards, self.tile_voxels,
+                str(self.chunk_dir)))  # fmt: skip
+        # the shards took the reused chunks from their files; the driver keeps their counters
+        ray.get([s.ready.remote() for s in self.shards])
+        for cid, arrays in list(self.done.items()):
             self.done[cid] = _without_map(arrays)
 
     def _fuse_chunks(self, t0: float) -> None:
@@ -733,5 +787,6 @@ def _finish_shards(shards: list, tiles_dir: Path, main: MapBuildPipeline, tile_v
             "max_voxels_per_shard": opts.max_voxels_per_shard,
             "shard_peak_voxels": [d["peak_voxels"] for d in done],
             "shard_spills": [d["spills"] for d in done],
+            "shard_chunks_from_files": [d["replayed"] for d in done],
         },  # fmt: skip
     }

@@ -235,6 +235,23 @@ def test_sharded_build_with_tiny_tiles_equals_the_unsharded_map(tmp_path, refere
     assert 0 < m["mean_conflict"] < 1
 
 
+def test_killed_shard_rebuilds_its_tiles_from_the_chunk_files(tmp_path, reference, monkeypatch):
+    from evmap.tools.distributed import KILL_SHARD_ONCE_ENV
+
+    marker = tmp_path / "shard-killed"
+    monkeypatch.setenv(KILL_SHARD_ONCE_ENV, str(marker))
+    out = tmp_path / "s"
+    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "2", "--shards", "2", "--tile-size", "0.2",
+               "--max-voxels-per-shard", "300")  # fmt: skip
+    assert marker.is_file() and int(marker.read_text()) > 0  # shard 0's process did die
+    # the restarted shard 0 took at least the two chunks it had lost from their files
+    assert m["tiles"]["shard_chunks_from_files"][0] >= 2
+    assert m["tiles"]["shard_chunks_from_files"][1] == 0
+    assert m["distributed"]["chunks_fused"] == 4 and m["frames"] == 8
+    _same_map(VoxelMap.load(reference[0] / "map.npz"), VoxelMap.load(out / "tiles"))
+    assert m["mean_conflict"] == pytest.approx(reference[1]["mean_conflict"], rel=1e-6)
+
+
 def test_split_by_tile_round_trip_with_negative_coordinates():
     from evmap.mapping.tiles import split_by_tile
 
