@@ -250,6 +250,14 @@ def test_killed_shard_rebuilds_its_tiles_from_the_chunk_files(tmp_path, referenc
     assert m["distributed"]["chunks_fused"] == 4 and m["frames"] == 8
     _same_map(VoxelMap.load(reference[0] / "map.npz"), VoxelMap.load(out / "tiles"))
     assert m["mean_conflict"] == pytest.approx(reference[1]["mean_conflict"], rel=1e-6)
+    # --resume with shards: the three chunks left reach the shards from their files, one is fused
+    (out / "chunks" / "chunk-00001.npz").unlink()
+    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "2", "--shards", "2", "--tile-size", "0.2",
+               "--max-voxels-per-shard", "300", "--resume")  # fmt: skip
+    d, t = m["distributed"], m["tiles"]
+    assert (d["chunks_reused"], d["chunks_fused"]) == (3, 1)
+    assert t["shard_chunks_from_files"] == [3, 3]
+    _same_map(VoxelMap.load(reference[0] / "map.npz"), VoxelMap.load(out / "tiles"))
 
 
 def test_split_by_tile_round_trip_with_negative_coordinates():
