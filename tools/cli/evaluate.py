@@ -248,6 +248,52 @@ def eval_robustness(
     typer.echo(f"map-eval: {'; '.join(parts)}; {pix}; wrote {out}/table.md")
 
 
+@eval_app.command("trust-bounds")
+def eval_trust_bounds(
+    sequence: Annotated[str, typer.Argument(help="A camera sequence (labels not needed).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/trust-bounds"),
+    segmenter: Annotated[str, typer.Option(help="evmap | espnet.")] = "evmap",
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Segmenter weights (evmap default: shipped).")
+    ] = None,
+    alpha_checkpoint: Annotated[
+        Path | None,
+        typer.Option(help="The alpha-net (default: the one shipped for the segmenter)."),
+    ] = None,
+    frames: Annotated[str | None, typer.Option(help="START:STOP frames.")] = None,
+    kinds: Annotated[
+        str | None, typer.Option(help="Comma-separated image corruptions (default: the five).")
+    ] = None,
+    severities: Annotated[str, typer.Option(help="Comma-separated severities 1..5.")] = "3,4,5",
+    coverage: Annotated[float, typer.Option(help="Patch coverage of a corrupted frame.")] = 0.3,
+    band: Annotated[int, typer.Option(help="Border band left out, pixels each side.")] = 8,
+    stride: Annotated[int, typer.Option(help="Take every STRIDE-th row and column.")] = 4,
+    seed: Annotated[int, typer.Option(help="Seed of the patches and corruptions.")] = 0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """How far per-pixel trust can go on patches: AUROC of 1 - alpha per kind (also away from the
+    patch borders), faint patch pixels, and reference scores for the changed labels (exact mask,
+    segmenter doubt, their mixes)."""
+    from ..experiments.eval_trust_bounds import run
+
+    def progress(i, n):
+        if not quiet and (i == n or i % 20 == 0):
+            typer.echo(f"copy {i}/{n}", err=True)
+
+    r = guarded("map-eval", lambda: run(
+        out, sequence, segmenter, str(checkpoint) if checkpoint else None,
+        str(alpha_checkpoint) if alpha_checkpoint else None, frames,
+        tuple(x for x in kinds.split(",") if x) if kinds else None,
+        tuple(int(x) for x in severities.split(",")), coverage, band, stride=stride, seed=seed,
+        progress=progress))  # fmt: skip
+    p, c = r["pooled"], r["changed_labels"]
+    typer.echo(
+        f"map-eval: AUROC corrupted {p['auroc_corrupted']:.3f} (away from borders "
+        f"{p['auroc_corrupted_away_from_borders']:.3f}), label changed {c['alpha']:.3f}; exact mask "
+        f"+ doubt reaches {c['exact_mask_plus_doubt']['auroc']:.3f} on changed labels; wrote {out}/table.md"
+    )
+
+
 @eval_app.command("lidar")
 def eval_lidar(
     sequence: Annotated[
