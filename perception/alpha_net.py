@@ -14,6 +14,9 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
 - ``context_dir`` — ``context`` that also sees the gradient energy in four directions and their
   anisotropy: motion blur removes the gradients along its direction only, a smooth surface has
   none in any direction.
+- ``context_refine`` — ``context`` whose upsampled logit is corrected at full resolution from the
+  full-resolution statistics (two small convolutions), so that α can follow the border of a
+  corrupted region more sharply than the 1/2-resolution head allows.
 
 ``EvidenceAlphaNet`` wraps any variant so that it also sees the segmenter's own confidence
 (``1 − max p`` and the normalised entropy of the expected probabilities, independent of K):
@@ -46,6 +49,7 @@ ALPHA_VARIANTS: Final[tuple[str, ...]] = (
     "context",
     "context_dir",
     "context_wide",
+    "context_refine",
 )
 EVIDENCE_FEATURES: Final[int] = 2
 """Channels :func:`evidence_features` adds: ``1 − max p`` and ``H(p) / log K``."""
@@ -124,7 +128,10 @@ class ContextAlphaNet(nn.Module):
     3x3 convolutions (dilation 1, 2, 4, 8) at 1/4 resolution; upsampled to 1/2, joined with the
     1/2-resolution features, a 1x1 head, and bilinear upsampling of the logit to the input size.
     Works at any input size (padded to a multiple of 4 internally). ``hidden`` channels: 24
-    (variant ``context``, 23k parameters) or 32 (``context_wide``, 41k).
+    (variant ``context``, 23k parameters) or 32 (``context_wide``, 41k). ``refine``
+    (``context_refine``): the full-size logit plus a correction from two convolutions (8 channels,
+    3x3 and 3x3 at dilation 2) over the full-resolution statistics and that logit; the correction
+    starts at 0, so the untrained refinement is the ``context`` net.
 
     ``range_input``: the input is a LiDAR range image (``range / RANGE_NORM_M``, x, y, z,
     remission; :func:`evmap.perception.segmenter.range_input`), and the two statistics are those of
@@ -139,11 +146,13 @@ class ContextAlphaNet(nn.Module):
         hidden: int = 24,
         directional: bool = False,
         range_input: bool = False,
+        refine: bool = False,
     ) -> None:
         super().__init__()
         if range_input and directional:
             raise ValueError("the directional statistics are for images, not range images")
         self.directional, self.range_input, self.hidden = directional, range_input, hidden
+        self.refine = refine
         c0 = in_channels + 2 + (DIRECTIONAL_FEATURES if directional else 0)
         self.local = nn.Sequential(nn.Conv2d(c0, hidden, 3, padding=1), nn.ReLU(inplace=True))
         self.context = nn.Sequential(*[
@@ -153,11 +162,17 @@ class ContextAlphaNet(nn.Module):
         self.head = nn.Sequential(
             nn.Conv2d(2 * hidden, hidden, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1)
         )
+        if refine:
+            self.refiner = nn.Sequential(
+                nn.Conv2d(c0 + 1, 8, 3, padding=1), nn.ReLU(inplace=True),
+                nn.Conv2d(8, 8, 3, padding=2, dilation=2), nn.ReLU(inplace=True), nn.Conv2d(8, 1, 1),
+            )  # fmt: skip
+            nn.init.zeros_(self.refiner[-1].weight)
+            nn.init.zeros_(self.refiner[-1].bias)
 
     def extra_repr(self) -> str:
-        return (
-            f"hidden={self.hidden}, directional={self.directional}, range_input={self.range_input}"
-        )
+        return (f"hidden={self.hidden}, directional={self.directional}, range_input={self.range_input}, "
+                f"refine={self.refine}")  # fmt: skip
 
     @staticmethod
     def statistics(
@@ -184,6 +199,8 @@ class ContextAlphaNet(nn.Module):
         ctx = F.interpolate(ctx, size=half.shape[-2:], mode="bilinear", align_corners=False)
         logit = self.head(torch.cat([half, ctx], 1))
         logit = F.interpolate(logit, size=f.shape[-2:], mode="bilinear", align_corners=False)
+        if self.refine:
+            logit = logit + self.refiner(torch.cat([f, logit], 1))
         return torch.sigmoid(logit[..., :h, :w])[:, 0]
 
 
@@ -307,6 +324,8 @@ def make_alpha_net(variant: str, in_channels: int = 3, range_input: bool = False
         return ContextAlphaNet(in_channels, directional=True)
     if variant == "context_wide":
         return ContextAlphaNet(in_channels, hidden=32)
+    if variant == "context_refine":
+        return ContextAlphaNet(in_channels, refine=True)
     raise ValueError(f"unknown alpha-net variant {variant!r}, expected one of {ALPHA_VARIANTS}")
 
 

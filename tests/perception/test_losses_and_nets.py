@@ -134,6 +134,23 @@ def test_directional_energy_known_answers(tmp_path):
     with torch.inference_mode():
         torch.testing.assert_close(again(x), wide(x))
     assert meta["alpha_variant"] == "context_wide" and again.hidden == 32
+    # context_refine: context plus a full-resolution correction (6·8·9+8, 8·8·9+8, 8+1 parameters)
+    # that starts at 0, so untrained it is the context net with the same weights
+    refine = make_alpha_net("context_refine").eval()
+    base = make_alpha_net("context").eval()
+    assert count_parameters(refine) - count_parameters(base) == 440 + 584 + 9
+    base.load_state_dict(
+        {k: v for k, v in refine.state_dict().items() if not k.startswith("refiner")}
+    )
+    with torch.inference_mode():
+        torch.testing.assert_close(refine(x), base(x))
+        torch.nn.init.normal_(refine.refiner[-1].weight)  # a trained correction moves alpha
+        assert (refine(x) - base(x)).abs().max() > 1e-3
+    save_alpha_checkpoint(tmp_path / "r.pt", refine, "context_refine")
+    again, meta = load_alpha_net(tmp_path / "r.pt")
+    with torch.inference_mode():
+        torch.testing.assert_close(again(x), refine(x))
+    assert meta["alpha_variant"] == "context_refine" and again.refine
 
 
 def test_local_std_known_answers_and_float32_stability():
