@@ -79,6 +79,10 @@ class AlphaTrainConfig:
     """Frames left out between the training frames and the held-out tail of each sequence, so
     that the held-out frames are not near-copies of the last training views (a hand-held camera
     at 30 Hz moves millimetres per frame)."""
+    ignore_faint: float = 0.0
+    """``mask`` target on images: corrupted pixels whose appearance the corruption hardly moved
+    (5x5 mean absolute grey-level change below this many levels of 255, e.g. motion blur on a
+    flat wall) get no weight, since no image statistic tells them from clean pixels (0: off)."""
     seed: int = 0
 
 
@@ -97,6 +101,7 @@ class Sample:
     corrupted: bool
     inputs: np.ndarray | None = None  # (5, H, W) float32 range-image input of a LiDAR sample
     valid: np.ndarray | None = None  # (H, W) bool: the pixel holds a point (LiDAR samples)
+    faint: np.ndarray | None = None  # (H, W) bool: corrupted but hardly changed (ignore_faint)
 
 
 def sample_target(
@@ -105,6 +110,8 @@ def sample_target(
     """``(target (H, W) float32 in {0, 1}, weight (H, W) float32)`` of α for one sample."""
     weight = np.ones(s.noise.shape, np.float32) if s.valid is None else s.valid.astype(np.float32)
     if target == "mask":
+        if s.faint is not None:
+            weight = weight * ~s.faint
         return (~s.noise).astype(np.float32), weight
     if target == "consistency":
         if confidence_weight:
@@ -146,6 +153,15 @@ def _range_view(frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _range_evidence(segmenter: nn.Module, inputs: np.ndarray) -> torch.Tensor:
     with torch.inference_mode():
         return segmenter(torch.as_tensor(inputs)[None]).float()
+
+
+def faint_change(clean_rgb: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """``(H, W)`` mean absolute grey-level change (0–255) between two ``(H, W, 3)`` images,
+    averaged over 5x5 pixels (the statistic of ``ignore_faint`` and of ``map-eval trust-bounds``)."""
+    from scipy import ndimage
+
+    delta = np.abs(rgb.astype(np.float64) - clean_rgb.astype(np.float64)).mean(-1)
+    return ndimage.uniform_filter(delta, 5, mode="nearest")
 
 
 def make_samples(
@@ -213,8 +229,12 @@ def make_samples(
             changed = labels != clean_labels
             if lidar:  # a pixel that lost or gained its point has no label to compare
                 changed &= valid & valid_clean
+            faint = None
+            if corrupted and not lidar and cfg.ignore_faint > 0:
+                faint = noise & (faint_change(frame.rgb, f.rgb) < cfg.ignore_faint)
             out.append(Sample(None if lidar else f.rgb, doubt.astype(np.float16), noise, changed,
-                              clean_conf.astype(np.float16), correct, labelled, corrupted, x, valid))  # fmt: skip
+                              clean_conf.astype(np.float16), correct, labelled, corrupted, x, valid,
+                              faint))  # fmt: skip
             if progress is not None:
                 progress(len(out), total)
     return out

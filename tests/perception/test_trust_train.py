@@ -125,6 +125,32 @@ def test_mask_target_is_the_corruption_mask():
         assert np.array_equal(target, (~s.changed).astype(np.float32))
 
 
+def test_ignore_faint_leaves_unchanged_corrupted_pixels_unweighted():
+    """Motion blur of a frame whose left half is flat grey and right half a fine checkerboard:
+    the flat half of the patch is corrupted but unchanged, so with ignore_faint it gets no
+    weight; the blurred checkerboard keeps its weight, and nothing else changes."""
+    import dataclasses
+
+    h, w = 48, 64
+    rgb = np.full((h, w, 3), 120, np.uint8)
+    board = ((np.arange(h)[:, None] + np.arange(w)[None]) % 2).astype(bool)
+    rgb[:, w // 2 :][board[:, w // 2 :]] = 220
+    frame = Frame(index=0, timestamp_s=0.0, rgb=rgb, K=np.eye(3), world_from_sensor=np.eye(4))
+    cfg = AlphaTrainConfig(sequences=[], target="mask", corruptions=["motion_blur"], severities=[5],
+                           corruption_probability=1.0, full_frame_probability=1.0, samples_per_frame=1,
+                           ignore_faint=3.0)  # fmt: skip
+    (s,) = make_samples(DarkFlipSegmenter(), [frame], cfg, salt=0)
+    assert s.noise.all()  # the whole frame is corrupted
+    _, weight = sample_target(s, "mask")
+    # the flat half away from the board (farther than the blur and the 5x5 mean reach) is faint
+    assert (weight[:, :8] == 0).all() and (weight[:, w // 2 + 8 :] == 1).all()
+    off = make_samples(DarkFlipSegmenter(), [frame], dataclasses.replace(cfg, ignore_faint=0.0), 0)[
+        0
+    ]
+    assert off.faint is None and (sample_target(off, "mask")[1] == 1).all()
+    np.testing.assert_array_equal(off.rgb, s.rgb)
+
+
 def test_correctness_needs_labels():
     cfg = AlphaTrainConfig(sequences=[], target="correctness")
     with pytest.raises(ValueError, match="labelled"):

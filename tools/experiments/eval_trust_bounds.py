@@ -47,11 +47,11 @@ def pixel_rows(
     subsampled by ``stride``: ``score`` = 1 − α, ``noise``, ``changed``, ``doubt``, ``far``
     (outside the border band), ``dist`` (pixels to the patch; 0 inside, inf without one),
     ``delta`` (5×5 mean absolute grey-level change, 0–255)."""
+    from evmap.perception.trust_train import faint_change
     from scipy import ndimage
 
     noise = np.asarray(noise, bool)
-    delta = np.abs(rgb.astype(np.float64) - clean_rgb.astype(np.float64)).mean(-1)
-    delta = ndimage.uniform_filter(delta, 5, mode="nearest")
+    delta = faint_change(clean_rgb, rgb)
     if noise.any():
         band = ndimage.binary_dilation(noise, iterations=band_px) & ~ndimage.binary_erosion(
             noise, iterations=band_px, border_value=1
