@@ -101,12 +101,13 @@ def test_map_train_alpha_calibrate_on_held_out_and_on_given_frames(tmp_path):
     raw = tmp_path / "alpha.pt"
     res = runner.invoke(train_app, ["--out", str(raw), "--mode", "alpha_only", "--target", "mask",
                                     "--sequence", ROOM, "--epochs", "1", "--samples-per-frame", "1",
-                                    "--val-gap", "2", "--augment", "-q"])  # fmt: skip
+                                    "--val-gap", "2", "--augment", "--ignore-faint", "2.5", "-q"])  # fmt: skip
     assert res.exit_code == 0, res.output
     # --val-gap 2: frames 2 and 3 of the five are neither trained on nor held out
     _, raw_meta = load_alpha_net(raw)
     assert (raw_meta["train_frames"], raw_meta["val_frames"]) == (2, 1)
-    assert raw_meta["train_config"]["val_gap"] == 2 and raw_meta["train_config"]["augment"] is True
+    tc = raw_meta["train_config"]
+    assert tc["val_gap"] == 2 and tc["augment"] is True and tc["ignore_faint"] == 2.5
     # default: the checkpoint's own held-out frame (the last of ROOM's five)
     cal = tmp_path / "cal.pt"
     res = runner.invoke(train_app, ["--out", str(cal), "--mode", "alpha_calibrate", "--init-checkpoint", str(raw),

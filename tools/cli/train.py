@@ -146,6 +146,14 @@ def train(
             rich_help_panel="Alpha targets",
         ),
     ] = 0,
+    ignore_faint: Annotated[
+        float,
+        typer.Option(
+            help="--target mask: corrupted pixels whose 5x5 mean grey-level change is below this "
+            "(of 255) get no weight (e.g. motion blur on a flat wall; 0: off).",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = 0.0,
     clean_alpha: Annotated[
         float,
         typer.Option(
@@ -182,7 +190,7 @@ def train(
         _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
-                            lr, seed, quiet, val_gap, augment)  # fmt: skip
+                            lr, seed, quiet, val_gap, augment, ignore_faint)  # fmt: skip
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
@@ -233,7 +241,8 @@ def train(
 
 def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, variant, evidence_input,
                         confidence_weight, corruptions, probability, severities, samples_per_frame,
-                        epochs, batch_size, lr, seed, quiet, val_gap=0, augment=False) -> None:  # fmt: skip
+                        epochs, batch_size, lr, seed, quiet, val_gap=0, augment=False,
+                        ignore_faint=0.0) -> None:  # fmt: skip
     """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
 
     def run():
@@ -250,7 +259,7 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
                                severities=[int(v) for v in severities.split(",")],
                                corruption_probability=probability, samples_per_frame=samples_per_frame,
                                epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                               val_gap=val_gap, augment=augment)  # fmt: skip
+                               val_gap=val_gap, augment=augment, ignore_faint=ignore_faint)  # fmt: skip
 
         def progress(what, i, n, record):
             if quiet:
