@@ -80,6 +80,10 @@ EvalCheckpointOption = Annotated[
 ]
 MaxFramesOption = Annotated[int | None, typer.Option("--max-frames", "-n")]
 CorruptionSeedOption = Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")]
+SegmenterKindOption = Annotated[str, typer.Option(help="evmap | espnet.")]
+SegmenterWeightsOption = Annotated[
+    Path | None, typer.Option(help="Segmenter weights (evmap default: shipped).")
+]
 SeedsOption = Annotated[
     int,
     typer.Option(
@@ -178,10 +182,8 @@ def eval_robustness(
         str, typer.Argument(help="Any sequence the readers open (labels optional).")
     ],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/robustness"),
-    segmenter: Annotated[str, typer.Option(help="evmap | espnet.")] = "evmap",
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="Segmenter weights (evmap default: shipped).")
-    ] = None,
+    segmenter: SegmenterKindOption = "evmap",
+    checkpoint: SegmenterWeightsOption = None,
     alpha_checkpoint: Annotated[
         list[Path] | None,
         typer.Option(
@@ -252,10 +254,8 @@ def eval_robustness(
 def eval_trust_bounds(
     sequence: Annotated[str, typer.Argument(help="A camera sequence (labels not needed).")],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/trust-bounds"),
-    segmenter: Annotated[str, typer.Option(help="evmap | espnet.")] = "evmap",
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="Segmenter weights (evmap default: shipped).")
-    ] = None,
+    segmenter: SegmenterKindOption = "evmap",
+    checkpoint: SegmenterWeightsOption = None,
     alpha_checkpoint: Annotated[
         Path | None,
         typer.Option(help="The alpha-net (default: the one shipped for the segmenter)."),
