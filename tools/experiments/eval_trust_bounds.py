@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 
-KINDS = ("gaussian_noise", "motion_blur", "fog", "dark", "overexposure")
 LAMBDAS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 SPREADS_PX = (16, 32, 64, 128, 256)
 
@@ -133,8 +132,10 @@ def run(
     from evmap.datasets import FrameRange, corrupt, open_sequence, parse_frame_range
     from evmap.perception.alpha_net import evidence_features, predict_alpha
     from evmap.perception.observation import Perceiver
+    from evmap.perception.trust_train import IMAGE_CORRUPTIONS
 
     from ..perception_loader import load_perception
+    from ..pipeline import _finite
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -148,7 +149,7 @@ def run(
     loaded = load_perception(segmenter, checkpoint, alpha_checkpoint)
     if loaded.alpha_net is None:
         raise ValueError("trust-bounds needs an alpha-net (--alpha-checkpoint)")
-    kinds = tuple(kinds) if kinds else KINDS
+    kinds = tuple(kinds) if kinds else IMAGE_CORRUPTIONS
     seg = Perceiver(loaded.segmenter, None, "none")
 
     def perceive(frame):
@@ -185,7 +186,7 @@ def run(
         "pooled": detection_figures(everything, clean_rows, faint_grey),
         "changed_labels": changed_label_references(everything, clean_rows),
     }  # fmt: skip
-    (out / "results.json").write_text(json.dumps(result, indent=2))
+    (out / "results.json").write_text(json.dumps(_finite(result), indent=2))
     (out / "table.md").write_text(table(result))
     return result
 
