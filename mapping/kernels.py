@@ -18,15 +18,27 @@ more voxels. Nothing of the map is touched before all checks pass. Everything pe
 the encoding's per-element work, the sorted global index, the scatter into the map) is compiled
 too and runs on the few thousand groups only; numpy keeps the logarithms, which it vectorises.
 Results equal the numpy fallback (a stable sort) up to float32 summation order.
+
+Memory safety. numba compiles without bounds checks, so every indexed write below states the
+size that bounds its index and who guarantees it, next to the write (``# capacity:``). Where the
+guarantee comes from a caller, the kernel enforces it itself with a cheap check — an early return
+with a status, never a write — and :func:`_invariant` turns that status into a
+:class:`KernelInvariantError` naming the invariant. The test suite runs these kernels with
+``NUMBA_BOUNDSCHECK=1`` (CI does too, on a fresh cache) and fuzzes them against the numpy path on
+large, skewed frames.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import numpy.typing as npt
 
 try:  # numba is a dependency; the fallback keeps evmap usable where it cannot be installed
-    import numba as nb
+    if os.environ.get("EVMAP_NO_NUMBA", "") not in ("", "0"):  # the numpy path, on request
+        raise ImportError("EVMAP_NO_NUMBA is set")
+    from .jit import njit
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only without numba
@@ -43,14 +55,19 @@ SUM_TOL = 1e-3  # rows may miss a total of 1 by this much
 
 if HAVE_NUMBA:
 
-    @nb.njit(cache=True, nogil=True, inline="always")
+    @njit(nogil=True, inline="always")
     def _slot(key, shift, mask):  # pragma: no cover
         """Multiplicative (Fibonacci) hash of a key into the table."""
         return np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift)) & mask
 
-    @nb.njit(cache=True, nogil=True, inline="always")
+    @njit(nogil=True, inline="always")
     def _find_or_insert(table_keys, table_ids, key, shift, mask, new_id):  # pragma: no cover
-        """The id stored for ``key``, inserting ``new_id`` when absent; returns ``(id, inserted)``."""
+        """The id stored for ``key``, inserting ``new_id`` when absent; returns ``(id, inserted)``.
+
+        capacity: ``h`` is masked into ``[0, len(table))`` (a power of two, ``mask = len − 1``);
+        the probe ends because the table is never full: callers insert at most
+        ``len(table) // 2`` keys (``_group_limit``), so an empty slot always exists.
+        """
         h = _slot(key, shift, mask)
         while True:
             k = table_keys[h]
@@ -62,11 +79,14 @@ if HAVE_NUMBA:
                 return new_id, True
             h = (h + 1) & mask
 
-    @nb.njit(cache=True, nogil=True, fastmath=_FAST)
+    @njit(nogil=True, fastmath=_FAST)
     def _point_keys(points, voxel_size, c0, c1, buf):  # pragma: no cover
         """Keys of points ``c0:c1`` into ``buf``; the first point not finite or out of range, or −1.
 
         Branch-free (``&``, not ``and``) so that the loop vectorises.
+        capacity: writes ``buf[0 : c1 − c0]`` and reads ``points[c0:c1]``; the only caller,
+        :func:`_accumulate`, passes chunks of at most ``len(buf) = _CHUNK`` points with
+        ``c1 ≤ len(points)`` (checked there).
         """
         lim = np.float64(KEY_OFFSET)
         n_out = 0
@@ -96,7 +116,7 @@ if HAVE_NUMBA:
                     return i
         return -1
 
-    @nb.njit(cache=True, nogil=True, fastmath=_FAST)
+    @njit(nogil=True, fastmath=_FAST)
     def _first_bad_row(values, c0, c1):  # pragma: no cover
         """The first row of ``c0:c1`` that is not a BPA (a mass below −tol, or a sum off 1), or −1."""
         d = values.shape[1]
@@ -110,10 +130,18 @@ if HAVE_NUMBA:
                 return i
         return -1
 
-    @nb.njit(cache=True, nogil=True, fastmath=_FAST)
+    @njit(nogil=True, inline="always")
+    def _group_limit(limit, table_keys, acc, cnt, uniq):  # pragma: no cover
+        """How many groups may be stored: ``limit``, but never more than the rows of ``acc``,
+        ``cnt`` and ``uniq``, nor half the hash table (so that a probe always meets an empty slot)."""
+        return max(
+            0, min(limit, acc.shape[0], cnt.shape[0], uniq.shape[0], table_keys.shape[0] // 2)
+        )
+
+    @njit(nogil=True, fastmath=_FAST)
     def _accumulate(
         points, voxel_size, values, extra1, extra2, lo_i, hi_i, table_keys, table_ids, shift,
-        acc, cnt, uniq, check, err,
+        acc, cnt, uniq, limit, check, err,
     ):  # pragma: no cover  # fmt: skip
         """One pass over points ``lo_i:hi_i``, in chunks that stay in cache: voxel keys, the
         frame-local group id, and the per-group sum of that point's ``values`` row (validated as a
@@ -121,16 +149,31 @@ if HAVE_NUMBA:
         followed in ``acc`` by the sums of the rows of ``extra1`` and ``extra2`` (``(N, w)`` of any
         numeric type, or ``(0, 0)`` when absent) as float32.
 
-        Groups are numbered in first-seen order, at most ``len(acc)`` of them; ``err`` gets
-        ``(2, i)`` for a point not finite or out of range (and returns), ``(3, i)`` for the first
-        invalid row, ``(4, i)`` when the group storage is full (the caller grows it and retries).
+        Groups are numbered in first-seen order, at most ``limit`` of them (the caller's share of
+        the storage, see :meth:`FrameGrouper.group`); ``err`` gets ``(2, i)`` for a point not
+        finite or out of range (and returns), ``(3, i)`` for the first invalid row, ``(4, i)`` when
+        ``limit`` groups are stored and point ``i`` opens another (the caller grows the storage and
+        retries), ``(5, 0)`` when the arrays disagree in size (nothing is written).
+
+        capacity: ``acc[g]``, ``cnt[g]``, ``uniq[g]`` for ``g < n_groups ≤ limit``, clamped by
+        :func:`_group_limit` to their rows and half the table; the row writes ``acc[g, j]`` for
+        ``j < width``, checked against ``acc.shape[1]`` below; reads of ``points``, ``values``
+        and the extras for ``i < hi_i``, checked against their rows below; ``err`` has 2 entries.
         """
         d = values.shape[1]
         w1 = extra1.shape[1] if extra1.shape[0] else 0
         w2 = extra2.shape[1] if extra2.shape[0] else 0
         width = d + w1 + w2
+        if (
+            width > acc.shape[1] or lo_i < 0 or hi_i > points.shape[0] or hi_i > values.shape[0]
+            or (w1 and hi_i > extra1.shape[0]) or (w2 and hi_i > extra2.shape[0])
+            or points.shape[1] < 3 or err.shape[0] < 2
+        ):  # fmt: skip
+            if err.shape[0] >= 2:
+                err[0], err[1] = 5, 0
+            return 0
         mask = table_keys.shape[0] - 1
-        limit = acc.shape[0]
+        limit = _group_limit(limit, table_keys, acc, cnt, uniq)
         sum_tol = np.float32(SUM_TOL)
         n_groups = 0
         last_key = np.int64(-1)
@@ -138,7 +181,7 @@ if HAVE_NUMBA:
         first_bad = -1
         buf = np.empty(_CHUNK, np.int64)
         for c0 in range(lo_i, hi_i, _CHUNK):
-            c1 = min(c0 + _CHUNK, hi_i)
+            c1 = min(c0 + _CHUNK, hi_i)  # capacity: c1 − c0 ≤ _CHUNK = len(buf)
             bad_point = _point_keys(points, voxel_size, c0, c1, buf)
             if bad_point >= 0:
                 err[0], err[1] = 2, bad_point
@@ -147,11 +190,14 @@ if HAVE_NUMBA:
             for i in range(c0, c1):
                 key = buf[i - c0]
                 if key != last_key:  # runs of neighbouring pixels share a voxel: skip the lookup
-                    if n_groups == limit:
+                    if n_groups >= limit:  # capacity: a new group would be row ``limit``
                         err[0], err[1] = 4, i
                         return n_groups
                     g, inserted = _find_or_insert(table_keys, table_ids, key, shift, mask, n_groups)
-                    if inserted:
+                    if g >= n_groups and not inserted:  # capacity: a stale table entry (never
+                        err[0], err[1] = 6, i  # cleared) would index past the stored groups
+                        return n_groups
+                    if inserted:  # capacity: g = n_groups < limit
                         uniq[n_groups] = key
                         for j in range(width):
                             acc[n_groups, j] = 0.0
@@ -176,7 +222,7 @@ if HAVE_NUMBA:
             err[0], err[1] = 3, first_bad
         return n_groups
 
-    @nb.njit(cache=True, nogil=True, fastmath=_FAST)
+    @njit(nogil=True, fastmath=_FAST)
     def _has_negative(values, c0, c1):  # pragma: no cover
         flat = values[c0:c1].reshape(-1)
         neg = 0
@@ -184,45 +230,89 @@ if HAVE_NUMBA:
             neg += flat[t] < np.float32(-MASS_TOL)
         return neg > 0
 
-    @nb.njit(cache=True, nogil=True)
+    @njit(nogil=True)
     def _clear(table_keys, uniq, n_groups, shift):  # pragma: no cover
+        """Empty the table slots of keys ``uniq[:n_groups]``; returns False if one was missing.
+
+        capacity: ``h`` is masked into the table; a probe visits each slot at most once, so it
+        ends even if a key is absent (an invariant broken upstream, reported, not looped on).
+        """
         mask = table_keys.shape[0] - 1
+        n_groups = min(n_groups, uniq.shape[0])
+        ok = True
         for g in range(n_groups):
             key = uniq[g]
             h = _slot(key, shift, mask)
-            while table_keys[h] != key:
+            probes = 0
+            while table_keys[h] != key and probes <= mask:
                 h = (h + 1) & mask
-            table_keys[h] = -1
+                probes += 1
+            if table_keys[h] == key:
+                table_keys[h] = -1
+            else:
+                ok = False
+        return ok
 
-    @nb.njit(cache=True, nogil=True)
+    @njit(nogil=True)
     def _merge_half(
         table_keys, table_ids, shift, n_a, uniq_a, acc_a, cnt_a, n_b, uniq_b, acc_b, cnt_b
     ):  # pragma: no cover
-        """Add the groups of a second half into the first half's table, sums and counts."""
+        """Add the groups of a second half into the first half's table, sums and counts.
+
+        Returns the number of merged groups, or −1 when they would not fit (nothing written past
+        the storage; the caller raises).
+        capacity: new groups go to row ``n < n_a + n_b``; :meth:`FrameGrouper.group` sizes the
+        first half so that ``n_a + n_b ≤ _group_limit(...)`` (its own limit plus the second half's
+        storage); checked per insertion here. Reads ``uniq_b``, ``acc_b``, ``cnt_b`` below
+        ``n_b ≤`` their rows (checked), with equal widths (checked).
+        """
         mask = table_keys.shape[0] - 1
         d = acc_a.shape[1]
+        if (
+            acc_b.shape[1] != d or n_b > acc_b.shape[0] or n_b > uniq_b.shape[0]
+            or n_b > cnt_b.shape[0] or n_a < 0
+        ):  # fmt: skip
+            return -1
+        cap = _group_limit(acc_a.shape[0], table_keys, acc_a, cnt_a, uniq_a)
         n = n_a
         for gb in range(n_b):
             key = uniq_b[gb]
+            if n >= cap:  # capacity: no room for a new group (and the table must keep a hole)
+                return -1
             g, inserted = _find_or_insert(table_keys, table_ids, key, shift, mask, n)
-            if inserted:
+            if inserted:  # capacity: n < cap ≤ rows of uniq_a, acc_a, cnt_a
                 uniq_a[n] = key
                 for j in range(d):
                     acc_a[n, j] = acc_b[gb, j]
                 cnt_a[n] = cnt_b[gb]
                 n += 1
-            else:
+            elif g < n:  # capacity: ids in the table are groups already stored
                 for j in range(d):
                     acc_a[g, j] += acc_b[gb, j]
                 cnt_a[g] += cnt_b[gb]
+            else:
+                return -1
         return n
 
-    @nb.njit(cache=True, nogil=True)
+    @njit(nogil=True)
     def _gather_rows(acc, cnt, order, mean_cols, out, out_cnt):  # pragma: no cover
         """``out[t] = acc[order[t]]``, its first ``mean_cols`` columns divided by its count;
-        counts likewise."""
+        counts likewise. Returns False (having written nothing) if the shapes disagree.
+
+        capacity: writes ``out[t]``, ``out_cnt[t]`` for ``t < len(order)``, and reads ``acc[g]``,
+        ``cnt[g]`` for ``g = order[t]``; checked up front: ``out`` and ``out_cnt`` have
+        ``len(order)`` rows, ``out`` the width of ``acc``, and every ``order[t]`` indexes ``acc``
+        and ``cnt``.
+        """
         d = acc.shape[1]
-        for t in range(order.shape[0]):
+        n = order.shape[0]
+        if out.shape[0] != n or out_cnt.shape[0] != n or out.shape[1] != d or mean_cols > d:
+            return False
+        rows = min(acc.shape[0], cnt.shape[0])
+        for t in range(n):
+            if order[t] < 0 or order[t] >= rows:
+                return False
+        for t in range(n):
             g = order[t]
             c = cnt[g]
             out_cnt[t] = c
@@ -231,13 +321,20 @@ if HAVE_NUMBA:
                 out[t, j] = acc[g, j] * scale
             for j in range(mean_cols, d):
                 out[t, j] = acc[g, j]
+        return True
 
-    @nb.njit(cache=True, nogil=True, fastmath=_FAST)
+    @njit(nogil=True, fastmath=_FAST)
     def _dempster_ratios(m, eps_u, out):  # pragma: no cover
         """``out[:, :K] = max(m_k, 0) / u`` and ``out[:, K] = Σ_k out[:, k]`` (``u`` clamped at
         ``eps_u``): ``log1p`` of them is the additive encoding, ``a_k`` and ``−log u'`` where
-        ``u' = u / (u + Σ max(m_k, 0))`` is the renormalised ignorance."""
+        ``u' = u / (u + Σ max(m_k, 0))`` is the renormalised ignorance.
+
+        capacity: ``out[i, j]`` for ``i < len(m)``, ``j ≤ K``: ``out`` has ``m``'s shape (its
+        caller, :func:`dempster_encode`, makes it with ``empty_like``; checked here, returns False).
+        """
         k = m.shape[1] - 1
+        if out.shape[0] != m.shape[0] or out.shape[1] != m.shape[1] or k < 0:
+            return False
         for i in range(m.shape[0]):
             inv_u = np.float32(1.0) / max(m[i, k], eps_u)
             total = np.float32(0.0)
@@ -246,14 +343,32 @@ if HAVE_NUMBA:
                 total += v
                 out[i, j] = v
             out[i, k] = total
+        return True
 
-    @nb.njit(cache=True, nogil=True)
+    @njit(nogil=True)
     def _sorted_lookup(sorted_keys, size, keys, pos, found):  # pragma: no cover
-        """Positions of the *sorted* ``keys`` in ``sorted_keys[:size]`` (galloping merge walk)."""
+        """Positions of the *strictly increasing* ``keys`` in ``sorted_keys[:size]`` (galloping
+        merge walk); returns how many are absent, or −1 (nothing usable written) when ``keys`` is
+        not strictly increasing or the arrays disagree in size.
+
+        capacity: reads ``sorted_keys[i]`` only for ``i < size ≤ len(sorted_keys)``; writes
+        ``pos[t]``, ``found[t]`` for ``t < len(keys) ≤`` their lengths (both checked). Strict
+        order makes ``pos`` non-decreasing and the count exact, which :func:`_sorted_insert`'s
+        output size relies on.
+        """
+        if (
+            size < 0
+            or size > sorted_keys.shape[0]
+            or pos.shape[0] < keys.shape[0]
+            or found.shape[0] < keys.shape[0]
+        ):
+            return -1
         lo = 0
         n_new = 0
         for t in range(keys.shape[0]):
             key = keys[t]
+            if t and key <= keys[t - 1]:
+                return -1
             step = 1
             hi = lo
             while hi < size and sorted_keys[hi] < key:  # gallop, then bisect [lo, hi]
@@ -272,45 +387,96 @@ if HAVE_NUMBA:
             n_new += not found[t]
         return n_new
 
-    @nb.njit(cache=True, nogil=True)
+    @njit(nogil=True)
     def _sorted_insert(
         sorted_keys, sorted_slots, size, keys, pos, found, slots, first_slot, out_keys, out_slots
     ):  # pragma: no cover
         """Merge the new ones of the sorted ``keys`` into the index (one pass), giving them slots
-        ``first_slot, first_slot + 1, …``; fills ``slots`` for every key."""
+        ``first_slot, first_slot + 1, …``; fills ``slots`` for every key. Returns False when an
+        invariant below fails (the output is then unusable; the map is not touched by it).
+
+        capacity: ``out_keys``/``out_slots`` receive the ``size`` old entries plus one per absent
+        key, so they need ``size + n_new`` rows, where ``n_new`` is the count of ``not found``
+        (from :func:`_sorted_lookup`); each write checks ``dst`` against their length and each
+        ``pos[t]`` against ``size``. ``slots[t]`` for ``t < len(keys) ≤ len(slots)`` (checked).
+        """
+        n_out = min(out_keys.shape[0], out_slots.shape[0])
+        nk = keys.shape[0]
+        if (
+            size > sorted_keys.shape[0] or size > sorted_slots.shape[0] or slots.shape[0] < nk
+            or pos.shape[0] < nk or found.shape[0] < nk
+        ):  # fmt: skip
+            return False
         src = 0
         dst = 0
         nxt = first_slot
-        for t in range(keys.shape[0]):
-            if found[t]:
-                slots[t] = sorted_slots[pos[t]]
-                continue
+        for t in range(nk):
             p = pos[t]
+            if p < src or p > size:  # pos must be non-decreasing and inside the index
+                return False
+            if found[t]:
+                if p >= size:
+                    return False
+                slots[t] = sorted_slots[p]
+                continue
             while src < p:
+                if dst >= n_out:
+                    return False
                 out_keys[dst] = sorted_keys[src]
                 out_slots[dst] = sorted_slots[src]
                 src += 1
                 dst += 1
+            if dst >= n_out:
+                return False
             out_keys[dst] = keys[t]
             out_slots[dst] = nxt
             slots[t] = nxt
             nxt += 1
             dst += 1
         while src < size:
+            if dst >= n_out:
+                return False
             out_keys[dst] = sorted_keys[src]
             out_slots[dst] = sorted_slots[src]
             src += 1
             dst += 1
+        return dst == n_out
 
-    @nb.njit(cache=True, nogil=True)
+    @njit(nogil=True)
     def _scatter_add(state, n_obs, slots, inc, obs):  # pragma: no cover
-        """``state[slots] += inc``, ``n_obs[slots] += obs`` (slots are distinct)."""
+        """``state[slots] += inc``, ``n_obs[slots] += obs`` (slots are distinct). Returns False,
+        having written nothing, when a slot or a shape is out of range.
+
+        capacity: ``state[s]`` and ``n_obs[s]`` for every ``s = slots[t]``: the map's slots are
+        below its size, which :meth:`VoxelMap._reserve` keeps within the allocated rows; checked
+        for all slots before the first write, with ``inc``/``obs`` having a row per slot and
+        ``inc`` the state's width.
+        """
         d = state.shape[1]
-        for t in range(slots.shape[0]):
+        n = slots.shape[0]
+        rows = min(state.shape[0], n_obs.shape[0])
+        if inc.shape[0] != n or obs.shape[0] != n or inc.shape[1] != d:
+            return False
+        for t in range(n):
+            if slots[t] < 0 or slots[t] >= rows:
+                return False
+        for t in range(n):
             s = slots[t]
             for j in range(d):
                 state[s, j] += inc[t, j]
             n_obs[s] += obs[t]
+        return True
+
+
+class KernelInvariantError(RuntimeError):
+    """A compiled kernel refused to write outside its storage: a capacity invariant is broken
+    (a bug in evmap, never bad input); the map is left as it was before the call."""
+
+
+def _invariant(ok: bool, what: str) -> None:
+    """Raise :class:`KernelInvariantError` naming the broken invariant ``what`` unless ``ok``."""
+    if not ok:
+        raise KernelInvariantError(f"evmap kernel invariant broken: {what}")
 
 
 def _raise(
@@ -337,7 +503,14 @@ def _raise(
 
 
 class _Half:
-    """Scratch of one thread: a frame-local hash table and per-group sums, grown on demand."""
+    """Scratch of one thread: a frame-local hash table and per-group sums, grown on demand.
+
+    Storage: ``acc (G, width)``, ``cnt (G,)``, ``uniq (G,)`` with ``G = capacity`` a power of two,
+    and a hash table of ``2·G`` slots (``keys``, ``ids``), so that storing at most ``G`` groups
+    keeps it at most half full. Between frames the table is empty; ``dirty`` marks the time in
+    between a run and its :meth:`clear`, and a dirty table is wiped before it is used again (an
+    exception in between must not leave stale ids that point past the next frame's groups).
+    """
 
     def __init__(self) -> None:
         self.keys = np.zeros(0, np.int64)
@@ -348,25 +521,44 @@ class _Half:
         self.cnt = np.zeros(0, np.int64)
         self.uniq = np.zeros(0, np.int64)
         self.err = np.full(2, -1, np.int64)
+        self.dirty = False
 
-    def reserve(self, n_groups: int, width: int) -> None:
-        """Room for ``n_groups`` groups of ``width`` values (table at most half full)."""
-        if n_groups <= len(self.acc) and width == self.width:
+    @property
+    def capacity(self) -> int:
+        """Groups the storage holds (``G``)."""
+        return len(self.acc)
+
+    def reserve(self, n_groups: int, width: int, dtype=np.float32) -> None:
+        """Room for at least ``n_groups`` groups of ``width`` values of ``dtype`` (table at most
+        half full)."""
+        if n_groups <= len(self.acc) and width == self.width and self.acc.dtype == dtype:
             return
         n_groups = 1 << max(10, int(np.ceil(np.log2(max(n_groups, 2)))))
         cap = 2 * n_groups
         self.keys = np.full(cap, _EMPTY, np.int64)
         self.ids = np.zeros(cap, np.int32)
         self.shift = 64 - int(np.log2(cap))
-        self.acc = np.empty((n_groups, width), np.float32)
+        self.acc = np.empty((n_groups, width), dtype)
         self.cnt = np.empty(n_groups, np.int64)
         self.uniq = np.empty(n_groups, np.int64)
         self.width = width
+        self.dirty = False
 
-    def run(self, points, voxel_size_m, values, extra1, extra2, lo, hi, check) -> int:
+    def run(self, points, voxel_size_m, values, extra1, extra2, lo, hi, limit, check) -> int:
+        """Accumulate points ``lo:hi``, storing at most ``limit`` groups (see :func:`_accumulate`)."""
+        if self.dirty:
+            self.keys.fill(_EMPTY)
         self.err[:] = -1
+        self.dirty = True
         return _accumulate(points, voxel_size_m, values, extra1, extra2, lo, hi, self.keys, self.ids,
-                           self.shift, self.acc, self.cnt, self.uniq, check, self.err)  # fmt: skip
+                           self.shift, self.acc, self.cnt, self.uniq, limit, check, self.err)  # fmt: skip
+
+    def clear(self, n_groups: int) -> None:
+        """Empty the table of the ``n_groups`` groups stored (cheaper than wiping it)."""
+        if not _clear(self.keys, self.uniq, n_groups, self.shift):
+            self.keys.fill(_EMPTY)
+            _invariant(False, "every stored group's key is in its hash table")
+        self.dirty = False
 
 
 class FrameGrouper:
@@ -375,6 +567,13 @@ class FrameGrouper:
     Large frames are split in two halves accumulated on two threads (the kernels release the GIL;
     a plain worker thread that sleeps when idle, so it does not spin against torch's OpenMP
     pool), then the second half's groups are added into the first's.
+
+    Capacity of the two-thread path (the arithmetic that must hold for ``_merge_half``): the
+    second half ``b`` stores at most ``limit_b = b.capacity`` groups; the first half ``a`` is
+    reserved for ``limit_a + limit_b`` groups and accumulates at most ``limit_a`` of its own, so
+    ``n_a + n_b ≤ a.capacity`` whatever the two halves hold — the merged groups always fit, and
+    ``a``'s table (``2·a.capacity`` slots) stays at most half full. A half that fills its limit
+    reports it (``err 4``) and the frame is redone with room for every point.
     """
 
     SPLIT = 100_000  # points from which the frame is split over two threads
@@ -401,8 +600,10 @@ class FrameGrouper:
     ) -> tuple[npt.NDArray[np.int64], list[npt.NDArray], npt.NDArray[np.int64]]:
         """Group ``points (N, 3)`` by voxel and sum each ``(N, D)`` block per voxel.
 
-        All blocks are summed in the same pass (up to two besides the first, e.g. colours and α;
-        accumulated in float32, exact for integer sums below 2²⁴).
+        All blocks are summed in the same pass (up to two besides the first, e.g. colours and α),
+        accumulated in float32 for means (``mean_first``: exact for integer sums below 2²⁴) and in
+        float64 for sums (the per-point additive encodings grow without bound: float32 sums of a
+        few hundred of them would already drift by 1e-4 in probability).
         ``check_first``: validate ``blocks[0]`` as BPA rows (finite, in ``[0, 1]``, summing to 1).
         ``mean_first``: return the per-voxel mean of ``blocks[0]`` instead of its sum.
 
@@ -429,21 +630,32 @@ class FrameGrouper:
         two = n >= self.SPLIT
         cuts = [(0, n // 2), (n // 2, n)] if two else [(0, n)]
         vs = float(voxel_size_m)
+        a, b = self._halves
+        dtype = np.float32 if mean_first else np.float64
         while True:
-            a, b = self._halves
             per_half = min(max(self._expected * 2, 1024), max(hi - lo for lo, hi in cuts))
-            a.reserve(2 * per_half if two else per_half, width)  # a also takes b's groups
+            if two:  # see the class docstring: n_a ≤ limit_a, n_b ≤ limit_b, a holds both
+                b.reserve(per_half, width, dtype)
+                limit_b = b.capacity
+                a.reserve(per_half + limit_b, width, dtype)
+                limit_a = a.capacity - limit_b
+                fut = self._pool().submit(b.run, pts, vs, first, *extras, *cuts[1], limit_b,
+                                          check_first)  # fmt: skip
+            else:
+                a.reserve(per_half, width, dtype)
+                limit_a = a.capacity
+            try:
+                n_a = a.run(pts, vs, first, *extras, *cuts[0], limit_a, check_first)
+            finally:
+                n_b = fut.result() if two else 0
             if two:
-                b.reserve(per_half, width)
-                fut = self._pool().submit(b.run, pts, vs, first, *extras, *cuts[1], check_first)
-            n_a = a.run(pts, vs, first, *extras, *cuts[0], check_first)
-            n_b = fut.result() if two else 0
-            if two:
-                _clear(b.keys, b.uniq, n_b, b.shift)
+                b.clear(n_b)
             errs = [h.err for h in (self._halves if two else self._halves[:1])]
+            _invariant(all(e[0] not in (5, 6) for e in errs),
+                       "the grouping arrays agree in size and its hash tables start empty")  # fmt: skip
             bad = [e for e in errs if e[0] >= 0]
             if bad:
-                _clear(a.keys, a.uniq, n_a, a.shift)
+                a.clear(n_a)
             if any(e[0] == 4 for e in errs):  # more voxels than expected: grow and redo the frame
                 self._expected = max(hi - lo for lo, hi in cuts)
                 continue
@@ -462,13 +674,19 @@ class FrameGrouper:
         if two:
             n_groups = _merge_half(a.keys, a.ids, a.shift, n_a, a.uniq, a.acc, a.cnt,
                                    n_b, b.uniq, b.acc, b.cnt)  # fmt: skip
-        _clear(a.keys, a.uniq, n_groups, a.shift)
+            if n_groups < 0:
+                a.keys.fill(_EMPTY)
+                a.dirty = False
+                _invariant(False, f"both halves' groups fit the first half's storage "
+                                  f"({n_a} + {n_b} <= {a.capacity})")  # fmt: skip
+        a.clear(n_groups)
         self._expected = max(n_a, n_b, 1024)
         order = np.argsort(a.uniq[:n_groups])
         out = np.empty((n_groups, width), np.float32)
         counts = np.empty(n_groups, np.int64)
         d = first.shape[1]
-        _gather_rows(a.acc, a.cnt, order, d if mean_first else 0, out, counts)
+        _invariant(_gather_rows(a.acc, a.cnt, order, d if mean_first else 0, out, counts),
+                   "the gathered rows lie inside the group storage")  # fmt: skip
         sums, col = [out[:, :d]], d
         for w in widths:
             sums.append(out[:, col : col + w].astype(np.float64))
@@ -488,7 +706,7 @@ def dempster_encode(m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
     m = np.ascontiguousarray(m, dtype=np.float32)
     k = m.shape[1] - 1
     out = np.empty_like(m)
-    _dempster_ratios(m, np.float32(EPS_U), out)
+    _invariant(_dempster_ratios(m, np.float32(EPS_U), out), "the encoding has the BPA's shape")
     np.log1p(out, out=out)  # one contiguous pass
     np.negative(out[:, k], out=out[:, k])
     return out

@@ -21,7 +21,7 @@ import numpy.typing as npt
 
 from . import ds, fusion
 from .io import MapFileError, load_npz, save_npz, write_ply
-from .kernels import HAVE_NUMBA, FrameGrouper, check_bpa_rows, dempster_encode
+from .kernels import HAVE_NUMBA, FrameGrouper, _invariant, check_bpa_rows, dempster_encode
 
 if HAVE_NUMBA:
     from .kernels import _scatter_add, _sorted_insert, _sorted_lookup
@@ -245,8 +245,9 @@ class VoxelMap:
             else:
                 inc = np.asarray(sums[0], np.float32)
                 obs = counts.astype(np.int32)
-            if HAVE_NUMBA:
-                _scatter_add(self._state, self._n_obs, slots, inc, obs)
+            if HAVE_NUMBA:  # capacity: slots < self._size <= allocated rows (_reserve)
+                _invariant(_scatter_add(self._state, self._n_obs, slots, inc, obs),
+                           "every slot lies inside the map's storage")  # fmt: skip
             else:
                 self._state[slots] += inc
                 self._n_obs[slots] += obs
@@ -532,6 +533,7 @@ class VoxelMap:
             pos = np.empty(len(uniq), np.int64)
             found = np.empty(len(uniq), np.bool_)
             n_new = _sorted_lookup(self._sorted_keys, self._size, uniq, pos, found)
+            _invariant(n_new >= 0, "keys looked up in the sorted index are strictly increasing")
             if not n_new:
                 return self._sorted_slots[pos], 0
             first = self._size
@@ -539,8 +541,10 @@ class VoxelMap:
             slots = np.empty(len(uniq), np.int32)
             out_keys = np.empty(first + n_new, np.int64)
             out_slots = np.empty(first + n_new, np.int32)
-            _sorted_insert(self._sorted_keys, self._sorted_slots, first, uniq, pos, found, slots,
-                           first, out_keys, out_slots)  # fmt: skip
+            # capacity: the new index holds the old size plus one entry per absent key
+            ok = _sorted_insert(self._sorted_keys, self._sorted_slots, first, uniq, pos, found,
+                                slots, first, out_keys, out_slots)  # fmt: skip
+            _invariant(ok, "the merged index holds exactly the old keys plus the new ones")
             self._sorted_keys, self._sorted_slots = out_keys, out_slots
             self._size += n_new
             return slots, n_new
