@@ -123,6 +123,8 @@ class VoxelMap:
         class_names: K names (default ``class_0 …``).
         track_colors: keep a running mean colour per voxel (+3 bytes/voxel).
         track_alpha: keep the sum of per-point trust α per voxel (+4 bytes/voxel).
+        labelled_by: which network labelled the map (one line, e.g. ``ade20k
+            deeplabv3_mnv2_ade20k_int8.tflite``); saved with it and written in the PLY header.
     """
 
     def __init__(
@@ -134,6 +136,7 @@ class VoxelMap:
         class_names: tuple[str, ...] | list[str] | None = None,
         track_colors: bool = False,
         track_alpha: bool = False,
+        labelled_by: str | None = None,
     ) -> None:
         from . import fusion as fusion_rules
 
@@ -156,6 +159,7 @@ class VoxelMap:
         self.voxel_size_m, self.num_classes = float(voxel_size_m), int(num_classes)
         self.fusion, self.policy, self.class_names = fusion, policy, names
         self.track_colors, self.track_alpha = bool(track_colors), bool(track_alpha)
+        self.labelled_by = " ".join(str(labelled_by).split()) if labelled_by else None
         self._dim = fusion_rules.state_dim(fusion, num_classes)
         self._size = 0
         self._state = np.zeros((0, self._dim), np.float32)
@@ -373,6 +377,8 @@ class VoxelMap:
             arrays["color"] = self._color[s]
         if self._alpha_sum is not None:
             arrays["alpha_sum"] = self._alpha_sum[s]
+        if self.labelled_by:
+            arrays["labelled_by"] = np.array(self.labelled_by)
         return arrays
 
     def save(self, path: str | Path) -> None:
@@ -403,7 +409,8 @@ class VoxelMap:
                 )
             names = tuple(str(n) for n in z["class_names"])
             vm = cls(float(z["voxel_size_m"]), len(names), str(z["fusion"]), str(z["policy"]), names,
-                     "color" in z, "alpha_sum" in z)  # fmt: skip
+                     "color" in z, "alpha_sum" in z,
+                     str(z["labelled_by"]) if "labelled_by" in z else None)  # fmt: skip
             keys, state, n_obs = (
                 z["keys"].astype(np.int64),
                 z["state"].astype(np.float32),
@@ -483,6 +490,7 @@ class VoxelMap:
             f"evmap classes {len(names)} " + " ".join(f"{i}:{n}" for i, n in enumerate(names)),
             f"evmap voxel_size_m {self.voxel_size_m:g}",
             f"evmap fusion {self.fusion} policy {self.policy}",
+            *([f"evmap labelled_by {self.labelled_by}"] if self.labelled_by else []),
             "evmap units x y z metres (voxel centres); belief ignorance conflict mean_alpha in [0, 1]; "
             "label = class index; n_obs = fused observations",
         ]
@@ -612,6 +620,24 @@ VOC_NAMES = ("background", "aeroplane", "bicycle", "bird", "boat", "bottle", "bu
              "train", "tvmonitor")  # fmt: skip
 
 
+#: The ADE20K preset's classes (:mod:`evmap.perception.ade20k`): 0 = every ADE20K class not
+#: listed, then ADE20K's 31 most frequent classes in ADE20K's order.
+ADE20K_NAMES = (
+    "other", "wall", "building", "sky", "floor", "tree", "ceiling", "road", "bed", "windowpane",
+    "grass", "cabinet", "sidewalk", "person", "earth", "door", "table", "mountain", "plant",
+    "curtain", "chair", "car", "water", "painting", "sofa", "shelf", "house", "sea", "mirror",
+    "rug", "field", "armchair",
+)  # fmt: skip
+#: ADE20K's colours (the SceneParsing / MMSegmentation palette) for classes 1–31; black for other.
+ADE20K_PALETTE = np.array(
+    [[0, 0, 0], [120, 120, 120], [180, 120, 120], [6, 230, 230], [80, 50, 50], [4, 200, 3],
+     [120, 120, 80], [140, 140, 140], [204, 5, 255], [230, 230, 230], [4, 250, 7], [224, 5, 255],
+     [235, 255, 7], [150, 5, 61], [120, 120, 70], [8, 255, 51], [255, 6, 82], [143, 255, 140],
+     [204, 255, 4], [255, 51, 7], [204, 70, 3], [0, 102, 200], [61, 230, 250], [255, 6, 51],
+     [11, 102, 255], [255, 7, 71], [255, 9, 224], [9, 7, 230], [220, 220, 220], [255, 9, 92],
+     [112, 9, 255], [8, 255, 214]], dtype=np.uint8)  # fmt: skip
+
+
 def voc_palette(n: int = 21) -> npt.NDArray[np.uint8]:
     """PASCAL VOC's colour map (the bit-interleaving of the class index)."""
     out = np.zeros((n, 3), np.uint8)
@@ -627,11 +653,14 @@ def voc_palette(n: int = 21) -> npt.NDArray[np.uint8]:
 
 
 def palette_for(class_names: tuple[str, ...] | list[str]) -> npt.NDArray[np.uint8]:
-    """Colours ``(K, 3)`` uint8 for a class set: VOC's map for the VOC classes, the named colours
+    """Colours ``(K, 3)`` uint8 for a class set: VOC's map for the VOC classes, ADE20K's for the
+    ADE20K preset's classes, the named colours
     of :data:`NAMED_COLOURS` where known (indoor, driving), :func:`class_palette` for the rest."""
     names = tuple(class_names)
     if names == VOC_NAMES:
         return voc_palette(len(names))
+    if names == ADE20K_NAMES:
+        return ADE20K_PALETTE.copy()
     fallback = class_palette(len(names))
     return np.array(
         [NAMED_COLOURS.get(n.lower(), tuple(fallback[i])) for i, n in enumerate(names)], np.uint8

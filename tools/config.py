@@ -77,9 +77,16 @@ class DataConfig:
 class PerceptionConfig:
     """Segmenter, α-Net and discounting."""
 
-    segmenter: str = "evmap"
-    """evmap (a map-train checkpoint) | espnet (pretrained ESPNet weights given as checkpoint) |
-    onnx (any segmentation network as an .onnx checkpoint) | predictions (set by ``predictions``)."""
+    segmenter: str = "auto"
+    """auto | evmap (a map-train checkpoint) | espnet (pretrained ESPNet weights given as
+    checkpoint) | onnx (any segmentation network as an .onnx checkpoint) | tflite (any TFLite
+    segmentation network, through LiteRT) | ade20k (the ADE20K DeepLabV3 preset, LiteRT) |
+    predictions (set by ``predictions``). auto = ade20k for real camera recordings when its model
+    is found, else the shipped evmap nets (resolved and saved in the run's config)."""
+    tflite_scores: str | None = None
+    """tflite: name of the class-score tensor (None = the ArgMax input, or the 4-D output)."""
+    models: str | None = None
+    """Folder of pretrained models for the presets (None = $EVMAP_MODELS, ../shared/models)."""
     checkpoint: str | None = None
     """Segmenter (+ α-Net) checkpoint (None = the shipped one: the room model for camera frames,
     the street range model for LiDAR scans; required for espnet and onnx)."""
@@ -263,8 +270,12 @@ def validate(cfg: BuildConfig) -> None:
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
         (
-            p.segmenter in ("evmap", "espnet", "onnx", "predictions"),
-            "perception.segmenter must be evmap, espnet, onnx or predictions",
+            p.segmenter in ("auto", "evmap", "espnet", "onnx", "tflite", "ade20k", "predictions"),
+            "perception.segmenter must be auto, evmap, espnet, onnx, tflite, ade20k or predictions",
+        ),
+        (
+            p.segmenter != "tflite" or bool(p.checkpoint),
+            "perception.segmenter tflite needs --checkpoint (the .tflite file)",
         ),
         (p.backend in ("auto", "torch", "onnx"), "perception.backend must be auto, torch or onnx"),
         (

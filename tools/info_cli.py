@@ -33,6 +33,7 @@ def map_summary(path: str | Path) -> dict:
         "voxel_size_m": vm.voxel_size_m,
         "fusion": vm.fusion,
         "policy": vm.policy,
+        "labelled_by": vm.labelled_by,
         "bounds_m": None
         if not len(v)
         else {"min": v.centers.min(0).round(4).tolist(), "max": v.centers.max(0).round(4).tolist()},
@@ -89,6 +90,8 @@ def info(
     s = guarded("map-info", lambda: map_summary(path))
     typer.echo(f"{s['path']}: {s['voxels']} voxels of {s['voxel_size_m']:g} m, fusion {s['fusion']} "
                f"({s['policy']}), {s['bytes'] / 2**20:.1f} MiB")  # fmt: skip
+    if s["labelled_by"]:
+        typer.echo(f"labelled by {s['labelled_by']}")
     if s["bounds_m"]:
         lo, hi = s["bounds_m"]["min"], s["bounds_m"]["max"]
         typer.echo(

@@ -16,7 +16,9 @@ from torch import nn
 
 from .config import DEFAULT_ALPHA, DEFAULT_ALPHA_RANGE, DEFAULT_CHECKPOINT, DEFAULT_RANGE_CHECKPOINT
 
-SEGMENTERS = ("evmap", "espnet", "onnx", "predictions")
+SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", "ade20k", "predictions")
+#: ``auto`` (map-build's default) picks one of SEGMENTERS per run: see :func:`resolve_segmenter`.
+AUTO = "auto"
 BACKENDS = ("auto", "torch", "onnx")
 
 
@@ -34,6 +36,10 @@ class SegmenterOptions:
     """:class:`evmap.perception.onnx_runtime.OnnxInputSpec` fields given as options."""
     lidar: bool = False
     """The frames are LiDAR scans (picks the shipped range checkpoint)."""
+    tflite_scores: str | None = None
+    """Name of a TFLite model's class-score tensor (None = the ArgMax input, or the 4-D output)."""
+    models: str | None = None
+    """Pretrained models folder of the presets (None = ``$EVMAP_MODELS``, ``../shared/models``)."""
 
 
 @dataclass
@@ -84,6 +90,25 @@ def load_segmenter(
         overrides = {**opts.onnx, "evidence": opts.evidence}
         seg, names, t, notes = load_onnx_segmenter(checkpoint, names, overrides)
         return seg, names, t, None, Path(checkpoint), notes
+    if kind in ("tflite", "ade20k"):
+        from evmap.perception import ade20k
+        from evmap.perception.tflite_runtime import load_tflite_segmenter
+
+        if kind == "tflite" and checkpoint is None:
+            raise ValueError("segmenter 'tflite' needs --checkpoint (the .tflite file)")
+        if kind == "ade20k":  # the preset: its file, classes and score tensor
+            path = Path(checkpoint) if checkpoint else ade20k.require_model(opts.models)
+            if opts.classes:
+                raise ValueError("segmenter 'ade20k' has its own classes; drop --classes")
+            names, scores = ade20k.CLASS_NAMES, opts.tflite_scores or ade20k.SCORES
+        else:
+            path, names, scores = (
+                Path(checkpoint),
+                _class_file(opts.classes) or None,
+                opts.tflite_scores,
+            )
+        seg, names, notes = load_tflite_segmenter(path, names, scores, opts.evidence or "exp")
+        return seg, names, 1.0, None, path, notes
     if kind == "espnet":
         from evmap.perception.espnet import load_espnet_segmenter
 
@@ -98,6 +123,34 @@ def load_segmenter(
     notes = [ck.meta["temperature_note"]] if "temperature_note" in ck.meta else []
     _accelerate(ck.segmenter, opts.backend, default=False)
     return ck.segmenter, ck.class_names, ck.temperature, ck.alpha_net, path, notes
+
+
+def resolve_segmenter(
+    kind: str, checkpoint: str | None, sequence: str, lidar: bool, models: str | None = None
+) -> tuple[str, str | None]:
+    """The segmenter ``auto`` stands for, and a note when the choice needs one.
+
+    ``auto``: by the checkpoint's suffix when one is given (``.tflite`` → tflite, ``.onnx`` →
+    onnx, else an evmap checkpoint); else the ADE20K preset for real camera recordings (any
+    reader, bags) when its model file is found, and the shipped room / street net for synthetic
+    sequences, LiDAR scans, and when the ADE20K file is missing (said in the note).
+    """
+    if kind != AUTO:
+        return kind, None
+    if checkpoint:
+        suffix = Path(checkpoint).suffix.lower()
+        return {".tflite": "tflite", ".onnx": "onnx"}.get(suffix, "evmap"), None
+    if lidar or str(sequence).startswith("synthetic://"):
+        return "evmap", None
+    from evmap.perception import ade20k
+
+    if ade20k.find_model(models) is not None:
+        return "ade20k", None
+    return "evmap", (
+        f"the ADE20K model ({ade20k.DEFAULT_FILE}) was not found in "
+        f"{', '.join(str(d) for d in ade20k.models_dirs(models))}: labelling with the room net "
+        "trained on rendered rooms (see --segmenter ade20k)"
+    )
 
 
 def _class_file(path: str | None) -> tuple[str, ...]:

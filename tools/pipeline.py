@@ -143,7 +143,18 @@ class MapBuildPipeline:
         first = seq[self.indices[0]] if self.indices else None
         lidar = first is not None and first.points is not None and first.depth_m is None
         self.sequence = seq = self._posed(seq, lidar)
-        kind = "predictions" if p.predictions else p.segmenter
+        from .perception_loader import resolve_segmenter
+
+        kind, note = resolve_segmenter(
+            "predictions" if p.predictions else p.segmenter,
+            p.checkpoint,
+            d.sequence,
+            lidar,
+            p.models,
+        )
+        if note:
+            self.stats.warnings.append(note)
+        p.segmenter = kind  # the resolved choice goes into config.yaml and metrics.json
         classes = p.classes
         if (
             kind == "predictions"
@@ -158,7 +169,9 @@ class MapBuildPipeline:
         onnx = {"layout": p.onnx_layout, "color": p.onnx_color, "scale": p.onnx_scale, "output": p.onnx_output,
                 "mean": tuple(p.onnx_mean) if p.onnx_mean else None,
                 "std": tuple(p.onnx_std) if p.onnx_std else None}  # fmt: skip
-        opts = SegmenterOptions(p.backend, classes, p.evidence, onnx, lidar)
+        opts = SegmenterOptions(
+            p.backend, classes, p.evidence, onnx, lidar, p.tflite_scores, p.models
+        )
         alpha_ck = p.alpha_checkpoint
         if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
             alpha_ck = str(DEFAULT_CHECKPOINT)  # the shipped GRU layer was trained on its α-Net
@@ -186,6 +199,8 @@ class MapBuildPipeline:
         self.checkpoint_path, self.alpha_source = loaded.checkpoint, loaded.alpha_source
         if kind == "predictions":  # no network: metrics.json names the predictions folder
             self.checkpoint_path = Path(p.predictions)
+        self.segmenter_kind = kind
+        self.labelled_by = f"{kind} {Path(self.checkpoint_path).name}"
         self.stats.warnings.extend(loaded.warnings)
         self.range_width = 2048
         temperature = fitted_t if p.temperature is None else p.temperature
@@ -227,7 +242,8 @@ class MapBuildPipeline:
 
         m = self.cfg.mapping
         return VoxelMap(m.voxel_size_m, len(self.class_names), m.fusion, m.policy,
-                        self.class_names, track_colors=True, track_alpha=True)  # fmt: skip
+                        self.class_names, track_colors=True, track_alpha=True,
+                        labelled_by=self.labelled_by)  # fmt: skip
 
     def new_ground_truth(self):
         """Empty ground-truth counts (None when the sequence has no usable labels)."""
@@ -496,6 +512,8 @@ class MapBuildPipeline:
         busy_s = sum(st.stage_ns.values()) / 1e9
         out = {
             "sequence": self.cfg.data.sequence,
+            "segmenter": self.segmenter_kind,
+            "labelled_by": self.labelled_by,
             "checkpoint": str(self.checkpoint_path),
             "alpha_checkpoint": self.alpha_source,
             "temperature": self.temperature,

@@ -83,7 +83,24 @@ def build(
     segmenter: Annotated[
         str | None,
         typer.Option(
-            help="evmap | espnet | onnx (--checkpoint net.onnx --classes names.txt).",
+            help="auto | evmap | espnet | onnx | tflite | ade20k (auto: the ADE20K preset for real "
+            "camera recordings when its model is found, else the shipped room/street nets; onnx and "
+            "tflite: --checkpoint NET --classes names.txt).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    tflite_scores: Annotated[
+        str | None,
+        typer.Option(
+            help="tflite: name of the class-score tensor (default: the ArgMax input, or the 4-D output).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
+    models: Annotated[
+        Path | None,
+        typer.Option(
+            help="Pretrained models folder of --segmenter ade20k (default: $EVMAP_MODELS, then "
+            "../shared/models beside the checkout).",
             rich_help_panel="Perception",
         ),
     ] = None,
@@ -384,6 +401,7 @@ def build(
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
                        "temperature": temperature, "device": device, "backend": backend,
+                       "tflite_scores": tflite_scores, "models": str(models) if models else None,
                        "classes": str(classes) if classes else None, "evidence": evidence,
                        "onnx_layout": onnx_layout, "onnx_color": onnx_color, "onnx_scale": onnx_scale,
                        "onnx_mean": _floats("--onnx-mean", onnx_mean), "onnx_std": _floats("--onnx-std", onnx_std),
