@@ -154,6 +154,9 @@ class EvidentialSegmenter(nn.Module):
             evidence,
             input_kind,
         )
+        self.evidence_map = None
+        """An :class:`evmap.perception.evidence_calibration.EvidenceMap` that replaces the
+        ``evidence`` rule (a softmax network's fitted ``confidence`` rule), or None."""
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         out = self.net(x)
@@ -165,6 +168,8 @@ class EvidentialSegmenter(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Evidence ``(B, K, H, W)``, ``>= 0``."""
+        if self.evidence_map is not None:
+            return self.evidence_map.torch_evidence(self.logits(x), 1)
         return logits_to_evidence(self.logits(x), self.evidence)
 
 

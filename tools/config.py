@@ -28,6 +28,11 @@ DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.p
 #: checkpoint or any other range segmenter): a range-image ``context`` α-Net trained label-free
 #: with the ``mask`` target on real KITTI scans (see README).
 DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_mask.pt"
+#: The ``confidence`` evidence rule fitted label-free per softmax segmenter (map-train --mode
+#: evidence_calibrate; see README), used unless ``evidence`` or ``evidence_calibration`` is given.
+DEFAULT_EVIDENCE: dict[str, Path] = {
+    "ade20k": Path(__file__).resolve().parent / "data" / "evidence_ade20k.json",
+}
 DEFAULT_ALPHA: dict[str, Path] = {
     "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
     "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask_espnet.pt",
@@ -83,6 +88,9 @@ class PerceptionConfig:
     segmentation network, through LiteRT) | ade20k (the ADE20K DeepLabV3 preset, LiteRT) |
     predictions (set by ``predictions``). auto = ade20k for real camera recordings when its model
     is found, else the shipped evmap nets (resolved and saved in the run's config)."""
+    evidence_calibration: str | None = None
+    """A fitted evidence rule (map-train --mode evidence_calibrate JSON) for the segmenter's logits;
+    None = the one shipped for the segmenter (ade20k), 'none' = the plain evidence rule."""
     tflite_scores: str | None = None
     """tflite: name of the class-score tensor (None = the ArgMax input, or the 4-D output)."""
     models: str | None = None

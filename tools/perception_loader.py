@@ -14,7 +14,13 @@ from pathlib import Path
 
 from torch import nn
 
-from .config import DEFAULT_ALPHA, DEFAULT_ALPHA_RANGE, DEFAULT_CHECKPOINT, DEFAULT_RANGE_CHECKPOINT
+from .config import (
+    DEFAULT_ALPHA,
+    DEFAULT_ALPHA_RANGE,
+    DEFAULT_CHECKPOINT,
+    DEFAULT_EVIDENCE,
+    DEFAULT_RANGE_CHECKPOINT,
+)
 
 SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", "ade20k", "predictions")
 #: ``auto`` (map-build's default) picks one of SEGMENTERS per run: see :func:`resolve_segmenter`.
@@ -40,6 +46,8 @@ class SegmenterOptions:
     """Name of a TFLite model's class-score tensor (None = the ArgMax input, or the 4-D output)."""
     models: str | None = None
     """Pretrained models folder of the presets (None = ``$EVMAP_MODELS``, ``../shared/models``)."""
+    evidence_calibration: str | None = None
+    """A fitted evidence rule file (None = the one shipped for the segmenter, ``none`` = off)."""
 
 
 @dataclass
@@ -72,7 +80,25 @@ def _use_onnx(backend: str, default: bool) -> bool:
 def load_segmenter(
     kind: str, checkpoint: str | Path | None, options: SegmenterOptions | None = None
 ) -> tuple[nn.Module | None, tuple[str, ...], float, nn.Module | None, Path, list[str]]:
-    """``(segmenter, class names, temperature, bundled α-Net or None, checkpoint path, notes)``."""
+    """``(segmenter, class names, temperature, bundled α-Net or None, checkpoint path, notes)``,
+    with the fitted evidence rule of ``options.evidence_calibration`` (or the shipped one) set."""
+    out = _load_segmenter(kind, checkpoint, options)
+    opts = options or SegmenterOptions()
+    seg = out[0]
+    calib = opts.evidence_calibration
+    if calib is None and not opts.evidence and kind in DEFAULT_EVIDENCE:
+        calib = str(DEFAULT_EVIDENCE[kind]) if DEFAULT_EVIDENCE[kind].is_file() else None
+    if calib and calib != "none" and seg is not None and hasattr(seg, "evidence_map"):
+        from evmap.perception.evidence_calibration import EvidenceMap
+
+        seg.evidence_map = EvidenceMap.load(calib)
+        seg.evidence_source = str(calib)
+    return out
+
+
+def _load_segmenter(
+    kind: str, checkpoint: str | Path | None, options: SegmenterOptions | None = None
+) -> tuple[nn.Module | None, tuple[str, ...], float, nn.Module | None, Path, list[str]]:
     from evmap.perception.checkpoint import load_checkpoint
 
     opts = options or SegmenterOptions()

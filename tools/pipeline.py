@@ -170,7 +170,14 @@ class MapBuildPipeline:
                 "mean": tuple(p.onnx_mean) if p.onnx_mean else None,
                 "std": tuple(p.onnx_std) if p.onnx_std else None}  # fmt: skip
         opts = SegmenterOptions(
-            p.backend, classes, p.evidence, onnx, lidar, p.tflite_scores, p.models
+            p.backend,
+            classes,
+            p.evidence,
+            onnx,
+            lidar,
+            p.tflite_scores,
+            p.models,
+            p.evidence_calibration,
         )
         alpha_ck = p.alpha_checkpoint
         if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
@@ -513,6 +520,7 @@ class MapBuildPipeline:
         out = {
             "sequence": self.cfg.data.sequence,
             "segmenter": self.segmenter_kind,
+            "evidence_calibration": getattr(self.perceiver.segmenter, "evidence_source", None),
             "labelled_by": self.labelled_by,
             "checkpoint": str(self.checkpoint_path),
             "alpha_checkpoint": self.alpha_source,

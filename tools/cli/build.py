@@ -89,6 +89,14 @@ def build(
             rich_help_panel="Perception",
         ),
     ] = None,
+    evidence_calibration: Annotated[
+        str | None,
+        typer.Option(
+            help="Fitted evidence rule (map-train --mode evidence_calibrate JSON) for the logits; "
+            "default: the one shipped for the segmenter (ade20k); 'none': the plain rule.",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     tflite_scores: Annotated[
         str | None,
         typer.Option(
@@ -401,7 +409,7 @@ def build(
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
                        "temperature": temperature, "device": device, "backend": backend,
-                       "tflite_scores": tflite_scores, "models": str(models) if models else None,
+                       "tflite_scores": tflite_scores, "evidence_calibration": evidence_calibration, "models": str(models) if models else None,
                        "classes": str(classes) if classes else None, "evidence": evidence,
                        "onnx_layout": onnx_layout, "onnx_color": onnx_color, "onnx_scale": onnx_scale,
                        "onnx_mean": _floats("--onnx-mean", onnx_mean), "onnx_std": _floats("--onnx-std", onnx_std),

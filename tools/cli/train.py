@@ -43,7 +43,10 @@ def train(
             "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config) | calibrate "
             "(refit --init-checkpoint's temperature on --sequence; writes a copy) | alpha_calibrate "
             "(fit --init-checkpoint alpha's operating point so that clean frames keep --clean-alpha; "
-            "on its own held-out frames, or on --sequence/--also with --frames)."
+            "on its own held-out frames, or on --sequence/--also with --frames) | evidence_calibrate "
+            "(fit --segmenter's evidence rule without labels on the posed RGB-D --sequence: the other "
+            "views' labels of each pixel's voxel; --frames START:STOP trains, the rest is held out; "
+            "writes a JSON for map-build --evidence-calibration)."
         ),
     ] = "joint",
     alpha_variant: Annotated[
@@ -89,7 +92,11 @@ def train(
         ),
     ] = None,
     segmenter: Annotated[
-        str, typer.Option(help="--target: evmap | espnet.", rich_help_panel="Alpha targets")
+        str,
+        typer.Option(
+            help="--target, evidence_calibrate: evmap | espnet | onnx | tflite | ade20k.",
+            rich_help_panel="Alpha targets",
+        ),
     ] = "evmap",
     checkpoint: Annotated[
         Path | None,
@@ -192,6 +199,9 @@ def train(
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
                             lr, seed, quiet, val_gap, augment, ignore_faint)  # fmt: skip
         return
+    if mode == "evidence_calibrate":
+        _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
+        return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
                          checkpoint, clean_alpha, samples_per_frame, frame_context)  # fmt: skip
@@ -286,6 +296,48 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
         figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
         typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
                    f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
+
+
+def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:
+    """``map-train --mode evidence_calibrate``: the ``confidence`` evidence rule of a softmax
+    segmenter, fitted on the recording's own cross-view consistency; figures on held-out frames."""
+
+    def run():
+        from evmap.datasets import open_sequence
+        from evmap.perception.evidence_calibration import calibrate_recording
+
+        from ..perception_loader import SegmenterOptions, load_segmenter
+
+        seg, *_ = load_segmenter(
+            segmenter, checkpoint, SegmenterOptions(evidence_calibration="none")
+        )
+        if seg is None:
+            raise ValueError(f"segmenter {segmenter!r} has no logits to calibrate")
+        seq = open_sequence(sequence)
+        n = len(seq)
+        if frames:
+            a, _, b = frames.partition(":")
+            lo, hi = int(a or 0), min(int(b or n), n)
+        else:
+            lo, hi = 0, (2 * n) // 3
+        if not 0 <= lo < hi < n:
+            raise ValueError(
+                f"--frames {frames}: need START:STOP with frames left after STOP (of {n})"
+            )
+        train_frames = range(lo, hi, 2)
+        held = [i for i in range(0, n, 2) if not lo <= i < hi]
+        em, report = calibrate_recording(seg, seq, train_frames, held)
+        em.save(out, fitted_on=f"{sequence} frames {lo}:{hi} (every 2nd)", segmenter=segmenter,
+                held_out=report)  # fmt: skip
+        return em, report
+
+    em, r = guarded("map-train", run)
+    b, a = r["before"], r["after"]
+    typer.echo(f"map-train: evidence rule T {em.temperature:.3f} shift {em.shift:.3f} gamma {em.gamma:.3f}; "
+               f"held-out pixels {a['pixels']} ({100 * a['disagree']:.1f} % disagree with the other views): "
+               f"ECE {b['ece']:.3f} -> {a['ece']:.3f}, AUROC of ignorance {b['auroc_ignorance_disagree']:.3f} -> "
+               f"{a['auroc_ignorance_disagree']:.3f}, mean ignorance {b['mean_ignorance']:.3f} -> "
+               f"{a['mean_ignorance']:.3f}; wrote {out}")  # fmt: skip
 
 
 def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,
