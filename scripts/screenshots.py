@@ -71,9 +71,10 @@ def rerun_screenshot(rrd: Path, out_png: Path, wait_s: float = 40.0, size=(1600,
         server.wait(timeout=10)
 
 
-def ply_renders(ply: Path, out_dir: Path) -> list[Path]:
+def ply_renders(ply: Path, out_dir: Path, up: str = "z", prefix: str = "map") -> list[Path]:
     """Top-down renders of a map.ply coloured by class, ignorance and conflict (per column of
-    voxels, the highest one)."""
+    voxels, the highest one), looking down the ``up`` axis (``z``, or ``-y`` for camera-style
+    worlds such as 7-Scenes), written as ``<prefix>_<layer>.png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -83,6 +84,9 @@ def ply_renders(ply: Path, out_dir: Path) -> list[Path]:
 
     pc = o3d.t.io.read_point_cloud(str(ply))
     xyz = pc.point.positions.numpy()
+    axis, sign = "xyz".index(up[-1]), -1.0 if up.startswith("-") else 1.0
+    plane = [a for a in range(3) if a != axis]
+    xyz = np.stack([xyz[:, plane[0]], xyz[:, plane[1]], sign * xyz[:, axis]], 1)
     order = xyz[:, 2].argsort()  # draw low voxels first, so the top surface shows
     header = ply.read_bytes()[:4096].split(b"end_header")[0].decode(errors="replace")
     names = next(
@@ -127,8 +131,12 @@ def ply_renders(ply: Path, out_dir: Path) -> list[Path]:
             ax.imshow(
                 img.transpose(1, 0, 2), origin="lower", extent=extent, interpolation="nearest"
             )
-            for i, n in enumerate(classes):
-                ax.scatter([], [], c=[palette_for(classes)[i] / 255.0], label=n, marker="s")
+            present = np.bincount(label[top[seen]], minlength=len(classes))
+            for i in np.argsort(-present):  # the classes on view, largest first
+                if present[i]:
+                    ax.scatter(
+                        [], [], c=[palette_for(classes)[i] / 255.0], label=classes[i], marker="s"
+                    )
             ax.legend(loc="upper right", fontsize=7, markerscale=1.5)
         else:
             vmax = 1.0 if name == "ignorance" else 0.5
@@ -138,10 +146,13 @@ def ply_renders(ply: Path, out_dir: Path) -> list[Path]:
                            vmin=0, vmax=vmax)  # fmt: skip
             fig.colorbar(sc, ax=ax, label=name)
         ax.set(
-            aspect="equal", xlabel="x (m)", ylabel="y (m)", title=f"{ply.name} by {name} (top view)"
+            aspect="equal",
+            xlabel=f"{'xyz'[plane[0]]} (m)",
+            ylabel=f"{'xyz'[plane[1]]} (m)",
+            title=f"{ply.parent.name}/{ply.name} by {name} (top view)",
         )
         fig.tight_layout()
-        path = out_dir / f"map_{name}.png"
+        path = out_dir / f"{prefix}_{name}.png"
         out_dir.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -157,11 +168,14 @@ def main() -> None:
     ap.add_argument(
         "--wait", type=float, default=40.0, help="seconds for the web viewer to load and draw"
     )
+    ap.add_argument("--up", default="z", help="the map's up axis: z (default) or -y (7-Scenes)")
+    ap.add_argument("--prefix", default="map", help="file names: PREFIX_class.png, ...")
+    ap.add_argument("--rerun-png", default="rerun_demo.png", help="file name of the rerun view")
     args = ap.parse_args()
-    rerun_screenshot(args.rrd, args.out / "rerun_demo.png", args.wait)
-    for p in ply_renders(args.ply, args.out):
+    rerun_screenshot(args.rrd, args.out / args.rerun_png, args.wait)
+    for p in ply_renders(args.ply, args.out, args.up, args.prefix):
         print(f"screenshots: wrote {p}")
-    print(f"screenshots: wrote {args.out / 'rerun_demo.png'}")
+    print(f"screenshots: wrote {args.out / args.rerun_png}")
 
 
 if __name__ == "__main__":

@@ -211,6 +211,12 @@ def _network_list(models: Path | None, h: int, w: int) -> list[tuple[str, str, s
             nets.append(("espnet", "espnet", str(espnet)))
         if v2.is_file():
             nets.append(("espnetv2", "onnx", str(v2)))
+        from evmap.perception import ade20k
+
+        for quant, file in ade20k.FILES.items():  # LiteRT, the preset with each quantisation
+            path = models / ade20k.FOLDER / file
+            if path.is_file():
+                nets.append((f"ade20k-{quant}", "ade20k", str(path)))
     return nets
 
 
@@ -238,8 +244,9 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
             frame = open_sequence("synthetic://room", n_frames=2, width=w, height=h)[1]
             for name, kind, ck in _network_list(models, h, w):
                 runtimes = {"fastfcn": ("torch", "onnx", "auto"), "espnet": ("torch", "onnx")}
-                for runtime in runtimes.get(name, ("onnx",)):
-                    loaded = load_perception(kind, ck, None, SegmenterOptions(backend=runtime))
+                for runtime in runtimes.get(name, ("litert",) if kind == "ade20k" else ("onnx",)):
+                    backend = "auto" if runtime == "litert" else runtime  # the α-Net's runtime
+                    loaded = load_perception(kind, ck, None, SegmenterOptions(backend=backend))
                     perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", device="cpu")
                     dt = _median_time(lambda p=perc, f=frame: p.perceive(f), reps, warmup=2)
 
@@ -253,7 +260,7 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
                     ):
                         return load_config(None, {"data": {"sequence": str(seq_dir), "max_frames": frames},
                                                   "perception": {"segmenter": kind, "checkpoint": ck, "device": "cpu",
-                                                                 "backend": runtime},
+                                                                 "backend": "auto" if runtime == "litert" else runtime},
                                                   "output": {"out_dir": str(Path(tmp) / out)}})  # fmt: skip
 
                     MapBuildPipeline(config("warmup", 2)).run()

@@ -68,6 +68,8 @@ class LoadedPerception:
 def default_runtime(network: str) -> str:
     """The map-bench row ``backend auto`` corresponds to: ``auto`` for FastFCN (torch segmenter,
     onnxruntime α-Net), ``onnx`` for ESPNet and ONNX files (everything in onnxruntime)."""
+    if network.startswith("ade20k"):
+        return "litert"
     return "auto" if network == "fastfcn" else "onnx"
 
 

@@ -80,7 +80,7 @@ EvalCheckpointOption = Annotated[
 ]
 MaxFramesOption = Annotated[int | None, typer.Option("--max-frames", "-n")]
 CorruptionSeedOption = Annotated[int, typer.Option(help="Seed of the corruptions drawn per frame.")]
-SegmenterKindOption = Annotated[str, typer.Option(help="evmap | espnet.")]
+SegmenterKindOption = Annotated[str, typer.Option(help="evmap | espnet | ade20k | tflite | onnx.")]
 SegmenterWeightsOption = Annotated[
     Path | None, typer.Option(help="Segmenter weights (evmap default: shipped).")
 ]
