@@ -298,3 +298,19 @@ def test_recursive_rule_follows_the_paper_update_frame_by_frame(tmp_path):
     np.testing.assert_array_equal(back.decode().masses, vm.copy().decode().masses)
     with pytest.raises(ValueError, match="frame_mean"):
         VoxelMap(0.1, k, fusion="recursive", policy="per_point")
+
+
+def test_labelled_by_travels_with_the_map(tmp_path):
+    """Which network labelled a map: saved, loaded, copied and written in the PLY header; maps
+    saved without it still load."""
+    vm = VoxelMap(0.1, 2, labelled_by="ade20k  model.tflite\n")
+    vm.integrate(np.zeros((1, 3)), np.array([[0.5, 0.25, 0.25]]))
+    assert vm.labelled_by == "ade20k model.tflite"  # one line
+    vm.save(tmp_path / "m.npz")
+    assert VoxelMap.load(tmp_path / "m.npz").labelled_by == "ade20k model.tflite"
+    assert vm.copy().labelled_by == "ade20k model.tflite"
+    vm.to_ply(tmp_path / "m.ply")
+    assert b"comment evmap labelled_by ade20k model.tflite\n" in (tmp_path / "m.ply").read_bytes()
+    plain = VoxelMap(0.1, 2)
+    plain.save(tmp_path / "p.npz")
+    assert VoxelMap.load(tmp_path / "p.npz").labelled_by is None
