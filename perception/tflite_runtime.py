@@ -125,8 +125,9 @@ class TFLiteGraph:
         return (exact + fused)[0] if exact or fused else None
 
     def scores(self, num_classes: int | None, name: str | None = None) -> TensorInfo:
-        """The per-class score tensor: ``name``'s, else the input of the last ``ARG_MAX`` followed
-        back through resizes that keep the channels, else the one 4-D output.
+        """The per-class score tensor (``(1, h, w, K)``, TFLite's channels-last layout):
+        ``name``'s, else the input of the last ``ARG_MAX`` followed back through resizes that
+        keep the channels, else the one 4-D output.
 
         Raises:
             MapFileError: no such tensor, not 4-D, or its channels are not ``num_classes``.
