@@ -547,7 +547,7 @@ class _Half:
     def run(self, points, voxel_size_m, values, extra1, extra2, lo, hi, limit, check) -> int:
         """Accumulate points ``lo:hi``, storing at most ``limit`` groups (see :func:`_accumulate`)."""
         if self.dirty:
-            self.keys.fill(_EMPTY)
+            self.wipe()
         self.err[:] = -1
         self.dirty = True
         return _accumulate(points, voxel_size_m, values, extra1, extra2, lo, hi, self.keys, self.ids,
@@ -556,8 +556,13 @@ class _Half:
     def clear(self, n_groups: int) -> None:
         """Empty the table of the ``n_groups`` groups stored (cheaper than wiping it)."""
         if not _clear(self.keys, self.uniq, n_groups, self.shift):
-            self.keys.fill(_EMPTY)
+            self.wipe()
             _invariant(False, "every stored group's key is in its hash table")
+        self.dirty = False
+
+    def wipe(self) -> None:
+        """Empty the whole table (after a broken invariant, when the stored keys are not known)."""
+        self.keys.fill(_EMPTY)
         self.dirty = False
 
 
@@ -675,8 +680,7 @@ class FrameGrouper:
             n_groups = _merge_half(a.keys, a.ids, a.shift, n_a, a.uniq, a.acc, a.cnt,
                                    n_b, b.uniq, b.acc, b.cnt)  # fmt: skip
             if n_groups < 0:
-                a.keys.fill(_EMPTY)
-                a.dirty = False
+                a.wipe()
                 _invariant(False, f"both halves' groups fit the first half's storage "
                                   f"({n_a} + {n_b} <= {a.capacity})")  # fmt: skip
         a.clear(n_groups)

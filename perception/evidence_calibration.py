@@ -47,11 +47,8 @@ class EvidenceMap:
 
     def torch_evidence(self, logits: torch.Tensor, dim: int = 1) -> torch.Tensor:
         """Evidence of logits (class axis ``dim``)."""
-        p = torch.softmax(logits.float() / self.temperature, dim)
-        c = p.amax(dim, keepdim=True).clamp(1e-12, 1 - 1e-7)
-        odds = (torch.log(c) - torch.log1p(-c)).clamp(-LOGIT_CLAMP, LOGIT_CLAMP)
-        w = torch.exp((self.shift + self.gamma * odds).clamp(-LOGIT_CLAMP, LOGIT_CLAMP))
-        return w * p
+        p, odds = _confidence_terms(logits.float(), self.temperature, dim)
+        return _total_evidence(odds, self.shift, self.gamma) * p
 
     def evidence(self, logits: np.ndarray) -> np.ndarray:
         """Evidence ``(N, K)`` of logits ``(N, K)``."""
@@ -82,6 +79,18 @@ class EvidenceMap:
         if not (em.temperature > 0 and np.isfinite(em.shift) and em.gamma >= 0):
             raise MapFileError(f"{path}: temperature must be > 0, the shift finite, gamma >= 0")
         return em
+
+
+def _confidence_terms(z: torch.Tensor, temperature, dim: int = 1):
+    """``softmax(z / T)`` and the clamped ``logit`` of its maximum (kept as a size-1 ``dim``)."""
+    p = torch.softmax(z / temperature, dim)
+    c = p.amax(dim, keepdim=True).clamp(1e-12, 1 - 1e-7)
+    return p, (torch.log(c) - torch.log1p(-c)).clamp(-LOGIT_CLAMP, LOGIT_CLAMP)
+
+
+def _total_evidence(odds: torch.Tensor, shift, gamma) -> torch.Tensor:
+    """``w = exp(b + γ · logit(c))``, clamped."""
+    return torch.exp((shift + gamma * odds).clamp(-LOGIT_CLAMP, LOGIT_CLAMP))
 
 
 @dataclass
@@ -123,8 +132,12 @@ def collect(
 def other_view_labels(s: Samples, min_views: int = 2) -> np.ndarray:
     """Per sample, the majority label the other frames give its voxel (−1 where fewer than
     ``min_views`` other frames see it). Each (voxel, frame) votes once, with its majority label."""
-    other = other_view_votes(s)
-    return np.where(other.sum(1) >= min_views, other.argmax(1), -1)
+    return labels_from_votes(other_view_votes(s), min_views)
+
+
+def labels_from_votes(votes: np.ndarray, min_views: int = 2) -> np.ndarray:
+    """The majority of each row of ``votes (N, K)``, −1 where fewer than ``min_views`` voted."""
+    return np.where(votes.sum(1) >= min_views, votes.argmax(1), -1)
 
 
 def other_view_votes(s: Samples) -> np.ndarray:
@@ -169,12 +182,6 @@ def figures(logits: np.ndarray, target: np.ndarray, em: EvidenceMap) -> dict:
     }
 
 
-def _confidence_terms(z: torch.Tensor, log_t):
-    p = torch.softmax(z / torch.exp(log_t), 1)
-    c = p.amax(1, keepdim=True).clamp(1e-12, 1 - 1e-7)
-    return p, (torch.log(c) - torch.log1p(-c)).clamp(-LOGIT_CLAMP, LOGIT_CLAMP)
-
-
 def fit(logits: np.ndarray, votes: np.ndarray, use: np.ndarray, max_samples: int = 100_000,
         seed: int = 0) -> EvidenceMap:  # fmt: skip
     """Fit the ``confidence`` rule to the other views' votes ``(N, K)`` (samples where ``use``).
@@ -205,8 +212,8 @@ def fit(logits: np.ndarray, votes: np.ndarray, use: np.ndarray, max_samples: int
 
     def majority_nll(params):
         x = torch.tensor(params, dtype=torch.float64, requires_grad=True)
-        p, odds = _confidence_terms(z, x[0])
-        w = torch.exp((x[1] + x[2] * odds[:, 0]).clamp(-LOGIT_CLAMP, LOGIT_CLAMP))
+        p, odds = _confidence_terms(z, torch.exp(x[0]))
+        w = _total_evidence(odds[:, 0], x[1], x[2])
         loss = -(torch.log(w * p[rows, t] + 1) - torch.log(w + k)).mean()
         loss.backward()
         return float(loss.detach()), x.grad.numpy().copy()
@@ -215,12 +222,11 @@ def fit(logits: np.ndarray, votes: np.ndarray, use: np.ndarray, max_samples: int
                    bounds=[(-3, 3), (-10, 15), (0, 5)])  # fmt: skip
     log_t, gamma = float(res.x[0]), float(res.x[2])
     with torch.no_grad():
-        p, odds = _confidence_terms(z, torch.tensor(log_t, dtype=torch.float64))
+        p, odds = _confidence_terms(z, float(np.exp(log_t)))
 
     def dirmult_nll(b):
         with torch.no_grad():
-            w = torch.exp((b + gamma * odds).clamp(-LOGIT_CLAMP, LOGIT_CLAMP))
-            a = w * p + 1
+            a = _total_evidence(odds, b, gamma) * p + 1
             s = a.sum(1)
             ll = (
                 torch.lgamma(s)
@@ -237,9 +243,10 @@ class ExpRule:
     """The plain ``exp`` rule (``e = exp(clamp(z, ±EXP_CLAMP))``), for the before/after figures."""
 
     def evidence(self, logits: np.ndarray) -> np.ndarray:
-        from .segmenter import EXP_CLAMP
+        from .segmenter import logits_to_evidence
 
-        return np.exp(np.clip(np.asarray(logits, np.float64), -EXP_CLAMP, EXP_CLAMP))
+        z = torch.from_numpy(np.asarray(logits, np.float64))
+        return logits_to_evidence(z, "exp").numpy()
 
 
 def calibrate_recording(segmenter, sequence, train_frames, held_frames, pixel_step: int = 8,
@@ -254,7 +261,7 @@ def calibrate_recording(segmenter, sequence, train_frames, held_frames, pixel_st
     train_frames, held_frames = list(train_frames), list(held_frames)
     s = collect(segmenter, sequence, train_frames + held_frames, pixel_step, voxel_size_m)
     votes = other_view_votes(s)
-    target = np.where(votes.sum(1) >= min_views, votes.argmax(1), -1)
+    target = labels_from_votes(votes, min_views)
     train = np.isin(s.frame, train_frames)
     em = fit(s.logits, votes, train & (target >= 0))
     held = np.where(~train, target, -1)

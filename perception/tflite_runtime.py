@@ -32,20 +32,14 @@ MOBILENET_STD: Final[tuple[float, float, float]] = (127.5, 127.5, 127.5)
 """Default normalisation, in pixel units (0–255): maps pixels to [−1, 1] (MobileNet / DeepLab)."""
 
 
-def _schema():
+def _litert(module: str):
+    """``ai_edge_litert.<module>``, or one line saying how to install LiteRT."""
+    import importlib
+
     try:
-        from ai_edge_litert import schema_py_generated as schema
+        return importlib.import_module(f"ai_edge_litert.{module}")
     except ImportError:  # pragma: no cover - a dependency
         raise MapFileError("LiteRT is not installed: pip install ai-edge-litert") from None
-    return schema
-
-
-def _interpreter_class():
-    try:
-        from ai_edge_litert.interpreter import Interpreter
-    except ImportError:  # pragma: no cover - a dependency
-        raise MapFileError("LiteRT is not installed: pip install ai-edge-litert") from None
-    return Interpreter
 
 
 @dataclass(frozen=True)
@@ -77,7 +71,7 @@ class TFLiteGraph:
             ) from None
         if len(data) < 8 or data[4:8] != b"TFL3":
             raise MapFileError(f"{self.path}: not a TFLite model (no TFL3 identifier)")
-        schema = _schema()
+        schema = _litert("schema_py_generated")
         try:
             self.model = schema.ModelT.InitFromPackedBuf(bytearray(data), 0)
             sub = self.model.subgraphs[0]
@@ -237,7 +231,7 @@ class TFLiteLogits(nn.Module):
         self.mean = np.asarray(mean, np.float32)
         self.std = np.asarray(std, np.float32)
         self.input_dtype = inp.dtype
-        interpreter = _interpreter_class()
+        interpreter = _litert("interpreter").Interpreter
         try:
             self.interpreter = interpreter(model_content=graph.cut(self.score_info.index),
                                            num_threads=int(threads or torch.get_num_threads()))  # fmt: skip

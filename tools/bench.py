@@ -255,12 +255,12 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
                         frames: int | None,
                         kind=kind,
                         ck=ck,
-                        runtime=runtime,
+                        backend=backend,
                         seq_dir=seq_dir,
                     ):
                         return load_config(None, {"data": {"sequence": str(seq_dir), "max_frames": frames},
                                                   "perception": {"segmenter": kind, "checkpoint": ck, "device": "cpu",
-                                                                 "backend": "auto" if runtime == "litert" else runtime},
+                                                                 "backend": backend},
                                                   "output": {"out_dir": str(Path(tmp) / out)}})  # fmt: skip
 
                     MapBuildPipeline(config("warmup", 2)).run()

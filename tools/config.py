@@ -268,6 +268,8 @@ def validate(cfg: BuildConfig) -> None:
     from evmap.mapping.voxel_map import POLICIES
     from evmap.perception.observation import DISCOUNTS
 
+    from .perception_loader import AUTO, SEGMENTERS
+
     m, p = cfg.mapping, cfg.perception
     checks = [
         (m.voxel_size_m > 0, "mapping.voxel_size_m must be > 0"),
@@ -278,8 +280,8 @@ def validate(cfg: BuildConfig) -> None:
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
         (
-            p.segmenter in ("auto", "evmap", "espnet", "onnx", "tflite", "ade20k", "predictions"),
-            "perception.segmenter must be auto, evmap, espnet, onnx, tflite, ade20k or predictions",
+            p.segmenter in (AUTO, *SEGMENTERS),
+            f"perception.segmenter must be one of {', '.join((AUTO, *SEGMENTERS))}",
         ),
         (
             p.segmenter != "tflite" or bool(p.checkpoint),

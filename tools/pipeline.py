@@ -206,7 +206,6 @@ class MapBuildPipeline:
         self.checkpoint_path, self.alpha_source = loaded.checkpoint, loaded.alpha_source
         if kind == "predictions":  # no network: metrics.json names the predictions folder
             self.checkpoint_path = Path(p.predictions)
-        self.segmenter_kind = kind
         self.labelled_by = f"{kind} {Path(self.checkpoint_path).name}"
         self.stats.warnings.extend(loaded.warnings)
         self.range_width = 2048
@@ -519,7 +518,7 @@ class MapBuildPipeline:
         busy_s = sum(st.stage_ns.values()) / 1e9
         out = {
             "sequence": self.cfg.data.sequence,
-            "segmenter": self.segmenter_kind,
+            "segmenter": self.cfg.perception.segmenter,
             "evidence_calibration": getattr(self.perceiver.segmenter, "evidence_source", None),
             "labelled_by": self.labelled_by,
             "checkpoint": str(self.checkpoint_path),

@@ -303,7 +303,7 @@ def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:
     segmenter, fitted on the recording's own cross-view consistency; figures on held-out frames."""
 
     def run():
-        from evmap.datasets import open_sequence
+        from evmap.datasets import open_sequence, parse_frame_range
         from evmap.perception.evidence_calibration import calibrate_recording
 
         from ..perception_loader import SegmenterOptions, load_segmenter
@@ -315,11 +315,8 @@ def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:
             raise ValueError(f"segmenter {segmenter!r} has no logits to calibrate")
         seq = open_sequence(sequence)
         n = len(seq)
-        if frames:
-            a, _, b = frames.partition(":")
-            lo, hi = int(a or 0), min(int(b or n), n)
-        else:
-            lo, hi = 0, (2 * n) // 3
+        lo, hi = parse_frame_range(frames) if frames else (0, (2 * n) // 3)
+        hi = min(hi if hi is not None else n, n)
         if not 0 <= lo < hi < n:
             raise ValueError(
                 f"--frames {frames}: need START:STOP with frames left after STOP (of {n})"
