@@ -214,3 +214,28 @@ def test_grouper_capacity_holds_for_any_earlier_frame():
         np.testing.assert_allclose(sums[0], ref_sums[0], rtol=1e-5, atol=1e-3)
         a = g._halves[0]
         assert len(keys) <= a.capacity and not a.dirty and (a.keys == -1).all()
+
+
+def test_real_3dmatch_layout_frames_give_the_numpy_map(shared_data, tmp_path):
+    """Real 640×480 Kinect frames read through the 3DMatch layout (``seq-01/``): every valid
+    pixel back-projected and fused (the frames of issue 27's report were of this kind)."""
+    from evmap.datasets import open_sequence
+    from evmap.mapping.backproject import backproject_depth
+
+    src = shared_data / "7scenes-redkitchen-seq01"
+    seq_dir = tmp_path / "kitchen" / "seq-01"
+    seq_dir.mkdir(parents=True)
+    for f in src.iterdir():
+        (seq_dir / f.name).symlink_to(f)
+    seq = open_sequence(str(tmp_path / "kitchen"))
+    rng = np.random.default_rng(27)
+    frames = []
+    for i in (0, 75, 149):
+        f = seq[i]
+        bp = backproject_depth(f.depth_m, f.K, f.world_from_sensor, f.rgb)
+        n = len(bp.points_world)
+        frames.append((bp.points_world, rng.dirichlet(np.ones(7), n).astype(np.float32),
+                       rng.uniform(0, 1, n).astype(np.float32), bp.colors))  # fmt: skip
+    assert min(len(p) for p, *_ in frames) > kernels.FrameGrouper.SPLIT  # the two-thread path
+    for policy in ("frame_mean", "per_point"):
+        check_frames(frames, 6, "dempster", policy)
