@@ -7,6 +7,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from .kernels import HAVE_NUMBA, KernelInvariantError
+
+if HAVE_NUMBA:
+    from .jit import njit
+
 
 @dataclass(frozen=True)
 class BackProjection:
@@ -64,6 +69,8 @@ def backproject_depth(
     depth = np.asarray(depth_m, dtype=np.float32)
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(world_from_camera, dtype=np.float64)
+    if HAVE_NUMBA and depth.ndim == 2:
+        return _backproject_compiled(depth, K, T, rgb, stride, min_depth_m, max_depth_m)
     h, w = depth.shape
     v, u = np.mgrid[0:h:stride, 0:w:stride]
     z = depth[v, u]
@@ -82,6 +89,65 @@ def backproject_depth(
         n_invalid=int((~valid).sum()),
         n_out_of_range=int((valid & ~in_range).sum()),
     )
+
+
+def _backproject_compiled(depth, K, T, rgb, stride, min_depth_m, max_depth_m) -> BackProjection:
+    """:func:`backproject_depth` in one compiled pass (same arithmetic, same results)."""
+    h, w = depth.shape
+    n = ((h + stride - 1) // stride) * ((w + stride - 1) // stride)
+    pts, idx = np.empty((n, 3), np.float32), np.empty(n, np.int64)
+    if rgb is not None:
+        img = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8).reshape(h, w, 3))
+        col = np.empty((n, 3), np.uint8)
+    else:
+        img, col = np.zeros((0, 0, 3), np.uint8), np.empty((0, 3), np.uint8)
+    # the depth range as float32, as numpy compares a float32 image with a Python float
+    counts = _backproject_kernel(np.ascontiguousarray(depth), K, T, int(stride),
+                                 np.float32(min_depth_m), np.float32(max_depth_m), img, pts, idx, col)  # fmt: skip
+    kept, n_invalid, n_out = (int(c) for c in counts)
+    if kept < 0:
+        raise KernelInvariantError("back-projection: the output holds one row per sample")
+    colors = col[:kept] if rgb is not None else None
+    return BackProjection(pts[:kept], idx[:kept], colors, n_invalid, n_out)
+
+
+if HAVE_NUMBA:
+
+    @njit(nogil=True)
+    def _backproject_kernel(depth, K, T, stride, lo, hi, rgb, pts, idx, col):  # pragma: no cover
+        """Fill ``pts``/``idx`` (and ``col`` from ``rgb`` unless it is empty) with the kept
+        samples in row-major order; returns ``(kept, invalid, out of range)``.
+
+        capacity: ``pts``/``idx``/``col`` hold one row per sample (the caller sizes them
+        ``ceil(H/stride)·ceil(W/stride)``; checked) and ``kept`` ≤ samples; ``rgb`` is checked
+        to be the depth image's size."""
+        h, w = depth.shape
+        kept = invalid = out = 0
+        n = ((h + stride - 1) // stride) * ((w + stride - 1) // stride)
+        colours = rgb.shape[0] > 0
+        if pts.shape[0] < n or idx.shape[0] < n or (colours and (
+                col.shape[0] < n or rgb.shape[0] != h or rgb.shape[1] != w)):  # fmt: skip
+            return np.array([-1, 0, 0], np.int64)
+        for v in range(0, h, stride):
+            for u in range(0, w, stride):
+                z32 = depth[v, u]
+                if not (np.isfinite(z32) and z32 > 0):
+                    invalid += 1
+                    continue
+                if not (z32 >= lo and z32 <= hi):
+                    out += 1
+                    continue
+                z = np.float64(z32)
+                x = (u - K[0, 2]) * z / K[0, 0]
+                y = (v - K[1, 2]) * z / K[1, 1]
+                for r in range(3):
+                    pts[kept, r] = np.float32(T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3])
+                idx[kept] = v * w + u
+                if colours:
+                    for c in range(3):
+                        col[kept, c] = rgb[v, u, c]
+                kept += 1
+        return np.array([kept, invalid, out], np.int64)
 
 
 def transform_points(

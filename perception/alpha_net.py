@@ -305,6 +305,22 @@ def predict_alpha(alpha_net: nn.Module, x: torch.Tensor, evidence: torch.Tensor)
     return alpha_net(x)
 
 
+def alpha_on_image(alpha_net: nn.Module, x: torch.Tensor, evidence: torch.Tensor) -> torch.Tensor:
+    """α ``(B, H, W)`` of the image ``x (B, C, H, W)`` with ``evidence (B, K, h, w)`` on any grid:
+    an α-Net that reads the evidence gets its :func:`evidence_features` resized to the image
+    (bilinear), so no ``(B, K, H, W)`` array is built."""
+    if not getattr(alpha_net, "uses_evidence", False):
+        return alpha_net(x)
+    if evidence.shape[-2:] == x.shape[-2:] or not hasattr(alpha_net, "from_features"):
+        if evidence.shape[-2:] != x.shape[-2:]:  # an α-Net that only takes the evidence itself
+            evidence = F.interpolate(evidence.float(), size=tuple(x.shape[-2:]), mode="bilinear",
+                                     align_corners=False)  # fmt: skip
+        return alpha_net(x, evidence)
+    feats = F.interpolate(evidence_features(evidence.float()), size=tuple(x.shape[-2:]),
+                          mode="bilinear", align_corners=False)  # fmt: skip
+    return alpha_net.from_features(x, feats)
+
+
 def make_alpha_net(variant: str, in_channels: int = 3, range_input: bool = False) -> nn.Module:
     """An α-Net of the given variant (see :data:`ALPHA_VARIANTS`); ``range_input``: for LiDAR
     range images (``context`` only)."""

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
@@ -11,36 +10,86 @@ import torch
 from evmap.mapping import ds
 from torch import nn
 
-from .alpha_net import predict_alpha
+from .alpha_net import alpha_on_image, predict_alpha
 from .calibration import tempered_probability
 from .segmenter import make_input, scan_input
 
 DISCOUNTS: Final[tuple[str, ...]] = ("none", "global", "mask", "scale", "shafer", "linear")
+GRIDS: Final[tuple[str, ...]] = ("image", "network")
 
 
-@dataclass(frozen=True)
 class Observation:
     """What perception says about one frame (grid ``(H, W)`` for images, ``(N,)`` for scans).
 
+    The per-class arrays may live on a coarser *cell grid* ``(h, w)`` — the grid a network
+    computes its scores on (the ADE20K model: 128×128) — with ``cells`` saying which cell each
+    image pixel takes (nearest). Fusion then gathers the rows of the pixels it back-projects
+    (:meth:`gather`) and never builds ``(H, W, K)`` arrays; the attributes below are the image's
+    and are built (once, nearest cell) only when something reads them.
+
     Attributes:
         bpa: discounted BPA ``grid + (K+1,)`` float32.
-        alpha: trust α ``grid`` float32 in ``[0, 1]``.
+        alpha: trust α ``grid`` float32 in ``[0, 1]`` (always at image resolution).
         probs: calibrated probabilities ``grid + (K,)``: ``softmax(log p̂ / T)`` of the expected
             probability ``p̂`` of the discounted evidence (the BPA itself is not tempered).
         labels: ``argmax probs`` ``grid`` int32.
         evidence: raw evidence before discounting ``grid + (K,)`` float32, or None.
+        cells: ``(H, W)`` int64 flat cell index of each pixel, or None (the arrays are the image's).
+        cell_bpa, cell_probs, cell_labels, cell_evidence: the arrays on the cell grid
+            (``(h, w, ·)``; the image's own arrays when ``cells`` is None).
     """
 
-    bpa: npt.NDArray[np.float32]
-    alpha: npt.NDArray[np.float32]
-    probs: npt.NDArray[np.float32]
-    labels: npt.NDArray[np.int32]
-    evidence: npt.NDArray[np.float32] | None = None
+    def __init__(self, bpa, alpha, probs, labels, evidence=None, cells=None) -> None:
+        self.cell_bpa, self.cell_probs, self.cell_labels = bpa, probs, labels
+        self.cell_evidence, self.alpha, self.cells = evidence, alpha, cells
+        self._image: dict[str, np.ndarray] = {}
+
+    def _on_image(self, name: str) -> np.ndarray | None:
+        cell = getattr(self, f"cell_{name}")
+        if self.cells is None or cell is None:
+            return cell
+        if name not in self._image:
+            flat = cell.reshape(-1, *cell.shape[2:])
+            self._image[name] = flat[self.cells.reshape(-1)].reshape(
+                *self.cells.shape, *cell.shape[2:]
+            )
+        return self._image[name]
+
+    bpa = property(lambda self: self._on_image("bpa"))
+    probs = property(lambda self: self._on_image("probs"))
+    labels = property(lambda self: self._on_image("labels"))
+    evidence = property(lambda self: self._on_image("evidence"))
 
     @property
     def uncertainty(self) -> npt.NDArray[np.float32]:
         """Ignorance ``u`` per pixel / point."""
         return self.bpa[..., -1]
+
+    def gather(self, index: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray]:
+        """BPA rows ``(N, K+1)`` and α ``(N,)`` of the pixels (or points) at flat ``index``."""
+        k1 = self.cell_bpa.shape[-1]
+        rows = index if self.cells is None else self.cells.reshape(-1)[index]
+        return self.cell_bpa.reshape(-1, k1)[rows], self.alpha.reshape(-1)[index]
+
+
+def _cell_mean(alpha: torch.Tensor, cells: np.ndarray, e: torch.Tensor) -> torch.Tensor:
+    """Mean of an image's α over the pixels of each cell, ``(h, w, 1)`` (1 for a cell no pixel
+    takes: it is never gathered)."""
+    n = e.shape[0] * e.shape[1]
+    flat = cells.reshape(-1)
+    total = np.bincount(flat, weights=alpha.reshape(-1).double().numpy(), minlength=n)
+    count = np.bincount(flat, minlength=n)
+    mean = np.where(count > 0, total / np.maximum(count, 1), 1.0)
+    return torch.from_numpy(mean.astype(np.float32)).reshape(e.shape[0], e.shape[1], 1)
+
+
+def cell_index(image: tuple[int, int], grid: tuple[int, int]) -> npt.NDArray[np.int64]:
+    """``(H, W)`` flat index ``gy · w + gx`` of the nearest cell of a ``grid (h, w)`` that spans
+    the image (pixel centres: ``g = floor((v + ½) · h / H)``, as ``align_corners=False``)."""
+    (hh, ww), (h, w) = image, grid
+    gy = np.minimum(((np.arange(hh) + 0.5) * h / hh).astype(np.int64), h - 1)
+    gx = np.minimum(((np.arange(ww) + 0.5) * w / ww).astype(np.int64), w - 1)
+    return gy[:, None] * w + gx[None, :]
 
 
 class Perceiver:
@@ -58,6 +107,11 @@ class Perceiver:
         device: torch device.
         alpha_input_kind: the α-Net's input kind when there is no segmenter (precomputed
             evidence): ``rgb`` or ``range``.
+        grid: ``image`` (every per-class array at the image's resolution) or ``network``:
+            segmenters that compute their scores on a coarser grid (TFLite models such as the
+            ADE20K one) are evaluated, discounted and fused on that grid — each pixel takes its
+            nearest cell, α of a cell is the mean α of its pixels — which skips the ``(H, W, K)``
+            arrays (see :class:`Observation`).
     """
 
     def __init__(
@@ -71,7 +125,11 @@ class Perceiver:
         alpha_clean: float = 0.9,
         device: str = "cpu",
         alpha_input_kind: str = "rgb",
+        grid: str = "image",
     ) -> None:
+        if grid not in GRIDS:
+            raise ValueError(f"unknown perception grid {grid!r}, expected one of {GRIDS}")
+        self.grid = grid
         if discount not in DISCOUNTS:
             raise ValueError(f"unknown discount {discount!r}, expected one of {DISCOUNTS}")
         if discount in ("scale", "shafer", "linear") and alpha_net is None:
@@ -114,8 +172,16 @@ class Perceiver:
         if self.dual:
             return self._perceive_dual(x, frame)
         on_image = self.segmenter is not None  # evidence on the range image, not per point
-        if self.segmenter is not None:
+        cells = None
+        if self.segmenter is not None and range_projection is None and self.grid == "network":
+            evidence = self.segmenter.coarse_evidence(x)  # (1, K, h, w), h <= H and w <= W
+            if evidence.shape[-2:] != x.shape[-2:]:
+                cells = cell_index(tuple(x.shape[-2:]), tuple(evidence.shape[-2:]))
+            coarse = evidence
+            evidence = evidence[0].movedim(0, -1)
+        elif self.segmenter is not None:
             evidence = self.segmenter(x)[0].movedim(0, -1)  # (H, W, K)
+            coarse = None
         elif frame.evidence is not None:
             evidence = torch.as_tensor(frame.evidence, device=self.device)
         else:
@@ -123,6 +189,8 @@ class Perceiver:
         learned = None
         if learned_mode and frame.trust is not None:
             learned = torch.as_tensor(frame.trust, device=self.device)
+        elif learned_mode and self.alpha_net is not None and cells is not None:
+            learned = alpha_on_image(self.alpha_net, x, coarse)[0]
         elif learned_mode and self.alpha_net is not None:
             ev = evidence
             if range_projection is not None and not on_image:  # per-point evidence onto the image
@@ -136,6 +204,7 @@ class Perceiver:
             evidence.float().cpu(),
             frame.noise_mask,
             None if learned is None else learned.float().cpu(),
+            cells,
         )
 
     def _rows_cols(self, proj) -> tuple[torch.Tensor, torch.Tensor]:
@@ -190,24 +259,25 @@ class Perceiver:
             bpa.astype(np.float32), alpha, probs, probs.argmax(-1).astype(np.int32), None
         )
 
-    def observe(self, evidence, noise_mask, learned_alpha) -> Observation:
+    def observe(self, evidence, noise_mask, learned_alpha, cells=None) -> Observation:
         """Discount raw evidence ``grid + (K,)`` into an :class:`Observation`.
 
         Inputs may be numpy arrays or torch tensors; the arithmetic runs in torch (multi-threaded)
-        and the observation holds numpy arrays.
+        and the observation holds numpy arrays. With ``cells`` (:func:`cell_index`, ``(H, W)``)
+        the evidence is on a cell grid ``(h, w, K)`` while ``noise_mask`` and ``learned_alpha``
+        are the image's; each cell is discounted by the mean α of its pixels.
         """
         e = torch.as_tensor(
             evidence, dtype=torch.float32
         ).contiguous()  # (H, W, K) views are slow to scan
-        grid = e.shape[:-1]
+        grid = e.shape[:-1] if cells is None else cells.shape
         if not bool(torch.isfinite(e).all()) or (e.numel() and float(e.min()) < 0):
             raise ValueError("the segmenter produced NaN, inf or negative evidence")
         mode = self.discount
         if mode == "none":
-            alpha, e_hat = torch.ones(grid), e
+            alpha = torch.ones(grid)
         elif mode == "global":
             alpha = torch.full(grid, float(self.global_alpha))
-            e_hat = e * self.global_alpha
         elif mode == "mask":
             mask = (
                 torch.zeros(grid, dtype=torch.bool)
@@ -217,7 +287,6 @@ class Perceiver:
             alpha = torch.where(
                 mask, torch.tensor(float(self.alpha_noisy)), torch.tensor(float(self.alpha_clean))
             )
-            e_hat = e * alpha[..., None]
         else:
             a = (
                 None
@@ -227,7 +296,13 @@ class Perceiver:
             if a is None or not bool(torch.isfinite(a).all()):
                 raise ValueError("the alpha-net produced no or non-finite trust values")
             alpha = a.clamp(0, 1)
-            e_hat = ds.discount(e, alpha, mode, validate=False)
+        if mode == "none":
+            e_hat = e
+        elif mode in ("global", "mask"):
+            e_hat = e * (alpha[..., None] if cells is None else _cell_mean(alpha, cells, e))
+        else:
+            a_e = alpha if cells is None else _cell_mean(alpha, cells, e)[..., 0]
+            e_hat = ds.discount(e, a_e, mode, validate=False)
         bpa = ds.evidence_to_bpa(e_hat, validate=False)
         probs = (
             tempered_probability(e_hat, self.temperature)
@@ -236,7 +311,7 @@ class Perceiver:
         )
         labels = e_hat.argmax(-1).to(torch.int32)  # softmax(log p̂ / T) keeps the argmax of ê
         return Observation(
-            bpa.numpy(), alpha.float().numpy(), probs.numpy(), labels.numpy(), e.numpy()
+            bpa.numpy(), alpha.float().numpy(), probs.numpy(), labels.numpy(), e.numpy(), cells
         )
 
     def _input(self, frame, range_projection) -> torch.Tensor:

@@ -365,15 +365,19 @@ class OnnxAccelerated(nn.Module):
         self.sessions: dict[tuple[int, int], nn.Module | None] = {}
         self.notes: list[str] = []
 
-    def _runner(self, x: torch.Tensor) -> nn.Module | None:
+    def _runner(self, x: torch.Tensor, features: bool = False) -> nn.Module | None:
         size = (int(x.shape[-2]), int(x.shape[-1]))
-        if size not in self.sessions:
-            path = cache_dir() / f"{self.role}-{self.digest}-{size[0]}x{size[1]}.onnx"
+        key = (*size, "features") if features else size
+        if key not in self.sessions:
+            role = f"{self.role}-features" if features else self.role
+            path = cache_dir() / f"{role}-{self.digest}-{size[0]}x{size[1]}.onnx"
             try:
                 if not path.is_file():
                     from .onnx_export import export_alpha_net, export_logits
 
-                    if self.role == "alpha":
+                    if features:  # the α-Net behind its evidence features: image + 2 channels
+                        export_alpha_net(self.net.inner, path, size, 0, int(x.shape[1]))
+                    elif self.role == "alpha":
                         export_alpha_net(self.net, path, size, self.k, int(x.shape[1]))
                     else:
                         export_logits(self.net, path, size, int(x.shape[1]))
@@ -390,8 +394,15 @@ class OnnxAccelerated(nn.Module):
                 first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
                 self.notes.append(f"onnxruntime not used for the {self.role} at {size}: {first}")
                 runner = None
-            self.sessions[size] = runner
-        return self.sessions[size]
+            self.sessions[key] = runner
+        return self.sessions[key]
+
+    def from_features(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """α of an evidence-reading α-Net from the image and its evidence features
+        (:meth:`evmap.perception.alpha_net.EvidenceAlphaNet.from_features`)."""
+        xf = torch.cat([x, features.to(x.dtype)], 1)
+        runner = self._runner(xf, features=True) if x.device.type == "cpu" else None
+        return runner(xf) if runner is not None else self.net.from_features(x, features)
 
     def forward(self, x: torch.Tensor, evidence: torch.Tensor | None = None) -> torch.Tensor:
         runner = self._runner(x) if x.device.type == "cpu" else None

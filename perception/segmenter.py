@@ -168,9 +168,26 @@ class EvidentialSegmenter(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Evidence ``(B, K, H, W)``, ``>= 0``."""
+        return self._evidence(self.logits(x))
+
+    def coarse_evidence(self, x: torch.Tensor) -> torch.Tensor:
+        """Evidence ``(B, K, h, w)`` on the grid the network computes its scores on (networks
+        with a ``scores`` method, e.g. TFLite models; the image's ``(H, W)`` for the others)."""
+        if not hasattr(self.net, "scores"):
+            return self(x)
+        out = self.net.scores(x)
+        if out.ndim != 4 or out.shape[1] != self.num_classes:
+            raise ValueError(
+                f"logit network returned {tuple(out.shape)}, expected (B, {self.num_classes}, h, w)"
+            )
+        if out.shape[-2] > x.shape[-2] or out.shape[-1] > x.shape[-1]:  # finer than the image
+            out = F.interpolate(out, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return self._evidence(out)
+
+    def _evidence(self, logits: torch.Tensor) -> torch.Tensor:
         if self.evidence_map is not None:
-            return self.evidence_map.torch_evidence(self.logits(x), 1)
-        return logits_to_evidence(self.logits(x), self.evidence)
+            return self.evidence_map.torch_evidence(logits, 1)
+        return logits_to_evidence(logits, self.evidence)
 
 
 def make_segmenter(

@@ -271,17 +271,21 @@ class TFLiteLogits(nn.Module):
         return np.ascontiguousarray(z.transpose(2, 0, 1)[None] if self.nchw else z[None])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        size = tuple(x.shape[-2:])
+        """Scores ``(B, K, H, W)`` at the input's size (bilinear from :meth:`scores`)."""
+        y = self.scores(x)
+        if tuple(y.shape[-2:]) != tuple(x.shape[-2:]):
+            y = F.interpolate(y, size=tuple(x.shape[-2:]), mode="bilinear", align_corners=False)
+        return y
+
+    def scores(self, x: torch.Tensor) -> torch.Tensor:
+        """Dequantised scores ``(B, K, h, w)`` on the grid the model computes them on."""
         outs = []
         for i in range(len(x)):
             self.interpreter.set_tensor(self.input_index, self.quantised_input(x[i : i + 1]))
             self.interpreter.invoke()
             q = self.interpreter.get_tensor(self.output_index)
             outs.append((q.astype(np.float32) - self.out_zero) * np.float32(self.out_scale))
-        y = torch.from_numpy(np.concatenate(outs)).permute(0, 3, 1, 2).to(x.device)
-        if tuple(y.shape[-2:]) != size:
-            y = F.interpolate(y, size=size, mode="bilinear", align_corners=False)
-        return y
+        return torch.from_numpy(np.concatenate(outs)).permute(0, 3, 1, 2).to(x.device)
 
 
 def load_tflite_segmenter(path: str | Path, class_names: tuple[str, ...] | None,

@@ -130,6 +130,9 @@ class PerceptionConfig:
     alpha_checkpoint: str | None = None
     """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
+    grid: str = "network"
+    """network | image: where per-class work runs — on the grid a network computes its scores on
+    (TFLite models: each pixel takes its nearest cell) or at the image's resolution."""
     discount: str = "scale"
     """none | global | mask | scale | shafer | linear."""
     temperature: float | None = None
@@ -266,7 +269,7 @@ def validate(cfg: BuildConfig) -> None:
     """Check values and ranges (``ConfigError``)."""
     from evmap.mapping.fusion import FUSION_RULES
     from evmap.mapping.voxel_map import POLICIES
-    from evmap.perception.observation import DISCOUNTS
+    from evmap.perception.observation import DISCOUNTS, GRIDS
 
     from .perception_loader import AUTO, SEGMENTERS
 
@@ -279,6 +282,7 @@ def validate(cfg: BuildConfig) -> None:
         (m.pixel_stride >= 1, "mapping.pixel_stride must be >= 1"),
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
+        (p.grid in GRIDS, f"perception.grid must be one of {', '.join(GRIDS)}"),
         (
             p.segmenter in (AUTO, *SEGMENTERS),
             f"perception.segmenter must be one of {', '.join((AUTO, *SEGMENTERS))}",

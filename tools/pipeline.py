@@ -213,7 +213,7 @@ class MapBuildPipeline:
         self.temperature = temperature
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
-                                   "range" if lidar else "rgb")  # fmt: skip
+                                   "range" if lidar else "rgb", p.grid)  # fmt: skip
         self.alpha_filter = self._make_alpha_filter()
         k = len(self.class_names)
         self.map = self.new_map()
@@ -384,7 +384,7 @@ class MapBuildPipeline:
                 fused = self.alpha_filter.update(
                     obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
                 )
-                obs = self.perceiver.observe(obs.evidence, frame.noise_mask, fused)
+                obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, fused, obs.cells)
             if not fuse:
                 return
             if self.save_predictions is not None:
@@ -393,7 +393,6 @@ class MapBuildPipeline:
                 name = frame_keys(frame)[0]
                 write_prediction(self.save_predictions / f"{name}.npz", obs.evidence, obs.alpha)
             t = self._tick("perceive", t)
-            k1 = len(self.class_names) + 1
             if frame.depth_m is not None:
                 bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
                                        m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
@@ -401,8 +400,7 @@ class MapBuildPipeline:
             else:
                 bp = transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
                 flat_labels = frame.labels
-            bpa = obs.bpa.reshape(-1, k1)[bp.pixel_index]
-            alpha = obs.alpha.reshape(-1)[bp.pixel_index]
+            bpa, alpha = obs.gather(bp.pixel_index)
             t = self._tick("backproject", t)
             self.map.integrate(bp.points_world, bpa, alpha, bp.colors)
             if self.gt is not None and flat_labels is not None:

@@ -73,6 +73,14 @@ def build(
             help="none | global | mask | scale | shafer | linear.", rich_help_panel="Perception"
         ),
     ] = None,
+    perception_grid: Annotated[
+        str | None,
+        typer.Option(
+            help="network | image: per-class work on the grid the network scores on (TFLite "
+            "models; each pixel takes its nearest cell; default) or at the image's resolution.",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     checkpoint: Annotated[
         Path | None,
         typer.Option(
@@ -404,7 +412,7 @@ def build(
         _fail("map-build", f"--predictions replaces the network; drop --segmenter {segmenter}")
     overrides = {
         "data": data,
-        "perception": {"discount": discount, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
+        "perception": {"discount": discount, "grid": perception_grid, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
                        "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
