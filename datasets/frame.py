@@ -45,7 +45,8 @@ class Frame:
     """True where a corruption altered the sample, ``(H, W)`` or ``(N,)``."""
     evidence: npt.NDArray[np.float32] | None = None
     """Pre-computed evidence ``(H, W, K)`` or ``(N, K)`` float32 (synthetic://paper, or read from
-    ``map-build --predictions``)."""
+    ``map-build --predictions``); an image's may lie on a coarser grid ``(h, w, K)``, ``h ≤ H``,
+    ``w ≤ W`` (each pixel then takes its nearest cell)."""
     trust: npt.NDArray[np.float32] | None = None
     """Pre-computed trust α ``(H, W)`` or ``(N,)`` float32 in ``[0, 1]`` (a predictions file's
     ``alpha``); used instead of the α-Net's when present."""
@@ -103,10 +104,12 @@ class Frame:
             if arr is not None and grid is not None:
                 _expect(arr.shape == grid, where, f"{name} must have shape {grid}", arr)
         if self.evidence is not None and grid is not None:
+            e_grid = self.evidence.shape[:-1]
+            coarse = len(grid) == 2 == len(e_grid) and e_grid[0] <= grid[0] and e_grid[1] <= grid[1]
             _expect(
-                self.evidence.shape[:-1] == grid,
+                e_grid == grid or coarse,
                 where,
-                f"evidence must have shape {grid} + (K,)",
+                f"evidence must have shape {grid} + (K,) (or a coarser image grid)",
                 self.evidence,
             )
 

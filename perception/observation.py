@@ -184,6 +184,10 @@ class Perceiver:
             coarse = None
         elif frame.evidence is not None:
             evidence = torch.as_tensor(frame.evidence, device=self.device)
+            image = frame.shape
+            if evidence.ndim == 3 and len(image) == 2 and tuple(evidence.shape[:2]) != image:
+                cells = cell_index(image, tuple(evidence.shape[:2]))  # saved on a coarser grid
+                coarse = evidence.movedim(-1, 0)[None]
         else:
             raise ValueError(f"frame {frame.index}: no segmenter and no evidence in the frame")
         learned = None

@@ -119,10 +119,15 @@ class PredictionFolder:
             f"{', '.join(k + '.*' for k in frame_keys(frame)[:3])})"
         )
 
-    def read(self, frame) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32] | None]:
-        """``(evidence grid + (K,), α grid or None)`` of ``frame``, on the frame's grid."""
+    def read(
+        self, frame, coarse: bool = False
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32] | None]:
+        """``(evidence grid + (K,), α grid or None)`` of ``frame``, on the frame's grid — or,
+        with ``coarse``, evidence of an image on the coarser grid it was saved on (``h ≤ H``,
+        ``w ≤ W``; the perception then takes each pixel's nearest cell)."""
         path = self.path_for(frame)
         grid = frame.shape
+        resample = _to_grid
         try:
             arrays = self._load(path)
         except (OSError, ValueError, KeyError, EOFError) as exc:
@@ -130,11 +135,15 @@ class PredictionFolder:
                 f"{path}: unreadable prediction ({type(exc).__name__}: {exc})"
             ) from None
         kind, values = arrays["kind"], arrays["values"]
+        if coarse and len(grid) == 2 and values.ndim >= 2:
+            h0, w0 = values.shape[:2]
+            if h0 <= grid[0] and w0 <= grid[1]:
+                resample = _keep
         if kind == "labels":
             if values.ndim != len(grid):
                 raise MapFileError(f"{path}: labels of shape {values.shape}, frame grid is {grid}")
-            values = _to_grid(values, grid, path)
-            evidence = np.zeros((*grid, self.k), np.float32)
+            values = resample(values, grid, path)
+            evidence = np.zeros((*values.shape, self.k), np.float32)
             lab = values.astype(np.int64)
             ok = (lab >= 0) & (lab < self.k)
             evidence.reshape(-1, self.k)[np.flatnonzero(ok), lab[ok]] = self.label_e
@@ -143,7 +152,7 @@ class PredictionFolder:
                 raise MapFileError(
                     f"{path}: scores of shape {values.shape}, expected {grid} + ({self.k},)"
                 )
-            values = _to_grid(values, grid, path)
+            values = resample(values, grid, path)
             if not np.isfinite(values).all():
                 raise MapFileError(f"{path}: NaN or inf in the prediction")
             if kind == "auto":
@@ -190,6 +199,11 @@ class PredictionFolder:
             return {"kind": "labels", "values": arr}
         kind = "auto" if self.kind in ("auto", "labels") else self.kind
         return {"kind": kind, "values": arr.astype(np.float32)}
+
+
+def _keep(values: np.ndarray, grid: tuple[int, ...], path: Path) -> np.ndarray:
+    """``values`` as they are (a coarse image prediction kept on its own grid)."""
+    return values
 
 
 def _to_grid(values: np.ndarray, grid: tuple[int, ...], path: Path) -> np.ndarray:

@@ -130,6 +130,9 @@ class PerceptionConfig:
     alpha_checkpoint: str | None = None
     """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
+    overlap: bool = False
+    """Load and perceive the next frame on a worker thread while this one is fused (off: on two
+    cores the networks' own threads already keep both busy, and sharing them made it slower)."""
     grid: str = "network"
     """network | image: where per-class work runs — on the grid a network computes its scores on
     (TFLite models: each pixel takes its nearest cell) or at the image's resolution."""

@@ -8,6 +8,7 @@ frames and on SIGINT/SIGTERM; ``resume=True`` continues from them.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -84,6 +85,8 @@ class MapBuildPipeline:
         self.out = Path(cfg.output.out_dir)
         self.stats = RunStats()
         self._stop_signal: int | None = None
+        self.loop_s, self.loop_frames = 0.0, 0  # wall time of the frame loop, frames it fused
+        self._t_loop = time.perf_counter()
 
     # Public interface ---------------------------------------------------------------------------
 
@@ -322,13 +325,14 @@ class MapBuildPipeline:
 
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         every = self.cfg.output.checkpoint_every
-        t_start = time.perf_counter()
+        t_start, frames0 = time.perf_counter(), self.stats.frames
+        self._t_loop = t_start
         try:
-            with torch.inference_mode():
+            with torch.inference_mode(), self._frames_ahead() as ahead:
                 for pos in range(self.start, len(self.indices)):
                     if self._stop_signal is not None:
                         raise Interrupted
-                    self._process(self.indices[pos])
+                    ahead(pos)
                     self.start = pos + 1
                     if every and self.start % every == 0:
                         self._save_checkpoint()
@@ -343,11 +347,48 @@ class MapBuildPipeline:
                         rate = done / max(time.perf_counter() - t_start, 1e-9)
                         self.progress(done, len(self.indices), rate, self.map.nbytes / 2**20)
         finally:
+            self.loop_s += time.perf_counter() - t_start
+            self.loop_frames += self.stats.frames - frames0
             for s, h in previous.items():
                 signal.signal(s, h)
         self.logger.log_map(
             self.indices[max(self.start - 1, 0)] if self.indices else 0, self.map, final=True
         )
+
+    @contextlib.contextmanager
+    def _frames_ahead(self):
+        """``process(pos)``: fuse the frame at ``pos`` of the run. With ``perception.overlap``,
+        a worker thread loads and perceives the next frame while this one is fused (LiteRT,
+        onnxruntime, torch and the numba kernels release the GIL); the frames are fused in order
+        and a frame that fails stops the run after the frames before it are fused."""
+        if not self.cfg.perception.overlap:
+            yield lambda pos: self._process(self.indices[pos])
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        pending: dict[int, object] = {}
+
+        def perceive(i: int):
+            with torch_inference():
+                return self._perceive(i)
+
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="evmap-perceive") as pool:
+
+            def process(pos: int) -> None:
+                i = self.indices[pos]
+                fut = pending.pop(pos, None) or pool.submit(perceive, i)
+                if pos + 1 < len(self.indices):
+                    pending[pos + 1] = pool.submit(perceive, self.indices[pos + 1])
+                try:
+                    self._fuse(i, *fut.result())
+                except (DatasetError, ValueError) as exc:
+                    self._bad_frame(i, exc)
+
+            try:
+                yield process
+            finally:
+                for fut in pending.values():  # a stop: the frame perceived ahead is not fused
+                    fut.cancel()
 
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
@@ -355,80 +396,95 @@ class MapBuildPipeline:
     def _process(self, i: int, fuse: bool = True) -> None:
         """Perceive frame ``i`` and fuse it; ``fuse=False`` (a warm-up frame of a distributed
         chunk) only advances the temporal α filter."""
+        try:
+            perceived = self._perceive(i, fuse)
+            if fuse:
+                self._fuse(i, *perceived)
+        except (DatasetError, ValueError) as exc:
+            self._bad_frame(i, exc)
+
+    def _perceive(self, i: int, keep: bool = True) -> tuple:
+        """Load frame ``i`` and run perception (and the temporal α filter) on it: ``(frame,
+        observation)``. Touches neither the map nor the logger, so it may run on a worker thread
+        ahead of :meth:`_fuse`, in frame order."""
+        t = time.perf_counter_ns()
+        frame = self.sequence[i]
+        if frame.world_from_sensor is None:
+            raise DatasetError(f"frame {i}: no pose")
+        check_rigid(frame.world_from_sensor, f"frame {i}")
+        if frame.depth_m is None and frame.points is None:
+            raise DatasetError(f"frame {i}: no depth image or LiDAR points")
+        if self.predictions is not None:
+            evidence, trust = self.predictions.read(frame, self.cfg.perception.grid == "network")
+            frame = frame.with_(evidence=evidence, trust=trust)
+        t = self._tick("load", t)
+        proj = None
+        if frame.points is not None:
+            from evmap.datasets.semantickitti import spherical_projection
+
+            proj = spherical_projection(frame.points, width=self.range_width)
+        obs = self.perceiver.perceive(frame, proj)
+        if self.alpha_filter is not None:
+            if frame.depth_m is None:
+                raise ValueError(
+                    f"frame {i}: alpha_temporal warps alpha with depth images; this frame has none (LiDAR?)"
+                )
+            fused = self.alpha_filter.update(
+                obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
+            )
+            obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, fused, obs.cells)
+        if keep and self.save_predictions is not None:
+            from evmap.perception.predictions import frame_keys, write_prediction
+
+            name = frame_keys(frame)[0]
+            # the evidence on the grid it was computed on (a replay takes each pixel's cell)
+            write_prediction(self.save_predictions / f"{name}.npz", obs.cell_evidence, obs.alpha)
+        self._tick("perceive", t)
+        return frame, obs
+
+    def _fuse(self, i: int, frame, obs) -> None:
+        """Back-project frame ``i`` and fuse its observation into the map (main thread)."""
         from evmap.mapping.backproject import backproject_depth, transform_points
 
         st, m = self.stats, self.cfg.mapping
         t = time.perf_counter_ns()
-        try:
-            frame = self.sequence[i]
-            if frame.world_from_sensor is None:
-                raise DatasetError(f"frame {i}: no pose")
-            check_rigid(frame.world_from_sensor, f"frame {i}")
-            if frame.depth_m is None and frame.points is None:
-                raise DatasetError(f"frame {i}: no depth image or LiDAR points")
-            if self.predictions is not None:
-                evidence, trust = self.predictions.read(frame)
-                frame = frame.with_(evidence=evidence, trust=trust)
-            t = self._tick("load", t)
-            proj = None
-            if frame.points is not None:
-                from evmap.datasets.semantickitti import spherical_projection
-
-                proj = spherical_projection(frame.points, width=self.range_width)
-            obs = self.perceiver.perceive(frame, proj)
-            if self.alpha_filter is not None:
-                if frame.depth_m is None:
-                    raise ValueError(
-                        f"frame {i}: alpha_temporal warps alpha with depth images; this frame has none (LiDAR?)"
-                    )
-                fused = self.alpha_filter.update(
-                    obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
-                )
-                obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, fused, obs.cells)
-            if not fuse:
-                return
-            if self.save_predictions is not None:
-                from evmap.perception.predictions import frame_keys, write_prediction
-
-                name = frame_keys(frame)[0]
-                write_prediction(self.save_predictions / f"{name}.npz", obs.evidence, obs.alpha)
-            t = self._tick("perceive", t)
-            if frame.depth_m is not None:
-                bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
-                                       m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
-                flat_labels = frame.labels.reshape(-1) if frame.labels is not None else None
-            else:
-                bp = transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
-                flat_labels = frame.labels
-            bpa, alpha = obs.gather(bp.pixel_index)
-            t = self._tick("backproject", t)
-            self.map.integrate(bp.points_world, bpa, alpha, bp.colors)
-            if self.gt is not None and flat_labels is not None:
-                self.gt.add(bp.points_world, _mapped(self.label_map, flat_labels[bp.pixel_index]))
-            t = self._tick("integrate", t)
-        except (DatasetError, ValueError) as exc:
-            msg = (
-                str(exc)
-                if str(exc).startswith(("frame", "/")) or "frame" in str(exc)
-                else f"frame {i}: {exc}"
-            )
-            if not self.skip_bad_frames:
-                raise PipelineError(msg) from None
-            st.skipped_frames += 1
-            st.warnings.append(msg)
-            return
+        if frame.depth_m is not None:
+            bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
+                                   m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
+            flat_labels = frame.labels.reshape(-1) if frame.labels is not None else None
+        else:
+            bp = transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
+            flat_labels = frame.labels
+        bpa, alpha = obs.gather(bp.pixel_index)
+        t = self._tick("backproject", t)
+        self.map.integrate(bp.points_world, bpa, alpha, bp.colors)
+        if self.gt is not None and flat_labels is not None:
+            self.gt.add(bp.points_world, _mapped(self.label_map, flat_labels[bp.pixel_index]))
+        t = self._tick("integrate", t)
         st.frames += 1
         st.points += len(bp.points_world)
         st.invalid_depth_pixels += bp.n_invalid
         st.out_of_range_points += bp.n_out_of_range
         st.alpha_sum += float(obs.alpha.sum())
         st.alpha_count += int(obs.alpha.size)
-        fps = st.frames / max(sum(st.stage_ns.values()) / 1e9, 1e-9)
+        fps = st.frames / max(time.perf_counter() - self._t_loop, 1e-9)
         self.logger.log_frame(frame, obs, {"mean_alpha": float(obs.alpha.mean()), "voxels": float(len(self.map)),
                                            "map_mb": self.map.nbytes / 2**20, "frames_per_s": fps})  # fmt: skip
         if st.frames % self.cfg.rerun.map_every == 0:
             self.logger.log_map(i, self.map)
         self._tick("log", t)
+
+    def _bad_frame(self, i: int, exc: Exception) -> None:
+        """A frame that cannot be used: stop (``PipelineError``) or skip it with a warning."""
+        msg = (
+            str(exc)
+            if str(exc).startswith(("frame", "/")) or "frame" in str(exc)
+            else f"frame {i}: {exc}"
+        )
+        if not self.skip_bad_frames:
+            raise PipelineError(msg) from None
+        self.stats.skipped_frames += 1
+        self.stats.warnings.append(msg)
 
     def _tick(self, stage: str, t: int) -> int:
         now = time.perf_counter_ns()
@@ -531,7 +587,9 @@ class MapBuildPipeline:
             "invalid_depth_pixels": st.invalid_depth_pixels,
             "out_of_range_points": st.out_of_range_points,
             "seconds": wall_s,
-            "frames_per_s": st.frames / busy_s if busy_s else 0.0,
+            # wall clock of this run's frame loop (stages overlap: their sum is not the wall time)
+            "frames_per_s": self.loop_frames / self.loop_s if self.loop_s else 0.0,
+            "stage_frames_per_s": st.frames / busy_s if busy_s else 0.0,
             "stage_seconds": {s: ns / 1e9 for s, ns in st.stage_ns.items()},
             "stage_ms_per_frame": {
                 s: ns / 1e6 / max(st.frames, 1) for s, ns in st.stage_ns.items()
@@ -549,6 +607,13 @@ class MapBuildPipeline:
         with atomic_write(self.out / "metrics.json", "w") as fh:
             json.dump(_finite(out), fh, indent=2)
         return out
+
+
+def torch_inference():
+    """torch's inference mode (thread-local: a worker thread enters it itself)."""
+    import torch
+
+    return torch.inference_mode()
 
 
 def _innermost(seq):

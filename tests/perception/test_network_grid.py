@@ -108,16 +108,33 @@ def test_kitchen_map_on_the_network_grid_matches_the_image_grid(
     from evmap.tools.config import load_config
     from evmap.tools.pipeline import MapBuildPipeline
 
+    saved = tmp_path / "predictions"
+    runs = {
+        "network": {"segmenter": "ade20k", "save_predictions": str(saved)},
+        "image": {"segmenter": "ade20k", "grid": "image"},
+        "overlap": {"segmenter": "ade20k", "overlap": True},
+        "replay": {"predictions": str(saved), "evidence": "exp"},
+    }
     views = {}
-    for grid in ("network", "image"):
+    for name, perception in runs.items():
         cfg = load_config(None, {"data": {"sequence": str(shared_data / "7scenes-redkitchen-seq01"),
                                           "max_frames": 3},
-                                 "perception": {"segmenter": "ade20k", "grid": grid},
-                                 "output": {"out_dir": str(tmp_path / grid)}})  # fmt: skip
+                                 "perception": perception,
+                                 "output": {"out_dir": str(tmp_path / name)}})  # fmt: skip
         MapBuildPipeline(cfg).run()
-        views[grid] = VoxelMap.load(tmp_path / grid / "map.npz").decode()
+        views[name] = VoxelMap.load(tmp_path / name / "map.npz").decode()
     a, b = views["network"], views["image"]
     np.testing.assert_array_equal(a.keys, b.keys)
     np.testing.assert_array_equal(a.n_obs, b.n_obs)
     assert (a.labels == b.labels).mean() >= 0.97
     assert np.abs(a.probs - b.probs).mean() < 0.01
+    # perceiving ahead on a worker thread changes nothing
+    c = views["overlap"]
+    for field in ("keys", "n_obs", "probs", "masses", "conflict", "colors", "mean_alpha"):
+        np.testing.assert_array_equal(getattr(c, field), getattr(a, field))
+    # the saved evidence is the model's 128×128 grid; replaying it gives the same map
+    with np.load(saved / "frame-000000.npz") as z:
+        assert z["evidence"].shape == (128, 128, 32) and z["alpha"].shape == (480, 640)
+    r = views["replay"]
+    np.testing.assert_array_equal(r.keys, a.keys)
+    np.testing.assert_allclose(r.probs, a.probs, atol=1e-6)

@@ -86,6 +86,21 @@ def test_bad_recording_files_fail_with_one_line(shared_data, tmp_path, damage, m
     assert fused == int(message.split("frame-00000")[1][0]) and f"map of the {fused} frames" in text
 
 
+def test_a_frame_perceived_ahead_still_stops_cleanly(shared_data, tmp_path):
+    """--overlap: a worker perceives frame t+1 while t is fused; a bad frame 2 stops the run with
+    frames 0 and 1 fused and kept, and with --skip-bad-frames the run goes on past it."""
+    d = _kitchen(shared_data, tmp_path)
+    (d / "frame-000002.depth.png").unlink()
+    args = [str(d), "--out", str(tmp_path / "out"), "-q", "--overlap"]
+    text = _one_line_error(runner.invoke(build_app, args))
+    assert "frame-000002.depth.png: file not found" in text and "map of the 2 frames" in text
+    assert VoxelMap.load(tmp_path / "out" / "map.npz").n_integrations == 2
+    res = runner.invoke(build_app, [*args, "--skip-bad-frames"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["frames"] == 2 and metrics["skipped_frames"] == 1
+
+
 def test_skip_bad_frames_turns_errors_into_warnings(shared_data, tmp_path):
     d = _kitchen(shared_data, tmp_path)
     (d / "frame-000001.depth.png").unlink()

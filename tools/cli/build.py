@@ -73,6 +73,15 @@ def build(
             help="none | global | mask | scale | shafer | linear.", rich_help_panel="Perception"
         ),
     ] = None,
+    overlap: Annotated[
+        bool | None,
+        typer.Option(
+            "--overlap/--no-overlap",
+            help="Load and perceive the next frame on a worker thread while this one is fused "
+            "(default off: slower on two cores, see map-bench; the map is the same either way).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     perception_grid: Annotated[
         str | None,
         typer.Option(
@@ -412,7 +421,7 @@ def build(
         _fail("map-build", f"--predictions replaces the network; drop --segmenter {segmenter}")
     overrides = {
         "data": data,
-        "perception": {"discount": discount, "grid": perception_grid, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
+        "perception": {"discount": discount, "grid": perception_grid, "overlap": overlap, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
                        "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
