@@ -50,6 +50,7 @@ _EMPTY = np.int64(-1)  # valid keys are >= 0 (coordinates are offset)
 MASS_TOL = 1e-4  # masses may exceed [0, 1] by this much (float rounding)
 # reassociation lets the row sums vectorise; no nnan/ninf: the NaN tests must stay exact
 _FAST = {"nsz", "arcp", "contract", "reassoc"}
+_NO_ROWS = np.zeros(0, np.int64)  # FrameGrouper.group without a row table
 _CHUNK = 2048  # points per chunk of the accumulation pass (keys buffer and rows stay in cache)
 SUM_TOL = 1e-3  # rows may miss a total of 1 by this much
 
@@ -140,11 +141,13 @@ if HAVE_NUMBA:
 
     @njit(nogil=True, fastmath=_FAST)
     def _accumulate(
-        points, voxel_size, values, extra1, extra2, lo_i, hi_i, table_keys, table_ids, shift,
+        points, voxel_size, values, rows, extra1, extra2, lo_i, hi_i, table_keys, table_ids, shift,
         acc, cnt, uniq, limit, check, err,
     ):  # pragma: no cover  # fmt: skip
         """One pass over points ``lo_i:hi_i``, in chunks that stay in cache: voxel keys, the
-        frame-local group id, and the per-group sum of that point's ``values`` row (validated as a
+        frame-local group id, and the per-group sum of that point's ``values`` row — row
+        ``rows[i]`` of the table ``values`` when ``rows`` is not empty (then ``check`` must be
+        off: the caller validates the table), else row ``i`` — (validated as a
         BPA when ``check``: masses ``>= −tol`` and summing to 1 within tol; NaN/inf fail the sum),
         followed in ``acc`` by the sums of the rows of ``extra1`` and ``extra2`` (``(N, w)`` of any
         numeric type, or ``(0, 0)`` when absent) as float32.
@@ -158,14 +161,20 @@ if HAVE_NUMBA:
         capacity: ``acc[g]``, ``cnt[g]``, ``uniq[g]`` for ``g < n_groups ≤ limit``, clamped by
         :func:`_group_limit` to their rows and half the table; the row writes ``acc[g, j]`` for
         ``j < width``, checked against ``acc.shape[1]`` below; reads of ``points``, ``values``
-        and the extras for ``i < hi_i``, checked against their rows below; ``err`` has 2 entries.
+        and the extras for ``i < hi_i``, checked against their rows below (with ``rows``: its
+        length, and each ``rows[i]`` against the table's rows before it is read); ``err`` has 2
+        entries.
         """
         d = values.shape[1]
+        indirect = rows.shape[0] > 0
+        n_values = values.shape[0]
         w1 = extra1.shape[1] if extra1.shape[0] else 0
         w2 = extra2.shape[1] if extra2.shape[0] else 0
         width = d + w1 + w2
         if (
-            width > acc.shape[1] or lo_i < 0 or hi_i > points.shape[0] or hi_i > values.shape[0]
+            width > acc.shape[1] or lo_i < 0 or hi_i > points.shape[0]
+            or (hi_i > rows.shape[0] if indirect else hi_i > values.shape[0])
+            or (indirect and check)
             or (w1 and hi_i > extra1.shape[0]) or (w2 and hi_i > extra2.shape[0])
             or points.shape[1] < 3 or err.shape[0] < 2
         ):  # fmt: skip
@@ -206,8 +215,14 @@ if HAVE_NUMBA:
                     last_key = key
                 row = acc[g]
                 s = np.float32(0.0)
+                src = i
+                if indirect:
+                    src = rows[i]
+                    if src < 0 or src >= n_values:  # capacity: a table row that is not there
+                        err[0], err[1] = 5, i
+                        return n_groups
                 for j in range(d):
-                    v = values[i, j]
+                    v = values[src, j]
                     row[j] += v
                     s += v
                 for j in range(w1):
@@ -544,13 +559,13 @@ class _Half:
         self.width = width
         self.dirty = False
 
-    def run(self, points, voxel_size_m, values, extra1, extra2, lo, hi, limit, check) -> int:
+    def run(self, points, voxel_size_m, values, rows, extra1, extra2, lo, hi, limit, check) -> int:
         """Accumulate points ``lo:hi``, storing at most ``limit`` groups (see :func:`_accumulate`)."""
         if self.dirty:
             self.wipe()
         self.err[:] = -1
         self.dirty = True
-        return _accumulate(points, voxel_size_m, values, extra1, extra2, lo, hi, self.keys, self.ids,
+        return _accumulate(points, voxel_size_m, values, rows, extra1, extra2, lo, hi, self.keys, self.ids,
                            self.shift, self.acc, self.cnt, self.uniq, limit, check, self.err)  # fmt: skip
 
     def clear(self, n_groups: int) -> None:
@@ -602,8 +617,13 @@ class FrameGrouper:
         blocks: list[npt.NDArray],
         check_first: bool = True,
         mean_first: bool = False,
+        rows: npt.NDArray[np.int64] | None = None,
     ) -> tuple[npt.NDArray[np.int64], list[npt.NDArray], npt.NDArray[np.int64]]:
         """Group ``points (N, 3)`` by voxel and sum each ``(N, D)`` block per voxel.
+
+        ``rows``: point ``i`` takes row ``rows[i]`` of ``blocks[0]`` (a table, e.g. one BPA per
+        network cell, validated by the caller: ``check_first`` must be off), so the ``(N, D)``
+        rows are never gathered.
 
         All blocks are summed in the same pass (up to two besides the first, e.g. colours and α),
         accumulated in float32 for means (``mean_first``: exact for integer sums below 2²⁴) and in
@@ -619,7 +639,11 @@ class FrameGrouper:
         Raises:
             ValueError: a point is NaN/inf or outside the key range, or a BPA row is invalid.
         """
+        if rows is not None and check_first:
+            raise ValueError("rows index a table the caller validates: check_first must be off")
         if not HAVE_NUMBA:
+            if rows is not None:
+                blocks = [np.asarray(blocks[0])[rows], *blocks[1:]]
             keys, sums, counts = _group_numpy(points, voxel_size_m, blocks, check_first)
             first = sums[0] / counts[:, None] if mean_first else sums[0]
             return keys, [first.astype(np.float32), *sums[1:]], counts
@@ -628,6 +652,7 @@ class FrameGrouper:
         first = np.ascontiguousarray(blocks[0], dtype=np.float32)
         if len(blocks) > 3:
             raise ValueError("at most two blocks besides the first")
+        rows_ = _NO_ROWS if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
         extras = [np.ascontiguousarray(b).reshape(n, -1) for b in blocks[1:]]
         widths = [e.shape[1] for e in extras]
         extras += [np.zeros((0, 0), np.float32)] * (2 - len(extras))
@@ -644,13 +669,13 @@ class FrameGrouper:
                 limit_b = b.capacity
                 a.reserve(per_half + limit_b, width, dtype)
                 limit_a = a.capacity - limit_b
-                fut = self._pool().submit(b.run, pts, vs, first, *extras, *cuts[1], limit_b,
+                fut = self._pool().submit(b.run, pts, vs, first, rows_, *extras, *cuts[1], limit_b,
                                           check_first)  # fmt: skip
             else:
                 a.reserve(per_half, width, dtype)
                 limit_a = a.capacity
             try:
-                n_a = a.run(pts, vs, first, *extras, *cuts[0], limit_a, check_first)
+                n_a = a.run(pts, vs, first, rows_, *extras, *cuts[0], limit_a, check_first)
             finally:
                 n_b = fut.result() if two else 0
             if two:

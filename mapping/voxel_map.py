@@ -202,27 +202,34 @@ class VoxelMap:
         bpa: npt.ArrayLike,
         alpha: npt.ArrayLike | None = None,
         colors: npt.ArrayLike | None = None,
+        rows: npt.ArrayLike | None = None,
     ) -> IntegrateStats:
         """Fuse one frame's observations.
 
         Args:
             points_world: ``(N, 3)`` world points, metres.
-            bpa: ``(N, K+1)`` discounted BPAs of those points.
+            bpa: ``(N, K+1)`` discounted BPAs of those points — or, with ``rows``, a table
+                ``(C, K+1)`` of which point ``i`` takes row ``rows[i]`` (one BPA per network cell:
+                the same map as ``bpa[rows]``, without gathering it).
             alpha: optional trust ``(N,)`` in ``[0, 1]`` (recorded when ``track_alpha``).
             colors: optional ``(N, 3)`` uint8 (recorded when ``track_colors``).
+            rows: optional ``(N,)`` integer rows of ``bpa``, each in ``[0, C)``.
 
         Raises:
             ValueError: wrong shapes, NaN/inf, masses outside ``[0, 1]`` or not summing to 1, points
                 outside the key range. Nothing is fused when it raises.
         """
-        p, m, a, c = self._check_inputs(points_world, bpa, alpha, colors)
+        p, m, a, c, r = self._check_inputs(points_world, bpa, alpha, colors, rows)
         n = len(p)
         if n == 0:
             self.n_integrations += 1
             return IntegrateStats(0, 0, 0)
         # Group the frame's points by voxel (frame-local hash, compiled); groups come in key order
-        if self.policy == "frame_mean":
+        if self.policy == "frame_mean" and r is None:
             blocks = [m]  # validated by the kernel while it sums
+        elif self.policy == "frame_mean":
+            check_bpa_rows(m)  # the table, once (its rows are shared by many points)
+            blocks = [m]
         else:
             check_bpa_rows(m)
             blocks = [self._encode(m)]
@@ -233,8 +240,9 @@ class VoxelMap:
             blocks.append(a[:, None])
         frame_mean = self.policy == "frame_mean"
         uniq, sums, counts = self._grouper.group(
-            p, self.voxel_size_m, blocks, check_first=frame_mean, mean_first=frame_mean
-        )
+            p, self.voxel_size_m, blocks, check_first=frame_mean and r is None,
+            mean_first=frame_mean, rows=r,
+        )  # fmt: skip
         first = self._size
         slots, n_new = self._lookup_or_insert(uniq)
         old_n = self._n_obs[slots].astype(np.float64) if self._color is not None else None
@@ -498,13 +506,25 @@ class VoxelMap:
 
     # Private interface ------------------------------------------------------------------------
 
-    def _check_inputs(self, points, bpa, alpha, colors):
+    def _check_inputs(self, points, bpa, alpha, colors, rows=None):
         p = np.asarray(points)
         m = np.asarray(bpa, dtype=np.float32)
         k = self.num_classes
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {p.shape}")
-        if m.shape != (len(p), k + 1):
+        r = None
+        if rows is not None:
+            r = np.asarray(rows)
+            if m.ndim != 2 or m.shape[1] != k + 1:
+                raise ValueError(f"a bpa table must be (C, K+1) = (C, {k + 1}), got {m.shape}")
+            if r.shape != (len(p),) or not np.issubdtype(r.dtype, np.integer):
+                raise ValueError(
+                    f"rows must be (N,) = ({len(p)},) integers, got {r.shape} {r.dtype}"
+                )
+            if r.size and (r.min() < 0 or r.max() >= len(m)):
+                raise ValueError(f"rows must lie in [0, {len(m)}) (the bpa table's rows)")
+            r = r.astype(np.int64, copy=False)
+        elif m.shape != (len(p), k + 1):
             raise ValueError(f"bpa must be (N, K+1) = ({len(p)}, {k + 1}), got {m.shape}")
         # Finiteness, key range and the BPA rows are checked by the grouping kernel in one pass.
         a = None
@@ -521,7 +541,7 @@ class VoxelMap:
             c = np.asarray(colors)
             if c.shape != (len(p), 3):
                 raise ValueError(f"colors must be (N, 3) = ({len(p)}, 3), got {c.shape}")
-        return p, m, a, c
+        return p, m, a, c, r
 
     def _encode(self, m: np.ndarray) -> np.ndarray:
         """Additive increments of BPAs ``m (G, K+1)`` under the map's rule."""

@@ -65,6 +65,13 @@ class Observation:
         """Ignorance ``u`` per pixel / point."""
         return self.bpa[..., -1]
 
+    def table(self, index: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What :meth:`evmap.mapping.VoxelMap.integrate` takes for the pixels at flat ``index``
+        without gathering their rows: ``(BPA table (C, K+1), rows (N,) into it, α (N,))``."""
+        k1 = self.cell_bpa.shape[-1]
+        rows = index if self.cells is None else self.cells.reshape(-1)[index]
+        return self.cell_bpa.reshape(-1, k1), rows, self.alpha.reshape(-1)[index]
+
     def gather(self, index: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray]:
         """BPA rows ``(N, K+1)`` and α ``(N,)`` of the pixels (or points) at flat ``index``."""
         k1 = self.cell_bpa.shape[-1]

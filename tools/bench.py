@@ -288,6 +288,121 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
     return {"rows": rows, "auto": auto, "models": str(models) if models else None}
 
 
+PIPELINE_TARGETS = {"load": 5.0, "backproject": 4.0}
+"""Stage budgets at 640×480 (ms a frame, median): the pipeline issue's targets."""
+E2E_TARGETS = {"ade20k-int8 640x480": 15.0, "fastfcn 320x240": 25.0, "replay 640x480": 60.0}
+"""End-to-end frames/s targets of map-build."""
+
+
+def kitchen_recording(folder: Path, n_frames: int, scale: int, source: Path) -> Path:
+    """The first ``n_frames`` of a 7-Scenes folder at ``1/scale`` of its size (colour JPEG
+    resized by Pillow, depth every ``scale``-th pixel, intrinsics scaled): real frames at 320×240."""
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    K = np.loadtxt(source / "camera-intrinsics.txt")
+    K[:2] /= scale
+    np.savetxt(folder / "camera-intrinsics.txt", K)
+    for i in range(n_frames):
+        stem = f"frame-{i:06d}"
+        with Image.open(source / f"{stem}.color.jpg") as im:
+            im.resize((im.width // scale, im.height // scale), Image.Resampling.BILINEAR).save(
+                folder / f"{stem}.color.jpg", quality=95
+            )
+        with Image.open(source / f"{stem}.depth.png") as im:
+            Image.fromarray(np.asarray(im)[::scale, ::scale]).save(folder / f"{stem}.depth.png")
+        (folder / f"{stem}.pose.txt").write_bytes((source / f"{stem}.pose.txt").read_bytes())
+    return folder
+
+
+def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dict:
+    """``map-build`` stage by stage on real RGB-D frames (the 7-Scenes kitchen, 640×480 and
+    resized to 320×240; the rendered room when the kitchen is not there): each stage's median
+    ms a frame, its share, and how many cores it kept busy (process CPU / wall), for the ADE20K
+    int8 model (LiteRT), the room net, and the replay of saved predictions; each run once warm
+    (JIT caches, first-call set-up), ``--overlap`` off and on for the ADE20K model."""
+    from evmap.perception import ade20k
+
+    from .config import load_config
+    from .pipeline import STAGES, MapBuildPipeline
+
+    kitchen = data / "7scenes-redkitchen-seq01" if data is not None else None
+    ade = models / ade20k.FOLDER / ade20k.DEFAULT_FILE if models is not None else None
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        seqs = {}
+        for w, h, scale in ((320, 240, 2), (640, 480, 1)):
+            if kitchen is not None and (kitchen / "frame-000000.color.jpg").is_file():
+                seqs[(w, h)] = kitchen_recording(Path(tmp) / f"k{w}", n_frames, scale, kitchen)
+            else:
+                seqs[(w, h)] = Path(tmp) / f"room{w}"
+                write_recording(seqs[(w, h)], n_frames, w, h, 6)
+        runs = []
+        for w, h in seqs:
+            if ade is not None and ade.is_file():
+                saved = Path(tmp) / f"pred{w}"
+                runs.append(("ade20k-int8", (w, h), {"segmenter": "ade20k", "checkpoint": str(ade),
+                                                     "save_predictions": str(saved)}))  # fmt: skip
+                runs.append(("ade20k-int8 overlap", (w, h), {"segmenter": "ade20k",
+                                                             "checkpoint": str(ade), "overlap": True}))  # fmt: skip
+                runs.append(("replay", (w, h), {"predictions": str(saved)}))
+                runs.append(
+                    ("replay overlap", (w, h), {"predictions": str(saved), "overlap": True})
+                )
+            runs.append(("fastfcn", (w, h), {"segmenter": "evmap"}))
+        for name, (w, h), perception in runs:
+
+            def config(out: str, frames: int | None, seq=seqs[(w, h)], perception=perception):
+                p = dict(perception, device="cpu")
+                if out == "warmup":
+                    p.pop("save_predictions", None)
+                return load_config(None, {"data": {"sequence": str(seq), "max_frames": frames},
+                                          "perception": p,
+                                          "output": {"out_dir": str(Path(tmp) / out)}})  # fmt: skip
+
+            if not name.startswith("replay"):  # a replay reads what the run before it saved
+                MapBuildPipeline(config("warmup", 2)).run()
+            pipe = MapBuildPipeline(config(f"out-{len(rows)}", None))
+            m = pipe.run()
+            per = {
+                s: float(np.median([f.get(s, 0.0) for f in pipe.frame_stage_ms])) for s in STAGES
+            }
+            total = sum(per.values())
+            rows.append({"run": name, "size": f"{w}x{h}", "frames": m["frames"],
+                         "frames_per_s": m["frames_per_s"], "median_ms": per,
+                         "share": {s: v / total for s, v in per.items()} if total else {},
+                         "cores_busy": m["stage_cores_busy"], "voxels": m["voxels"]})  # fmt: skip
+    targets = {}
+    for r in rows:
+        key = f"{r['run']} {r['size']}"
+        if key in E2E_TARGETS:
+            targets[f"{key} >= {E2E_TARGETS[key]:g} frames/s"] = {
+                "measured": r["frames_per_s"], "met": r["frames_per_s"] >= E2E_TARGETS[key]}  # fmt: skip
+        if r["size"] == "640x480" and r["run"] in ("ade20k-int8", "fastfcn"):
+            for stage, budget in PIPELINE_TARGETS.items():
+                targets[f"{key} {stage} <= {budget:g} ms"] = {
+                    "measured": r["median_ms"][stage], "met": r["median_ms"][stage] <= budget}  # fmt: skip
+    return {"rows": rows, "targets": targets,
+            "recording": "7-Scenes kitchen" if kitchen is not None else "rendered room"}  # fmt: skip
+
+
+def pipeline_lines(pipe: dict | None) -> list[str]:
+    """The stage table and the end-to-end targets, for the terminal."""
+    if not pipe:
+        return []
+    from .pipeline import STAGES
+
+    lines = [f"pipeline on the {pipe['recording']} (median ms a frame per stage, share, cores busy):",
+             f"  {'run':22s} {'size':8s} " + " ".join(f"{s:>17s}" for s in STAGES) + "  frames/s"]  # fmt: skip
+    for r in pipe["rows"]:
+        cells = " ".join(f"{r['median_ms'][s]:6.1f} {100 * r['share'].get(s, 0):3.0f}% {r['cores_busy'][s]:4.2f}c"
+                         for s in STAGES)  # fmt: skip
+        lines.append(f"  {r['run']:22s} {r['size']:8s} {cells}  {r['frames_per_s']:6.1f}")
+    lines += [f"  {k}: {v['measured']:.1f} {'met' if v['met'] else 'NOT met'}"
+              for k, v in pipe["targets"].items()]  # fmt: skip
+    return lines
+
+
 def bench_bag_reading(n_frames: int) -> dict:
     """ms to read one 640x480 RGB-D frame (raw rgb8 + 16UC1, poses by Odometry) from a ROS 1 bag,
     a ROS 2 sqlite3 bag and an MCAP bag, and from the same frames as a 7-Scenes folder (PNG)."""
@@ -458,7 +573,8 @@ def map_growth(frames, bpas, passes: int, out_png: Path | None = None) -> dict:
 
 def run(
     quick: bool = False, json_path: str | Path | None = None, png_dir: str | Path | None = None,
-    models: Path | None = None, networks: bool = True,
+    models: Path | None = None, networks: bool = True, pipeline: bool = True,
+    data: Path | None = None,
 ) -> dict:  # fmt: skip
     """Run everything; returns the JSON-shaped results."""
     n_frames = 6 if quick else 15
@@ -500,6 +616,8 @@ def run(
         row["of_fusion_time"] = row["ms_per_frame"] / res["fusion"]["K20"]["ms_per_frame"]
     if networks:
         res["networks"] = bench_networks(models, reps, 4 if quick else 10)
+    if pipeline:
+        res["pipeline"] = bench_pipeline(models, data, 6 if quick else 30)
     res["linearity"] = linearity(
         frames[: max(3, n_frames // 2)],
         20,
@@ -582,6 +700,7 @@ def summary(res: dict) -> str:
             for k, r in res["bag_reading"].items()
         ),
         *_network_lines(res.get("networks")),
+        *pipeline_lines(res.get("pipeline")),
         "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
     ]  # fmt: skip
     return "\n".join(lines)

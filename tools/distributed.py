@@ -125,10 +125,9 @@ def merge_stats(a: RunStats, b: RunStats) -> RunStats:
     """Counters summed, stage times summed, warnings of both (each once, in order)."""
     out = RunStats()
     for f in dataclasses.fields(RunStats):
-        if f.name == "stage_ns":
-            out.stage_ns = {
-                k: a.stage_ns.get(k, 0) + b.stage_ns.get(k, 0) for k in a.stage_ns | b.stage_ns
-            }
+        if f.name in ("stage_ns", "stage_cpu_ns"):
+            da, db = getattr(a, f.name), getattr(b, f.name)
+            setattr(out, f.name, {k: da.get(k, 0) + db.get(k, 0) for k in da | db})
         elif f.name == "warnings":
             out.warnings = list(dict.fromkeys([*a.warnings, *b.warnings]))
         else:

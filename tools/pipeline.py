@@ -55,6 +55,8 @@ class RunStats:
     alpha_sum: float = 0.0
     alpha_count: int = 0
     stage_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
+    stage_cpu_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
+    """Process CPU time (all threads) while each stage ran: ``cpu / wall`` = cores it kept busy."""
     warnings: list[str] = field(default_factory=list)
 
 
@@ -86,6 +88,7 @@ class MapBuildPipeline:
         self.stats = RunStats()
         self._stop_signal: int | None = None
         self.loop_s, self.loop_frames = 0.0, 0  # wall time of the frame loop, frames it fused
+        self.frame_stage_ms: list[dict[str, float]] = []  # each fused frame's stage times
         self._t_loop = time.perf_counter()
 
     # Public interface ---------------------------------------------------------------------------
@@ -407,7 +410,8 @@ class MapBuildPipeline:
         """Load frame ``i`` and run perception (and the temporal α filter) on it: ``(frame,
         observation)``. Touches neither the map nor the logger, so it may run on a worker thread
         ahead of :meth:`_fuse`, in frame order."""
-        t = time.perf_counter_ns()
+        times: dict[str, float] = {}
+        t = _now()
         frame = self.sequence[i]
         if frame.world_from_sensor is None:
             raise DatasetError(f"frame {i}: no pose")
@@ -417,7 +421,7 @@ class MapBuildPipeline:
         if self.predictions is not None:
             evidence, trust = self.predictions.read(frame, self.cfg.perception.grid == "network")
             frame = frame.with_(evidence=evidence, trust=trust)
-        t = self._tick("load", t)
+        t = self._tick("load", t, times)
         proj = None
         if frame.points is not None:
             from evmap.datasets.semantickitti import spherical_projection
@@ -439,15 +443,16 @@ class MapBuildPipeline:
             name = frame_keys(frame)[0]
             # the evidence on the grid it was computed on (a replay takes each pixel's cell)
             write_prediction(self.save_predictions / f"{name}.npz", obs.cell_evidence, obs.alpha)
-        self._tick("perceive", t)
-        return frame, obs
+        self._tick("perceive", t, times)
+        return frame, obs, times
 
-    def _fuse(self, i: int, frame, obs) -> None:
-        """Back-project frame ``i`` and fuse its observation into the map (main thread)."""
+    def _fuse(self, i: int, frame, obs, times: dict[str, float]) -> None:
+        """Back-project frame ``i`` and fuse its observation into the map (main thread);
+        ``times``: the frame's stage times so far (ms), completed here."""
         from evmap.mapping.backproject import backproject_depth, transform_points
 
         st, m = self.stats, self.cfg.mapping
-        t = time.perf_counter_ns()
+        t = _now()
         if frame.depth_m is not None:
             bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
                                    m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
@@ -455,12 +460,12 @@ class MapBuildPipeline:
         else:
             bp = transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
             flat_labels = frame.labels
-        bpa, alpha = obs.gather(bp.pixel_index)
-        t = self._tick("backproject", t)
-        self.map.integrate(bp.points_world, bpa, alpha, bp.colors)
+        table, rows, alpha = obs.table(bp.pixel_index)
+        t = self._tick("backproject", t, times)
+        self.map.integrate(bp.points_world, table, alpha, bp.colors, rows)
         if self.gt is not None and flat_labels is not None:
             self.gt.add(bp.points_world, _mapped(self.label_map, flat_labels[bp.pixel_index]))
-        t = self._tick("integrate", t)
+        t = self._tick("integrate", t, times)
         st.frames += 1
         st.points += len(bp.points_world)
         st.invalid_depth_pixels += bp.n_invalid
@@ -472,7 +477,8 @@ class MapBuildPipeline:
                                            "map_mb": self.map.nbytes / 2**20, "frames_per_s": fps})  # fmt: skip
         if st.frames % self.cfg.rerun.map_every == 0:
             self.logger.log_map(i, self.map)
-        self._tick("log", t)
+        self._tick("log", t, times)
+        self.frame_stage_ms.append(times)
 
     def _bad_frame(self, i: int, exc: Exception) -> None:
         """A frame that cannot be used: stop (``PipelineError``) or skip it with a warning."""
@@ -486,9 +492,14 @@ class MapBuildPipeline:
         self.stats.skipped_frames += 1
         self.stats.warnings.append(msg)
 
-    def _tick(self, stage: str, t: int) -> int:
-        now = time.perf_counter_ns()
-        self.stats.stage_ns[stage] += now - t
+    def _tick(self, stage: str, t: tuple[int, int], times: dict[str, float]) -> tuple[int, int]:
+        """Add the time since ``t`` (:func:`_now`) to ``stage``: the run's totals and the
+        frame's ``times`` (ms); returns the new start."""
+        now = _now()
+        wall = now[0] - t[0]
+        self.stats.stage_ns[stage] += wall
+        self.stats.stage_cpu_ns[stage] += now[1] - t[1]
+        times[stage] = wall / 1e6
         return now
 
     # Checkpoints ----------------------------------------------------------------------------------
@@ -542,7 +553,8 @@ class MapBuildPipeline:
             self.gt.counts = VoxelMap.from_arrays(part(arrays, "gt/"), str(path))
         stats = cursor.get("stats", {})  # counters only: this run's stage times and warnings stay
         restore_stats(
-            self.stats, {k: v for k, v in stats.items() if k not in ("stage_ns", "warnings")}
+            self.stats,
+            {k: v for k, v in stats.items() if k not in ("stage_ns", "stage_cpu_ns", "warnings")},
         )
         self.start = start
         self.resumed = True
@@ -594,6 +606,11 @@ class MapBuildPipeline:
             "stage_ms_per_frame": {
                 s: ns / 1e6 / max(st.frames, 1) for s, ns in st.stage_ns.items()
             },
+            # process CPU over wall time while each stage ran (2 = both cores busy; with
+            # --overlap the other thread's work counts too)
+            "stage_cores_busy": {
+                s: st.stage_cpu_ns[s] / ns if ns else 0.0 for s, ns in st.stage_ns.items()
+            },
             "mean_alpha": st.alpha_sum / st.alpha_count if st.alpha_count else float("nan"),
             "mean_conflict": summary["mean_conflict"],
             "mean_uncertainty": summary["mean_uncertainty"],
@@ -607,6 +624,11 @@ class MapBuildPipeline:
         with atomic_write(self.out / "metrics.json", "w") as fh:
             json.dump(_finite(out), fh, indent=2)
         return out
+
+
+def _now() -> tuple[int, int]:
+    """``(wall ns, process CPU ns)``: the clocks a stage is timed with."""
+    return time.perf_counter_ns(), time.process_time_ns()
 
 
 def torch_inference():
@@ -678,7 +700,9 @@ def restore_stats(st: RunStats, values: dict) -> RunStats:
 
 
 def _stats_dict(st: RunStats) -> dict:
-    return {k: v for k, v in st.__dict__.items() if k not in ("stage_ns", "warnings")}
+    return {
+        k: v for k, v in st.__dict__.items() if k not in ("stage_ns", "stage_cpu_ns", "warnings")
+    }
 
 
 def _finite(obj):

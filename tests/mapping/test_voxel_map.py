@@ -314,3 +314,44 @@ def test_labelled_by_travels_with_the_map(tmp_path):
     plain = VoxelMap(0.1, 2)
     plain.save(tmp_path / "p.npz")
     assert VoxelMap.load(tmp_path / "p.npz").labelled_by is None
+
+
+@pytest.mark.parametrize("fusion", ["dempster", "cumulative", "recursive"])
+@pytest.mark.parametrize("policy", ["frame_mean", "per_point"])
+@pytest.mark.parametrize("compiled", [True, False])
+def test_integrate_from_a_bpa_table_equals_the_gathered_rows(monkeypatch, fusion, policy, compiled):
+    """``integrate(points, table, rows=r)`` (one BPA per network cell) is ``integrate(points,
+    table[r])`` to the bit — compiled (150k points: both threads) and on the numpy path."""
+    import evmap.mapping.kernels as kernels
+    import evmap.mapping.voxel_map as vm
+
+    if not compiled:
+        monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
+        monkeypatch.setattr(vm, "HAVE_NUMBA", False)
+    if compiled and not kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    if fusion == "recursive" and policy == "per_point":
+        pytest.skip("the recursive rule updates once per frame: frame_mean only")
+    rng = np.random.default_rng(7)
+    k = 5
+    table = rng.dirichlet(np.ones(k + 1), 300).astype(np.float32)
+    maps = [VoxelMap(0.1, k, fusion, policy, track_colors=True, track_alpha=True) for _ in range(2)]
+    for _ in range(2):
+        n = 150_000 if compiled else 20_000
+        pts = rng.normal(0, 1.5, (n, 3)).astype(np.float32)
+        rows = rng.integers(0, len(table), n)
+        alpha = rng.uniform(0, 1, n).astype(np.float32)
+        colors = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+        maps[0].integrate(pts, table, alpha, colors, rows=rows)
+        maps[1].integrate(pts, table[rows], alpha, colors)
+    a, b = maps[0].to_arrays(), maps[1].to_arrays()
+    assert a.keys() == b.keys()
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    with pytest.raises(ValueError, match=r"rows must lie in \[0, 300\)"):
+        maps[0].integrate(pts[:2], table, rows=np.array([0, 300]))
+    bad = table.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError):
+        maps[0].integrate(pts[:2], bad, rows=np.array([0, 3]))
+    assert maps[0].n_integrations == 2

@@ -124,3 +124,29 @@ def test_bench_pieces_measure_against_baselines_in_the_same_run():
     reading = bench_bag_reading(2)
     assert set(reading) == {"ros1", "sqlite3", "mcap", "folder"}
     assert all(r["ms_per_frame"] > 0 for r in reading.values())
+
+
+def test_bench_pipeline_stage_table(shared_data, tmp_path):
+    """map-bench's pipeline section on 3 real kitchen frames at both sizes (room net only, no
+    models folder): each stage's median ms, shares summing to 1, cores busy within the machine's,
+    the stage budgets judged against what was measured."""
+    import os
+
+    from evmap.tools.bench import bench_pipeline, pipeline_lines
+
+    res = bench_pipeline(None, shared_data, 3)
+    assert res["recording"] == "7-Scenes kitchen"
+    assert [(r["run"], r["size"]) for r in res["rows"]] == [
+        ("fastfcn", "320x240"),
+        ("fastfcn", "640x480"),
+    ]
+    for r in res["rows"]:
+        assert r["frames"] == 3 and r["frames_per_s"] > 0 and r["voxels"] > 0
+        assert sum(r["share"].values()) == pytest.approx(1.0)
+        assert all(v > 0 for k, v in r["median_ms"].items() if k != "log")
+        assert all(0 <= c <= (os.cpu_count() or 1) + 0.5 for c in r["cores_busy"].values())
+    big = res["rows"][1]["median_ms"]
+    assert res["targets"]["fastfcn 640x480 backproject <= 4 ms"] == {
+        "measured": big["backproject"], "met": big["backproject"] <= 4}  # fmt: skip
+    assert "fastfcn 320x240 >= 25 frames/s" in res["targets"]
+    assert len(pipeline_lines(res)) == 2 + 2 + len(res["targets"])

@@ -37,6 +37,19 @@ def bench(
     networks: Annotated[
         bool, typer.Option(help="Benchmark the real networks, torch vs onnxruntime.")
     ] = True,
+    pipeline: Annotated[
+        bool, typer.Option(help="Benchmark map-build stage by stage on real RGB-D frames.")
+    ] = True,
+    only_pipeline: Annotated[
+        bool, typer.Option("--only-pipeline", help="Only the stage-by-stage pipeline section.")
+    ] = False,
+    data: Annotated[
+        Path | None,
+        typer.Option(
+            help="Recordings folder of the pipeline section (the 7-Scenes kitchen); "
+            "default ../shared/data if present."
+        ),
+    ] = None,
     workers: Annotated[
         str | None,
         typer.Option(
@@ -89,7 +102,22 @@ def bench(
 
     if models is None and Path("../shared/models").is_dir():
         models = Path("../shared/models")
-    res = guarded("map-bench", lambda: run(quick, json_out, png_dir, models, networks))
+    if data is None and Path("../shared/data").is_dir():
+        data = Path("../shared/data")
+    if only_pipeline:
+        from ..bench import bench_pipeline, pipeline_lines
+
+        res = guarded(
+            "map-bench", lambda: {"pipeline": bench_pipeline(models, data, 6 if quick else 30)}
+        )
+        if json_out:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(json.dumps(res, indent=2))
+        typer.echo("\n".join(pipeline_lines(res["pipeline"])))
+        return
+    res = guarded(
+        "map-bench", lambda: run(quick, json_out, png_dir, models, networks, pipeline, data)
+    )
     typer.echo(summary(res))
 
 
