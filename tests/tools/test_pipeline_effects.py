@@ -130,10 +130,13 @@ def test_progress_rate_checkpoint_cadence_resume_and_throughput(tmp_path):
         when,
     ) in seen:  # frames per second since the start, at least done / elapsed
         assert rate >= done / (when - t0) * (1 - 1e-9)
-    # frames/s is the frames over the time spent in the stages
-    assert m["frames_per_s"] == pytest.approx(
+    # frames/s is the frames over the frame loop's wall clock (the stages and what lies between
+    # them: checkpoints, progress); stage_frames_per_s over the stages' time alone
+    assert m["stage_frames_per_s"] == pytest.approx(
         m["frames"] / sum(m["stage_seconds"].values()), rel=1e-9
     )
+    assert 0 < m["frames_per_s"] <= m["stage_frames_per_s"]
+    assert m["frames_per_s"] >= m["frames"] / (time.perf_counter() - t0)
     # resuming a finished run adds nothing (the checkpoint matches this configuration)
     again = MapBuildPipeline(cfg, resume=True).run()
     assert again["frames"] == 4
