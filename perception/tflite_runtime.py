@@ -228,6 +228,10 @@ class TFLiteLogits(nn.Module):
         self.score_info = graph.scores(num_classes, scores)
         self.num_classes = self.score_info.shape[-1]
         self.lut = input_lut(inp, mean, std)
+        # the usual uint8 input takes the pixel values as they are: no table to look up
+        self.identity_lut = self.lut is not None and bool(
+            (self.lut.astype(np.int64) == np.arange(256)).all()
+        )
         self.mean = np.asarray(mean, np.float32)
         self.std = np.asarray(std, np.float32)
         self.input_dtype = inp.dtype
@@ -264,7 +268,9 @@ class TFLiteLogits(nn.Module):
                 (self.size[1], self.size[0]), Image.Resampling.BILINEAR
             )
             pix = np.asarray(img)
-        if self.lut is None:
+        if self.identity_lut:
+            z = pix
+        elif self.lut is None:
             z = (pix.astype(np.float32) - self.mean) / self.std
         else:
             z = self.lut[np.arange(3), pix]  # (H, W, 3): each channel through its own table

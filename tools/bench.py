@@ -290,7 +290,7 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
 
 PIPELINE_TARGETS = {"load": 5.0, "backproject": 4.0}
 """Stage budgets at 640×480 (ms a frame, median): the pipeline issue's targets."""
-E2E_TARGETS = {"ade20k-int8 640x480": 15.0, "fastfcn 320x240": 25.0, "replay 640x480": 60.0}
+E2E_TARGETS = {"ade20k-int8 640x480": 15.0, "fastfcn 320x240": 25.0, "replay overlap 640x480": 60.0}
 """End-to-end frames/s targets of map-build."""
 
 
@@ -341,10 +341,10 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
         for w, h in seqs:
             if ade is not None and ade.is_file():
                 saved = Path(tmp) / f"pred{w}"
-                runs.append(("ade20k-int8", (w, h), {"segmenter": "ade20k", "checkpoint": str(ade),
+                runs.append(("ade20k-int8", (w, h), {"segmenter": "ade20k", "checkpoint": str(ade), "overlap": "off",
                                                      "save_predictions": str(saved)}))  # fmt: skip
                 runs.append(("ade20k-int8 overlap", (w, h), {"segmenter": "ade20k",
-                                                             "checkpoint": str(ade), "overlap": True}))  # fmt: skip
+                                                             "checkpoint": str(ade), "overlap": "on"}))  # fmt: skip
                 runs.append(("replay", (w, h), {"predictions": str(saved)}))
                 runs.append(
                     ("replay overlap", (w, h), {"predictions": str(saved), "overlap": True})

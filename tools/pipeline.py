@@ -364,7 +364,8 @@ class MapBuildPipeline:
         a worker thread loads and perceives the next frame while this one is fused (LiteRT,
         onnxruntime, torch and the numba kernels release the GIL); the frames are fused in order
         and a frame that fails stops the run after the frames before it are fused."""
-        if not self.cfg.perception.overlap:
+        mode = self.cfg.perception.overlap
+        if mode == "off" or (mode == "auto" and not self._no_network()):
             yield lambda pos: self._process(self.indices[pos])
             return
         from concurrent.futures import ThreadPoolExecutor
@@ -392,6 +393,11 @@ class MapBuildPipeline:
             finally:
                 for fut in pending.values():  # a stop: the frame perceived ahead is not fused
                     fut.cancel()
+
+    def _no_network(self) -> bool:
+        """True when no segmenter runs (a replay of saved predictions, or evidence the frames
+        carry): overlapping reading with fusing is then worth it."""
+        return self.perceiver.segmenter is None
 
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum

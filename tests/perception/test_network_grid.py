@@ -112,8 +112,8 @@ def test_kitchen_map_on_the_network_grid_matches_the_image_grid(
     runs = {
         "network": {"segmenter": "ade20k", "save_predictions": str(saved)},
         "image": {"segmenter": "ade20k", "grid": "image"},
-        "overlap": {"segmenter": "ade20k", "overlap": True},
-        "replay": {"predictions": str(saved), "evidence": "exp"},
+        "overlap": {"segmenter": "ade20k", "overlap": "on"},
+        "replay": {"predictions": str(saved), "evidence": "exp"},  # overlap auto: on
     }
     views = {}
     for name, perception in runs.items():

@@ -91,7 +91,7 @@ def test_a_frame_perceived_ahead_still_stops_cleanly(shared_data, tmp_path):
     frames 0 and 1 fused and kept, and with --skip-bad-frames the run goes on past it."""
     d = _kitchen(shared_data, tmp_path)
     (d / "frame-000002.depth.png").unlink()
-    args = [str(d), "--out", str(tmp_path / "out"), "-q", "--overlap"]
+    args = [str(d), "--out", str(tmp_path / "out"), "-q", "--overlap", "on"]
     text = _one_line_error(runner.invoke(build_app, args))
     assert "frame-000002.depth.png: file not found" in text and "map of the 2 frames" in text
     assert VoxelMap.load(tmp_path / "out" / "map.npz").n_integrations == 2

@@ -74,11 +74,11 @@ def build(
         ),
     ] = None,
     overlap: Annotated[
-        bool | None,
+        str | None,
         typer.Option(
-            "--overlap/--no-overlap",
-            help="Load and perceive the next frame on a worker thread while this one is fused "
-            "(default off: slower on two cores, see map-bench; the map is the same either way).",
+            help="auto | on | off: load and perceive the next frame on a worker thread while this "
+            "one is fused (auto: on for --predictions replays, off with a network; the map is the "
+            "same either way).",
             rich_help_panel="Perception",
         ),
     ] = None,
