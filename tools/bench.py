@@ -341,14 +341,13 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
         for w, h in seqs:
             if ade is not None and ade.is_file():
                 saved = Path(tmp) / f"pred{w}"
-                runs.append(("ade20k-int8", (w, h), {"segmenter": "ade20k", "checkpoint": str(ade), "overlap": "off",
-                                                     "save_predictions": str(saved)}))  # fmt: skip
+                runs.append(("ade20k-int8", (w, h), {"segmenter": "ade20k", "checkpoint": str(ade),
+                                                     "overlap": "off", "save_predictions": str(saved)}))  # fmt: skip
                 runs.append(("ade20k-int8 overlap", (w, h), {"segmenter": "ade20k",
                                                              "checkpoint": str(ade), "overlap": "on"}))  # fmt: skip
-                runs.append(("replay", (w, h), {"predictions": str(saved)}))
-                runs.append(
-                    ("replay overlap", (w, h), {"predictions": str(saved), "overlap": True})
-                )
+                for mode in ("off", "on"):
+                    name = "replay" if mode == "off" else "replay overlap"
+                    runs.append((name, (w, h), {"predictions": str(saved), "overlap": mode}))
             runs.append(("fastfcn", (w, h), {"segmenter": "evmap"}))
         for name, (w, h), perception in runs:
 
