@@ -290,8 +290,12 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
 
 PIPELINE_TARGETS = {"load": 5.0, "backproject": 4.0}
 """Stage budgets at 640×480 (ms a frame, median): the pipeline issue's targets."""
-E2E_TARGETS = {"ade20k-int8 640x480": 15.0, "fastfcn 320x240": 25.0, "replay overlap 640x480": 60.0}
-"""End-to-end frames/s targets of map-build."""
+E2E_TARGETS = {
+    "ade20k-int8 overlap 640x480": 15.0,
+    "fastfcn 320x240": 25.0,
+    "replay overlap 640x480": 60.0,
+}
+"""End-to-end frames/s targets of map-build, judged on its default (``overlap auto``) runs."""
 
 
 def kitchen_recording(folder: Path, n_frames: int, scale: int, source: Path) -> Path:
@@ -339,16 +343,18 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
                 write_recording(seqs[(w, h)], n_frames, w, h, 6)
         runs = []
         for w, h in seqs:
+            nets = [("fastfcn", {"segmenter": "evmap"})]
             if ade is not None and ade.is_file():
                 saved = Path(tmp) / f"pred{w}"
-                runs.append(("ade20k-int8", (w, h), {"segmenter": "ade20k", "checkpoint": str(ade),
-                                                     "overlap": "off", "save_predictions": str(saved)}))  # fmt: skip
-                runs.append(("ade20k-int8 overlap", (w, h), {"segmenter": "ade20k",
-                                                             "checkpoint": str(ade), "overlap": "on"}))  # fmt: skip
+                nets[:0] = [("ade20k-int8", {"segmenter": "ade20k", "checkpoint": str(ade),
+                                             "save_predictions": str(saved)}),
+                            ("replay", {"predictions": str(saved)})]  # fmt: skip
+            for name, perception in nets:
                 for mode in ("off", "on"):
-                    name = "replay" if mode == "off" else "replay overlap"
-                    runs.append((name, (w, h), {"predictions": str(saved), "overlap": mode}))
-            runs.append(("fastfcn", (w, h), {"segmenter": "evmap"}))
+                    p = dict(perception, overlap=mode)
+                    if mode == "on":
+                        p.pop("save_predictions", None)
+                    runs.append((name + (" overlap" if mode == "on" else ""), (w, h), p))
         for name, (w, h), perception in runs:
 
             def config(out: str, frames: int | None, seq=seqs[(w, h)], perception=perception):
@@ -377,7 +383,7 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
         if key in E2E_TARGETS:
             targets[f"{key} >= {E2E_TARGETS[key]:g} frames/s"] = {
                 "measured": r["frames_per_s"], "met": r["frames_per_s"] >= E2E_TARGETS[key]}  # fmt: skip
-        if r["size"] == "640x480" and r["run"] in ("ade20k-int8", "fastfcn"):
+        if r["size"] == "640x480" and r["run"] in ("ade20k-int8 overlap", "fastfcn"):
             for stage, budget in PIPELINE_TARGETS.items():
                 targets[f"{key} {stage} <= {budget:g} ms"] = {
                     "measured": r["median_ms"][stage], "met": r["median_ms"][stage] <= budget}  # fmt: skip

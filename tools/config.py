@@ -132,9 +132,9 @@ class PerceptionConfig:
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
     overlap: str = "auto"
     """auto | on | off: load and perceive the next frame on a worker thread while this one is
-    fused. auto = on when no network runs (a --predictions replay: 25 -> 43 frames/s at
-    640×480), off with one (on two cores its own threads keep both busy; sharing them did not
-    help, see map-bench's pipeline section)."""
+    fused. auto = on for --predictions replays and LiteRT models (the ADE20K one), off for
+    torch segmenters (their OpenMP threads spin against the fusing thread); see map-bench's
+    pipeline section."""
     grid: str = "network"
     """network | image: where per-class work runs — on the grid a network computes its scores on
     (TFLite models: each pixel takes its nearest cell) or at the image's resolution."""

@@ -128,7 +128,7 @@ def test_bench_pieces_measure_against_baselines_in_the_same_run():
 
 def test_bench_pipeline_stage_table(shared_data, tmp_path):
     """map-bench's pipeline section on 3 real kitchen frames at both sizes (room net only, no
-    models folder): each stage's median ms, shares summing to 1, cores busy within the machine's,
+    models folder; overlap off and on): each stage's median ms, shares summing to 1, cores busy within the machine's,
     the stage budgets judged against what was measured."""
     import os
 
@@ -137,16 +137,15 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
     res = bench_pipeline(None, shared_data, 3)
     assert res["recording"] == "7-Scenes kitchen"
     assert [(r["run"], r["size"]) for r in res["rows"]] == [
-        ("fastfcn", "320x240"),
-        ("fastfcn", "640x480"),
+        (run, size) for size in ("320x240", "640x480") for run in ("fastfcn", "fastfcn overlap")
     ]
     for r in res["rows"]:
         assert r["frames"] == 3 and r["frames_per_s"] > 0 and r["voxels"] > 0
         assert sum(r["share"].values()) == pytest.approx(1.0)
         assert all(v > 0 for k, v in r["median_ms"].items() if k != "log")
         assert all(0 <= c <= (os.cpu_count() or 1) + 0.5 for c in r["cores_busy"].values())
-    big = res["rows"][1]["median_ms"]
+    big = res["rows"][2]["median_ms"]
     assert res["targets"]["fastfcn 640x480 backproject <= 4 ms"] == {
         "measured": big["backproject"], "met": big["backproject"] <= 4}  # fmt: skip
     assert "fastfcn 320x240 >= 25 frames/s" in res["targets"]
-    assert len(pipeline_lines(res)) == 2 + 2 + len(res["targets"])
+    assert len(pipeline_lines(res)) == 2 + 4 + len(res["targets"])

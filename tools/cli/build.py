@@ -77,8 +77,8 @@ def build(
         str | None,
         typer.Option(
             help="auto | on | off: load and perceive the next frame on a worker thread while this "
-            "one is fused (auto: on for --predictions replays, off with a network; the map is the "
-            "same either way).",
+            "one is fused (auto: on for --predictions replays and LiteRT models, off for torch "
+            "segmenters; the map is the same either way).",
             rich_help_panel="Perception",
         ),
     ] = None,
