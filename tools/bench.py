@@ -295,7 +295,7 @@ E2E_TARGETS = {
     "fastfcn 320x240": 25.0,
     "replay overlap 640x480": 60.0,
 }
-"""End-to-end frames/s targets of map-build, judged on its default (``overlap auto``) runs."""
+"""End-to-end frames/s targets of map-build, judged on its default (``overlap on``) runs."""
 
 
 def kitchen_recording(folder: Path, n_frames: int, scale: int, source: Path) -> Path:
@@ -383,7 +383,7 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
         if key in E2E_TARGETS:
             targets[f"{key} >= {E2E_TARGETS[key]:g} frames/s"] = {
                 "measured": r["frames_per_s"], "met": r["frames_per_s"] >= E2E_TARGETS[key]}  # fmt: skip
-        if r["size"] == "640x480" and r["run"] in ("ade20k-int8 overlap", "fastfcn"):
+        if r["size"] == "640x480" and r["run"] in ("ade20k-int8 overlap", "fastfcn overlap"):
             for stage, budget in PIPELINE_TARGETS.items():
                 targets[f"{key} {stage} <= {budget:g} ms"] = {
                     "measured": r["median_ms"][stage], "met": r["median_ms"][stage] <= budget}  # fmt: skip

@@ -130,11 +130,9 @@ class PerceptionConfig:
     alpha_checkpoint: str | None = None
     """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
-    overlap: str = "auto"
-    """auto | on | off: load and perceive the next frame on a worker thread while this one is
-    fused. auto = on for --predictions replays and LiteRT models (the ADE20K one), off for
-    torch segmenters (their OpenMP threads spin against the fusing thread); see map-bench's
-    pipeline section."""
+    overlap: str = "on"
+    """on | off: load and perceive the next frame on a worker thread while this one is fused
+    (the same map either way; map-bench's pipeline section measures both)."""
     grid: str = "network"
     """network | image: where per-class work runs — on the grid a network computes its scores on
     (TFLite models: each pixel takes its nearest cell) or at the image's resolution."""
@@ -288,7 +286,7 @@ def validate(cfg: BuildConfig) -> None:
         (m.max_voxels is None or m.max_voxels > 0, "mapping.max_voxels must be > 0"),
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
         (p.grid in GRIDS, f"perception.grid must be one of {', '.join(GRIDS)}"),
-        (p.overlap in ("auto", "on", "off"), "perception.overlap must be auto, on or off"),
+        (p.overlap in ("on", "off"), "perception.overlap must be on or off"),
         (
             p.segmenter in (AUTO, *SEGMENTERS),
             f"perception.segmenter must be one of {', '.join((AUTO, *SEGMENTERS))}",

@@ -364,8 +364,7 @@ class MapBuildPipeline:
         a worker thread loads and perceives the next frame while this one is fused (LiteRT,
         onnxruntime, torch and the numba kernels release the GIL); the frames are fused in order
         and a frame that fails stops the run after the frames before it are fused."""
-        mode = self.cfg.perception.overlap
-        if mode == "off" or (mode == "auto" and not self._overlap_pays()):
+        if self.cfg.perception.overlap == "off":
             yield lambda pos: self._process(self.indices[pos])
             return
         from concurrent.futures import ThreadPoolExecutor
@@ -393,14 +392,6 @@ class MapBuildPipeline:
             finally:
                 for fut in pending.values():  # a stop: the frame perceived ahead is not fused
                     fut.cancel()
-
-    def _overlap_pays(self) -> bool:
-        """``overlap auto``: on for replays (no segmenter) and LiteRT models, whose threads sleep
-        between calls; off for torch segmenters, whose OpenMP threads spin against the fusing
-        thread (map-bench, kitchen: replay 30.9 -> 44.0 frames/s at 640×480, ADE20K 5.1 -> 6.8;
-        the room net 26.3 -> 20.8 at 320×240, 6.8 -> 8.3 at 640×480)."""
-        seg = self.perceiver.segmenter
-        return seg is None or hasattr(getattr(seg, "net", None), "scores")
 
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum

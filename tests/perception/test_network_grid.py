@@ -110,10 +110,10 @@ def test_kitchen_map_on_the_network_grid_matches_the_image_grid(
 
     saved = tmp_path / "predictions"
     runs = {
-        "network": {"segmenter": "ade20k", "save_predictions": str(saved)},
-        "image": {"segmenter": "ade20k", "grid": "image"},
+        "network": {"segmenter": "ade20k", "save_predictions": str(saved), "overlap": "off"},
+        "image": {"segmenter": "ade20k", "grid": "image", "overlap": "off"},
         "overlap": {"segmenter": "ade20k", "overlap": "on"},
-        "replay": {"predictions": str(saved), "evidence": "exp"},  # overlap auto: on
+        "replay": {"predictions": str(saved), "evidence": "exp"},  # overlap on
     }
     views = {}
     for name, perception in runs.items():

@@ -144,8 +144,8 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
         assert sum(r["share"].values()) == pytest.approx(1.0)
         assert all(v > 0 for k, v in r["median_ms"].items() if k != "log")
         assert all(0 <= c <= (os.cpu_count() or 1) + 0.5 for c in r["cores_busy"].values())
-    big = res["rows"][2]["median_ms"]
-    assert res["targets"]["fastfcn 640x480 backproject <= 4 ms"] == {
+    big = res["rows"][3]["median_ms"]  # fastfcn overlap, 640x480: map-build's default
+    assert res["targets"]["fastfcn overlap 640x480 backproject <= 4 ms"] == {
         "measured": big["backproject"], "met": big["backproject"] <= 4}  # fmt: skip
-    assert "fastfcn 320x240 >= 25 frames/s" in res["targets"]
+    assert "fastfcn overlap 320x240 >= 25 frames/s" in res["targets"]
     assert len(pipeline_lines(res)) == 2 + 4 + len(res["targets"])

@@ -76,9 +76,8 @@ def build(
     overlap: Annotated[
         str | None,
         typer.Option(
-            help="auto | on | off: load and perceive the next frame on a worker thread while this "
-            "one is fused (auto: on for --predictions replays and LiteRT models, off for torch "
-            "segmenters; the map is the same either way).",
+            help="on | off: load and perceive the next frame on a worker thread while this one "
+            "is fused (default on; the map is the same either way).",
             rich_help_panel="Perception",
         ),
     ] = None,
