@@ -292,7 +292,7 @@ PIPELINE_TARGETS = {"load": 5.0, "backproject": 4.0}
 """Stage budgets at 640×480 (ms a frame, median): the pipeline issue's targets."""
 E2E_TARGETS = {
     "ade20k-int8 overlap 640x480": 15.0,
-    "fastfcn 320x240": 25.0,
+    "fastfcn overlap 320x240": 25.0,
     "replay overlap 640x480": 60.0,
 }
 """End-to-end frames/s targets of map-build, judged on its default (``overlap on``) runs."""
