@@ -29,6 +29,7 @@ def test_clean_frame_matches_the_published_figures(models, shared_data, tmp_path
     assert r["miou"] == pytest.approx(0.605, abs=0.01)
     assert 0 < r["ece"] < 0.2 and r["nll"] > 0
     assert r["mean_ignorance_wrong"] > r["mean_ignorance_correct"]  # wrong pixels are less certain
+    assert 0.7 < r["auroc_ignorance_wrong"] < 0.8  # README: 0.750 with the exp rule
     assert (tmp_path / "r.json").is_file()
 
 

@@ -53,6 +53,8 @@ def scores(evidence: np.ndarray, labels: np.ndarray, alpha: np.ndarray | None = 
         "mean_ignorance_wrong": float(bpa[..., k][valid & ~correct].mean())
         if (valid & ~correct).any()
         else float("nan"),
+        # does ignorance find the wrong pixels (1 = all above every right one, 0.5 = chance)
+        "auroc_ignorance_wrong": metrics.auroc(bpa[..., k][valid], ~correct[valid]),
     }
     if region is not None:
         sel = region & valid
