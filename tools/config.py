@@ -130,6 +130,9 @@ class PerceptionConfig:
     alpha_checkpoint: str | None = None
     """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
+    alpha_map: str = "off"
+    """on | off: map-aware trust — discount what contradicts a confident, well-observed map
+    (:mod:`evmap.perception.map_trust`)."""
     overlap: str = "on"
     """on | off: load and perceive the next frame on a worker thread while this one is fused
     (the same map either way; map-bench's pipeline section measures both)."""
@@ -287,6 +290,7 @@ def validate(cfg: BuildConfig) -> None:
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
         (p.grid in GRIDS, f"perception.grid must be one of {', '.join(GRIDS)}"),
         (p.overlap in ("on", "off"), "perception.overlap must be on or off"),
+        (p.alpha_map in ("on", "off"), "perception.alpha_map must be on or off"),
         (
             p.segmenter in (AUTO, *SEGMENTERS),
             f"perception.segmenter must be one of {', '.join((AUTO, *SEGMENTERS))}",

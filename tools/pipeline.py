@@ -32,7 +32,7 @@ from .config import (
 )
 from .rerun_logger import make_logger
 
-STAGES = ("load", "perceive", "backproject", "integrate", "log")
+STAGES = ("load", "perceive", "backproject", "map_trust", "integrate", "log")
 
 
 class PipelineError(RuntimeError):
@@ -54,6 +54,8 @@ class RunStats:
     out_of_range_points: int = 0
     alpha_sum: float = 0.0
     alpha_count: int = 0
+    map_alpha_sum: float = 0.0  # per frame: mean map-aware trust of its fused pixels
+    map_alpha_frames: int = 0
     stage_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
     stage_cpu_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
     """Process CPU time (all threads) while each stage ran: ``cpu / wall`` = cores it kept busy."""
@@ -221,6 +223,14 @@ class MapBuildPipeline:
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
                                    "range" if lidar else "rgb", p.grid)  # fmt: skip
         self.alpha_filter = self._make_alpha_filter()
+        self.map_trust = None
+        if p.alpha_map == "on":
+            from evmap.perception.map_trust import MapTrust
+
+            self.map_trust = MapTrust()
+            if lidar:
+                self.stats.warnings.append("alpha_map on: map-aware trust works on camera frames; "
+                                           "these LiDAR scans are fused without it")  # fmt: skip
         k = len(self.class_names)
         self.map = self.new_map()
         seq_names = tuple(getattr(seq, "class_names", ()) or ())
@@ -462,6 +472,17 @@ class MapBuildPipeline:
             flat_labels = frame.labels
         table, rows, alpha = obs.table(bp.pixel_index)
         t = self._tick("backproject", t, times)
+        if self.map_trust is not None and frame.depth_m is not None and len(rows):
+            if obs.cells is None:  # per-pixel BPAs: trust per block of pixels
+                from evmap.perception.map_trust import block_cells
+
+                cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block)
+            else:
+                cells, n_cells = np.arange(len(table)), len(table)
+            table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells)
+            st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]
+            st.map_alpha_frames += 1
+        t = self._tick("map_trust", t, times)
         self.map.integrate(bp.points_world, table, alpha, bp.colors, rows)
         if self.gt is not None and flat_labels is not None:
             self.gt.add(bp.points_world, _mapped(self.label_map, flat_labels[bp.pixel_index]))
@@ -608,10 +629,15 @@ class MapBuildPipeline:
             },
             # process CPU over wall time while each stage ran (2 = both cores busy; with
             # --overlap the other thread's work counts too)
+            # (null for a stage under 0.1 ms a frame: the CPU clock's tick would dominate)
             "stage_cores_busy": {
-                s: st.stage_cpu_ns[s] / ns if ns else 0.0 for s, ns in st.stage_ns.items()
+                s: st.stage_cpu_ns[s] / ns if ns >= 1e5 * max(st.frames, 1) else None
+                for s, ns in st.stage_ns.items()
             },
             "mean_alpha": st.alpha_sum / st.alpha_count if st.alpha_count else float("nan"),
+            "mean_alpha_map": st.map_alpha_sum / st.map_alpha_frames
+            if st.map_alpha_frames
+            else None,
             "mean_conflict": summary["mean_conflict"],
             "mean_uncertainty": summary["mean_uncertainty"],
             "map_bytes": self.map.nbytes,

@@ -142,8 +142,10 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
     for r in res["rows"]:
         assert r["frames"] == 3 and r["frames_per_s"] > 0 and r["voxels"] > 0
         assert sum(r["share"].values()) == pytest.approx(1.0)
-        assert all(v > 0 for k, v in r["median_ms"].items() if k != "log")
-        assert all(0 <= c <= (os.cpu_count() or 1) + 0.5 for c in r["cores_busy"].values())
+        assert all(v > 0 for k, v in r["median_ms"].items() if k not in ("log", "map_trust"))
+        busy = [c for c in r["cores_busy"].values() if c is not None]
+        assert busy and all(0 <= c <= (os.cpu_count() or 1) + 0.5 for c in busy)
+        assert r["cores_busy"]["map_trust"] is None  # off: no time to speak of
     big = res["rows"][3]["median_ms"]  # fastfcn overlap, 640x480: map-build's default
     assert res["targets"]["fastfcn overlap 640x480 backproject <= 4 ms"] == {
         "measured": big["backproject"], "met": big["backproject"] <= 4}  # fmt: skip

@@ -73,6 +73,14 @@ def build(
             help="none | global | mask | scale | shafer | linear.", rich_help_panel="Perception"
         ),
     ] = None,
+    alpha_map: Annotated[
+        str | None,
+        typer.Option(
+            help="on | off: map-aware trust — discount what contradicts a confident, "
+            "well-observed map (default off).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     overlap: Annotated[
         str | None,
         typer.Option(
@@ -420,7 +428,7 @@ def build(
         _fail("map-build", f"--predictions replaces the network; drop --segmenter {segmenter}")
     overrides = {
         "data": data,
-        "perception": {"discount": discount, "grid": perception_grid, "overlap": overlap, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
+        "perception": {"discount": discount, "grid": perception_grid, "overlap": overlap, "alpha_map": alpha_map, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
                        "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,

@@ -1,0 +1,158 @@
+"""Map-aware trust: the map checks the eyes before a frame is fused (``map-build --alpha-map on``).
+
+By the time a corruption burst starts most of the scene has been seen clean, and a frame whose
+labels contradict a confident, well-observed map is the frame to trust less. Per frame:
+
+1. **Render** the map into the frame by the frame's own back-projection (:func:`render`): for
+   a sample of its back-projected pixels, the voxel each lands in — its label, the belief (mass)
+   of that label, ignorance and observation count; pixels in voxels never seen get nothing.
+2. **Confident disagreement** per sample: ``d = belief · [frame label ≠ map label]`` where the
+   voxel has at least ``min_obs`` observations, else 0 (a region seen for the first time is
+   never discounted). Per trust cell (the network's cells, or ``block``×``block`` pixel blocks):
+   the mean ``d`` of its samples; per frame: ``D = Σ d / Σ belief`` over the confident samples.
+3. **Trust** of a cell ``α = max(floor, 1 − gain_cell · d̄_cell) · f`` with the frame factor
+   ``f = max(floor, 1 − gain_frame · max(0, D − D_ref) / (1 − D_ref))``: ``D_ref`` is the median
+   ``D`` of the last ``history`` frames (fitted without labels, on the recording itself), so the
+   disagreement clean frames show anyway (segmentation noise, borders) costs nothing.
+4. **Discount** each cell's BPA by Shafer's rule ``m'(A) = α·m(A)``, ``m'(Θ) = 1 − α + α·m(Θ)``,
+   on top of the appearance α that already scaled its evidence.
+
+What keeps a real change from being locked out, and a long bad burst from locking the map into
+its labels: only disagreement with voxels the map is *sure* of counts (belief × seen
+``min_obs`` times), the trust never falls below ``floor`` (a discounted frame still adds
+``floor`` of its evidence), and ``D_ref`` follows the recording — once a change (or a burst)
+has lasted half of the ``history`` window, its disagreement is the new normal and the frame
+factor lets it in. The price on a scene that changes is measured in the tests and the README.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+
+@dataclass(frozen=True)
+class MapRender:
+    """The map seen through a frame's pixels (one row per rendered point).
+
+    Attributes:
+        found: ``(N,)`` bool, the point's voxel is in the map.
+        label: ``(N,)`` int32 map label (−1 where not found).
+        belief: ``(N,)`` float32 mass of that label (0 where not found).
+        ignorance: ``(N,)`` float32 (1 where not found).
+        n_obs: ``(N,)`` int32 fused observations (0 where not found).
+    """
+
+    found: npt.NDArray[np.bool_]
+    label: npt.NDArray[np.int32]
+    belief: npt.NDArray[np.float32]
+    ignorance: npt.NDArray[np.float32]
+    n_obs: npt.NDArray[np.int32]
+
+
+def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
+    """The map's voxel under each of ``points_world (N, 3)`` (a frame's back-projected pixels,
+    metres): label, belief, ignorance and observation count."""
+    pts = np.asarray(points_world).reshape(-1, 3)
+    n = len(pts)
+    label = np.full(n, -1, np.int32)
+    belief = np.zeros(n, np.float32)
+    ignorance = np.ones(n, np.float32)
+    n_obs = np.zeros(n, np.int32)
+    if n == 0 or len(voxel_map) == 0:
+        return MapRender(np.zeros(n, bool), label, belief, ignorance, n_obs)
+    found, view = voxel_map.query(pts)
+    label[found] = view.labels
+    belief[found] = view.belief
+    u = view.uncertainty
+    ignorance[found] = np.where(np.isfinite(u), u, 0.0)
+    n_obs[found] = view.n_obs
+    return MapRender(found, label, belief, ignorance, n_obs)
+
+
+@dataclass
+class MapTrust:
+    """The state and settings of map-aware trust (see the module docstring).
+
+    Args:
+        min_obs: observations a voxel needs before its label counts.
+        floor: the lowest trust (the share of a frame's evidence that always reaches the map).
+        gain_cell, gain_frame: how fast trust falls with a cell's / the frame's disagreement.
+        history: frames whose median disagreement is the reference ``D_ref``.
+        samples: pixels rendered per frame (an even stride over the back-projected ones).
+        block: pixel block of the trust cells when perception has no cell grid.
+        min_confident: confident samples a frame needs for its frame factor.
+    """
+
+    min_obs: int = 3
+    floor: float = 0.5
+    gain_cell: float = 1.0
+    gain_frame: float = 2.0
+    history: int = 50
+    samples: int = 20_000
+    block: int = 8
+    min_confident: int = 200
+    _past: deque = field(default_factory=deque, repr=False)
+    last: dict = field(default_factory=dict, repr=False)
+
+    def reference(self) -> float | None:
+        """``D_ref``: the median disagreement of the frames seen so far (None before any)."""
+        return float(np.median(self._past)) if self._past else None
+
+    def discount(
+        self,
+        voxel_map,
+        points_world: npt.NDArray,
+        table: npt.NDArray[np.float32],
+        rows: npt.NDArray[np.int64],
+        trust_cells: npt.NDArray[np.int64],
+        n_cells: int,
+    ) -> npt.NDArray[np.float32]:
+        """The BPA table ``(C, K+1)`` discounted by map trust before ``points_world (N, 3)`` are
+        fused; point ``i`` takes row ``rows[i]``, which lies in trust cell ``trust_cells[r]``
+        (``(C,)``, values in ``[0, n_cells)``). ``self.last`` holds the frame's figures."""
+        n = len(points_world)
+        step = max(1, n // self.samples)
+        pick = np.arange(0, n, step)
+        seen = render(voxel_map, points_world[pick])
+        frame_label = table[rows[pick], :-1].argmax(1)
+        sure = seen.found & (seen.n_obs >= self.min_obs)
+        conf = np.where(sure, seen.belief, 0.0)
+        d = conf * (frame_label != seen.label)
+        cell = trust_cells[rows[pick]]
+        counts = np.bincount(cell, minlength=n_cells)
+        d_cell = np.bincount(cell, weights=d, minlength=n_cells) / np.maximum(counts, 1)
+        alpha = np.maximum(self.floor, 1.0 - self.gain_cell * d_cell)
+        ref = self.reference()
+        factor = 1.0
+        total = float(conf.sum())
+        if int(sure.sum()) >= self.min_confident and total > 0:
+            D = float(d.sum()) / total
+            if ref is not None:
+                excess = max(0.0, D - ref) / max(1.0 - ref, 1e-6)
+                factor = max(self.floor, 1.0 - self.gain_frame * excess)
+            self._past.append(D)
+            while len(self._past) > self.history:
+                self._past.popleft()
+        else:
+            D = float("nan")
+        alpha = np.maximum(self.floor, alpha * factor).astype(np.float32)
+        a_rows = alpha[trust_cells]  # (C,)
+        out = table * a_rows[:, None]
+        out[:, -1] += 1.0 - a_rows
+        self.last = {"disagreement": D, "reference": ref, "frame_factor": factor,
+                     "mean_alpha_map": float(a_rows[rows[pick]].mean()) if n else 1.0,
+                     "confident_samples": int(sure.sum())}  # fmt: skip
+        return out.astype(np.float32)
+
+
+def block_cells(image_shape: tuple[int, int], block: int) -> tuple[npt.NDArray[np.int64], int]:
+    """``(H·W,)`` block index of every pixel (``block``×``block`` blocks) and the block count."""
+    h, w = image_shape
+    bw = (w + block - 1) // block
+    bh = (h + block - 1) // block
+    v, u = np.divmod(np.arange(h * w), w)
+    return (v // block) * bw + (u // block), bh * bw
