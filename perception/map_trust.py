@@ -10,19 +10,22 @@ labels contradict a confident, well-observed map is the frame to trust less. Per
    voxel has at least ``min_obs`` observations, else 0 (a region seen for the first time is
    never discounted). Per trust cell (the network's cells, or ``block``×``block`` pixel blocks):
    the mean ``d`` of its samples; per frame: ``D = Σ d / Σ belief`` over the confident samples.
-3. **Trust** of a cell ``α = max(floor, 1 − gain_cell · d̄_cell) · f`` with the frame factor
-   ``f = max(floor, 1 − gain_frame · max(0, D − D_ref) / (1 − D_ref))``: ``D_ref`` is the median
-   ``D`` of the last ``history`` frames (fitted without labels, on the recording itself), so the
-   disagreement clean frames show anyway (segmentation noise, borders) costs nothing.
-4. **Discount** each cell's BPA by Shafer's rule ``m'(A) = α·m(A)``, ``m'(Θ) = 1 − α + α·m(Θ)``,
-   on top of the appearance α that already scaled its evidence.
+3. **Trust** of a cell ``α = (1 − (1 − floor_cell)·min(1, gain_cell · x_cell)) · f``, with its
+   excess ``x_cell = max(0, d̄_cell − D_ref) / (1 − D_ref)``, and the frame factor ``f = 1 − (1 − floor_frame)·min(1, gain_frame · max(0, D − D_ref) / (1 − D_ref))``:
+   ``D_ref`` is the median ``D`` of the last ``history`` frames (label-free, from the recording
+   itself, after ``warmup`` frames; nothing is discounted before), so the disagreement clean
+   frames show anyway (segmentation noise, borders) costs nothing.
+4. **Weight** each cell's BPA by ``α`` in Dempster's additive form (:func:`temper`: the frame
+   counts ``α`` times in the map's log-plausibilities), on top of the appearance α that already
+   scaled its evidence.
 
 What keeps a real change from being locked out, and a long bad burst from locking the map into
 its labels: only disagreement with voxels the map is *sure* of counts (belief × seen
-``min_obs`` times), the trust never falls below ``floor`` (a discounted frame still adds
-``floor`` of its evidence), and ``D_ref`` follows the recording — once a change (or a burst)
-has lasted half of the ``history`` window, its disagreement is the new normal and the frame
-factor lets it in. The price on a scene that changes is measured in the tests and the README.
+``min_obs`` times); a cell's own disagreement never weighs a frame below ``floor_cell`` (in the
+additive form that bounds the price of a lasting local change at ``1/floor_cell`` times the
+frames); and ``D_ref`` follows the recording — once a change (or a burst) has lasted half of the
+``history`` window, its disagreement is the new normal and the frame factor lets it in. The
+price on a scene that changes is measured in the tests and the README.
 """
 
 from __future__ import annotations
@@ -64,12 +67,21 @@ def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
     n_obs = np.zeros(n, np.int32)
     if n == 0 or len(voxel_map) == 0:
         return MapRender(np.zeros(n, bool), label, belief, ignorance, n_obs)
-    found, view = voxel_map.query(pts)
-    label[found] = view.labels
-    belief[found] = view.belief
-    u = view.uncertainty
-    ignorance[found] = np.where(np.isfinite(u), u, 0.0)
-    n_obs[found] = view.n_obs
+    from evmap.mapping.voxel_map import voxel_keys
+
+    # neighbouring pixels share voxels: decode each voxel once
+    keys, inverse = np.unique(voxel_keys(pts.astype(np.float64), voxel_map.voxel_size_m),
+                              return_inverse=True)  # fmt: skip
+    hit, view = voxel_map.query_keys(keys)
+    at = np.full(len(keys), -1, np.int64)
+    at[hit] = np.arange(int(hit.sum()))
+    j = at[inverse]
+    found = j >= 0
+    label[found] = view.labels[j[found]]
+    belief[found] = view.belief[j[found]]
+    u = np.where(np.isfinite(view.uncertainty), view.uncertainty, 0.0)
+    ignorance[found] = u[j[found]]
+    n_obs[found] = view.n_obs[j[found]]
     return MapRender(found, label, belief, ignorance, n_obs)
 
 
@@ -79,22 +91,28 @@ class MapTrust:
 
     Args:
         min_obs: observations a voxel needs before its label counts.
-        floor: the lowest trust (the share of a frame's evidence that always reaches the map).
+        floor_cell: the lowest trust a cell's own disagreement gives (a lasting local change
+            then reaches the map at ``floor_cell`` of its pace: ≤ 1/floor_cell times the frames).
+        floor_frame: the lowest frame factor (a frame that contradicts the map far more than the
+            recording's recent frames do).
         gain_cell, gain_frame: how fast trust falls with a cell's / the frame's disagreement.
         history: frames whose median disagreement is the reference ``D_ref``.
         samples: pixels rendered per frame (an even stride over the back-projected ones).
         block: pixel block of the trust cells when perception has no cell grid.
         min_confident: confident samples a frame needs for its frame factor.
+        warmup: frames of reference needed before anything is discounted.
     """
 
     min_obs: int = 3
-    floor: float = 0.5
+    floor_cell: float = 0.6
+    floor_frame: float = 0.25
     gain_cell: float = 1.0
     gain_frame: float = 2.0
-    history: int = 50
-    samples: int = 20_000
+    history: int = 20
+    samples: int = 8_000
     block: int = 8
     min_confident: int = 200
+    warmup: int = 5
     _past: deque = field(default_factory=deque, repr=False)
     last: dict = field(default_factory=dict, repr=False)
 
@@ -125,28 +143,47 @@ class MapTrust:
         cell = trust_cells[rows[pick]]
         counts = np.bincount(cell, minlength=n_cells)
         d_cell = np.bincount(cell, weights=d, minlength=n_cells) / np.maximum(counts, 1)
-        alpha = np.maximum(self.floor, 1.0 - self.gain_cell * d_cell)
-        ref = self.reference()
+        ref = self.reference() if len(self._past) >= self.warmup else None
+        alpha = np.ones(n_cells)
         factor = 1.0
+        if ref is not None:  # the disagreement clean frames show anyway costs nothing
+            excess_cell = np.maximum(0.0, d_cell - ref) / max(1.0 - ref, 1e-6)
+            alpha = 1.0 - (1.0 - self.floor_cell) * np.minimum(1.0, self.gain_cell * excess_cell)
         total = float(conf.sum())
         if int(sure.sum()) >= self.min_confident and total > 0:
             D = float(d.sum()) / total
             if ref is not None:
                 excess = max(0.0, D - ref) / max(1.0 - ref, 1e-6)
-                factor = max(self.floor, 1.0 - self.gain_frame * excess)
+                factor = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.gain_frame * excess)
             self._past.append(D)
             while len(self._past) > self.history:
                 self._past.popleft()
         else:
             D = float("nan")
-        alpha = np.maximum(self.floor, alpha * factor).astype(np.float32)
+        alpha = (alpha * factor).astype(np.float32)
         a_rows = alpha[trust_cells]  # (C,)
-        out = table * a_rows[:, None]
-        out[:, -1] += 1.0 - a_rows
+        out = np.array(table, np.float32)
+        low = np.flatnonzero(a_rows < 1.0)  # most cells of a clean frame keep their BPA
+        if len(low):
+            out[low] = temper(out[low], a_rows[low])
         self.last = {"disagreement": D, "reference": ref, "frame_factor": factor,
                      "mean_alpha_map": float(a_rows[rows[pick]].mean()) if n else 1.0,
                      "confident_samples": int(sure.sum())}  # fmt: skip
-        return out.astype(np.float32)
+        return out
+
+
+def temper(bpa: npt.NDArray, alpha: npt.NDArray) -> npt.NDArray[np.float32]:
+    """BPAs ``(C, K+1)`` (singletons and Θ) weighted by ``alpha (C,)`` in Dempster's additive
+    form: the commonalities raised to ``α`` (``q'(c) ∝ (m_c + m_Θ)^α``, ``q'(Θ) ∝ m_Θ^α``), so
+    that fusing ``m'`` adds ``α`` times what fusing ``m`` adds to the map's log-plausibilities —
+    ``α = 0.5`` makes a frame count half. ``α = 1`` is ``m``; ``α = 0`` the vacuous BPA."""
+    m = np.asarray(bpa, np.float64)
+    a = np.asarray(alpha, np.float64)[:, None]
+    theta = m[:, -1:]
+    q_theta = np.power(theta, a)
+    out = np.concatenate([np.power(m[:, :-1] + theta, a) - q_theta, q_theta], axis=1)
+    out = np.maximum(out, 0.0)
+    return (out / out.sum(1, keepdims=True)).astype(np.float32)
 
 
 def block_cells(image_shape: tuple[int, int], block: int) -> tuple[npt.NDArray[np.int64], int]:

@@ -1,0 +1,139 @@
+"""Map-aware trust: the map rendered into a hand-built camera, the tempered weighting against
+Dempster's rule, a contradicting frame discounted over a confident map and not over an empty one,
+and the price on a scene that changes (frames until the map follows) against the burst it keeps
+out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from evmap.mapping.backproject import backproject_depth
+from evmap.mapping.voxel_map import VoxelMap
+from evmap.perception.map_trust import MapTrust, block_cells, render, temper
+
+K = 3
+
+
+def _bpa(labels: np.ndarray, strength: float = 0.7) -> np.ndarray:
+    m = np.full((len(labels), K + 1), (0.9 - strength) / (K - 1), np.float32)
+    m[np.arange(len(labels)), labels] = strength
+    m[:, -1] = 0.1
+    return m
+
+
+def test_render_the_map_into_a_hand_built_camera():
+    # a 4x4 camera 1 m in front of a wall: left half of the image on voxel x<0, right on x>=0
+    K_cam = np.array([[2.0, 0, 2.0], [0, 2.0, 2.0], [0, 0, 1]])
+    depth = np.ones((4, 4), np.float32)
+    depth[0, 0] = 0  # no depth: not back-projected
+    bp = backproject_depth(depth, K_cam, np.eye(4))
+    vm = VoxelMap(1.0, K)
+    labels = np.where(bp.points_world[:, 0] < 0, 0, 2)
+    vm.integrate(bp.points_world, _bpa(labels))  # one observation per voxel: belief = 0.7
+    seen = render(vm, np.vstack([bp.points_world, [[50.0, 50.0, 50.0]]]))
+    assert seen.found.tolist() == [True] * len(labels) + [False]
+    np.testing.assert_array_equal(seen.label[:-1], labels)
+    np.testing.assert_allclose(seen.belief[:-1], 0.7, atol=1e-6)
+    np.testing.assert_allclose(seen.ignorance[:-1], 0.1, atol=1e-6)
+    assert (seen.n_obs[:-1] == 1).all()
+    assert (seen.label[-1], seen.belief[-1], seen.ignorance[-1], seen.n_obs[-1]) == (-1, 0, 1, 0)
+    empty = render(VoxelMap(1.0, K), bp.points_world)
+    assert not empty.found.any() and (empty.label == -1).all()
+
+
+def test_tempering_is_a_fractional_dempster_weight():
+    m = np.array([[0.5, 0.2, 0.1, 0.2], [0.0, 0.0, 0.0, 1.0], [0.6, 0.3, 0.1, 0.0]], np.float32)
+    np.testing.assert_allclose(temper(m, np.ones(3)), m, atol=1e-6)
+    np.testing.assert_allclose(temper(m[:2], np.zeros(2)), [[0, 0, 0, 1]] * 2, atol=1e-6)
+    # fusing the half-weighted BPA twice is fusing the BPA once (commonalities q^½ · q^½ = q)
+    half = temper(m[:1], np.array([0.5]))
+    once, twice = VoxelMap(1.0, K), VoxelMap(1.0, K)
+    p = np.zeros((1, 3), np.float32)
+    once.integrate(p, m[:1])
+    twice.integrate(p, half)
+    twice.integrate(p, half)
+    np.testing.assert_allclose(twice.decode().probs, once.decode().probs, atol=1e-6)
+    np.testing.assert_allclose(twice.decode().masses, once.decode().masses, atol=1e-6)
+
+
+def test_a_frame_that_contradicts_a_confident_map_is_discounted():
+    rng = np.random.default_rng(0)
+    pts = (rng.uniform(0, 1, (3000, 3)) * [1, 1, 0.05]).astype(np.float32)
+    rows = np.arange(len(pts))
+    cells = np.zeros(len(pts), np.int64)  # one trust cell
+    contradicting = _bpa(np.ones(len(pts), np.int64))
+    # over an empty map nothing is discounted, and nothing is learnt about the recording
+    fresh = MapTrust()
+    out = fresh.discount(VoxelMap(0.1, K), pts, contradicting, rows, cells, 1)
+    np.testing.assert_array_equal(out, contradicting)
+    assert fresh.reference() is None and fresh.last["mean_alpha_map"] == 1.0
+    # a map sure of class 0 (10 frames): the frame saying 1 everywhere is weighted by
+    # 1 − (1 − floor_cell)·min(1, belief) (the excess over the reference 0) and by the frame
+    # factor
+    vm = VoxelMap(0.1, K)
+    trust = MapTrust()
+    for _ in range(10):  # frames 4-10 see voxels observed 3 times: the reference's warm-up
+        agreeing = trust.discount(vm, pts, _bpa(np.zeros(len(pts), np.int64)), rows, cells, 1)
+        vm.integrate(pts, agreeing)
+    assert trust.reference() == 0.0  # clean frames agreed with the map everywhere
+    belief = vm.decode().belief
+    out = trust.discount(vm, pts, contradicting, rows, cells, 1)
+    d = float(belief.mean())  # every sample disagrees, weighted by its voxel's belief
+    alpha = (1 - (1 - trust.floor_cell) * min(1.0, d)) * trust.last["frame_factor"]
+    assert trust.last["frame_factor"] == pytest.approx(trust.floor_frame)  # D = 1 vs D_ref = 0
+    np.testing.assert_allclose(out, temper(contradicting, np.full(len(pts), alpha)), atol=1e-4)
+    assert trust.last["mean_alpha_map"] == pytest.approx(alpha, rel=1e-4)
+    # the same frame agreeing with the map is left alone
+    same = trust.discount(vm, pts, _bpa(np.zeros(len(pts), np.int64)), rows, cells, 1)
+    np.testing.assert_allclose(same, _bpa(np.zeros(len(pts), np.int64)), atol=1e-6)
+
+
+def _changed_scene(trust: bool, region, burst: int | None, before=20, after=60):
+    """Frames of class 0 on a wall; then ``region`` turns class 1 (for ``burst`` frames, or for
+    good). Returns the share of ``region``'s voxels the map labels 1, after each frame."""
+    rng = np.random.default_rng(1)
+    pts = (rng.uniform(0, 1, (6000, 3)) * [2, 2, 0.05]).astype(np.float32)
+    cells, n_cells = block_cells((16, 16), 1)[0], 256
+    cell_of = np.minimum((pts[:, 0] * 8).astype(int), 15) * 16 + np.minimum(
+        (pts[:, 1] * 8).astype(int), 15
+    )
+    mask = region(pts)
+    vm, mt = VoxelMap(0.1, K), (MapTrust() if trust else None)
+    shares = []
+    for t in range(before + after):
+        lab = np.zeros(len(pts), np.int64)
+        if t >= before and (burst is None or t < before + burst):
+            lab[mask] = 1
+        table, rows = _bpa(lab), np.arange(len(pts))
+        if mt is not None:
+            table = mt.discount(vm, pts, table, rows, cells[cell_of], n_cells)
+        vm.integrate(pts, table, rows=rows)
+        _, view = vm.query(pts[mask])
+        shares.append(float((view.labels == 1).mean()))
+    return shares
+
+
+@pytest.mark.parametrize("name", ["object", "whole view"])
+def test_the_price_of_a_real_change_is_bounded(name):
+    """A lasting change reaches the map at most twice as late (measured: an object 34 frames
+    instead of 20, the whole view 30 instead of 20; README). A 30-frame burst on the object never
+    shows, where without map trust it takes the map over for 21 frames; on the whole view it shows
+    in its last frame only (after 10 frames the recording's median disagreement is the burst's:
+    map trust cannot tell a 30-frame burst of everything from a real change, by design)."""
+    region = (
+        (lambda p: (p[:, 0] < 0.5) & (p[:, 1] < 0.25))
+        if name == "object"
+        else (lambda p: p[:, 0] > -1)
+    )
+
+    def follows(shares, before=20):
+        return next(i - before + 1 for i, s in enumerate(shares) if i >= before and s > 0.5)
+
+    plain = follows(_changed_scene(False, region, None))
+    aware = follows(_changed_scene(True, region, None))
+    assert plain < aware <= 2 * plain
+    burst_plain = _changed_scene(False, region, 30)
+    burst_aware = _changed_scene(True, region, 30)
+    assert sum(s > 0.5 for s in burst_plain) > 10
+    assert sum(s > 0.5 for s in burst_aware) <= (0 if name == "object" else 1)
+    assert burst_aware[-1] == 0.0 and burst_plain[-1] == 0.0  # neither keeps the burst's label
