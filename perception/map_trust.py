@@ -161,6 +161,7 @@ class MapTrust:
         else:
             D = float("nan")
         alpha = (alpha * factor).astype(np.float32)
+        self.cell_alpha = alpha  # (n_cells,): the frame's map trust per trust cell
         a_rows = alpha[trust_cells]  # (C,)
         out = np.array(table, np.float32)
         low = np.flatnonzero(a_rows < 1.0)  # most cells of a clean frame keep their BPA

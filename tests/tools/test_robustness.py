@@ -42,6 +42,10 @@ def test_burst_run(burst_run):
         "| oracle |" in table and f"| alpha:{net} |" in table and f"| clean+alpha:{net} |" in table
     )
     assert (out / "by_kind.png").is_file() and (out / "worst_frames.png").is_file()
+    # the map-aware variants: scored like the others, with their own pixel figures
+    assert {f"alpha:{net}+map", f"clean+alpha:{net}+map"} <= set(v) and f"{net}+map" in r["pixel"]
+    assert 0 < r["pixel"][f"{net}+map"]["mean_alpha_clean_frames"] <= p["mean_alpha_clean_frames"]
+    assert f"| alpha:{net}+map |" in table
 
 
 def test_no_corruption_every_map_is_the_reference(tmp_path):

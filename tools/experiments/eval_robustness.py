@@ -133,6 +133,7 @@ def run(
     from evmap.mapping.voxel_map import VoxelMap
     from evmap.perception.alpha_net import predict_alpha
     from evmap.perception.checkpoint import load_alpha_net
+    from evmap.perception.map_trust import MapTrust, block_cells
     from evmap.perception.observation import Perceiver
     from evmap.perception.temporal import AlphaEMA
 
@@ -188,10 +189,15 @@ def run(
     if ema_name:
         maps[ema_name] = new_map()
     clean_maps = {f"clean+alpha:{n}": new_map() for n in nets}
+    # map-aware trust (camera frames): the appearance α, then the map checks the frame
+    aware = {} if lidar else {n: (MapTrust(), MapTrust()) for n in nets}  # corrupted, clean
+    for n in aware:
+        maps[f"alpha:{n}+map"] = new_map()
+        clean_maps[f"clean+alpha:{n}+map"] = new_map()
     attribution = VoxelMap(voxel_size_m, len(events) + 1, "vote", "per_point")
     labelled = first.labels is not None and tuple(base.class_names or ()) == loaded.class_names
     gt = VoxelGroundTruth(voxel_size_m, k) if labelled else None
-    pixels = {n: _Pixels() for n in nets}
+    pixels = {n: _Pixels() for n in (*nets, *(f"{n}+map" for n in aware))}
     rng = np.random.default_rng(seed)
     strips: list[tuple[float, int, dict]] = []
 
@@ -249,6 +255,18 @@ def run(
                     bp_c,
                     bp_c,
                 )
+            map_alpha = {}
+            for name, (mt, mt_clean) in aware.items():
+                for m, trust, e, a, b, mk in ((maps[f"alpha:{name}+map"], mt, e_x, a_x[name], bp, mask),
+                                              (clean_maps[f"clean+alpha:{name}+map"], mt_clean, e_c,
+                                               a_c[name], bp_c, None)):  # fmt: skip
+                    obs = learned[name].observe(e, mk, a)
+                    cells, n_cells = block_cells(e.shape[:2], trust.block)
+                    bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
+                                          b.pixel_index, cells, n_cells)  # fmt: skip
+                    m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
+                                rows=b.pixel_index)  # fmt: skip
+                map_alpha[f"{name}+map"] = a_x[name] * mt.cell_alpha[cells].reshape(a_x[name].shape)
             if ema_name:
                 first_net = next(iter(nets))
                 fused = ema.update(a_x[first_net], frame.depth_m, frame.K, frame.world_from_sensor)
@@ -264,7 +282,7 @@ def run(
             labels_c, labels_x = ref_obs.labels, e_x.argmax(-1).numpy()
             same_grid = labels_c.shape == labels_x.shape
             for name, px in pixels.items():
-                a = a_x[name]
+                a = map_alpha[name] if name in map_alpha else a_x[name]
                 if event is None:
                     px.clean_sum += float(a.sum())
                     px.clean_n += int(a.size)
