@@ -34,7 +34,14 @@ def test_map_build_synthetic_room_end_to_end(tmp_path):
         assert (out / name).is_file(), name
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"] == 6 and metrics["voxels"] > 100
-    assert set(metrics["stage_seconds"]) == {"load", "perceive", "backproject", "integrate", "log"}
+    assert set(metrics["stage_seconds"]) == {
+        "load",
+        "perceive",
+        "backproject",
+        "map_trust",
+        "integrate",
+        "log",
+    }
     assert 0 < metrics["mean_alpha"] <= 1
     mm = metrics["map_metrics"]
     assert mm["voxels_with_ground_truth"] > 0.9 * metrics["voxels"] and 0 <= mm["voxel_miou"] <= 1

@@ -628,10 +628,11 @@ class MapBuildPipeline:
                 s: ns / 1e6 / max(st.frames, 1) for s, ns in st.stage_ns.items()
             },
             # process CPU over wall time while each stage ran (2 = both cores busy; with
-            # --overlap the other thread's work counts too)
-            # (null for a stage under 0.1 ms a frame: the CPU clock's tick would dominate)
+            # --overlap the other thread's work counts too; approximate: the kernel accounts
+            # other threads' CPU time coarsely, so a short stage can read above the core count)
+            # (null for a stage under 1 ms a frame: the CPU clock's tick would dominate)
             "stage_cores_busy": {
-                s: st.stage_cpu_ns[s] / ns if ns >= 1e5 * max(st.frames, 1) else None
+                s: st.stage_cpu_ns[s] / ns if ns >= 1e6 * max(st.frames, 1) else None
                 for s, ns in st.stage_ns.items()
             },
             "mean_alpha": st.alpha_sum / st.alpha_count if st.alpha_count else float("nan"),
