@@ -8,7 +8,7 @@ labels contradict a confident, well-observed map is the frame to trust less. Per
    of that label, ignorance and observation count; pixels in voxels never seen get nothing.
 2. **Confident disagreement** per sample: ``d = belief · [frame label ≠ map label]`` where the
    voxel has at least ``min_obs`` observations, else 0 (a region seen for the first time is
-   never discounted). Per trust cell (the network's cells, or ``block``×``block`` pixel blocks):
+   never discounted). Per trust cell (``block``×``block`` pixel blocks of the image):
    the mean ``d`` of its samples; per frame: ``D = Σ d / Σ belief`` over the confident samples.
 3. **Trust** of a cell ``α = (1 − (1 − floor_cell)·min(1, gain_cell · x_cell)) · f``, with its
    excess ``x_cell = max(0, d̄_cell − D_ref) / (1 − D_ref)``, and the frame factor ``f = 1 − (1 − floor_frame)·min(1, gain_frame · max(0, D − D_ref) / (1 − D_ref))``:
@@ -96,9 +96,12 @@ class MapTrust:
         floor_frame: the lowest frame factor (a frame that contradicts the map far more than the
             recording's recent frames do).
         gain_cell, gain_frame: how fast trust falls with a cell's / the frame's disagreement.
+        tolerance_cell, tolerance_frame: disagreement above ``D_ref`` that costs nothing yet (a
+            clean frame's rate wanders by a few hundredths as new views come in; a block's rate,
+            from a few dozen samples, by more).
         history: frames whose median disagreement is the reference ``D_ref``.
         samples: pixels rendered per frame (an even stride over the back-projected ones).
-        block: pixel block of the trust cells when perception has no cell grid.
+        block: pixel block of the trust cells (enough samples each for a disagreement rate).
         min_confident: confident samples a frame needs for its frame factor.
         warmup: frames of reference needed before anything is discounted.
     """
@@ -108,9 +111,11 @@ class MapTrust:
     floor_frame: float = 0.25
     gain_cell: float = 1.0
     gain_frame: float = 2.0
+    tolerance_cell: float = 0.2
+    tolerance_frame: float = 0.1
     history: int = 20
     samples: int = 8_000
-    block: int = 8
+    block: int = 32
     min_confident: int = 200
     warmup: int = 5
     _past: deque = field(default_factory=deque, repr=False)
@@ -147,13 +152,13 @@ class MapTrust:
         alpha = np.ones(n_cells)
         factor = 1.0
         if ref is not None:  # the disagreement clean frames show anyway costs nothing
-            excess_cell = np.maximum(0.0, d_cell - ref) / max(1.0 - ref, 1e-6)
+            excess_cell = _excess(d_cell, ref + self.tolerance_cell)
             alpha = 1.0 - (1.0 - self.floor_cell) * np.minimum(1.0, self.gain_cell * excess_cell)
         total = float(conf.sum())
         if int(sure.sum()) >= self.min_confident and total > 0:
             D = float(d.sum()) / total
             if ref is not None:
-                excess = max(0.0, D - ref) / max(1.0 - ref, 1e-6)
+                excess = float(_excess(np.asarray(D), ref + self.tolerance_frame))
                 factor = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.gain_frame * excess)
             self._past.append(D)
             while len(self._past) > self.history:
@@ -173,13 +178,20 @@ class MapTrust:
         return out
 
 
+def _excess(d: npt.NDArray, base: float) -> npt.NDArray:
+    """How far disagreement rates ``d`` exceed ``base``, scaled to [0, 1] (0 when ``base ≥ 1``)."""
+    if base >= 1.0:
+        return np.zeros_like(d, dtype=np.float64)
+    return np.maximum(0.0, d - base) / (1.0 - base)
+
+
 def temper(bpa: npt.NDArray, alpha: npt.NDArray) -> npt.NDArray[np.float32]:
     """BPAs ``(C, K+1)`` (singletons and Θ) weighted by ``alpha (C,)`` in Dempster's additive
     form: the commonalities raised to ``α`` (``q'(c) ∝ (m_c + m_Θ)^α``, ``q'(Θ) ∝ m_Θ^α``), so
     that fusing ``m'`` adds ``α`` times what fusing ``m`` adds to the map's log-plausibilities —
     ``α = 0.5`` makes a frame count half. ``α = 1`` is ``m``; ``α = 0`` the vacuous BPA."""
-    m = np.asarray(bpa, np.float64)
-    a = np.asarray(alpha, np.float64)[:, None]
+    m = np.asarray(bpa, np.float32)
+    a = np.asarray(alpha, np.float32)[:, None]
     theta = m[:, -1:]
     q_theta = np.power(theta, a)
     out = np.concatenate([np.power(m[:, :-1] + theta, a) - q_theta, q_theta], axis=1)
@@ -187,10 +199,23 @@ def temper(bpa: npt.NDArray, alpha: npt.NDArray) -> npt.NDArray[np.float32]:
     return (out / out.sum(1, keepdims=True)).astype(np.float32)
 
 
-def block_cells(image_shape: tuple[int, int], block: int) -> tuple[npt.NDArray[np.int64], int]:
-    """``(H·W,)`` block index of every pixel (``block``×``block`` blocks) and the block count."""
+def block_cells(
+    image_shape: tuple[int, int], block: int, cells: npt.NDArray[np.int64] | None = None
+) -> tuple[npt.NDArray[np.int64], int]:
+    """The ``block``×``block`` pixel block of every row of a BPA table and the block count: the
+    rows are the image's pixels (``cells`` None: ``(H·W,)``), or the cells of a coarser grid
+    (``cells``: :func:`evmap.perception.observation.cell_index` ``(H, W)``; each cell in the block
+    of its centre, ``(h·w,)``)."""
     h, w = image_shape
     bw = (w + block - 1) // block
     bh = (h + block - 1) // block
-    v, u = np.divmod(np.arange(h * w), w)
+    if cells is None:
+        v, u = np.divmod(np.arange(h * w), w)
+        return (v // block) * bw + (u // block), bh * bw
+    c = np.asarray(cells)
+    gw = int(c[0].max()) + 1  # the grid's width: row 0 of the image runs through cells 0..gw-1
+    gh = int(c[-1, 0]) // gw + 1
+    gy, gx = np.divmod(np.arange(gh * gw), gw)
+    v = np.minimum(((gy + 0.5) * h / gh).astype(np.int64), h - 1)
+    u = np.minimum(((gx + 0.5) * w / gw).astype(np.int64), w - 1)
     return (v // block) * bw + (u // block), bh * bw

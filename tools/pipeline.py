@@ -473,12 +473,11 @@ class MapBuildPipeline:
         table, rows, alpha = obs.table(bp.pixel_index)
         t = self._tick("backproject", t, times)
         if self.map_trust is not None and frame.depth_m is not None and len(rows):
-            if obs.cells is None:  # per-pixel BPAs: trust per block of pixels
-                from evmap.perception.map_trust import block_cells
+            from evmap.perception.map_trust import block_cells
 
-                cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block)
-            else:
-                cells, n_cells = np.arange(len(table)), len(table)
+            # trust per block of pixels: each row of the table (a pixel, or a network cell) in
+            # the block of its centre
+            cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block, obs.cells)
             table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells)
             st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]
             st.map_alpha_frames += 1

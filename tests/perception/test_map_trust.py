@@ -68,8 +68,8 @@ def test_a_frame_that_contradicts_a_confident_map_is_discounted():
     np.testing.assert_array_equal(out, contradicting)
     assert fresh.reference() is None and fresh.last["mean_alpha_map"] == 1.0
     # a map sure of class 0 (10 frames): the frame saying 1 everywhere is weighted by
-    # 1 − (1 − floor_cell)·min(1, belief) (the excess over the reference 0) and by the frame
-    # factor
+    # 1 − (1 − floor_cell)·min(1, excess of belief over the reference 0 + tolerance) and by
+    # the frame factor
     vm = VoxelMap(0.1, K)
     trust = MapTrust()
     for _ in range(10):  # frames 4-10 see voxels observed 3 times: the reference's warm-up
@@ -79,7 +79,9 @@ def test_a_frame_that_contradicts_a_confident_map_is_discounted():
     belief = vm.decode().belief
     out = trust.discount(vm, pts, contradicting, rows, cells, 1)
     d = float(belief.mean())  # every sample disagrees, weighted by its voxel's belief
-    alpha = (1 - (1 - trust.floor_cell) * min(1.0, d)) * trust.last["frame_factor"]
+    b = 0.0 + trust.tolerance_cell  # D_ref = 0 plus the tolerance
+    excess = max(0.0, d - b) / (1 - b)
+    alpha = (1 - (1 - trust.floor_cell) * min(1.0, excess)) * trust.last["frame_factor"]
     assert trust.last["frame_factor"] == pytest.approx(trust.floor_frame)  # D = 1 vs D_ref = 0
     np.testing.assert_allclose(out, temper(contradicting, np.full(len(pts), alpha)), atol=1e-4)
     assert trust.last["mean_alpha_map"] == pytest.approx(alpha, rel=1e-4)
