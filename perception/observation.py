@@ -23,9 +23,9 @@ class Observation:
 
     The per-class arrays may live on a coarser *cell grid* ``(h, w)`` — the grid a network
     computes its scores on (the ADE20K model: 128×128) — with ``cells`` saying which cell each
-    image pixel takes (nearest). Fusion then gathers the rows of the pixels it back-projects
-    (:meth:`gather`) and never builds ``(H, W, K)`` arrays; the attributes below are the image's
-    and are built (once, nearest cell) only when something reads them.
+    image pixel takes (nearest). Fusion then reads the rows of the pixels it back-projects from
+    the cell table (:meth:`table`) and never builds ``(H, W, K)`` arrays; the attributes below are
+    the image's and are built (once, nearest cell) only when something reads them.
 
     Attributes:
         bpa: discounted BPA ``grid + (K+1,)`` float32.
