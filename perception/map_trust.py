@@ -120,9 +120,12 @@ class MapTrust:
     warmup: int = 5
     _past: deque = field(default_factory=deque, repr=False)
     last: dict = field(default_factory=dict, repr=False)
+    """The last frame's figures: disagreement, reference, frame factor, mean map trust."""
+    cell_alpha: np.ndarray | None = field(default=None, repr=False)
+    """The last frame's map trust per trust cell ``(n_cells,)``."""
 
     def reference(self) -> float | None:
-        """``D_ref``: the median disagreement of the frames seen so far (None before any)."""
+        """``D_ref``: the median disagreement of the last ``history`` frames (None before any)."""
         return float(np.median(self._past)) if self._past else None
 
     def discount(
