@@ -225,20 +225,15 @@ class VoxelMap:
             self.n_integrations += 1
             return IntegrateStats(0, 0, 0)
         # Group the frame's points by voxel (frame-local hash, compiled); groups come in key order
-        if self.policy == "frame_mean" and r is None:
-            blocks = [m]  # validated by the kernel while it sums
-        elif self.policy == "frame_mean":
-            check_bpa_rows(m)  # the table, once (its rows are shared by many points)
-            blocks = [m]
-        else:
-            check_bpa_rows(m)
-            blocks = [self._encode(m)]
+        frame_mean = self.policy == "frame_mean"
+        if not frame_mean or r is not None:  # else validated by the kernel while it sums
+            check_bpa_rows(m)  # a table once: its rows are shared by many points
+        blocks = [m] if frame_mean else [self._encode(m)]
         if self._color is not None and c is not None:
             blocks.append(c)
         recursive = self.fusion == "recursive"
         if (self._alpha_sum is not None or recursive) and a is not None:
             blocks.append(a[:, None])
-        frame_mean = self.policy == "frame_mean"
         uniq, sums, counts = self._grouper.group(
             p, self.voxel_size_m, blocks, check_first=frame_mean and r is None,
             mean_first=frame_mean, rows=r,

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
@@ -202,23 +203,24 @@ def temper(bpa: npt.NDArray, alpha: npt.NDArray) -> npt.NDArray[np.float32]:
     return (out / out.sum(1, keepdims=True)).astype(np.float32)
 
 
+@lru_cache(maxsize=8)
 def block_cells(
-    image_shape: tuple[int, int], block: int, cells: npt.NDArray[np.int64] | None = None
+    image_shape: tuple[int, int], block: int, grid: tuple[int, int] | None = None
 ) -> tuple[npt.NDArray[np.int64], int]:
     """The ``block``×``block`` pixel block of every row of a BPA table and the block count: the
-    rows are the image's pixels (``cells`` None: ``(H·W,)``), or the cells of a coarser grid
-    (``cells``: :func:`evmap.perception.observation.cell_index` ``(H, W)``; each cell in the block
-    of its centre, ``(h·w,)``)."""
+    rows are the image's pixels (``grid`` None: ``(H·W,)``), or the cells of a coarser ``grid
+    (h, w)`` spanning the image (``(h·w,)``; each cell in the block of its centre). Cached: the
+    same few shapes come back every frame; the arrays returned are shared, not to be written."""
     h, w = image_shape
     bw = (w + block - 1) // block
     bh = (h + block - 1) // block
-    if cells is None:
+    if grid is None:
         v, u = np.divmod(np.arange(h * w), w)
-        return (v // block) * bw + (u // block), bh * bw
-    c = np.asarray(cells)
-    gw = int(c[0].max()) + 1  # the grid's width: row 0 of the image runs through cells 0..gw-1
-    gh = int(c[-1, 0]) // gw + 1
-    gy, gx = np.divmod(np.arange(gh * gw), gw)
-    v = np.minimum(((gy + 0.5) * h / gh).astype(np.int64), h - 1)
-    u = np.minimum(((gx + 0.5) * w / gw).astype(np.int64), w - 1)
-    return (v // block) * bw + (u // block), bh * bw
+    else:
+        from .observation import center_sample
+
+        rows, cols = center_sample(image_shape, grid)  # each cell's centre pixel
+        v, u = np.repeat(rows, grid[1]), np.tile(cols, grid[0])
+    out = (v // block) * bw + (u // block)
+    out.flags.writeable = False
+    return out, bh * bw

@@ -74,9 +74,8 @@ class Observation:
 
     def gather(self, index: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray]:
         """BPA rows ``(N, K+1)`` and α ``(N,)`` of the pixels (or points) at flat ``index``."""
-        k1 = self.cell_bpa.shape[-1]
-        rows = index if self.cells is None else self.cells.reshape(-1)[index]
-        return self.cell_bpa.reshape(-1, k1)[rows], self.alpha.reshape(-1)[index]
+        table, rows, alpha = self.table(index)
+        return table[rows], alpha
 
 
 def _cell_mean(alpha: torch.Tensor, cells: np.ndarray, e: torch.Tensor) -> torch.Tensor:
@@ -90,13 +89,22 @@ def _cell_mean(alpha: torch.Tensor, cells: np.ndarray, e: torch.Tensor) -> torch
     return torch.from_numpy(mean.astype(np.float32)).reshape(e.shape[0], e.shape[1], 1)
 
 
+def center_sample(
+    shape_from: tuple[int, int], shape_to: tuple[int, int]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """Row and column indices of the ``shape_from`` pixels at the centres of a ``shape_to`` grid
+    spanning the same image (nearest: ``floor((i + ½) · n_from / n_to)``, as ``align_corners=False``)."""
+    (h0, w0), (h1, w1) = shape_from, shape_to
+    rows = np.minimum(((np.arange(h1) + 0.5) * h0 / h1).astype(np.int64), h0 - 1)
+    cols = np.minimum(((np.arange(w1) + 0.5) * w0 / w1).astype(np.int64), w0 - 1)
+    return rows, cols
+
+
 def cell_index(image: tuple[int, int], grid: tuple[int, int]) -> npt.NDArray[np.int64]:
     """``(H, W)`` flat index ``gy · w + gx`` of the nearest cell of a ``grid (h, w)`` that spans
-    the image (pixel centres: ``g = floor((v + ½) · h / H)``, as ``align_corners=False``)."""
-    (hh, ww), (h, w) = image, grid
-    gy = np.minimum(((np.arange(hh) + 0.5) * h / hh).astype(np.int64), h - 1)
-    gx = np.minimum(((np.arange(ww) + 0.5) * w / ww).astype(np.int64), w - 1)
-    return gy[:, None] * w + gx[None, :]
+    the image (:func:`center_sample` of the grid at the pixel centres)."""
+    gy, gx = center_sample(grid, image)
+    return gy[:, None] * grid[1] + gx[None, :]
 
 
 class Perceiver:

@@ -127,7 +127,6 @@ class PredictionFolder:
         ``w ≤ W``; the perception then takes each pixel's nearest cell)."""
         path = self.path_for(frame)
         grid = frame.shape
-        resample = _to_grid
         try:
             arrays = self._load(path)
         except (OSError, ValueError, KeyError, EOFError) as exc:
@@ -135,14 +134,14 @@ class PredictionFolder:
                 f"{path}: unreadable prediction ({type(exc).__name__}: {exc})"
             ) from None
         kind, values = arrays["kind"], arrays["values"]
-        if coarse and len(grid) == 2 and values.ndim >= 2:
-            h0, w0 = values.shape[:2]
-            if h0 <= grid[0] and w0 <= grid[1]:
-                resample = _keep
+        keep = (
+            coarse and len(grid) == 2 and values.ndim >= 2
+        )  # an image grid no finer than the frame's
+        keep = keep and values.shape[0] <= grid[0] and values.shape[1] <= grid[1]
         if kind == "labels":
             if values.ndim != len(grid):
                 raise MapFileError(f"{path}: labels of shape {values.shape}, frame grid is {grid}")
-            values = resample(values, grid, path)
+            values = values if keep else _to_grid(values, grid, path)
             evidence = np.zeros((*values.shape, self.k), np.float32)
             lab = values.astype(np.int64)
             ok = (lab >= 0) & (lab < self.k)
@@ -152,7 +151,7 @@ class PredictionFolder:
                 raise MapFileError(
                     f"{path}: scores of shape {values.shape}, expected {grid} + ({self.k},)"
                 )
-            values = resample(values, grid, path)
+            values = values if keep else _to_grid(values, grid, path)
             if not np.isfinite(values).all():
                 raise MapFileError(f"{path}: NaN or inf in the prediction")
             if kind == "auto":
@@ -201,20 +200,15 @@ class PredictionFolder:
         return {"kind": kind, "values": arr.astype(np.float32)}
 
 
-def _keep(values: np.ndarray, grid: tuple[int, ...], path: Path) -> np.ndarray:
-    """``values`` as they are (a coarse image prediction kept on its own grid)."""
-    return values
-
-
 def _to_grid(values: np.ndarray, grid: tuple[int, ...], path: Path) -> np.ndarray:
     """``values`` on the frame grid: images of another size are sampled at pixel centres."""
     if values.shape[: len(grid)] == tuple(grid):
         return values
     if len(grid) == 1:
         raise MapFileError(f"{path}: {values.shape[0]} points predicted, the scan has {grid[0]}")
-    (h0, w0), (h1, w1) = values.shape[:2], grid
-    rows = np.minimum(((np.arange(h1) + 0.5) * h0 / h1).astype(int), h0 - 1)
-    cols = np.minimum(((np.arange(w1) + 0.5) * w0 / w1).astype(int), w0 - 1)
+    from .observation import center_sample
+
+    rows, cols = center_sample(values.shape[:2], grid)
     return values[rows[:, None], cols[None, :]]
 
 

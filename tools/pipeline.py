@@ -13,6 +13,7 @@ import json
 import math
 import signal
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,7 +91,8 @@ class MapBuildPipeline:
         self.stats = RunStats()
         self._stop_signal: int | None = None
         self.loop_s, self.loop_frames = 0.0, 0  # wall time of the frame loop, frames it fused
-        self.frame_stage_ms: list[dict[str, float]] = []  # each fused frame's stage times
+        # the stage times (ms) of the last fused frames, for map-bench's medians
+        self.frame_stage_ms: deque[dict[str, float]] = deque(maxlen=10_000)
         self._t_loop = time.perf_counter()
 
     # Public interface ---------------------------------------------------------------------------
@@ -477,7 +479,8 @@ class MapBuildPipeline:
 
             # trust per block of pixels: each row of the table (a pixel, or a network cell) in
             # the block of its centre
-            cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block, obs.cells)
+            grid = None if obs.cells is None else obs.cell_bpa.shape[:2]
+            cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block, grid)
             table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells)
             st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]
             st.map_alpha_frames += 1

@@ -316,8 +316,12 @@ def test_labelled_by_travels_with_the_map(tmp_path):
     assert VoxelMap.load(tmp_path / "p.npz").labelled_by is None
 
 
-@pytest.mark.parametrize("fusion", ["dempster", "cumulative", "recursive"])
-@pytest.mark.parametrize("policy", ["frame_mean", "per_point"])
+# the recursive rule updates once per frame: frame_mean only
+@pytest.mark.parametrize(
+    ("fusion", "policy"),
+    [("dempster", "frame_mean"), ("dempster", "per_point"), ("cumulative", "frame_mean"),
+     ("cumulative", "per_point"), ("recursive", "frame_mean")],
+)  # fmt: skip
 @pytest.mark.parametrize("compiled", [True, False])
 def test_integrate_from_a_bpa_table_equals_the_gathered_rows(monkeypatch, fusion, policy, compiled):
     """``integrate(points, table, rows=r)`` (one BPA per network cell) is ``integrate(points,
@@ -330,8 +334,6 @@ def test_integrate_from_a_bpa_table_equals_the_gathered_rows(monkeypatch, fusion
         monkeypatch.setattr(vm, "HAVE_NUMBA", False)
     if compiled and not kernels.HAVE_NUMBA:
         pytest.skip("numba is not installed")
-    if fusion == "recursive" and policy == "per_point":
-        pytest.skip("the recursive rule updates once per frame: frame_mean only")
     rng = np.random.default_rng(7)
     k = 5
     table = rng.dirichlet(np.ones(k + 1), 300).astype(np.float32)

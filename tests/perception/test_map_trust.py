@@ -139,3 +139,38 @@ def test_the_price_of_a_real_change_is_bounded(name):
     assert sum(s > 0.5 for s in burst_plain) > 10
     assert sum(s > 0.5 for s in burst_aware) <= (0 if name == "object" else 1)
     assert burst_aware[-1] == 0.0 and burst_plain[-1] == 0.0  # neither keeps the burst's label
+
+
+def test_block_cells_by_hand():
+    # a 4x6 image in 2-pixel blocks: 2 x 3 blocks
+    pixels, n = block_cells((4, 6), 2)
+    assert n == 6
+    np.testing.assert_array_equal(
+        pixels.reshape(4, 6)[:, ::2], [[0, 1, 2], [0, 1, 2], [3, 4, 5], [3, 4, 5]]
+    )
+    # a 2x3 cell grid over the same image: cell centres (1, 1), (1, 3), (1, 5), (3, 1), (3, 3), (3, 5)
+    cells, n = block_cells((4, 6), 2, (2, 3))
+    np.testing.assert_array_equal(cells, [0, 1, 2, 3, 4, 5])
+    # 3-pixel blocks: centres at rows 1, 3 and columns 1, 3, 5 fall in blocks (0|1) x (0|1|1)
+    cells, n = block_cells((4, 6), 3, (2, 3))
+    assert n == 4
+    np.testing.assert_array_equal(cells, [0, 1, 1, 2, 3, 3])
+    with pytest.raises(ValueError):  # the cached arrays are shared: read-only
+        cells[0] = 9
+
+
+def test_map_build_with_map_trust(tmp_path):
+    """--alpha-map on through the CLI: the map is built, metrics.json has the mean map trust and
+    the stage's time, and clean rendered frames keep a high trust."""
+    import json
+
+    from evmap.tools.cli import build_app
+    from typer.testing import CliRunner
+
+    room = "synthetic://room?n_frames=12&width=64&height=48&seed=3"
+    res = CliRunner().invoke(build_app, [room, "--alpha-map", "on", "--out", str(tmp_path), "-q"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["frames"] == 12 and m["config"]["perception"]["alpha_map"] == "on"
+    assert 0.9 <= m["mean_alpha_map"] <= 1.0
+    assert m["stage_seconds"]["map_trust"] > 0

@@ -261,7 +261,7 @@ def run(
                                               (clean_maps[f"clean+alpha:{name}+map"], mt_clean, e_c,
                                                a_c[name], bp_c, None)):  # fmt: skip
                     obs = learned[name].observe(e, mk, a)
-                    cells, n_cells = block_cells(e.shape[:2], trust.block)
+                    cells, n_cells = block_cells(tuple(e.shape[:2]), trust.block)
                     bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
                                           b.pixel_index, cells, n_cells)  # fmt: skip
                     m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],

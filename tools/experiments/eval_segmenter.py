@@ -18,16 +18,6 @@ import numpy as np
 from evmap.mapping import ds, metrics
 
 
-def center_sample(
-    shape_from: tuple[int, int], shape_to: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column indices of the source pixels at the centres of a ``shape_to`` grid (nearest)."""
-    (h0, w0), (h1, w1) = shape_from, shape_to
-    rows = np.minimum(((np.arange(h1) + 0.5) * h0 / h1).astype(int), h0 - 1)
-    cols = np.minimum(((np.arange(w1) + 0.5) * w0 / w1).astype(int), w0 - 1)
-    return rows, cols
-
-
 def scores(evidence: np.ndarray, labels: np.ndarray, alpha: np.ndarray | None = None, temperature: float = 1.0,
            region: np.ndarray | None = None) -> dict[str, float]:  # fmt: skip
     """Metrics of (discounted, tempered) evidence ``(H, W, K)`` against labels ``(H, W)``."""
@@ -90,6 +80,7 @@ def run(
     from evmap.datasets.io import read_rgb
     from evmap.perception.calibration import fit_temperature
     from evmap.perception.checkpoint import load_checkpoint
+    from evmap.perception.observation import center_sample
     from evmap.perception.segmenter import make_input
 
     from ..config import DEFAULT_CHECKPOINT
