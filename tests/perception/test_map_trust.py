@@ -134,9 +134,10 @@ def test_the_price_of_a_real_change_is_bounded(name):
     plain = follows(_changed_scene(False, region, None))
     aware = follows(_changed_scene(True, region, None))
     assert plain < aware <= 2 * plain
+    assert (plain, aware) == (20, 34 if name == "object" else 30)  # the README's figures
     burst_plain = _changed_scene(False, region, 30)
     burst_aware = _changed_scene(True, region, 30)
-    assert sum(s > 0.5 for s in burst_plain) > 10
+    assert sum(s > 0.5 for s in burst_plain) == 21
     assert sum(s > 0.5 for s in burst_aware) <= (0 if name == "object" else 1)
     assert burst_aware[-1] == 0.0 and burst_plain[-1] == 0.0  # neither keeps the burst's label
 
