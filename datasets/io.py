@@ -15,9 +15,14 @@ ROTATION_TOLERANCE = 1e-2
 
 
 def read_rgb(path: Path) -> npt.NDArray[np.uint8]:
-    """Read a colour image as ``(H, W, 3)`` uint8 RGB."""
+    """Read a colour image as ``(H, W, 3)`` uint8 RGB (JPEG files through libjpeg-turbo's
+    ``simplejpeg`` where it is installed, else Pillow)."""
     from PIL import Image, UnidentifiedImageError
 
+    if Path(path).suffix.lower() in (".jpg", ".jpeg"):
+        rgb = _read_jpeg(Path(path))
+        if rgb is not None:
+            return rgb
     try:
         with Image.open(path) as img:
             img.load()
@@ -26,6 +31,25 @@ def read_rgb(path: Path) -> npt.NDArray[np.uint8]:
         raise DatasetError(f"{path}: file not found") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise DatasetError(f"{path}: unreadable or truncated image ({exc})") from None
+
+
+def _read_jpeg(path: Path) -> npt.NDArray[np.uint8] | None:
+    """``(H, W, 3)`` RGB of a baseline JPEG by ``simplejpeg``; None where it is missing or the file
+    is one it does not take (CMYK, 12-bit: Pillow reads those)."""
+    try:
+        import simplejpeg
+    except ImportError:
+        return None
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: file not found") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: unreadable image ({exc})") from None
+    try:
+        return simplejpeg.decode_jpeg(data, colorspace="RGB")
+    except ValueError:  # not a JPEG it decodes: Pillow decides (and names what is wrong)
+        return None
 
 
 def read_depth_png(

@@ -11,3 +11,7 @@ from . import (  # noqa: F401
     synthetic_street,
     tum,
 )
+
+# isort: split
+# last: it claims only folders that hold nothing but images, after every other layout had its turn
+from . import image_folder  # noqa: F401

@@ -77,7 +77,8 @@ def open_sequence(
         path_or_uri: a folder (or file) of a supported format, or ``synthetic://paper``,
             ``synthetic://room``, ``synthetic://street-lidar`` with options after ``?``.
         format: a key of :data:`READERS`; guessed from the path when omitted.
-        options: passed to the reader (they override options in the URI).
+        options: passed to the reader (they override options in the URI, or after ``?`` in a
+            folder's path: ``FOLDER?start=0&stop=5``).
     """
     from . import readers  # noqa: F401  (registers the readers)
 
@@ -87,6 +88,9 @@ def open_sequence(
         if name not in SYNTHETIC:
             raise DatasetError(f"{text}: unknown synthetic world (known: {', '.join(SYNTHETIC)})")
         return SYNTHETIC[name](**{**parse_uri_options(query), **options})
+    base, sep, query = text.partition("?")
+    if sep and not Path(text).exists() and Path(base).exists():  # FOLDER?start=0&stop=5
+        text, options = base, {**parse_uri_options(query), **options}
     name = format or guess_format(text)
     if name not in READERS:
         raise DatasetError(f"unknown format {name!r} (known: {', '.join(READERS)})")

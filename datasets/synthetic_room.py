@@ -20,6 +20,9 @@ from .scene import LabelledScene, rotate_vectors
 BASE_CLASSES: tuple[str, ...] = ("floor", "wall", "ceiling", "table", "chair", "object")
 MAX_CLASSES = 20
 ROOM_SIZE_M = (6.0, 5.0, 2.8)
+FURNITURE = ("default", "dark")
+DARK_FURNITURE_FACTOR = 0.22
+"""``furniture=dark``: the base colour of the table, chairs and objects times this (0.10–0.19 peak)."""
 
 
 def class_colors(n: int) -> npt.NDArray[np.float64]:
@@ -72,6 +75,9 @@ class RoomDataset(BaseSequence):
         num_classes: 6 (floor, wall, ceiling, table, chair, object) up to 20 (extra object kinds).
         seed: layout and texture seed.
         orbit_fraction: fraction of a full circle the camera travels over the sequence (0.75).
+        furniture: ``default`` or ``dark`` (table, chairs and objects in near-black tones, as a
+            dark sofa or dark chairs are: clean pixels that look like an under-exposed frame).
+        light: brightness of the ceiling light, a factor on the shading (1.0; 0.5 = a dim room).
     """
 
     def __init__(
@@ -82,7 +88,15 @@ class RoomDataset(BaseSequence):
         num_classes: int = 6,
         seed: int = 0,
         orbit_fraction: float = 0.75,
+        furniture: str = "default",
+        light: float = 1.0,
     ) -> None:
+        if furniture not in FURNITURE:
+            raise DatasetError(
+                f"synthetic://room: furniture must be one of {FURNITURE}, got {furniture!r}"
+            )
+        if not 0.05 <= float(light) <= 2.0:
+            raise DatasetError(f"synthetic://room: light must lie in 0.05..2, got {light}")
         if not len(BASE_CLASSES) <= num_classes <= MAX_CLASSES:
             raise DatasetError(
                 f"synthetic://room: num_classes must lie in 6..{MAX_CLASSES}, got {num_classes}"
@@ -107,6 +121,9 @@ class RoomDataset(BaseSequence):
         )
         self._rays = pinhole_rays(self.K, self.width, self.height)
         self._colors = class_colors(self.num_classes)
+        if furniture == "dark":
+            self._colors[3:] = self._colors[3:] * DARK_FURNITURE_FACTOR
+        self.furniture, self.light = furniture, float(light)
         self._scene: LabelledScene | None = None
         rng = np.random.default_rng(self.seed)
         self._table_center = np.array([3.0, 2.5]) + rng.uniform(-0.3, 0.3, 2)
@@ -224,7 +241,7 @@ class RoomDataset(BaseSequence):
         to_light = light - p
         to_light /= np.maximum(np.linalg.norm(to_light, axis=-1, keepdims=True), 1e-9)
         lambert = np.clip(np.sum(n * to_light, axis=-1), 0, 1)
-        shade = 0.35 + 0.65 * lambert
+        shade = (0.35 + 0.65 * lambert) * self.light
         rgb = base * (pattern * shade)[..., None]
         rgb = np.where(hit[..., None], rgb, 0.0)
         return np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)

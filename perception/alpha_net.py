@@ -24,6 +24,9 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
 
 ``DualAlphaNet`` holds one α-Net for the RGB branch and one for the depth branch (paper §4.12).
 
+``WorkingScale`` runs any α-Net at one working scale (the image shrunk by area averaging to a
+fixed shorter side, α resized back), so that trust does not depend on the camera's resolution.
+
 ``OperatingPoint`` re-maps a trained α monotonically, ``α' = σ(scale · logit α + shift)``, to the
 trust a deployment wants on clean frames (fitted by :func:`evmap.perception.trust_train.fit_operating_point`);
 a monotone map leaves every ranking figure (AUROC) unchanged. Its optional :class:`FrameContext`
@@ -311,6 +314,8 @@ def alpha_on_image(alpha_net: nn.Module, x: torch.Tensor, evidence: torch.Tensor
     (bilinear), so no ``(B, K, H, W)`` array is built."""
     if not getattr(alpha_net, "uses_evidence", False):
         return alpha_net(x)
+    if isinstance(alpha_net, WorkingScale):  # resizes the evidence to its own scale
+        return alpha_net(x, evidence)
     if evidence.shape[-2:] == x.shape[-2:] or not hasattr(alpha_net, "from_features"):
         if evidence.shape[-2:] != x.shape[-2:]:  # an α-Net that only takes the evidence itself
             evidence = F.interpolate(evidence.float(), size=tuple(x.shape[-2:]), mode="bilinear",
@@ -438,6 +443,72 @@ def apply_operating_point(
         distrusted = 1 - torch.sigmoid(z).mean(dim=(-2, -1), keepdim=True)
         z = z + frame.offset(distrusted)
     return torch.sigmoid(z)
+
+
+def working_size(shape: tuple[int, int], short_side: int) -> tuple[int, int]:
+    """``(h, w)`` of an image ``shape = (H, W)`` scaled so that its shorter side is
+    ``short_side`` pixels (aspect kept); the image's own size when it is already that small."""
+    h, w = int(shape[0]), int(shape[1])
+    if min(h, w) <= short_side:
+        return h, w
+    f = short_side / min(h, w)
+    return max(1, round(h * f)), max(1, round(w * f))
+
+
+def shrink(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``x (B, C, H, W)`` shrunk to ``size`` by area averaging (each output pixel the mean of the
+    input pixels it covers, as a camera of that resolution would record them); ``x`` itself at
+    its own size."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.adaptive_avg_pool2d(x, size)
+
+
+class WorkingScale(nn.Module):
+    """An α-Net that always sees images at one scale: the input is shrunk so that its shorter
+    side is ``short_side`` pixels, α is computed there and resized back (bilinear) to the input.
+
+    Image statistics such as noise energy and blur depend on how many pixels an object covers,
+    so an α-Net run at every camera's own resolution gives the same scene different trust at
+    different sizes. Run at one working scale (and trained at it, ``AlphaTrainConfig.work_size``),
+    α of the same view at 1280×960, 640×480 or 320×240 comes from the same 320×240 image, and the
+    net costs the same on every camera. Images already smaller are used as they are (not
+    enlarged). Same call signature as the inner net (``uses_evidence``, ``from_features``).
+    """
+
+    def __init__(self, inner: nn.Module, short_side: int) -> None:
+        super().__init__()
+        if int(short_side) < 16:
+            raise ValueError(
+                f"working scale needs a short side of at least 16 pixels, got {short_side}"
+            )
+        self.inner, self.short_side = inner, int(short_side)
+        self.uses_evidence = bool(getattr(inner, "uses_evidence", False))
+
+    def extra_repr(self) -> str:
+        return f"short_side={self.short_side}"
+
+    def _back(self, alpha: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        if tuple(alpha.shape[-2:]) == tuple(size):
+            return alpha
+        up = F.interpolate(alpha[:, None], size=size, mode="bilinear", align_corners=False)
+        return up[:, 0].clamp(0, 1)
+
+    def forward(self, x: torch.Tensor, evidence: torch.Tensor | None = None) -> torch.Tensor:
+        """α ``(B, H, W)`` of ``x (B, C, H, W)``; ``evidence (B, K, h, w)`` on any grid for an
+        inner net that reads it (resized to the working scale)."""
+        size = tuple(x.shape[-2:])
+        small = working_size(size, self.short_side)
+        if not self.uses_evidence:
+            return self._back(self.inner(shrink(x, small)), size)
+        if evidence is None:
+            raise ValueError("this alpha-net reads the segmenter's evidence; none was given")
+        e = evidence.float()
+        if e.shape[-2] > small[0] and e.shape[-1] > small[1]:
+            e = shrink(e, small)
+        elif tuple(e.shape[-2:]) != small:  # a coarser network grid
+            e = F.interpolate(e, size=small, mode="bilinear", align_corners=False)
+        return self._back(self.inner(shrink(x, small), e), size)
 
 
 def count_parameters(module: nn.Module) -> int:

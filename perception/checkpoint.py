@@ -199,11 +199,15 @@ def save_alpha_checkpoint(
 
     ``extra`` records what it was trained for and how (segmenter, target, figures). An
     :class:`~evmap.perception.alpha_net.OperatingPoint` is stored as its inner net plus
-    ``operating_point = {scale, shift[, frame]}``, and :func:`load_alpha_net` wraps it again.
+    ``operating_point = {scale, shift[, frame]}``, and :func:`load_alpha_net` wraps it again; a
+    :class:`~evmap.perception.alpha_net.WorkingScale` (outermost) as ``work_size``.
     """
-    from .alpha_net import EvidenceAlphaNet, OperatingPoint
+    from .alpha_net import EvidenceAlphaNet, OperatingPoint, WorkingScale
 
-    point = None
+    point = work_size = None
+    if isinstance(alpha_net, WorkingScale):
+        work_size = alpha_net.short_side
+        alpha_net = alpha_net.inner
     if isinstance(alpha_net, OperatingPoint):
         point = alpha_net.state()
         alpha_net = alpha_net.inner
@@ -220,13 +224,15 @@ def save_alpha_checkpoint(
     }
     if point is not None:
         payload["operating_point"] = point
+    if work_size is not None:
+        payload["work_size"] = int(work_size)
     _write_payload(path, payload)
 
 
 def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Module, dict[str, Any]]:
     """The α-Net of an α checkpoint (``save_alpha_checkpoint``) or of a full evmap checkpoint,
     and its metadata. ``MapFileError`` naming the file on any problem."""
-    from .alpha_net import EvidenceAlphaNet, FrameContext, OperatingPoint
+    from .alpha_net import EvidenceAlphaNet, FrameContext, OperatingPoint, WorkingScale
 
     path = Path(path)
     ck = read_torch_file(path, "alpha checkpoint", map_location)
@@ -263,4 +269,10 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise MapFileError(f"{path}: bad operating point {point!r} ({exc})") from None
         meta["operating_point"] = dict(point)
+    if ck.get("work_size") is not None:
+        try:
+            net = WorkingScale(net, int(ck["work_size"]))
+        except (TypeError, ValueError) as exc:
+            raise MapFileError(f"{path}: bad work_size {ck['work_size']!r} ({exc})") from None
+        meta["work_size"] = int(ck["work_size"])
     return net.eval(), meta

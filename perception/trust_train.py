@@ -35,7 +35,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .alpha_net import EvidenceAlphaNet, count_parameters, evidence_features, make_alpha_net
+from .alpha_net import (
+    EvidenceAlphaNet,
+    WorkingScale,
+    count_parameters,
+    evidence_features,
+    make_alpha_net,
+)
 from .checkpoint import save_alpha_checkpoint
 from .segmenter import make_input
 
@@ -74,7 +80,8 @@ class AlphaTrainConfig:
     val_fraction: float = 0.1
     augment: bool = False
     """Mirror training windows and scale their brightness (see :func:`_batch`), so that mild
-    exposure changes and new views are not taken for corruption."""
+    exposure changes and new views are not taken for corruption; with ``work_size`` also show
+    each frame as a camera of random resolution records it (see :func:`camera_frame`)."""
     val_gap: int = 0
     """Frames left out between the training frames and the held-out tail of each sequence, so
     that the held-out frames are not near-copies of the last training views (a hand-held camera
@@ -83,6 +90,11 @@ class AlphaTrainConfig:
     """``mask`` target on images: corrupted pixels whose appearance the corruption hardly moved
     (5x5 mean absolute grey-level change below this many levels of 255, e.g. motion blur on a
     flat wall) get no weight, since no image statistic tells them from clean pixels (0: off)."""
+    work_size: int | None = None
+    """Train at one working scale: every frame larger than it is first shrunk so that its shorter
+    side is this many pixels (with ``augment``: to a random camera between half of it and it,
+    :func:`camera_frame`), then corrupted; the saved α-Net shrinks every larger image to this scale
+    (:class:`~evmap.perception.alpha_net.WorkingScale`; None = each frame's own size)."""
     seed: int = 0
 
 
@@ -185,6 +197,11 @@ def make_samples(
         if cfg.target == "correctness" and (frame.labels is None or lidar):
             raise ValueError(f"frame {frame.index}: target 'correctness' needs labelled camera frames "
                              "(scans: use mask or consistency)")  # fmt: skip
+        if (
+            cfg.work_size and not lidar
+        ):  # the frame as a camera at (or below) the working scale saw it
+            frame = camera_frame(frame, cfg.work_size, np.random.default_rng([cfg.seed, salt, fi, 1 << 20])
+                                 if cfg.augment else None)  # fmt: skip
         if lidar:
             x_clean, valid_clean, _ = _range_view(frame)
             e_clean = _range_evidence(segmenter, x_clean)
@@ -232,12 +249,48 @@ def make_samples(
             faint = None
             if corrupted and not lidar and cfg.ignore_faint > 0:
                 faint = noise & (faint_change(frame.rgb, f.rgb) < cfg.ignore_faint)
-            out.append(Sample(None if lidar else f.rgb, doubt.astype(np.float16), noise, changed,
-                              clean_conf.astype(np.float16), correct, labelled, corrupted, x, valid,
-                              faint))  # fmt: skip
+            sample = Sample(None if lidar else f.rgb, doubt.astype(np.float16), noise, changed,
+                            clean_conf.astype(np.float16), correct, labelled, corrupted, x, valid,
+                            faint)  # fmt: skip
+            out.append(sample)
             if progress is not None:
                 progress(len(out), total)
     return out
+
+
+def camera_frame(frame, short_side: int, rng: np.random.Generator | None = None):
+    """``frame`` as a camera whose shorter side is ``short_side`` pixels would record it (the
+    working scale, :func:`~evmap.perception.alpha_net.working_size`): the image area-averaged
+    (as :class:`WorkingScale` shrinks it), depth and labels taken at the nearest pixel, the
+    intrinsics scaled; a frame already that small is returned as it is.
+
+    With ``rng`` the camera's shorter side is drawn uniformly between half the working scale and
+    the working scale (not above the frame's own): the same view then reaches the α-Net at every
+    resolution a camera may have below the working scale, and must read as clean at all of them.
+    Corruptions are applied afterwards, on the camera's own pixel grid, as a sensor's are."""
+    from .alpha_net import shrink, working_size
+
+    shape = frame.rgb.shape[:2]
+    side = short_side if rng is None else int(rng.integers(short_side // 2, short_side + 1))
+    size = working_size(shape, side)
+    if size == shape:
+        return frame
+    t = torch.tensor(np.moveaxis(frame.rgb, -1, 0), dtype=torch.float32)[None]
+    rgb = np.moveaxis(torch.round(shrink(t, size)[0]).clamp(0, 255).numpy().astype(np.uint8), 0, -1)
+    rows = np.minimum(((np.arange(size[0]) + 0.5) * shape[0] / size[0]).astype(int), shape[0] - 1)
+    cols = np.minimum(((np.arange(size[1]) + 0.5) * shape[1] / size[1]).astype(int), shape[1] - 1)
+
+    def nearest(a):
+        return None if a is None else np.ascontiguousarray(np.asarray(a)[np.ix_(rows, cols)])
+
+    k = None
+    if frame.K is not None:  # pixel centres: u' = (u + 0.5) · s − 0.5
+        sx, sy = size[1] / shape[1], size[0] / shape[0]
+        k = np.diag([sx, sy, 1.0]) @ np.asarray(frame.K, np.float64)
+        k[0, 2] += 0.5 * sx - 0.5
+        k[1, 2] += 0.5 * sy - 0.5
+    return frame.with_(rgb=np.ascontiguousarray(rgb), depth_m=nearest(frame.depth_m), labels=nearest(frame.labels),
+                       noise_mask=nearest(frame.noise_mask), K=k)  # fmt: skip
 
 
 def _batch(
@@ -448,7 +501,8 @@ def train_alpha(
         "seconds": seconds,
         "parameters": count_parameters(net),
     }
-    save_alpha_checkpoint(out_path, net, cfg.alpha_variant, channels, extra)
+    saved = WorkingScale(net, cfg.work_size) if cfg.work_size and not ranged else net
+    save_alpha_checkpoint(out_path, saved, cfg.alpha_variant, channels, extra)
     return {"figures": figures, "history": history, "seconds": seconds, "path": str(out_path),
             "parameters": count_parameters(net), "samples": (samples_used, val)}  # fmt: skip
 
@@ -640,6 +694,8 @@ def calibrate_alpha_checkpoint(
     from .checkpoint import load_alpha_net
 
     net, meta = load_alpha_net(path)
+    scaled = net.short_side if isinstance(net, WorkingScale) else None
+    net = net.inner if scaled else net
     inner = net.inner if isinstance(net, OperatingPoint) else net
     known = {f.name for f in dataclasses_fields(AlphaTrainConfig)}
     trained = {k: v for k, v in (meta.get("train_config") or {}).items() if k in known}
@@ -648,6 +704,8 @@ def calibrate_alpha_checkpoint(
     cfg = AlphaTrainConfig(**{"sequences": [], **trained})
     if samples_per_frame is not None:
         cfg.samples_per_frame = samples_per_frame
+    if scaled:  # the net runs at its working scale: fit on samples at that scale
+        cfg.work_size = scaled
     if frames is None:
         if not cfg.sequences:
             raise ValueError(f"{path}: no training sequences recorded; give the frames to fit on")
@@ -667,7 +725,7 @@ def calibrate_alpha_checkpoint(
     extra = {
         k: v
         for k, v in meta.items()
-        if k not in ("alpha_variant", "operating_point", "image_channels")
+        if k not in ("alpha_variant", "operating_point", "image_channels", "work_size")
     }
     extra["operating_point_fit"] = {
         **fit,
@@ -682,6 +740,7 @@ def calibrate_alpha_checkpoint(
         if frame is None
         else FrameContext(frame["weight"], frame["center"], frame["slope"], frame["lift"])
     )
-    save_alpha_checkpoint(out, OperatingPoint(inner, fit["scale"], fit["shift"], context),
+    point = OperatingPoint(inner, fit["scale"], fit["shift"], context)
+    save_alpha_checkpoint(out, WorkingScale(point, scaled) if scaled else point,
                           meta["alpha_variant"], meta.get("image_channels", 3), extra)  # fmt: skip
     return {**fit, "frames": len(frames), "path": str(out), "frame": frame}

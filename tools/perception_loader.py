@@ -241,10 +241,13 @@ def load_perception(
         if not shipped.is_file():  # a source tree without the shipped α files
             shipped = DEFAULT_CHECKPOINT
         alpha, source = _alpha_file(shipped), str(shipped)
-    from evmap.perception.alpha_net import DualAlphaNet
+    from evmap.perception.alpha_net import DualAlphaNet, WorkingScale
     from evmap.perception.onnx_runtime import OnnxAccelerated, OnnxAlphaNet
 
-    plain = alpha is not None and not isinstance(alpha, (DualAlphaNet, OnnxAlphaNet))
+    scaled = isinstance(alpha, WorkingScale)  # onnxruntime runs the net at its working scale
+    net = alpha.inner if scaled else alpha
+    plain = net is not None and not isinstance(net, (DualAlphaNet, OnnxAlphaNet))
     if plain and _use_onnx(opts.backend, True):
-        alpha = OnnxAccelerated(alpha, "alpha", len(names))
+        net = OnnxAccelerated(net, "alpha", len(names))
+        alpha = WorkingScale(net, alpha.short_side) if scaled else net
     return LoadedPerception(seg, alpha, names, temperature, path, source, notes)

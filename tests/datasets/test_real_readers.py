@@ -290,3 +290,48 @@ def test_semantickitti_truncated_and_mismatched(tmp_path):
         seq[1]
     with pytest.raises(DatasetError, match=r"000002.label: 7 labels for a scan of 102 points"):
         seq[2]
+
+
+def test_image_folder_reads_photos_alone(tmp_path):
+    from evmap.datasets.image_folder import ImageFolder
+
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (6, 8, 3), dtype=np.uint8) for _ in range(3)]
+    for i, a in enumerate(images):
+        Image.fromarray(a).save(tmp_path / f"p{i}.png")
+    seq = open_sequence(tmp_path)
+    assert isinstance(seq, ImageFolder) and len(seq) == 3
+    np.testing.assert_array_equal(seq[2].rgb, images[2])  # PNG: lossless, in name order
+    assert seq[0].depth_m is None and seq[0].world_from_sensor is None
+    assert seq[1].meta["source"] == "p1.png"
+    part = open_sequence(f"{tmp_path}?start=1&stop=3")  # options after "?" on a folder
+    assert len(part) == 2 and part[0].meta["source"] == "p1.png"
+    (tmp_path / "p1.png").write_bytes(b"not a png")
+    with pytest.raises(DatasetError, match="p1.png"):
+        seq[1]
+
+
+def test_image_folder_does_not_claim_other_layouts(shared_data, tmp_path):
+    from evmap.datasets.image_folder import ImageFolder
+
+    assert not ImageFolder.can_read(shared_data / "7scenes-redkitchen-seq01")  # depth and poses
+    (tmp_path / "a.jpg").write_bytes(b"")
+    (tmp_path / "notes.txt").write_text("x")
+    assert not ImageFolder.can_read(tmp_path)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no .jpg"):
+        ImageFolder(tmp_path / "empty")
+
+
+def test_jpeg_decoding_is_pillows_pixels_and_names_bad_files(shared_data, tmp_path):
+    from evmap.datasets.io import read_rgb
+
+    jpg = shared_data / "7scenes-redkitchen-seq01" / "frame-000003.color.jpg"
+    with Image.open(jpg) as im:
+        np.testing.assert_array_equal(read_rgb(jpg), np.asarray(im.convert("RGB")))
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(jpg.read_bytes()[:4000])
+    with pytest.raises(DatasetError, match="cut.jpg: unreadable or truncated"):
+        read_rgb(cut)
+    with pytest.raises(DatasetError, match="missing.jpg: file not found"):
+        read_rgb(tmp_path / "missing.jpg")

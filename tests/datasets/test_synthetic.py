@@ -101,9 +101,28 @@ def test_room_colours_are_class_textures(room):
     assert d[np.triu_indices(len(means), 1)].min() > 20
 
 
+def test_room_dark_furniture_and_dim_light():
+    base = open_sequence("synthetic://room?n_frames=4&seed=3")[1]
+    dark = open_sequence("synthetic://room?n_frames=4&seed=3&furniture=dark")[1]
+    dim = open_sequence("synthetic://room?n_frames=4&seed=3&light=0.5")[1]
+    np.testing.assert_array_equal(base.labels, dark.labels)  # same layout and view
+    np.testing.assert_array_equal(base.depth_m, dim.depth_m)
+    furniture = base.labels >= 3  # table, chairs, objects: darker by the factor (8-bit rounding)
+    ratio = dark.rgb[furniture].astype(float).sum() / base.rgb[furniture].astype(float).sum()
+    assert ratio == pytest.approx(0.22, abs=0.01)
+    np.testing.assert_array_equal(dark.rgb[~furniture], base.rgb[~furniture])  # walls, floor kept
+    # half the light: every pixel about half as bright (none of the default room saturates)
+    lit = base.rgb.astype(float) >= 20
+    np.testing.assert_allclose(dim.rgb[lit] / base.rgb[lit], 0.5, atol=0.03)
+
+
 def test_room_rejects_bad_options():
     with pytest.raises(DatasetError, match="num_classes"):
         open_sequence("synthetic://room?num_classes=3")
+    with pytest.raises(DatasetError, match="furniture"):
+        open_sequence("synthetic://room?furniture=plaid")
+    with pytest.raises(DatasetError, match="light"):
+        open_sequence("synthetic://room?light=0")
     with pytest.raises(DatasetError, match="unknown synthetic"):
         open_sequence("synthetic://nowhere")
 

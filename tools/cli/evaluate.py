@@ -294,6 +294,38 @@ def eval_trust_bounds(
     )
 
 
+@eval_app.command("selectivity")
+def eval_selectivity(
+    json_out: Annotated[Path, typer.Option("--json", help="Results file.")] = Path(
+        "runs/selectivity.json"
+    ),
+    segmenter: SegmenterKindOption = "evmap",
+    alpha_checkpoint: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="alpha-nets to score (repeatable; default: the one shipped for the segmenter)."
+        ),
+    ] = None,
+    shared: Annotated[
+        Path, typer.Option(help="The shared data folder (its data/ holds the image sets).")
+    ] = Path("../shared"),
+    models: Annotated[str | None, typer.Option(help="Pretrained models folder.")] = None,
+) -> None:
+    """Trust on clean frames of scenes and cameras the alpha-nets never saw, at full and half
+    size: 7-Scenes kitchen 100-149, the ADE20K photos, the Cityscapes frame, a dark rendered room."""
+    from ..experiments.eval_selectivity import run
+
+    r = guarded("map-eval", lambda: run(segmenter, [str(p) for p in alpha_checkpoint] if alpha_checkpoint
+                                        else None, json_out, shared, models))  # fmt: skip
+    for variant, sets in r.items():
+        typer.echo(f"map-eval: {variant}")
+        for name, f in sets.items():
+            ok = "met" if f["meets_clean_target"] and f["meets_resolution_target"] else "missed"
+            typer.echo(f"  {name}: mean alpha {f['mean_alpha']:.3f} (half size {f['mean_alpha_half_size']:.3f}, "
+                       f"lowest image {f['lowest_image_alpha']:.3f}); {ok}")  # fmt: skip
+    typer.echo(f"map-eval: wrote {json_out}")
+
+
 @eval_app.command("lidar")
 def eval_lidar(
     sequence: Annotated[

@@ -153,6 +153,14 @@ def train(
             rich_help_panel="Alpha targets",
         ),
     ] = 0,
+    work_size: Annotated[
+        int | None,
+        typer.Option(
+            help="--target: train at one working scale, the shorter image side in pixels (e.g. 240); "
+            "the alpha-net then runs at that scale on every camera.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = None,
     ignore_faint: Annotated[
         float,
         typer.Option(
@@ -197,7 +205,7 @@ def train(
         _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
-                            lr, seed, quiet, val_gap, augment, ignore_faint)  # fmt: skip
+                            lr, seed, quiet, val_gap, augment, ignore_faint, work_size)  # fmt: skip
         return
     if mode == "evidence_calibrate":
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
@@ -252,7 +260,7 @@ def train(
 def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, variant, evidence_input,
                         confidence_weight, corruptions, probability, severities, samples_per_frame,
                         epochs, batch_size, lr, seed, quiet, val_gap=0, augment=False,
-                        ignore_faint=0.0) -> None:  # fmt: skip
+                        ignore_faint=0.0, work_size=None) -> None:  # fmt: skip
     """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
 
     def run():
@@ -269,7 +277,8 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
                                severities=[int(v) for v in severities.split(",")],
                                corruption_probability=probability, samples_per_frame=samples_per_frame,
                                epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                               val_gap=val_gap, augment=augment, ignore_faint=ignore_faint)  # fmt: skip
+                               val_gap=val_gap, augment=augment, ignore_faint=ignore_faint,
+                               work_size=work_size)  # fmt: skip
 
         def progress(what, i, n, record):
             if quiet:
