@@ -678,12 +678,14 @@ def calibrate_alpha_checkpoint(
     clean_target: float = 0.95,
     samples_per_frame: int | None = None,
     frame_context: bool = False,
+    work_size: int | None = None,
 ) -> dict:
     """Fit an operating point (:func:`fit_operating_point`) for the α-Net of ``path`` and write
     it with the net to ``out``; with ``frame_context`` also its
     :class:`~evmap.perception.alpha_net.FrameContext` for ``segmenter``
     (:func:`fit_frame_context`: the pixels whose label the segmenter changes are this
-    segmenter's).
+    segmenter's). ``work_size``: run the net at that working scale (:class:`WorkingScale`; default:
+    the checkpoint's own, if any), its operating point fitted on frames at that scale.
 
     ``frames`` default to the checkpoint's own held-out frames (the last ``val_fraction`` of the
     sequences of its ``train_config``), corrupted as it was trained. Returns the fit (see
@@ -696,6 +698,7 @@ def calibrate_alpha_checkpoint(
     net, meta = load_alpha_net(path)
     scaled = net.short_side if isinstance(net, WorkingScale) else None
     net = net.inner if scaled else net
+    scaled = work_size or scaled
     inner = net.inner if isinstance(net, OperatingPoint) else net
     known = {f.name for f in dataclasses_fields(AlphaTrainConfig)}
     trained = {k: v for k, v in (meta.get("train_config") or {}).items() if k in known}

@@ -90,6 +90,17 @@ def onnx(
     lidar: Annotated[
         bool, typer.Option("--lidar", help="The shipped LiDAR range model (64xW range images).")
     ] = False,
+    int8: Annotated[
+        str | None,
+        typer.Option(
+            "--int8",
+            help="Also write <name>_<H>x<W>.int8.onnx, int8 static quantisation calibrated on "
+            "frames of this camera sequence.",
+        ),
+    ] = None,
+    int8_frames: Annotated[
+        str, typer.Option(help="--int8: START:STOP[:STEP] calibration frames of the sequence.")
+    ] = "0:100:10",
 ) -> None:
     """Write a segmenter (and its alpha-net) as ONNX with evmap metadata (classes, evidence rule,
     input normalisation, temperature).
@@ -100,6 +111,8 @@ def onnx(
     """
     if segmenter not in ("evmap", "espnet"):
         _fail("map-export", f"--segmenter must be evmap or espnet, got {segmenter!r}")
+    if int8 and lidar:
+        _fail("map-export", "--int8 calibrates on camera frames; drop --lidar")
     files = guarded(
         "map-export",
         lambda: export_onnx(
@@ -112,6 +125,36 @@ def onnx(
     )
     for f in files:
         typer.echo(f"map-export: wrote {f}")
+    if int8:
+        for q in guarded("map-export", lambda: quantize_exported(files, int8, int8_frames)):
+            typer.echo(f"map-export: wrote {q['path']} (int8, {q['frames']} calibration frames; "
+                       f"{q['bytes_float'] / 1e6:.1f} MB -> {q['bytes_int8'] / 1e6:.1f} MB)")  # fmt: skip
+
+
+def quantize_exported(files: list[Path], sequence: str, frames: str) -> list[dict]:
+    """The int8 model beside each exported segmenter in ``files`` (α-Nets stay float), calibrated
+    on ``frames`` (``START:STOP[:STEP]``) of the camera ``sequence``."""
+    from evmap.datasets import open_sequence
+    from evmap.perception.quantize import quantize_segmenter
+
+    parts = frames.split(":")
+    try:
+        start, stop, step = (int(p) if p else None for p in (parts + ["", "", ""])[:3])
+    except ValueError:
+        raise ValueError(f"--int8-frames: expected START:STOP[:STEP], got {frames!r}") from None
+    seq = open_sequence(sequence)
+    picked = range(len(seq))[slice(start, stop, step)]
+    if not picked:
+        raise ValueError(f"--int8-frames {frames}: no frames of {sequence} ({len(seq)} frames)")
+    if seq[picked[0]].rgb is None:
+        raise ValueError(f"{sequence}: int8 calibration needs camera frames")
+    out = []
+    for f in files:
+        if f.suffix == ".onnx" and not f.name.startswith("alpha-"):
+            target = f.with_name(f"{f.stem}.int8.onnx")
+            out.append(quantize_segmenter(f, target, (seq[i].rgb for i in picked),
+                                          f"{sequence} frames {frames}"))  # fmt: skip
+    return out
 
 
 def main() -> None:

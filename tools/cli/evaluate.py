@@ -358,14 +358,16 @@ def eval_lidar(
 @eval_app.command("segmenter")
 def eval_segmenter(
     checkpoint: Annotated[
-        Path, typer.Option(help="Network weights (ESPNet .pth or an evmap checkpoint).")
+        Path, typer.Option(help="Network weights (ESPNet .pth, an evmap checkpoint or an .onnx file).")
     ],
     image: Annotated[Path, typer.Option(help="RGB image.")],
     labels: Annotated[Path, typer.Option(help="Label image (train ids, 255 = ignore).")],
     json_out: Annotated[Path, typer.Option("--json", help="Results file.")] = Path(
         "runs/eval-segmenter.json"
     ),
-    segmenter: Annotated[str, typer.Option(help="espnet | evmap.")] = "espnet",
+    segmenter: Annotated[
+        str, typer.Option(help="espnet | evmap | onnx (an .onnx segmenter, e.g. an int8 export).")
+    ] = "espnet",
     alpha_checkpoint: Annotated[
         list[Path] | None,
         typer.Option(help="evmap checkpoints whose alpha-nets discount (repeatable)."),
@@ -382,8 +384,8 @@ def eval_segmenter(
     ] = 1,
 ) -> None:
     """A pretrained segmenter made evidential on a real labelled image, clean and corrupted."""
-    if segmenter not in ("espnet", "evmap"):
-        _fail("map-eval", f"--segmenter must be espnet or evmap, got {segmenter!r}")
+    if segmenter not in ("espnet", "evmap", "onnx"):
+        _fail("map-eval", f"--segmenter must be espnet, evmap or onnx, got {segmenter!r}")
 
     def once(s, d):
         from ..experiments.eval_segmenter import run as run_seg

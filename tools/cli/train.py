@@ -157,7 +157,8 @@ def train(
         int | None,
         typer.Option(
             help="--target: train at one working scale, the shorter image side in pixels (e.g. 240); "
-            "the alpha-net then runs at that scale on every camera.",
+            "the alpha-net then runs at that scale on every camera. alpha_calibrate: run the "
+            "checkpoint's net at this scale, its operating point fitted there.",
             rich_help_panel="Alpha targets",
         ),
     ] = None,
@@ -212,7 +213,7 @@ def train(
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
-                         checkpoint, clean_alpha, samples_per_frame, frame_context)  # fmt: skip
+                         checkpoint, clean_alpha, samples_per_frame, frame_context, work_size)  # fmt: skip
         return
     if mode == "calibrate":
         _calibrate(out, sequence, n_frames, width, height, init_checkpoint, corruptions,
@@ -347,9 +348,10 @@ def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:
 
 
 def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,
-                     samples_per_frame, frame_context=False) -> None:  # fmt: skip
+                     samples_per_frame, frame_context=False, work_size=None) -> None:  # fmt: skip
     """``map-train --mode alpha_calibrate``: an α checkpoint's operating point (clean frames keep
-    ``clean_alpha``, corrupted pixels get as little as the re-map allows)."""
+    ``clean_alpha``, corrupted pixels get as little as the re-map allows); with ``work_size`` the
+    net is run, and its operating point fitted, at that working scale."""
     if init_checkpoint is None:
         _fail(
             "map-train",
@@ -370,7 +372,8 @@ def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpo
         chosen = (split_frames(AlphaTrainConfig(sequences=list(sequences), frames=frames, val_fraction=0.0))[0]
                   if frames else None)  # fmt: skip
         return calibrate_alpha_checkpoint(init_checkpoint, out, seg, f"{segmenter}:{Path(path).name}",
-                                          chosen, clean_alpha, samples_per_frame, frame_context)  # fmt: skip
+                                          chosen, clean_alpha, samples_per_frame, frame_context,
+                                          work_size)  # fmt: skip
 
     r = guarded("map-train", run)
     typer.echo(f"map-train: alpha operating point scale {r['scale']:.3f} shift {r['shift']:.3f} on {r['frames']} frames; "

@@ -89,6 +89,10 @@ def run(
         from evmap.perception.espnet import load_espnet_segmenter
 
         seg, names = load_espnet_segmenter(checkpoint, drop_void=False)
+    elif segmenter == "onnx":  # e.g. an exported ESPNet, float or int8 (map-export onnx --int8)
+        from evmap.perception.onnx_runtime import load_onnx_segmenter
+
+        seg, names, _, _ = load_onnx_segmenter(checkpoint)
     else:
         ck = load_checkpoint(checkpoint)
         seg, names = ck.segmenter, ck.class_names
