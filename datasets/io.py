@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import warnings
 from pathlib import Path
 
@@ -81,10 +82,21 @@ def read_depth_png(
         raise DatasetError(
             f"{path}: depth is {raw.shape[1]}x{raw.shape[0]}, expected {shape[1]}x{shape[0]}"
         )
+    if raw.dtype == np.uint16:  # one gather through a table of all 65,536 values
+        return _depth_table(float(scale), tuple(int(v) for v in invalid))[raw]
     depth = raw.astype(np.float32) / np.float32(scale)
-    if invalid:
-        depth[np.isin(raw, invalid)] = 0.0
+    for value in invalid:
+        depth[raw == value] = 0.0
     return depth
+
+
+@functools.lru_cache(maxsize=8)
+def _depth_table(scale: float, invalid: tuple[int, ...]) -> npt.NDArray[np.float32]:
+    """``value / scale`` in float32 for every 16-bit value, 0 for the ``invalid`` ones (read-only)."""
+    table = np.arange(65536, dtype=np.float32) / np.float32(scale)
+    table[[v for v in invalid if 0 <= v < 65536]] = 0.0
+    table.flags.writeable = False
+    return table
 
 
 def read_matrix(path: Path, shape: tuple[int, int]) -> npt.NDArray[np.float64]:

@@ -335,3 +335,19 @@ def test_jpeg_decoding_is_pillows_pixels_and_names_bad_files(shared_data, tmp_pa
         read_rgb(cut)
     with pytest.raises(DatasetError, match="missing.jpg: file not found"):
         read_rgb(tmp_path / "missing.jpg")
+
+
+def test_depth_png_values_exactly_and_invalid_values_zero(tmp_path):
+    from evmap.datasets.io import read_depth_png
+
+    raw = np.array([[0, 1, 1234], [65535, 40000, 7]], np.uint16)
+    Image.fromarray(raw).save(tmp_path / "d.png")
+    depth = read_depth_png(tmp_path / "d.png", 1000.0, (2, 3), (0, 65535))
+    want = raw.astype(np.float32) / np.float32(1000.0)
+    want[(raw == 0) | (raw == 65535)] = 0
+    np.testing.assert_array_equal(depth.view(np.uint32), want.view(np.uint32))  # to the bit
+    depth[0, 0] = 5.0  # the caller's own array, not the cached table
+    again = read_depth_png(tmp_path / "d.png", 1000.0, (2, 3), (0, 65535))
+    assert again[0, 0] == 0.0 and depth.dtype == np.float32
+    tum = read_depth_png(tmp_path / "d.png", 5000.0)  # another scale, only 0 invalid
+    assert tum[1, 0] == np.float32(65535) / np.float32(5000.0) and tum[0, 0] == 0.0
