@@ -179,3 +179,17 @@ def test_map_train_fits_an_ema_decay_that_map_build_uses(tmp_path):
     assert res.exit_code == 0, res.output
     used = yaml.safe_load((out / "config.yaml").read_text())["perception"]
     assert used["alpha_temporal"] == "ema" and used["alpha_ema_decay"] == decay
+
+
+def test_openmp_threads_wait_passively_unless_the_user_says_otherwise():
+    import os
+    import subprocess
+    import sys
+
+    code = "import evmap.tools.cli, os; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == "PASSIVE", out.stderr
+    env["OMP_WAIT_POLICY"] = "ACTIVE"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == "ACTIVE", out.stderr

@@ -4,6 +4,13 @@
 in :mod:`.common`. ``map-export``, ``map-info`` and ``map-merge`` live in ``evmap.tools.*_cli``.
 """
 
+import os
+
+# OpenMP threads (torch's) that spin after each parallel region keep both cores busy while
+# LiteRT, onnxruntime and the compiled fusion kernels want them; passive waiting gave map-build
+# 1.7x the frames/s on a loaded two-core machine (README, *Results*). A user's setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from .bench import bench_app, bench_main
 from .build import build_app, main
 from .common import DEMO_CORRUPTIONS, DEMO_SEQUENCE, VersionOption, _fail, guarded
