@@ -189,6 +189,10 @@ if HAVE_NUMBA:
         g = 0
         first_bad = -1
         buf = np.empty(_CHUNK, np.int64)
+        # with rows: a run of points in one group taking one table row (neighbouring pixels of
+        # one network cell) adds count × that row once; capacity: pend_g < n_groups, pend_src
+        # checked against the table's rows when it was read
+        pend_g, pend_src, pend_n = -1, -1, 0
         for c0 in range(lo_i, hi_i, _CHUNK):
             c1 = min(c0 + _CHUNK, hi_i)  # capacity: c1 − c0 ≤ _CHUNK = len(buf)
             bad_point = _point_keys(points, voxel_size, c0, c1, buf)
@@ -214,17 +218,24 @@ if HAVE_NUMBA:
                         n_groups += 1
                     last_key = key
                 row = acc[g]
-                s = np.float32(0.0)
-                src = i
+                s = np.float32(1.0)
                 if indirect:
                     src = rows[i]
                     if src < 0 or src >= n_values:  # capacity: a table row that is not there
                         err[0], err[1] = 5, i
                         return n_groups
-                for j in range(d):
-                    v = values[src, j]
-                    row[j] += v
-                    s += v
+                    if g == pend_g and src == pend_src:
+                        pend_n += 1
+                    else:
+                        if pend_n:
+                            _add_scaled(acc, pend_g, values, pend_src, pend_n, d)
+                        pend_g, pend_src, pend_n = g, src, 1
+                else:
+                    s = np.float32(0.0)
+                    for j in range(d):
+                        v = values[i, j]
+                        row[j] += v
+                        s += v
                 for j in range(w1):
                     row[d + j] += np.float32(extra1[i, j])
                 for j in range(w2):
@@ -233,9 +244,21 @@ if HAVE_NUMBA:
                 n_bad += not (abs(s - np.float32(1.0)) <= sum_tol)
             if check and first_bad < 0 and (n_bad or _has_negative(values, c0, c1)):
                 first_bad = _first_bad_row(values, c0, c1)
+        if pend_n:
+            _add_scaled(acc, pend_g, values, pend_src, pend_n, d)
         if first_bad >= 0:
             err[0], err[1] = 3, first_bad
         return n_groups
+
+    @njit(nogil=True, fastmath=_FAST, inline="always")
+    def _add_scaled(acc, g, values, src, n, d):  # pragma: no cover
+        """``acc[g, :d] += n · values[src, :d]`` (float32; exact for ``n = 1``).
+
+        capacity: ``g`` and ``src`` are rows the caller stored or checked; ``d`` is at most
+        ``acc.shape[1]`` and ``values.shape[1]`` (checked on entry to :func:`_accumulate`)."""
+        f = np.float32(n)
+        for j in range(d):
+            acc[g, j] += f * values[src, j]
 
     @njit(nogil=True, fastmath=_FAST)
     def _has_negative(values, c0, c1):  # pragma: no cover

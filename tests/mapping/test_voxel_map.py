@@ -318,6 +318,43 @@ def test_labelled_by_travels_with_the_map(tmp_path):
 
 # the recursive rule updates once per frame: frame_mean only
 @pytest.mark.parametrize(
+    ("fusion", "policy"), [("dempster", "frame_mean"), ("cumulative", "per_point")]
+)
+def test_runs_of_one_table_row_in_one_voxel_fuse_as_the_gathered_rows(fusion, policy):
+    """Neighbouring pixels of one network cell in one voxel (the case the compiled kernel adds
+    as count × row once): the same map as the gathered rows, to float32 rounding."""
+    import evmap.mapping.kernels as kernels
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(11)
+    k = 20
+    h, w = 240, 320  # an image of pixels on a slanted plane; cells of 5×4 pixels
+    v, u = np.mgrid[0:h, 0:w]
+    pts = np.stack([u * 0.004, v * 0.004, 1.0 + 0.001 * u], -1).reshape(-1, 3).astype(np.float32)
+    cells = ((v // 4) * (w // 5) + u // 5).reshape(-1)
+    table = rng.dirichlet(np.ones(k + 1) * 0.3, cells.max() + 1).astype(np.float32)
+    alpha = rng.uniform(0, 1, len(pts)).astype(np.float32)
+    colors = rng.integers(0, 256, (len(pts), 3), dtype=np.uint8)
+    a, b = (
+        VoxelMap(0.05, k, fusion, policy, track_colors=True, track_alpha=True) for _ in range(2)
+    )
+    for _ in range(2):
+        a.integrate(pts, table, alpha, colors, rows=cells)
+        b.integrate(pts, table[cells], alpha, colors)
+    runs = np.flatnonzero(np.diff(cells) == 0).size
+    assert runs > len(pts) // 2  # most points continue a run
+    ra, rb = a.to_arrays(), b.to_arrays()
+    assert ra.keys() == rb.keys()
+    for key in ra:
+        if ra[key].dtype.kind in "fc":
+            np.testing.assert_allclose(ra[key], rb[key], rtol=2e-6, atol=2e-6, err_msg=key)
+        else:
+            np.testing.assert_array_equal(ra[key], rb[key], err_msg=key)
+    np.testing.assert_array_equal(a.decode().labels, b.decode().labels)
+
+
+@pytest.mark.parametrize(
     ("fusion", "policy"),
     [("dempster", "frame_mean"), ("dempster", "per_point"), ("cumulative", "frame_mean"),
      ("cumulative", "per_point"), ("recursive", "frame_mean")],
