@@ -157,3 +157,30 @@ def test_clean_trust_bookkeeping_with_a_constant_alpha():
     assert isinstance(_ImageOnly(net)._p, Perceiver)
     frame = Frame(index=0, timestamp_s=0.0, rgb=sets["a"][0][1])
     assert _ImageOnly(net).perceive(frame).alpha.shape == (40, 60)
+
+
+def test_map_eval_selectivity_end_to_end(shared_data, tmp_path):
+    """The CLI on the real image sets: a net at a 240-row working scale gives the kitchen's
+    640×480 frames and their 320×240 copies the same trust (the half-size camera's image is the
+    2×2 means, 8-bit rounded); the shipped net scored alongside."""
+    import json
+
+    from evmap.tools.cli import eval_app
+    from evmap.tools.config import DEFAULT_ALPHA
+    from typer.testing import CliRunner
+
+    net, meta = load_alpha_net(DEFAULT_ALPHA["evmap"])
+    save_alpha_checkpoint(tmp_path / "ws.pt", WorkingScale(net, 240), "context", 3)
+    out = tmp_path / "sel.json"
+    res = CliRunner().invoke(eval_app, ["selectivity", "--json", str(out), "--shared", str(shared_data.parent),
+                                        "--alpha-checkpoint", str(tmp_path / "ws.pt")])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    r = json.loads(out.read_text())["results"][str(tmp_path / "ws.pt")]
+    assert set(r) == {"kitchen-test", "ade20k 1-5", "ade20k 6-10", "cityscapes", "room-dark"}
+    assert len(r["kitchen-test"]["images"]) == 10 and r["kitchen-test"]["images"][0]["size"] == [
+        640,
+        480,
+    ]
+    for name in ("kitchen-test", "room-dark"):  # 640×480: both sizes reach the net as 320×240
+        assert r[name]["largest_image_size_change"] < 0.005, r[name]
+    assert "kitchen-test: mean alpha" in res.output
