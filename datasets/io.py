@@ -35,8 +35,8 @@ def read_rgb(path: Path) -> npt.NDArray[np.uint8]:
 
 
 def _read_jpeg(path: Path) -> npt.NDArray[np.uint8] | None:
-    """``(H, W, 3)`` RGB of a baseline JPEG by ``simplejpeg``; None where it is missing or the file
-    is one it does not take (CMYK, 12-bit: Pillow reads those)."""
+    """``(H, W, 3)`` RGB of a JPEG by ``simplejpeg``; None where that is not installed or cannot
+    decode the file (Pillow then reads it, or names what is wrong with it)."""
     try:
         import simplejpeg
     except ImportError:

@@ -473,7 +473,8 @@ class WorkingScale(nn.Module):
     different sizes. Run at one working scale (and trained at it, ``AlphaTrainConfig.work_size``),
     α of the same view at 1280×960, 640×480 or 320×240 comes from the same 320×240 image, and the
     net costs the same on every camera. Images already smaller are used as they are (not
-    enlarged). Same call signature as the inner net (``uses_evidence``, ``from_features``).
+    enlarged). Same call signature as the inner net (``uses_evidence`` passed through); the
+    evidence of a net that reads it may lie on any grid.
     """
 
     def __init__(self, inner: nn.Module, short_side: int) -> None:

@@ -197,11 +197,9 @@ def make_samples(
         if cfg.target == "correctness" and (frame.labels is None or lidar):
             raise ValueError(f"frame {frame.index}: target 'correctness' needs labelled camera frames "
                              "(scans: use mask or consistency)")  # fmt: skip
-        if (
-            cfg.work_size and not lidar
-        ):  # the frame as a camera at (or below) the working scale saw it
-            frame = camera_frame(frame, cfg.work_size, np.random.default_rng([cfg.seed, salt, fi, 1 << 20])
-                                 if cfg.augment else None)  # fmt: skip
+        if cfg.work_size and not lidar:  # the view of a camera at (or below) the working scale
+            camera = np.random.default_rng([cfg.seed, salt, fi, 1 << 20]) if cfg.augment else None
+            frame = camera_frame(frame, cfg.work_size, camera)
         if lidar:
             x_clean, valid_clean, _ = _range_view(frame)
             e_clean = _range_evidence(segmenter, x_clean)
@@ -249,10 +247,9 @@ def make_samples(
             faint = None
             if corrupted and not lidar and cfg.ignore_faint > 0:
                 faint = noise & (faint_change(frame.rgb, f.rgb) < cfg.ignore_faint)
-            sample = Sample(None if lidar else f.rgb, doubt.astype(np.float16), noise, changed,
-                            clean_conf.astype(np.float16), correct, labelled, corrupted, x, valid,
-                            faint)  # fmt: skip
-            out.append(sample)
+            out.append(Sample(None if lidar else f.rgb, doubt.astype(np.float16), noise, changed,
+                              clean_conf.astype(np.float16), correct, labelled, corrupted, x, valid,
+                              faint))  # fmt: skip
             if progress is not None:
                 progress(len(out), total)
     return out
