@@ -300,6 +300,7 @@ def eval_selectivity(
         "runs/selectivity.json"
     ),
     segmenter: SegmenterKindOption = "evmap",
+    checkpoint: SegmenterWeightsOption = None,
     alpha_checkpoint: Annotated[
         list[Path] | None,
         typer.Option(
@@ -316,7 +317,8 @@ def eval_selectivity(
     from ..experiments.eval_selectivity import run
 
     r = guarded("map-eval", lambda: run(segmenter, [str(p) for p in alpha_checkpoint] if alpha_checkpoint
-                                        else None, json_out, shared, models))  # fmt: skip
+                                        else None, json_out, shared, models,
+                                        str(checkpoint) if checkpoint else None))  # fmt: skip
     for variant, sets in r.items():
         typer.echo(f"map-eval: {variant}")
         for name, f in sets.items():
@@ -358,7 +360,8 @@ def eval_lidar(
 @eval_app.command("segmenter")
 def eval_segmenter(
     checkpoint: Annotated[
-        Path, typer.Option(help="Network weights (ESPNet .pth, an evmap checkpoint or an .onnx file).")
+        Path,
+        typer.Option(help="Network weights (ESPNet .pth, an evmap checkpoint or an .onnx file)."),
     ],
     image: Annotated[Path, typer.Option(help="RGB image.")],
     labels: Annotated[Path, typer.Option(help="Label image (train ids, 255 = ignore).")],

@@ -104,9 +104,11 @@ def run(
     out_json: Path,
     shared: Path,
     models: str | None = None,
+    checkpoint: str | None = None,
 ) -> dict:
-    """Score the shipped α of ``segmenter`` (or each of ``alpha_checkpoints``) on the clean sets;
-    writes ``out_json`` and returns ``{variant: per-set figures}``."""
+    """Score the shipped α of ``segmenter`` (weights ``checkpoint``, as map-build takes them) or
+    each of ``alpha_checkpoints`` on the clean sets; writes ``out_json`` and returns
+    ``{variant: per-set figures}``."""
     from evmap.perception.observation import Perceiver
 
     from ..perception_loader import SegmenterOptions, load_perception
@@ -114,12 +116,12 @@ def run(
     sets = clean_image_sets(shared)
     results: dict[str, dict] = {}
     for ck in alpha_checkpoints or [None]:
-        loaded = load_perception(segmenter, None, ck, SegmenterOptions(models=models))
+        loaded = load_perception(segmenter, checkpoint, ck, SegmenterOptions(models=models))
         if loaded.alpha_net is None:
             raise ValueError(f"{ck or segmenter}: no alpha-net to score")
-        seg = loaded.segmenter if getattr(loaded.alpha_net, "uses_evidence", False) else None
-        perceiver = Perceiver(seg, loaded.alpha_net, "scale", grid="network")
-        if seg is None:  # the α-Net reads the image only: no need to run the segmenter
+        if getattr(loaded.alpha_net, "uses_evidence", False):
+            perceiver = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", grid="network")
+        else:  # the α-Net reads the image only: no need to run the segmenter
             perceiver = _ImageOnly(loaded.alpha_net)
         results[ck or loaded.alpha_source] = score_sets(perceiver, sets)
     out_json.parent.mkdir(parents=True, exist_ok=True)
