@@ -134,9 +134,8 @@ class PredictionFolder:
                 f"{path}: unreadable prediction ({type(exc).__name__}: {exc})"
             ) from None
         kind, values = arrays["kind"], arrays["values"]
-        keep = (
-            coarse and len(grid) == 2 and values.ndim >= 2
-        )  # an image grid no finer than the frame's
+        # a coarse image prediction is kept on its own grid when it is no finer than the frame's
+        keep = coarse and len(grid) == 2 and values.ndim >= 2
         keep = keep and values.shape[0] <= grid[0] and values.shape[1] <= grid[1]
         if kind == "labels":
             if values.ndim != len(grid):

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .segmenter import make_input
+
 
 class _Frames:
     """onnxruntime's calibration reader over the network inputs of RGB frames."""
@@ -33,7 +35,7 @@ class _Frames:
         if rgb is None:
             return None
         self.count += 1
-        x = torch.as_tensor(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255
+        x = make_input(torch.as_tensor(np.ascontiguousarray(rgb))[None])
         return {self.logits.input_name: self.logits.preprocess(x)}
 
 

@@ -266,6 +266,7 @@ def camera_frame(frame, short_side: int, rng: np.random.Generator | None = None)
     resolution a camera may have below the working scale, and must read as clean at all of them.
     Corruptions are applied afterwards, on the camera's own pixel grid, as a sensor's are."""
     from .alpha_net import shrink, working_size
+    from .observation import center_sample
 
     shape = frame.rgb.shape[:2]
     side = short_side if rng is None else int(rng.integers(short_side // 2, short_side + 1))
@@ -274,8 +275,7 @@ def camera_frame(frame, short_side: int, rng: np.random.Generator | None = None)
         return frame
     t = torch.tensor(np.moveaxis(frame.rgb, -1, 0), dtype=torch.float32)[None]
     rgb = np.moveaxis(torch.round(shrink(t, size)[0]).clamp(0, 255).numpy().astype(np.uint8), 0, -1)
-    rows = np.minimum(((np.arange(size[0]) + 0.5) * shape[0] / size[0]).astype(int), shape[0] - 1)
-    cols = np.minimum(((np.arange(size[1]) + 0.5) * shape[1] / size[1]).astype(int), shape[1] - 1)
+    rows, cols = center_sample(shape, size)  # the nearest pixel of each camera pixel
 
     def nearest(a):
         return None if a is None else np.ascontiguousarray(np.asarray(a)[np.ix_(rows, cols)])
