@@ -760,7 +760,9 @@ def dempster_encode(m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
     out = np.empty_like(m)
     _invariant(_dempster_ratios(m, np.float32(EPS_U), out), "the encoding has the BPA's shape")
     np.log1p(out, out=out)  # one contiguous pass
-    np.negative(out[:, k], out=out[:, k])
+    # not np.negative(out[:, k], out=out[:, k]): numpy 2.4's in-place SIMD negative of a float32
+    # column 16 bytes apart (K = 3) writes wrong values to every row but the first
+    out[:, k] = -out[:, k]
     return out
 
 

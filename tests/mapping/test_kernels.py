@@ -49,13 +49,14 @@ def test_kernel_rejects_bad_rows_and_points(n):
     assert len(keys) == 1 and counts[0] == n
 
 
-def test_compiled_dempster_encoding_equals_fusion_encode():
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 7, 8, 20])  # every row width, 3 = 16-byte rows included
+def test_compiled_dempster_encoding_equals_fusion_encode(k):
     from evmap.mapping import fusion
 
     rng = np.random.default_rng(3)
-    m = ds.evidence_to_bpa(rng.gamma(0.5, 4.0, (3000, 9))).astype(np.float32)
+    m = ds.evidence_to_bpa(rng.gamma(0.5, 4.0, (3000, k))).astype(np.float32)
     m[:4, -1] = 0.0  # dogmatic rows: u is clamped
-    m[4:8, 1] = -1e-6  # rounding negatives are clamped at 0
+    m[4:8, 0] = -1e-6  # rounding negatives are clamped at 0
     np.testing.assert_allclose(
         kernels.dempster_encode(m), fusion.encode("dempster", m), rtol=2e-6, atol=1e-7
     )

@@ -11,13 +11,13 @@ from evmap.mapping.voxel_map import VoxelMap, pack_keys, unpack_keys, voxel_keys
 K = 4
 
 
-def _frames(n_frames=6, n_points=400, seed=0, extent=0.5):
+def _frames(n_frames=6, n_points=400, seed=0, extent=0.5, k=K):
     """Random frames over a small region so that voxels are revisited."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n_frames):
         p = rng.uniform(0, extent, (n_points, 3))
-        e = rng.gamma(0.8, 2.0, (n_points, K))
+        e = rng.gamma(0.8, 2.0, (n_points, k))
         alpha = rng.uniform(0, 1, n_points)
         m = ds.evidence_to_bpa(ds.discount(e, alpha))
         c = rng.integers(0, 256, (n_points, 3), dtype=np.uint8)
@@ -49,17 +49,18 @@ def _slow_reference(frames, voxel_size, policy="frame_mean"):
 
 
 @pytest.mark.parametrize("policy", ["frame_mean", "per_point"])
-def test_matches_slow_pairwise_reference(policy):
-    frames = _frames(n_frames=4, n_points=150)
-    vm = VoxelMap(0.1, K, policy=policy)
+@pytest.mark.parametrize("k", [3, K])  # K = 3: a float32 state row 16 bytes wide (numpy 2.4's SIMD bug)
+def test_matches_slow_pairwise_reference(policy, k):
+    frames = _frames(n_frames=4, n_points=150, k=k)
+    vm = VoxelMap(0.1, k, policy=policy)
     for p, m, _, _ in frames:
         vm.integrate(p, m)
     ref, ref_lnc, ref_n = _slow_reference(frames, 0.1, policy)
     v = vm.decode()
     assert len(v) == len(ref)
     for i, key in enumerate(v.keys):
-        np.testing.assert_allclose(v.masses[i], ref[key][:K], rtol=2e-4, atol=1e-6)
-        np.testing.assert_allclose(v.uncertainty[i], ref[key][K], rtol=2e-4, atol=1e-6)
+        np.testing.assert_allclose(v.masses[i], ref[key][:k], rtol=2e-4, atol=1e-6)
+        np.testing.assert_allclose(v.uncertainty[i], ref[key][k], rtol=2e-4, atol=1e-6)
         assert v.n_obs[i] == ref_n[key]
         if ref_n[key] > 1:
             np.testing.assert_allclose(
