@@ -6,6 +6,7 @@ from . import (  # noqa: F401
     scan_folder,
     semantickitti,
     sevenscenes,
+    synthetic_drive,
     synthetic_paper,
     synthetic_room,
     synthetic_street,

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -26,6 +27,9 @@ from .checkpoint import load_checkpoint, save_checkpoint, with_temperature
 from .dual import DualBranchSegmenter
 from .losses import LossWeights, discounted_probability, total_loss
 from .segmenter import INPUT_CHANNELS, make_input, make_segmenter, range_input
+
+if TYPE_CHECKING:
+    from evmap.datasets import Sequence
 
 
 @dataclass
@@ -237,16 +241,25 @@ def evaluate_frames(
 
 
 def train(
-    cfg: TrainConfig, out_path: str | Path, progress: Callable[[int, int, dict], None] | None = None
+    cfg: TrainConfig,
+    out_path: str | Path,
+    progress: Callable[[int, int, dict], None] | None = None,
+    frames: Sequence | None = None,
 ) -> TrainResult:
-    """Train, calibrate and save a checkpoint to ``out_path``."""
+    """Train, calibrate and save a checkpoint to ``out_path``.
+
+    ``frames``: labelled frames to train on instead of ``cfg.sequence`` (a ``Sequence`` with
+    ``class_names``; −1 labels are ignored). The last ``val_fraction`` of them validate and the
+    ``calib_fraction`` before those fit the temperature. With ``init_checkpoint`` in mode
+    ``joint`` or ``segmenter`` training starts from that checkpoint's weights (fine-tuning).
+    """
     from evmap.datasets import CorruptedSequence, open_sequence
 
     t0 = time.perf_counter()
     torch.manual_seed(cfg.seed)
     if cfg.mode not in ("joint", "alpha_only", "segmenter"):
         raise ValueError(f"unknown training mode {cfg.mode!r}")
-    base = open_sequence(cfg.sequence, **cfg.sequence_options)
+    base = frames if frames is not None else open_sequence(cfg.sequence, **cfg.sequence_options)
     clean = [base[i] for i in range(len(base))]
     lidar = cfg.input_kind == "range"
     if any(f.labels is None or (f.points is None if lidar else f.rgb is None) for f in clean):
@@ -269,6 +282,11 @@ def train(
         seg = load_checkpoint(cfg.init_checkpoint, num_classes=k).segmenter
         for p in seg.parameters():
             p.requires_grad_(False)
+    elif cfg.init_checkpoint:  # fine-tune a checkpoint (its α-Net too, in mode joint)
+        start = load_checkpoint(cfg.init_checkpoint, num_classes=k)
+        if start.class_names != class_names:
+            raise ValueError(f"{cfg.init_checkpoint}: classes {start.class_names}, the frames have {class_names}")  # fmt: skip
+        seg = start.segmenter
     elif cfg.input_kind == "dual":
         seg = DualBranchSegmenter(k, cfg.width, cfg.evidence)
     else:
@@ -276,6 +294,8 @@ def train(
     dual = isinstance(seg, DualBranchSegmenter)
     if not cfg.alpha_variant or cfg.mode == "segmenter":
         alpha_net = None
+    elif cfg.mode == "joint" and cfg.init_checkpoint and start.alpha_net is not None:
+        alpha_net = start.alpha_net
     else:
         alpha_net = (
             DualAlphaNet(cfg.alpha_variant)
@@ -366,7 +386,7 @@ def train(
         "history": history,
         "parameters": n_params,
     }
-    save_checkpoint(out_path, seg, alpha_net, class_names, cfg.alpha_variant if alpha_net else None, cfg.width if cfg.mode != "alpha_only" else _width_of(seg),
+    save_checkpoint(out_path, seg, alpha_net, class_names, cfg.alpha_variant if alpha_net else None, _width_of(seg) if cfg.mode == "alpha_only" or cfg.init_checkpoint else cfg.width,
                     temperature, extra)  # fmt: skip
     return TrainResult(str(out_path), temperature, val, history, time.perf_counter() - t0, n_params)
 

@@ -49,7 +49,8 @@ def _slow_reference(frames, voxel_size, policy="frame_mean"):
 
 
 @pytest.mark.parametrize("policy", ["frame_mean", "per_point"])
-@pytest.mark.parametrize("k", [3, K])  # K = 3: a float32 state row 16 bytes wide (numpy 2.4's SIMD bug)
+# K = 3: a float32 state row 16 bytes wide (numpy 2.4's SIMD bug)
+@pytest.mark.parametrize("k", [3, K])
 def test_matches_slow_pairwise_reference(policy, k):
     frames = _frames(n_frames=4, n_points=150, k=k)
     vm = VoxelMap(0.1, k, policy=policy)

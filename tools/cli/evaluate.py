@@ -340,18 +340,30 @@ def eval_lidar(
     checkpoint: Annotated[
         Path | None, typer.Option(help="Range checkpoint (default: the shipped LiDAR one).")
     ] = None,
+    car_samples: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder of KITTI (64, W, 6) range-image samples with car labels: also score car IoU there."
+        ),
+    ] = None,
 ) -> None:
     """Per-point mIoU, ECE, IoU per class and alpha under LiDAR corruptions of a range checkpoint."""
 
     def once():
         from ..experiments.eval_lidar import run
 
-        return run(sequence, out, str(checkpoint) if checkpoint else None)
+        return run(sequence, out, str(checkpoint) if checkpoint else None, car_samples=car_samples)
 
     r = guarded("map-eval", once)
     per = ", ".join(f"{n} {v:.2f}" for n, v in r["iou_per_class"].items() if v == v)
     typer.echo(f"map-eval: {r['points']} points, accuracy {r['point_accuracy']:.3f}, mIoU {r['miou']:.3f}, "
-               f"ECE {r['ece']:.3f} (IoU: {per}); wrote {out}/results.json")  # fmt: skip
+               f"ECE {r['ece']:.3f}, ignorance {r['mean_ignorance_correct']:.3f} right / {r['mean_ignorance_wrong']:.3f} wrong "
+               f"(IoU: {per}); wrote {out}/results.json")  # fmt: skip
+    if "car_samples" in r:
+        c = r["car_samples"]
+        typer.echo(
+            f"map-eval: car IoU {c['car_iou']:.3f} on the {c['samples']} samples in {c['folder']}"
+        )
     for kind, c in r["corrupted"].items():
         typer.echo(f"map-eval: {kind} severity {c['severity']}: accuracy {c['point_accuracy']:.3f}, mean alpha "
                    f"{c['mean_alpha_altered']:.3f} on altered points vs {c['mean_alpha_other']:.3f}")  # fmt: skip

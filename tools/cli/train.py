@@ -22,7 +22,7 @@ train_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exce
 
 def _synthetic_options(sequence: str, n_frames: int, width: int, height: int) -> dict:
     """map-train's --n-frames/--width/--height, which apply to synthetic sequences only."""
-    if sequence.startswith("synthetic://street-lidar"):
+    if sequence.startswith(("synthetic://street-lidar", "synthetic://drive-lidar")):
         return {"n_frames": n_frames}  # a scan's size is the LiDAR's (64 beams x azimuth steps)
     if sequence.startswith("synthetic://"):
         return {"n_frames": n_frames, "width": width, "height": height}
@@ -46,7 +46,9 @@ def train(
             "on its own held-out frames, or on --sequence/--also with --frames) | evidence_calibrate "
             "(fit --segmenter's evidence rule without labels on the posed RGB-D --sequence: the other "
             "views' labels of each pixel's voxel; --frames START:STOP trains, the rest is held out; "
-            "writes a JSON for map-build --evidence-calibration)."
+            "writes a JSON for map-build --evidence-calibration) | self_train (label-free, LiDAR: map "
+            "--sequence with --init-checkpoint, label the points of the voxels the map is sure of, "
+            "fine-tune, --rounds times)."
         ),
     ] = "joint",
     alpha_variant: Annotated[
@@ -61,7 +63,8 @@ def train(
     init_checkpoint: Annotated[
         Path | None,
         typer.Option(
-            help="Frozen segmenter for alpha_only; frozen segmenter + alpha-net for temporal_gru."
+            help="Frozen segmenter for alpha_only; frozen segmenter + alpha-net for temporal_gru; "
+            "the checkpoint joint/segmenter/self_train start from (fine-tuning)."
         ),
     ] = None,
     epochs: Annotated[int, typer.Option()] = 40,
@@ -185,6 +188,25 @@ def train(
             rich_help_panel="Alpha targets",
         ),
     ] = False,
+    rounds: Annotated[
+        int,
+        typer.Option(
+            help="self_train: map, label, fine-tune rounds.", rich_help_panel="Self-training"
+        ),
+    ] = 2,
+    round_epochs: Annotated[
+        int,
+        typer.Option(
+            help="self_train: fine-tuning epochs per round.", rich_help_panel="Self-training"
+        ),
+    ] = 8,
+    synthetic_frames: Annotated[
+        int,
+        typer.Option(
+            help="self_train: synthetic://drive-lidar scans mixed into each round.",
+            rich_help_panel="Self-training",
+        ),
+    ] = 24,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
     show_version: VersionOption = False,
 ) -> None:
@@ -207,6 +229,11 @@ def train(
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
                             lr, seed, quiet, val_gap, augment, ignore_faint, work_size)  # fmt: skip
+        return
+    if mode == "self_train":
+        _self_train(
+            out, sequence, init_checkpoint, rounds, round_epochs, synthetic_frames, seed, quiet
+        )
         return
     if mode == "evidence_calibrate":
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
@@ -473,3 +500,25 @@ def _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, 
 def train_main() -> None:
     """Console entry point of ``map-train``."""
     train_app()
+
+
+def _self_train(out, sequence, init_checkpoint, rounds, round_epochs, synthetic_frames, seed, quiet) -> None:  # fmt: skip
+    """``map-train --mode self_train``: a range network taught by its own maps of ``sequence``."""
+
+    def run():
+        from ..config import DEFAULT_RANGE_CHECKPOINT
+        from ..self_train import SelfTrainConfig, self_train
+
+        def progress(info):
+            if not quiet:
+                typer.echo(f"round {info['round']}: {info['confident_voxels']} of {info['voxels']} voxels sure, "
+                           f"{info['points_labelled']:.1%} of the points labelled; synthetic val mIoU "
+                           f"{info['synthetic_val']['miou']:.3f} ({info['seconds']:.0f} s)", err=True)  # fmt: skip
+
+        cfg = SelfTrainConfig(recording=sequence, checkpoint=str(init_checkpoint or DEFAULT_RANGE_CHECKPOINT),
+                              rounds=rounds, epochs=round_epochs, n_synthetic=synthetic_frames, seed=seed)  # fmt: skip
+        return self_train(cfg, out, progress)
+
+    res = guarded("map-train", run)
+    typer.echo(f"map-train: wrote {res['checkpoint']} after {len(res['rounds'])} rounds; each round's map, "
+               f"checkpoint and figures in {res['work_dir']}")  # fmt: skip

@@ -15,9 +15,53 @@ from pathlib import Path
 import numpy as np
 
 
+def read_car_sample(path: Path):
+    """A KITTI range-image sample ``(64, W, 6)`` (x, y, z, intensity, range, label) as a ``Frame``
+    of its returns, with ``labels`` 1 on car points and 0 elsewhere."""
+    from evmap.datasets import DatasetError, Frame
+
+    try:
+        a = np.load(path)
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: not a readable .npy array ({exc})") from None
+    if a.ndim != 3 or a.shape[0] != 64 or a.shape[2] != 6 or not np.isfinite(a).all():
+        raise DatasetError(f"{path}: expected a finite (64, W, 6) range image, got {a.shape}")
+    ret = a[..., 4] > 0
+    return Frame(index=0, timestamp_s=0.0, points=np.ascontiguousarray(a[ret][:, :3]),
+                 intensity=np.ascontiguousarray(a[ret][:, 3]), world_from_sensor=np.eye(4),
+                 labels=(a[ret][:, 5] == 1).astype(np.int32))  # fmt: skip
+
+
+def car_iou(folder: str | Path, perceiver, names: tuple[str, ...]) -> dict:
+    """Car IoU (car vs everything else) on the KITTI samples in ``folder``, per sample and pooled."""
+    from evmap.datasets import DatasetError
+    from evmap.datasets.semantickitti import spherical_projection
+
+    files = sorted(Path(folder).glob("*.npy"))
+    if not files:
+        raise DatasetError(f"{folder}: no .npy range-image samples")
+    if "car" not in names:
+        raise ValueError(f"the checkpoint has no class 'car' ({names})")
+    car = names.index("car")
+    inter = union = 0
+    per = {}
+    for f in files:
+        frame = read_car_sample(f)
+        pred = (
+            perceiver.perceive(frame, spherical_projection(frame.points, width=2048)).labels == car
+        )
+        gt = frame.labels == 1
+        i, u = int((pred & gt).sum()), int((pred | gt).sum())
+        per[f.stem] = i / max(u, 1)
+        inter, union = inter + i, union + u
+    return {"samples": len(files), "car_iou": inter / max(union, 1), "car_iou_per_sample": per}
+
+
 def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
-        kinds: tuple[str, ...] = ("beam_dropout", "lidar_noise"), severity: int = 3) -> dict:  # fmt: skip
-    """Evaluate, write ``results.json`` and return it."""
+        kinds: tuple[str, ...] = ("beam_dropout", "lidar_noise"), severity: int = 3,
+        car_samples: str | Path | None = None) -> dict:  # fmt: skip
+    """Evaluate, write ``results.json`` and return it (with ``car_samples``: also the car IoU on
+    those KITTI range-image samples)."""
     from evmap.datasets import corrupt, open_sequence
     from evmap.datasets.semantickitti import spherical_projection
     from evmap.mapping import metrics
@@ -95,6 +139,8 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
             "mean_alpha_other": float(a[~m].mean()) if (~m).any() else float("nan"),
             "auroc_altered": metrics.auroc(1 - a, m) if m.any() and (~m).any() else float("nan"),
         }
+    if car_samples is not None:
+        res["car_samples"] = {"folder": str(car_samples), **car_iou(car_samples, plain, names)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(_finite(res), indent=2))

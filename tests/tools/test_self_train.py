@@ -1,0 +1,54 @@
+"""Self-training from the map: which voxels become labels, and a round that helps on held-out scans."""
+
+from __future__ import annotations
+
+import numpy as np
+from evmap.mapping.voxel_map import VoxelMap
+from evmap.tools.self_train import PseudoLabelRule, confident, pseudo_labels
+
+SURE, OTHER, WEAK, CLASS2, ONCE = [0.9, 0, 0, 0.1], [0, 0.9, 0, 0.1], [0.1, 0, 0, 0.9], [0, 0, 0.7, 0.3], [0.95, 0, 0, 0.05]  # fmt: skip
+
+
+def _hand_built_map() -> VoxelMap:
+    """Five 1 m voxels along x, three scans (K = 3):
+
+    0: three sure votes for class 0 — belief 1 − 0.1³ = 0.999, u = 0.001, no conflict;
+    1: class 0, class 1, class 0 — conflict 1 − √(0.19 · 0.5737) = 0.670;
+    2: one sure vote (seen by one scan only);
+    3: three weak votes — u = 0.9³ = 0.729, belief 0.271;
+    4: three votes for class 2 — belief 1 − 0.3³ = 0.973, u = 0.027.
+    """
+    vm = VoxelMap(1.0, 3)
+    at = lambda xs: np.array([[x + 0.5, 0.5, 0.5] for x in xs])  # noqa: E731
+    vm.integrate(at([0, 1, 2, 3, 4]), np.array([SURE, SURE, ONCE, WEAK, CLASS2]))
+    vm.integrate(at([0, 1, 3, 4]), np.array([SURE, OTHER, WEAK, CLASS2]))
+    vm.integrate(at([0, 1, 3, 4]), np.array([SURE, SURE, WEAK, CLASS2]))
+    return vm
+
+
+def test_hand_built_map_has_the_hand_computed_figures():
+    found, v = _hand_built_map().query(np.array([[x + 0.5, 0.5, 0.5] for x in range(5)]))
+    assert found.all()
+    np.testing.assert_allclose(v.belief, [0.999, 0.9083, 0.95, 0.271, 0.973], atol=1e-3)
+    np.testing.assert_allclose(v.uncertainty, [0.001, 0.0092, 0.05, 0.729, 0.027], atol=1e-3)
+    np.testing.assert_allclose(v.conflict, [0, 0.670, 0, 0, 0], atol=2e-3)
+    np.testing.assert_array_equal(v.n_obs, [3, 3, 1, 3, 3])
+
+
+def test_only_sure_well_observed_unconflicted_voxels_pass():
+    vm = _hand_built_map()
+    rule = PseudoLabelRule(min_belief=0.6, max_ignorance=0.2, max_conflict=0.25, min_scans=3)
+    _, v = vm.query(np.array([[x + 0.5, 0.5, 0.5] for x in range(5)]))
+    np.testing.assert_array_equal(confident(v, rule), [True, False, False, False, True])
+    # points inside voxels 0..4, two in voxel 4, and one where the map has nothing
+    pts = np.array([[0.2, 0.2, 0.2], [1.5, 0.5, 0.5], [2.5, 0.1, 0.9], [3.7, 0.5, 0.5],
+                    [4.1, 0.2, 0.3], [4.9, 0.9, 0.9], [9.5, 0.5, 0.5]])  # fmt: skip
+    np.testing.assert_array_equal(pseudo_labels(vm, pts, rule), [0, -1, -1, -1, 2, 2, -1])
+    # each condition on its own: one scan suffices -> voxel 2 passes; a high conflict bar -> voxel 1
+    np.testing.assert_array_equal(
+        confident(v, PseudoLabelRule(0.6, 0.2, 0.25, min_scans=1)), [True, False, True, False, True]
+    )
+    np.testing.assert_array_equal(
+        confident(v, PseudoLabelRule(0.6, 0.2, max_conflict=0.7, min_scans=3)),
+        [True, True, False, False, True],  # fmt: skip
+    )
