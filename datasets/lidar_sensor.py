@@ -11,7 +11,9 @@ and on the SemanticKITTI scan.
 ``Hdl64e.scan`` casts the beams into a ``LabelledScene`` and turns hits into a KITTI-like scan:
 range noise, returns lost where the echo is weak (dark or grazing surfaces, long range), and a
 remission from the surface's reflectance, the incidence angle and the range, scaled to KITTI's
-0 … 1 values (median 0.30 on the raw scans; falling with range: 0.35 at 10–20 m, 0.10 at 40–80 m).
+0 … 1 values. On the raw scans remission has median 0.30 (quartiles 0.22 / 0.37) and falls with
+range (mean 0.28 / 0.35 / 0.26 / 0.10 at 0–10 / 10–20 / 20–40 / 40–80 m); on twelve random drive
+layouts the model gives median 0.30 (0.22 / 0.41) and 0.32 / 0.35 / 0.30 / 0.19.
 """
 
 from __future__ import annotations
@@ -118,14 +120,14 @@ class Hdl64e:
         hit = np.isfinite(t) & (t <= self.max_range_m)
         cos_inc = np.abs(np.sum(hits.normals * rotate_vectors(dirs, R), axis=-1))
         refl = np.where(hit, reflectance[np.where(hit, hits.meshes, 0)], 0.0)
-        refl = refl * rng.lognormal(0.0, 0.25, size=t.shape)  # surface texture, speckle
+        refl = refl * rng.lognormal(0.0, 0.15, size=t.shape)  # surface texture, speckle
         echo = refl * (0.3 + 0.7 * cos_inc) / (1 + (np.where(hit, t, 0) / self.echo_range_m) ** 2)
         keep = hit & (echo >= self.min_echo)
         rows, cols = np.nonzero(keep)
         r = t[keep] + rng.normal(0.0, self.range_noise_m, size=len(rows))
         points = (dirs[rows, cols] * r[:, None]).astype(np.float32)
         # KITTI's remission is roughly range-compensated near the car and fades past ~20 m
-        remission = 1.3 * refl[keep] * (0.5 + 0.5 * cos_inc[keep]) / (1 + (r / 45.0) ** 2)
+        remission = 1.3 * refl[keep] * (0.6 + 0.4 * cos_inc[keep]) / (1 + (r / 45.0) ** 2)
         remission = np.where(rng.random(len(r)) < 0.03, 0.0, remission)  # saturated / zero reads
         return LidarScan(
             points=points,

@@ -4,7 +4,8 @@ Each layout is drawn at random: an ``urban`` street (sidewalks, kerbs, buildings
 parked cars, trees, poles, signs, hedges, fences) or a ``rural`` road (a shoulder, wide uneven
 terrain with slopes and ditches, bushes, hedgerows and tree lines of varied height and density,
 field fences, utility poles, the odd farm building, few cars). Cars also stand on the lanes (the
-traffic). ``layout=frame`` draws a new layout for every scan (training data: no two scans alike);
+traffic); they have rounded bodies of any paint from black to white and glass cabins that return
+few echoes. Roads have a camber; the sensor rolls and pitches a little. ``layout=frame`` draws a new layout for every scan (training data: no two scans alike);
 ``layout=drive`` drives 0.7–1.0 m a scan through one long layout (mapping). The sensor is
 ``lidar_sensor.Hdl64e``: KITTI's beam elevations, range noise, lost weak echoes, remission by
 surface, incidence and range. World z up, the road runs along +x; the sensor frame is KITTI's
@@ -47,8 +48,8 @@ class _Builder:
         self.scene = LabelledScene()
         self.reflectance: list[float] = []
 
-    def _note(self, label: int) -> None:
-        lo, hi = REFLECTANCE[label]
+    def _note(self, label: int, reflectance: tuple[float, float] | None = None) -> None:
+        lo, hi = REFLECTANCE[label] if reflectance is None else reflectance
         self.reflectance.append(float(self.rng.uniform(lo, hi)))
 
     def box(self, lo, hi, label: int) -> None:
@@ -57,6 +58,16 @@ class _Builder:
             return
         self.scene.add_box(lo, hi, label)
         self._note(label)
+
+    def rounded_box(self, lo, hi, label: int, roundness: float, reflectance=None) -> None:
+        """A box ``lo..hi`` with rounded edges (a superellipsoid: ``roundness`` 0 = box, 1 = ellipsoid)."""
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        m = self.o3d.geometry.TriangleMesh.create_sphere(1.0, resolution=12)
+        v = np.asarray(m.vertices)
+        v = np.sign(v) * np.abs(v) ** roundness
+        m.vertices = self.o3d.utility.Vector3dVector((lo + hi) / 2 + v * (hi - lo) / 2)
+        self.scene.add(m, label)
+        self._note(label, reflectance)
 
     def cylinder(self, base, radius: float, height: float, label: int) -> None:
         self.scene.add_cylinder(base, radius, height, label)
@@ -112,10 +123,13 @@ def _car(b: _Builder, x: float, y: float, rng: np.random.Generator, z0: float = 
     width = rng.uniform(1.6, 2.0)
     body = rng.uniform(0.7, 1.0)
     cabin = rng.uniform(1.0, 1.4) if van else rng.uniform(0.4, 0.6)
-    b.box((x, y - width / 2, z0 + 0.25), (x + length, y + width / 2, z0 + 0.25 + body), CAR)
+    paint = (0.02, 0.6)  # black to white paint
+    b.rounded_box((x, y - width / 2, z0 + 0.15), (x + length, y + width / 2, z0 + 0.25 + body), CAR, 0.3, paint)  # fmt: skip
     c0 = x + (0.1 if van else rng.uniform(0.8, 1.3))
     c1 = x + length - (0.2 if van else rng.uniform(0.8, 1.3))
-    b.box((c0, y - width / 2 + 0.1, z0 + 0.25 + body), (c1, y + width / 2 - 0.1, z0 + 0.25 + body + cabin), CAR)  # fmt: skip
+    # the cabin is mostly glass: few echoes come back from it
+    glass = (0.0, 0.08) if not van else paint
+    b.rounded_box((c0, y - width / 2 + 0.1, z0 + 0.15 + body), (c1, y + width / 2 - 0.1, z0 + 0.25 + body + cabin), CAR, 0.5, glass)  # fmt: skip
     return length
 
 
@@ -135,8 +149,9 @@ def build_layout(rng: np.random.Generator, x0: float, x1: float, style: str) -> 
     b = _Builder(rng)
     urban = style == "urban"
     half = rng.uniform(3.0, 7.0) if urban else rng.uniform(2.5, 4.0)
+    crown = rng.uniform(0.0, 0.025)  # the road's camber: it falls 0-2.5 % from its centre
     for xa in np.arange(x0, x1, 10.0):  # the road, tiled (float32 ray tests on huge triangles)
-        b.box((xa, -half, -0.3), (min(xa + 10.0, x1), half, 0.0), ROAD)
+        b.heightfield(xa, min(xa + 10.0, x1), -half, half, lambda X, Y, c=crown: -c * np.abs(Y), ROAD, 1.0)  # fmt: skip
     for side in (-1.0, 1.0):
         edge = half
         if urban:
@@ -309,7 +324,7 @@ class DriveLidarDataset(BaseSequence):
             scene, refl, half = build_layout(rng, -r - 10, r + 10, self._style(rng))
             x, y = 0.0, -half * rng.uniform(0.2, 0.7) * rng.choice([1, 1, 1, -1])
             height = rng.uniform(1.68, 1.80)
-            yaw, roll, pitch = rng.normal(0, np.radians(4)), *rng.normal(0, np.radians(0.7), 2)
+            yaw, roll, pitch = rng.normal(0, np.radians(4)), *rng.normal(0, np.radians(1.2), 2)
         cy, sy, cr, sr, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)  # fmt: skip
         Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
         Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
