@@ -56,6 +56,20 @@ def ring_elevations_deg(points: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return np.array([np.median(el[ring == k]) for k in range(int(ring.max()) + 1)])
 
 
+def ring_roughness_m(points: npt.ArrayLike, near_m: tuple[float, float] = (5.0, 15.0)) -> float:
+    """Median ``|r[i−1] − 2 r[i] + r[i+1]|`` (metres) along the lasers of a KITTI-ordered scan, over
+    returns ``near_m`` away on smooth surfaces (neighbours within 0.3 m of each other): the range
+    noise as a scan shows it (i.i.d. noise σ gives ≈ 1.65 σ). KITTI's raw scans: 0.0163–0.0167 m."""
+    p = np.asarray(points, dtype=np.float64)[:, :3]
+    ring = kitti_rings(p)
+    r = np.linalg.norm(p, axis=1)
+    same = (ring[:-2] == ring[1:-1]) & (ring[1:-1] == ring[2:])
+    mid = r[1:-1]
+    smooth = (mid > near_m[0]) & (mid < near_m[1]) & (np.abs(r[:-2] - r[2:]) < 0.3)
+    d2 = np.abs(r[:-2] - 2 * mid + r[2:])[same & smooth]
+    return float(np.median(d2)) if len(d2) else float("nan")
+
+
 @dataclass(frozen=True)
 class LidarScan:
     """One simulated scan in the sensor frame.
@@ -80,7 +94,8 @@ class Hdl64e:
     Args:
         azimuth_steps: firings per laser and turn (2048; KITTI's scans hold ≈ 1,950 a laser).
         max_range_m: returns beyond are lost (120 m; KITTI's farthest are ≈ 80–120 m).
-        range_noise_m: standard deviation of the range error (0.02 m).
+        range_noise_m: standard deviation of the range error (0.01 m: the ring roughness of KITTI's
+            scans, see ``ring_roughness_m``).
         min_echo: echo strength ``reflectance · cos(incidence) / (1 + (r/r0)²)`` below which a
             return is lost (0.012).
         echo_range_m: ``r0`` of the range falloff (40 m).
@@ -88,7 +103,7 @@ class Hdl64e:
 
     azimuth_steps: int = 2048
     max_range_m: float = 120.0
-    range_noise_m: float = 0.02
+    range_noise_m: float = 0.01
     min_echo: float = 0.012
     echo_range_m: float = 40.0
 

@@ -57,6 +57,29 @@ def pseudo_labels(voxel_map, points_world: npt.ArrayLike, rule: PseudoLabelRule)
     return out
 
 
+def balance_classes(labels: list[npt.NDArray[np.int32]], factor: float, rng: np.random.Generator) -> list[npt.NDArray[np.int32]]:  # fmt: skip
+    """Thin out the pseudo-labels of the classes that dominate them.
+
+    A class with ``n_c`` labelled points keeps each with probability ``min(1, factor · median / n_c)``
+    (the median over the labelled classes); the rest become −1. Without it a map's sure voxels,
+    mostly road and terrain, teach the network that scans are mostly road and terrain.
+    """
+    flat = np.concatenate(labels) if labels else np.zeros(0, np.int32)
+    counts = np.bincount(flat[flat >= 0])
+    present = counts[counts > 0]
+    if len(present) == 0:
+        return labels
+    keep_p = np.minimum(1.0, factor * np.median(present) / np.maximum(counts, 1))
+    out = []
+    for y in labels:
+        y = y.copy()
+        lab = y >= 0
+        drop = lab & (rng.random(len(y)) >= keep_p[np.where(lab, y, 0)])
+        y[drop] = -1
+        out.append(y)
+    return out
+
+
 @dataclass
 class SelfTrainConfig:
     """A self-training run.
@@ -70,6 +93,7 @@ class SelfTrainConfig:
         n_synthetic: synthetic scans per round.
         voxel_size_m: map voxel size.
         lr: fine-tuning learning rate.
+        balance: :func:`balance_classes` factor (0 = keep every pseudo-label).
     """
 
     recording: str
@@ -80,6 +104,7 @@ class SelfTrainConfig:
     n_synthetic: int = 24
     voxel_size_m: float = 0.2
     lr: float = 1e-3
+    balance: float = 2.0
     rule: PseudoLabelRule = field(default_factory=PseudoLabelRule)
     corruptions: tuple[str, ...] = ("beam_dropout", "lidar_noise")
     seed: int = 0
@@ -127,6 +152,9 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
         if truth and f.labels is not None:
             right += int((y[y >= 0] == f.labels[y >= 0]).sum())
         scans.append(replace(f, labels=y, noise_mask=None))
+    if cfg.balance > 0:
+        kept = balance_classes([f.labels for f in scans], cfg.balance, np.random.default_rng(cfg.seed))
+        scans = [replace(f, labels=y) for f, y in zip(scans, kept)]
     view = vm.decode()
     kept = confident(view, cfg.rule)
     info = {

@@ -10,6 +10,7 @@ from evmap.datasets.lidar_sensor import (
     Hdl64e,
     kitti_rings,
     ring_elevations_deg,
+    ring_roughness_m,
 )
 from evmap.datasets.scene import LabelledScene
 from evmap.datasets.semantickitti import CLASS_NAMES as SEMANTICKITTI
@@ -107,3 +108,11 @@ def test_layout_frame_draws_a_new_scene_each_scan_and_drive_keeps_one():
         "synthetic://drive-lidar?n_frames=3&layout=drive&azimuth_steps=256&seed=1"
     )
     np.testing.assert_array_equal(again[2].points, drive[2].points)  # deterministic per seed
+
+
+def test_range_noise_shows_as_kitti_scans_show_it(shared_data):
+    real = [ring_roughness_m(read_scan(p)) for p in sorted((shared_data / "kitti-raw-scans").glob("*.bin"))[:3]]  # fmt: skip
+    assert all(0.012 < r < 0.022 for r in real)
+    seq = open_sequence("synthetic://drive-lidar?n_frames=2&seed=7")
+    synthetic = [ring_roughness_m(seq[i].points) for i in range(2)]
+    assert all(abs(s - np.mean(real)) < 0.003 for s in synthetic), (real, synthetic)
