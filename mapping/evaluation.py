@@ -57,7 +57,7 @@ def evaluate_map(view: MapView, gt: VoxelGroundTruth, n_bins: int = 15) -> dict[
         voxel_brier=metrics.brier_score(probs, yy),
         voxel_nll=metrics.negative_log_likelihood(probs, yy),
     )
-    for name, values in (("conflict", view.conflict[has]), ("uncertainty", view.uncertainty[has])):
+    for name, values in (("conflict", view.conflict[has]), ("uncertainty", view.ignorance[has])):
         for tag, sel in (("correct", correct), ("wrong", ~correct)):
             v = values[sel]
             out[f"mean_{name}_{tag}"] = (
@@ -71,7 +71,7 @@ def summary_sums(view: MapView) -> dict[str, float]:
     sums of a map's tiles (a sharded build) give the figures of the whole map
     (:func:`summary_from_sums`): ``uncertainty`` / ``uncertainty_n`` over the voxels with a finite
     ignorance, ``conflict`` / ``conflict_n`` over those seen more than once with a finite conflict."""
-    u = np.asarray(view.uncertainty, np.float64)
+    u = np.asarray(view.ignorance, np.float64)
     c = np.asarray(view.conflict, np.float64)[np.asarray(view.n_obs) > 1]
     fu, fc = np.isfinite(u), np.isfinite(c)
     return {"uncertainty": float(u[fu].sum()), "uncertainty_n": int(fu.sum()),

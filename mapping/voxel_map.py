@@ -77,7 +77,8 @@ class MapView:
         probs: expected class probabilities ``(M, K)``.
         masses: singleton masses ``(M, K)``.
         belief: mass of the label ``(M,)``.
-        uncertainty: ignorance ``u`` ``(M,)`` (NaN where the rule has none).
+        ignorance: ignorance ``u = m(Θ)`` ``(M,)`` (NaN where the rule has none); ``uncertainty``
+            is its deprecated old name.
         conflict: mean conflict per fusion ``(M,)`` (NaN where the rule has none).
         total_conflict: ``1 − Π(1 − C_i)`` ``(M,)``.
         n_obs: fused observations ``(M,)`` int32.
@@ -91,12 +92,22 @@ class MapView:
     probs: npt.NDArray[np.float32]
     masses: npt.NDArray[np.float32]
     belief: npt.NDArray[np.float32]
-    uncertainty: npt.NDArray[np.float32]
+    ignorance: npt.NDArray[np.float32]
     conflict: npt.NDArray[np.float32]
     total_conflict: npt.NDArray[np.float32]
     n_obs: npt.NDArray[np.int32]
     colors: npt.NDArray[np.uint8] | None
     mean_alpha: npt.NDArray[np.float32] | None
+
+    @property
+    def uncertainty(self) -> npt.NDArray[np.float32]:
+        """Deprecated name of :attr:`ignorance` (kept for one release)."""
+        import warnings
+
+        warnings.warn(
+            "MapView.uncertainty is now MapView.ignorance", DeprecationWarning, stacklevel=2
+        )
+        return self.ignorance
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -479,7 +490,7 @@ class VoxelMap:
             "z": v.centers[:, 2].astype(np.float32),
             "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2],
             "label": v.labels.astype(np.int32),
-            "belief": v.belief, "ignorance": v.uncertainty, "conflict": v.conflict,
+            "belief": v.belief, "ignorance": v.ignorance, "conflict": v.conflict,
             "n_obs": v.n_obs.astype(np.int32),
         }  # fmt: skip
         if v.mean_alpha is not None:

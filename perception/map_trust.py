@@ -25,7 +25,7 @@ its labels: only disagreement with voxels the map is *sure* of counts (belief ×
 additive form that bounds the price of a lasting local change at ``1/floor_cell`` times the
 frames); and ``D_ref`` follows the recording — once a change (or a burst) has lasted half of the
 ``history`` window, its disagreement is the new normal and the frame factor lets it in. The
-price on a scene that changes is measured in the tests and the README.
+price on a scene that changes is measured in the tests and docs/guide/trust.md.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
     found = j >= 0
     label[found] = view.labels[j[found]]
     belief[found] = view.belief[j[found]]
-    u = np.where(np.isfinite(view.uncertainty), view.uncertainty, 0.0)
+    u = np.where(np.isfinite(view.ignorance), view.ignorance, 0.0)
     ignorance[found] = u[j[found]]
     n_obs[found] = view.n_obs[j[found]]
     return MapRender(found, label, belief, ignorance, n_obs)

@@ -4,7 +4,7 @@ The convolutions' weights become int8 per output channel and their input activat
 ranges calibrated on frames of the recording the model will map (MinMax over their activations),
 in the QDQ format that onnxruntime's CPU kernels fuse into integer convolutions. Only
 convolutions: on ESPNet, quantising its many additions and concatenations as well made it no
-faster and less accurate (README, *int8 ESPNet*). The evmap metadata of the float model
+faster and less accurate (docs/results.md, *int8 ESPNet*). The evmap metadata of the float model
 (classes, evidence rule, input normalisation, temperature) is copied, with where the ranges came
 from, so ``map-build --segmenter onnx --checkpoint MODEL.int8.onnx`` reads it as it reads the
 float file.

@@ -8,7 +8,7 @@
 # (git clone . /tmp/mut && cd /tmp/mut && bash scripts/setup.sh && bash scripts/mutation.sh ...),
 # never in a tree you are editing. Results: runs/mutation/<module>.sqlite and a report per module
 # (killed / survived / incompetent; the score excludes nothing by itself: equivalent mutants are
-# triaged by hand, see README "Development").
+# triaged by hand, see docs/development.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python

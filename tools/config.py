@@ -13,23 +13,24 @@ from typing import Any
 
 import yaml
 
-#: The checkpoint shipped with evmap (trained by map-train on synthetic://room, see README).
+#: The checkpoint shipped with evmap (trained by map-train on synthetic://room, see docs/guide/networks.md).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "room_rgb_cnn.pt"
-#: The LiDAR checkpoint shipped with evmap (range-image FastFCN + α-Net, trained on
-#: synthetic://street-lidar with LiDAR corruptions; SemanticKITTI class names), used for scans.
-DEFAULT_RANGE_CHECKPOINT = Path(__file__).resolve().parent / "data" / "street_range_cnn.pt"
+#: The LiDAR checkpoint shipped with evmap (range-image FastFCN + α-Net, 10 SemanticKITTI classes,
+#: trained on synthetic://drive-lidar with LiDAR corruptions, then two self-training rounds on the
+#: real KITTI scans; see docs/guide/lidar.md), used for scans.
+DEFAULT_RANGE_CHECKPOINT = Path(__file__).resolve().parent / "data" / "drive_range_cnn.pt"
 DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.pt"
 #: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
 #: shipped checkpoint). One RGB-only net trained label-free with the ``mask`` target on real
 #: 7-Scenes frames (it does not look at the segmenter, so it suits any), with an operating point
 #: per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97) whose clean map still agrees
-#: with the undiscounted one on ≥ 99.5 % of the voxels of the training frames (see README).
+#: with the undiscounted one on ≥ 99.5 % of the voxels of the training frames (see docs/guide/mapping.md, *Trust (α) per segmenter*).
 #: The α-Net used on scans when no ``alpha_checkpoint`` is given (with the shipped range
 #: checkpoint or any other range segmenter): a range-image ``context`` α-Net trained label-free
-#: with the ``mask`` target on real KITTI scans (see README).
+#: with the ``mask`` target on real KITTI scans (see docs/results.md).
 DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_mask.pt"
 #: The ``confidence`` evidence rule fitted label-free per softmax segmenter (map-train --mode
-#: evidence_calibrate; see README), used unless ``evidence`` or ``evidence_calibration`` is given.
+#: evidence_calibrate; see docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
 DEFAULT_EVIDENCE: dict[str, Path] = {
     "ade20k": Path(__file__).resolve().parent / "data" / "evidence_ade20k.json",
 }

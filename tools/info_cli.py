@@ -38,7 +38,7 @@ def map_summary(path: str | Path) -> dict:
         if not len(v)
         else {"min": v.centers.min(0).round(4).tolist(), "max": v.centers.max(0).round(4).tolist()},
         "classes": {name: int(c) for name, c in zip(vm.class_names, counts)},
-        "mean_ignorance": mean(v.uncertainty),
+        "mean_ignorance": mean(v.ignorance),
         "mean_conflict": mean(v.conflict[v.n_obs > 1]) if len(v) else None,
         "mean_alpha": mean(v.mean_alpha),
         "mean_observations": mean(v.n_obs),
@@ -64,7 +64,7 @@ def compare_maps(a: str | Path, b: str | Path) -> dict:
             "same_voxels": len(common) == len(va) == len(vb),
             "same_n_obs": bool(len(common) and np.array_equal(va.n_obs[ia], vb.n_obs[ib])),
             "max_abs_diff_probs": worst(va.probs, vb.probs),
-            "max_abs_diff_ignorance": worst(va.uncertainty, vb.uncertainty),
+            "max_abs_diff_ignorance": worst(va.ignorance, vb.ignorance),
             "max_abs_diff_conflict": worst(np.nan_to_num(va.conflict), np.nan_to_num(vb.conflict)),
             "same_labels": float(np.mean(va.labels[ia] == vb.labels[ib])) if len(common) else 0.0}  # fmt: skip
 

@@ -233,7 +233,6 @@ class MapBuildPipeline:
             if lidar:
                 self.stats.warnings.append("alpha_map on: map-aware trust works on camera frames; "
                                            "these LiDAR scans are fused without it")  # fmt: skip
-        k = len(self.class_names)
         self.map = self.new_map()
         seq_names = tuple(getattr(seq, "class_names", ()) or ())
         self.label_map = label_lookup(seq_names, self.class_names)
@@ -248,9 +247,16 @@ class MapBuildPipeline:
             and first is not None
             and first.labels is not None
         ):
+            shared = set(seq_names) & set(self.class_names)
+            missing = [n for n in self.class_names if n not in shared]
             self.stats.warnings.append(
-                f"map metrics over the checkpoint's {k} classes; the sequence's other "
-                f"{len(seq_names) - k} classes are ignored"
+                f"map metrics over the {len(shared)} classes the checkpoint and the sequence share; "
+                f"the sequence's other {len(seq_names) - len(shared)} classes are ignored"
+                + (
+                    f"; the checkpoint's {', '.join(missing)} are not the sequence's"
+                    if missing
+                    else ""
+                )
             )
         self.palette = palette_for(self.class_names)
         self.start = 0
@@ -690,10 +696,13 @@ def bag_options(d) -> dict:
 def label_lookup(seq_names: tuple[str, ...], model_names: tuple[str, ...]) -> np.ndarray | None:
     """Sequence label → model class id, as a table indexed by ``label + 1`` (−1 = ignore).
 
-    Identity when the class lists agree; by name when every model class is one of the sequence's
-    (the others become −1); None when the sequence has no classes or they do not fit.
+    Identity when the class lists agree; by name when one list holds the other (sequence classes
+    the model lacks become −1; model classes the sequence lacks are never the truth); None when
+    the sequence has no classes or the lists only overlap (a room's "wall" and a street's "wall"
+    do not make the two class sets comparable).
     """
-    if not seq_names or not set(model_names) <= set(seq_names):
+    seq, model = set(seq_names), set(model_names)
+    if not seq_names or not (model <= seq or seq <= model):
         return None
     index = {name: j for j, name in enumerate(model_names)}
     return np.array([-1] + [index.get(name, -1) for name in seq_names], np.int64)

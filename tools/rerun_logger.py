@@ -264,7 +264,7 @@ class RerunLogger:
         if not final:
             return
         layers = {
-            "ignorance": view.uncertainty,
+            "ignorance": view.ignorance,
             "conflict": view.conflict,
             "alpha": view.mean_alpha,
         }

@@ -39,7 +39,7 @@ class PseudoLabelRule:
 def confident(view, rule: PseudoLabelRule) -> npt.NDArray[np.bool_]:
     """Mask ``(M,)`` of the voxels of a ``MapView`` that pass ``rule``."""
     conflict = np.nan_to_num(np.asarray(view.conflict, np.float64), nan=0.0)
-    ignorance = np.nan_to_num(np.asarray(view.uncertainty, np.float64), nan=1.0)
+    ignorance = np.nan_to_num(np.asarray(view.ignorance, np.float64), nan=1.0)
     return (
         (np.asarray(view.belief) >= rule.min_belief)
         & (ignorance <= rule.max_ignorance)
@@ -103,7 +103,7 @@ class SelfTrainConfig:
     synthetic: str = "synthetic://drive-lidar"
     n_synthetic: int = 24
     voxel_size_m: float = 0.2
-    lr: float = 1e-3
+    lr: float = 3e-4
     balance: float = 2.0
     rule: PseudoLabelRule = field(default_factory=PseudoLabelRule)
     corruptions: tuple[str, ...] = ("beam_dropout", "lidar_noise")
@@ -153,7 +153,9 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
             right += int((y[y >= 0] == f.labels[y >= 0]).sum())
         scans.append(replace(f, labels=y, noise_mask=None))
     if cfg.balance > 0:
-        kept = balance_classes([f.labels for f in scans], cfg.balance, np.random.default_rng(cfg.seed))
+        kept = balance_classes(
+            [f.labels for f in scans], cfg.balance, np.random.default_rng(cfg.seed)
+        )
         scans = [replace(f, labels=y) for f, y in zip(scans, kept)]
     view = vm.decode()
     kept = confident(view, cfg.rule)

@@ -38,7 +38,7 @@ def folder_map(kitchen, tmp_path_factory):
 def _same_map(a, b, atol=1e-5):
     assert np.array_equal(a.keys, b.keys) and np.array_equal(a.n_obs, b.n_obs)
     np.testing.assert_allclose(a.probs, b.probs, atol=atol)
-    np.testing.assert_allclose(a.uncertainty, b.uncertainty, atol=atol)
+    np.testing.assert_allclose(a.ignorance, b.ignorance, atol=atol)
 
 
 @pytest.mark.parametrize(

@@ -107,9 +107,9 @@ def test_evaluate_map_known_answer():
     assert view.labels[2] != 1
     assert r["mean_conflict_wrong"] == pytest.approx(float(view.conflict[2]), abs=1e-6)
     assert r["mean_uncertainty_correct"] == pytest.approx(
-        float(np.mean(view.uncertainty[[0, 1, 3]])), abs=1e-6
+        float(np.mean(view.ignorance[[0, 1, 3]])), abs=1e-6
     )
-    assert r["mean_uncertainty_wrong"] == pytest.approx(float(view.uncertainty[2]), abs=1e-6)
+    assert r["mean_uncertainty_wrong"] == pytest.approx(float(view.ignorance[2]), abs=1e-6)
     assert r["mean_conflict_wrong"] > 0.05 > r["mean_conflict_correct"]
     assert gt.labels_for(view.keys).tolist() == [0, 1, 1, 1, -1]  # −1 where no ground truth fell
 
@@ -150,11 +150,9 @@ def test_summary_sums_of_parts_give_the_whole_maps_figures():
 
     from evmap.mapping.evaluation import summary_from_sums, summary_sums
 
-    a = SimpleNamespace(uncertainty=np.array([0.2, np.nan, 0.4]), conflict=np.array([0.1, 0.5, 0.3]),
+    a = SimpleNamespace(ignorance=np.array([0.2, np.nan, 0.4]), conflict=np.array([0.1, 0.5, 0.3]),
                         n_obs=np.array([2, 3, 1]))  # fmt: skip
-    b = SimpleNamespace(
-        uncertainty=np.array([0.6]), conflict=np.array([np.nan]), n_obs=np.array([4])
-    )
+    b = SimpleNamespace(ignorance=np.array([0.6]), conflict=np.array([np.nan]), n_obs=np.array([4]))
     sa, sb = summary_sums(a), summary_sums(b)
     assert sa == {"uncertainty": pytest.approx(0.6), "uncertainty_n": 2,
                   "conflict": pytest.approx(0.6), "conflict_n": 2}  # fmt: skip

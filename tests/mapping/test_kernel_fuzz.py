@@ -77,8 +77,8 @@ def assert_same_map(fast: VoxelMap, slow: VoxelMap) -> None:
     np.testing.assert_array_equal(a.n_obs, b.n_obs)
     state = np.abs(slow.to_arrays()["state"]).max(axis=1, initial=0.0)
     tol = 1e-5 + 2.4e-7 * state
-    for name, x, y in (("probs", a.probs, b.probs), ("ignorance", a.uncertainty[:, None],
-                                                     b.uncertainty[:, None])):  # fmt: skip
+    for name, x, y in (("probs", a.probs, b.probs), ("ignorance", a.ignorance[:, None],
+                                                     b.ignorance[:, None])):  # fmt: skip
         gap = np.where(np.isnan(x) & np.isnan(y), 0.0, np.abs(x - y)).max(axis=1, initial=0.0)
         worst = int(np.argmax(gap - tol)) if len(gap) else 0
         assert (gap <= tol).all(), (

@@ -61,7 +61,7 @@ def test_matches_slow_pairwise_reference(policy, k):
     assert len(v) == len(ref)
     for i, key in enumerate(v.keys):
         np.testing.assert_allclose(v.masses[i], ref[key][:k], rtol=2e-4, atol=1e-6)
-        np.testing.assert_allclose(v.uncertainty[i], ref[key][k], rtol=2e-4, atol=1e-6)
+        np.testing.assert_allclose(v.ignorance[i], ref[key][k], rtol=2e-4, atol=1e-6)
         assert v.n_obs[i] == ref_n[key]
         if ref_n[key] > 1:
             np.testing.assert_allclose(
@@ -82,7 +82,7 @@ def test_two_points_in_one_voxel_known_answer():
     assert len(v) == 1 and v.n_obs[0] == 1
     np.testing.assert_allclose(v.centers[0], [0.5, 0.5, 0.5])
     np.testing.assert_allclose(v.masses[0], [0.5, 0.2], rtol=1e-6)  # frame mean of the two BPAs
-    np.testing.assert_allclose(v.uncertainty[0], 0.3, rtol=1e-6)
+    np.testing.assert_allclose(v.ignorance[0], 0.3, rtol=1e-6)
     assert v.labels[0] == 0 and v.belief[0] == pytest.approx(0.5)
     np.testing.assert_array_equal(v.colors[0], [150, 25, 0])
     assert v.mean_alpha[0] == pytest.approx(0.75)
@@ -192,7 +192,7 @@ def test_ply_round_trip_keeps_every_field(tmp_path):
     np.testing.assert_array_equal(attrs["n_obs"].numpy().ravel(), v.n_obs)
     for name, field in (
         ("belief", "belief"),
-        ("ignorance", "uncertainty"),
+        ("ignorance", "ignorance"),
         ("conflict", "conflict"),
     ):
         np.testing.assert_allclose(attrs[name].numpy().ravel(), getattr(v, field), rtol=1e-7)
@@ -210,10 +210,10 @@ def test_other_rules_known_answers(rule):
     v = vm.decode()
     if rule == "cumulative":  # e = K m / u: (6, 2) + (0.5, 2.5) = (6.5, 4.5); S = 13
         np.testing.assert_allclose(v.probs[0], [7.5 / 13, 5.5 / 13], rtol=1e-6)
-        np.testing.assert_allclose(v.uncertainty[0], 2 / 13, rtol=1e-6)
+        np.testing.assert_allclose(v.ignorance[0], 2 / 13, rtol=1e-6)
     elif rule == "bayes":  # p = m + u/2: (0.7, 0.3) and (0.3, 0.7): product normalised = (0.5, 0.5)
         np.testing.assert_allclose(v.probs[0], [0.5, 0.5], rtol=1e-6)
-        assert np.isnan(v.uncertainty[0])
+        assert np.isnan(v.ignorance[0])
     else:  # one vote each
         np.testing.assert_allclose(v.probs[0], [0.5, 0.5])
     assert np.isnan(v.conflict[0]) and v.n_obs[0] == 2
@@ -286,7 +286,7 @@ def test_recursive_rule_follows_the_paper_update_frame_by_frame(tmp_path):
     assert found.all()
     for row, v in enumerate((0, 1)):
         np.testing.assert_allclose(view.masses[row], ref[v][:k], atol=1e-5)
-        np.testing.assert_allclose(view.uncertainty[row], ref[v][k], atol=1e-5)
+        np.testing.assert_allclose(view.ignorance[row], ref[v][k], atol=1e-5)
         np.testing.assert_allclose(view.total_conflict[row], -np.expm1(log_nc[v]), atol=1e-5)
     # order-dependent, unlike the additive rules
     rev = VoxelMap(0.1, k, fusion="recursive")
@@ -396,3 +396,12 @@ def test_integrate_from_a_bpa_table_equals_the_gathered_rows(monkeypatch, fusion
     with pytest.raises(ValueError):
         maps[0].integrate(pts[:2], bad, rows=np.array([0, 3]))
     assert maps[0].n_integrations == 2
+
+
+def test_ignorance_keeps_its_old_name_as_a_deprecated_alias():
+    vm = VoxelMap(1.0, 2)
+    vm.integrate(np.array([[0.5, 0.5, 0.5]]), np.array([[0.6, 0.1, 0.3]]))
+    v = vm.decode()
+    np.testing.assert_allclose(v.ignorance, [0.3], atol=1e-6)
+    with pytest.warns(DeprecationWarning, match="MapView.ignorance"):
+        np.testing.assert_array_equal(v.uncertainty, v.ignorance)

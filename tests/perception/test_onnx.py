@@ -87,7 +87,7 @@ def test_onnx_map_equals_the_torch_map(exported, tmp_path):
     assert np.array_equal(a.keys, b.keys) and np.array_equal(a.n_obs, b.n_obs)
     # float32 kernels of onnxruntime and torch differ by ~1e-5 relative in the evidence
     np.testing.assert_allclose(a.probs, b.probs, atol=1e-4)
-    np.testing.assert_allclose(a.uncertainty, b.uncertainty, atol=1e-4)
+    np.testing.assert_allclose(a.ignorance, b.ignorance, atol=1e-4)
 
 
 def test_onnx_backend_runs_the_torch_net_through_onnxruntime(exported):

@@ -114,7 +114,7 @@ def test_logits_written_by_an_external_tool_give_the_in_process_map(tmp_path):
     a, b = VoxelMap.load(direct / "map.npz").decode(), VoxelMap.load(external / "map.npz").decode()
     assert np.array_equal(a.keys, b.keys) and np.array_equal(a.n_obs, b.n_obs)
     np.testing.assert_allclose(a.probs, b.probs, atol=1e-5)
-    np.testing.assert_allclose(a.uncertainty, b.uncertainty, atol=1e-5)
+    np.testing.assert_allclose(a.ignorance, b.ignorance, atol=1e-5)
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (direct, external))
     assert ma["mean_alpha"] == pytest.approx(mb["mean_alpha"], abs=1e-6)
 
@@ -142,4 +142,6 @@ def test_label_lookup_maps_sequence_labels_to_model_classes_by_name():
     lut = label_lookup(("car", "road", "person", "building"), ("road", "building", "car"))
     labels = np.array([0, 1, 2, 3, -1, 255])
     assert _mapped(lut, labels).tolist() == [2, 0, -1, 1, -1, -1]
+    # a model class the sequence lacks ("c") is never the truth; lists that only overlap: no lookup
+    assert _mapped(label_lookup(("a",), ("a", "c")), np.array([0, 1])).tolist() == [0, -1]
     assert label_lookup(("a", "b"), ("a", "c")) is None and label_lookup((), ("a",)) is None

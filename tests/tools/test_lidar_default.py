@@ -19,7 +19,7 @@ def test_map_build_on_a_real_scan_with_no_flags(shared_data, tmp_path):
     assert m["checkpoint"] == str(DEFAULT_RANGE_CHECKPOINT)
     assert m["alpha_checkpoint"] == str(DEFAULT_ALPHA_RANGE)
     assert m["frames"] == 1 and m["voxels"] > 50_000
-    # 8 of SemanticKITTI's 19 classes are scored; the real-data figure is low (README)
+    # 10 of SemanticKITTI's 19 classes are scored; the real-data figure is low (README)
     assert 0 < m["map_metrics"]["voxel_miou"] < 1 and "classes are ignored" in " ".join(
         m["warnings"]
     )

@@ -67,7 +67,7 @@ def test_fusion_rules_give_their_closed_forms(tmp_path):
     m, (c,) = dempster_brute(bpa(E1), bpa(E2))
     v = _run(tmp_path, "--discount", "none", "--fusion", "dempster", name="dempster")
     np.testing.assert_allclose(v.masses[0], m[:K], atol=1e-5)
-    np.testing.assert_allclose(v.uncertainty[0], m[K], atol=1e-5)
+    np.testing.assert_allclose(v.ignorance[0], m[K], atol=1e-5)
     np.testing.assert_allclose(v.conflict[0], c, atol=1e-5)
     np.testing.assert_allclose(v.probs[0], m[:K] + m[K] / K, atol=1e-5)
     assert v.n_obs[0] == 2  # frame_mean: one source per frame

@@ -118,7 +118,7 @@ def test_map_info(tmp_path):
     v = VoxelMap.load(tmp_path / "map.npz").decode()
     assert f"{len(v)} voxels of 0.05 m" in res.output and "fusion dempster" in res.output
     top = VoxelMap.load(tmp_path / "map.npz").class_names[np.bincount(v.labels).argmax()]
-    assert top in res.output and f"mean ignorance {np.nanmean(v.uncertainty):.3f}" in res.output
+    assert top in res.output and f"mean ignorance {np.nanmean(v.ignorance):.3f}" in res.output
     assert "built with (config.yaml)" in res.output and "synthetic://room" in res.output
     res = runner.invoke(info_app, [str(tmp_path / "nope.npz")])
     assert res.exit_code == 2 and "nope.npz" in res.output

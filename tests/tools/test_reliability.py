@@ -240,7 +240,7 @@ def test_integrate_valid_frames_fuses_every_point(frame):
     v = vm.decode()
     assert len(v) == len(np.unique(np.floor(points / 0.05).astype(np.int64), axis=0))
     assert v.n_obs.sum() == len(v)  # frame_mean: one source per voxel
-    assert np.isfinite(v.probs).all() and np.allclose(v.masses.sum(1) + v.uncertainty, 1, atol=1e-4)
+    assert np.isfinite(v.probs).all() and np.allclose(v.masses.sum(1) + v.ignorance, 1, atol=1e-4)
     found, view = vm.query(points)
     assert found.all()
     assert (np.abs(view.centers - points) <= 0.025 + 1e-6).all()
@@ -281,8 +281,8 @@ def test_integrate_with_hostile_arrays(points, masses):
         return
     assert valid, "an invalid frame was accepted"
     v = vm.decode()
-    assert np.isfinite(v.probs).all() and np.isfinite(v.uncertainty).all()
-    assert np.allclose(v.masses.sum(1) + v.uncertainty, 1, atol=1e-4)
+    assert np.isfinite(v.probs).all() and np.isfinite(v.ignorance).all()
+    assert np.allclose(v.masses.sum(1) + v.ignorance, 1, atol=1e-4)
 
 
 @FUZZ

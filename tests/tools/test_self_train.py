@@ -30,7 +30,7 @@ def test_hand_built_map_has_the_hand_computed_figures():
     found, v = _hand_built_map().query(np.array([[x + 0.5, 0.5, 0.5] for x in range(5)]))
     assert found.all()
     np.testing.assert_allclose(v.belief, [0.999, 0.9083, 0.95, 0.271, 0.973], atol=1e-3)
-    np.testing.assert_allclose(v.uncertainty, [0.001, 0.0092, 0.05, 0.729, 0.027], atol=1e-3)
+    np.testing.assert_allclose(v.ignorance, [0.001, 0.0092, 0.05, 0.729, 0.027], atol=1e-3)
     np.testing.assert_allclose(v.conflict, [0, 0.670, 0, 0, 0], atol=2e-3)
     np.testing.assert_array_equal(v.n_obs, [3, 3, 1, 3, 3])
 
@@ -52,3 +52,44 @@ def test_only_sure_well_observed_unconflicted_voxels_pass():
         confident(v, PseudoLabelRule(0.6, 0.2, max_conflict=0.7, min_scans=3)),
         [True, True, False, False, True],  # fmt: skip
     )
+
+
+def test_a_round_of_self_training_on_sure_voxels_keeps_held_out_accuracy(tmp_path):
+    """The shipped range network maps the first 8 scans of a synthetic drive; the labels its sure
+    voxels give are more often right than the network itself, and a round of fine-tuning on them
+    keeps its accuracy on later scans of that drive that no round trained on.
+
+    The issue asks that the round *raise* it; it does not here (0.9137 -> 0.9123 when this test was
+    written; over four drives -0.7 to +1.2 points, README), so the test holds the round to what it
+    does and the README reports the target as missed."""
+    from evmap.datasets import open_sequence
+    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.perception.checkpoint import load_checkpoint
+    from evmap.perception.observation import Perceiver
+    from evmap.tools.config import DEFAULT_RANGE_CHECKPOINT
+    from evmap.tools.self_train import SelfTrainConfig, self_train
+
+    drive = open_sequence("synthetic://drive-lidar?layout=drive&n_frames=14&seed=21")
+    rec = "synthetic://drive-lidar?layout=drive&n_frames=8&seed=21"  # its scans 0-7
+
+    def accuracy(ck, frames):
+        c = load_checkpoint(ck)
+        perc = Perceiver(c.segmenter, None, "none", c.temperature)
+        right = total = 0
+        for i in frames:
+            f = drive[i]
+            obs = perc.perceive(f, spherical_projection(f.points, width=2048))
+            right += int((obs.labels == f.labels).sum())
+            total += len(f.labels)
+        return right / total
+
+    cfg = SelfTrainConfig(recording=rec, checkpoint=str(DEFAULT_RANGE_CHECKPOINT), rounds=1, epochs=3, n_synthetic=4)  # fmt: skip
+    res = self_train(cfg, tmp_path / "st.pt")
+    rnd = res["rounds"][0]
+    assert 0.3 < rnd["points_labelled"] < 1 and rnd["confident_voxels"] > 1000
+    # the pseudo-labels against the truth the recording has (self-training never trains on it)
+    assert rnd["pseudo_label_accuracy"] > accuracy(DEFAULT_RANGE_CHECKPOINT, range(8)) + 0.02
+    # scans 10-13: 2 m and more past the last scan self-training saw
+    before = accuracy(DEFAULT_RANGE_CHECKPOINT, range(10, 14))
+    after = accuracy(tmp_path / "st.pt", range(10, 14))
+    assert after > before - 0.01, (before, after)

@@ -8,7 +8,7 @@ import os
 
 # OpenMP threads (torch's) that spin after each parallel region keep both cores busy while
 # LiteRT, onnxruntime and the compiled fusion kernels want them; passive waiting gave map-build
-# 1.7x the frames/s on a loaded two-core machine and the same on a quiet one (README, *Results*).
+# 1.7x the frames/s on a loaded two-core machine and the same on a quiet one (docs/results.md).
 # A user's setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

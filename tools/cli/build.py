@@ -10,6 +10,7 @@ import typer
 from .common import (
     DEMO_CORRUPTIONS,
     DEMO_SEQUENCE,
+    PanelledCommand,
     VersionOption,
     _fail,
     _floats,
@@ -20,7 +21,24 @@ from .common import (
 build_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
 
 
-@build_app.command()
+class _BuildCommand(PanelledCommand):
+    """map-build's options in the groups of docs/guide/mapping.md."""
+
+    panels = {
+        "Data": "Input", "Bags": "Input: ROS bags and MCAP", "--poses": "Input",
+        "Perception": "Network", "ONNX": "Network: ONNX files", "Predictions": "Network: saved predictions",
+        "--discount": "Trust", "--alpha-map": "Trust", "--alpha-checkpoint": "Trust",
+        "--alpha-temporal": "Trust", "--alpha-gru-checkpoint": "Trust",
+        "Mapping": "Fusion",
+        "--out": "Outputs", "--config": "Outputs", "--dump-config": "Outputs", "Durability": "Outputs",
+        "--rrd": "Viewer (rerun)", "--spawn": "Viewer (rerun)", "Rerun": "Viewer (rerun)",
+        "Distributed": "Scale (Ray workers, shards)",
+    }  # fmt: skip
+    order = ("Input", "Input: ROS bags and MCAP", "Network", "Network: ONNX files", "Network: saved predictions",
+             "Trust", "Fusion", "Outputs", "Viewer (rerun)", "Scale (Ray workers, shards)")  # fmt: skip
+
+
+@build_app.command(cls=_BuildCommand)
 def build(
     sequences: Annotated[
         list[str] | None,

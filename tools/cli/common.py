@@ -144,3 +144,39 @@ def _floats(option: str, text: str | None) -> list[float] | None:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         _fail("map-build", f"{option}: expected comma-separated numbers, got {text!r}")
+
+
+class PanelledCommand(typer.core.TyperCommand):
+    """A command whose plain-text ``--help`` lists its options in groups (each option's
+    ``rich_help_panel``, renamed by :attr:`panels`), so that fifty options can be scanned.
+
+    ``panels`` maps an option's first name or its declared panel to the group shown; options in
+    no group come last under "Options".
+    """
+
+    panels: dict[str, str] = {}
+    order: tuple[str, ...] = ()
+    """Groups shown first, in this order (the rest as they come, "Options" last)."""
+
+    def format_options(self, ctx, formatter) -> None:
+        args, groups = [], {}
+        for param in self.get_params(ctx):
+            rv = param.get_help_record(ctx)
+            if rv is None:
+                continue
+            if param.param_type_name == "argument":
+                args.append(rv)
+                continue
+            name = param.opts[0] if param.opts else param.name
+            declared = getattr(param, "rich_help_panel", None)
+            panel = (
+                self.panels.get(name) or self.panels.get(declared or "") or declared or "Options"
+            )
+            groups.setdefault(panel, []).append(rv)
+        if args:
+            with formatter.section("Arguments"):
+                formatter.write_dl(args)
+        rank = {p: i for i, p in enumerate(self.order)}
+        for panel in sorted(groups, key=lambda p: (p == "Options", rank.get(p, len(rank)))):
+            with formatter.section(panel):
+                formatter.write_dl(groups[panel])

@@ -333,7 +333,7 @@ def eval_lidar(
     sequence: Annotated[
         str,
         typer.Argument(
-            help="A labelled LiDAR sequence (SemanticKITTI folder, synthetic://street-lidar)."
+            help="A labelled LiDAR sequence (SemanticKITTI folder, synthetic://drive-lidar, synthetic://street-lidar)."
         ),
     ],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/eval-lidar"),

@@ -212,7 +212,7 @@ def train(
 ) -> None:
     """Train the evidential segmenter and/or the alpha-net; fits and stores a temperature.
 
-    Example (the shipped checkpoint is made by the two commands in README):
+    Example (the shipped checkpoint is made by the two commands in docs/guide/networks.md):
 
       map-train --out seg.pt --mode segmenter --corruption-probability 0.3
     """

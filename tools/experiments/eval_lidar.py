@@ -1,9 +1,10 @@
 """``map-eval lidar``: a range-image checkpoint on labelled LiDAR scans, per point.
 
 The checkpoint's classes are matched to the sequence's by name (SemanticKITTI's 19 classes → the
-shipped model's 8; points of the other classes are left out). Per point: accuracy, mIoU over the
+shipped model's 10; points of the other classes are left out). Per point: accuracy, mIoU over the
 classes present in the labels, IoU per class, ECE of the tempered probabilities, mean ignorance on
-correct and wrong points, predicted vs true class shares. Then each LiDAR corruption (whole scan,
+correct and wrong points, predicted vs true class shares; with ``car_samples`` the car IoU on KITTI
+range-image samples. Then each LiDAR corruption (whole scan,
 severity 3, in sectors of the scan): accuracy, and the α-Net's mean α on the points it altered vs the rest with AUROC.
 """
 
@@ -79,7 +80,9 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     names = loaded.class_names
     lut = label_lookup(tuple(seq.class_names or ()), names)
     if lut is None:
-        raise ValueError(f"{sequence}: its classes do not contain the checkpoint's {names}")
+        raise ValueError(
+            f"{sequence}: its classes neither hold nor are held by the checkpoint's {names}"
+        )
     k = len(names)
     perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", loaded.temperature)
     plain = Perceiver(loaded.segmenter, None, "none", loaded.temperature)

@@ -91,7 +91,7 @@ def compare_maps(view, ref, attribution, n_events: int) -> dict:
         if len(common)
         else float("nan"),
     }
-    for name, values in (("uncertainty", view.uncertainty[iv]), ("conflict", view.conflict[iv])):
+    for name, values in (("uncertainty", view.ignorance[iv]), ("conflict", view.conflict[iv])):
         for tag, sel in (("agree", agree), ("disagree", ~agree)):
             v = values[sel]
             ok = v[np.isfinite(v)]

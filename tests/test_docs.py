@@ -1,0 +1,123 @@
+"""Docs that cannot drift: every relative link and image in README and docs/ resolves, and every
+``map-*`` command line in a fenced block names a real command and only options it has."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import typer
+
+REPO = Path(__file__).resolve().parents[1]
+LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+FENCE = re.compile(r"^```[a-z]*\n(.*?)^```", re.S | re.M)
+OPERATORS = {"&&", "||", "|", ";", "&", "(", ")"}
+
+
+def doc_files() -> list[Path]:
+    return [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
+
+
+def _commands() -> dict:
+    from evmap.tools.cli import bench_app, build_app, eval_app, train_app
+    from evmap.tools.export_cli import export_app
+    from evmap.tools.info_cli import info_app
+    from evmap.tools.merge_cli import merge_app
+
+    apps = {"map-build": build_app, "map-train": train_app, "map-eval": eval_app, "map-bench": bench_app,
+            "map-export": export_app, "map-info": info_app, "map-merge": merge_app}  # fmt: skip
+    return {name: typer.main.get_command(app) for name, app in apps.items()}
+
+
+def broken_links(path: Path, text: str) -> list[str]:
+    """Relative link and image targets in ``text`` (a page at ``path``) that do not exist."""
+    bad = []
+    for target in LINK.findall(text):
+        if re.match(r"^[a-z]+:", target) or target.startswith("#"):
+            continue  # a URL or an anchor in the same page
+        if not (path.parent / target.split("#")[0]).exists():
+            bad.append(target)
+    return bad
+
+
+def command_lines(text: str) -> list[list[str]]:
+    """The ``map-*`` commands of the fenced blocks in ``text``, as token lists."""
+    out = []
+    for block in FENCE.findall(text):
+        joined = re.sub(r"\\\n", " ", block)
+        for line in joined.splitlines():
+            line = line.strip().removeprefix("$ ")
+            if "map-" not in line:
+                continue
+            lex = shlex.shlex(line, posix=True, punctuation_chars="&|;()")
+            lex.whitespace_split, lex.commenters = True, "#"
+            try:
+                tokens = list(lex)
+            except ValueError:  # an unbalanced quote: not a command line
+                continue
+            cmd: list[str] | None = None
+            for tok in tokens:
+                name = tok.rsplit("/", 1)[-1]
+                if tok in OPERATORS:
+                    cmd = None
+                elif cmd is None and name.startswith("map-"):
+                    cmd = [name]
+                    out.append(cmd)
+                elif cmd is not None:
+                    cmd.append(tok)
+    return out
+
+
+def bad_options(tokens: list[str], commands: dict) -> list[str]:
+    """What in one command line does not exist: the command, a subcommand, an option."""
+    name, args = tokens[0], tokens[1:]
+    cmd = commands.get(name)
+    if cmd is None:
+        return [f"no command {name}"]
+    if hasattr(cmd, "commands"):  # a group (typer's click may not be the installed click)
+        sub = next((a for a in args if not a.startswith("-")), None)
+        if sub is None or sub in ("…", "..."):
+            return []
+        if sub not in cmd.commands:
+            return [f"{name}: no subcommand {sub}"]
+        cmd = cmd.commands[sub]
+    known = {"--help"} | {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)}
+    bad = []
+    for a in args:
+        if a in (">", "2>", ">>"):
+            break
+        opt = a.split("=", 1)[0]
+        if re.match(r"^--?[A-Za-z]", opt) and opt not in known:
+            bad.append(f"{name}: no option {opt}")
+    return bad
+
+
+@pytest.mark.parametrize("path", doc_files(), ids=lambda p: str(p.relative_to(REPO)))
+def test_every_relative_link_and_image_resolves(path):
+    assert broken_links(path, path.read_text()) == []
+
+
+@pytest.mark.parametrize("path", doc_files(), ids=lambda p: str(p.relative_to(REPO)))
+def test_every_command_line_names_real_commands_and_options(path):
+    commands = _commands()
+    lines = command_lines(path.read_text())
+    bad = [f"{' '.join(t)[:80]}: {b}" for t in lines for b in bad_options(t, commands)]
+    assert bad == []
+
+
+def test_the_checks_fail_on_a_broken_link_and_a_renamed_option(tmp_path):
+    """Break the README on purpose in a temporary copy: both checks notice."""
+    text = (REPO / "README.md").read_text()
+    lines = command_lines(text)
+    assert any(t[0] == "map-build" for t in lines) and broken_links(REPO / "README.md", text) == []
+    option = next(a for t in lines if t[0] == "map-build" for a in t if a.startswith("--") and a != "--help")  # fmt: skip
+    copy = tmp_path / "README.md"
+    copy.write_text(
+        text.replace(option, option + "-renamed", 1) + "\n![gone](docs/img/missing.png)\n"
+    )
+    broken = copy.read_text()  # its links are read as the README's, beside docs/
+    assert broken_links(REPO / "README.md", broken) == ["docs/img/missing.png"]
+    commands = _commands()
+    assert any(f"no option {option}-renamed" in b for t in command_lines(broken) for b in bad_options(t, commands))  # fmt: skip
