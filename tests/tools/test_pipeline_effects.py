@@ -25,7 +25,10 @@ def test_label_mapping_by_name_known_answers():
     assert _mapped(lut, labels).tolist() == [-1, 1, 0, -1, 2, -1, -1, -1]
     ident = label_lookup(("a", "b"), ("a", "b"))
     assert _mapped(ident, np.array([0, 1, 2, -1])).tolist() == [0, 1, -1, -1]
-    assert label_lookup((), ("a",)) is None and label_lookup(("a",), ("a", "b")) is None
+    # a sequence with fewer classes than the model is scored on those ("b" is never the truth);
+    # lists that only overlap are not comparable
+    assert _mapped(label_lookup(("a",), ("a", "b")), np.array([0, 1])).tolist() == [0, -1]
+    assert label_lookup((), ("a",)) is None and label_lookup(("a", "c"), ("a", "b")) is None
 
 
 def _scene(tmp_path, n=4, alpha=(0.5, 0.25, 1.0, 0.75)):
