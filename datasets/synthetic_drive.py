@@ -165,7 +165,9 @@ def build_layout(rng: np.random.Generator, x0: float, x1: float, style: str) -> 
                 ya, yb = sorted((side * edge, side * (edge + grass)))
                 b.heightfield(x0, x1, ya, yb, lambda X, Y, k=kerb: k - 0.05 + 0.1 * np.sin(X / 3.0) * np.cos(Y), TERRAIN, 2.0)  # fmt: skip
                 edge += grass
-            for x in _along(rng, x0, x1, (0.0, 10.0)):  # buildings near and far
+            # buildings near and far; each starts 0-10 m after the last one's start, so they
+            # overlap into rows and blocks (parked cars below likewise, into tight rows)
+            for x in _along(rng, x0, x1, (0.0, 10.0)):
                 length = rng.uniform(6, 30)
                 setback = rng.uniform(0, 8) if rng.random() < 0.7 else rng.uniform(8, 25)
                 depth, height = rng.uniform(5, 15), rng.uniform(3, 25)
@@ -182,7 +184,6 @@ def build_layout(rng: np.random.Generator, x0: float, x1: float, style: str) -> 
                             (FENCE, 0.05) if kind == "wall" else (VEGETATION, rng.uniform(0.5, 1.2))
                         )
                         b.box((x, min(yf, yf + side * w), kerb), (x + length, max(yf, yf + side * w), kerb + h), lab)  # fmt: skip
-                x += length
             for x in _along(rng, x0, x1, (6.0, 25.0)):  # street trees on the sidewalk
                 _tree(b, x, side * (half + rng.uniform(0.8, walk)), kerb, rng)
             for x in _along(rng, x0, x1, (10.0, 40.0)):  # poles and signs at the kerb
@@ -194,7 +195,7 @@ def build_layout(rng: np.random.Generator, x0: float, x1: float, style: str) -> 
                     b.box((x - 0.03, yp - s / 2, h - s), (x + 0.03, yp + s / 2, h), SIGN)
             for x in _along(rng, x0, x1, (1.0, 25.0)):  # parked cars
                 if rng.random() < 0.5:
-                    x += _car(b, x, side * (half - rng.uniform(0.9, 1.2)), rng)
+                    _car(b, x, side * (half - rng.uniform(0.9, 1.2)), rng)
         else:
             shoulder = rng.uniform(0.3, 1.5)
             width = rng.uniform(12, 45)

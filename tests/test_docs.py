@@ -121,3 +121,18 @@ def test_the_checks_fail_on_a_broken_link_and_a_renamed_option(tmp_path):
     assert broken_links(REPO / "README.md", broken) == ["docs/img/missing.png"]
     commands = _commands()
     assert any(f"no option {option}-renamed" in b for t in command_lines(broken) for b in bad_options(t, commands))  # fmt: skip
+
+
+def test_every_example_in_a_commands_help_names_real_options():
+    commands = _commands()
+    examples = []
+    for cmd in commands.values():
+        subs = cmd.commands.values() if hasattr(cmd, "commands") else [cmd]
+        for sub in subs:
+            for line in (sub.help or "").splitlines():
+                line = line.strip()
+                if line.startswith("map-"):
+                    examples.append(line.split("  #")[0])
+    assert len(examples) >= 4  # map-build has three, map-train one
+    lines = command_lines("```\n" + "\n".join(examples) + "\n```\n")
+    assert [b for t in lines for b in bad_options(t, commands)] == []

@@ -111,8 +111,8 @@ class SelfTrainConfig:
 
 
 def _map_recording(cfg: SelfTrainConfig, checkpoint: str, out: Path, poses: str) -> Path:
-    """Build the round's map; returns the pose file that placed the scans (or '' for the
-    recording's own poses)."""
+    """Build the round's map in ``out``; returns the KISS-ICP pose file that placed the scans, or
+    None when the recording has poses of its own (or ``poses`` names a file)."""
     from .config import DEFAULT_ALPHA_RANGE, BuildConfig
     from .pipeline import MapBuildPipeline
 
@@ -137,8 +137,8 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
     seq = open_sequence(cfg.recording)
     poses = read_kitti_poses(poses_file) if poses_file else None
     # a recording with labels of the same classes (a synthetic drive) says how right the
-    # pseudo-labels are; they are reported, never trained on
-    truth = f"{tuple(seq.class_names or ())}" == f"{tuple(names)}"
+    # pseudo-labels are (before thinning); they are reported, never trained on
+    truth = tuple(seq.class_names or ()) == tuple(names)
     scans, labelled, counts, right = [], 0, np.zeros(len(names), np.int64), 0
     total = 0
     for i in range(len(seq)):
@@ -158,10 +158,9 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
         )
         scans = [replace(f, labels=y) for f, y in zip(scans, kept)]
     view = vm.decode()
-    kept = confident(view, cfg.rule)
     info = {
         "voxels": len(view.keys),
-        "confident_voxels": int(kept.sum()),
+        "confident_voxels": int(confident(view, cfg.rule).sum()),
         "points_labelled": labelled / max(total, 1),
         "label_share": {n: float(c / max(counts.sum(), 1)) for n, c in zip(names, counts)},
     }
@@ -205,7 +204,8 @@ def self_train(cfg: SelfTrainConfig, out: str | Path, progress=None) -> dict:
                 f"is too unsure of this recording: see {rdir / 'map'})"
             )
         frames = scans + [synth[i] for i in range(len(synth))]
-        # the last 30 % of the frames (synthetic, truly labelled) calibrate and validate
+        # the synthetic scans come last: the last 20 % and the 10 % before them of their number
+        # (true labels) validate and fit the temperature
         n = len(frames)
         tc = TrainConfig(sequence=f"self_train:{cfg.recording}", sequence_options={}, corruptions=list(cfg.corruptions),
                          input_kind="range", alpha_variant=start.alpha_variant, mode="joint", init_checkpoint=current,
