@@ -286,16 +286,19 @@ def train(
         start = load_checkpoint(cfg.init_checkpoint, num_classes=k)
         if start.class_names != class_names:
             raise ValueError(f"{cfg.init_checkpoint}: classes {start.class_names}, the frames have {class_names}")  # fmt: skip
+        if start.input_kind != cfg.input_kind:
+            raise ValueError(f"{cfg.init_checkpoint}: a {start.input_kind} checkpoint, training asks for {cfg.input_kind}")  # fmt: skip
         seg = start.segmenter
     elif cfg.input_kind == "dual":
         seg = DualBranchSegmenter(k, cfg.width, cfg.evidence)
     else:
         seg = make_segmenter(cfg.input_kind, k, cfg.width, cfg.evidence)
     dual = isinstance(seg, DualBranchSegmenter)
+    alpha_variant = cfg.alpha_variant
     if not cfg.alpha_variant or cfg.mode == "segmenter":
         alpha_net = None
     elif cfg.mode == "joint" and cfg.init_checkpoint and start.alpha_net is not None:
-        alpha_net = start.alpha_net
+        alpha_net, alpha_variant = start.alpha_net, start.alpha_variant
     else:
         alpha_net = (
             DualAlphaNet(cfg.alpha_variant)
@@ -386,7 +389,7 @@ def train(
         "history": history,
         "parameters": n_params,
     }
-    save_checkpoint(out_path, seg, alpha_net, class_names, cfg.alpha_variant if alpha_net else None, _width_of(seg) if cfg.mode == "alpha_only" or cfg.init_checkpoint else cfg.width,
+    save_checkpoint(out_path, seg, alpha_net, class_names, alpha_variant if alpha_net else None, _width_of(seg) if cfg.mode == "alpha_only" or cfg.init_checkpoint else cfg.width,
                     temperature, extra)  # fmt: skip
     return TrainResult(str(out_path), temperature, val, history, time.perf_counter() - t0, n_params)
 

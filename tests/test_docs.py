@@ -136,3 +136,19 @@ def test_every_example_in_a_commands_help_names_real_options():
     assert len(examples) >= 4  # map-build has three, map-train one
     lines = command_lines("```\n" + "\n".join(examples) + "\n```\n")
     assert [b for t in lines for b in bad_options(t, commands)] == []
+
+
+def test_map_build_help_lists_every_option_once_in_the_guides_groups():
+    from evmap.tools.cli import build_app
+    from typer.testing import CliRunner
+
+    out = CliRunner().invoke(build_app, ["--help"], terminal_width=200).output
+    heads = [line[:-1] for line in out.splitlines() if line and not line[0].isspace() and line.endswith(":")]  # fmt: skip
+    assert heads == ["Arguments", "Input", "Input: ROS bags and MCAP", "Network", "Network: ONNX files",
+                     "Network: saved predictions", "Trust", "Fusion", "Outputs", "Viewer (rerun)",
+                     "Scale (Ray workers, shards)", "Options"]  # fmt: skip
+    cmd = _commands()["map-build"]
+    for p in cmd.params:
+        if p.param_type_name == "option":
+            row = rf"^\s+(-\w, )?{re.escape(p.opts[0])}(?=[ ,]|$)"  # its row: "-n, --max-frames <int>"
+            assert len(re.findall(row, out, re.M)) == 1, p.opts[0]

@@ -169,9 +169,8 @@ class PanelledCommand(typer.core.TyperCommand):
                 continue
             name = param.opts[0] if param.opts else param.name
             declared = getattr(param, "rich_help_panel", None)
-            panel = (
-                self.panels.get(name) or self.panels.get(declared or "") or declared or "Options"
-            )
+            group = declared or "Options"
+            panel = self.panels.get(name) or self.panels.get(group) or group
             groups.setdefault(panel, []).append(rv)
         if args:
             with formatter.section("Arguments"):

@@ -9,6 +9,7 @@ import typer
 
 from .common import (
     DEMO_CORRUPTIONS,
+    PanelledCommand,
     VersionOption,
     _fail,
     guarded,
@@ -29,7 +30,14 @@ def _synthetic_options(sequence: str, n_frames: int, width: int, height: int) ->
     return {}
 
 
-@train_app.command()
+class _TrainCommand(PanelledCommand):
+    """map-train's options: the common ones, then those of --target and of self_train."""
+
+    panels = {"Options": "Training"}
+    order = ("Training", "Alpha targets", "Self-training")
+
+
+@train_app.command(cls=_TrainCommand)
 def train(
     out: Annotated[Path, typer.Option("--out", help="Checkpoint file to write.")],
     sequence: Annotated[str, typer.Option(help="Training sequence.")] = "synthetic://room",
