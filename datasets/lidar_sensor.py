@@ -93,7 +93,8 @@ class Hdl64e:
 
     Args:
         azimuth_steps: firings per laser and turn (2048; KITTI's scans hold ≈ 1,950 a laser).
-        max_range_m: returns beyond are lost (120 m; KITTI's farthest are ≈ 80–120 m).
+        max_range_m: returns beyond are lost (120 m; the KITTI scans in ``../shared`` stop at 79.8 m,
+            a mismatch found after the shipped range model was trained on 120 m).
         range_noise_m: standard deviation of the range error (0.01 m: the ring roughness of KITTI's
             scans, see ``ring_roughness_m``).
         min_echo: echo strength ``reflectance · cos(incidence) / (1 + (r/r0)²)`` below which a
