@@ -130,11 +130,11 @@ class Hdl64e:
         ``reflectance (M,)`` is each mesh's reflectance at the laser's wavelength (0 … 1).
         """
         dirs = self.directions(rng.uniform(0, 2 * np.pi / self.azimuth_steps))
-        R, origin = world_from_sensor[:3, :3], world_from_sensor[:3, 3]
-        hits = scene.cast(origin, rotate_vectors(dirs, R))
+        dirs_world = rotate_vectors(dirs, world_from_sensor[:3, :3])
+        hits = scene.cast(world_from_sensor[:3, 3], dirs_world)
         t = hits.t
         hit = np.isfinite(t) & (t <= self.max_range_m)
-        cos_inc = np.abs(np.sum(hits.normals * rotate_vectors(dirs, R), axis=-1))
+        cos_inc = np.abs(np.sum(hits.normals * dirs_world, axis=-1))
         refl = np.where(hit, reflectance[np.where(hit, hits.meshes, 0)], 0.0)
         refl = refl * rng.lognormal(0.0, 0.15, size=t.shape)  # surface texture, speckle
         echo = refl * (0.3 + 0.7 * cos_inc) / (1 + (np.where(hit, t, 0) / self.echo_range_m) ** 2)

@@ -133,14 +133,21 @@ def _car(b: _Builder, x: float, y: float, rng: np.random.Generator, z0: float = 
     return length
 
 
+def _tiles(x0: float, x1: float, length: float = 10.0):
+    """``(xa, xb)`` pieces of at most ``length`` covering ``x0 … x1``: long surfaces are tiled, as
+    float32 ray/triangle tests lose precision on huge triangles."""
+    for xa in np.arange(x0, x1, length):
+        yield xa, min(xa + length, x1)
+
+
 def _rail_fence(b: _Builder, x0: float, x1: float, y: float, h: float, rng: np.random.Generator, z) -> None:  # fmt: skip
     """Posts every 2–4 m and two thin rails: a fence the scene behind shows through."""
     for x in _along(rng, x0, x1, (2.0, 4.0)):
         b.box((x, y - 0.05, z(x) - 0.2), (x + 0.1, y + 0.05, z(x) + h), FENCE)
-    for xa in np.arange(x0, x1, 10.0):
+    for xa, xb in _tiles(x0, x1):
         for frac in (0.45, 0.9):
             zr = z(xa) + frac * h
-            b.box((xa, y - 0.02, zr - 0.03), (min(xa + 10.0, x1), y + 0.02, zr + 0.03), FENCE)
+            b.box((xa, y - 0.02, zr - 0.03), (xb, y + 0.02, zr + 0.03), FENCE)
 
 
 def build_layout(rng: np.random.Generator, x0: float, x1: float, style: str) -> tuple[LabelledScene, np.ndarray, float]:  # fmt: skip
@@ -150,15 +157,15 @@ def build_layout(rng: np.random.Generator, x0: float, x1: float, style: str) -> 
     urban = style == "urban"
     half = rng.uniform(3.0, 7.0) if urban else rng.uniform(2.5, 4.0)
     crown = rng.uniform(0.0, 0.025)  # the road's camber: it falls 0-2.5 % from its centre
-    for xa in np.arange(x0, x1, 10.0):  # the road, tiled (float32 ray tests on huge triangles)
-        b.heightfield(xa, min(xa + 10.0, x1), -half, half, lambda X, Y, c=crown: -c * np.abs(Y), ROAD, 1.0)  # fmt: skip
+    for xa, xb in _tiles(x0, x1):  # the road
+        b.heightfield(xa, xb, -half, half, lambda X, Y, c=crown: -c * np.abs(Y), ROAD, 1.0)  # fmt: skip
     for side in (-1.0, 1.0):
         edge = half
         if urban:
             walk, kerb = rng.uniform(1.5, 5.0), rng.uniform(0.08, 0.2)
             ya, yb = sorted((side * edge, side * (edge + walk)))
-            for xa in np.arange(x0, x1, 10.0):
-                b.box((xa, ya, -0.3), (min(xa + 10.0, x1), yb, kerb), SIDEWALK)
+            for xa, xb in _tiles(x0, x1):
+                b.box((xa, ya, -0.3), (xb, yb, kerb), SIDEWALK)
             edge += walk
             grass = rng.uniform(0, 6) if rng.random() < 0.5 else 0.0
             if grass:

@@ -131,6 +131,7 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
     """The recording's scans with pseudo-labels, and what was selected."""
     from evmap.datasets import open_sequence
     from evmap.datasets.odometry import read_kitti_poses
+    from evmap.mapping.backproject import transform_points
     from evmap.mapping.voxel_map import VoxelMap
 
     vm = VoxelMap.load(map_dir / "map.npz")
@@ -144,8 +145,10 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
     for i in range(len(seq)):
         f = seq[i]
         T = poses[i] if poses is not None else f.world_from_sensor
-        world = f.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-        y = pseudo_labels(vm, world, cfg.rule)
+        # the points as map-build placed them (same float32 world points, so the same voxels)
+        bp = transform_points(f.points, T)
+        y = np.full(len(f.points), -1, np.int32)
+        y[bp.pixel_index] = pseudo_labels(vm, bp.points_world, cfg.rule)
         labelled += int((y >= 0).sum())
         total += len(y)
         counts += np.bincount(y[y >= 0], minlength=len(names))

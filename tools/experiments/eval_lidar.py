@@ -27,10 +27,10 @@ def read_car_sample(path: Path):
         raise DatasetError(f"{path}: not a readable .npy array ({exc})") from None
     if a.ndim != 3 or a.shape[0] != 64 or a.shape[2] != 6 or not np.isfinite(a).all():
         raise DatasetError(f"{path}: expected a finite (64, W, 6) range image, got {a.shape}")
-    ret = a[..., 4] > 0
-    return Frame(index=0, timestamp_s=0.0, points=np.ascontiguousarray(a[ret][:, :3]),
-                 intensity=np.ascontiguousarray(a[ret][:, 3]), world_from_sensor=np.eye(4),
-                 labels=(a[ret][:, 5] == 1).astype(np.int32))  # fmt: skip
+    returns = a[a[..., 4] > 0]  # (N, 6), the pixels with a return
+    return Frame(index=0, timestamp_s=0.0, points=np.ascontiguousarray(returns[:, :3]),
+                 intensity=np.ascontiguousarray(returns[:, 3]), world_from_sensor=np.eye(4),
+                 labels=(returns[:, 5] == 1).astype(np.int32))  # fmt: skip
 
 
 def car_iou(folder: str | Path, perceiver, names: tuple[str, ...]) -> dict:
