@@ -107,7 +107,7 @@ def test_progress_rate_checkpoint_cadence_resume_and_throughput(tmp_path):
     seq, pred = _scene(tmp_path)
     out = tmp_path / "o"
     cfg = load_config(None, {"data": {"sequence": str(seq)}, "mapping": {"voxel_size_m": 0.1},
-                             "perception": {"predictions": str(pred)},
+                             "perception": {"predictions": str(pred), "overlap": "off"},
                              "output": {"out_dir": str(out), "checkpoint_every": 3}})  # fmt: skip
     seen = []
 
@@ -134,7 +134,9 @@ def test_progress_rate_checkpoint_cadence_resume_and_throughput(tmp_path):
     ) in seen:  # frames per second since the start, at least done / elapsed
         assert rate >= done / (when - t0) * (1 - 1e-9)
     # frames/s is the frames over the frame loop's wall clock (the stages and what lies between
-    # them: checkpoints, progress); stage_frames_per_s over the stages' time alone
+    # them: checkpoints, progress); stage_frames_per_s over the stages' time alone. Only a
+    # sequential run (overlap off) bounds one by the other: overlapped stages sum to more than
+    # the wall clock (CI saw 245.5 > 243.3 frames/s with overlap on)
     assert m["stage_frames_per_s"] == pytest.approx(
         m["frames"] / sum(m["stage_seconds"].values()), rel=1e-9
     )
