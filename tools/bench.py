@@ -290,6 +290,9 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
 
 PIPELINE_TARGETS = {"load": 5.0, "backproject": 4.0}
 """Stage budgets at 640×480 (ms a frame, median): the pipeline issue's targets."""
+INTEGRATE_OVER_KERNEL = 1.5
+"""The integrate stage's budget at 640×480: at most this many times the fusion kernel's own time
+on the same points (:func:`kernel_ms`)."""
 E2E_TARGETS = {
     "ade20k-int8 overlap 640x480": 15.0,
     "fastfcn overlap 320x240": 25.0,
@@ -317,6 +320,25 @@ def kitchen_recording(folder: Path, n_frames: int, scale: int, source: Path) -> 
             Image.fromarray(np.asarray(im)[::scale, ::scale]).save(folder / f"{stem}.depth.png")
         (folder / f"{stem}.pose.txt").write_bytes((source / f"{stem}.pose.txt").read_bytes())
     return folder
+
+
+def kernel_ms(pipe, n_frames: int = 5, repeats: int = 3) -> float:
+    """Median ms of the fusion kernel alone on frames of a finished ``pipe`` run:
+    :meth:`VoxelMap.integrate` of each frame's points with their BPA rows gathered beforehand,
+    no table, colours or α (what ``map-bench``'s fusion section times), into the run's map."""
+    from evmap.mapping.backproject import backproject_depth
+
+    m, times = pipe.cfg.mapping, []
+    for i in range(min(n_frames, len(pipe.sequence))):
+        frame, obs, _ = pipe._perceive(i, keep=False)
+        bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
+                               m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
+        bpa, _ = obs.gather(bp.pixel_index)
+        for _ in range(repeats):
+            t = time.perf_counter()
+            pipe.map.integrate(bp.points_world, bpa)
+            times.append(1e3 * (time.perf_counter() - t))
+    return float(np.median(times))
 
 
 def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dict:
@@ -376,7 +398,8 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
             rows.append({"run": name, "size": f"{w}x{h}", "frames": m["frames"],
                          "frames_per_s": m["frames_per_s"], "median_ms": per,
                          "share": {s: v / total for s, v in per.items()} if total else {},
-                         "cores_busy": m["stage_cores_busy"], "voxels": m["voxels"]})  # fmt: skip
+                         "cores_busy": m["stage_cores_busy"], "voxels": m["voxels"],
+                         "kernel_ms": kernel_ms(pipe)})  # fmt: skip
     targets = {}
     for r in rows:
         key = f"{r['run']} {r['size']}"
@@ -387,6 +410,9 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
             for stage, budget in PIPELINE_TARGETS.items():
                 targets[f"{key} {stage} <= {budget:g} ms"] = {
                     "measured": r["median_ms"][stage], "met": r["median_ms"][stage] <= budget}  # fmt: skip
+            ratio = r["median_ms"]["integrate"] / r["kernel_ms"]
+            targets[f"{key} integrate <= {INTEGRATE_OVER_KERNEL:g}x kernel ({r['kernel_ms']:.1f} ms)"] = {
+                "measured": ratio, "met": ratio <= INTEGRATE_OVER_KERNEL}  # fmt: skip
     return {"rows": rows, "targets": targets,
             "recording": "7-Scenes kitchen" if kitchen is not None else "rendered room"}  # fmt: skip
 

@@ -142,6 +142,47 @@ def test_first_bad_row_is_named_when_several_chunks_hold_bad_rows():
         kernels.FrameGrouper().group(pts, 0.05, [m])
 
 
+def _numpy_check(m):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(kernels, "HAVE_NUMBA", False)
+        kernels.check_bpa_rows(m)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_compiled_table_check_names_the_row_numpy_names(dtype):
+    """The compiled table check (one pass) raises the message the numpy check raises, on tables
+    with bad rows of every kind at random places (a NaN row is named before an earlier row
+    that only misses 1, as in numpy's order), and passes the valid ones."""
+    rng = np.random.default_rng(7)
+    for trial in range(60):
+        n, d = int(rng.integers(1, 5000)), int(rng.integers(2, 24))
+        m = rng.dirichlet(np.ones(d), n).astype(dtype)
+        for _ in range(int(rng.integers(0, 4))):
+            i = int(rng.integers(n))
+            kind = int(rng.integers(4))
+            if kind == 0:
+                m[i, int(rng.integers(d))] = np.nan
+            elif kind == 1:
+                m[i] *= 1.01  # misses 1
+            elif kind == 2:
+                m[i, 0], m[i, 1] = -0.2, m[i, 1] + 0.2  # sums to 1, a mass below 0
+            else:
+                m[i, 0] = np.inf
+        if trial % 3 == 0:
+            m = m[::2]  # a strided table
+        try:
+            _numpy_check(m)
+            expected = None
+        except ValueError as exc:
+            expected = str(exc)
+        if expected is None:
+            kernels.check_bpa_rows(m)
+        else:
+            with pytest.raises(ValueError) as got:
+                kernels.check_bpa_rows(m)
+            assert str(got.value) == expected
+
+
 def test_at_most_two_extra_blocks():
     pts = np.zeros((4, 3), np.float32)
     m = np.full((4, 3), 1 / 3, np.float32)
