@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Final
 
 import numpy as np
@@ -40,9 +41,19 @@ class Observation:
     """
 
     def __init__(self, bpa, alpha, probs, labels, evidence=None, cells=None) -> None:
-        self.cell_bpa, self.cell_probs, self.cell_labels = bpa, probs, labels
-        self.cell_evidence, self.alpha, self.cells = evidence, alpha, cells
+        self.cell_bpa, self.cell_evidence, self.alpha, self.cells = bpa, evidence, alpha, cells
+        # probs and labels may be given as functions that compute them: fusion never reads them
+        self._cell_arrays = {"probs": probs, "labels": labels}
         self._image: dict[str, np.ndarray] = {}
+
+    def _cell(self, name: str) -> np.ndarray:
+        value = self._cell_arrays[name]
+        if callable(value):
+            value = self._cell_arrays[name] = value()
+        return value
+
+    cell_probs = property(lambda self: self._cell("probs"))
+    cell_labels = property(lambda self: self._cell("labels"))
 
     def _on_image(self, name: str) -> np.ndarray | None:
         cell = getattr(self, f"cell_{name}")
@@ -84,9 +95,18 @@ def _cell_mean(alpha: torch.Tensor, cells: np.ndarray, e: torch.Tensor) -> torch
     n = e.shape[0] * e.shape[1]
     flat = cells.reshape(-1)
     total = np.bincount(flat, weights=alpha.reshape(-1).double().numpy(), minlength=n)
-    count = np.bincount(flat, minlength=n)
+    grid = _cell_grid(tuple(cells.shape), (e.shape[0], e.shape[1]))
+    count = grid[1] if grid[0] is cells else np.bincount(flat, minlength=n)
     mean = np.where(count > 0, total / np.maximum(count, 1), 1.0)
     return torch.from_numpy(mean.astype(np.float32)).reshape(e.shape[0], e.shape[1], 1)
+
+
+def _finite(t: torch.Tensor) -> bool:
+    """All of ``t`` finite (numpy on a CPU tensor: torch's ``isfinite`` costs a millisecond on a
+    128×128×32 grid, where numpy takes a tenth of one)."""
+    if t.device.type == "cpu":
+        return bool(np.isfinite(t.detach().numpy()).all())
+    return bool(torch.isfinite(t).all())
 
 
 def center_sample(
@@ -102,9 +122,21 @@ def center_sample(
 
 def cell_index(image: tuple[int, int], grid: tuple[int, int]) -> npt.NDArray[np.int64]:
     """``(H, W)`` flat index ``gy · w + gx`` of the nearest cell of a ``grid (h, w)`` that spans
-    the image (:func:`center_sample` of the grid at the pixel centres)."""
+    the image (:func:`center_sample` of the grid at the pixel centres); read-only, computed once
+    per sizes."""
+    return _cell_grid(tuple(image), tuple(grid))[0]
+
+
+@functools.lru_cache(maxsize=16)
+def _cell_grid(
+    image: tuple[int, int], grid: tuple[int, int]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """:func:`cell_index` and the pixels of each cell ``(h·w,)``, both read-only."""
     gy, gx = center_sample(grid, image)
-    return gy[:, None] * grid[1] + gx[None, :]
+    cells = gy[:, None] * grid[1] + gx[None, :]
+    counts = np.bincount(cells.reshape(-1), minlength=grid[0] * grid[1])
+    cells.flags.writeable = counts.flags.writeable = False
+    return cells, counts
 
 
 class Perceiver:
@@ -290,7 +322,7 @@ class Perceiver:
             evidence, dtype=torch.float32
         ).contiguous()  # (H, W, K) views are slow to scan
         grid = e.shape[:-1] if cells is None else cells.shape
-        if not bool(torch.isfinite(e).all()) or (e.numel() and float(e.min()) < 0):
+        if not _finite(e) or (e.numel() and float(e.min()) < 0):
             raise ValueError("the segmenter produced NaN, inf or negative evidence")
         mode = self.discount
         if mode == "none":
@@ -312,7 +344,7 @@ class Perceiver:
                 if learned_alpha is None
                 else torch.as_tensor(learned_alpha, dtype=torch.float32)
             )
-            if a is None or not bool(torch.isfinite(a).all()):
+            if a is None or not _finite(a):
                 raise ValueError("the alpha-net produced no or non-finite trust values")
             alpha = a.clamp(0, 1)
         if mode == "none":
@@ -323,15 +355,17 @@ class Perceiver:
             a_e = alpha if cells is None else _cell_mean(alpha, cells, e)[..., 0]
             e_hat = ds.discount(e, a_e, mode, validate=False)
         bpa = ds.evidence_to_bpa(e_hat, validate=False)
-        probs = (
-            tempered_probability(e_hat, self.temperature)
-            if self.temperature != 1.0
-            else ds.expected_probability(e_hat, validate=False)
-        )
-        labels = e_hat.argmax(-1).to(torch.int32)  # softmax(log p̂ / T) keeps the argmax of ê
-        return Observation(
-            bpa.numpy(), alpha.float().numpy(), probs.numpy(), labels.numpy(), e.numpy(), cells
-        )
+        temperature = self.temperature
+
+        def probs() -> np.ndarray:
+            if temperature != 1.0:
+                return tempered_probability(e_hat, temperature).numpy()
+            return ds.expected_probability(e_hat, validate=False).numpy()
+
+        def labels() -> np.ndarray:  # softmax(log p̂ / T) keeps the argmax of ê
+            return e_hat.argmax(-1).to(torch.int32).numpy()
+
+        return Observation(bpa.numpy(), alpha.float().numpy(), probs, labels, e.numpy(), cells)
 
     def _input(self, frame, range_projection) -> torch.Tensor:
         if self.input_kind == "range":

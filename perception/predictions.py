@@ -22,6 +22,7 @@ An image prediction of another size than the frame is sampled at the frame's pix
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 from typing import Final
 
@@ -34,6 +35,8 @@ from .segmenter import logits_to_evidence
 
 PREDICTION_KINDS: Final[tuple[str, ...]] = ("auto", "evidence", "logits", "probabilities", "labels")
 SUFFIXES: Final[tuple[str, ...]] = (".npz", ".npy", ".png")
+SCORE_KEYS: Final[tuple[str, ...]] = ("evidence", "logits", "probabilities", "labels")
+"""The ``.npz`` keys of a prediction (exactly one of them)."""
 
 
 def label_evidence(confidence: float, num_classes: int) -> float:
@@ -129,7 +132,7 @@ class PredictionFolder:
         grid = frame.shape
         try:
             arrays = self._load(path)
-        except (OSError, ValueError, KeyError, EOFError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             raise MapFileError(
                 f"{path}: unreadable prediction ({type(exc).__name__}: {exc})"
             ) from None
@@ -181,15 +184,15 @@ class PredictionFolder:
         if suffix == ".npy":
             arr = np.load(path, allow_pickle=False)
             return self._classify(arr)
-        with np.load(path, allow_pickle=False) as z:
-            found = [k for k in ("evidence", "logits", "probabilities", "labels") if k in z]
-            if len(found) != 1:
-                raise KeyError(
-                    f"expected exactly one of evidence/logits/probabilities/labels, found {found or list(z)}"
-                )
-            out = {"kind": found[0], "values": np.asarray(z[found[0]])}
-            if "alpha" in z:
-                out["alpha"] = np.asarray(z["alpha"])
+        z, members = read_npz_arrays(path, (*SCORE_KEYS, "alpha"))
+        found = [k for k in SCORE_KEYS if k in z]
+        if len(found) != 1:
+            raise KeyError(
+                f"expected exactly one of evidence/logits/probabilities/labels, found {found or members}"
+            )
+        out = {"kind": found[0], "values": z[found[0]]}
+        if "alpha" in z:
+            out["alpha"] = z["alpha"]
         return out
 
     def _classify(self, arr: np.ndarray) -> dict:
@@ -209,6 +212,43 @@ def _to_grid(values: np.ndarray, grid: tuple[int, ...], path: Path) -> np.ndarra
 
     rows, cols = center_sample(values.shape[:2], grid)
     return values[rows[:, None], cols[None, :]]
+
+
+def read_npz_arrays(path: Path, names: tuple[str, ...]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """``({name: array} for the ``names`` the ``.npz`` holds, all its member names)``.
+
+    Stored (uncompressed) members — what ``np.savez`` and ``--save-predictions`` write — are read
+    straight from their offset in the file, without zipfile's CRC pass over every byte (a third
+    of a replayed frame's read time); compressed members go through ``np.load``. The values are
+    checked where they are used (finite, in range).
+
+    Raises:
+        OSError, ValueError, EOFError, zipfile.BadZipFile: an unreadable or truncated archive.
+    """
+    import struct
+
+    arrays: dict[str, np.ndarray] = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        members = {info.filename.removesuffix(".npy"): info for info in zf.infolist()}
+        deflated = []
+        for name in (n for n in names if n in members):
+            info = members[name]
+            if info.compress_type != zipfile.ZIP_STORED:
+                deflated.append(name)
+                continue
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if len(local) != 30 or local[:4] != b"PK\x03\x04":
+                raise zipfile.BadZipFile(f"member {info.filename}: bad local header")
+            start = info.header_offset + 30 + sum(struct.unpack("<HH", local[26:30]))
+            fh.seek(start)
+            arrays[name] = np.lib.format.read_array(fh, allow_pickle=False)
+            if fh.tell() != start + info.file_size:
+                raise EOFError(f"member {info.filename}: the array does not fill its member")
+    if deflated:
+        with np.load(path, allow_pickle=False) as z:
+            arrays.update({name: np.asarray(z[name]) for name in deflated})
+    return arrays, list(members)
 
 
 def write_prediction(

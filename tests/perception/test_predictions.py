@@ -13,7 +13,12 @@ from evmap.mapping import ds
 from evmap.mapping.io import MapFileError
 from evmap.mapping.voxel_map import VoxelMap
 from evmap.perception.checkpoint import load_checkpoint
-from evmap.perception.predictions import PredictionFolder, frame_keys, label_evidence
+from evmap.perception.predictions import (
+    PredictionFolder,
+    frame_keys,
+    label_evidence,
+    read_npz_arrays,
+)
 from evmap.tools.cli import build_app
 from evmap.tools.config import DEFAULT_CHECKPOINT
 from evmap.tools.pipeline import _mapped, label_lookup
@@ -91,6 +96,38 @@ def test_bad_prediction_files_name_the_file_or_frame(tmp_path):
         folder.read(_frame(9))
     with pytest.raises(MapFileError, match="predictions folder not found"):
         PredictionFolder(tmp_path / "nope", 3)
+
+
+def test_npz_members_are_read_as_np_load_reads_them(tmp_path):
+    """Stored members are read from their offsets (no CRC pass): the same arrays as ``np.load``
+    for every dtype and layout ``np.savez`` writes; compressed archives go through ``np.load``;
+    a truncated or foreign file is a one-line error naming it."""
+    rng = np.random.default_rng(0)
+    arrays = {"evidence": rng.random((5, 7, 3), np.float32),
+              "alpha": np.asfortranarray(rng.random((5, 7))),
+              "labels": rng.integers(0, 9, (4, 3)).astype(np.uint16),
+              "empty": np.zeros((0, 3), np.float32)}  # fmt: skip
+    for save, name in ((np.savez, "a.npz"), (np.savez_compressed, "c.npz")):
+        save(tmp_path / name, **arrays)
+        got, members = read_npz_arrays(
+            tmp_path / name, ("evidence", "alpha", "labels", "empty", "x")
+        )
+        assert sorted(members) == sorted(arrays) and set(got) == set(arrays)
+        with np.load(tmp_path / name) as z:
+            for key in arrays:
+                assert got[key].dtype == z[key].dtype
+                np.testing.assert_array_equal(got[key], z[key])
+    whole = (tmp_path / "a.npz").read_bytes()
+    (tmp_path / "000000.npz").write_bytes(whole[: len(whole) // 2])  # truncated
+    (tmp_path / "000001.npz").write_bytes(b"not a zip archive at all")
+    folder = PredictionFolder(tmp_path, 3)
+    for i in (0, 1):
+        with pytest.raises(MapFileError, match=rf"00000{i}.npz: unreadable prediction \("):
+            folder.read(_frame(i))
+    np.savez(tmp_path / "b.npz", evidence=arrays["evidence"], alpha=arrays["alpha"])
+    e, a = PredictionFolder(tmp_path, 3).read(_frame(0, "/x/b.color.png", shape=(5, 7)))
+    np.testing.assert_array_equal(e, arrays["evidence"])
+    np.testing.assert_array_equal(a, arrays["alpha"].astype(np.float32))
 
 
 def test_logits_written_by_an_external_tool_give_the_in_process_map(tmp_path):
