@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import io
 import warnings
 from pathlib import Path
 
@@ -66,12 +67,26 @@ def read_depth_png(
     """
     from PIL import Image, UnidentifiedImageError
 
+    from .png16 import decode_depth_png
+
     try:
-        with Image.open(path) as img:
-            img.load()
-            raw = np.asarray(img)
+        data = Path(path).read_bytes()
     except FileNotFoundError:
         raise DatasetError(f"{path}: file not found") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: unreadable depth image ({exc})") from None
+    table = _depth_table(float(scale), tuple(int(v) for v in invalid))
+    depth = decode_depth_png(data, table, path)  # 16-bit greyscale: one compiled pass
+    if depth is not None:
+        if shape is not None and depth.shape != tuple(shape):
+            raise DatasetError(
+                f"{path}: depth is {depth.shape[1]}x{depth.shape[0]}, expected {shape[1]}x{shape[0]}"
+            )
+        return depth
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            img.load()
+            raw = np.asarray(img)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise DatasetError(f"{path}: unreadable or truncated depth image ({exc})") from None
     if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint32):
@@ -83,7 +98,7 @@ def read_depth_png(
             f"{path}: depth is {raw.shape[1]}x{raw.shape[0]}, expected {shape[1]}x{shape[0]}"
         )
     if raw.dtype == np.uint16:  # one gather through a table of all 65,536 values
-        return _depth_table(float(scale), tuple(int(v) for v in invalid))[raw]
+        return table[raw]
     depth = raw.astype(np.float32) / np.float32(scale)
     for value in invalid:
         depth[raw == value] = 0.0
