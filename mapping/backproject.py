@@ -128,7 +128,12 @@ if HAVE_NUMBA:
         if pts.shape[0] < n or idx.shape[0] < n or (colours and (
                 col.shape[0] < n or rgb.shape[0] != h or rgb.shape[1] != w)):  # fmt: skip
             return np.array([-1, 0, 0], np.int64)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+        t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+        t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
         for v in range(0, h, stride):
+            dv = v - cy
             for u in range(0, w, stride):
                 z32 = depth[v, u]
                 if not (np.isfinite(z32) and z32 > 0):
@@ -138,10 +143,11 @@ if HAVE_NUMBA:
                     out += 1
                     continue
                 z = np.float64(z32)
-                x = (u - K[0, 2]) * z / K[0, 0]
-                y = (v - K[1, 2]) * z / K[1, 1]
-                for r in range(3):
-                    pts[kept, r] = np.float32(T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3])
+                x = (u - cx) * z / fx
+                y = dv * z / fy
+                pts[kept, 0] = np.float32(t00 * x + t01 * y + t02 * z + t03)
+                pts[kept, 1] = np.float32(t10 * x + t11 * y + t12 * z + t13)
+                pts[kept, 2] = np.float32(t20 * x + t21 * y + t22 * z + t23)
                 idx[kept] = v * w + u
                 if colours:
                     for c in range(3):
