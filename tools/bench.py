@@ -410,6 +410,9 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
             for stage, budget in PIPELINE_TARGETS.items():
                 targets[f"{key} {stage} <= {budget:g} ms"] = {
                     "measured": r["median_ms"][stage], "met": r["median_ms"][stage] <= budget}  # fmt: skip
+        # the kernel is timed alone after the run: the like-for-like ratio is the sequential
+        # run's; overlapped, the network keeps the other core busy while the map fuses
+        if r["size"] == "640x480" and r["run"].split()[0] in ("ade20k-int8", "fastfcn"):
             ratio = r["median_ms"]["integrate"] / r["kernel_ms"]
             targets[f"{key} integrate <= {INTEGRATE_OVER_KERNEL:g}x kernel ({r['kernel_ms']:.1f} ms)"] = {
                 "measured": ratio, "met": ratio <= INTEGRATE_OVER_KERNEL}  # fmt: skip

@@ -151,9 +151,15 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
     assert res["targets"]["fastfcn overlap 640x480 backproject <= 4 ms"] == {
         "measured": big["backproject"], "met": big["backproject"] <= 4}  # fmt: skip
     assert "fastfcn overlap 320x240 >= 25 frames/s" in res["targets"]
-    # integrate against the kernel alone on the same frames, the ratio judged at 640×480
-    row = res["rows"][3]
-    (key,) = [k for k in res["targets"] if "integrate <=" in k]
-    assert key == f"fastfcn overlap 640x480 integrate <= 1.5x kernel ({row['kernel_ms']:.1f} ms)"
-    assert res["targets"][key]["measured"] == pytest.approx(big["integrate"] / row["kernel_ms"])
+    # integrate against the kernel alone on the same frames, judged at 640×480, both modes
+    keys = [k for k in res["targets"] if "integrate <=" in k]
+    assert len(keys) == 2
+    for row, key in zip(res["rows"][2:], keys, strict=True):
+        assert (
+            key
+            == f"fastfcn{row['run'][7:]} 640x480 integrate <= 1.5x kernel ({row['kernel_ms']:.1f} ms)"
+        )
+        assert res["targets"][key]["measured"] == pytest.approx(
+            row["median_ms"]["integrate"] / row["kernel_ms"]
+        )
     assert len(pipeline_lines(res)) == 2 + 4 + len(res["targets"])
