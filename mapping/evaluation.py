@@ -57,7 +57,7 @@ def evaluate_map(view: MapView, gt: VoxelGroundTruth, n_bins: int = 15) -> dict[
         voxel_brier=metrics.brier_score(probs, yy),
         voxel_nll=metrics.negative_log_likelihood(probs, yy),
     )
-    for name, values in (("conflict", view.conflict[has]), ("uncertainty", view.ignorance[has])):
+    for name, values in (("conflict", view.conflict[has]), ("ignorance", view.ignorance[has])):
         for tag, sel in (("correct", correct), ("wrong", ~correct)):
             v = values[sel]
             out[f"mean_{name}_{tag}"] = (
@@ -69,18 +69,20 @@ def evaluate_map(view: MapView, gt: VoxelGroundTruth, n_bins: int = 15) -> dict[
 def summary_sums(view: MapView) -> dict[str, float]:
     """Additive sums behind map-build's summary figures of a decoded map ``view``, so that the
     sums of a map's tiles (a sharded build) give the figures of the whole map
-    (:func:`summary_from_sums`): ``uncertainty`` / ``uncertainty_n`` over the voxels with a finite
+    (:func:`summary_from_sums`): ``ignorance`` / ``ignorance_n`` over the voxels with a finite
     ignorance, ``conflict`` / ``conflict_n`` over those seen more than once with a finite conflict."""
     u = np.asarray(view.ignorance, np.float64)
     c = np.asarray(view.conflict, np.float64)[np.asarray(view.n_obs) > 1]
     fu, fc = np.isfinite(u), np.isfinite(c)
-    return {"uncertainty": float(u[fu].sum()), "uncertainty_n": int(fu.sum()),
+    return {"ignorance": float(u[fu].sum()), "ignorance_n": int(fu.sum()),
             "conflict": float(c[fc].sum()), "conflict_n": int(fc.sum())}  # fmt: skip
 
 
 def summary_from_sums(sums: dict[str, float]) -> dict[str, float]:
-    """``{"mean_uncertainty" (NaN for no voxel), "mean_conflict" (0 when no voxel was seen twice)}``
-    of :func:`summary_sums` (or of the key-wise sum of several)."""
-    nu, nc = sums.get("uncertainty_n", 0), sums.get("conflict_n", 0)
-    return {"mean_uncertainty": sums["uncertainty"] / nu if nu else float("nan"),
-            "mean_conflict": sums["conflict"] / nc if nc else 0.0}  # fmt: skip
+    """``{"mean_ignorance" (NaN for no voxel), "mean_conflict" (0 when no voxel was seen twice),
+    "mean_uncertainty" (the deprecated name of ``mean_ignorance``, kept in metrics.json for one
+    release)}`` of :func:`summary_sums` (or of the key-wise sum of several)."""
+    nu, nc = sums.get("ignorance_n", 0), sums.get("conflict_n", 0)
+    mean_u = sums.get("ignorance", 0.0) / nu if nu else float("nan")
+    return {"mean_ignorance": mean_u, "mean_conflict": sums.get("conflict", 0.0) / nc if nc else 0.0,
+            "mean_uncertainty": mean_u}  # fmt: skip

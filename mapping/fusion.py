@@ -40,7 +40,8 @@ class Decoded:
     Attributes:
         probs: expected class probabilities ``(M, K)``.
         masses: singleton belief masses ``(M, K)`` (equal to ``probs`` for non-evidential rules).
-        uncertainty: ignorance ``u = m(Θ)`` ``(M,)`` (NaN for ``bayes`` and ``vote``).
+        ignorance: ignorance ``u = m(Θ)`` ``(M,)`` (NaN for ``bayes`` and ``vote``);
+            ``uncertainty`` is its deprecated name.
         conflict: mean conflict per fusion ``(M,)`` (NaN for non-Dempster rules).
         total_conflict: ``1 − Π(1 − C_i)`` ``(M,)`` (NaN for non-Dempster rules).
         labels: argmax class ``(M,)`` int32.
@@ -49,11 +50,21 @@ class Decoded:
 
     probs: npt.NDArray[np.float32]
     masses: npt.NDArray[np.float32]
-    uncertainty: npt.NDArray[np.float32]
+    ignorance: npt.NDArray[np.float32]
     conflict: npt.NDArray[np.float32]
     total_conflict: npt.NDArray[np.float32]
     labels: npt.NDArray[np.int32]
     belief: npt.NDArray[np.float32]
+
+    @property
+    def uncertainty(self) -> npt.NDArray[np.float32]:
+        """Deprecated name of :attr:`ignorance` (kept for one release)."""
+        import warnings
+
+        warnings.warn(
+            "Decoded.uncertainty is now Decoded.ignorance", DeprecationWarning, stacklevel=2
+        )
+        return self.ignorance
 
 
 def state_dim(rule: str, num_classes: int) -> int:

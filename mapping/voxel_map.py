@@ -621,7 +621,7 @@ class VoxelMap:
         mean_alpha = None
         if self._alpha_sum is not None:
             mean_alpha = (self._alpha_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
-        return MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.uncertainty,
+        return MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.ignorance,
                        d.conflict, d.total_conflict, n_obs, colors, mean_alpha)  # fmt: skip
 
 

@@ -72,9 +72,19 @@ class Observation:
     evidence = property(lambda self: self._on_image("evidence"))
 
     @property
-    def uncertainty(self) -> npt.NDArray[np.float32]:
-        """Ignorance ``u`` per pixel / point."""
+    def ignorance(self) -> npt.NDArray[np.float32]:
+        """Ignorance ``u = m(Θ)`` per pixel / point."""
         return self.bpa[..., -1]
+
+    @property
+    def uncertainty(self) -> npt.NDArray[np.float32]:
+        """Deprecated name of :attr:`ignorance` (kept for one release)."""
+        import warnings
+
+        warnings.warn(
+            "Observation.uncertainty is now Observation.ignorance", DeprecationWarning, stacklevel=2
+        )
+        return self.ignorance
 
     def table(self, index: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What :meth:`evmap.mapping.VoxelMap.integrate` takes for the pixels at flat ``index``

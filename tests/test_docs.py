@@ -152,3 +152,50 @@ def test_map_build_help_lists_every_option_once_in_the_guides_groups():
         if p.param_type_name == "option":
             row = rf"^\s+(-\w, )?{re.escape(p.opts[0])}(?=[ ,]|$)"  # its row: "-n, --max-frames <int>"
             assert len(re.findall(row, out, re.M)) == 1, p.opts[0]
+
+
+def _table_keys(text: str, heading: str) -> set[str]:
+    """The backticked names in the first column of the table under ``## heading``."""
+    section = text.split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
+    first = [line.split("|")[1] for line in section.splitlines() if line.startswith("| `")]
+    return {name for cell in first for name in re.findall(r"`([^`]+)`", cell)}
+
+
+def test_outputs_reference_lists_what_a_real_build_writes(tmp_path):
+    """docs/reference/outputs.md against a real (labelled) build: every metrics.json key and
+    map_metrics key is in its table, every table key is written; the PLY header shown is the one
+    written (but for the vertex count), and every PLY property is in the fields table."""
+    import json
+
+    from evmap.tools.cli import build_app
+    from typer.testing import CliRunner
+
+    out = tmp_path / "o"
+    res = CliRunner().invoke(
+        build_app,
+        ["synthetic://room?n_frames=3&width=64&height=48&seed=2", "--out", str(out), "-q"],
+    )
+    assert res.exit_code == 0, res.output
+    text = (REPO / "docs/reference/outputs.md").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    documented = _table_keys(text, "metrics.json")
+    assert set(metrics) <= documented and documented <= set(metrics)
+    row = next(line for line in text.splitlines() if line.startswith("| `map_metrics`"))
+    assert set(re.findall(r"`([^`]+)`", row.split("|")[2])) == set(metrics["map_metrics"])
+    assert set(metrics["stage_seconds"]) == set(
+        re.findall(
+            r"`([a-z_]+)`",
+            next(li for li in text.splitlines() if "`stage_seconds`" in li).split("|")[2],
+        )
+    )
+    data = (out / "map.ply").read_bytes()
+    header = data[: data.index(b"end_header\n") + len(b"end_header\n")].decode().splitlines()
+    shown = text.split("```text\n", 1)[1].split("```", 1)[0].splitlines()
+    vertex = [i for i, line in enumerate(header) if line.startswith("element vertex")]
+    assert len(shown) == len(header) and vertex
+    assert [s for i, s in enumerate(shown) if i not in vertex] == [
+        h for i, h in enumerate(header) if i not in vertex
+    ]
+    props = {line.split()[-1] for line in header if line.startswith("property")}
+    fields = {n for key in _table_keys(text, "PLY") for n in key.split()}
+    assert props <= fields

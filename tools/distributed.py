@@ -776,7 +776,7 @@ def _finish_shards(shards: list, tiles_dir: Path, main: MapBuildPipeline, tile_v
     return {
         "voxels": n,
         "map_bytes": sums.get("bytes", 0),
-        **summary_from_sums({"uncertainty": 0.0, "conflict": 0.0, **sums}),
+        **summary_from_sums(sums),
         "tiles": {
             "index": str(index),
             "count": len(entries),

@@ -648,7 +648,8 @@ class MapBuildPipeline:
             if st.map_alpha_frames
             else None,
             "mean_conflict": summary["mean_conflict"],
-            "mean_uncertainty": summary["mean_uncertainty"],
+            "mean_ignorance": summary["mean_ignorance"],
+            "mean_uncertainty": summary["mean_uncertainty"],  # deprecated name, one release
             "map_bytes": self.map.nbytes,
             "warnings": st.warnings[:50],
             "config": to_dict(self.cfg),

@@ -221,7 +221,7 @@ class RerunLogger:
                     obs.labels.astype(np.uint8 if obs.labels.max() < 256 else np.uint16)
                 ),
             )
-            for name, values in (("alpha", obs.alpha), ("ignorance", obs.uncertainty)):
+            for name, values in (("alpha", obs.alpha), ("ignorance", obs.ignorance)):
                 lo, hi = RANGES[name]
                 q = np.round(np.clip(np.nan_to_num(_half(values)), 0, 1) * 255).astype(np.uint8)
                 rr.log(

@@ -106,10 +106,10 @@ def test_evaluate_map_known_answer():
     )
     assert view.labels[2] != 1
     assert r["mean_conflict_wrong"] == pytest.approx(float(view.conflict[2]), abs=1e-6)
-    assert r["mean_uncertainty_correct"] == pytest.approx(
+    assert r["mean_ignorance_correct"] == pytest.approx(
         float(np.mean(view.ignorance[[0, 1, 3]])), abs=1e-6
     )
-    assert r["mean_uncertainty_wrong"] == pytest.approx(float(view.ignorance[2]), abs=1e-6)
+    assert r["mean_ignorance_wrong"] == pytest.approx(float(view.ignorance[2]), abs=1e-6)
     assert r["mean_conflict_wrong"] > 0.05 > r["mean_conflict_correct"]
     assert gt.labels_for(view.keys).tolist() == [0, 1, 1, 1, -1]  # −1 where no ground truth fell
 
@@ -154,10 +154,11 @@ def test_summary_sums_of_parts_give_the_whole_maps_figures():
                         n_obs=np.array([2, 3, 1]))  # fmt: skip
     b = SimpleNamespace(ignorance=np.array([0.6]), conflict=np.array([np.nan]), n_obs=np.array([4]))
     sa, sb = summary_sums(a), summary_sums(b)
-    assert sa == {"uncertainty": pytest.approx(0.6), "uncertainty_n": 2,
+    assert sa == {"ignorance": pytest.approx(0.6), "ignorance_n": 2,
                   "conflict": pytest.approx(0.6), "conflict_n": 2}  # fmt: skip
     whole = summary_from_sums({k: sa[k] + sb[k] for k in sa})
-    assert whole["mean_uncertainty"] == pytest.approx((0.2 + 0.4 + 0.6) / 3)
+    assert whole["mean_ignorance"] == pytest.approx((0.2 + 0.4 + 0.6) / 3)
+    assert whole["mean_uncertainty"] == whole["mean_ignorance"]  # the deprecated name
     assert whole["mean_conflict"] == pytest.approx((0.1 + 0.5) / 2)
-    empty = summary_from_sums({"uncertainty": 0.0, "conflict": 0.0})
-    assert np.isnan(empty["mean_uncertainty"]) and empty["mean_conflict"] == 0.0
+    empty = summary_from_sums({})
+    assert np.isnan(empty["mean_ignorance"]) and empty["mean_conflict"] == 0.0

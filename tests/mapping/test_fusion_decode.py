@@ -15,7 +15,7 @@ def test_recursive_decode_known_answer():
     d = fusion.decode("recursive", s, np.array([3, 1]))
     np.testing.assert_allclose(d.probs, [[0.65, 0.35], [0.25, 0.75]], atol=1e-6)
     np.testing.assert_allclose(d.masses, s[:, :2])
-    np.testing.assert_allclose(d.uncertainty, [0.3, 0.3])
+    np.testing.assert_allclose(d.ignorance, [0.3, 0.3])
     # mean conflict per fusion is geometric over the n − 1 = 2 fusions; 0 for one observation
     np.testing.assert_allclose(d.conflict, [1 - np.sqrt(0.4), 0.0], atol=1e-6)
     np.testing.assert_allclose(d.total_conflict, [0.6, 0.0], atol=1e-6)
@@ -28,7 +28,7 @@ def test_cumulative_decode_masses_and_ignorance():
     d = fusion.decode("cumulative", s, np.array([2]))
     np.testing.assert_allclose(d.masses, [[4 / 9, 2 / 9, 0.0]], atol=1e-6)
     np.testing.assert_allclose(d.probs, [[5 / 9, 3 / 9, 1 / 9]], atol=1e-6)
-    np.testing.assert_allclose(d.uncertainty, [3 / 9], atol=1e-6)
+    np.testing.assert_allclose(d.ignorance, [3 / 9], atol=1e-6)
     assert np.isnan(d.conflict).all()
 
 

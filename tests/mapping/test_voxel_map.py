@@ -405,3 +405,14 @@ def test_ignorance_keeps_its_old_name_as_a_deprecated_alias():
     np.testing.assert_allclose(v.ignorance, [0.3], atol=1e-6)
     with pytest.warns(DeprecationWarning, match="MapView.ignorance"):
         np.testing.assert_array_equal(v.uncertainty, v.ignorance)
+    from evmap.mapping.fusion import decode
+
+    d = decode("dempster", vm._state[: len(vm)], vm._n_obs[: len(vm)])
+    with pytest.warns(DeprecationWarning, match="Decoded.ignorance"):
+        np.testing.assert_array_equal(d.uncertainty, d.ignorance)
+    from evmap.perception.observation import Observation
+
+    obs = Observation(np.array([[0.6, 0.1, 0.3]], np.float32), np.ones(1, np.float32), None, None)
+    assert obs.ignorance.tolist() == [pytest.approx(0.3)]
+    with pytest.warns(DeprecationWarning, match="Observation.ignorance"):
+        np.testing.assert_array_equal(obs.uncertainty, obs.ignorance)

@@ -18,7 +18,7 @@ def test_observation_labels_and_ignorance_on_a_grid():
                   [[0.0, 0.0, 0.0], [2.0, 0.0, 9.0], [0.0, 7.0, 1.0]]], np.float32)  # (2, 3, K)  # fmt: skip
     obs = Perceiver(None, None, "none").observe(e, None, None)
     np.testing.assert_array_equal(obs.labels, e.argmax(-1))
-    np.testing.assert_allclose(obs.uncertainty, 3 / (e.sum(-1) + 3), rtol=1e-6)
+    np.testing.assert_allclose(obs.ignorance, 3 / (e.sum(-1) + 3), rtol=1e-6)
     np.testing.assert_allclose(obs.bpa, ds.evidence_to_bpa(e), rtol=1e-6)
 
 

@@ -42,7 +42,7 @@ def test_scale_discount_keeps_the_argmax():
         obs = Perceiver(None, make_alpha_net("logistic"), discount=mode).observe(e, None, alpha)
         np.testing.assert_array_equal(obs.labels, undiscounted.labels)
         np.testing.assert_allclose(obs.alpha, alpha)
-        assert (obs.uncertainty >= undiscounted.uncertainty - 1e-6).all()
+        assert (obs.ignorance >= undiscounted.ignorance - 1e-6).all()
     mask = rng.uniform(size=(32, 40)) < 0.3
     obs = Perceiver(None, discount="mask").observe(e, mask, None)
     np.testing.assert_allclose(obs.alpha, np.where(mask, 0.1, 0.9))

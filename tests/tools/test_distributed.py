@@ -230,7 +230,7 @@ def test_sharded_build_with_tiny_tiles_equals_the_unsharded_map(tmp_path, refere
     )
     assert m["frames"] == 8 and "map_metrics" not in m
     # the summary figures, summed over the shards' tiles, are the one-process map's
-    for key in ("mean_uncertainty", "mean_conflict"):
+    for key in ("mean_ignorance", "mean_uncertainty", "mean_conflict"):
         assert m[key] == pytest.approx(reference[1][key], rel=1e-6), key
     assert 0 < m["mean_conflict"] < 1
 

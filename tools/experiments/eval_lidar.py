@@ -100,7 +100,7 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         keep = y >= 0
         probs.append(raw.probs[keep])
         labels.append(y[keep])
-        ign.append(raw.uncertainty[keep])
+        ign.append(raw.ignorance[keep])
         for kind in kinds:
             bad = corrupt(frame, kind, severity, "patches", seed=i)
             y_bad = _mapped(lut, bad.labels)

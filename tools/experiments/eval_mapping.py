@@ -21,7 +21,7 @@ VARIANTS: tuple[tuple[str, str, str], ...] = (
     ("alpha+recursive", "scale", "recursive"),
 )
 KEYS = ("voxel_miou", "voxel_accuracy", "voxel_ece", "voxel_brier", "mean_conflict_correct",
-        "mean_conflict_wrong", "mean_uncertainty_correct", "mean_uncertainty_wrong")  # fmt: skip
+        "mean_conflict_wrong", "mean_ignorance_correct", "mean_ignorance_wrong")  # fmt: skip
 
 
 def run(

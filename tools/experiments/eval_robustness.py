@@ -34,7 +34,7 @@ LIDAR_KINDS = ("beam_dropout", "lidar_noise")
 PIXELS_PER_FRAME = 20_000
 MAP_KEYS = ("agreement_all", "agreement_corrupted", "gap_closed_corrupted", "gap_closed_all",
             "voxel_ece_vs_reference", "voxel_miou", "gap_closed_miou", "voxel_ece",
-            "mean_uncertainty_agree", "mean_uncertainty_disagree", "mean_conflict_agree",
+            "mean_ignorance_agree", "mean_ignorance_disagree", "mean_conflict_agree",
             "mean_conflict_disagree", "mean_alpha")  # fmt: skip
 
 
@@ -91,7 +91,7 @@ def compare_maps(view, ref, attribution, n_events: int) -> dict:
         if len(common)
         else float("nan"),
     }
-    for name, values in (("uncertainty", view.ignorance[iv]), ("conflict", view.conflict[iv])):
+    for name, values in (("ignorance", view.ignorance[iv]), ("conflict", view.conflict[iv])):
         for tag, sel in (("agree", agree), ("disagree", ~agree)):
             v = values[sel]
             ok = v[np.isfinite(v)]
