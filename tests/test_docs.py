@@ -199,3 +199,27 @@ def test_outputs_reference_lists_what_a_real_build_writes(tmp_path):
     props = {line.split()[-1] for line in header if line.startswith("property")}
     fields = {n for key in _table_keys(text, "PLY") for n in key.split()}
     assert props <= fields
+
+
+def test_benchmark_tables_are_the_committed_runs_figures():
+    """README and results.md quote docs/data/map-bench.json: their marked tables and headline
+    rows are what ``map-bench --docs-from`` writes from it; a figure edited by hand (or a newer
+    run not written back) fails."""
+    import json
+
+    from evmap.tools.bench_docs import BENCH_FILE, PAGES, blocks, readme_rows, rewrite
+
+    res = json.loads((REPO / BENCH_FILE).read_text())
+    texts = {page: (REPO / page).read_text() for page in PAGES}
+    for page, text in texts.items():
+        assert rewrite(text, res, page) == text, (
+            f"{page} differs from {BENCH_FILE}: run map-bench --docs-from {BENCH_FILE}"
+        )
+    for name in blocks(res):
+        assert any(f"<!-- map-bench:{name} -->" in t for t in texts.values()), name
+    readme = texts["README.md"].split("\n")
+    assert all(row in readme for row in readme_rows(res))
+    # an edited figure is found
+    k20 = f"{res['fusion']['K20']['frames_per_s']:.1f} frames/s on 2 cores"
+    edited = texts["README.md"].replace(k20, "999.9 frames/s on 2 cores")
+    assert edited != texts["README.md"] and rewrite(edited, res) == texts["README.md"]

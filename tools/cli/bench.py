@@ -74,10 +74,34 @@ def bench(
         str | None,
         typer.Option(help="--workers: the segmenter's weights.", rich_help_panel="Distributed"),
     ] = None,
+    docs_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--docs-from",
+            help="Measure nothing: rewrite the benchmark tables of README.md and docs/results.md "
+            "from this map-bench --json file (the docs quote docs/data/map-bench.json).",
+        ),
+    ] = None,
     show_version: VersionOption = False,
 ) -> None:
     """Measure fusion, perception and end-to-end throughput against baselines run alongside."""
     from ..bench import run, summary
+
+    if docs_from is not None:
+        from ..bench_docs import write_docs
+
+        try:
+            res = json.loads(docs_from.read_text())
+        except (OSError, ValueError) as exc:
+            _fail("map-bench", f"{docs_from}: not a readable map-bench --json file ({exc})")
+        repo = Path(__file__).resolve().parents[2]
+        try:
+            changed = write_docs(res, repo)
+        except (KeyError, ValueError) as exc:
+            _fail("map-bench", f"{docs_from}: cannot write the docs' tables from it ({exc})")
+        typer.echo(f"map-bench: rewrote {len(changed)} page(s) from {docs_from}: "
+                   + (", ".join(str(p.relative_to(repo)) for p in changed) or "none changed"))  # fmt: skip
+        return
 
     if workers is not None:
         from ..bench import bench_workers, workers_summary
