@@ -134,12 +134,17 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
     from evmap.mapping.backproject import transform_points
     from evmap.mapping.voxel_map import VoxelMap
 
+    from .pipeline import _mapped, label_lookup
+
     vm = VoxelMap.load(map_dir / "map.npz")
     seq = open_sequence(cfg.recording)
     poses = read_kitti_poses(poses_file) if poses_file else None
-    # a recording with labels of the same classes (a synthetic drive) says how right the
-    # pseudo-labels are (before thinning); they are reported, never trained on
-    truth = tuple(seq.class_names or ()) == tuple(names)
+    # a recording with labels (a synthetic drive or street) says how right the pseudo-labels
+    # are (before thinning), over the classes it shares with the network by name; they are
+    # reported, never trained on
+    lut = label_lookup(tuple(seq.class_names or ()), tuple(names)) if seq.class_names else None
+    truth = tuple(seq.class_names or ()) == tuple(names) or lut is not None
+    scored = 0
     scans, labelled, counts, right = [], 0, np.zeros(len(names), np.int64), 0
     total = 0
     for i in range(len(seq)):
@@ -153,7 +158,10 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
         total += len(y)
         counts += np.bincount(y[y >= 0], minlength=len(names))
         if truth and f.labels is not None:
-            right += int((y[y >= 0] == f.labels[y >= 0]).sum())
+            t = f.labels if lut is None else _mapped(lut, f.labels)
+            both = (y >= 0) & (t >= 0)
+            right += int((y[both] == t[both]).sum())
+            scored += int(both.sum())
         scans.append(replace(f, labels=y, noise_mask=None))
     if cfg.balance > 0:
         kept = balance_classes(
@@ -168,7 +176,7 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
         "label_share": {n: float(c / max(counts.sum(), 1)) for n, c in zip(names, counts)},
     }
     if truth:
-        info["pseudo_label_accuracy"] = right / max(labelled, 1)
+        info["pseudo_label_accuracy"] = right / max(scored, 1)
     return scans, info
 
 
