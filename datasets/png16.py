@@ -118,14 +118,18 @@ def decode_depth_png(
         elif kind == b"IEND":
             break
         pos += 12 + n
-    try:
-        raw = zlib.decompress(b"".join(chunks))
+    expected = h * (1 + 2 * w)
+    inflate = zlib.decompressobj()
+    try:  # never more than the header promises (a small file cannot inflate to gigabytes)
+        raw = inflate.decompress(b"".join(chunks), expected + 1)
     except zlib.error as exc:
         raise DatasetError(f"{path}: damaged PNG image data ({exc})") from None
-    if len(raw) != h * (1 + 2 * w):
-        raise DatasetError(
-            f"{path}: PNG image data holds {len(raw)} bytes, expected {h * (1 + 2 * w)} for {w}x{h}"
-        )
+    if len(raw) != expected or not inflate.eof:  # eof: the stream and its checksum were read
+        if len(raw) > expected:
+            what = "more bytes"
+        else:
+            what = f"{len(raw)} bytes" + ("" if inflate.eof else " (truncated stream)")
+        raise DatasetError(f"{path}: PNG image data holds {what}, expected {expected} for {w}x{h}")
     buf = np.frombuffer(bytearray(raw), np.uint8)
     out = np.empty((h, w), np.float32)
     bad = _unfilter_to_table(buf, h, w, table, out)

@@ -118,6 +118,17 @@ def test_damaged_files_are_one_line_errors_naming_them(tmp_path):
         b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(body))
         + _chunk(b"IEND", b"")
     )  # fmt: skip
+    # an image that claims fewer rows than its data holds; one whose zlib stream stops early
+    big = _png16(np.zeros((40, 9), np.uint16), [0] * 40, n_idat=1)
+    ihdr_small = struct.pack(">IIBBBBB", 9, 12, 16, 0, 0, 0, 0)
+    start = 8 + 25  # after the signature and the IHDR chunk
+    cases["more bytes, expected 228 for 9x12"] = (
+        b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr_small) + big[start:]
+    )
+    z = zlib.compress(b"".join(bytes([0]) + img[r].astype(">u2").tobytes() for r in range(12)))
+    cases["truncated stream"] = (
+        b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", z[:-4]) + _chunk(b"IEND", b"")
+    )  # fmt: skip
     for message, data in cases.items():
         path.write_bytes(data)
         with pytest.raises(DatasetError, match=f"d.png: .*{message}"):
