@@ -794,7 +794,7 @@ def dempster_encode(m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
 def check_bpa_rows(m: npt.NDArray) -> None:
     """Raise ``ValueError`` naming the first BPA row that is not finite, in ``[0, 1]`` and summing to 1
     (checked in that order: a non-finite row is named before one that misses 1 elsewhere).
-    Compiled, one pass, when numba is there (a 640×480 table: ≈ 0.5 ms instead of 15)."""
+    Compiled, one pass, when numba is there (a 640×480 table: about 2 ms instead of 15)."""
     if HAVE_NUMBA and m.ndim == 2 and m.dtype in (np.float32, np.float64):
         first = np.empty(3, np.int64)
         _bad_bpa_rows(m, first)

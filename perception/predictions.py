@@ -215,7 +215,8 @@ def _to_grid(values: np.ndarray, grid: tuple[int, ...], path: Path) -> np.ndarra
 
 
 def read_npz_arrays(path: Path, names: tuple[str, ...]) -> tuple[dict[str, np.ndarray], list[str]]:
-    """``({name: array} for the ``names`` the ``.npz`` holds, all its member names)``.
+    """The arrays among ``names`` that the ``.npz`` at ``path`` holds, and all its member names:
+    ``({name: array}, [member names])``.
 
     Stored (uncompressed) members — what ``np.savez`` and ``--save-predictions`` write — are read
     straight from their offset in the file, without zipfile's CRC pass over every byte (a third

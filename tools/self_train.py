@@ -142,8 +142,7 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
     # a recording with labels (a synthetic drive or street) says how right the pseudo-labels
     # are (before thinning), over the classes it shares with the network by name; they are
     # reported, never trained on
-    lut = label_lookup(tuple(seq.class_names or ()), tuple(names)) if seq.class_names else None
-    truth = tuple(seq.class_names or ()) == tuple(names) or lut is not None
+    lut = label_lookup(tuple(seq.class_names or ()), tuple(names))  # None: no comparable truth
     scored = 0
     scans, labelled, counts, right = [], 0, np.zeros(len(names), np.int64), 0
     total = 0
@@ -157,8 +156,8 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
         labelled += int((y >= 0).sum())
         total += len(y)
         counts += np.bincount(y[y >= 0], minlength=len(names))
-        if truth and f.labels is not None:
-            t = f.labels if lut is None else _mapped(lut, f.labels)
+        if lut is not None and f.labels is not None:
+            t = _mapped(lut, f.labels)
             both = (y >= 0) & (t >= 0)
             right += int((y[both] == t[both]).sum())
             scored += int(both.sum())
@@ -175,7 +174,7 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
         "points_labelled": labelled / max(total, 1),
         "label_share": {n: float(c / max(counts.sum(), 1)) for n, c in zip(names, counts)},
     }
-    if truth:
+    if lut is not None:
         info["pseudo_label_accuracy"] = right / max(scored, 1)
     return scans, info
 
