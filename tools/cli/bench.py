@@ -97,8 +97,12 @@ def bench(
         repo = Path(__file__).resolve().parents[2]
         try:
             changed = write_docs(res, repo)
-        except (KeyError, ValueError) as exc:
+        except KeyError as exc:
+            _fail("map-bench", f"{docs_from}: not a full map-bench --json run (no {exc} in it)")
+        except ValueError as exc:
             _fail("map-bench", f"{docs_from}: cannot write the docs' tables from it ({exc})")
+        except OSError as exc:  # an installed copy without the repository's pages
+            _fail("map-bench", f"--docs-from rewrites the pages of a source checkout: {exc}")
         typer.echo(f"map-bench: rewrote {len(changed)} page(s) from {docs_from}: "
                    + (", ".join(str(p.relative_to(repo)) for p in changed) or "none changed"))  # fmt: skip
         return
