@@ -223,3 +223,15 @@ def test_benchmark_tables_are_the_committed_runs_figures():
     k20 = f"{res['fusion']['K20']['frames_per_s']:.1f} frames/s on 2 cores"
     edited = texts["README.md"].replace(k20, "999.9 frames/s on 2 cores")
     assert edited != texts["README.md"] and rewrite(edited, res) == texts["README.md"]
+
+
+def test_docs_from_a_bad_file_is_a_one_line_error(tmp_path):
+    from evmap.tools.cli import bench_app
+    from typer.testing import CliRunner
+
+    (tmp_path / "part.json").write_text('{"fusion": {}}')
+    for path, message in ((tmp_path / "none.json", "not a readable map-bench --json file"),
+                          (tmp_path / "part.json", "not a full map-bench --json run (no 'baselines' in it)")):  # fmt: skip
+        res = CliRunner().invoke(bench_app, ["--docs-from", str(path)])
+        assert res.exit_code != 0 and message in res.output
+        assert "Traceback" not in res.output
