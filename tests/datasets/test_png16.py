@@ -23,26 +23,23 @@ def _chunk(kind: bytes, body: bytes) -> bytes:
 
 def _filter_row(kind: int, row: np.ndarray, up: np.ndarray) -> np.ndarray:
     """PNG's filter ``kind`` of one row of bytes (2 bytes a pixel), by the specification's
-    definitions, byte by byte."""
-    out = np.zeros_like(row)
-    for i in range(len(row)):
-        a = int(row[i - 2]) if i >= 2 else 0
-        b = int(up[i])
-        c = int(up[i - 2]) if i >= 2 else 0
-        if kind == 0:
-            pred = 0
-        elif kind == 1:
-            pred = a
-        elif kind == 2:
-            pred = b
-        elif kind == 3:
-            pred = (a + b) // 2
-        else:
-            p = a + b - c
-            pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
-            pred = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
-        out[i] = (int(row[i]) - pred) % 256
-    return out
+    definitions (the predictors read the unfiltered bytes, so the row is filtered at once)."""
+    r, b = row.astype(np.int32), up.astype(np.int32)
+    a = np.concatenate([[0, 0], r[:-2]])
+    c = np.concatenate([[0, 0], b[:-2]])
+    if kind == 0:
+        pred = np.zeros_like(r)
+    elif kind == 1:
+        pred = a
+    elif kind == 2:
+        pred = b
+    elif kind == 3:
+        pred = (a + b) // 2
+    else:
+        p = a + b - c
+        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
+        pred = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
+    return ((r - pred) % 256).astype(np.uint8)
 
 
 def _png16(img: np.ndarray, kinds: list[int], n_idat: int = 3) -> bytes:
@@ -81,6 +78,20 @@ def test_every_row_filter_decodes_as_pillow_decodes_it(tmp_path, seed):
     ours = decode_depth_png(data, TABLE)
     np.testing.assert_array_equal(_pillow(data, tmp_path), img)  # the encoder above is right
     np.testing.assert_array_equal(ours, img.astype(np.float32))
+
+
+def test_a_large_skewed_frame_with_random_filters_decodes_as_pillow_decodes_it(tmp_path):
+    """640×480 with every filter at random rows, depth-like runs, holes and bursts of noise."""
+    rng = np.random.default_rng(5)
+    h, w = 480, 640
+    img = np.cumsum(rng.integers(-40, 40, (h, w)), axis=1) + 2000
+    img[rng.random((h, w)) < 0.05] = 0  # holes
+    img[100:140] = rng.integers(0, 65536, (40, w))  # a burst of noise
+    img[300:, 500:] = 65535  # a saturated block
+    img = np.clip(img, 0, 65535).astype(np.uint16)
+    data = _png16(img, [int(k) for k in rng.integers(0, 5, h)], n_idat=7)
+    np.testing.assert_array_equal(_pillow(data, tmp_path), img)
+    np.testing.assert_array_equal(decode_depth_png(data, TABLE), img.astype(np.float32))
 
 
 def test_real_depth_frames_give_pillows_metres(shared_data):
