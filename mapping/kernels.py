@@ -171,15 +171,17 @@ if HAVE_NUMBA:
     ):  # pragma: no cover  # fmt: skip
         """One pass over points ``lo_i:hi_i``, in chunks that stay in cache: voxel keys, the
         frame-local group id, and the per-group sum of that point's ``values`` row — row
-        ``rows[i]`` of the table ``values`` when ``rows`` is not empty (then ``check`` must be
-        off: the caller validates the table), else row ``i`` — (validated as a
+        ``rows[i]`` of the table ``values`` when ``rows`` is not empty (then ``check`` validates
+        the table rows the points take, each when its run of points is added; rows no point takes
+        are never read), else row ``i`` — (validated as a
         BPA when ``check``: masses ``>= −tol`` and summing to 1 within tol; NaN/inf fail the sum),
         followed in ``acc`` by the sums of the rows of ``extra1`` and ``extra2`` (``(N, w)`` of any
         numeric type, or ``(0, 0)`` when absent) as float32.
 
         Groups are numbered in first-seen order, at most ``limit`` of them (the caller's share of
         the storage, see :meth:`FrameGrouper.group`); ``err`` gets ``(2, i)`` for a point not
-        finite or out of range (and returns), ``(3, i)`` for the first invalid row, ``(4, i)`` when
+        finite or out of range (and returns), ``(3, i)`` for the first invalid row (a table row
+        with ``rows``: the first met, not the lowest), ``(4, i)`` when
         ``limit`` groups are stored and point ``i`` opens another (the caller grows the storage and
         retries), ``(5, 0)`` when the arrays disagree in size (nothing is written).
 
@@ -199,7 +201,6 @@ if HAVE_NUMBA:
         if (
             width > acc.shape[1] or lo_i < 0 or hi_i > points.shape[0]
             or (hi_i > rows.shape[0] if indirect else hi_i > values.shape[0])
-            or (indirect and check)
             or (w1 and hi_i > extra1.shape[0]) or (w2 and hi_i > extra2.shape[0])
             or points.shape[1] < 3 or err.shape[0] < 2
         ):  # fmt: skip
@@ -254,6 +255,8 @@ if HAVE_NUMBA:
                     else:
                         if pend_n:
                             _add_scaled(acc, pend_g, values, pend_src, pend_n, d)
+                            if check and first_bad < 0 and not _row_ok(values, pend_src, d):
+                                first_bad = pend_src
                         pend_g, pend_src, pend_n = g, src, 1
                 else:
                     s = np.float32(0.0)
@@ -267,10 +270,17 @@ if HAVE_NUMBA:
                     row[d + w1 + j] += np.float32(extra2[i, j])
                 cnt[g] += 1
                 n_bad += not (abs(s - np.float32(1.0)) <= sum_tol)
-            if check and first_bad < 0 and (n_bad or _has_negative(values, c0, c1)):
+            if (
+                check
+                and not indirect
+                and first_bad < 0
+                and (n_bad or _has_negative(values, c0, c1))
+            ):
                 first_bad = _first_bad_row(values, c0, c1)
         if pend_n:
             _add_scaled(acc, pend_g, values, pend_src, pend_n, d)
+            if check and first_bad < 0 and not _row_ok(values, pend_src, d):
+                first_bad = pend_src
         if first_bad >= 0:
             err[0], err[1] = 3, first_bad
         return n_groups
@@ -284,6 +294,18 @@ if HAVE_NUMBA:
         f = np.float32(n)
         for j in range(d):
             acc[g, j] += f * values[src, j]
+
+    @njit(nogil=True, fastmath=_FAST, inline="always")
+    def _row_ok(values, src, d):  # pragma: no cover
+        """Row ``src`` of a table is a BPA: no mass below −tol, a sum within tol of 1 (NaN and inf
+        fail the sum; the criteria of :func:`_first_bad_row`). capacity: as :func:`_add_scaled`."""
+        s = np.float32(0.0)
+        neg = False
+        for j in range(d):
+            v = values[src, j]
+            s += v
+            neg |= v < np.float32(-MASS_TOL)
+        return not neg and abs(s - np.float32(1.0)) <= np.float32(SUM_TOL)
 
     @njit(nogil=True, fastmath=_FAST)
     def _has_negative(values, c0, c1):  # pragma: no cover
@@ -670,8 +692,9 @@ class FrameGrouper:
         """Group ``points (N, 3)`` by voxel and sum each ``(N, D)`` block per voxel.
 
         ``rows``: point ``i`` takes row ``rows[i]`` of ``blocks[0]`` (a table, e.g. one BPA per
-        network cell, validated by the caller: ``check_first`` must be off), so the ``(N, D)``
-        rows are never gathered.
+        network cell), so the ``(N, D)`` rows are never gathered; ``check_first`` then validates
+        the rows the points take (a bad one: the first of them is named, by its table row) and
+        never reads the others.
 
         All blocks are summed in the same pass (up to two besides the first, e.g. colours and α),
         accumulated in float32 for means (``mean_first``: exact for integer sums below 2²⁴) and in
@@ -687,12 +710,16 @@ class FrameGrouper:
         Raises:
             ValueError: a point is NaN/inf or outside the key range, or a BPA row is invalid.
         """
-        if rows is not None and check_first:
-            raise ValueError("rows index a table the caller validates: check_first must be off")
         if not HAVE_NUMBA:
+            table = blocks[0]
             if rows is not None:
                 blocks = [np.asarray(blocks[0])[rows], *blocks[1:]]
-            keys, sums, counts = _group_numpy(points, voxel_size_m, blocks, check_first)
+            try:
+                keys, sums, counts = _group_numpy(points, voxel_size_m, blocks, check_first)
+            except ValueError as exc:
+                if rows is not None and str(exc).startswith("bpa row"):
+                    check_bpa_rows(table, rows)  # name the table's row, as the compiled path does
+                raise
             first = sums[0] / counts[:, None] if mean_first else sums[0]
             return keys, [first.astype(np.float32), *sums[1:]], counts
         n = len(points)
@@ -741,6 +768,8 @@ class FrameGrouper:
         if bad:  # the first failing check of the earliest half
             code, idx = int(bad[0][0]), int(bad[0][1])
             if code == 3:
+                if rows is not None:  # a row some point takes is bad: name the first such row
+                    check_bpa_rows(first, rows_)
                 _raise(3, idx, "bpa row", vs, first)
             _raise(
                 1 if not np.isfinite(np.asarray(pts[idx], np.float64)).all() else 2,
@@ -791,22 +820,37 @@ def dempster_encode(m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
     return out
 
 
-def check_bpa_rows(m: npt.NDArray) -> None:
+def check_bpa_rows(m: npt.NDArray, taken: npt.NDArray | None = None) -> None:
     """Raise ``ValueError`` naming the first BPA row that is not finite, in ``[0, 1]`` and summing to 1
     (checked in that order: a non-finite row is named before one that misses 1 elsewhere).
-    Compiled, one pass, when numba is there (a 640×480 table: about 2 ms instead of 15)."""
+    ``taken``: check only the rows ``rows`` of a table takes (``(N,)`` indices into ``m``; the
+    message still names the table's row). Compiled, one pass, when numba is there (a 640×480
+    table: about 2 ms instead of 15)."""
+    index = None
+    if taken is not None:
+        index = np.flatnonzero(np.bincount(np.asarray(taken, np.int64), minlength=len(m)))
+        m = m[index]
+    found = _first_bad_bpa_row(m)
+    if found is not None:
+        code, row = found
+        _raise(code, int(row if index is None else index[row]), "bpa row", 1.0)
+
+
+def _first_bad_bpa_row(m: npt.NDArray) -> tuple[int, int] | None:
+    """``(code, row)`` of :func:`check_bpa_rows`'s first complaint (1 non-finite, 3 sum, 2 range), or None."""
     if HAVE_NUMBA and m.ndim == 2 and m.dtype in (np.float32, np.float64):
         first = np.empty(3, np.int64)
         _bad_bpa_rows(m, first)
         for code, row in zip((1, 3, 2), first, strict=True):
             if row >= 0:
-                _raise(code, int(row), "bpa row", 1.0)
-        return
+                return code, int(row)
+        return None
     s = m.sum(axis=1)
     for code, bad in ((1, ~np.isfinite(s)), (3, np.abs(s - 1) > SUM_TOL),
                       (2, ((m < -MASS_TOL) | (m > 1 + MASS_TOL)).any(axis=1))):  # fmt: skip
         if bad.any():
-            _raise(code, int(np.flatnonzero(bad)[0]), "bpa row", 1.0)
+            return code, int(np.flatnonzero(bad)[0])
+    return None
 
 
 def _group_numpy(points, voxel_size_m, blocks, check_first):

@@ -227,8 +227,10 @@ class VoxelMap:
             rows: optional ``(N,)`` integer rows of ``bpa``, each in ``[0, C)``.
 
         Raises:
-            ValueError: wrong shapes, NaN/inf, masses outside ``[0, 1]`` or not summing to 1, points
-                outside the key range. Nothing is fused when it raises.
+            ValueError: wrong shapes, NaN/inf, masses outside ``[0, 1]`` or not summing to 1 (with
+                ``rows`` and the ``frame_mean`` policy: in a table row some point takes; rows no
+                point takes are not read), points outside the key range. Nothing is fused when it
+                raises.
         """
         p, m, a, c, r = self._check_inputs(points_world, bpa, alpha, colors, rows)
         n = len(p)
@@ -237,8 +239,8 @@ class VoxelMap:
             return IntegrateStats(0, 0, 0)
         # Group the frame's points by voxel (frame-local hash, compiled); groups come in key order
         frame_mean = self.policy == "frame_mean"
-        if not frame_mean or r is not None:  # else validated by the kernel while it sums
-            check_bpa_rows(m)  # a table once: its rows are shared by many points
+        if not frame_mean:  # else validated by the kernel while it sums (a table: the rows taken)
+            check_bpa_rows(m)
         blocks = [m] if frame_mean else [self._encode(m)]
         if self._color is not None and c is not None:
             blocks.append(c)
@@ -246,7 +248,7 @@ class VoxelMap:
         if (self._alpha_sum is not None or recursive) and a is not None:
             blocks.append(a[:, None])
         uniq, sums, counts = self._grouper.group(
-            p, self.voxel_size_m, blocks, check_first=frame_mean and r is None,
+            p, self.voxel_size_m, blocks, check_first=frame_mean,
             mean_first=frame_mean, rows=r,
         )  # fmt: skip
         first = self._size

@@ -416,3 +416,41 @@ def test_ignorance_keeps_its_old_name_as_a_deprecated_alias():
     assert obs.ignorance.tolist() == [pytest.approx(0.3)]
     with pytest.warns(DeprecationWarning, match="Observation.ignorance"):
         np.testing.assert_array_equal(obs.uncertainty, obs.ignorance)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("n", [2_000, 120_000])  # one thread; two halves
+def test_a_table_is_checked_where_points_take_it(compiled, n, monkeypatch):
+    """With rows (frame_mean), the rows the points take are checked while they are summed: a bad
+    one fails the frame naming the table's first bad row (numpy's message, both paths, one thread
+    or two), nothing is fused; a bad row no point takes is never read."""
+    from evmap.mapping import kernels
+    from evmap.mapping import voxel_map as vm
+
+    if not compiled:
+        monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
+        monkeypatch.setattr(vm, "HAVE_NUMBA", False)
+    if compiled and not kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(3)
+    table = rng.dirichlet(np.ones(4), 50).astype(np.float32)
+    pts = rng.normal(0, 2.0, (n, 3)).astype(np.float32)
+    rows = rng.integers(0, 30, n)  # rows 30-49 are taken only as set here
+    rows[-1] = 30  # only by the last point (of the frame, and of the second half)
+    rows[n // 2 - 1] = 33  # only by the last point of the first half
+    bad = table.copy()
+    bad[45] = np.nan  # not taken: not read
+    bad[30] = [0.5, 0.5, 0.5, 0.5]  # taken: sums to 2
+    bad[33, :2] = [-0.3, table[33, 0] + table[33, 1] + 0.3]  # taken: a negative mass, sum 1
+    m = VoxelMap(0.5, 3)
+    with pytest.raises(ValueError, match=r"^bpa row 30: masses must sum to 1$"):
+        m.integrate(pts, bad, rows=rows)
+    bad[30] = table[30]
+    with pytest.raises(ValueError, match=r"^bpa row 33: masses must lie in \[0, 1\]$"):
+        m.integrate(pts, bad, rows=rows)
+    assert len(m) == 0 and m.n_integrations == 0
+    bad[33] = table[33]  # only row 45 (NaN) is left, and no point takes it
+    m.integrate(pts, bad, rows=rows)
+    ref = VoxelMap(0.5, 3)
+    ref.integrate(pts, table[rows])
+    np.testing.assert_allclose(m.decode().probs, ref.decode().probs, atol=1e-6)  # run-length sums
