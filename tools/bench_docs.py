@@ -39,10 +39,8 @@ def pipeline_table(pipe: dict) -> str:
                      + f" | {r['frames_per_s']:.1f} |")  # fmt: skip
     lines += ["", "| target | measured | |", "|---|---|---|"]
     for name, t in pipe["targets"].items():
-        unit = "×" if "x kernel" in name else ""
-        lines.append(
-            f"| {name} | {t['measured']:.1f}{unit} | {'met' if t['met'] else '**not met**'} |"
-        )
+        value = f"{t['measured']:.2f}×" if "x kernel" in name else f"{t['measured']:.1f}"
+        lines.append(f"| {name} | {value} | {'met' if t['met'] else '**not met**'} |")
     return "\n".join(lines)
 
 
