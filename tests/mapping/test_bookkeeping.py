@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from evmap.mapping import kernels, voxel_map
 from evmap.mapping.evaluation import VoxelGroundTruth, evaluate_map
 from evmap.mapping.voxel_map import VoxelMap, voxel_keys
 
@@ -26,14 +25,6 @@ def _frames(seed: int, n: int = 4, points: int = 3000):
             (p, m, rng.uniform(0, 1, points), rng.integers(0, 256, (points, 3), dtype=np.uint8))
         )
     return out
-
-
-@pytest.fixture(params=["compiled", "numpy"])
-def path(request, monkeypatch):
-    if request.param == "numpy":
-        monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
-        monkeypatch.setattr(voxel_map, "HAVE_NUMBA", False)
-    return request.param
 
 
 @pytest.mark.parametrize("fusion", ["dempster", "cumulative", "bayes", "vote"])

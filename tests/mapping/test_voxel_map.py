@@ -361,18 +361,10 @@ def test_runs_of_one_table_row_in_one_voxel_fuse_as_the_gathered_rows(fusion, po
     [("dempster", "frame_mean"), ("dempster", "per_point"), ("cumulative", "frame_mean"),
      ("cumulative", "per_point"), ("recursive", "frame_mean")],
 )  # fmt: skip
-@pytest.mark.parametrize("compiled", [True, False])
-def test_integrate_from_a_bpa_table_equals_the_gathered_rows(monkeypatch, fusion, policy, compiled):
+def test_integrate_from_a_bpa_table_equals_the_gathered_rows(path, fusion, policy):
     """``integrate(points, table, rows=r)`` (one BPA per network cell) is ``integrate(points,
     table[r])`` to the bit — compiled (150k points: both threads) and on the numpy path."""
-    import evmap.mapping.kernels as kernels
-    import evmap.mapping.voxel_map as vm
-
-    if not compiled:
-        monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
-        monkeypatch.setattr(vm, "HAVE_NUMBA", False)
-    if compiled and not kernels.HAVE_NUMBA:
-        pytest.skip("numba is not installed")
+    compiled = path == "compiled"
     rng = np.random.default_rng(7)
     k = 5
     table = rng.dirichlet(np.ones(k + 1), 300).astype(np.float32)
@@ -418,20 +410,11 @@ def test_ignorance_keeps_its_old_name_as_a_deprecated_alias():
         np.testing.assert_array_equal(obs.uncertainty, obs.ignorance)
 
 
-@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("n", [2_000, 120_000])  # one thread; two halves
-def test_a_table_is_checked_where_points_take_it(compiled, n, monkeypatch):
+def test_a_table_is_checked_where_points_take_it(path, n):
     """With rows (frame_mean), the rows the points take are checked while they are summed: a bad
-    one fails the frame naming the table's first bad row (numpy's message, both paths, one thread
-    or two), nothing is fused; a bad row no point takes is never read."""
-    from evmap.mapping import kernels
-    from evmap.mapping import voxel_map as vm
-
-    if not compiled:
-        monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
-        monkeypatch.setattr(vm, "HAVE_NUMBA", False)
-    if compiled and not kernels.HAVE_NUMBA:
-        pytest.skip("numba is not installed")
+    one fails the frame naming the first bad row they take (numpy's message, both paths, one
+    thread or two), nothing is fused; a bad row no point takes is never read."""
     rng = np.random.default_rng(3)
     table = rng.dirichlet(np.ones(4), 50).astype(np.float32)
     pts = rng.normal(0, 2.0, (n, 3)).astype(np.float32)
