@@ -22,15 +22,11 @@ import zlib
 
 import numpy as np
 import numpy.typing as npt
+from evmap.mapping.kernels import HAVE_NUMBA  # False without numba (or with EVMAP_NO_NUMBA)
 
 from .frame import DatasetError
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-try:
-    from evmap.mapping.kernels import HAVE_NUMBA
-except ImportError:  # pragma: no cover
-    HAVE_NUMBA = False
 
 if HAVE_NUMBA:
     from evmap.mapping.jit import njit
