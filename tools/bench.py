@@ -326,13 +326,10 @@ def kernel_ms(pipe, n_frames: int = 5, repeats: int = 3) -> float:
     """Median ms of the fusion kernel alone on frames of a finished ``pipe`` run:
     :meth:`VoxelMap.integrate` of each frame's points with their BPA rows gathered beforehand,
     no table, colours or α (what ``map-bench``'s fusion section times), into the run's map."""
-    from evmap.mapping.backproject import backproject_depth
-
-    m, times = pipe.cfg.mapping, []
+    times = []
     for i in range(min(n_frames, len(pipe.sequence))):
         frame, obs, _ = pipe._perceive(i, keep=False)
-        bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
-                               m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
+        bp = pipe.backproject(frame)
         bpa, _ = obs.gather(bp.pixel_index)
         for _ in range(repeats):
             t = time.perf_counter()

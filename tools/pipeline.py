@@ -464,20 +464,24 @@ class MapBuildPipeline:
         self._tick("perceive", t, times)
         return frame, obs, times
 
+    def backproject(self, frame):
+        """The frame's points in the world as the map fuses them (:class:`BackProjection`): a
+        depth image by the configured stride and depth range, a LiDAR scan within 0.5–100 m."""
+        from evmap.mapping.backproject import backproject_depth, transform_points
+
+        m = self.cfg.mapping
+        if frame.depth_m is not None:
+            return backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
+                                     m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
+        return transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
+
     def _fuse(self, i: int, frame, obs, times: dict[str, float]) -> None:
         """Back-project frame ``i`` and fuse its observation into the map (main thread);
         ``times``: the frame's stage times so far (ms), completed here."""
-        from evmap.mapping.backproject import backproject_depth, transform_points
-
-        st, m = self.stats, self.cfg.mapping
+        st = self.stats
         t = _now()
-        if frame.depth_m is not None:
-            bp = backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
-                                   m.pixel_stride, m.min_depth_m, m.max_depth_m)  # fmt: skip
-            flat_labels = frame.labels.reshape(-1) if frame.labels is not None else None
-        else:
-            bp = transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
-            flat_labels = frame.labels
+        bp = self.backproject(frame)
+        flat_labels = None if frame.labels is None else frame.labels.reshape(-1)
         table, rows, alpha = obs.table(bp.pixel_index)
         t = self._tick("backproject", t, times)
         if self.map_trust is not None and frame.depth_m is not None and len(rows):
