@@ -10,12 +10,18 @@ labels contradict a confident, well-observed map is the frame to trust less. Per
    voxel has at least ``min_obs`` observations, else 0 (a region seen for the first time is
    never discounted). Per trust cell (``block``×``block`` pixel blocks of the image):
    the mean ``d`` of its samples; per frame: ``D = Σ d / Σ belief`` over the confident samples.
-3. **Trust** of a cell ``α = (1 − (1 − floor_cell)·min(1, gain_cell · x_cell)) · f``, with its
-   excess ``x_cell = max(0, d̄_cell − D_ref) / (1 − D_ref)``, and the frame factor ``f = 1 − (1 − floor_frame)·min(1, gain_frame · max(0, D − D_ref) / (1 − D_ref))``:
+3. **Trust** of a row of the BPA table (a pixel, or a network cell) in cell ``c``:
+   ``α = (1 − (1 − floor_cell)·g_c·r) · f``. The cell's gate ``g_c = min(1, gain_cell · x_c)``
+   comes from its excess ``x_c = max(0, d̄_c − D_ref) / (1 − D_ref)``; the row's own share
+   ``r`` is the belief-weighted share of *all* its points (rendered only in cells with
+   ``g_c > 0``) whose sure voxel carries another label (1 where none of them lands in a sure
+   voxel: it takes its cell's rate), so the rows of a disagreeing cell that agree with the map
+   keep their weight. The frame factor is
+   ``f = 1 − (1 − floor_frame)·min(1, gain_frame · max(0, D − D_ref) / (1 − D_ref))``.
    ``D_ref`` is the median ``D`` of the last ``history`` frames (label-free, from the recording
    itself, after ``warmup`` frames; nothing is discounted before), so the disagreement clean
    frames show anyway (segmentation noise, borders) costs nothing.
-4. **Weight** each cell's BPA by ``α`` in Dempster's additive form (:func:`temper`: the frame
+4. **Weight** each row's BPA by ``α`` in Dempster's additive form (:func:`temper`: the frame
    counts ``α`` times in the map's log-plausibilities), on top of the appearance α that already
    scaled its evidence.
 
@@ -48,6 +54,8 @@ class MapRender:
         belief: ``(N,)`` float32 mass of that label (0 where not found).
         ignorance: ``(N,)`` float32 (1 where not found).
         n_obs: ``(N,)`` int32 fused observations (0 where not found).
+        key: ``(N,)`` int64 packed key of the point's voxel (found or not).
+        conflict: ``(N,)`` float32 the voxel's mean conflict per fusion (0 where not found).
     """
 
     found: npt.NDArray[np.bool_]
@@ -55,6 +63,8 @@ class MapRender:
     belief: npt.NDArray[np.float32]
     ignorance: npt.NDArray[np.float32]
     n_obs: npt.NDArray[np.int32]
+    key: npt.NDArray[np.int64]
+    conflict: npt.NDArray[np.float32]
 
 
 def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
@@ -66,13 +76,17 @@ def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
     belief = np.zeros(n, np.float32)
     ignorance = np.ones(n, np.float32)
     n_obs = np.zeros(n, np.int32)
-    if n == 0 or len(voxel_map) == 0:
-        return MapRender(np.zeros(n, bool), label, belief, ignorance, n_obs)
+    if n == 0:
+        return MapRender(np.zeros(0, bool), label, belief, ignorance, n_obs, np.zeros(0, np.int64),
+                         belief.copy())  # fmt: skip
     from evmap.mapping.voxel_map import voxel_keys
 
+    point_keys = voxel_keys(pts.astype(np.float64), voxel_map.voxel_size_m)
+    if len(voxel_map) == 0:
+        return MapRender(np.zeros(n, bool), label, belief, ignorance, n_obs, point_keys,
+                         np.zeros(n, np.float32))  # fmt: skip
     # neighbouring pixels share voxels: decode each voxel once
-    keys, inverse = np.unique(voxel_keys(pts.astype(np.float64), voxel_map.voxel_size_m),
-                              return_inverse=True)  # fmt: skip
+    keys, inverse = np.unique(point_keys, return_inverse=True)
     hit, view = voxel_map.query_keys(keys)
     at = np.full(len(keys), -1, np.int64)
     at[hit] = np.arange(int(hit.sum()))
@@ -83,7 +97,46 @@ def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
     u = np.where(np.isfinite(view.ignorance), view.ignorance, 0.0)
     ignorance[found] = u[j[found]]
     n_obs[found] = view.n_obs[j[found]]
-    return MapRender(found, label, belief, ignorance, n_obs)
+    conflict = np.zeros(n, np.float32)
+    conflict[found] = np.nan_to_num(view.conflict)[j[found]]
+    return MapRender(found, label, belief, ignorance, n_obs, point_keys, conflict)
+
+
+@dataclass
+class Contradictions:
+    """The sure voxels frames have contradicted, each with the frames in a row it has been
+    (``count``) and the frames over which its discount is released (``span``, fixed when the
+    run of contradictions starts: ``min(history, n_obs)``). Sorted by key; a voxel leaves when
+    a frame agrees with it."""
+
+    keys: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    count: npt.NDArray[np.int32] = field(default_factory=lambda: np.zeros(0, np.int32))
+    span: npt.NDArray[np.int32] = field(default_factory=lambda: np.zeros(0, np.int32))
+
+    def step(
+        self,
+        keys: npt.NDArray[np.int64],
+        disagree: npt.NDArray[np.bool_],
+        span: npt.NDArray[np.int64],
+    ) -> npt.NDArray[np.float64]:
+        """One frame's verdict on sure voxels ``keys (U,)`` (unique): ``disagree`` (else the
+        frame agrees), ``span`` for runs that start now. Returns each voxel's strength before
+        this frame, ``1 − min(1, count / span)`` (1 for a voxel not contradicted before)."""
+        pos = np.minimum(np.searchsorted(self.keys, keys), max(len(self.keys) - 1, 0))
+        hit = (self.keys[pos] == keys) if len(self.keys) else np.zeros(len(keys), bool)
+        count = np.where(hit, self.count[pos] if len(self.keys) else 0, 0)
+        spans = np.where(hit, self.span[pos] if len(self.keys) else 0, span)
+        strength = 1.0 - np.minimum(1.0, count / np.maximum(spans, 1))
+        self.count[pos[hit & disagree]] += 1
+        keep = np.ones(len(self.keys), bool)
+        keep[pos[hit & ~disagree]] = False
+        new = ~hit & disagree
+        k = np.concatenate([self.keys[keep], keys[new]])
+        order = np.argsort(k, kind="stable")
+        self.keys = k[order]
+        self.count = np.concatenate([self.count[keep], np.ones(int(new.sum()), np.int32)])[order]
+        self.span = np.concatenate([self.span[keep], span[new].astype(np.int32)])[order]
+        return strength
 
 
 @dataclass
@@ -108,7 +161,7 @@ class MapTrust:
     """
 
     min_obs: int = 3
-    floor_cell: float = 0.6
+    floor_cell: float = 0.25
     floor_frame: float = 0.25
     gain_cell: float = 1.0
     gain_frame: float = 2.0
@@ -120,10 +173,11 @@ class MapTrust:
     min_confident: int = 200
     warmup: int = 5
     _past: deque = field(default_factory=deque, repr=False)
+    _contradictions: Contradictions = field(default_factory=Contradictions, repr=False)
     last: dict = field(default_factory=dict, repr=False)
     """The last frame's figures: disagreement, reference, frame factor, mean map trust."""
-    cell_alpha: np.ndarray | None = field(default=None, repr=False)
-    """The last frame's map trust per trust cell ``(n_cells,)``."""
+    row_alpha: np.ndarray | None = field(default=None, repr=False)
+    """The last frame's map trust per row of its BPA table ``(C,)``."""
 
     def reference(self) -> float | None:
         """``D_ref``: the median disagreement of the last ``history`` frames (None before any)."""
@@ -140,24 +194,24 @@ class MapTrust:
     ) -> npt.NDArray[np.float32]:
         """The BPA table ``(C, K+1)`` discounted by map trust before ``points_world (N, 3)`` are
         fused; point ``i`` takes row ``rows[i]``, which lies in trust cell ``trust_cells[r]``
-        (``(C,)``, values in ``[0, n_cells)``). ``self.last`` holds the frame's figures."""
+        (``(C,)``, values in ``[0, n_cells)``). ``self.last`` holds the frame's figures and
+        ``self.row_alpha`` the map trust of every row."""
         n = len(points_world)
         step = max(1, n // self.samples)
         pick = np.arange(0, n, step)
         seen = render(voxel_map, points_world[pick])
         frame_label = table[rows[pick], :-1].argmax(1)
         sure = seen.found & (seen.n_obs >= self.min_obs)
-        conf = np.where(sure, seen.belief, 0.0)
+        conf = np.where(sure, self._sureness(seen), 0.0)
         d = conf * (frame_label != seen.label)
         cell = trust_cells[rows[pick]]
         counts = np.bincount(cell, minlength=n_cells)
         d_cell = np.bincount(cell, weights=d, minlength=n_cells) / np.maximum(counts, 1)
         ref = self.reference() if len(self._past) >= self.warmup else None
-        alpha = np.ones(n_cells)
+        gate = np.zeros(n_cells)  # how far each cell's disagreement exceeds the reference
         factor = 1.0
         if ref is not None:  # the disagreement clean frames show anyway costs nothing
-            excess_cell = _excess(d_cell, ref + self.tolerance_cell)
-            alpha = 1.0 - (1.0 - self.floor_cell) * np.minimum(1.0, self.gain_cell * excess_cell)
+            gate = np.minimum(1.0, self.gain_cell * _excess(d_cell, ref + self.tolerance_cell))
         total = float(conf.sum())
         if int(sure.sum()) >= self.min_confident and total > 0:
             D = float(d.sum()) / total
@@ -169,17 +223,56 @@ class MapTrust:
                 self._past.popleft()
         else:
             D = float("nan")
-        alpha = (alpha * factor).astype(np.float32)
-        self.cell_alpha = alpha  # (n_cells,): the frame's map trust per trust cell
-        a_rows = alpha[trust_cells]  # (C,)
+        row_gate = gate[trust_cells]
+        a_rows = np.full(len(table), factor)  # (C,)
+        if row_gate.any():  # a cell that disagrees more than clean frames do: ask each row
+            a_rows *= 1.0 - (1.0 - self.floor_cell) * row_gate * self._row_disagreement(
+                voxel_map, points_world, table, rows, row_gate
+            )
+        a_rows = a_rows.astype(np.float32)
+        self.row_alpha = a_rows
         out = np.array(table, np.float32)
-        low = np.flatnonzero(a_rows < 1.0)  # most cells of a clean frame keep their BPA
+        low = np.flatnonzero(a_rows < 1.0)  # most rows of a clean frame keep their BPA
         if len(low):
             out[low] = temper(out[low], a_rows[low])
         self.last = {"disagreement": D, "reference": ref, "frame_factor": factor,
                      "mean_alpha_map": float(a_rows[rows[pick]].mean()) if n else 1.0,
                      "confident_samples": int(sure.sum())}  # fmt: skip
         return out
+
+    @staticmethod
+    def _sureness(seen: MapRender) -> npt.NDArray:
+        """How much a voxel's label counts: its belief times ``1 − its mean conflict`` (a voxel
+        that clean views disagree on is no judge of a frame)."""
+        return seen.belief * (1.0 - seen.conflict)
+
+    def _row_disagreement(self, voxel_map, points_world, table, rows, row_gate) -> npt.NDArray:
+        """Per row ``(C,)``: the belief-weighted share of its points whose sure voxel carries
+        another label than the row's, over every point of the rows of disagreeing cells
+        (``row_gate > 0``); 1 for such a row with no point in a sure voxel (it takes its cell's
+        rate), 0 for the other rows."""
+        take = np.flatnonzero(row_gate[rows] > 0)
+        seen = render(voxel_map, points_world[take])
+        r = rows[take]
+        sure = seen.found & (seen.n_obs >= self.min_obs)
+        conf = np.where(sure, self._sureness(seen), 0.0)
+        other = sure & (table[r, :-1].argmax(1) != seen.label)
+        # a voxel contradicted frame after frame is released over min(history, n_obs) frames
+        keys, inv = np.unique(seen.key[sure], return_inverse=True)
+        votes = np.bincount(inv, weights=other[sure], minlength=len(keys))
+        n_obs = np.zeros(len(keys), np.int64)
+        n_obs[inv] = seen.n_obs[sure]
+        strength = np.zeros(len(take))
+        strength[sure] = self._contradictions.step(
+            keys, votes > 0.5 * np.bincount(inv, minlength=len(keys)),
+            np.minimum(self.history, n_obs),
+        )[inv]  # fmt: skip
+        d = conf * other * strength
+        c = len(table)
+        conf_row = np.bincount(r, weights=conf, minlength=c)
+        d_row = np.bincount(r, weights=d, minlength=c)
+        out = np.where(conf_row > 0, d_row / np.maximum(conf_row, 1e-12), 1.0)
+        return np.where(row_gate > 0, out, 0.0)
 
 
 def _excess(d: npt.NDArray, base: float) -> npt.NDArray:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from evmap.mapping.backproject import backproject_depth
 from evmap.mapping.voxel_map import VoxelMap
-from evmap.perception.map_trust import MapTrust, block_cells, render, temper
+from evmap.perception.map_trust import Contradictions, MapTrust, block_cells, render, temper
 
 K = 3
 
@@ -76,9 +76,10 @@ def test_a_frame_that_contradicts_a_confident_map_is_discounted():
         agreeing = trust.discount(vm, pts, _bpa(np.zeros(len(pts), np.int64)), rows, cells, 1)
         vm.integrate(pts, agreeing)
     assert trust.reference() == 0.0  # clean frames agreed with the map everywhere
-    belief = vm.decode().belief
+    v = vm.decode()
     out = trust.discount(vm, pts, contradicting, rows, cells, 1)
-    d = float(belief.mean())  # every sample disagrees, weighted by its voxel's belief
+    # every sample disagrees, weighted by its voxel's belief and 1 − its conflict
+    d = float((v.belief * (1 - v.conflict)).mean())
     b = 0.0 + trust.tolerance_cell  # D_ref = 0 plus the tolerance
     excess = max(0.0, d - b) / (1 - b)
     alpha = (1 - (1 - trust.floor_cell) * min(1.0, excess)) * trust.last["frame_factor"]
@@ -88,6 +89,50 @@ def test_a_frame_that_contradicts_a_confident_map_is_discounted():
     # the same frame agreeing with the map is left alone
     same = trust.discount(vm, pts, _bpa(np.zeros(len(pts), np.int64)), rows, cells, 1)
     np.testing.assert_allclose(same, _bpa(np.zeros(len(pts), np.int64)), atol=1e-6)
+
+
+def test_in_a_disagreeing_cell_the_rows_that_agree_keep_their_weight():
+    """One trust cell, a map sure of class 0: a frame whose first half says 1 and second half 0.
+    The cell's disagreement exceeds the reference, but only the rows that contradict their
+    voxels are tempered; the agreeing rows keep their BPA (up to the frame factor)."""
+    rng = np.random.default_rng(2)
+    pts = (rng.uniform(0, 1, (4000, 3)) * [1, 1, 0.05]).astype(np.float32)
+    rows, cells = np.arange(len(pts)), np.zeros(len(pts), np.int64)
+    vm, trust = VoxelMap(0.1, K), MapTrust()
+    for _ in range(10):
+        vm.integrate(
+            pts, trust.discount(vm, pts, _bpa(np.zeros(len(pts), np.int64)), rows, cells, 1)
+        )
+    half = pts[:, 0] < 0.5  # whole voxels (0.1 m) on each side
+    frame = _bpa(half.astype(np.int64))
+    out = trust.discount(vm, pts, frame, rows, cells, 1)
+    f = trust.last["frame_factor"]
+    assert f < 1.0  # D ≈ 0.5 against D_ref = 0: the frame factor falls too
+    seen = render(vm, pts[half])
+    sure = float((seen.belief * (1 - seen.conflict)).mean())  # d of the cell: half the samples
+    excess = max(0.0, sure * half.mean() - trust.tolerance_cell) / (1 - trust.tolerance_cell)
+    a_bad = (1 - (1 - trust.floor_cell) * min(1.0, excess)) * f
+    np.testing.assert_allclose(trust.row_alpha[~half], f, rtol=1e-5)
+    np.testing.assert_allclose(trust.row_alpha[half], a_bad, rtol=2e-2)  # sampled cell rate
+    np.testing.assert_allclose(
+        out[~half], temper(frame[~half], np.full((~half).sum(), f)), atol=1e-5
+    )
+
+
+def test_contradictions_release_a_voxel_over_its_span():
+    """Strength ``1 − count/span`` before each frame; a run of contradictions ends when a frame
+    agrees, and the next run starts at full strength with its own span."""
+    c = Contradictions()
+    keys, span = np.array([5, 9]), np.array([4, 2])
+    both = np.array([True, True])
+    np.testing.assert_allclose(c.step(keys, both, span), [1.0, 1.0])
+    np.testing.assert_allclose(c.step(keys, both, span), [0.75, 0.5])
+    np.testing.assert_allclose(c.step(keys, both, span), [0.5, 0.0])
+    np.testing.assert_allclose(c.step(np.array([3, 5]), np.array([True, False]), np.array([7, 1])),
+                               [1.0, 0.25])  # fmt: skip
+    assert c.keys.tolist() == [3, 9] and c.count.tolist() == [1, 3] and c.span.tolist() == [7, 2]
+    np.testing.assert_allclose(c.step(np.array([5, 9]), both, np.array([1, 1])), [1.0, 0.0])
+    assert c.keys.tolist() == [3, 5, 9] and c.span.tolist() == [7, 1, 2]
 
 
 def _changed_scene(trust: bool, region, burst: int | None, before=20, after=60):
@@ -117,11 +162,13 @@ def _changed_scene(trust: bool, region, burst: int | None, before=20, after=60):
 
 @pytest.mark.parametrize("name", ["object", "whole view"])
 def test_the_price_of_a_real_change_is_bounded(name):
-    """A lasting change reaches the map at most twice as late (measured: an object 34 frames
-    instead of 20, the whole view 30 instead of 20; README). A 30-frame burst on the object never
-    shows, where without map trust it takes the map over for 21 frames; on the whole view it shows
-    in its last frame only (after 10 frames the recording's median disagreement is the burst's:
-    map trust cannot tell a 30-frame burst of everything from a real change, by design)."""
+    """A lasting change reaches the map at most twice as late (measured: an object 25 frames
+    instead of 20, the whole view 30 instead of 20; docs/guide/trust.md). A 30-frame burst on
+    the object shows for 11 frames, where without map trust it takes the map over for 21 (its
+    voxels are released over 20 frames of contradiction, and their conflict grows); on the
+    whole view it shows in its last frame only (after 10 frames the recording's median
+    disagreement is the burst's: map trust cannot tell a 30-frame burst of everything from a
+    real change, by design). Neither keeps the burst's label after it."""
     region = (
         (lambda p: (p[:, 0] < 0.5) & (p[:, 1] < 0.25))
         if name == "object"
@@ -134,12 +181,42 @@ def test_the_price_of_a_real_change_is_bounded(name):
     plain = follows(_changed_scene(False, region, None))
     aware = follows(_changed_scene(True, region, None))
     assert plain < aware <= 2 * plain
-    assert (plain, aware) == (20, 34 if name == "object" else 30)  # the README's figures
+    assert (plain, aware) == (20, 25 if name == "object" else 30)  # the docs' figures
     burst_plain = _changed_scene(False, region, 30)
     burst_aware = _changed_scene(True, region, 30)
     assert sum(s > 0.5 for s in burst_plain) == 21
-    assert sum(s > 0.5 for s in burst_aware) <= (0 if name == "object" else 1)
+    assert sum(s > 0.5 for s in burst_aware) == (11 if name == "object" else 1)
     assert burst_aware[-1] == 0.0 and burst_plain[-1] == 0.0  # neither keeps the burst's label
+
+
+def test_a_voxel_clean_views_disagree_on_is_no_judge():
+    """The same contradicting frame over two maps that both label every voxel class 0 with
+    belief 1: one built from agreeing frames, one where every fourth frame said class 1
+    (conflict 0.45). The contested map's cell trust (the frame factor aside: the frame
+    contradicts both maps everywhere) is the higher, as its voxels count ``1 − conflict``."""
+    rng = np.random.default_rng(4)
+    pts = (rng.uniform(0, 1, (3000, 3)) * [1, 1, 0.05]).astype(np.float32)
+    rows, cells = np.arange(len(pts)), np.zeros(len(pts), np.int64)
+    out = {}
+    for name, every in (("agreeing", 0), ("contested", 4)):
+        vm, trust = VoxelMap(0.1, K), MapTrust()
+        for t in range(16):
+            lab = np.full(len(pts), 1 if every and t % every == every - 1 else 0, np.int64)
+            vm.integrate(pts, _bpa(lab, 0.85))
+            trust._past.append(0.0)  # a recording whose clean frames agree with the map
+        seen = render(vm, pts)
+        assert (seen.label == 0).all() and seen.belief.min() > 0.999
+        trust.discount(vm, pts, _bpa(np.ones(len(pts), np.int64)), rows, cells, 1)
+        assert trust.last["frame_factor"] == pytest.approx(trust.floor_frame)
+        cell = trust.row_alpha / trust.last["frame_factor"]
+        b = trust.tolerance_cell
+        sure = float((1 - seen.conflict).mean())
+        np.testing.assert_allclose(
+            cell, 1 - (1 - trust.floor_cell) * (sure - b) / (1 - b), rtol=1e-4
+        )
+        out[name] = float(seen.conflict.mean()), float(cell.mean())
+    assert out["agreeing"][0] < 0.1 < 0.3 < out["contested"][0]
+    assert out["contested"][1] > out["agreeing"][1] + 0.3
 
 
 def test_block_cells_by_hand():

@@ -23,6 +23,7 @@ severity; mean α on clean frames and on corrupted pixels.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -198,6 +199,7 @@ def run(
     labelled = first.labels is not None and tuple(base.class_names or ()) == loaded.class_names
     gt = VoxelGroundTruth(voxel_size_m, k) if labelled else None
     pixels = {n: _Pixels() for n in (*nets, *(f"{n}+map" for n in aware))}
+    trust_ms: dict[bool, list[float]] = {False: [], True: []}  # map trust's ms a frame
     rng = np.random.default_rng(seed)
     strips: list[tuple[float, int, dict]] = []
 
@@ -262,11 +264,14 @@ def run(
                                                a_c[name], bp_c, None)):  # fmt: skip
                     obs = learned[name].observe(e, mk, a)
                     cells, n_cells = block_cells(tuple(e.shape[:2]), trust.block)
+                    t0 = time.perf_counter()
                     bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
                                           b.pixel_index, cells, n_cells)  # fmt: skip
+                    if trust is mt:  # its cost, on clean and on corrupted frames
+                        trust_ms[event is not None].append(1e3 * (time.perf_counter() - t0))
                     m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
                                 rows=b.pixel_index)  # fmt: skip
-                map_alpha[f"{name}+map"] = a_x[name] * mt.cell_alpha[cells].reshape(a_x[name].shape)
+                map_alpha[f"{name}+map"] = a_x[name] * mt.row_alpha.reshape(a_x[name].shape)
             if ema_name:
                 first_net = next(iter(nets))
                 fused = ema.update(a_x[first_net], frame.depth_m, frame.K, frame.world_from_sensor)
@@ -356,6 +361,8 @@ def run(
                      "per_frame": [None if e is None else ":".join(map(str, e)) for e in bursts.schedule]},
         "variants": variants,
         "pixel": pixel,
+        "map_trust_ms": {"clean_frames": float(np.mean(trust_ms[False])) if trust_ms[False] else None,
+                         "corrupted_frames": float(np.mean(trust_ms[True])) if trust_ms[True] else None},
     }  # fmt: skip
     (out / "results.json").write_text(json.dumps(_finite(result), indent=2))
     (out / "table.md").write_text(table(result))
