@@ -6,17 +6,20 @@ labels contradict a confident, well-observed map is the frame to trust less. Per
 1. **Render** the map into the frame by the frame's own back-projection (:func:`render`): for
    a sample of its back-projected pixels, the voxel each lands in — its label, the belief (mass)
    of that label, ignorance and observation count; pixels in voxels never seen get nothing.
-2. **Confident disagreement** per sample: ``d = belief · [frame label ≠ map label]`` where the
+2. **Confident disagreement** per sample: ``d = w · [frame label ≠ map label]`` where the
    voxel has at least ``min_obs`` observations, else 0 (a region seen for the first time is
-   never discounted). Per trust cell (``block``×``block`` pixel blocks of the image):
-   the mean ``d`` of its samples; per frame: ``D = Σ d / Σ belief`` over the confident samples.
+   never discounted). ``w = belief · (1 − conflict)``: the belief of the voxel's label times one
+   minus its mean conflict per fusion, so a voxel that clean views keep disagreeing on (a border,
+   a class the segmenter wavers on) is no judge of a frame. Per trust cell (``block``×``block``
+   pixel blocks of the image): the mean ``d`` of its samples; per frame: ``D = Σ d / Σ w`` over
+   the confident samples.
 3. **Trust** of a row of the BPA table (a pixel, or a network cell) in cell ``c``:
    ``α = (1 − (1 − floor_cell)·g_c·r) · f``. The cell's gate ``g_c = min(1, gain_cell · x_c)``
    comes from its excess ``x_c = max(0, d̄_c − D_ref) / (1 − D_ref)``; the row's own share
-   ``r`` is the belief-weighted share of *all* its points (rendered only in cells with
-   ``g_c > 0``) whose sure voxel carries another label (1 where none of them lands in a sure
-   voxel: it takes its cell's rate), so the rows of a disagreeing cell that agree with the map
-   keep their weight. The frame factor is
+   ``r`` is the ``w``-weighted share of *all* its points (rendered only in cells with
+   ``g_c > 0``) whose sure voxel carries another label, each counted with its voxel's release
+   strength (below; 1 where none of the row's points lands in a sure voxel: it takes its cell's
+   rate), so the rows of a disagreeing cell that agree with the map keep their weight. The frame factor is
    ``f = 1 − (1 − floor_frame)·min(1, gain_frame · max(0, D − D_ref) / (1 − D_ref))``.
    ``D_ref`` is the median ``D`` of the last ``history`` frames (label-free, from the recording
    itself, after ``warmup`` frames; nothing is discounted before), so the disagreement clean
@@ -26,12 +29,16 @@ labels contradict a confident, well-observed map is the frame to trust less. Per
    scaled its evidence.
 
 What keeps a real change from being locked out, and a long bad burst from locking the map into
-its labels: only disagreement with voxels the map is *sure* of counts (belief × seen
-``min_obs`` times); a cell's own disagreement never weighs a frame below ``floor_cell`` (in the
-additive form that bounds the price of a lasting local change at ``1/floor_cell`` times the
-frames); and ``D_ref`` follows the recording — once a change (or a burst) has lasted half of the
-``history`` window, its disagreement is the new normal and the frame factor lets it in. The
-price on a scene that changes is measured in the tests and docs/guide/trust.md.
+its labels: only disagreement with voxels the map is *sure* of counts (``w``, seen ``min_obs``
+times; a change raises the conflict of the voxels it contradicts, which lowers their ``w``);
+a voxel contradicted frame after frame is released: each contradiction counts
+``1 − count / span`` (:class:`Contradictions`; ``span = min(history, n_obs)`` frames, fixed when
+the run starts), so a lasting change loses at most about ``(1 − floor_cell)·(span + 1)/2``
+frames' weight — at most about half the frames the map needs to follow it without map trust,
+which is of the order of ``n_obs``; and ``D_ref`` follows the recording — once a change (or a
+burst) of the whole view has lasted half of the ``history`` window, its disagreement is the new
+normal and the frame factor lets it in. The price on a scene that changes is measured in the
+tests and docs/guide/trust.md.
 """
 
 from __future__ import annotations
@@ -145,15 +152,17 @@ class MapTrust:
 
     Args:
         min_obs: observations a voxel needs before its label counts.
-        floor_cell: the lowest trust a cell's own disagreement gives (a lasting local change
-            then reaches the map at ``floor_cell`` of its pace: ≤ 1/floor_cell times the frames).
+        floor_cell: the lowest trust a row gets for contradicting its voxels in a disagreeing
+            cell, at the start of a run of contradictions (released over ``min(history,
+            n_obs)`` frames: :class:`Contradictions`).
         floor_frame: the lowest frame factor (a frame that contradicts the map far more than the
             recording's recent frames do).
         gain_cell, gain_frame: how fast trust falls with a cell's / the frame's disagreement.
         tolerance_cell, tolerance_frame: disagreement above ``D_ref`` that costs nothing yet (a
             clean frame's rate wanders by a few hundredths as new views come in; a block's rate,
             from a few dozen samples, by more).
-        history: frames whose median disagreement is the reference ``D_ref``.
+        history: frames whose median disagreement is the reference ``D_ref``; also the
+            longest release of a contradicted voxel.
         samples: pixels rendered per frame (an even stride over the back-projected ones).
         block: pixel block of the trust cells (enough samples each for a disagreement rate).
         min_confident: confident samples a frame needs for its frame factor.
@@ -247,10 +256,11 @@ class MapTrust:
         return seen.belief * (1.0 - seen.conflict)
 
     def _row_disagreement(self, voxel_map, points_world, table, rows, row_gate) -> npt.NDArray:
-        """Per row ``(C,)``: the belief-weighted share of its points whose sure voxel carries
-        another label than the row's, over every point of the rows of disagreeing cells
-        (``row_gate > 0``); 1 for such a row with no point in a sure voxel (it takes its cell's
-        rate), 0 for the other rows."""
+        """Per row ``(C,)``: the sureness-weighted share of its points whose sure voxel carries
+        another label than the row's, each counted with its voxel's release strength, over every
+        point of the rows of disagreeing cells (``row_gate > 0``); 1 for such a row with no point
+        in a sure voxel (it takes its cell's rate), 0 for the other rows. Updates the record of
+        contradicted voxels."""
         take = np.flatnonzero(row_gate[rows] > 0)
         seen = render(voxel_map, points_world[take])
         r = rows[take]
