@@ -61,8 +61,9 @@ class MapRender:
         belief: ``(N,)`` float32 mass of that label (0 where not found).
         ignorance: ``(N,)`` float32 (1 where not found).
         n_obs: ``(N,)`` int32 fused observations (0 where not found).
-        key: ``(N,)`` int64 packed key of the point's voxel (found or not).
         conflict: ``(N,)`` float32 the voxel's mean conflict per fusion (0 where not found).
+        keys: ``(U,)`` int64 the distinct packed voxel keys of the points (found or not), sorted.
+        voxel: ``(N,)`` int64 each point's voxel, an index into ``keys``.
     """
 
     found: npt.NDArray[np.bool_]
@@ -70,8 +71,9 @@ class MapRender:
     belief: npt.NDArray[np.float32]
     ignorance: npt.NDArray[np.float32]
     n_obs: npt.NDArray[np.int32]
-    key: npt.NDArray[np.int64]
     conflict: npt.NDArray[np.float32]
+    keys: npt.NDArray[np.int64]
+    voxel: npt.NDArray[np.int64]
 
 
 def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
@@ -83,17 +85,19 @@ def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
     belief = np.zeros(n, np.float32)
     ignorance = np.ones(n, np.float32)
     n_obs = np.zeros(n, np.int32)
+    conflict = np.zeros(n, np.float32)
     if n == 0:
-        return MapRender(np.zeros(0, bool), label, belief, ignorance, n_obs, np.zeros(0, np.int64),
-                         belief.copy())  # fmt: skip
+        none = np.zeros(0, np.int64)
+        return MapRender(np.zeros(0, bool), label, belief, ignorance, n_obs, conflict, none, none)
     from evmap.mapping.voxel_map import voxel_keys
 
-    point_keys = voxel_keys(pts.astype(np.float64), voxel_map.voxel_size_m)
-    if len(voxel_map) == 0:
-        return MapRender(np.zeros(n, bool), label, belief, ignorance, n_obs, point_keys,
-                         np.zeros(n, np.float32))  # fmt: skip
     # neighbouring pixels share voxels: decode each voxel once
-    keys, inverse = np.unique(point_keys, return_inverse=True)
+    keys, inverse = np.unique(voxel_keys(pts.astype(np.float64), voxel_map.voxel_size_m),
+                              return_inverse=True)  # fmt: skip
+    if len(voxel_map) == 0:
+        return MapRender(
+            np.zeros(n, bool), label, belief, ignorance, n_obs, conflict, keys, inverse
+        )
     hit, view = voxel_map.query_keys(keys)
     at = np.full(len(keys), -1, np.int64)
     at[hit] = np.arange(int(hit.sum()))
@@ -104,9 +108,8 @@ def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
     u = np.where(np.isfinite(view.ignorance), view.ignorance, 0.0)
     ignorance[found] = u[j[found]]
     n_obs[found] = view.n_obs[j[found]]
-    conflict = np.zeros(n, np.float32)
     conflict[found] = np.nan_to_num(view.conflict)[j[found]]
-    return MapRender(found, label, belief, ignorance, n_obs, point_keys, conflict)
+    return MapRender(found, label, belief, ignorance, n_obs, conflict, keys, inverse)
 
 
 @dataclass
@@ -204,7 +207,8 @@ class MapTrust:
         """The BPA table ``(C, K+1)`` discounted by map trust before ``points_world (N, 3)`` are
         fused; point ``i`` takes row ``rows[i]``, which lies in trust cell ``trust_cells[r]``
         (``(C,)``, values in ``[0, n_cells)``). ``self.last`` holds the frame's figures and
-        ``self.row_alpha`` the map trust of every row."""
+        ``self.row_alpha`` the map trust of every row. The table itself comes back where no row
+        is discounted; otherwise a copy (rows no point takes are left as they were)."""
         n = len(points_world)
         step = max(1, n // self.samples)
         pick = np.arange(0, n, step)
@@ -240,9 +244,13 @@ class MapTrust:
             )
         a_rows = a_rows.astype(np.float32)
         self.row_alpha = a_rows
-        out = np.array(table, np.float32)
-        low = np.flatnonzero(a_rows < 1.0)  # most rows of a clean frame keep their BPA
-        if len(low):
+        out = np.asarray(table, np.float32)  # most rows of a clean frame keep their BPA
+        low = a_rows < 1.0
+        if low.any():
+            taken = np.zeros(len(table), bool)
+            taken[rows] = True  # rows no point takes (pixels without depth) are not fused
+            low = np.flatnonzero(low & taken)
+            out = out.copy()
             out[low] = temper(out[low], a_rows[low])
         self.last = {"disagreement": D, "reference": ref, "frame_factor": factor,
                      "mean_alpha_map": float(a_rows[rows[pick]].mean()) if n else 1.0,
@@ -262,21 +270,27 @@ class MapTrust:
         in a sure voxel (it takes its cell's rate), 0 for the other rows. Updates the record of
         contradicted voxels."""
         take = np.flatnonzero(row_gate[rows] > 0)
+        # rows of many points (a network's cells) need only a few of them: every step-th
+        step = max(1, min(4, len(rows) // max(4 * len(table), 1)))
+        take = take[::step]
         seen = render(voxel_map, points_world[take])
         r = rows[take]
         sure = seen.found & (seen.n_obs >= self.min_obs)
         conf = np.where(sure, self._sureness(seen), 0.0)
         other = sure & (table[r, :-1].argmax(1) != seen.label)
         # a voxel contradicted frame after frame is released over min(history, n_obs) frames
-        keys, inv = np.unique(seen.key[sure], return_inverse=True)
-        votes = np.bincount(inv, weights=other[sure], minlength=len(keys))
-        n_obs = np.zeros(len(keys), np.int64)
-        n_obs[inv] = seen.n_obs[sure]
-        strength = np.zeros(len(take))
-        strength[sure] = self._contradictions.step(
-            keys, votes > 0.5 * np.bincount(inv, minlength=len(keys)),
-            np.minimum(self.history, n_obs),
-        )[inv]  # fmt: skip
+        u = len(seen.keys)
+        v = seen.voxel[sure]
+        points = np.bincount(v, minlength=u)
+        judged = points > 0
+        n_obs = np.zeros(u, np.int64)
+        n_obs[v] = seen.n_obs[sure]
+        disagree = np.bincount(v, weights=other[sure], minlength=u) > 0.5 * points
+        strength = np.zeros(u)
+        strength[judged] = self._contradictions.step(
+            seen.keys[judged], disagree[judged], np.minimum(self.history, n_obs[judged])
+        )
+        strength = strength[seen.voxel]
         d = conf * other * strength
         c = len(table)
         conf_row = np.bincount(r, weights=conf, minlength=c)
@@ -298,12 +312,17 @@ def temper(bpa: npt.NDArray, alpha: npt.NDArray) -> npt.NDArray[np.float32]:
     that fusing ``m'`` adds ``α`` times what fusing ``m`` adds to the map's log-plausibilities —
     ``α = 0.5`` makes a frame count half. ``α = 1`` is ``m``; ``α = 0`` the vacuous BPA."""
     m = np.asarray(bpa, np.float32)
-    a = np.asarray(alpha, np.float32)[:, None]
-    theta = m[:, -1:]
-    q_theta = np.power(theta, a)
-    out = np.concatenate([np.power(m[:, :-1] + theta, a) - q_theta, q_theta], axis=1)
-    out = np.maximum(out, 0.0)
-    return (out / out.sum(1, keepdims=True)).astype(np.float32)
+    a = np.asarray(alpha, np.float32)
+    q_theta = np.power(m[:, -1], a)
+    out = np.empty_like(m)
+    single = out[:, :-1]
+    np.add(m[:, :-1], m[:, -1:], out=single)
+    np.power(single, a[:, None], out=single)
+    single -= q_theta[:, None]
+    out[:, -1] = q_theta
+    np.maximum(out, 0.0, out=out)
+    out /= out.sum(1, keepdims=True)
+    return out
 
 
 @lru_cache(maxsize=8)
