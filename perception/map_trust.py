@@ -270,10 +270,13 @@ class MapTrust:
         in a sure voxel (it takes its cell's rate), 0 for the other rows. Updates the record of
         contradicted voxels."""
         take = np.flatnonzero(row_gate[rows] > 0)
-        # rows of many points (a network's cells) need only a few of them: every step-th
-        step = max(1, min(4, len(rows) // max(4 * len(table), 1)))
-        take = take[::step]
-        seen = render(voxel_map, points_world[take])
+        # neighbouring points share voxels: every 4th is rendered, and the 3 after it take its
+        # voxel (a pixel's footprint is millimetres, a voxel centimetres)
+        lead = np.arange(len(take)) // 4
+        led = render(voxel_map, points_world[take[::4]])
+        seen = MapRender(*(getattr(led, f)[lead] for f in ("found", "label", "belief", "ignorance",
+                                                           "n_obs", "conflict")),
+                         led.keys, led.voxel[lead])  # fmt: skip
         r = rows[take]
         sure = seen.found & (seen.n_obs >= self.min_obs)
         conf = np.where(sure, self._sureness(seen), 0.0)
