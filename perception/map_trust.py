@@ -270,10 +270,14 @@ class MapTrust:
         in a sure voxel (it takes its cell's rate), 0 for the other rows. Updates the record of
         contradicted voxels."""
         take = np.flatnonzero(row_gate[rows] > 0)
-        # neighbouring points share voxels: every 4th is rendered, and the 3 after it take its
-        # voxel (a pixel's footprint is millimetres, a voxel centimetres)
-        lead = np.arange(len(take)) // 4
-        led = render(voxel_map, points_world[take[::4]])
+        # rows of many points (a network's cells) need only a few of them: every 4th; where a
+        # row is a pixel, every 4th is rendered and the 3 after it take its voxel (neighbouring
+        # pixels lie millimetres apart, voxels are centimetres)
+        every = 4 if len(rows) < 16 * len(table) else 1
+        if every == 1:
+            take = take[::4]
+        lead = np.arange(len(take)) // every
+        led = render(voxel_map, points_world[take[::every]])
         seen = MapRender(*(getattr(led, f)[lead] for f in ("found", "label", "belief", "ignorance",
                                                            "n_obs", "conflict")),
                          led.keys, led.voxel[lead])  # fmt: skip
