@@ -1,14 +1,15 @@
 """Map-aware trust: the map rendered into a hand-built camera, the tempered weighting against
 Dempster's rule, a contradicting frame discounted over a confident map and not over an empty one,
-and the price on a scene that changes (frames until the map follows) against the burst it keeps
-out."""
+the rows of a disagreeing cell judged one by one, contested voxels weighed by their conflict,
+the release of contradicted voxels, and the price on a scene that changes (frames until the map
+follows) against the burst it keeps out."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from evmap.mapping.backproject import backproject_depth
-from evmap.mapping.voxel_map import VoxelMap
+from evmap.mapping.voxel_map import VoxelMap, voxel_keys
 from evmap.perception.map_trust import Contradictions, MapTrust, block_cells, render, temper
 
 K = 3
@@ -37,6 +38,15 @@ def test_render_the_map_into_a_hand_built_camera():
     np.testing.assert_allclose(seen.ignorance[:-1], 0.1, atol=1e-6)
     assert (seen.n_obs[:-1] == 1).all()
     assert (seen.label[-1], seen.belief[-1], seen.ignorance[-1], seen.n_obs[-1]) == (-1, 0, 1, 0)
+    # each point's voxel: 4 wall voxels (x, y either side of 0) and the far one; one
+    # observation each, no conflict yet
+    far = np.vstack([bp.points_world, [[50.0, 50.0, 50.0]]])
+    assert len(seen.keys) == 5
+    np.testing.assert_array_equal(seen.keys[seen.voxel], voxel_keys(far, 1.0))
+    assert (seen.conflict == 0).all()
+    # a second, identical observation: Dempster's conflict Σ_{i≠j} m_i m_j = 0.9² − 0.51 = 0.30
+    vm.integrate(bp.points_world, _bpa(labels))
+    np.testing.assert_allclose(render(vm, bp.points_world).conflict, 0.30, atol=1e-5)
     empty = render(VoxelMap(1.0, K), bp.points_world)
     assert not empty.found.any() and (empty.label == -1).all()
 
