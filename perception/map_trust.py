@@ -267,8 +267,8 @@ class MapTrust:
         """Per row ``(C,)``: the sureness-weighted share of its points whose sure voxel carries
         another label than the row's, each counted with its voxel's release strength, over every
         point of the rows of disagreeing cells (``row_gate > 0``); 1 for such a row with no point
-        in a sure voxel (it takes its cell's rate), 0 for the other rows. Updates the record of
-        contradicted voxels."""
+        in a sure voxel (it takes its cell's rate). The other rows are not asked (1; the caller
+        weighs each row by its gate). Updates the record of contradicted voxels."""
         take = np.flatnonzero(row_gate[rows] > 0)
         # rows of many points (a network's cells) need only a few of them: every 4th; where a
         # row is a pixel, every 4th is rendered and the 3 after it take its voxel (neighbouring
@@ -276,34 +276,30 @@ class MapTrust:
         every = 4 if len(rows) < 16 * len(table) else 1
         if every == 1:
             take = take[::4]
-        lead = np.arange(len(take)) // every
         led = render(voxel_map, points_world[take[::every]])
-        seen = MapRender(*(getattr(led, f)[lead] for f in ("found", "label", "belief", "ignorance",
-                                                           "n_obs", "conflict")),
-                         led.keys, led.voxel[lead])  # fmt: skip
+        lead = np.arange(len(take)) // every  # each point's rendered point
+        sure_led = led.found & (led.n_obs >= self.min_obs)
+        sure = sure_led[lead]
+        conf = np.where(sure_led, self._sureness(led), 0.0)[lead]
+        voxel = led.voxel[lead]
         r = rows[take]
-        sure = seen.found & (seen.n_obs >= self.min_obs)
-        conf = np.where(sure, self._sureness(seen), 0.0)
-        other = sure & (table[r, :-1].argmax(1) != seen.label)
+        other = sure & (table[r, :-1].argmax(1) != led.label[lead])
         # a voxel contradicted frame after frame is released over min(history, n_obs) frames
-        u = len(seen.keys)
-        v = seen.voxel[sure]
-        points = np.bincount(v, minlength=u)
+        u = len(led.keys)
+        points = np.bincount(voxel[sure], minlength=u)
         judged = points > 0
         n_obs = np.zeros(u, np.int64)
-        n_obs[v] = seen.n_obs[sure]
-        disagree = np.bincount(v, weights=other[sure], minlength=u) > 0.5 * points
+        n_obs[led.voxel[sure_led]] = led.n_obs[sure_led]
+        disagree = np.bincount(voxel[sure], weights=other[sure], minlength=u) > 0.5 * points
         strength = np.zeros(u)
         strength[judged] = self._contradictions.step(
-            seen.keys[judged], disagree[judged], np.minimum(self.history, n_obs[judged])
+            led.keys[judged], disagree[judged], np.minimum(self.history, n_obs[judged])
         )
-        strength = strength[seen.voxel]
-        d = conf * other * strength
+        d = conf * other * strength[voxel]
         c = len(table)
         conf_row = np.bincount(r, weights=conf, minlength=c)
         d_row = np.bincount(r, weights=d, minlength=c)
-        out = np.where(conf_row > 0, d_row / np.maximum(conf_row, 1e-12), 1.0)
-        return np.where(row_gate > 0, out, 0.0)
+        return np.where(conf_row > 0, d_row / np.maximum(conf_row, 1e-12), 1.0)
 
 
 def _excess(d: npt.NDArray, base: float) -> npt.NDArray:
