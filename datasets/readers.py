@@ -7,6 +7,7 @@ from . import (  # noqa: F401
     semantickitti,
     sevenscenes,
     synthetic_drive,
+    synthetic_leaves,
     synthetic_paper,
     synthetic_room,
     synthetic_street,
