@@ -12,7 +12,8 @@ Here they are clean *negatives* for label-free trust: thousands of images in whi
 confused with occur cleanly — near-black and near-white surfaces, soft shading and shadows,
 fine spatially correlated texture (fractal ``1/f^β`` grain, stripes), every object size. Each
 image is rendered at twice its size and area-averaged (anti-aliased edges), then blurred by a
-small optical point-spread function and given a faint sensor noise, as a camera records a scene.
+small optical point-spread function and given a faint sensor noise (mostly in brightness), as a
+camera records a scene.
 
 Frames carry ``rgb`` only (no depth, poses or labels): they feed ``map-train --target mask``
 (``--also synthetic://leaves?n_frames=…``) and nothing that maps. Deterministic per ``seed``
@@ -35,6 +36,8 @@ TEXTURE_P = (0.3, 0.25, 0.3, 0.15)
 SENSOR_NOISE = (0.3, 1.5)
 """Range of the sensor noise's standard deviation, in grey levels of 255 (the ``gaussian_noise``
 corruption starts at 20)."""
+CHROMA_NOISE = 0.25
+"""The sensor noise of each colour channel on its own, relative to the noise all three share."""
 
 
 def fractal_field(shape: tuple[int, int], beta: float, rng: np.random.Generator) -> np.ndarray:
@@ -142,7 +145,10 @@ def render_leaves(
     img = np.clip(img, 0, 1).reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
     sigma = rng.uniform(0.3, 0.8)  # optics
     img = ndimage.gaussian_filter(img, (sigma, sigma, 0), mode="nearest")
-    img = img + rng.normal(0, rng.uniform(*SENSOR_NOISE) / 255, img.shape)
+    # sensor noise, mostly in brightness (a camera's demosaicing and compression smooth colour)
+    sigma_noise = rng.uniform(*SENSOR_NOISE) / 255
+    img = img + rng.normal(0, sigma_noise, img.shape[:2])[..., None]
+    img = img + rng.normal(0, CHROMA_NOISE * sigma_noise, img.shape)
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
 

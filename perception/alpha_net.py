@@ -14,6 +14,11 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
 - ``context_dir`` — ``context`` that also sees the gradient energy in four directions and their
   anisotropy: motion blur removes the gradients along its direction only, a smooth surface has
   none in any direction.
+- ``context_chroma`` — ``context`` that also sees the high-pass energy of the two colour-opponent
+  channels (:func:`chroma_energy`): sensor noise and the ``gaussian_noise`` and ``dark``
+  corruptions put independent noise into each colour channel, while the fine texture of a
+  photographed surface (stone, foliage, fabric) varies mostly in brightness, and a camera's
+  demosaicing and compression smooth its colour further.
 - ``context_refine`` — ``context`` whose upsampled logit is corrected at full resolution from the
   full-resolution statistics (two small convolutions), so that α can follow the border of a
   corrupted region more sharply than the 1/2-resolution head allows.
@@ -53,6 +58,7 @@ ALPHA_VARIANTS: Final[tuple[str, ...]] = (
     "context_dir",
     "context_wide",
     "context_refine",
+    "context_chroma",
 )
 EVIDENCE_FEATURES: Final[int] = 2
 """Channels :func:`evidence_features` adds: ``1 − max p`` and ``H(p) / log K``."""
@@ -150,13 +156,16 @@ class ContextAlphaNet(nn.Module):
         directional: bool = False,
         range_input: bool = False,
         refine: bool = False,
+        chroma: bool = False,
     ) -> None:
         super().__init__()
-        if range_input and directional:
-            raise ValueError("the directional statistics are for images, not range images")
+        if range_input and (directional or chroma):
+            raise ValueError(
+                "the directional and chroma statistics are for images, not range images"
+            )
         self.directional, self.range_input, self.hidden = directional, range_input, hidden
-        self.refine = refine
-        c0 = in_channels + 2 + (DIRECTIONAL_FEATURES if directional else 0)
+        self.refine, self.chroma = refine, chroma
+        c0 = in_channels + 2 + (DIRECTIONAL_FEATURES if directional else 0) + int(chroma)
         self.local = nn.Sequential(nn.Conv2d(c0, hidden, 3, padding=1), nn.ReLU(inplace=True))
         self.context = nn.Sequential(*[
             layer for d in (1, 2, 4, 8)
@@ -175,26 +184,27 @@ class ContextAlphaNet(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"hidden={self.hidden}, directional={self.directional}, range_input={self.range_input}, "
-                f"refine={self.refine}")  # fmt: skip
+                f"refine={self.refine}, chroma={self.chroma}")  # fmt: skip
 
     @staticmethod
     def statistics(
-        x: torch.Tensor, directional: bool = False, range_input: bool = False
+        x: torch.Tensor, directional: bool = False, range_input: bool = False, chroma: bool = False
     ) -> torch.Tensor:
         """The input with its high-pass energy and local contrast ``(B, C + 2, H, W)``; with
-        ``directional`` also :func:`directional_energy` (``C + 7`` channels); with
-        ``range_input`` the ring roughness of the range instead (see the class)."""
+        ``directional`` also :func:`directional_energy` (5 more channels), with ``chroma``
+        :func:`chroma_energy` (1 more, last); with ``range_input`` the ring roughness of the
+        range instead (see the class)."""
         if range_input:
             return torch.cat([x, *ring_roughness(x[:, :1])], 1)
         g = x[:, :3].mean(1, keepdim=True)
-        high = 4 * (g - F.avg_pool2d(g, 3, 1, 1, count_include_pad=False)).abs()
+        high = 4 * _high_pass(g)
         parts = [x, high, 4 * local_std(g, 2)] + ([directional_energy(g)] if directional else [])
-        return torch.cat(parts, 1)
+        return torch.cat(parts + ([chroma_energy(x[:, :3])] if chroma else []), 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
         ph, pw = (-h) % 4, (-w) % 4
-        f = self.statistics(x, self.directional, self.range_input)
+        f = self.statistics(x, self.directional, self.range_input, self.chroma)
         if ph or pw:
             f = F.pad(f, (0, pw, 0, ph), mode="replicate")
         half = self.local(F.avg_pool2d(f, 2))
@@ -208,6 +218,20 @@ class ContextAlphaNet(nn.Module):
 
 
 DIRECTIONAL_FEATURES: Final[int] = 5
+
+
+def _high_pass(g: torch.Tensor) -> torch.Tensor:
+    """``|g − box3(g)|`` of ``(B, C, H, W)`` channels, the box cut at the image border."""
+    return (g - F.avg_pool2d(g, 3, 1, 1, count_include_pad=False)).abs()
+
+
+def chroma_energy(rgb: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` high-pass energy of an image's colour: ``4 · (|o₁ − box3(o₁)| +
+    |o₂ − box3(o₂)|)`` of the opponent channels ``o₁ = R − G`` and ``o₂ = (R + G)/2 − B`` of
+    ``rgb (B, 3, H, W)`` in [0, 1]. Independent noise in each channel raises it as much as the
+    grey-level high-pass energy; brightness texture leaves it near 0."""
+    r, g, b = rgb[:, 0:1], rgb[:, 1:2], rgb[:, 2:3]
+    return 4 * _high_pass(torch.cat([r - g, 0.5 * (r + g) - b], 1)).sum(1, keepdim=True)
 
 
 def local_std(g: torch.Tensor, r: int) -> torch.Tensor:
@@ -347,6 +371,8 @@ def make_alpha_net(variant: str, in_channels: int = 3, range_input: bool = False
         return ContextAlphaNet(in_channels, hidden=32)
     if variant == "context_refine":
         return ContextAlphaNet(in_channels, refine=True)
+    if variant == "context_chroma":
+        return ContextAlphaNet(in_channels, chroma=True)
     raise ValueError(f"unknown alpha-net variant {variant!r}, expected one of {ALPHA_VARIANTS}")
 
 

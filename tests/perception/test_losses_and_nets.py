@@ -153,6 +153,32 @@ def test_directional_energy_known_answers(tmp_path):
     assert meta["alpha_variant"] == "context_refine" and again.refine
 
 
+def test_chroma_energy_known_answers(tmp_path):
+    from evmap.perception.alpha_net import chroma_energy
+    from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
+
+    # grey texture (R = G = B) has no colour energy, however strong it is
+    grey = torch.rand(1, 1, 40, 40).expand(1, 3, 40, 40)
+    assert chroma_energy(grey).abs().max().item() == 0.0
+    # independent noise of std s in each channel: o1 = R - G has std s·√2, o2 = (R+G)/2 - B
+    # s·√1.5; away from the border c - box3(c) keeps 8/9 of a white channel's variance, and
+    # E|N(0, v)| = √(2v/π): E = 4·√(2/π)·√(8/9)·(√2 + √1.5)·s
+    s = 0.05
+    noise = torch.randn(1, 3, 300, 300, generator=torch.Generator().manual_seed(0)) * s
+    expected = 4 * math.sqrt(2 / math.pi) * math.sqrt(8 / 9) * (math.sqrt(2) + math.sqrt(1.5)) * s
+    inner = chroma_energy(0.5 + noise)[0, 0, 1:-1, 1:-1]
+    assert inner.mean().item() == pytest.approx(expected, rel=0.01)
+    # the variant sees one more channel, and round-trips as a checkpoint
+    net = make_alpha_net("context_chroma").eval()
+    assert count_parameters(net) - count_parameters(make_alpha_net("context")) == 9 * 24
+    save_alpha_checkpoint(tmp_path / "c.pt", net, "context_chroma")
+    again, meta = load_alpha_net(tmp_path / "c.pt")
+    x = torch.rand(1, 3, 30, 42)
+    with torch.inference_mode():
+        torch.testing.assert_close(again(x), net(x))
+    assert meta["alpha_variant"] == "context_chroma" and again.chroma
+
+
 def test_local_std_known_answers_and_float32_stability():
     import copy
 
