@@ -20,11 +20,6 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "room_rgb_cnn.pt
 #: real KITTI scans; see docs/guide/lidar.md), used for scans.
 DEFAULT_RANGE_CHECKPOINT = Path(__file__).resolve().parent / "data" / "drive_range_cnn.pt"
 DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.pt"
-#: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
-#: shipped checkpoint). One RGB-only net trained label-free with the ``mask`` target on real
-#: 7-Scenes frames (it does not look at the segmenter, so it suits any), with an operating point
-#: per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97) whose clean map still agrees
-#: with the undiscounted one on ≥ 99.5 % of the voxels of the training frames (see docs/guide/mapping.md, *Trust (α) per segmenter*).
 #: The α-Net used on scans when no ``alpha_checkpoint`` is given (with the shipped range
 #: checkpoint or any other range segmenter): a range-image ``context`` α-Net trained label-free
 #: with the ``mask`` target on real KITTI scans (see docs/results.md).
@@ -34,6 +29,13 @@ DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_ma
 DEFAULT_EVIDENCE: dict[str, Path] = {
     "ade20k": Path(__file__).resolve().parent / "data" / "evidence_ade20k.json",
 }
+#: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
+#: shipped checkpoint; ``ade20k`` and the others take evmap's). One RGB-only net trained label-free
+#: with the ``mask`` target on real 7-Scenes frames (it does not look at the segmenter, so it suits
+#: any), with an operating point per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97)
+#: whose clean map still agrees with the undiscounted one on ≥ 99.5 % of the voxels of the training
+#: frames (see docs/guide/networks.md). ``alpha_rgb_chroma.pt`` (not a default) also reads colour
+#: noise and was trained with dead-leaves images: see docs/guide/trust.md.
 DEFAULT_ALPHA: dict[str, Path] = {
     "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
     "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask_espnet.pt",

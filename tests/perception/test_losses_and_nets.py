@@ -179,6 +179,26 @@ def test_chroma_energy_known_answers(tmp_path):
     assert meta["alpha_variant"] == "context_chroma" and again.chroma
 
 
+def test_chroma_alpha_trusts_brightness_texture_not_colour_noise():
+    """The same noise, std 0.05 on a mid-grey image (the grey high-pass energy of the
+    ``gaussian_noise`` corruption at severity 1), once shared by the three channels (a fine
+    brightness texture: stone, foliage, a sensor's luminance grain) and once independent in each
+    (the corruption): the bundled chroma α-Net trusts the first and distrusts the second; the
+    default α-Net, which sees the grey level only, distrusts both."""
+    from evmap.perception.checkpoint import load_alpha_net
+    from evmap.tools.config import DEFAULT_ALPHA
+
+    g = torch.Generator().manual_seed(0)
+    texture = (0.5 + 0.05 * torch.randn(1, 1, 240, 320, generator=g)).expand(1, 3, 240, 320)
+    noise = 0.5 + 0.05 * torch.randn(1, 3, 240, 320, generator=g)
+    chroma = load_alpha_net(DEFAULT_ALPHA["evmap"].with_name("alpha_rgb_chroma.pt"))[0].eval()
+    grey = load_alpha_net(DEFAULT_ALPHA["evmap"])[0].eval()
+    with torch.inference_mode():
+        assert chroma(texture.clamp(0, 1)).mean() > 0.9
+        assert chroma(noise.clamp(0, 1)).mean() < 0.1
+        assert grey(texture.clamp(0, 1)).mean() < 0.1
+
+
 def test_local_std_known_answers_and_float32_stability():
     import copy
 
