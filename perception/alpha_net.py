@@ -136,6 +136,8 @@ class ContextAlphaNet(nn.Module):
     lower it). Then 2x2 average pooling, a 3x3 convolution, 2x2 pooling again and four dilated
     3x3 convolutions (dilation 1, 2, 4, 8) at 1/4 resolution; upsampled to 1/2, joined with the
     1/2-resolution features, a 1x1 head, and bilinear upsampling of the logit to the input size.
+    ``chroma`` (``context_chroma``): the full-resolution statistics also hold
+    :func:`chroma_energy`, the high-pass energy of the image's colour.
     Works at any input size (padded to a multiple of 4 internally). ``hidden`` channels: 24
     (variant ``context``, 23k parameters) or 32 (``context_wide``, 41k). ``refine``
     (``context_refine``): the full-size logit plus a correction from two convolutions (8 channels,
@@ -228,8 +230,9 @@ def _high_pass(g: torch.Tensor) -> torch.Tensor:
 def chroma_energy(rgb: torch.Tensor) -> torch.Tensor:
     """``(B, 1, H, W)`` high-pass energy of an image's colour: ``4 · (|o₁ − box3(o₁)| +
     |o₂ − box3(o₂)|)`` of the opponent channels ``o₁ = R − G`` and ``o₂ = (R + G)/2 − B`` of
-    ``rgb (B, 3, H, W)`` in [0, 1]. Independent noise in each channel raises it as much as the
-    grey-level high-pass energy; brightness texture leaves it near 0."""
+    ``rgb (B, 3, H, W)`` in [0, 1]. Independent noise in each channel raises it (more than the
+    grey-level high-pass energy, which averages the noise of the channels); brightness texture
+    leaves it at 0."""
     r, g, b = rgb[:, 0:1], rgb[:, 1:2], rgb[:, 2:3]
     return 4 * _high_pass(torch.cat([r - g, 0.5 * (r + g) - b], 1)).sum(1, keepdim=True)
 
