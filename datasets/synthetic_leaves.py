@@ -36,6 +36,8 @@ TEXTURE_P = (0.3, 0.25, 0.3, 0.15)
 SENSOR_NOISE = (0.3, 1.5)
 """Range of the sensor noise's standard deviation, in grey levels of 255 (the ``gaussian_noise``
 corruption starts at 20)."""
+EXPOSURE = (0.7, 1.4)
+"""``saturate``: the range of an image's exposure, a factor on its brightness (log-uniform)."""
 CHROMA_NOISE = 0.25
 """The sensor noise of each colour channel on its own, relative to the noise all three share."""
 
@@ -102,10 +104,19 @@ def _texture(kind: str, yy, xx, r, fields, rng) -> np.ndarray:
 
 
 def render_leaves(
-    height: int, width: int, rng: np.random.Generator, n_leaves: int | None = None
+    height: int,
+    width: int,
+    rng: np.random.Generator,
+    n_leaves: int | None = None,
+    saturate: bool = False,
 ) -> npt.NDArray[np.uint8]:
-    """One clean dead-leaves image ``(height, width, 3)`` uint8 (see the module)."""
+    """One clean dead-leaves image ``(height, width, 3)`` uint8 (see the module). ``saturate``:
+    the camera saturates as a sensor does: the scene's brightness is not cut at white before the
+    optics and the noise, the image's exposure is drawn in :data:`EXPOSURE`, and what exceeds white
+    clips to exactly 255 after the noise (flat, noiseless white, as in photographs of lamps,
+    windows and white walls in strong light)."""
     ss = 2  # supersampling
+    top = np.inf if saturate else 1.0  # the brightness cut before the camera
     h, w = height * ss, width * ss
     img = np.empty((h, w, 3))
     img[:] = leaf_color(rng)
@@ -138,13 +149,15 @@ def render_leaves(
         kind = TEXTURES[rng.choice(len(TEXTURES), p=TEXTURE_P)]
         tex = _texture(kind, yy, xx, r, [f[y0:y1, x0:x1, 0] for f in fields], rng)
         color = palette[rng.integers(len(palette))] * np.exp(rng.normal(0, 0.15, 3))
-        img[y0:y1, x0:x1][mask] = np.clip(color[None, :] * tex[mask][:, None], 0, 1)
+        img[y0:y1, x0:x1][mask] = np.clip(color[None, :] * tex[mask][:, None], 0, top)
     if rng.uniform() < 0.5:  # illumination: soft shadows and light over the whole view
         light = fractal_field((h, w), 3.5, rng)
         img *= np.exp(rng.uniform(0.1, 0.5) * light)[..., None]
-    img = np.clip(img, 0, 1).reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
+    img = np.clip(img, 0, top).reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
     sigma = rng.uniform(0.3, 0.8)  # optics
     img = ndimage.gaussian_filter(img, (sigma, sigma, 0), mode="nearest")
+    if saturate:
+        img = img * float(np.exp(rng.uniform(*np.log(EXPOSURE))))
     # sensor noise, mostly in brightness (a camera's demosaicing and compression smooth colour)
     sigma_noise = rng.uniform(*SENSOR_NOISE) / 255
     img = img + rng.normal(0, sigma_noise, img.shape[:2])[..., None]
@@ -160,9 +173,18 @@ class LeavesDataset(BaseSequence):
         n_frames: number of images (200).
         width, height: image size in pixels (320 x 240).
         seed: the images' seed; frame ``i`` is the same image for every ``n_frames``.
+        saturate: the camera saturates (see :func:`render_leaves`; False: white is cut before
+            the optics and the noise, so no region is exactly flat white).
     """
 
-    def __init__(self, n_frames: int = 200, width: int = 320, height: int = 240, seed: int = 0):
+    def __init__(
+        self,
+        n_frames: int = 200,
+        width: int = 320,
+        height: int = 240,
+        seed: int = 0,
+        saturate: bool = False,
+    ):
         if n_frames < 1 or width < 8 or height < 8:
             raise DatasetError(
                 f"synthetic://leaves: bad size n_frames={n_frames} width={width} height={height}"
@@ -173,6 +195,7 @@ class LeavesDataset(BaseSequence):
             int(height),
             int(seed),
         )
+        self.saturate = bool(saturate)
         self.name = "synthetic-leaves"
 
     def __len__(self) -> int:
@@ -180,5 +203,5 @@ class LeavesDataset(BaseSequence):
 
     def _load(self, i: int) -> Frame:
         rng = np.random.default_rng([self.seed, i])
-        rgb = render_leaves(self.height, self.width, rng)
+        rgb = render_leaves(self.height, self.width, rng, saturate=self.saturate)
         return Frame(index=i, timestamp_s=float(i), rgb=rgb, meta={"source": f"leaves {i}"})

@@ -77,3 +77,22 @@ def test_spectrum_lies_within_that_of_real_photographs(shared_data):
     ]
     assert min(real) <= np.mean(leaves) <= max(real)
     assert min(real) - 0.5 <= min(leaves) and max(leaves) <= max(real) + 0.5
+
+
+def test_a_saturating_camera_clips_bright_surfaces_to_flat_white():
+    """``saturate``: what exceeds white after the optics and the noise is exactly 255 over whole
+    regions (3x3 windows all white); without it, white is cut before the noise and such regions
+    all but vanish."""
+
+    def flat_white_share(saturate: bool) -> float:
+        share = 0.0
+        for i in range(12):
+            img = render_leaves(120, 160, np.random.default_rng([0, i]), saturate=saturate)
+            white = (img == 255).all(-1)
+            share += float(ndimage.binary_erosion(white, np.ones((3, 3))).mean()) / 12
+        return share
+
+    assert flat_white_share(True) > 0.01
+    assert flat_white_share(False) < 0.001
+    seq = open_sequence("synthetic://leaves?n_frames=2&width=64&height=48&saturate=true")
+    assert seq.saturate and seq[1].rgb.shape == (48, 64, 3)
