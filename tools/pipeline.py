@@ -494,7 +494,9 @@ class MapBuildPipeline:
             table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells)
             st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]
             st.map_alpha_frames += 1
-        t = self._tick("map_trust", t, times)
+            t = self._tick("map_trust", t, times)
+        else:  # not timed: a thread switch here would read as map trust's time
+            times["map_trust"] = 0.0
         self.map.integrate(bp.points_world, table, alpha, bp.colors, rows)
         if self.gt is not None and flat_labels is not None:
             self.gt.add(bp.points_world, _mapped(self.label_map, flat_labels[bp.pixel_index]))
