@@ -2,9 +2,10 @@
 
 The dead-leaves model (Matheron; Lee, Mumford & Huang 2001, "Occlusion models for natural
 images") drops opaque shapes whose sizes follow a power law ``p(r) ∝ r⁻³``, each hiding the ones
-below it. Its images share what makes photographs photographs: a power spectrum close to
-``1/f²``, the same statistics at every scale (an image and its half-size copy look alike), and
-flat regions bounded by sharp occlusion edges. Baradad et al. (NeurIPS 2021, "Learning to see by
+below it. Its images share what makes photographs photographs: a power spectrum that falls as a
+power of the frequency (here as steeply as the ADE20K photos' in ``../shared``:
+``tests/datasets/test_leaves.py``), the same statistics at every scale (an image and its
+half-size copy look alike), and flat regions bounded by sharp occlusion edges. Baradad et al. (NeurIPS 2021, "Learning to see by
 looking at noise") show that such images teach low-level vision that carries over to real photos.
 
 Here they are clean *negatives* for label-free trust: thousands of images in which the things the
@@ -56,8 +57,9 @@ def fractal_field(shape: tuple[int, int], beta: float, rng: np.random.Generator)
 
 
 def leaf_color(rng: np.random.Generator) -> np.ndarray:
-    """An RGB colour in ``[0, 1]`` ``(3,)`` (an image draws a palette of them): a quarter near-black, a quarter near-white, the rest
-    in between; mostly weak saturation, as surfaces in photographs have."""
+    """An RGB colour in ``[0, 1]`` ``(3,)`` (an image draws a palette of them): a quarter
+    near-black, a quarter near-white, the rest in between; mostly weak saturation, as surfaces in
+    photographs have."""
     u = rng.uniform()
     if u < 0.25:
         lum = rng.uniform(0.02, 0.15)
@@ -185,6 +187,10 @@ class LeavesDataset(BaseSequence):
         seed: int = 0,
         saturate: bool = False,
     ):
+        if not isinstance(saturate, bool):
+            raise DatasetError(
+                f"synthetic://leaves: saturate must be true or false, got {saturate!r}"
+            )
         if n_frames < 1 or width < 8 or height < 8:
             raise DatasetError(
                 f"synthetic://leaves: bad size n_frames={n_frames} width={width} height={height}"
@@ -195,7 +201,7 @@ class LeavesDataset(BaseSequence):
             int(height),
             int(seed),
         )
-        self.saturate = bool(saturate)
+        self.saturate = saturate
         self.name = "synthetic-leaves"
 
     def __len__(self) -> int:

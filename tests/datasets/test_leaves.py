@@ -44,6 +44,8 @@ def test_frames_are_deterministic_and_independent_of_the_sequence_length():
 def test_bad_options_name_the_generator():
     with pytest.raises(DatasetError, match="synthetic://leaves"):
         open_sequence("synthetic://leaves?width=4")
+    with pytest.raises(DatasetError, match="saturate must be true or false"):
+        open_sequence("synthetic://leaves?saturate=yes")
 
 
 def test_images_hold_clean_dark_and_bright_flat_surfaces_and_little_noise():
