@@ -176,6 +176,13 @@ class BaseSequence:
         return f"{type(self).__name__}(name={self.name!r}, frames={len(self)})"
 
 
+def require_image_size(uri: str, n_frames: int, width: int, height: int) -> None:
+    """Raise :class:`DatasetError` naming ``uri`` (``synthetic://NAME``) unless a generated
+    camera sequence has at least one frame of at least 8x8 pixels."""
+    if n_frames < 1 or width < 8 or height < 8:
+        raise DatasetError(f"{uri}: bad size n_frames={n_frames} width={width} height={height}")
+
+
 def select_indices(
     n: int,
     start: int = 0,

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from .frame import BaseSequence, DatasetError, Frame
+from .frame import BaseSequence, DatasetError, Frame, require_image_size
 from .registry import register_synthetic
 
 SHAPES = ("disk", "ellipse", "rectangle")
@@ -122,10 +122,8 @@ def render_leaves(
     h, w = height * ss, width * ss
     img = np.empty((h, w, 3))
     img[:] = leaf_color(rng)
-    fields = [
-        fractal_field((h, w), rng.uniform(1.6, 2.8), rng)[..., None]
-        for _ in range(2)  # shared by all grained leaves (each cut at its own place)
-    ]
+    # shared by all grained leaves (each cut at its own place)
+    fields = [fractal_field((h, w), rng.uniform(1.6, 2.8), rng) for _ in range(2)]
     # the smallest leaf: 2 (a busy view) to 40 output pixels (a few large surfaces)
     rmin, rmax = ss * float(np.exp(rng.uniform(np.log(2), np.log(40)))), 0.6 * min(h, w)
     palette = [leaf_color(rng) for _ in range(int(rng.integers(3, 8)))]
@@ -149,7 +147,7 @@ def render_leaves(
         if not mask.any():
             continue
         kind = TEXTURES[rng.choice(len(TEXTURES), p=TEXTURE_P)]
-        tex = _texture(kind, yy, xx, r, [f[y0:y1, x0:x1, 0] for f in fields], rng)
+        tex = _texture(kind, yy, xx, r, [f[y0:y1, x0:x1] for f in fields], rng)
         color = palette[rng.integers(len(palette))] * np.exp(rng.normal(0, 0.15, 3))
         img[y0:y1, x0:x1][mask] = np.clip(color[None, :] * tex[mask][:, None], 0, top)
     if rng.uniform() < 0.5:  # illumination: soft shadows and light over the whole view
@@ -191,10 +189,7 @@ class LeavesDataset(BaseSequence):
             raise DatasetError(
                 f"synthetic://leaves: saturate must be true or false, got {saturate!r}"
             )
-        if n_frames < 1 or width < 8 or height < 8:
-            raise DatasetError(
-                f"synthetic://leaves: bad size n_frames={n_frames} width={width} height={height}"
-            )
+        require_image_size("synthetic://leaves", n_frames, width, height)
         self.n_frames, self.width, self.height, self.seed = (
             int(n_frames),
             int(width),

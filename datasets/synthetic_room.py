@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from .frame import BaseSequence, DatasetError, Frame
+from .frame import BaseSequence, DatasetError, Frame, require_image_size
 from .registry import register_synthetic
 from .scene import LabelledScene, rotate_vectors
 
@@ -101,10 +101,7 @@ class RoomDataset(BaseSequence):
             raise DatasetError(
                 f"synthetic://room: num_classes must lie in 6..{MAX_CLASSES}, got {num_classes}"
             )
-        if n_frames < 1 or width < 8 or height < 8:
-            raise DatasetError(
-                f"synthetic://room: bad size n_frames={n_frames} width={width} height={height}"
-            )
+        require_image_size("synthetic://room", n_frames, width, height)
         self.n_frames, self.width, self.height = int(n_frames), int(width), int(height)
         self.num_classes, self.seed, self.orbit_fraction = (
             int(num_classes),
