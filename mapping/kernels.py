@@ -552,6 +552,147 @@ if HAVE_NUMBA:
             n_obs[s] += obs[t]
         return True
 
+    @njit(nogil=True)
+    def _temper_gather(m, rows, q):  # pragma: no cover
+        """``q[t] = (m_c + m_Θ for each class c, m_Θ)`` of BPA row ``m[rows[t]]`` (``K+1`` columns,
+        Θ last): the commonalities :func:`temper_rows` raises to α. Returns False, having written
+        nothing, when a shape or a row is out of range.
+
+        capacity: writes ``q[t, j]`` for ``t < len(rows)``, ``j ≤ K`` and reads ``m[rows[t], j]``;
+        checked up front: ``q`` has ``len(rows)`` rows and ``m``'s width, every row indexes ``m``.
+        """
+        n = rows.shape[0]
+        d = m.shape[1]
+        if q.shape[0] != n or q.shape[1] != d or d < 1:
+            return False
+        for t in range(n):
+            if rows[t] < 0 or rows[t] >= m.shape[0]:
+                return False
+        k = d - 1
+        for t in range(n):
+            i = rows[t]
+            th = m[i, k]
+            for j in range(k):
+                q[t, j] = m[i, j] + th
+            q[t, k] = th
+        return True
+
+    @njit(nogil=True, error_model="numpy")  # a row of zeros gives NaN, as numpy does
+    def _temper_scatter(q, rows, alpha, out):  # pragma: no cover
+        """``out[rows[t]]``: the BPA of the tempered commonalities ``q[t]`` (``q_c^α``, ``q_Θ^α``):
+        ``m'_c ∝ max(q_c^α − q_Θ^α, 0)``, ``m'_Θ ∝ q_Θ^α``, normalised; the vacuous BPA where
+        ``alpha[t] == 0``. Returns False, having written nothing, when a shape or a row is out of
+        range.
+
+        capacity: writes ``out[rows[t], j]`` and ``q[t, j]`` for ``t < len(rows)``, ``j ≤ K``;
+        checked up front: ``q`` and ``alpha`` have ``len(rows)`` rows, ``q`` the width of ``out``,
+        every row indexes ``out``.
+        """
+        n = rows.shape[0]
+        d = out.shape[1]
+        if q.shape[0] != n or alpha.shape[0] != n or q.shape[1] != d or d < 1:
+            return False
+        for t in range(n):
+            if rows[t] < 0 or rows[t] >= out.shape[0]:
+                return False
+        k = d - 1
+        for t in range(n):
+            i = rows[t]
+            if alpha[t] == 0.0:  # x^0 = 1 for every x: all commonalities equal, vacuous
+                for j in range(k):
+                    out[i, j] = 0.0
+                out[i, k] = 1.0
+                continue
+            qt = q[t, k]
+            total = qt
+            for j in range(k):
+                v = max(q[t, j] - qt, np.float32(0.0))
+                q[t, j] = v
+                total += v
+            for j in range(k):
+                out[i, j] = q[t, j] / total
+            out[i, k] = qt / total
+        return True
+
+    @njit(nogil=True)
+    def _dempster_summary(
+        state, n_obs, slots, labels, belief, ignorance, conflict
+    ):  # pragma: no cover
+        """Per slot ``slots[t]`` of a Dempster map's additive state ``(S, K+1)`` (``A_k``, then
+        ``L = Σ log u``) and counts ``(S,)``: what ``fusion.decode`` gives of it for the label
+        (first argmax of the masses), its mass, the ignorance and the mean conflict per fusion,
+        by the same formulas (``ds.log_normaliser``, ``ds.from_additive``,
+        ``ds.fused_conflict``), without the class distribution. Returns False, having written
+        nothing, when a shape or a slot is out of range.
+
+        capacity: writes ``labels``, ``belief``, ``ignorance``, ``conflict`` at ``t <
+        len(slots)`` and reads ``state[s, j]``, ``n_obs[s]`` at ``s = slots[t]``, ``j ≤ K``;
+        checked up front: the outputs have ``len(slots)`` entries, every slot indexes ``state``
+        and ``n_obs``, and the state has at least two columns.
+        """
+        n = slots.shape[0]
+        if (
+            labels.shape[0] != n or belief.shape[0] != n or ignorance.shape[0] != n
+            or conflict.shape[0] != n or state.shape[1] < 2
+        ):  # fmt: skip
+            return False
+        rows = min(state.shape[0], n_obs.shape[0])
+        for t in range(n):
+            if slots[t] < 0 or slots[t] >= rows:
+                return False
+        k = state.shape[1] - 1
+        for t in range(n):
+            s = slots[t]
+            c = np.float32(0.0)
+            for j in range(k):
+                c = max(c, state[s, j])
+            inner = np.exp(-c)
+            for j in range(k):
+                a = state[s, j]
+                inner += np.exp(a - c) * -np.expm1(-a)
+            d = c + np.log(inner)
+            best = 0
+            top = np.float32(-1.0)
+            for j in range(k):
+                a = state[s, j]
+                b = np.exp(a - d) * -np.expm1(-a)
+                if b > top:
+                    top = b
+                    best = j
+            labels[t] = best
+            belief[t] = top
+            ignorance[t] = np.exp(-d)
+            log_nc = min(state[s, k] + d, np.float32(0.0))
+            obs = n_obs[s]
+            conflict[t] = -np.expm1(log_nc / np.float32(obs - 1)) if obs > 1 else np.float32(0.0)
+        return True
+
+    @njit(nogil=True)
+    def _rows_argmax(m, rows, cols, out):  # pragma: no cover
+        """``out[t]``: the first column ``< cols`` of the largest value in row ``m[rows[t]]``.
+        Returns False, having written nothing, when a shape or a row is out of range.
+
+        capacity: writes ``out[t]`` for ``t < len(rows)`` and reads ``m[rows[t], j]``, ``j <
+        cols``; checked up front: ``out`` has ``len(rows)`` entries, ``1 ≤ cols ≤`` the width of
+        ``m``, every row indexes ``m``.
+        """
+        n = rows.shape[0]
+        if out.shape[0] != n or cols < 1 or cols > m.shape[1]:
+            return False
+        for t in range(n):
+            if rows[t] < 0 or rows[t] >= m.shape[0]:
+                return False
+        for t in range(n):
+            i = rows[t]
+            best = 0
+            top = m[i, 0]
+            for j in range(1, cols):
+                if m[i, j] > top:
+                    top = m[i, j]
+                    best = j
+            out[t] = best
+        return True
+
 
 class KernelInvariantError(RuntimeError):
     """A compiled kernel refused to write outside its storage: a capacity invariant is broken
@@ -817,6 +958,57 @@ def dempster_encode(m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
     # not np.negative(out[:, k], out=out[:, k]): numpy 2.4's in-place SIMD negative of a float32
     # column 16 bytes apart (K = 3) writes wrong values to every row but the first
     out[:, k] = -out[:, k]
+    return out
+
+
+def temper_rows(
+    out: npt.NDArray[np.float32], rows: npt.NDArray[np.int64], alpha: npt.NDArray
+) -> None:
+    """Temper rows ``rows (R,)`` (distinct) of the BPA table ``out (C, K+1)`` float32, C-contiguous,
+    in place, by ``alpha (R,)``: ``perception.map_trust.temper`` on those rows, with the gather,
+    the per-row arithmetic and the scatter compiled and the powers left to numpy's vectorised
+    ``log`` and ``exp`` (``x^α = exp(α·log x)``; equal to ``np.power`` to a few float32 ulps of
+    the exponent). Needs numba (:data:`HAVE_NUMBA`)."""
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    a = np.ascontiguousarray(alpha, dtype=np.float32)
+    _invariant(
+        out.dtype == np.float32 and out.flags.c_contiguous,
+        "the tempered table is float32, C-contiguous",
+    )
+    q = np.empty((len(rows), out.shape[1]), np.float32)
+    _invariant(_temper_gather(out, rows, q), "tempered rows index the table")
+    with np.errstate(divide="ignore", invalid="ignore"):  # log 0 = −inf → exp → 0; α = 0 below
+        np.log(q, out=q)
+        q *= a[:, None]
+        np.exp(q, out=q)
+    _invariant(_temper_scatter(q, rows, a, out), "tempered rows index the table, one α each")
+
+
+def dempster_summary(
+    state: npt.NDArray[np.float32], n_obs: npt.NDArray, slots: npt.NDArray
+) -> tuple[
+    npt.NDArray[np.int32], npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]
+]:
+    """``(labels, belief, ignorance, mean conflict)``, each ``(N,)``, of the Dempster voxels at
+    ``slots (N,)`` of an additive ``state (S, K+1)`` float32 with counts ``n_obs (S,)``: as
+    :func:`evmap.mapping.fusion.decode` gives them, compiled, without the class distribution.
+    Needs numba (:data:`HAVE_NUMBA`)."""
+    n = len(slots)
+    labels = np.empty(n, np.int32)
+    belief, ignorance, conflict = (np.empty(n, np.float32) for _ in range(3))
+    ok = _dempster_summary(state, n_obs, np.ascontiguousarray(slots, dtype=np.int64), labels,
+                           belief, ignorance, conflict)  # fmt: skip
+    _invariant(ok, "summarised slots index the map's state")
+    return labels, belief, ignorance, conflict
+
+
+def rows_argmax(m: npt.NDArray, rows: npt.NDArray[np.int64], cols: int) -> npt.NDArray[np.int64]:
+    """``m[rows, :cols].argmax(1)`` for a table ``m (C, D)`` without gathering the rows ``(N,)``."""
+    if not HAVE_NUMBA:
+        return m[rows, :cols].argmax(1)
+    out = np.empty(len(rows), np.int64)
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    _invariant(_rows_argmax(m, rows, cols, out), "argmax rows index the table")
     return out
 
 

@@ -14,14 +14,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
+from typing import Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from . import ds, fusion
 from .io import MapFileError, load_npz, save_npz, write_ply
-from .kernels import HAVE_NUMBA, FrameGrouper, _invariant, check_bpa_rows, dempster_encode
+from .kernels import (
+    HAVE_NUMBA,
+    FrameGrouper,
+    _invariant,
+    check_bpa_rows,
+    dempster_encode,
+    dempster_summary,
+)
 
 if HAVE_NUMBA:
     from .kernels import _scatter_add, _sorted_insert, _sorted_lookup
@@ -64,6 +71,18 @@ def voxel_keys(points: npt.ArrayLike, voxel_size_m: float) -> npt.NDArray[np.int
             f"{bad} points lie outside the voxel key range ±{KEY_OFFSET * voxel_size_m:.0f} m per axis"
         )
     return pack_keys(ijk.astype(np.int64))
+
+
+class MapSummary(NamedTuple):
+    """What :meth:`VoxelMap.query_summary` reads of ``M`` voxels, as in :class:`MapView`:
+    ``labels (M,)`` int32, ``belief``, ``ignorance``, ``conflict`` ``(M,)`` float32 and
+    ``n_obs (M,)`` int32."""
+
+    labels: npt.NDArray[np.int32]
+    belief: npt.NDArray[np.float32]
+    ignorance: npt.NDArray[np.float32]
+    conflict: npt.NDArray[np.float32]
+    n_obs: npt.NDArray[np.int32]
 
 
 @dataclass(frozen=True)
@@ -325,6 +344,21 @@ class VoxelMap:
         keys = np.asarray(keys, dtype=np.int64)
         pos, found = self._find(keys)
         return found, self._view(self._sorted_slots[pos[found]], keys[found])
+
+    def query_summary(
+        self, keys: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.bool_], MapSummary]:
+        """Like :meth:`query_keys`, but only each found voxel's label, its mass, the ignorance,
+        the mean conflict and the observation count (what map-aware trust reads of the map;
+        compiled for Dempster maps, a fraction of the full decode's time)."""
+        keys = np.asarray(keys, dtype=np.int64)
+        pos, found = self._find(keys)
+        slots = self._sorted_slots[pos[found]]
+        if self.fusion == "dempster" and HAVE_NUMBA:
+            labels, belief, ignorance, conflict = dempster_summary(self._state, self._n_obs, slots)
+            return found, MapSummary(labels, belief, ignorance, conflict, self._n_obs[slots])
+        v = self._view(slots, keys[found])
+        return found, MapSummary(v.labels, v.belief, v.ignorance, v.conflict, v.n_obs)
 
     def merge(self, other: VoxelMap) -> None:
         """Add ``other``'s voxels into this map (exact: additive states are summed).

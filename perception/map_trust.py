@@ -49,6 +49,8 @@ from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
+from evmap.mapping import kernels
+from evmap.mapping.kernels import HAVE_NUMBA, rows_argmax
 
 
 @dataclass(frozen=True)
@@ -98,17 +100,17 @@ def render(voxel_map, points_world: npt.ArrayLike) -> MapRender:
         return MapRender(
             np.zeros(n, bool), label, belief, ignorance, n_obs, conflict, keys, inverse
         )
-    hit, view = voxel_map.query_keys(keys)
+    hit, view = voxel_map.query_summary(keys)
     at = np.full(len(keys), -1, np.int64)
     at[hit] = np.arange(int(hit.sum()))
     j = at[inverse]
     found = j >= 0
-    label[found] = view.labels[j[found]]
-    belief[found] = view.belief[j[found]]
-    u = np.where(np.isfinite(view.ignorance), view.ignorance, 0.0)
-    ignorance[found] = u[j[found]]
-    n_obs[found] = view.n_obs[j[found]]
-    conflict[found] = np.nan_to_num(view.conflict)[j[found]]
+    jf = j[found]
+    label[found] = view.labels[jf]
+    belief[found] = view.belief[jf]
+    ignorance[found] = np.where(np.isfinite(view.ignorance), view.ignorance, 0.0)[jf]
+    n_obs[found] = view.n_obs[jf]
+    conflict[found] = np.nan_to_num(view.conflict)[jf]
     return MapRender(found, label, belief, ignorance, n_obs, conflict, keys, inverse)
 
 
@@ -213,7 +215,7 @@ class MapTrust:
         step = max(1, n // self.samples)
         pick = np.arange(0, n, step)
         seen = render(voxel_map, points_world[pick])
-        frame_label = table[rows[pick], :-1].argmax(1)
+        frame_label = rows_argmax(table, rows[pick], table.shape[1] - 1)
         sure = seen.found & (seen.n_obs >= self.min_obs)
         conf = np.where(sure, self._sureness(seen), 0.0)
         d = conf * (frame_label != seen.label)
@@ -236,13 +238,14 @@ class MapTrust:
                 self._past.popleft()
         else:
             D = float("nan")
-        row_gate = gate[trust_cells]
-        a_rows = np.full(len(table), factor)  # (C,)
-        if row_gate.any():  # a cell that disagrees more than clean frames do: ask each row
-            a_rows *= 1.0 - (1.0 - self.floor_cell) * row_gate * self._row_disagreement(
-                voxel_map, points_world, table, rows, row_gate
-            )
-        a_rows = a_rows.astype(np.float32)
+        a_rows = np.full(len(table), factor, np.float32)  # (C,)
+        if gate.any():  # a cell that disagrees more than clean frames do: ask each row
+            row_gate = gate[trust_cells]
+            asked = np.flatnonzero(row_gate > 0)  # a row no sure voxel judges takes its cell's rate
+            cut = np.float32(1.0 - self.floor_cell)
+            a_rows[asked] *= 1.0 - cut * row_gate[asked]
+            judged, share = self._row_disagreement(voxel_map, points_world, table, rows, row_gate)
+            a_rows[judged] = factor * (1.0 - cut * row_gate[judged] * share)
         self.row_alpha = a_rows
         out = np.asarray(table, np.float32)  # most rows of a clean frame keep their BPA
         low = a_rows < 1.0
@@ -250,8 +253,7 @@ class MapTrust:
             taken = np.zeros(len(table), bool)
             taken[rows] = True  # rows no point takes (pixels without depth) are not fused
             low = np.flatnonzero(low & taken)
-            out = out.copy()
-            out[low] = temper(out[low], a_rows[low])
+            out = temper_rows(out, low, a_rows[low])
         self.last = {"disagreement": D, "reference": ref, "frame_factor": factor,
                      "mean_alpha_map": float(a_rows[rows[pick]].mean()) if n else 1.0,
                      "confident_samples": int(sure.sum())}  # fmt: skip
@@ -263,12 +265,14 @@ class MapTrust:
         that clean views disagree on is no judge of a frame)."""
         return seen.belief * (1.0 - seen.conflict)
 
-    def _row_disagreement(self, voxel_map, points_world, table, rows, row_gate) -> npt.NDArray:
-        """Per row ``(C,)``: the sureness-weighted share of its points whose sure voxel carries
-        another label than the row's, each counted with its voxel's release strength, over every
-        point of the rows of disagreeing cells (``row_gate > 0``); 1 for such a row with no point
-        in a sure voxel (it takes its cell's rate). The other rows are not asked (1; the caller
-        weighs each row by its gate). Updates the record of contradicted voxels."""
+    def _row_disagreement(
+        self, voxel_map, points_world, table, rows, row_gate
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray]:
+        """``(rows (J,), share (J,))``: the rows of disagreeing cells (``row_gate > 0``) with a
+        point in a sure voxel, and for each the sureness-weighted share of its points whose sure
+        voxel carries another label than the row's, each counted with its voxel's release
+        strength (the caller gives the other rows of those cells their cell's rate, and weighs
+        each row by its gate). Updates the record of contradicted voxels."""
         take = np.flatnonzero(row_gate[rows] > 0)
         # rows of many points (a network's cells) need only a few of them: every 4th; where a
         # row is a pixel, every 4th is rendered and the 3 after it take its voxel (neighbouring
@@ -283,7 +287,7 @@ class MapTrust:
         conf = np.where(sure_led, self._sureness(led), 0.0)[lead]
         voxel = led.voxel[lead]
         r = rows[take]
-        other = sure & (table[r, :-1].argmax(1) != led.label[lead])
+        other = sure & (rows_argmax(table, r, table.shape[1] - 1) != led.label[lead])
         # a voxel contradicted frame after frame is released over min(history, n_obs) frames
         u = len(led.keys)
         points = np.bincount(voxel[sure], minlength=u)
@@ -296,10 +300,12 @@ class MapTrust:
             led.keys[judged], disagree[judged], np.minimum(self.history, n_obs[judged])
         )
         d = conf * other * strength[voxel]
-        c = len(table)
-        conf_row = np.bincount(r, weights=conf, minlength=c)
-        d_row = np.bincount(r, weights=d, minlength=c)
-        return np.where(conf_row > 0, d_row / np.maximum(conf_row, 1e-12), 1.0)
+        if len(r) < 2 or (r[1:] > r[:-1]).all():  # a point per row (pixels): no sums needed
+            judged = conf > 0
+            return r[judged], d[judged] / conf[judged]
+        conf_row = np.bincount(r, weights=conf, minlength=len(table))
+        judged = np.flatnonzero(conf_row > 0)
+        return judged, np.bincount(r, weights=d, minlength=len(table))[judged] / conf_row[judged]
 
 
 def _excess(d: npt.NDArray, base: float) -> npt.NDArray:
@@ -325,6 +331,20 @@ def temper(bpa: npt.NDArray, alpha: npt.NDArray) -> npt.NDArray[np.float32]:
     out[:, -1] = q_theta
     np.maximum(out, 0.0, out=out)
     out /= out.sum(1, keepdims=True)
+    return out
+
+
+def temper_rows(
+    table: npt.NDArray, rows: npt.NDArray[np.int64], alpha: npt.NDArray
+) -> npt.NDArray[np.float32]:
+    """A float32 copy of the BPA table ``(C, K+1)`` whose rows ``rows (R,)`` (distinct) are
+    weighted by ``alpha (R,)`` as :func:`temper` does, without gathering them (compiled where
+    numba is there; equal to :func:`temper` to float32 rounding of the powers)."""
+    out = np.array(table, np.float32, order="C")  # a copy
+    if HAVE_NUMBA:
+        kernels.temper_rows(out, rows, alpha)
+    else:  # pragma: no cover - exercised only without numba
+        out[rows] = temper(out[rows], alpha)
     return out
 
 

@@ -293,6 +293,8 @@ PIPELINE_TARGETS = {"load": 5.0, "backproject": 4.0}
 INTEGRATE_OVER_KERNEL = 1.5
 """The integrate stage's budget at 640×480: at most this many times the fusion kernel's own time
 on the same points (:func:`kernel_ms`)."""
+MAP_TRUST_SHARE = 0.15
+"""Map-aware trust's budget at 640×480: its share of a frame's stage time (``--alpha-map on``)."""
 E2E_TARGETS = {
     "ade20k-int8 overlap 640x480": 15.0,
     "fastfcn overlap 320x240": 25.0,
@@ -368,6 +370,9 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
                 nets[:0] = [("ade20k-int8", {"segmenter": "ade20k", "checkpoint": str(ade),
                                              "save_predictions": str(saved)}),
                             ("replay", {"predictions": str(saved)})]  # fmt: skip
+            if (w, h) == (640, 480):  # map-aware trust, where its budget is set
+                nets += [(f"{name} map trust", {k: v for k, v in p.items() if k != "save_predictions"}
+                          | {"alpha_map": "on"}) for name, p in nets if name != "replay"]  # fmt: skip
             for name, perception in nets:
                 for mode in ("off", "on"):
                     p = dict(perception, overlap=mode)
@@ -407,9 +412,13 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
             for stage, budget in PIPELINE_TARGETS.items():
                 targets[f"{key} {stage} <= {budget:g} ms"] = {
                     "measured": r["median_ms"][stage], "met": r["median_ms"][stage] <= budget}  # fmt: skip
+        if r["run"].split(" overlap")[0].endswith("map trust"):
+            share = r["share"].get("map_trust", 0.0)
+            targets[f"{key} map_trust <= {100 * MAP_TRUST_SHARE:g} % of the frame"] = {
+                "measured": 100 * share, "met": share <= MAP_TRUST_SHARE}  # fmt: skip
         # the kernel is timed alone after the run: the like-for-like ratio is the sequential
         # run's; overlapped, the network keeps the other core busy while the map fuses
-        if r["size"] == "640x480" and r["run"].split()[0] in ("ade20k-int8", "fastfcn"):
+        if r["size"] == "640x480" and r["run"].split(" overlap")[0] in ("ade20k-int8", "fastfcn"):
             ratio = r["median_ms"]["integrate"] / r["kernel_ms"]
             targets[f"{key} integrate <= {INTEGRATE_OVER_KERNEL:g}x kernel ({r['kernel_ms']:.1f} ms)"] = {
                 "measured": ratio, "met": ratio <= INTEGRATE_OVER_KERNEL}  # fmt: skip

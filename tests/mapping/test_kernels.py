@@ -191,3 +191,88 @@ def test_at_most_two_extra_blocks():
     assert len(sums) == 3 and sums[2][0, 0] == 4.0
     with pytest.raises(ValueError, match="at most two blocks besides the first"):
         kernels.FrameGrouper().group(pts, 0.05, [m, extra, extra, extra])
+
+
+def _skewed_bpas(rng, n, k):
+    """``n`` BPAs of ``k`` classes: Dirichlet rows of very different sharpness, with dogmatic
+    (``m_Θ = 0``), vacuous, one-hot and tiny-mass rows among them."""
+    m = rng.dirichlet(np.full(k + 1, 0.05), n).astype(np.float32)
+    m[:5] = 0.0
+    m[:5, -1] = 1.0  # vacuous
+    m[5:10, -1] = 0.0  # dogmatic
+    m[5:10] /= m[5:10].sum(1, keepdims=True)
+    m[10:15] = 0.0
+    m[10:15, 0] = 1.0  # one-hot
+    m[15:20, :-1] = 1e-30
+    m[15:20, -1] = 1.0 - k * 1e-30
+    return m
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 6, 20, 32])
+def test_compiled_temper_equals_numpy_temper(k):
+    """``kernels.temper_rows`` (powers as exp·log) gives ``map_trust.temper``'s rows (np.power)
+    to float32 rounding, leaves the other rows as they were, and keeps α = 0 vacuous."""
+    from evmap.perception.map_trust import temper
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(k)
+    m = _skewed_bpas(rng, 60_000, k)
+    rows = np.concatenate([np.arange(20), 20 + np.sort(rng.choice(59_980, 20_000, replace=False))])
+    alpha = rng.uniform(0.0, 1.0, len(rows)).astype(np.float32)
+    alpha[::7], alpha[1::7], alpha[2::7] = 0.0, 1.0, 1e-3
+    out = m.copy()
+    kernels.temper_rows(out, rows, alpha)
+    np.testing.assert_allclose(out[rows], temper(m[rows], alpha), atol=3e-6, rtol=0)
+    untouched = np.ones(len(m), bool)
+    untouched[rows] = False
+    assert np.array_equal(out[untouched], m[untouched])
+    vacuous = rows[alpha == 0.0]
+    assert (out[vacuous, :-1] == 0.0).all() and (out[vacuous, -1] == 1.0).all()
+    np.testing.assert_allclose(out[rows[alpha == 1.0]], m[rows[alpha == 1.0]], atol=3e-6)
+
+
+def test_compiled_temper_and_argmax_refuse_rows_outside_the_table():
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    m = np.full((4, 3), 1 / 3, np.float32)
+    for rows in (np.array([0, 4]), np.array([-1])):
+        with pytest.raises(kernels.KernelInvariantError, match="index the table"):
+            kernels.temper_rows(m.copy(), rows, np.full(len(rows), 0.5))
+        with pytest.raises(kernels.KernelInvariantError, match="index the table"):
+            kernels.rows_argmax(m, rows, 2)
+    with pytest.raises(kernels.KernelInvariantError, match="index the table, one α each"):
+        kernels.temper_rows(m.copy(), np.array([0, 1]), np.array([0.5]))
+
+
+@pytest.mark.parametrize("cols", [1, 2, 7])
+def test_rows_argmax_is_numpys_first_argmax(cols, path):
+    rng = np.random.default_rng(cols)
+    m = rng.integers(0, 3, (5000, 8)).astype(np.float32)  # many ties: the first column wins
+    rows = rng.integers(0, 5000, 20_000)
+    assert np.array_equal(kernels.rows_argmax(m, rows, cols), m[rows, :cols].argmax(1))
+
+
+@pytest.mark.parametrize("k", [1, 3, 20])
+def test_map_summary_equals_the_full_decode(k, path):
+    """``VoxelMap.query_summary`` (compiled for Dempster) reads the label, its mass, the
+    ignorance, the mean conflict and the counts the full decode gives, for voxels seen once,
+    seen often with conflicting and with huge evidence, and keys the map does not hold."""
+    from evmap.mapping.voxel_map import VoxelMap, voxel_keys
+
+    rng = np.random.default_rng(k)
+    vm = VoxelMap(voxel_size_m=0.1, num_classes=k)
+    pts = rng.uniform(-2, 2, (4000, 3))
+    for i in range(7):  # frames 0–2 see all the voxels, 3–5 a quarter of them, 6 new ones once
+        n = 4000 if i < 3 else 1000
+        e = rng.gamma(0.3, 30.0 if i == 5 else 3.0, (n, k))  # frame 5: near-dogmatic evidence
+        frame = pts[:n] + (10.0 if i == 6 else 0.0)
+        vm.integrate(frame, ds.evidence_to_bpa(e).astype(np.float32), np.ones(n, np.float32))
+    keys = np.unique(np.concatenate([voxel_keys(pts + off, 0.1) for off in (0.0, 10.0, 50.0)]))
+    found, full = vm.query_keys(keys)
+    found2, s = vm.query_summary(keys)
+    assert np.array_equal(found, found2) and 0 < found.sum() < len(keys)
+    assert np.array_equal(s.labels, full.labels) and np.array_equal(s.n_obs, full.n_obs)
+    assert (s.n_obs == 1).any() and (s.n_obs > 3).any()
+    for name in ("belief", "ignorance", "conflict"):
+        np.testing.assert_allclose(getattr(s, name), getattr(full, name), atol=5e-6, rtol=1e-5)

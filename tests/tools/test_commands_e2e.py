@@ -135,8 +135,10 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
 
     res = bench_pipeline(None, shared_data, 3)
     assert res["recording"] == "7-Scenes kitchen"
-    assert [(r["run"], r["size"]) for r in res["rows"]] == [
-        (run, size) for size in ("320x240", "640x480") for run in ("fastfcn", "fastfcn overlap")
+    runs = ("fastfcn", "fastfcn overlap")
+    trust = ("fastfcn map trust", "fastfcn map trust overlap")  # at 640×480 only
+    assert [(r["run"], r["size"]) for r in res["rows"]] == [(run, "320x240") for run in runs] + [
+        (run, "640x480") for run in runs + trust
     ]
     for r in res["rows"]:
         assert r["frames"] == 3 and r["frames_per_s"] > 0 and r["voxels"] > 0
@@ -146,7 +148,8 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
         # CPU time coarsely, so a short stage can read above the core count)
         busy = [c for c in r["cores_busy"].values() if c is not None]
         assert busy and all(c >= 0 for c in busy) and r["cores_busy"]["perceive"] > 0.5
-        assert r["cores_busy"]["map_trust"] is None  # off: no time to speak of
+        if "map trust" not in r["run"]:
+            assert r["cores_busy"]["map_trust"] is None  # off: no time to speak of
     big = res["rows"][3]["median_ms"]  # fastfcn overlap, 640x480: map-build's default
     assert res["targets"]["fastfcn overlap 640x480 backproject <= 4 ms"] == {
         "measured": big["backproject"], "met": big["backproject"] <= 4}  # fmt: skip
@@ -154,7 +157,7 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
     # integrate against the kernel alone on the same frames, judged at 640×480, both modes
     keys = [k for k in res["targets"] if "integrate <=" in k]
     assert len(keys) == 2
-    for row, key in zip(res["rows"][2:], keys, strict=True):
+    for row, key in zip(res["rows"][2:4], keys, strict=True):
         assert (
             key
             == f"fastfcn{row['run'][7:]} 640x480 integrate <= 1.5x kernel ({row['kernel_ms']:.1f} ms)"
@@ -162,4 +165,10 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
         assert res["targets"][key]["measured"] == pytest.approx(
             row["median_ms"]["integrate"] / row["kernel_ms"]
         )
-    assert len(pipeline_lines(res)) == 2 + 4 + len(res["targets"])
+    # map trust's share of the frame, judged on both of its runs (3 frames: before its warm-up
+    # nothing is discounted, but every frame is rendered)
+    for row in res["rows"][4:]:
+        key = f"{row['run']} 640x480 map_trust <= 15 % of the frame"
+        assert res["targets"][key]["measured"] == pytest.approx(100 * row["share"]["map_trust"])
+        assert row["median_ms"]["map_trust"] > 0
+    assert len(pipeline_lines(res)) == 2 + 6 + len(res["targets"])
