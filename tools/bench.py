@@ -433,7 +433,7 @@ def pipeline_lines(pipe: dict | None) -> list[str]:
     from .pipeline import STAGES
 
     lines = [f"pipeline on the {pipe['recording']} (median ms a frame per stage, share, cores busy):",
-             f"  {'run':22s} {'size':8s} " + " ".join(f"{s:>17s}" for s in STAGES) + "  frames/s"]  # fmt: skip
+             f"  {'run':30s} {'size':8s} " + " ".join(f"{s:>17s}" for s in STAGES) + "  frames/s"]  # fmt: skip
     for r in pipe["rows"]:
 
         def busy(c):
@@ -441,7 +441,7 @@ def pipeline_lines(pipe: dict | None) -> list[str]:
 
         cells = " ".join(f"{r['median_ms'][s]:6.1f} {100 * r['share'].get(s, 0):3.0f}% {busy(r['cores_busy'][s])}"
                          for s in STAGES)  # fmt: skip
-        lines.append(f"  {r['run']:22s} {r['size']:8s} {cells}  {r['frames_per_s']:6.1f}")
+        lines.append(f"  {r['run']:30s} {r['size']:8s} {cells}  {r['frames_per_s']:6.1f}")
     lines += [f"  {k}: {v['measured']:.1f} {'met' if v['met'] else 'NOT met'}"
               for k, v in pipe["targets"].items()]  # fmt: skip
     return lines
