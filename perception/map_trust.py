@@ -50,7 +50,7 @@ from functools import lru_cache
 import numpy as np
 import numpy.typing as npt
 from evmap.mapping import kernels
-from evmap.mapping.kernels import HAVE_NUMBA, rows_argmax
+from evmap.mapping.kernels import rows_argmax
 
 
 @dataclass(frozen=True)
@@ -341,9 +341,9 @@ def temper_rows(
     weighted by ``alpha (R,)`` as :func:`temper` does, without gathering them (compiled where
     numba is there; equal to :func:`temper` to float32 rounding of the powers)."""
     out = np.array(table, np.float32, order="C")  # a copy
-    if HAVE_NUMBA:
+    if kernels.HAVE_NUMBA:
         kernels.temper_rows(out, rows, alpha)
-    else:  # pragma: no cover - exercised only without numba
+    else:
         out[rows] = temper(out[rows], alpha)
     return out
 

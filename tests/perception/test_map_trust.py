@@ -262,3 +262,44 @@ def test_map_build_with_map_trust(tmp_path):
     assert m["frames"] == 12 and m["config"]["perception"]["alpha_map"] == "on"
     assert 0.9 <= m["mean_alpha_map"] <= 1.0
     assert m["stage_seconds"]["map_trust"] > 0
+
+
+@pytest.mark.parametrize("per_cell", [1, 16], ids=["a row per point", "16 points per row"])
+def test_compiled_map_trust_equals_its_numpy_path(per_cell, monkeypatch):
+    """Twelve frames over a map of three trust cells, the last four contradicting part of it
+    (rows that disagree in cells that disagree, rows that agree among them): the compiled path
+    (kernels for tempering, the row argmax and the map summary) gives the numpy path's BPAs and
+    row trust, with a row per point (pixels) and with many points per row (a network's cells)."""
+    from evmap.mapping import kernels, voxel_map
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(5)
+    pts = (rng.uniform(0, 1, (4800, 3)) * [1, 1, 0.05]).astype(np.float32)
+    rows = np.arange(len(pts)) // per_cell
+    n_rows = int(rows[-1]) + 1
+    cells = (np.arange(n_rows) * 3) // n_rows  # three cells of consecutive rows
+    row_x = np.bincount(rows, weights=pts[:, 0]) / np.bincount(rows)
+
+    def frames():
+        for i in range(12):
+            labels = np.zeros(n_rows, np.int64)
+            if i >= 8:  # the first cell's rows on the left turn class 1, the others stay 0
+                labels[(cells == 0) & (row_x < 0.6 - 0.05 * (i - 8))] = 1
+            yield _bpa(labels, 0.6 + 0.02 * i)
+
+    def run():
+        vm, trust, got = VoxelMap(0.1, K), MapTrust(), []
+        for table in frames():
+            out = trust.discount(vm, pts, table, rows, cells, 3)
+            got.append((out, trust.row_alpha.copy()))
+            vm.integrate(pts, out[rows])
+        return got
+
+    compiled = run()
+    assert min(float(a.min()) for _, a in compiled) < 0.9  # something was discounted
+    monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
+    monkeypatch.setattr(voxel_map, "HAVE_NUMBA", False)
+    for (out_c, a_c), (out_n, a_n) in zip(compiled, run(), strict=True):
+        np.testing.assert_allclose(a_c, a_n, atol=1e-6)
+        np.testing.assert_allclose(out_c, out_n, atol=3e-6)
