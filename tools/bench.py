@@ -345,7 +345,9 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
     resized to 320×240; the rendered room when the kitchen is not there): each stage's median
     ms a frame, its share, and how many cores it kept busy (process CPU / wall), for the ADE20K
     int8 model (LiteRT), the room net, and the replay of saved predictions; each run once warm
-    (JIT caches, first-call set-up), ``--overlap`` off and on for the ADE20K model."""
+    (JIT caches, first-call set-up), ``--overlap`` off and on; at 640×480 also with map-aware
+    trust (``--alpha-map on``), whose share of the frame is judged, and its worst case
+    (:func:`bench_map_trust_worst`)."""
     from evmap.perception import ade20k
 
     from .config import load_config
@@ -402,6 +404,7 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
                          "share": {s: v / total for s, v in per.items()} if total else {},
                          "cores_busy": m["stage_cores_busy"], "voxels": m["voxels"],
                          "kernel_ms": kernel_ms(pipe)})  # fmt: skip
+        worst = bench_map_trust_worst(seqs[(640, 480)], n_frames)
     targets = {}
     for r in rows:
         key = f"{r['run']} {r['size']}"
@@ -422,8 +425,74 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
             ratio = r["median_ms"]["integrate"] / r["kernel_ms"]
             targets[f"{key} integrate <= {INTEGRATE_OVER_KERNEL:g}x kernel ({r['kernel_ms']:.1f} ms)"] = {
                 "measured": ratio, "met": ratio <= INTEGRATE_OVER_KERNEL}  # fmt: skip
-    return {"rows": rows, "targets": targets,
+    return {"rows": rows, "targets": targets, "map_trust_worst": worst,
             "recording": "7-Scenes kitchen" if kitchen is not None else "rendered room"}  # fmt: skip
+
+
+def bench_map_trust_worst(sequence: Path, n_frames: int, k: int = 32, reps: int = 3) -> dict:
+    """Map-aware trust's worst case, a frame that contradicts the map everywhere (every block
+    disagrees, so every pixel is rendered and its BPA tempered), with a row per pixel and ``k``
+    classes, compiled against its numpy path (``HAVE_NUMBA`` off) in the same run. The map is
+    built from the recording's first ``n_frames`` depth frames with labels fixed per voxel (no
+    network: the cost does not depend on where the labels come from); each frame is then seen
+    again with every label changed. Median ms a frame over ``reps`` passes."""
+    import copy
+
+    from evmap.datasets import open_sequence
+    from evmap.mapping import kernels, voxel_map
+    from evmap.mapping.backproject import backproject_depth
+    from evmap.mapping.voxel_map import VoxelMap, voxel_keys
+    from evmap.perception.map_trust import MapTrust, block_cells
+
+    views = []
+    seq = open_sequence(str(sequence))
+    for i in range(min(n_frames, len(seq))):
+        f = seq[i]
+        bp = backproject_depth(f.depth_m, f.K, f.world_from_sensor)
+        views.append((bp, f.depth_m.shape))
+    rng = np.random.default_rng(0)
+
+    def table(bp, shape, shift):
+        """A BPA row per pixel: 0.6 on the class of the pixel's voxel (+ ``shift``), Θ 0.1."""
+        h, w = shape
+        labels = np.zeros(h * w, np.int64)
+        labels[bp.pixel_index] = (voxel_keys(bp.points_world, 0.05) * 7919 + shift) % k
+        m = np.full((h * w, k + 1), 0.3 / max(k - 1, 1), np.float32)
+        m[np.arange(h * w), labels] = 0.6
+        m[:, -1] = 0.1
+        return m / m.sum(1, keepdims=True) + rng.uniform(0, 1e-7, m.shape).astype(np.float32)
+
+    vm, trust = VoxelMap(0.05, k), MapTrust()
+    for j in range(max(len(views), trust.warmup + trust.min_obs)):  # a reference, sure voxels
+        bp, shape = views[j % len(views)]
+        cells, n_cells = block_cells(shape, trust.block)
+        out = trust.discount(
+            vm, bp.points_world, table(bp, shape, 0), bp.pixel_index, cells, n_cells
+        )
+        vm.integrate(bp.points_world, out, rows=bp.pixel_index)
+    bad = [table(bp, shape, 1) for bp, shape in views]
+    times: dict[str, float] = {}
+    alpha: dict[str, float] = {}
+    for path in ("compiled", "numpy"):
+        saved = kernels.HAVE_NUMBA, voxel_map.HAVE_NUMBA
+        if path == "numpy":
+            kernels.HAVE_NUMBA = voxel_map.HAVE_NUMBA = False
+        try:
+            per = []
+            for _ in range(reps):
+                for (bp, shape), m in zip(views, bad):
+                    cells, n_cells = block_cells(shape, trust.block)
+                    t_ = copy.deepcopy(trust)  # each contradicting frame meets the clean record
+                    t0 = time.perf_counter()
+                    t_.discount(vm, bp.points_world, m, bp.pixel_index, cells, n_cells)
+                    per.append(1e3 * (time.perf_counter() - t0))
+                    alpha[path] = t_.last["mean_alpha_map"]
+            times[path] = float(np.median(per))
+        finally:
+            kernels.HAVE_NUMBA, voxel_map.HAVE_NUMBA = saved
+    h, w = views[0][1]
+    return {"size": f"{w}x{h}", "classes": k, "frames": len(views), "ms": times,
+            "speedup": times["numpy"] / times["compiled"], "mean_map_trust": alpha}  # fmt: skip
 
 
 def pipeline_lines(pipe: dict | None) -> list[str]:
@@ -444,6 +513,11 @@ def pipeline_lines(pipe: dict | None) -> list[str]:
         lines.append(f"  {r['run']:30s} {r['size']:8s} {cells}  {r['frames_per_s']:6.1f}")
     lines += [f"  {k}: {v['measured']:.1f} {'met' if v['met'] else 'NOT met'}"
               for k, v in pipe["targets"].items()]  # fmt: skip
+    w = pipe.get("map_trust_worst")
+    if w:
+        lines.append(f"  map trust on a frame that contradicts the map everywhere ({w['size']}, a row "
+                     f"per pixel, {w['classes']} classes): {w['ms']['compiled']:.1f} ms, numpy path "
+                     f"{w['ms']['numpy']:.1f} ms (x{w['speedup']:.2f})")  # fmt: skip
     return lines
 
 

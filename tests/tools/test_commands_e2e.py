@@ -171,4 +171,10 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
         key = f"{row['run']} 640x480 map_trust <= 15 % of the frame"
         assert res["targets"][key]["measured"] == pytest.approx(100 * row["share"]["map_trust"])
         assert row["median_ms"]["map_trust"] > 0
-    assert len(pipeline_lines(res)) == 2 + 6 + len(res["targets"])
+    # the worst case: every row contradicts the map, so every row is rendered and tempered
+    worst = res["map_trust_worst"]
+    assert (worst["size"], worst["classes"], worst["frames"]) == ("640x480", 32, 3)
+    assert worst["mean_map_trust"]["compiled"] < 0.5  # the frame is discounted
+    assert worst["mean_map_trust"]["compiled"] == pytest.approx(worst["mean_map_trust"]["numpy"])
+    assert worst["speedup"] == pytest.approx(worst["ms"]["numpy"] / worst["ms"]["compiled"])
+    assert len(pipeline_lines(res)) == 2 + 6 + len(res["targets"]) + 1
