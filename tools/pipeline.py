@@ -263,7 +263,8 @@ class MapBuildPipeline:
         if self.resume:
             self._load_checkpoint()
         r = self.cfg.rerun
-        self.logger = make_logger(r.rrd, r.spawn, r.log_depth, r.image_every)
+        self.logger = make_logger(r.rrd, r.spawn, r.log_depth, r.image_every,
+                                  map_trust=self.map_trust is not None)  # fmt: skip
         self.logger.log_static(self.class_names, self.palette)
 
     def new_map(self):
@@ -495,8 +496,11 @@ class MapBuildPipeline:
             st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]
             st.map_alpha_frames += 1
             t = self._tick("map_trust", t, times)
+            row_alpha = self.map_trust.row_alpha
+            scalars = {"mean_alpha_map": self.map_trust.last["mean_alpha_map"]}
         else:  # not timed: a thread switch here would read as map trust's time
             times["map_trust"] = 0.0
+            row_alpha, scalars = None, {}
         self.map.integrate(bp.points_world, table, alpha, bp.colors, rows)
         if self.gt is not None and flat_labels is not None:
             self.gt.add(bp.points_world, _mapped(self.label_map, flat_labels[bp.pixel_index]))
@@ -508,8 +512,13 @@ class MapBuildPipeline:
         st.alpha_sum += float(obs.alpha.sum())
         st.alpha_count += int(obs.alpha.size)
         fps = st.frames / max(time.perf_counter() - self._t_loop, 1e-9)
+        map_alpha = None  # each pixel's map trust, for the rerun view (not for NullLogger)
+        if row_alpha is not None and self.logger.wants_images:
+            map_alpha = (row_alpha.reshape(obs.cell_bpa.shape[:2]) if obs.cells is None
+                         else row_alpha[obs.cells])  # fmt: skip
         self.logger.log_frame(frame, obs, {"mean_alpha": float(obs.alpha.mean()), "voxels": float(len(self.map)),
-                                           "map_mb": self.map.nbytes / 2**20, "frames_per_s": fps})  # fmt: skip
+                                           "map_mb": self.map.nbytes / 2**20, "frames_per_s": fps, **scalars},
+                              map_alpha)  # fmt: skip
         if st.frames % self.cfg.rerun.map_every == 0:
             self.logger.log_map(i, self.map)
         self._tick("log", t, times)

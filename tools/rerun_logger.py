@@ -13,11 +13,13 @@ Entity layout (world z up for synthetic scenes; the camera sub-tree uses OpenCV'
 - ``trust/alpha``, ``trust/ignorance`` — values, not pictures: depth images of the value
   quantised to 1/255 (``meter`` = 255, so hovering shows the value itself, in the viewer's "m"),
   with the viridis colour map over the stated range [0, 1], at half resolution (2×2 means);
+  ``trust/map`` likewise, with ``--alpha-map on``: the weight map-aware trust gave each pixel;
 - ``world/map/class``, ``world/map/ignorance``, ``world/map/conflict``, ``world/map/alpha`` — the
   fused voxels as points of radius voxel/2 (colours from viridis over the stated ranges, the value
   itself attached for hovering), class every ``map_every`` frames, all layers at the end;
   ``world/lidar`` — LiDAR points per frame;
-- ``metrics/*`` — scalars: mean α, mean conflict, voxels, frames/s (over the last 10 frames).
+- ``metrics/*`` — scalars: mean α, mean conflict, voxels, frames/s (over the last 10 frames),
+  and mean map trust with ``--alpha-map on``.
 """
 
 from __future__ import annotations
@@ -30,15 +32,18 @@ from evmap.mapping.backproject import rigid_transform
 
 #: Stated ranges of the colour maps (value → viridis).
 RANGES = {"alpha": (0.0, 1.0), "ignorance": (0.0, 1.0), "conflict": (0.0, 0.5)}
+_IMAGE_RANGES = {**RANGES, "map": (0.0, 1.0)}  # the per-frame trust images (map trust too)
 
 
 class NullLogger:
     """Does nothing; the pipeline calls it exactly like :class:`RerunLogger`."""
 
+    wants_images = False  # the pipeline need not make images for it
+
     def log_static(self, class_names, palette) -> None:
         pass
 
-    def log_frame(self, frame, obs, scalars: dict[str, float]) -> None:
+    def log_frame(self, frame, obs, scalars: dict[str, float], map_alpha=None) -> None:
         pass
 
     def log_map(self, frame_index: int, voxel_map, final: bool = False) -> None:
@@ -97,9 +102,14 @@ def legend_image(class_names, palette) -> np.ndarray:
     return img
 
 
-def default_blueprint(log_depth: bool = False, bounds: tuple[np.ndarray, np.ndarray] | None = None):
+def default_blueprint(
+    log_depth: bool = False,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    map_trust: bool = False,
+):
     """The layout described in the module docstring; with the map's ``bounds`` (min, max corner,
-    metres) the 3D views look down on the map from above one long side."""
+    metres) the 3D views look down on the map from above one long side; ``map_trust``: a view of
+    the map-trust image and a plot of its mean too."""
     import rerun.blueprint as rrb
 
     common = ["world/camera/**", "world/trajectory", "world/lidar"]
@@ -124,6 +134,8 @@ def default_blueprint(log_depth: bool = False, bounds: tuple[np.ndarray, np.ndar
         rrb.Spatial2DView(name="trust α", origin="trust/alpha"),
         rrb.Spatial2DView(name="ignorance", origin="trust/ignorance"),
     ]
+    if map_trust:
+        images.append(rrb.Spatial2DView(name="map trust", origin="trust/map"))
     if log_depth:
         images.append(
             rrb.Spatial2DView(name="depth", origin="world/camera/image", contents=["$origin/depth"])
@@ -131,6 +143,7 @@ def default_blueprint(log_depth: bool = False, bounds: tuple[np.ndarray, np.ndar
     plots = [
         rrb.TimeSeriesView(name=n, origin=f"metrics/{n}")
         for n in ("frames_per_s", "voxels", "mean_alpha", "mean_conflict")
+        + (("mean_alpha_map",) if map_trust else ())
     ]
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -155,10 +168,12 @@ class RerunLogger:
         log_depth: also log depth images (rerun then also shows them as a point cloud).
         every: log per-frame images every N-th frame (lighter recordings).
         jpeg_quality: of the RGB images.
+        map_trust: the run weighs frames by map-aware trust (its image and mean get a view).
     """
 
     def __init__(self, rrd: str | Path | None = None, spawn: bool = False, application_id: str = "evmap",
-                 log_depth: bool = False, every: int = 1, jpeg_quality: int = 85) -> None:  # fmt: skip
+                 log_depth: bool = False, every: int = 1, jpeg_quality: int = 85,
+                 map_trust: bool = False) -> None:  # fmt: skip
         import rerun as rr
 
         self.rr, self.log_depth, self.every, self.quality = (
@@ -167,12 +182,14 @@ class RerunLogger:
             max(int(every), 1),
             jpeg_quality,
         )
+        self.map_trust = map_trust
+        self.wants_images = True
         rr.init(application_id, spawn=spawn)
         if rrd is not None:
             Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-            rr.save(str(rrd), default_blueprint=default_blueprint(log_depth))
+            rr.save(str(rrd), default_blueprint=default_blueprint(log_depth, map_trust=map_trust))
         else:
-            rr.send_blueprint(default_blueprint(log_depth))
+            rr.send_blueprint(default_blueprint(log_depth, map_trust=map_trust))
         self.trajectory: list[np.ndarray] = []
         self.times: list[float] = []
         self._last_map = None
@@ -184,7 +201,9 @@ class RerunLogger:
         rr.log("world", rr.AnnotationContext(ctx), static=True)
         rr.log("legend", rr.Image(legend_image(class_names, palette)), static=True)
 
-    def log_frame(self, frame, obs, scalars: dict[str, float]) -> None:
+    def log_frame(self, frame, obs, scalars: dict[str, float], map_alpha=None) -> None:
+        """One frame: pose, images, the trust images and the scalars; ``map_alpha (H, W)``: the
+        map-trust weight of each pixel, where map-aware trust weighed the frame."""
         rr = self.rr
         rr.set_time("frame", sequence=int(frame.index))
         self.times.append(time.perf_counter())
@@ -221,8 +240,11 @@ class RerunLogger:
                     obs.labels.astype(np.uint8 if obs.labels.max() < 256 else np.uint16)
                 ),
             )
-            for name, values in (("alpha", obs.alpha), ("ignorance", obs.ignorance)):
-                lo, hi = RANGES[name]
+            images = [("alpha", obs.alpha), ("ignorance", obs.ignorance)]
+            if map_alpha is not None:
+                images.append(("map", map_alpha))
+            for name, values in images:
+                lo, hi = _IMAGE_RANGES[name]
                 q = np.round(np.clip(np.nan_to_num(_half(values)), 0, 1) * 255).astype(np.uint8)
                 rr.log(
                     f"trust/{name}",
@@ -254,7 +276,9 @@ class RerunLogger:
         r = voxel_map.voxel_size_m / 2
         pts = view.centers.astype(np.float32)
         if final:  # look down on the finished map
-            rr.send_blueprint(default_blueprint(self.log_depth, (pts.min(0), pts.max(0))))
+            rr.send_blueprint(
+                default_blueprint(self.log_depth, (pts.min(0), pts.max(0)), self.map_trust)
+            )
         rr.log(
             "world/map/class", rr.Points3D(pts, class_ids=view.labels.astype(np.uint16), radii=r)
         )
@@ -280,11 +304,15 @@ class RerunLogger:
 
 
 def make_logger(
-    rrd: str | Path | None, spawn: bool, log_depth: bool = False, every: int = 1
+    rrd: str | Path | None,
+    spawn: bool,
+    log_depth: bool = False,
+    every: int = 1,
+    map_trust: bool = False,
 ) -> NullLogger | RerunLogger:
     """``RerunLogger`` when a recording or viewer is asked for, else ``NullLogger``."""
     return (
-        RerunLogger(rrd, spawn, log_depth=log_depth, every=every)
+        RerunLogger(rrd, spawn, log_depth=log_depth, every=every, map_trust=map_trust)
         if (rrd or spawn)
         else NullLogger()
     )

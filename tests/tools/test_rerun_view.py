@@ -4,6 +4,7 @@ voxel/2, one layer per tab, a legend, no depth unless asked, and a small file.""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from evmap.datasets import open_sequence
 from evmap.perception.observation import Perceiver
@@ -60,3 +61,43 @@ def test_recording_layout_values_and_size(tmp_path):
     per_frame = sum(b.nbytes for path, batches in ch.items()
                     if not path.startswith(("/world/map", "/legend")) for b in batches)  # fmt: skip
     assert per_frame / 10 / 2**20 <= 0.15
+
+
+def test_map_trust_is_logged_with_its_view(tmp_path):
+    """``--alpha-map on`` over a room with corrupted frames: each frame's map-trust image under
+    ``trust/map`` (values at half resolution, like α), its mean as a scalar whose frames average
+    to metrics.json's mean map trust. Before the warm-up (5 frames of reference) nothing is
+    discounted, so those images read 1 everywhere; a later frame is discounted somewhere.
+    Without map trust there is neither."""
+    import json
+
+    room = "synthetic://room?n_frames=12&width=320&height=240&seed=7"
+    rrd = tmp_path / "run.rrd"
+    args = [room, "--corrupt", "gaussian_noise,fog,dark", "--alpha-map", "on", "--out",
+            str(tmp_path), "--rrd", str(rrd), "-q"]  # fmt: skip
+    res = CliRunner().invoke(build_app, args)
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["mean_alpha_map"] < 1.0  # the map did discount something
+    ch = _chunks(rrd)
+    logged = {}
+    for b in ch["/trust/map"]:
+        for f, fmt, buf in zip(b.column("frame").to_pylist(), b.column("DepthImage:format").to_pylist(),
+                               b.column("DepthImage:buffer").to_pylist(), strict=True):  # fmt: skip
+            assert (fmt[0]["width"], fmt[0]["height"]) == (160, 120)
+            logged[f] = np.asarray(buf[0], np.uint8)
+    assert sorted(logged) == list(range(12))
+    assert all((logged[f] == 255).all() for f in range(5))
+    assert any((logged[f] < 255).any() for f in range(5, 12))
+    means = [
+        v for b in ch["/metrics/mean_alpha_map"] for v in b.column("Scalars:scalars").to_pylist()
+    ]
+    assert len(means) == 12
+    assert np.mean(np.ravel(means)) == pytest.approx(metrics["mean_alpha_map"], abs=1e-6)
+    plain = tmp_path / "plain"
+    res = CliRunner().invoke(
+        build_app, [ROOM, "--out", str(plain), "--rrd", str(plain / "r.rrd"), "-q"]
+    )
+    assert res.exit_code == 0, res.output
+    off = _chunks(plain / "r.rrd")
+    assert "/trust/map" not in off and "/metrics/mean_alpha_map" not in off
