@@ -541,6 +541,41 @@ class WorkingScale(nn.Module):
         return self._back(self.inner(shrink(x, small), e), size)
 
 
+class MaxAlpha(nn.Module):
+    """The largest α of several image-only α-Nets, per pixel: a pixel is distrusted only where
+    every part distrusts it. Parts that see different things (the shipped grey-level net, the
+    colour-noise net ``context_chroma``) then each keep the trust the other withdraws for
+    something it knows to be clean — fine texture, dark and flat surfaces — while a corruption
+    both of them see stays distrusted.
+
+    Args:
+        parts: α-Nets (each as loaded: with its operating point and working scale) that read
+            the image only.
+        variants: each part's variant name, as its checkpoint records it.
+    """
+
+    uses_evidence: Final[bool] = False
+
+    def __init__(self, parts: list[nn.Module], variants: list[str]) -> None:
+        super().__init__()
+        if len(parts) < 2 or len(parts) != len(variants):
+            raise ValueError("an alpha max needs two or more parts, each with its variant")
+        if any(getattr(p, "uses_evidence", False) for p in parts):
+            raise ValueError("an alpha max combines image-only alpha-nets; a part reads evidence")
+        self.parts = nn.ModuleList(parts)
+        self.variants = list(variants)
+
+    def extra_repr(self) -> str:
+        return f"variants={self.variants}"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """α ``(B, H, W)`` of ``x (B, C, H, W)``: the per-pixel maximum of the parts' α."""
+        out = self.parts[0](x)
+        for part in self.parts[1:]:
+            out = torch.maximum(out, part(x))
+        return out
+
+
 def count_parameters(module: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)

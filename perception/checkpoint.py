@@ -200,8 +200,34 @@ def save_alpha_checkpoint(
     ``extra`` records what it was trained for and how (segmenter, target, figures). An
     :class:`~evmap.perception.alpha_net.OperatingPoint` is stored as its inner net plus
     ``operating_point = {scale, shift[, frame]}``, and :func:`load_alpha_net` wraps it again; a
-    :class:`~evmap.perception.alpha_net.WorkingScale` (outermost) as ``work_size``.
+    :class:`~evmap.perception.alpha_net.WorkingScale` (outermost) as ``work_size``. A
+    :class:`~evmap.perception.alpha_net.MaxAlpha` (``variant`` ``"max"``) is stored as its
+    parts, each as above.
     """
+    from .alpha_net import MaxAlpha
+
+    if isinstance(alpha_net, MaxAlpha):
+        payload = {
+            "format": ALPHA_FORMAT,
+            "version": ALPHA_VERSION,
+            "alpha_variant": "max",
+            "image_channels": int(image_channels),
+            "input_kind": "rgb",
+            "uses_evidence": False,
+            "parts": [
+                _alpha_payload(p, v, image_channels, {})
+                for p, v in zip(alpha_net.parts, alpha_net.variants, strict=True)
+            ],  # fmt: skip
+            "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
+            "extra": extra or {},
+        }
+    else:
+        payload = _alpha_payload(alpha_net, variant, image_channels, extra)
+    _write_payload(path, payload)
+
+
+def _alpha_payload(alpha_net: nn.Module, variant: str, image_channels: int, extra) -> dict:
+    """What :func:`save_alpha_checkpoint` writes for one α-Net."""
     from .alpha_net import EvidenceAlphaNet, OperatingPoint, WorkingScale
 
     point = work_size = None
@@ -226,14 +252,12 @@ def save_alpha_checkpoint(
         payload["operating_point"] = point
     if work_size is not None:
         payload["work_size"] = int(work_size)
-    _write_payload(path, payload)
+    return payload
 
 
 def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Module, dict[str, Any]]:
     """The α-Net of an α checkpoint (``save_alpha_checkpoint``) or of a full evmap checkpoint,
     and its metadata. ``MapFileError`` naming the file on any problem."""
-    from .alpha_net import EvidenceAlphaNet, FrameContext, OperatingPoint, WorkingScale
-
     path = Path(path)
     ck = read_torch_file(path, "alpha checkpoint", map_location)
     if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT:
@@ -243,8 +267,32 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
         return full.alpha_net, {"alpha_variant": full.alpha_variant, **full.meta.get("extra", {})}
     if not isinstance(ck, dict) or ck.get("format") != ALPHA_FORMAT:
         raise MapFileError(f"{path}: not an evmap alpha or evmap checkpoint")
+    if ck.get("version") == ALPHA_VERSION and ck.get("alpha_variant") == "max":
+        from .alpha_net import MaxAlpha
+
+        parts = ck.get("parts")
+        if not isinstance(parts, list) or len(parts) < 2:
+            raise MapFileError(f"{path}: an alpha max needs two or more parts")
+        loaded = [_alpha_from_payload(path, p, f"part {i}") for i, p in enumerate(parts)]
+        try:
+            net = MaxAlpha([n for n, _ in loaded], [m["alpha_variant"] for _, m in loaded])
+        except ValueError as exc:
+            raise MapFileError(f"{path}: {exc}") from None
+        meta = {**ck.get("extra", {}), "alpha_variant": "max",
+                "image_channels": int(ck.get("image_channels", 3)), "parts": [m for _, m in loaded]}  # fmt: skip
+        return net.eval(), meta
+    return _alpha_from_payload(path, ck)
+
+
+def _alpha_from_payload(path: Path, ck: Any, what: str = "") -> tuple[nn.Module, dict[str, Any]]:
+    """One α-Net of an α checkpoint's payload ``ck`` (``what`` names a part of an alpha max)."""
+    from .alpha_net import EvidenceAlphaNet, FrameContext, OperatingPoint, WorkingScale
+
+    where = f"{path}: {what}: " if what else f"{path}: "
+    if not isinstance(ck, dict) or ck.get("format") != ALPHA_FORMAT:
+        raise MapFileError(f"{where}not an evmap alpha checkpoint")
     if ck.get("version") != ALPHA_VERSION or ck.get("alpha_variant") not in ALPHA_VARIANTS:
-        raise MapFileError(f"{path}: unknown alpha checkpoint version or variant")
+        raise MapFileError(f"{where}unknown alpha checkpoint version or variant")
     c = int(ck["image_channels"])
     range_kind = ck.get("input_kind") == "range"
     net = (
@@ -256,7 +304,7 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
         net.load_state_dict(ck["alpha_net"], strict=True)
     except (RuntimeError, KeyError, TypeError) as exc:
         first = str(exc).strip().splitlines()[0][:200]
-        raise MapFileError(f"{path}: alpha-net weights do not match ({first})") from None
+        raise MapFileError(f"{where}alpha-net weights do not match ({first})") from None
     meta = {"alpha_variant": ck["alpha_variant"], "image_channels": c, **ck.get("extra", {})}
     point = ck.get("operating_point")
     if point is not None:
@@ -267,12 +315,12 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
             )
             net = OperatingPoint(net, float(point["scale"]), float(point["shift"]), frame)
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise MapFileError(f"{path}: bad operating point {point!r} ({exc})") from None
+            raise MapFileError(f"{where}bad operating point {point!r} ({exc})") from None
         meta["operating_point"] = dict(point)
     if ck.get("work_size") is not None:
         try:
             net = WorkingScale(net, int(ck["work_size"]))
         except (TypeError, ValueError) as exc:
-            raise MapFileError(f"{path}: bad work_size {ck['work_size']!r} ({exc})") from None
+            raise MapFileError(f"{where}bad work_size {ck['work_size']!r} ({exc})") from None
         meta["work_size"] = int(ck["work_size"])
     return net.eval(), meta

@@ -199,6 +199,67 @@ def test_chroma_alpha_trusts_brightness_texture_not_colour_noise():
         assert grey(texture.clamp(0, 1)).mean() < 0.1
 
 
+def test_alpha_max_is_the_larger_alpha_and_round_trips(tmp_path):
+    """``map-train --mode alpha_max`` of the default and the chroma α-Net: α is their per-pixel
+    maximum (exactly), the checkpoint reloads with both operating points, and the combination
+    keeps what each trusts: grey-level texture (the chroma net's 0.9998 where the default gives
+    0.0002) is trusted, colour noise that both distrust stays distrusted. Bad parts are refused
+    with one line naming the file."""
+    from evmap.mapping.io import MapFileError
+    from evmap.perception.alpha_net import MaxAlpha
+    from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
+    from evmap.tools.cli import train_app
+    from evmap.tools.config import DEFAULT_ALPHA
+    from typer.testing import CliRunner
+
+    grey_path = DEFAULT_ALPHA["evmap"]
+    chroma_path = grey_path.with_name("alpha_rgb_chroma.pt")
+    out = tmp_path / "max.pt"
+    res = CliRunner().invoke(train_app, ["--out", str(out), "--mode", "alpha_max",
+                                         "--alpha-part", str(grey_path), "--alpha-part", str(chroma_path)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    both, meta = load_alpha_net(out)
+    assert isinstance(both, MaxAlpha) and meta["alpha_variant"] == "max"
+    assert [m["alpha_variant"] for m in meta["parts"]] == ["context", "context_chroma"]
+    assert all("operating_point" in m for m in meta["parts"])
+    grey, chroma = load_alpha_net(grey_path)[0], load_alpha_net(chroma_path)[0]
+    g = torch.Generator().manual_seed(0)
+    texture = (0.5 + 0.05 * torch.randn(1, 1, 240, 320, generator=g)).expand(1, 3, 240, 320)
+    noise = 0.5 + 0.05 * torch.randn(1, 3, 240, 320, generator=g)
+    photo = torch.rand(1, 3, 120, 160, generator=g)
+    with torch.inference_mode():
+        for x in (texture.clamp(0, 1), noise.clamp(0, 1), photo):
+            assert torch.equal(both(x), torch.maximum(grey(x), chroma(x)))
+        assert both(texture.clamp(0, 1)).mean() > 0.9  # the chroma net vouches for it
+        assert both(noise.clamp(0, 1)).mean() < 0.1  # both distrust colour noise
+    # the checkpoint written again from the loaded net is the same net; ONNX gives its α
+    save_alpha_checkpoint(tmp_path / "again.pt", both, "max")
+    with torch.inference_mode():
+        assert torch.equal(load_alpha_net(tmp_path / "again.pt")[0](photo), both(photo))
+    import onnxruntime as ort
+    from evmap.perception.onnx_export import export_alpha_net
+
+    onnx = export_alpha_net(both, tmp_path / "max.onnx", (120, 160), 6, 3, str(out))
+    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {sess.get_inputs()[0].name: photo.numpy()})[0]
+    with torch.inference_mode():
+        np.testing.assert_allclose(got.reshape(1, 120, 160), both(photo).numpy(), atol=1e-5)
+    # one part, or a part that is not an alpha checkpoint: one line, exit 2
+    res = CliRunner().invoke(train_app, ["--out", str(tmp_path / "x.pt"), "--mode", "alpha_max",
+                                         "--alpha-part", str(grey_path)])  # fmt: skip
+    assert res.exit_code == 2 and "two or more --alpha-part" in res.output
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    res = CliRunner().invoke(train_app, ["--out", str(tmp_path / "x.pt"), "--mode", "alpha_max",
+                                         "--alpha-part", str(grey_path), "--alpha-part", str(junk)])  # fmt: skip
+    assert res.exit_code != 0 and "junk.pt" in res.output and "Traceback" not in res.output
+    # a stored alpha max whose parts are missing names the file
+    torch.save({"format": "evmap-alpha", "version": 1, "alpha_variant": "max", "parts": []},
+               tmp_path / "empty.pt")  # fmt: skip
+    with pytest.raises(MapFileError, match="empty.pt: an alpha max needs two or more parts"):
+        load_alpha_net(tmp_path / "empty.pt")
+
+
 def test_local_std_known_answers_and_float32_stability():
     import copy
 

@@ -51,7 +51,9 @@ def train(
             "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config) | calibrate "
             "(refit --init-checkpoint's temperature on --sequence; writes a copy) | alpha_calibrate "
             "(fit --init-checkpoint alpha's operating point so that clean frames keep --clean-alpha; "
-            "on its own held-out frames, or on --sequence/--also with --frames) | evidence_calibrate "
+            "on its own held-out frames, or on --sequence/--also with --frames) | alpha_max (one "
+            "alpha checkpoint whose alpha is the per-pixel largest of the --alpha-part checkpoints' "
+            "alpha, each kept as it is) | evidence_calibrate "
             "(fit --segmenter's evidence rule without labels on the posed RGB-D --sequence: the other "
             "views' labels of each pixel's voxel; --frames START:STOP trains, the rest is held out; "
             "writes a JSON for map-build --evidence-calibration) | self_train (label-free, LiDAR: map "
@@ -120,6 +122,13 @@ def train(
         str | None,
         typer.Option(
             help="--target: START:STOP frames of each sequence.", rich_help_panel="Alpha targets"
+        ),
+    ] = None,
+    alpha_part: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--alpha-part",
+            help="alpha_max: an image-only alpha checkpoint to combine (repeat: two or more).",
         ),
     ] = None,
     extra_sequence: Annotated[
@@ -245,6 +254,9 @@ def train(
         return
     if mode == "evidence_calibrate":
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
+        return
+    if mode == "alpha_max":
+        _alpha_max(out, alpha_part or [])
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
@@ -380,6 +392,31 @@ def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:
                f"ECE {b['ece']:.3f} -> {a['ece']:.3f}, AUROC of ignorance {b['auroc_ignorance_disagree']:.3f} -> "
                f"{a['auroc_ignorance_disagree']:.3f}, mean ignorance {b['mean_ignorance']:.3f} -> "
                f"{a['mean_ignorance']:.3f}; wrote {out}")  # fmt: skip
+
+
+def _alpha_max(out: Path, parts: list[Path]) -> None:
+    """``map-train --mode alpha_max``: an α checkpoint of the per-pixel largest α of ``parts``
+    (image-only α checkpoints, each with its own operating point and working scale)."""
+    if len(parts) < 2:
+        _fail("map-train", "--mode alpha_max needs two or more --alpha-part checkpoints")
+
+    def run():
+        from evmap.perception.alpha_net import MaxAlpha
+        from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
+
+        loaded = [load_alpha_net(p) for p in parts]
+        try:
+            net = MaxAlpha([n for n, _ in loaded], [m["alpha_variant"] for _, m in loaded])
+        except ValueError as exc:
+            raise ValueError(f"{parts[0]} …: {exc}") from None
+        save_alpha_checkpoint(out, net, "max", extra={"part_files": [str(p) for p in parts]})
+        return loaded
+
+    loaded = guarded("map-train", run)
+    names = ", ".join(
+        f"{p.name} ({m['alpha_variant']})" for p, (_, m) in zip(parts, loaded, strict=True)
+    )
+    typer.echo(f"map-train: alpha = the per-pixel largest alpha of {names}; wrote {out}")
 
 
 def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,
