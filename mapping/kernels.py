@@ -553,6 +553,14 @@ if HAVE_NUMBA:
         return True
 
     @njit(nogil=True)
+    def _all_below(idx, limit):  # pragma: no cover
+        """Every ``idx[t]`` lies in ``[0, limit)`` (the check a kernel makes before its writes)."""
+        for t in range(idx.shape[0]):
+            if idx[t] < 0 or idx[t] >= limit:
+                return False
+        return True
+
+    @njit(nogil=True)
     def _temper_gather(m, rows, q):  # pragma: no cover
         """``q[t] = (m_c + m_Θ for each class c, m_Θ)`` of BPA row ``m[rows[t]]`` (``K+1`` columns,
         Θ last): the commonalities :func:`temper_rows` raises to α. Returns False, having written
@@ -563,11 +571,8 @@ if HAVE_NUMBA:
         """
         n = rows.shape[0]
         d = m.shape[1]
-        if q.shape[0] != n or q.shape[1] != d or d < 1:
+        if q.shape[0] != n or q.shape[1] != d or d < 1 or not _all_below(rows, m.shape[0]):
             return False
-        for t in range(n):
-            if rows[t] < 0 or rows[t] >= m.shape[0]:
-                return False
         k = d - 1
         for t in range(n):
             i = rows[t]
@@ -592,9 +597,8 @@ if HAVE_NUMBA:
         d = out.shape[1]
         if q.shape[0] != n or alpha.shape[0] != n or q.shape[1] != d or d < 1:
             return False
-        for t in range(n):
-            if rows[t] < 0 or rows[t] >= out.shape[0]:
-                return False
+        if not _all_below(rows, out.shape[0]):
+            return False
         k = d - 1
         for t in range(n):
             i = rows[t]
@@ -636,10 +640,8 @@ if HAVE_NUMBA:
             or conflict.shape[0] != n or state.shape[1] < 2
         ):  # fmt: skip
             return False
-        rows = min(state.shape[0], n_obs.shape[0])
-        for t in range(n):
-            if slots[t] < 0 or slots[t] >= rows:
-                return False
+        if not _all_below(slots, min(state.shape[0], n_obs.shape[0])):
+            return False
         k = state.shape[1] - 1
         for t in range(n):
             s = slots[t]
@@ -677,11 +679,8 @@ if HAVE_NUMBA:
         ``m``, every row indexes ``m``.
         """
         n = rows.shape[0]
-        if out.shape[0] != n or cols < 1 or cols > m.shape[1]:
+        if out.shape[0] != n or cols < 1 or cols > m.shape[1] or not _all_below(rows, m.shape[0]):
             return False
-        for t in range(n):
-            if rows[t] < 0 or rows[t] >= m.shape[0]:
-                return False
         for t in range(n):
             i = rows[t]
             best = 0
