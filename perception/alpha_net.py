@@ -550,7 +550,7 @@ class MaxAlpha(nn.Module):
 
     Args:
         parts: α-Nets (each as loaded: with its operating point and working scale) that read
-            the image only.
+            the image only; a part that is itself a ``MaxAlpha`` adds its own parts.
         variants: each part's variant name, as its checkpoint records it.
     """
 
@@ -562,8 +562,12 @@ class MaxAlpha(nn.Module):
             raise ValueError("an alpha max needs two or more parts, each with its variant")
         if any(getattr(p, "uses_evidence", False) for p in parts):
             raise ValueError("an alpha max combines image-only alpha-nets; a part reads evidence")
-        self.parts = nn.ModuleList(parts)
-        self.variants = list(variants)
+        flat, names = [], []
+        for p, v in zip(parts, variants, strict=True):  # the max of maxima is one max
+            flat += list(p.parts) if isinstance(p, MaxAlpha) else [p]
+            names += p.variants if isinstance(p, MaxAlpha) else [v]
+        self.parts = nn.ModuleList(flat)
+        self.variants = names
 
     def extra_repr(self) -> str:
         return f"variants={self.variants}"

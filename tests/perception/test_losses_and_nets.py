@@ -244,6 +244,15 @@ def test_alpha_max_is_the_larger_alpha_and_round_trips(tmp_path):
     got = sess.run(None, {sess.get_inputs()[0].name: photo.numpy()})[0]
     with torch.inference_mode():
         np.testing.assert_allclose(got.reshape(1, 120, 160), both(photo).numpy(), atol=1e-5)
+    # a max of a max and a third net is one max of three parts, and round-trips
+    third = tmp_path / "three.pt"
+    res = CliRunner().invoke(train_app, ["--out", str(third), "--mode", "alpha_max",
+                                         "--alpha-part", str(out), "--alpha-part", str(grey_path)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    three, meta3 = load_alpha_net(third)
+    assert [m["alpha_variant"] for m in meta3["parts"]] == ["context", "context_chroma", "context"]
+    with torch.inference_mode():
+        assert torch.equal(three(photo), both(photo))
     # one part, or a part that is not an alpha checkpoint: one line, exit 2
     res = CliRunner().invoke(train_app, ["--out", str(tmp_path / "x.pt"), "--mode", "alpha_max",
                                          "--alpha-part", str(grey_path)])  # fmt: skip

@@ -405,10 +405,11 @@ def _alpha_max(out: Path, parts: list[Path]) -> None:
         from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
 
         loaded = [load_alpha_net(p) for p in parts]
-        try:
-            net = MaxAlpha([n for n, _ in loaded], [m["alpha_variant"] for _, m in loaded])
-        except ValueError as exc:
-            raise ValueError(f"{parts[0]} …: {exc}") from None
+        for p, (n, _) in zip(parts, loaded, strict=True):
+            if getattr(n, "uses_evidence", False):
+                raise ValueError(f"{p}: reads the segmenter's evidence; an alpha max combines "
+                                 "image-only alpha-nets")  # fmt: skip
+        net = MaxAlpha([n for n, _ in loaded], [m["alpha_variant"] for _, m in loaded])
         save_alpha_checkpoint(out, net, "max", extra={"part_files": [str(p) for p in parts]})
         return loaded
 
