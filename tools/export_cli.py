@@ -35,16 +35,20 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
 
 
 def export_onnx(segmenter: str, checkpoint: Path | None, out: Path, sizes: list[tuple[int, int]],
-                lidar: bool = False) -> list[Path]:  # fmt: skip
-    """Write ``<name>_<H>x<W>.onnx`` (and ``alpha_<H>x<W>.onnx`` when the α-Net applies) per size
-    plus ``classes.txt`` into ``out``; returns the files written."""
+                lidar: bool = False, alpha_checkpoint: Path | None = None) -> list[Path]:  # fmt: skip
+    """Write ``<name>_<H>x<W>.onnx`` (and ``alpha-<α name>_<H>x<W>.onnx`` when the α-Net
+    applies: the segmenter's own, or ``alpha_checkpoint``'s) per size plus ``classes.txt`` into
+    ``out``; returns the files written."""
     from evmap.mapping.io import atomic_write
     from evmap.perception.onnx_export import export_alpha_net, export_segmenter
 
     from .perception_loader import SegmenterOptions, load_perception
 
     loaded = load_perception(
-        segmenter, checkpoint, None, SegmenterOptions(backend="torch", lidar=lidar)
+        segmenter,
+        checkpoint,
+        None if alpha_checkpoint is None else str(alpha_checkpoint),
+        SegmenterOptions(backend="torch", lidar=lidar),
     )
     seg, alpha, names = loaded.segmenter, loaded.alpha_net, loaded.class_names
     kind = seg.input_kind
@@ -101,6 +105,13 @@ def onnx(
     int8_frames: Annotated[
         str, typer.Option(help="--int8: START:STOP[:STEP] calibration frames of the sequence.")
     ] = "0:100:10",
+    alpha_checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            help="Export this alpha checkpoint's alpha-net instead of the segmenter's own "
+            "(e.g. tools/data/alpha_rgb_max.pt)."
+        ),
+    ] = None,
 ) -> None:
     """Write a segmenter (and its alpha-net) as ONNX with evmap metadata (classes, evidence rule,
     input normalisation, temperature).
@@ -121,6 +132,7 @@ def onnx(
             out,
             parse_sizes(size or ("64x2048" if lidar else "480x640")),
             lidar,
+            alpha_checkpoint,
         ),
     )
     for f in files:

@@ -213,3 +213,16 @@ def test_map_export_cli_writes_loadable_files(tmp_path):
     assert OnnxAlphaNet(tmp_path / "alpha-alpha_rgb_mask_32x48.onnx").size == (32, 48)
     res = CliRunner().invoke(export_app, ["onnx", "--out", str(tmp_path), "--size", "32by48"])
     assert res.exit_code == 2 and "HEIGHTxWIDTH" in res.output
+    # a separate alpha checkpoint (the bundled max net) is exported in the segmenter's stead
+    from evmap.perception.checkpoint import load_alpha_net
+    from evmap.tools.config import DEFAULT_ALPHA
+
+    max_net = DEFAULT_ALPHA["evmap"].with_name("alpha_rgb_max.pt")
+    res = CliRunner().invoke(export_app, ["onnx", "--out", str(tmp_path / "m"), "--size", "48x64",
+                                          "--alpha-checkpoint", str(max_net)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    onnx_alpha = OnnxAlphaNet(tmp_path / "m" / "alpha-alpha_rgb_max_48x64.onnx")
+    x = torch.rand(1, 3, 48, 64)
+    with torch.inference_mode():
+        want = load_alpha_net(max_net)[0](x)
+        assert torch.allclose(onnx_alpha(x).reshape(want.shape), want, atol=1e-5)
