@@ -56,6 +56,14 @@ SUM_TOL = 1e-3  # rows may miss a total of 1 by this much
 
 if HAVE_NUMBA:
 
+    @njit(nogil=True)
+    def _all_below(idx, limit):  # pragma: no cover
+        """Every ``idx[t]`` lies in ``[0, limit)`` (the check a kernel makes before its writes)."""
+        for t in range(idx.shape[0]):
+            if idx[t] < 0 or idx[t] >= limit:
+                return False
+        return True
+
     @njit(nogil=True, inline="always")
     def _slot(key, shift, mask):  # pragma: no cover
         """Multiplicative (Fibonacci) hash of a key into the table."""
@@ -393,10 +401,8 @@ if HAVE_NUMBA:
         n = order.shape[0]
         if out.shape[0] != n or out_cnt.shape[0] != n or out.shape[1] != d or mean_cols > d:
             return False
-        rows = min(acc.shape[0], cnt.shape[0])
-        for t in range(n):
-            if order[t] < 0 or order[t] >= rows:
-                return False
+        if not _all_below(order, min(acc.shape[0], cnt.shape[0])):
+            return False
         for t in range(n):
             g = order[t]
             c = cnt[g]
@@ -539,25 +545,15 @@ if HAVE_NUMBA:
         """
         d = state.shape[1]
         n = slots.shape[0]
-        rows = min(state.shape[0], n_obs.shape[0])
         if inc.shape[0] != n or obs.shape[0] != n or inc.shape[1] != d:
             return False
-        for t in range(n):
-            if slots[t] < 0 or slots[t] >= rows:
-                return False
+        if not _all_below(slots, min(state.shape[0], n_obs.shape[0])):
+            return False
         for t in range(n):
             s = slots[t]
             for j in range(d):
                 state[s, j] += inc[t, j]
             n_obs[s] += obs[t]
-        return True
-
-    @njit(nogil=True)
-    def _all_below(idx, limit):  # pragma: no cover
-        """Every ``idx[t]`` lies in ``[0, limit)`` (the check a kernel makes before its writes)."""
-        for t in range(idx.shape[0]):
-            if idx[t] < 0 or idx[t] >= limit:
-                return False
         return True
 
     @njit(nogil=True)
