@@ -512,13 +512,9 @@ class MapBuildPipeline:
         st.alpha_sum += float(obs.alpha.sum())
         st.alpha_count += int(obs.alpha.size)
         fps = st.frames / max(time.perf_counter() - self._t_loop, 1e-9)
-        map_alpha = None  # each pixel's map trust, for the rerun view (not for NullLogger)
-        if row_alpha is not None and self.logger.wants_images:
-            map_alpha = (row_alpha.reshape(obs.cell_bpa.shape[:2]) if obs.cells is None
-                         else row_alpha[obs.cells])  # fmt: skip
         self.logger.log_frame(frame, obs, {"mean_alpha": float(obs.alpha.mean()), "voxels": float(len(self.map)),
                                            "map_mb": self.map.nbytes / 2**20, "frames_per_s": fps, **scalars},
-                              map_alpha)  # fmt: skip
+                              row_alpha)  # fmt: skip
         if st.frames % self.cfg.rerun.map_every == 0:
             self.logger.log_map(i, self.map)
         self._tick("log", t, times)

@@ -38,12 +38,10 @@ _IMAGE_RANGES = {**RANGES, "map": (0.0, 1.0)}  # the per-frame trust images (map
 class NullLogger:
     """Does nothing; the pipeline calls it exactly like :class:`RerunLogger`."""
 
-    wants_images = False  # the pipeline need not make images for it
-
     def log_static(self, class_names, palette) -> None:
         pass
 
-    def log_frame(self, frame, obs, scalars: dict[str, float], map_alpha=None) -> None:
+    def log_frame(self, frame, obs, scalars: dict[str, float], row_alpha=None) -> None:
         pass
 
     def log_map(self, frame_index: int, voxel_map, final: bool = False) -> None:
@@ -183,7 +181,6 @@ class RerunLogger:
             jpeg_quality,
         )
         self.map_trust = map_trust
-        self.wants_images = True
         rr.init(application_id, spawn=spawn)
         if rrd is not None:
             Path(rrd).parent.mkdir(parents=True, exist_ok=True)
@@ -201,9 +198,10 @@ class RerunLogger:
         rr.log("world", rr.AnnotationContext(ctx), static=True)
         rr.log("legend", rr.Image(legend_image(class_names, palette)), static=True)
 
-    def log_frame(self, frame, obs, scalars: dict[str, float], map_alpha=None) -> None:
-        """One frame: pose, images, the trust images and the scalars; ``map_alpha (H, W)``: the
-        map-trust weight of each pixel, where map-aware trust weighed the frame."""
+    def log_frame(self, frame, obs, scalars: dict[str, float], row_alpha=None) -> None:
+        """One frame: pose, images, the trust images and the scalars; ``row_alpha (C,)``: the
+        map-trust weight of each row of the observation's BPA table (a pixel, or a network
+        cell), where map-aware trust weighed the frame."""
         rr = self.rr
         rr.set_time("frame", sequence=int(frame.index))
         self.times.append(time.perf_counter())
@@ -241,8 +239,9 @@ class RerunLogger:
                 ),
             )
             images = [("alpha", obs.alpha), ("ignorance", obs.ignorance)]
-            if map_alpha is not None:
-                images.append(("map", map_alpha))
+            if row_alpha is not None:  # each pixel's row
+                images.append(("map", row_alpha.reshape(obs.cell_bpa.shape[:2]) if obs.cells is None
+                                      else row_alpha[obs.cells]))  # fmt: skip
             for name, values in images:
                 lo, hi = _IMAGE_RANGES[name]
                 q = np.round(np.clip(np.nan_to_num(_half(values)), 0, 1) * 255).astype(np.uint8)
