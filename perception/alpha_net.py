@@ -19,6 +19,7 @@ Every variant maps an image ``(B, C, H, W)`` (RGB in ``[0, 1]``, optionally more
   corruptions put independent noise into each colour channel, while the fine texture of a
   photographed surface (stone, foliage, fabric) varies mostly in brightness, and a camera's
   demosaicing and compression smooth its colour further.
+- ``context_chroma_dir`` — both: the colour statistic and the directional gradient energies.
 - ``context_refine`` — ``context`` whose upsampled logit is corrected at full resolution from the
   full-resolution statistics (two small convolutions), so that α can follow the border of a
   corrupted region more sharply than the 1/2-resolution head allows.
@@ -59,6 +60,7 @@ ALPHA_VARIANTS: Final[tuple[str, ...]] = (
     "context_wide",
     "context_refine",
     "context_chroma",
+    "context_chroma_dir",
 )
 EVIDENCE_FEATURES: Final[int] = 2
 """Channels :func:`evidence_features` adds: ``1 − max p`` and ``H(p) / log K``."""
@@ -376,6 +378,8 @@ def make_alpha_net(variant: str, in_channels: int = 3, range_input: bool = False
         return ContextAlphaNet(in_channels, refine=True)
     if variant == "context_chroma":
         return ContextAlphaNet(in_channels, chroma=True)
+    if variant == "context_chroma_dir":
+        return ContextAlphaNet(in_channels, directional=True, chroma=True)
     raise ValueError(f"unknown alpha-net variant {variant!r}, expected one of {ALPHA_VARIANTS}")
 
 

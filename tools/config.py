@@ -30,15 +30,18 @@ DEFAULT_EVIDENCE: dict[str, Path] = {
     "ade20k": Path(__file__).resolve().parent / "data" / "evidence_ade20k.json",
 }
 #: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
-#: shipped checkpoint; ``ade20k`` and the others take evmap's). One RGB-only net trained label-free
-#: with the ``mask`` target on real 7-Scenes frames (it does not look at the segmenter, so it suits
-#: any), with an operating point per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97)
-#: whose clean map still agrees with the undiscounted one on ≥ 99.5 % of the voxels of the training
-#: frames (see docs/guide/networks.md). ``alpha_rgb_chroma.pt`` (not a default) also reads colour
-#: noise and was trained with dead-leaves images: see docs/guide/trust.md.
+#: shipped checkpoint; segmenters not named take evmap's). RGB-only nets trained label-free with
+#: the ``mask`` target on real 7-Scenes frames (they do not look at the segmenter), each with an
+#: operating point per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97) whose clean
+#: map still agrees with the undiscounted one on ≥ 99.5 % of the voxels of the training frames (see
+#: docs/guide/networks.md). ADE20K and ESPNet take ``alpha_rgb_dir.pt``, which also reads colour
+#: noise and the gradient energy per direction (motion blur) and was trained with dead-leaves
+#: images; the room net keeps the grey-level ``alpha_rgb_mask.pt``, with which the directional
+#: net closes less of the whole-frame gap (see docs/guide/trust.md).
 DEFAULT_ALPHA: dict[str, Path] = {
     "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
-    "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask_espnet.pt",
+    "ade20k": Path(__file__).resolve().parent / "data" / "alpha_rgb_dir.pt",
+    "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_dir_espnet.pt",
 }
 
 

@@ -177,6 +177,16 @@ def test_chroma_energy_known_answers(tmp_path):
     with torch.inference_mode():
         torch.testing.assert_close(again(x), net(x))
     assert meta["alpha_variant"] == "context_chroma" and again.chroma
+    # both statistics: 5 directional channels before the colour one, which stays last
+    both = make_alpha_net("context_chroma_dir").eval()
+    assert count_parameters(both) - count_parameters(make_alpha_net("context")) == 6 * 9 * 24
+    f = both.statistics(x, directional=True, chroma=True)
+    torch.testing.assert_close(f[:, -1:], chroma_energy(x))
+    save_alpha_checkpoint(tmp_path / "cd.pt", both, "context_chroma_dir")
+    again, meta = load_alpha_net(tmp_path / "cd.pt")
+    with torch.inference_mode():
+        torch.testing.assert_close(again(x), both(x))
+    assert again.chroma and again.directional
 
 
 def test_chroma_alpha_trusts_brightness_texture_not_colour_noise():

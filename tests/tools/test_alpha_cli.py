@@ -65,22 +65,26 @@ def test_default_alpha_per_segmenter(tmp_path):
     assert load_perception("evmap", own, None).alpha_source == str(own)
 
 
-def test_espnet_gets_the_shipped_alpha(shared_data):
+def test_espnet_and_ade20k_get_the_shipped_alpha(shared_data):
     weights = shared_data.parent / "models" / "espnet" / "espnet_p_2_q_8.pth"
     loaded = load_perception("espnet", weights, None)
     assert loaded.alpha_source == str(DEFAULT_ALPHA["espnet"]) and loaded.class_names[0] == "road"
+    ade = load_perception("ade20k", None, None)
+    assert ade.alpha_source == str(DEFAULT_ALPHA["ade20k"]) and "wall" in ade.class_names
     net, meta = load_alpha_net(DEFAULT_ALPHA["espnet"])
     # the shipped α is RGB-only (it does not look at the segmenter) and was trained on the mask
     assert meta["train_config"]["target"] == "mask" and not meta["train_config"]["evidence_input"]
     assert not getattr(net, "uses_evidence", False)
-    # the same net as evmap's, with ESPNet's own operating point (fitted with ESPNet)
-    evmap_net, evmap_meta = load_alpha_net(DEFAULT_ALPHA["evmap"])
-    assert meta["operating_point_fit"]["segmenter"].startswith("espnet:")
+    # ESPNet's and ADE20K's: one directional colour net, each with its own operating point (the
+    # rule's, on the training frames); the room net keeps the grey-level net
+    ade_net, ade_meta = load_alpha_net(DEFAULT_ALPHA["ade20k"])
+    assert meta["alpha_variant"] == ade_meta["alpha_variant"] == "context_chroma_dir"
+    assert load_alpha_net(DEFAULT_ALPHA["evmap"])[1]["alpha_variant"] == "context"
     assert (
         meta["operating_point_fit"]["clean_target"],
-        evmap_meta["operating_point_fit"]["clean_target"],
+        ade_meta["operating_point_fit"]["clean_target"],
     ) == (0.95, 0.92)
-    for a, b in zip(net.inner.state_dict().values(), evmap_net.inner.state_dict().values()):
+    for a, b in zip(net.inner.state_dict().values(), ade_net.inner.state_dict().values()):
         assert torch.equal(a, b)
 
 

@@ -64,7 +64,7 @@ def train(
     alpha_variant: Annotated[
         str | None,
         typer.Option(
-            help="logistic | cnn | attn | context | context_dir | context_wide | context_refine (default: cnn; with --target: context)."
+            help="logistic | cnn | attn | context | context_dir | context_wide | context_refine | context_chroma | context_chroma_dir (default: cnn; with --target: context)."
         ),
     ] = None,
     input_kind: Annotated[
