@@ -72,8 +72,8 @@ def test_exported_fastfcn_and_alpha_match_torch(exported):
 
 
 def test_exported_directional_alpha_matches_torch(tmp_path):
-    """ADE20K's and ESPNet's shipped α (directional and colour statistics) through onnxruntime."""
-    for name in ("ade20k", "espnet"):
+    """ADE20K's shipped α (directional and colour statistics) through onnxruntime."""
+    for name in ("ade20k",):
         alpha, _ = load_alpha_net(DEFAULT_ALPHA[name])
         path = export_alpha_net(alpha, tmp_path / f"{name}.onnx", (H, W), 32)
         x = _room_input()

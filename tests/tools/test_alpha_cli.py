@@ -75,17 +75,27 @@ def test_espnet_and_ade20k_get_the_shipped_alpha(shared_data):
     # the shipped α is RGB-only (it does not look at the segmenter) and was trained on the mask
     assert meta["train_config"]["target"] == "mask" and not meta["train_config"]["evidence_input"]
     assert not getattr(net, "uses_evidence", False)
-    # ESPNet's and ADE20K's: one directional colour net, each with its own operating point (the
-    # rule's, on the training frames); the room net keeps the grey-level net
-    ade_net, ade_meta = load_alpha_net(DEFAULT_ALPHA["ade20k"])
-    assert meta["alpha_variant"] == ade_meta["alpha_variant"] == "context_chroma_dir"
-    assert load_alpha_net(DEFAULT_ALPHA["evmap"])[1]["alpha_variant"] == "context"
+    # the same net as evmap's, with ESPNet's own operating point (fitted with ESPNet)
+    evmap_net, evmap_meta = load_alpha_net(DEFAULT_ALPHA["evmap"])
+    assert meta["operating_point_fit"]["segmenter"].startswith("espnet:")
     assert (
         meta["operating_point_fit"]["clean_target"],
-        ade_meta["operating_point_fit"]["clean_target"],
+        evmap_meta["operating_point_fit"]["clean_target"],
     ) == (0.95, 0.92)
-    for a, b in zip(net.inner.state_dict().values(), ade_net.inner.state_dict().values()):
+    for a, b in zip(net.inner.state_dict().values(), evmap_net.inner.state_dict().values()):
         assert torch.equal(a, b)
+    # ADE20K's: the directional colour net, RGB-only, at the rule's 0.92
+    ade_net, ade_meta = load_alpha_net(DEFAULT_ALPHA["ade20k"])
+    assert (
+        ade_meta["alpha_variant"] == "context_chroma_dir"
+        and evmap_meta["alpha_variant"] == "context"
+    )
+    assert (
+        ade_meta["train_config"]["target"] == "mask"
+        and not ade_meta["train_config"]["evidence_input"]
+    )
+    assert ade_meta["operating_point_fit"]["clean_target"] == 0.92
+    assert ade_net.inner.chroma and ade_net.inner.directional
 
 
 def test_gru_filter_keeps_the_alpha_it_was_trained_on(tmp_path):
