@@ -34,14 +34,14 @@ DEFAULT_EVIDENCE: dict[str, Path] = {
 #: the ``mask`` target on real 7-Scenes frames (they do not look at the segmenter), each with an
 #: operating point per segmenter: the lowest clean-frame trust (0.92, 0.95 or 0.97) whose clean
 #: map still agrees with the undiscounted one on ≥ 99.5 % of the voxels of the training frames (see
-#: docs/guide/networks.md). ADE20K takes ``alpha_rgb_dir.pt``, which also reads colour noise and
-#: the gradient energy per direction (motion blur) and was trained with dead-leaves images; the
-#: room net and ESPNet keep the grey-level ``alpha_rgb_mask*.pt``: with them the directional net at
-#: its rule's operating point misses a target the grey-level one meets (see docs/guide/trust.md).
+#: docs/guide/networks.md). The room net takes the grey-level ``alpha_rgb_mask.pt``. ADE20K and
+#: ESPNet take the per-pixel larger α of their grey-level net and ``alpha_rgb_dir.pt``, which also
+#: reads colour noise and the gradient energy per direction (motion blur) and was trained with
+#: dead-leaves images (see docs/guide/trust.md, *Colour and direction*).
 DEFAULT_ALPHA: dict[str, Path] = {
     "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
-    "ade20k": Path(__file__).resolve().parent / "data" / "alpha_rgb_dir.pt",
-    "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask_espnet.pt",
+    "ade20k": Path(__file__).resolve().parent / "data" / "alpha_rgb_max_dir.pt",
+    "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_max_dir_espnet.pt",
 }
 
 

@@ -72,8 +72,9 @@ def test_exported_fastfcn_and_alpha_match_torch(exported):
 
 
 def test_exported_directional_alpha_matches_torch(tmp_path):
-    """ADE20K's shipped α (directional and colour statistics) through onnxruntime."""
-    for name in ("ade20k",):
+    """ADE20K's and ESPNet's shipped α (with the directional and colour statistics) through
+    onnxruntime; each part's operating point has the slope 4."""
+    for name in ("ade20k", "espnet"):
         alpha, _ = load_alpha_net(DEFAULT_ALPHA[name])
         path = export_alpha_net(alpha, tmp_path / f"{name}.onnx", (H, W), 32)
         x = _room_input()
@@ -81,7 +82,7 @@ def test_exported_directional_alpha_matches_torch(tmp_path):
         x[..., W // 2 :] = (x[..., W // 2 :] + 0.3 * noise[..., W // 2 :]).clamp(0, 1)
         with torch.inference_mode():
             a_onnx, a_torch = OnnxAlphaNet(path)(x), alpha(x)
-        assert float((a_onnx.reshape(a_torch.shape) - a_torch).abs().max()) <= 1e-4 * alpha.scale
+        assert float((a_onnx.reshape(a_torch.shape) - a_torch).abs().max()) <= 4e-4
         # the noisy half (columns 40 on, clear of the blurred border) is distrusted
         assert (
             float(a_torch[..., : W // 2 - 8].mean()) > 0.8 > 0.2 > float(a_torch[..., 40:].mean())

@@ -66,36 +66,42 @@ def test_default_alpha_per_segmenter(tmp_path):
 
 
 def test_espnet_and_ade20k_get_the_shipped_alpha(shared_data):
+    from evmap.perception.alpha_net import MaxAlpha
+
     weights = shared_data.parent / "models" / "espnet" / "espnet_p_2_q_8.pth"
     loaded = load_perception("espnet", weights, None)
     assert loaded.alpha_source == str(DEFAULT_ALPHA["espnet"]) and loaded.class_names[0] == "road"
     ade = load_perception("ade20k", None, None)
     assert ade.alpha_source == str(DEFAULT_ALPHA["ade20k"]) and "wall" in ade.class_names
-    net, meta = load_alpha_net(DEFAULT_ALPHA["espnet"])
-    # the shipped α is RGB-only (it does not look at the segmenter) and was trained on the mask
-    assert meta["train_config"]["target"] == "mask" and not meta["train_config"]["evidence_input"]
-    assert not getattr(net, "uses_evidence", False)
-    # the same net as evmap's, with ESPNet's own operating point (fitted with ESPNet)
-    evmap_net, evmap_meta = load_alpha_net(DEFAULT_ALPHA["evmap"])
-    assert meta["operating_point_fit"]["segmenter"].startswith("espnet:")
+    data = DEFAULT_ALPHA["evmap"].parent
+    grey, grey_meta = load_alpha_net(DEFAULT_ALPHA["evmap"])
+    grey_espnet, espnet_meta = load_alpha_net(data / "alpha_rgb_mask_espnet.pt")
+    direction, dir_meta = load_alpha_net(data / "alpha_rgb_dir.pt")
+    # every part is RGB-only (it does not look at the segmenter) and was trained on the mask
+    for meta in (grey_meta, espnet_meta, dir_meta):
+        assert (
+            meta["train_config"]["target"] == "mask" and not meta["train_config"]["evidence_input"]
+        )
+    # the grey-level net with ESPNet's own operating point (fitted with ESPNet); the directional
+    # colour net at the rule's 0.92
+    assert espnet_meta["operating_point_fit"]["segmenter"].startswith("espnet:")
     assert (
-        meta["operating_point_fit"]["clean_target"],
-        evmap_meta["operating_point_fit"]["clean_target"],
-    ) == (0.95, 0.92)
-    for a, b in zip(net.inner.state_dict().values(), evmap_net.inner.state_dict().values()):
+        espnet_meta["operating_point_fit"]["clean_target"],
+        grey_meta["operating_point_fit"]["clean_target"],
+        dir_meta["operating_point_fit"]["clean_target"],
+    ) == (0.95, 0.92, 0.92)
+    for a, b in zip(grey_espnet.inner.state_dict().values(), grey.inner.state_dict().values()):
         assert torch.equal(a, b)
-    # ADE20K's: the directional colour net, RGB-only, at the rule's 0.92
-    ade_net, ade_meta = load_alpha_net(DEFAULT_ALPHA["ade20k"])
-    assert (
-        ade_meta["alpha_variant"] == "context_chroma_dir"
-        and evmap_meta["alpha_variant"] == "context"
-    )
-    assert (
-        ade_meta["train_config"]["target"] == "mask"
-        and not ade_meta["train_config"]["evidence_input"]
-    )
-    assert ade_meta["operating_point_fit"]["clean_target"] == 0.92
-    assert ade_net.inner.chroma and ade_net.inner.directional
+    assert dir_meta["alpha_variant"] == "context_chroma_dir" and direction.inner.directional
+    # ESPNet's and ADE20K's α: the per-pixel larger of its grey-level net and the directional net
+    x = torch.rand(1, 3, 40, 56, generator=torch.Generator().manual_seed(0))
+    x[..., 28:] = (x[..., 28:] * 0.2 + 0.4).clamp(0, 1)  # smooth half: the nets disagree more
+    for name, part in (("espnet", grey_espnet), ("ade20k", grey)):
+        net, meta = load_alpha_net(DEFAULT_ALPHA[name])
+        assert isinstance(net, MaxAlpha) and not getattr(net, "uses_evidence", False)
+        assert [m["alpha_variant"] for m in meta["parts"]] == ["context", "context_chroma_dir"]
+        with torch.inference_mode():
+            torch.testing.assert_close(net(x), torch.maximum(part(x), direction(x)))
 
 
 def test_gru_filter_keeps_the_alpha_it_was_trained_on(tmp_path):
