@@ -207,23 +207,27 @@ def save_alpha_checkpoint(
     from .alpha_net import MaxAlpha
 
     if isinstance(alpha_net, MaxAlpha):
-        payload = {
-            "format": ALPHA_FORMAT,
-            "version": ALPHA_VERSION,
-            "alpha_variant": "max",
-            "image_channels": int(image_channels),
-            "input_kind": "rgb",
-            "uses_evidence": False,
-            "parts": [
-                _alpha_payload(p, v, image_channels, {})
-                for p, v in zip(alpha_net.parts, alpha_net.variants, strict=True)
-            ],  # fmt: skip
-            "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
-            "extra": extra or {},
-        }
+        payload = _alpha_header("max", image_channels, "rgb", False, extra)
+        payload["parts"] = [_alpha_payload(p, v, image_channels, {})
+                            for p, v in zip(alpha_net.parts, alpha_net.variants, strict=True)]  # fmt: skip
     else:
         payload = _alpha_payload(alpha_net, variant, image_channels, extra)
     _write_payload(path, payload)
+
+
+def _alpha_header(variant: str, image_channels: int, input_kind: str, uses_evidence: bool,
+                  extra) -> dict:  # fmt: skip
+    """The fields every α checkpoint (and every part of an alpha max) carries."""
+    return {
+        "format": ALPHA_FORMAT,
+        "version": ALPHA_VERSION,
+        "alpha_variant": variant,
+        "image_channels": int(image_channels),
+        "input_kind": input_kind,
+        "uses_evidence": uses_evidence,
+        "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
+        "extra": extra or {},
+    }
 
 
 def _alpha_payload(alpha_net: nn.Module, variant: str, image_channels: int, extra) -> dict:
@@ -237,17 +241,10 @@ def _alpha_payload(alpha_net: nn.Module, variant: str, image_channels: int, extr
     if isinstance(alpha_net, OperatingPoint):
         point = alpha_net.state()
         alpha_net = alpha_net.inner
-    payload = {
-        "format": ALPHA_FORMAT,
-        "version": ALPHA_VERSION,
-        "alpha_variant": variant,
-        "image_channels": int(image_channels),
-        "input_kind": "range" if getattr(alpha_net, "range_input", False) else "rgb",
-        "uses_evidence": isinstance(alpha_net, EvidenceAlphaNet),
-        "alpha_net": {k: v.detach().cpu() for k, v in alpha_net.state_dict().items()},
-        "versions": {"torch": str(torch.__version__), "evmap": _evmap_version()},
-        "extra": extra or {},
-    }
+    kind = "range" if getattr(alpha_net, "range_input", False) else "rgb"
+    payload = _alpha_header(variant, image_channels, kind, isinstance(alpha_net, EvidenceAlphaNet),
+                            extra)  # fmt: skip
+    payload["alpha_net"] = {k: v.detach().cpu() for k, v in alpha_net.state_dict().items()}
     if point is not None:
         payload["operating_point"] = point
     if work_size is not None:
