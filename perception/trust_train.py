@@ -95,6 +95,13 @@ class AlphaTrainConfig:
     side is this many pixels (with ``augment``: to a random camera between half of it and it,
     :func:`camera_frame`), then corrupted; the saved α-Net shrinks every larger image to this scale
     (:class:`~evmap.perception.alpha_net.WorkingScale`; None = each frame's own size)."""
+    zoom: float = 1.0
+    """With ``augment`` and ``zoom > 1``: each frame is shown as a camera of another resolution
+    would record the same view, its sides scaled by a factor drawn log-uniformly from
+    ``[1/zoom, zoom]`` (not below a ``crop`` window; :func:`zoom_frame`: shrunk by area averaging, enlarged bilinearly, as a
+    finer sensor behind the same optics records it), then corrupted on that camera's grid. Surfaces
+    then cover more or fewer pixels, so isotropic softness and fine detail per pixel are clean at
+    every scale, while a corruption is one on every grid. Not with ``work_size``."""
     seed: int = 0
 
 
@@ -200,6 +207,16 @@ def make_samples(
         if cfg.work_size and not lidar:  # the view of a camera at (or below) the working scale
             camera = np.random.default_rng([cfg.seed, salt, fi, 1 << 20]) if cfg.augment else None
             frame = camera_frame(frame, cfg.work_size, camera)
+        elif cfg.augment and cfg.zoom > 1 and not lidar:
+            camera = np.random.default_rng([cfg.seed, salt, fi, 1 << 21])
+            # never below the training window: a frame must still fill a crop
+            low = max(
+                -np.log(cfg.zoom),
+                np.log(cfg.crop / min(frame.rgb.shape[:2])) if cfg.crop else -np.inf,
+            )
+            frame = zoom_frame(
+                frame, float(np.exp(camera.uniform(min(low, 0.0), np.log(cfg.zoom))))
+            )
         if lidar:
             x_clean, valid_clean, _ = _range_view(frame)
             e_clean = _range_evidence(segmenter, x_clean)
@@ -265,16 +282,40 @@ def camera_frame(frame, short_side: int, rng: np.random.Generator | None = None)
     the working scale (not above the frame's own): the same view then reaches the α-Net at every
     resolution a camera may have below the working scale, and must read as clean at all of them.
     Corruptions are applied afterwards, on the camera's own pixel grid, as a sensor's are."""
-    from .alpha_net import shrink, working_size
-    from .observation import center_sample
+    from .alpha_net import working_size
 
     shape = frame.rgb.shape[:2]
     side = short_side if rng is None else int(rng.integers(short_side // 2, short_side + 1))
     size = working_size(shape, side)
-    if size == shape:
-        return frame
+    return frame if size == shape else _resampled(frame, size)
+
+
+def zoom_frame(frame, factor: float):
+    """``frame`` as a camera with ``factor`` times as many pixels along each side would record
+    the same view through the same optics: shrunk by area averaging (``factor < 1``) or enlarged
+    by bilinear interpolation (``factor > 1``; a finer sensor does not sharpen the lens); depth,
+    labels and noise mask taken at the nearest pixel, the intrinsics scaled."""
+    if factor <= 0 or not np.isfinite(factor):
+        raise ValueError(f"zoom factor must be a positive number, got {factor}")
+    h, w = frame.rgb.shape[:2]
+    size = (max(1, round(h * factor)), max(1, round(w * factor)))
+    return frame if size == (h, w) else _resampled(frame, size)
+
+
+def _resampled(frame, size: tuple[int, int]):
+    """``frame`` on a pixel grid of ``size (h, w)`` spanning the same view (see :func:`zoom_frame`)."""
+    import torch.nn.functional as F
+
+    from .alpha_net import shrink
+    from .observation import center_sample
+
+    shape = frame.rgb.shape[:2]
     t = torch.tensor(np.moveaxis(frame.rgb, -1, 0), dtype=torch.float32)[None]
-    rgb = np.moveaxis(torch.round(shrink(t, size)[0]).clamp(0, 255).numpy().astype(np.uint8), 0, -1)
+    if size[0] <= shape[0] and size[1] <= shape[1]:
+        t = shrink(t, size)
+    else:
+        t = F.interpolate(t, size=size, mode="bilinear", align_corners=False)
+    rgb = np.moveaxis(torch.round(t[0]).clamp(0, 255).numpy().astype(np.uint8), 0, -1)
     rows, cols = center_sample(shape, size)  # the nearest pixel of each camera pixel
 
     def nearest(a):
@@ -423,6 +464,8 @@ def train_alpha(
         raise ValueError(f"unknown alpha target {cfg.target!r}, expected one of {TARGETS}")
     if frames is None and not cfg.sequences:
         raise ValueError("alpha training needs at least one sequence")
+    if cfg.augment and cfg.zoom > 1 and cfg.crop is None:
+        raise ValueError("zoomed training frames differ in size: zoom needs crop windows")
     t0 = time.perf_counter()
     torch.manual_seed(cfg.seed)
     segmenter = segmenter.eval()
@@ -704,6 +747,7 @@ def calibrate_alpha_checkpoint(
     cfg = AlphaTrainConfig(**{"sequences": [], **trained})
     if samples_per_frame is not None:
         cfg.samples_per_frame = samples_per_frame
+    cfg.zoom = 1.0  # the operating point is the camera's own: its frames as they were recorded
     if scaled:  # the net runs at its working scale: fit on samples at that scale
         cfg.work_size = scaled
     if frames is None:

@@ -21,7 +21,7 @@ from evmap.perception.alpha_net import (
     working_size,
 )
 from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
-from evmap.perception.trust_train import AlphaTrainConfig, camera_frame, train_alpha
+from evmap.perception.trust_train import AlphaTrainConfig, camera_frame, train_alpha, zoom_frame
 
 
 def test_working_size_known_values():
@@ -101,6 +101,27 @@ def test_camera_frame_known_values():
     assert sides == {2, 3, 4}
 
 
+def test_zoom_frame_known_values():
+    rgb = np.zeros((2, 3, 3), np.uint8)
+    rgb[:, 1:] = 100  # a step between columns 0 and 1
+    depth = np.arange(6, dtype=np.float32).reshape(2, 3)
+    K = np.array([[10.0, 0, 1.0], [0, 10.0, 0.5], [0, 0, 1]])
+    f = Frame(index=7, timestamp_s=0.0, rgb=rgb, depth_m=depth, labels=None, K=K)
+    big = zoom_frame(f, 2.0)
+    assert big.rgb.shape == (4, 6, 3) and big.index == 7 and big.labels is None
+    # bilinear, pixel centres aligned: the step's two pixels either side blend 1/4 and 3/4
+    np.testing.assert_array_equal(big.rgb[0, :, 0], [0, 25, 75, 100, 100, 100])
+    np.testing.assert_array_equal(big.depth_m, np.repeat(np.repeat(depth, 2, 0), 2, 1))
+    # the principal point stays on the same ray: (1.0 + 0.5) · 2 − 0.5 = 2.5
+    np.testing.assert_allclose(big.K, [[20.0, 0, 2.5], [0, 20.0, 1.5], [0, 0, 1]])
+    back = zoom_frame(big, 0.5)  # area means undo the enlargement of a constant row
+    np.testing.assert_array_equal(back.rgb[..., 0], [[12, 88, 100], [12, 88, 100]])
+    np.testing.assert_allclose(back.K, K)
+    assert zoom_frame(f, 1.0) is f
+    with pytest.raises(ValueError, match="zoom factor"):
+        zoom_frame(f, 0.0)
+
+
 def test_alpha_trained_at_a_working_scale_runs_at_it(tmp_path):
     from tests.perception.test_trust_train import DarkFlipSegmenter, _frames
 
@@ -114,6 +135,24 @@ def test_alpha_trained_at_a_working_scale_runs_at_it(tmp_path):
     net, meta = load_alpha_net(tmp_path / "a.pt")
     assert isinstance(net, WorkingScale) and net.short_side == 24
     assert meta["train_config"]["work_size"] == 24
+
+
+def test_zoomed_training_frames_span_the_zoom_and_fill_a_window(tmp_path):
+    from tests.perception.test_trust_train import DarkFlipSegmenter, _frames
+
+    cfg = AlphaTrainConfig(sequences=[], target="mask", alpha_variant="context", evidence_input=False,
+                           corruptions=["dark"], severities=[4], corruption_probability=0.8,
+                           samples_per_frame=1, epochs=1, crop=32, augment=True, zoom=2.0)  # fmt: skip
+    r = train_alpha(cfg, DarkFlipSegmenter(), tmp_path / "z.pt", "toy",
+                    frames=(_frames(8, 0), _frames(1, 1)))  # fmt: skip
+    rows = {s.rgb.shape[0] for s in r["samples"][0]}  # 48×64 frames, each at its own zoom
+    assert len(rows) > 2 and min(rows) >= 32 and max(rows) <= 96  # never below the window
+    assert all(s.noise.shape == s.rgb.shape[:2] == s.doubt.shape[1:] for s in r["samples"][0])
+    assert load_alpha_net(tmp_path / "z.pt")[1]["train_config"]["zoom"] == 2.0
+    cfg.crop = None
+    with pytest.raises(ValueError, match="crop"):
+        train_alpha(cfg, DarkFlipSegmenter(), tmp_path / "y.pt", "toy",
+                    frames=(_frames(2, 0), _frames(1, 1)))  # fmt: skip
 
 
 def test_onnx_runtime_runs_the_inner_net_at_the_working_scale(tmp_path, monkeypatch):

@@ -182,6 +182,15 @@ def train(
             rich_help_panel="Alpha targets",
         ),
     ] = None,
+    zoom: Annotated[
+        float,
+        typer.Option(
+            help="--target with --augment: show each frame as cameras of 1/ZOOM to ZOOM times its "
+            "resolution record it (log-uniform per frame; 1: off), so the alpha-net learns that "
+            "clean surfaces spanning more or fewer pixels are clean.",
+            rich_help_panel="Alpha targets",
+        ),
+    ] = 1.0,
     ignore_faint: Annotated[
         float,
         typer.Option(
@@ -245,7 +254,7 @@ def train(
         _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
-                            lr, seed, quiet, val_gap, augment, ignore_faint, work_size)  # fmt: skip
+                            lr, seed, quiet, val_gap, augment, ignore_faint, work_size, zoom)  # fmt: skip
         return
     if mode == "self_train":
         _self_train(
@@ -308,8 +317,15 @@ def train(
 def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, variant, evidence_input,
                         confidence_weight, corruptions, probability, severities, samples_per_frame,
                         epochs, batch_size, lr, seed, quiet, val_gap=0, augment=False,
-                        ignore_faint=0.0, work_size=None) -> None:  # fmt: skip
+                        ignore_faint=0.0, work_size=None, zoom=1.0) -> None:  # fmt: skip
     """``map-train --mode alpha_only --target …``: an alpha checkpoint for a frozen segmenter."""
+    if not zoom >= 1.0:
+        _fail("map-train", f"--zoom must be 1 (off) or more, got {zoom}")
+    if zoom > 1.0 and (work_size or not augment):
+        _fail(
+            "map-train",
+            "--zoom needs --augment and no --work-size (a working scale fixes the camera)",
+        )
 
     def run():
         import dataclasses
@@ -326,7 +342,7 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
                                corruption_probability=probability, samples_per_frame=samples_per_frame,
                                epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                                val_gap=val_gap, augment=augment, ignore_faint=ignore_faint,
-                               work_size=work_size)  # fmt: skip
+                               work_size=work_size, zoom=zoom)  # fmt: skip
 
         def progress(what, i, n, record):
             if quiet:
