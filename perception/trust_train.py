@@ -98,10 +98,11 @@ class AlphaTrainConfig:
     zoom: float = 1.0
     """With ``augment`` and ``zoom > 1``: each frame is shown as a camera of another resolution
     would record the same view, its sides scaled by a factor drawn log-uniformly from
-    ``[1/zoom, zoom]`` (not below a ``crop`` window; :func:`zoom_frame`: shrunk by area averaging, enlarged bilinearly, as a
-    finer sensor behind the same optics records it), then corrupted on that camera's grid. Surfaces
-    then cover more or fewer pixels, so isotropic softness and fine detail per pixel are clean at
-    every scale, while a corruption is one on every grid. Not with ``work_size``."""
+    ``[1/zoom, zoom]`` (not below a ``crop`` window; :func:`zoom_frame`: shrunk by area
+    averaging, enlarged bilinearly, as a finer sensor behind the same optics records it), then
+    corrupted on that camera's grid. Surfaces then cover more or fewer pixels, so isotropic
+    softness and fine detail per pixel are clean at every scale, while a corruption is one on
+    every grid. Not with ``work_size``."""
     seed: int = 0
 
 
