@@ -46,6 +46,32 @@ def test_burst_run(burst_run):
     assert {f"alpha:{net}+map", f"clean+alpha:{net}+map"} <= set(v) and f"{net}+map" in r["pixel"]
     assert 0 < r["pixel"][f"{net}+map"]["mean_alpha_clean_frames"] <= p["mean_alpha_clean_frames"]
     assert f"| alpha:{net}+map |" in table
+    # map trust frame by frame: the corrupted and the clean run see the same frames, maps and
+    # trust until the first corrupted frame, so their figures agree exactly up to there
+    written = json.loads((out / "results.json").read_text())  # NaN written as null
+    f = written["map_trust_frames"][net]
+    first_bad = r["schedule"]["per_frame"].index(next(e for e in r["schedule"]["per_frame"] if e))
+    assert len(f["corrupted_run"]) == len(f["clean_run"]) == r["schedule"]["frames"]
+    assert f["corrupted_run"][:first_bad] == f["clean_run"][:first_bad]
+    # D_ref is the median of the frames' disagreements before it (5 needed, the last 20 kept), and
+    # the frame factor 1 − 0.75·min(1, 2·excess) of the disagreement above D_ref + 0.1
+    for run_ in (f["corrupted_run"], f["clean_run"]):
+        past = []
+        for x in run_:
+            if len(past) < 5:
+                assert x["reference"] is None and x["frame_factor"] == 1.0
+            else:
+                assert x["reference"] == pytest.approx(np.median(past[-20:]))
+                excess = max(0.0, x["disagreement"] - x["reference"] - 0.1) / (0.9 - x["reference"])
+                assert x["frame_factor"] == pytest.approx(1 - 0.75 * min(1.0, 2 * excess), abs=1e-6)
+            if x["disagreement"] is not None:
+                past.append(x["disagreement"])
+    s = f["summary"]
+    assert 0 <= s["frames_judged"] <= len(f["corrupted_run"]) - 5
+    factors = np.array([x["frame_factor"] for x in f["clean_run"]])
+    assert s["mean_frame_factor_clean_run"] == pytest.approx(factors.mean())
+    assert s["clean_run_frames_discounted"] == pytest.approx((factors < 1).mean())
+    assert f"| {net}+map | " in table
 
 
 def test_no_corruption_every_map_is_the_reference(tmp_path):

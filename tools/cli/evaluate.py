@@ -235,6 +235,10 @@ def eval_robustness(
             rows.setdefault(f"alpha:{name}", {}).update(
                 {k: v for k, v in p.items() if isinstance(v, float)}
             )
+        for name, f in r.get("map_trust_frames", {}).items():  # map trust frame by frame
+            rows.setdefault(f"alpha:{name}+map", {}).update(
+                {f"map_trust_{k}": float(v) for k, v in f["summary"].items()}
+            )
         return rows
 
     r, _ = _with_seeds(out, seeds, seed, "none", once, variants_of, "agreement_corrupted")

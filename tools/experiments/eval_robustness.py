@@ -33,6 +33,7 @@ CAMERA_KINDS = ("gaussian_noise", "motion_blur", "fog", "dark", "overexposure", 
                 "depth_noise")  # fmt: skip
 LIDAR_KINDS = ("beam_dropout", "lidar_noise")
 PIXELS_PER_FRAME = 20_000
+FRAME_KEYS = ("disagreement", "reference", "frame_factor", "mean_alpha_map")
 MAP_KEYS = ("agreement_all", "agreement_corrupted", "gap_closed_corrupted", "gap_closed_all",
             "voxel_ece_vs_reference", "voxel_miou", "gap_closed_miou", "voxel_ece",
             "mean_ignorance_agree", "mean_ignorance_disagree", "mean_conflict_agree",
@@ -199,6 +200,7 @@ def run(
     labelled = first.labels is not None and tuple(base.class_names or ()) == loaded.class_names
     gt = VoxelGroundTruth(voxel_size_m, k) if labelled else None
     pixels = {n: _Pixels() for n in (*nets, *(f"{n}+map" for n in aware))}
+    frame_log = {n: {"corrupted_run": [], "clean_run": []} for n in aware}  # map trust per frame
     trust_ms: dict[bool, list[float]] = {False: [], True: []}  # map trust's ms a frame
     rng = np.random.default_rng(seed)
     strips: list[tuple[float, int, dict]] = []
@@ -272,6 +274,8 @@ def run(
                     m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
                                 rows=b.pixel_index)  # fmt: skip
                 map_alpha[f"{name}+map"] = a_x[name] * mt.row_alpha.reshape(a_x[name].shape)
+                for run_name, t in (("corrupted_run", mt), ("clean_run", mt_clean)):
+                    frame_log[name][run_name].append({k_: t.last[k_] for k_ in FRAME_KEYS})
             if ema_name:
                 first_net = next(iter(nets))
                 fused = ema.update(a_x[first_net], frame.depth_m, frame.K, frame.world_from_sensor)
@@ -361,6 +365,7 @@ def run(
                      "per_frame": [None if e is None else ":".join(map(str, e)) for e in bursts.schedule]},
         "variants": variants,
         "pixel": pixel,
+        "map_trust_frames": {n: _frame_figures(log, bursts.corrupted) for n, log in frame_log.items()},
         "map_trust_ms": {"clean_frames": float(np.mean(trust_ms[False])) if trust_ms[False] else None,
                          "corrupted_frames": float(np.mean(trust_ms[True])) if trust_ms[True] else None},
     }  # fmt: skip
@@ -368,6 +373,36 @@ def run(
     (out / "table.md").write_text(table(result))
     _plots(out, result, strips, loaded.class_names)
     return result
+
+
+def _frame_figures(log: dict, corrupted: np.ndarray) -> dict:
+    """Map trust frame by frame, on the corrupted run and on the clean one (``log``: the
+    :attr:`MapTrust.last` figures of every frame), and how well the frame's disagreement in excess
+    of its reference tells the corrupted frames (``corrupted (F,)`` bool) from the clean ones:
+    its AUROC over the frames that had a reference, and the mean frame factor of each group."""
+    from evmap.mapping.metrics import auroc
+
+    out: dict = dict(log)
+    cor = log["corrupted_run"]
+    judged = [
+        i
+        for i, f in enumerate(cor)
+        if f["reference"] is not None and f["disagreement"] == f["disagreement"]
+    ]
+    excess = np.array([cor[i]["disagreement"] - cor[i]["reference"] for i in judged])
+    is_bad = np.asarray(corrupted, bool)[judged]
+    factor = np.array([f["frame_factor"] for f in cor])
+    clean_factor = np.array([f["frame_factor"] for f in log["clean_run"]])
+    bad = np.asarray(corrupted, bool)
+    out["summary"] = {
+        "frames_judged": len(judged),
+        "auroc_excess_disagreement_corrupted_frame": auroc(excess, is_bad) if len(judged) else float("nan"),
+        "mean_frame_factor_corrupted_frames": float(factor[bad].mean()) if bad.any() else float("nan"),
+        "mean_frame_factor_clean_frames": float(factor[~bad].mean()) if (~bad).any() else float("nan"),
+        "mean_frame_factor_clean_run": float(clean_factor.mean()) if len(clean_factor) else float("nan"),
+        "clean_run_frames_discounted": float((clean_factor < 1).mean()) if len(clean_factor) else float("nan"),
+    }  # fmt: skip
+    return out
 
 
 def _pixel_figures(px: _Pixels, events: list) -> dict:
@@ -436,6 +471,15 @@ def table(result: dict) -> str:
                 g = v[f"alpha:{name}"].get("gap_closed_by_event", {}).get(e)
                 lines.append(f"| {ev} | {name} | {_f(b.get('auroc_corrupted'))} | {_f(b.get('auroc_label_changed'))} | "
                              f"{_f(b.get('mean_alpha_corrupted_pixels'))} | {' / '.join(_f(x) for x in a)} | {_f(g)} |")  # fmt: skip
+    frames = result.get("map_trust_frames", {})
+    if frames:
+        lines += ["", "| map trust, per frame | AUROC excess disagreement → corrupted frame | mean frame factor: "
+                  "corrupted frames / clean frames / clean run | clean-run frames discounted |", "|---|---|---|---|"]  # fmt: skip
+        for name, f in frames.items():
+            s = f["summary"]
+            lines.append(f"| {name}+map | {_f(s['auroc_excess_disagreement_corrupted_frame'])} | "
+                         f"{_f(s['mean_frame_factor_corrupted_frames'])} / {_f(s['mean_frame_factor_clean_frames'])} / "
+                         f"{_f(s['mean_frame_factor_clean_run'])} | {_f(s['clean_run_frames_discounted'])} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
