@@ -23,7 +23,10 @@ labels contradict a confident, well-observed map is the frame to trust less. Per
    ``f = 1 − (1 − floor_frame)·min(1, gain_frame · max(0, D − D_ref) / (1 − D_ref))``.
    ``D_ref`` is the median ``D`` of the last ``history`` frames (label-free, from the recording
    itself, after ``warmup`` frames; nothing is discounted before), so the disagreement clean
-   frames show anyway (segmentation noise, borders) costs nothing.
+   frames show anyway (segmentation noise, borders) costs nothing. With ``eyes_margin`` the
+   frame is also weighted by what the eyes say of it against the recording's own normal: its
+   appearance distrust ``1 − mean α`` above the median of the last ``history`` frames' by more
+   than the margin lowers the weight of all its rows (see :class:`MapTrust`).
 4. **Weight** each row's BPA by ``α`` in Dempster's additive form (:func:`temper`: the frame
    counts ``α`` times in the map's log-plausibilities), on top of the appearance α that already
    scaled its evidence.
@@ -172,6 +175,11 @@ class MapTrust:
         block: pixel block of the trust cells (enough samples each for a disagreement rate).
         min_confident: confident samples a frame needs for its frame factor.
         warmup: frames of reference needed before anything is discounted.
+        eyes_margin: the frame factor also asks the eyes: a frame whose appearance distrust
+            (``1 −`` its mean appearance α, given to :meth:`discount`) exceeds the median of the
+            recording's last ``history`` frames by more than this is weighted by
+            ``1 − (1 − floor_frame)·min(1, eyes_gain · excess)``. ``None``: not asked.
+        eyes_gain: how fast that weight falls with the excess distrust.
     """
 
     min_obs: int = 3
@@ -186,7 +194,10 @@ class MapTrust:
     block: int = 32
     min_confident: int = 200
     warmup: int = 5
+    eyes_margin: float | None = None
+    eyes_gain: float = 10.0
     _past: deque = field(default_factory=deque, repr=False)
+    _past_distrust: deque = field(default_factory=deque, repr=False)
     _contradictions: Contradictions = field(default_factory=Contradictions, repr=False)
     last: dict = field(default_factory=dict, repr=False)
     """The last frame's figures: disagreement, reference, frame factor, mean map trust."""
@@ -205,12 +216,15 @@ class MapTrust:
         rows: npt.NDArray[np.int64],
         trust_cells: npt.NDArray[np.int64],
         n_cells: int,
+        distrust: float | None = None,
     ) -> npt.NDArray[np.float32]:
         """The BPA table ``(C, K+1)`` discounted by map trust before ``points_world (N, 3)`` are
         fused; point ``i`` takes row ``rows[i]``, which lies in trust cell ``trust_cells[r]``
-        (``(C,)``, values in ``[0, n_cells)``). ``self.last`` holds the frame's figures and
-        ``self.row_alpha`` the map trust of every row. The table itself comes back where no row
-        is discounted; otherwise a copy (rows no point takes are left as they were)."""
+        (``(C,)``, values in ``[0, n_cells)``). ``distrust``: the frame's appearance distrust in
+        [0, 1], ``1 −`` its mean appearance α (read only with ``eyes_margin``). ``self.last``
+        holds the frame's figures and ``self.row_alpha`` the map trust of every row. The table
+        itself comes back where no row is discounted; otherwise a copy (rows no point takes are
+        left as they were)."""
         n = len(points_world)
         step = max(1, n // self.samples)
         pick = np.arange(0, n, step)
@@ -238,14 +252,16 @@ class MapTrust:
                 self._past.popleft()
         else:
             D = float("nan")
-        a_rows = np.full(len(table), factor, np.float32)  # (C,)
+        eyes = self._eyes_factor(distrust)
+        frame = factor * eyes  # the weight of every row before its cell's verdict
+        a_rows = np.full(len(table), frame, np.float32)  # (C,)
         if gate.any():  # a cell that disagrees more than clean frames do: ask each row
             row_gate = gate[trust_cells]
             asked = np.flatnonzero(row_gate > 0)  # a row no sure voxel judges takes its cell's rate
             cut = np.float32(1.0 - self.floor_cell)
             a_rows[asked] *= 1.0 - cut * row_gate[asked]
             judged, share = self._row_disagreement(voxel_map, points_world, table, rows, row_gate)
-            a_rows[judged] = factor * (1.0 - cut * row_gate[judged] * share)
+            a_rows[judged] = frame * (1.0 - cut * row_gate[judged] * share)
         self.row_alpha = a_rows
         out = np.asarray(table, np.float32)  # most rows of a clean frame keep their BPA
         low = a_rows < 1.0
@@ -256,8 +272,24 @@ class MapTrust:
             out = temper_rows(out, low, a_rows[low])
         self.last = {"disagreement": D, "reference": ref, "frame_factor": factor,
                      "mean_alpha_map": float(a_rows[rows[pick]].mean()) if n else 1.0,
-                     "confident_samples": int(sure.sum())}  # fmt: skip
+                     "confident_samples": int(sure.sum()), "eyes_factor": eyes}  # fmt: skip
         return out
+
+    def _eyes_factor(self, distrust: float | None) -> float:
+        """The frame's weight from its appearance ``distrust`` against the median of the last
+        ``history`` frames' (after ``warmup`` of them; 1 without ``eyes_margin``). Every frame's
+        distrust joins that history: the reference follows the recording, as ``D_ref`` does."""
+        if self.eyes_margin is None or distrust is None:
+            return 1.0
+        past = self._past_distrust
+        f = 1.0
+        if len(past) >= self.warmup:
+            excess = max(0.0, float(distrust) - float(np.median(past)) - self.eyes_margin)
+            f = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.eyes_gain * excess)
+        past.append(float(distrust))
+        while len(past) > self.history:
+            past.popleft()
+        return f
 
     @staticmethod
     def _sureness(seen: MapRender) -> npt.NDArray:

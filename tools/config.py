@@ -24,6 +24,10 @@ DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.p
 #: checkpoint or any other range segmenter): a range-image ``context`` α-Net trained label-free
 #: with the ``mask`` target on real KITTI scans (see docs/results.md).
 DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_mask.pt"
+ALPHA_MAP = ("on", "off", "eyes")
+EYES_MARGIN = 0.05
+"""``--alpha-map eyes``: appearance distrust above the recording's median that starts to cost a
+frame its weight (chosen on 7-Scenes kitchen frames 50–99; docs/guide/trust.md)."""
 #: The ``confidence`` evidence rule fitted label-free per softmax segmenter (map-train --mode
 #: evidence_calibrate; see docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
 DEFAULT_EVIDENCE: dict[str, Path] = {
@@ -137,8 +141,9 @@ class PerceptionConfig:
     """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
     alpha_map: str = "off"
-    """on | off: map-aware trust — discount what contradicts a confident, well-observed map
-    (:mod:`evmap.perception.map_trust`)."""
+    """on | off | eyes: map-aware trust — discount what contradicts a confident, well-observed map
+    (:mod:`evmap.perception.map_trust`); ``eyes``: it also weighs each frame by its appearance
+    distrust against the recording's own (``MapTrust.eyes_margin`` :data:`EYES_MARGIN`)."""
     overlap: str = "on"
     """on | off: load and perceive the next frame on a worker thread while this one is fused
     (the same map either way; map-bench's pipeline section measures both)."""
@@ -296,7 +301,7 @@ def validate(cfg: BuildConfig) -> None:
         (p.discount in DISCOUNTS, f"perception.discount must be one of {DISCOUNTS}"),
         (p.grid in GRIDS, f"perception.grid must be one of {', '.join(GRIDS)}"),
         (p.overlap in ("on", "off"), "perception.overlap must be on or off"),
-        (p.alpha_map in ("on", "off"), "perception.alpha_map must be on or off"),
+        (p.alpha_map in ALPHA_MAP, f"perception.alpha_map must be one of {', '.join(ALPHA_MAP)}"),
         (
             p.segmenter in (AUTO, *SEGMENTERS),
             f"perception.segmenter must be one of {', '.join((AUTO, *SEGMENTERS))}",

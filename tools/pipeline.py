@@ -226,13 +226,15 @@ class MapBuildPipeline:
                                    "range" if lidar else "rgb", p.grid)  # fmt: skip
         self.alpha_filter = self._make_alpha_filter()
         self.map_trust = None
-        if p.alpha_map == "on":
+        if p.alpha_map in ("on", "eyes"):
             from evmap.perception.map_trust import MapTrust
 
-            self.map_trust = MapTrust()
+            from .config import EYES_MARGIN
+
+            self.map_trust = MapTrust(eyes_margin=EYES_MARGIN if p.alpha_map == "eyes" else None)
             if lidar:
-                self.stats.warnings.append("alpha_map on: map-aware trust works on camera frames; "
-                                           "these LiDAR scans are fused without it")  # fmt: skip
+                self.stats.warnings.append(f"alpha_map {p.alpha_map}: map-aware trust works on camera "
+                                           "frames; these LiDAR scans are fused without it")  # fmt: skip
         self.map = self.new_map()
         seq_names = tuple(getattr(seq, "class_names", ()) or ())
         self.label_map = label_lookup(seq_names, self.class_names)
@@ -492,7 +494,9 @@ class MapBuildPipeline:
             # the block of its centre
             grid = None if obs.cells is None else obs.cell_bpa.shape[:2]
             cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block, grid)
-            table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells)
+            distrust = 1.0 - float(np.mean(obs.alpha))  # what the eyes think of the frame
+            table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells,
+                                            distrust)  # fmt: skip
             st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]
             st.map_alpha_frames += 1
             t = self._tick("map_trust", t, times)

@@ -101,6 +101,35 @@ def test_a_frame_that_contradicts_a_confident_map_is_discounted():
     np.testing.assert_allclose(same, _bpa(np.zeros(len(pts), np.int64)), atol=1e-6)
 
 
+def test_the_eyes_weigh_a_frame_against_the_recordings_own_distrust():
+    """With ``eyes_margin``, a frame whose appearance distrust exceeds the median of the last
+    frames' by more than the margin is weighted by 1 − 0.75·min(1, 10·excess) on top of what the
+    map says, even where it agrees with the map; a look that lasts becomes the new normal."""
+    rng = np.random.default_rng(0)
+    pts = (rng.uniform(0, 1, (3000, 3)) * [1, 1, 0.05]).astype(np.float32)
+    rows, cells = np.arange(len(pts)), np.zeros(len(pts), np.int64)
+    agreeing = _bpa(np.zeros(len(pts), np.int64))
+    vm, trust, plain = VoxelMap(0.1, K), MapTrust(eyes_margin=0.05), MapTrust()
+    for _ in range(10):
+        vm.integrate(pts, trust.discount(vm, pts, agreeing, rows, cells, 1, 0.02))
+        plain.discount(vm, pts, agreeing, rows, cells, 1, 0.02)
+        assert trust.last["eyes_factor"] == 1.0
+    for distrust, weight in ((0.08, 1 - 0.75 * 10 * 0.01), (0.2, 0.25), (0.06, 1.0)):
+        out = trust.discount(vm, pts, agreeing, rows, cells, 1, distrust)
+        assert trust.last["frame_factor"] == 1.0  # the map has nothing against the frame
+        assert trust.last["eyes_factor"] == pytest.approx(weight)
+        np.testing.assert_allclose(out, temper(agreeing, np.full(len(pts), weight)), atol=1e-5)
+        # without eyes_margin the distrust is not read
+        np.testing.assert_array_equal(plain.discount(vm, pts, agreeing, rows, cells, 1, distrust),
+                                      agreeing)  # fmt: skip
+    # a look that lasts: once most of the last 20 frames look like it, it costs nothing
+    factors = []
+    for _ in range(12):
+        trust.discount(vm, pts, agreeing, rows, cells, 1, 0.3)
+        factors.append(trust.last["eyes_factor"])
+    assert factors[0] == 0.25 and factors[-1] == 1.0
+
+
 def test_in_a_disagreeing_cell_the_rows_that_agree_keep_their_weight():
     """One trust cell, a map sure of class 0: a frame whose first half says 1 and second half 0.
     The cell's disagreement exceeds the reference, but only the rows that contradict their
@@ -145,9 +174,11 @@ def test_contradictions_release_a_voxel_over_its_span():
     assert c.keys.tolist() == [3, 5, 9] and c.span.tolist() == [7, 1, 2]
 
 
-def _changed_scene(trust: bool, region, burst: int | None, before=20, after=60):
+def _changed_scene(trust: bool, region, burst: int | None, before=20, after=60, eyes=None):
     """Frames of class 0 on a wall; then ``region`` turns class 1 (for ``burst`` frames, or for
-    good). Returns the share of ``region``'s voxels the map labels 1, after each frame."""
+    good). Returns the share of ``region``'s voxels the map labels 1, after each frame. ``eyes``:
+    map trust also asks the eyes (``eyes_margin`` 0.05), which see a distrust of 0.02 in every
+    frame, and ``eyes`` (e.g. 0.3) in the frames of the burst."""
     rng = np.random.default_rng(1)
     pts = (rng.uniform(0, 1, (6000, 3)) * [2, 2, 0.05]).astype(np.float32)
     cells, n_cells = block_cells((16, 16), 1)[0], 256
@@ -155,15 +186,18 @@ def _changed_scene(trust: bool, region, burst: int | None, before=20, after=60):
         (pts[:, 1] * 8).astype(int), 15
     )
     mask = region(pts)
-    vm, mt = VoxelMap(0.1, K), (MapTrust() if trust else None)
+    vm = VoxelMap(0.1, K)
+    mt = MapTrust(eyes_margin=None if eyes is None else 0.05) if trust else None
     shares = []
     for t in range(before + after):
         lab = np.zeros(len(pts), np.int64)
-        if t >= before and (burst is None or t < before + burst):
+        changed = t >= before and (burst is None or t < before + burst)
+        if changed:
             lab[mask] = 1
         table, rows = _bpa(lab), np.arange(len(pts))
         if mt is not None:
-            table = mt.discount(vm, pts, table, rows, cells[cell_of], n_cells)
+            distrust = None if eyes is None else (eyes if changed and burst else 0.02)
+            table = mt.discount(vm, pts, table, rows, cells[cell_of], n_cells, distrust)
         vm.integrate(pts, table, rows=rows)
         _, view = vm.query(pts[mask])
         shares.append(float((view.labels == 1).mean()))
@@ -197,6 +231,10 @@ def test_the_price_of_a_real_change_is_bounded(name):
     assert sum(s > 0.5 for s in burst_plain) == 21
     assert sum(s > 0.5 for s in burst_aware) == (11 if name == "object" else 1)
     assert burst_aware[-1] == 0.0 and burst_plain[-1] == 0.0  # neither keeps the burst's label
+    # asking the eyes: a real change they do not see costs what it cost; a burst they see
+    # (distrust 0.3 against 0.02) never reaches the map
+    assert follows(_changed_scene(True, region, None, eyes=0.3)) == aware
+    assert sum(s > 0.5 for s in _changed_scene(True, region, 30, eyes=0.3)) == 0
 
 
 def test_a_voxel_clean_views_disagree_on_is_no_judge():
@@ -262,6 +300,21 @@ def test_map_build_with_map_trust(tmp_path):
     assert m["frames"] == 12 and m["config"]["perception"]["alpha_map"] == "on"
     assert 0.9 <= m["mean_alpha_map"] <= 1.0
     assert m["stage_seconds"]["map_trust"] > 0
+    # --alpha-map eyes: on clean frames the eyes all trust it changes nothing; on frames half of
+    # which carry noise the eyes see, it weighs those frames down on top of what the map says
+    room = "synthetic://room?n_frames=10&width=128&height=96&seed=3"
+    runs = {}
+    for mode, extra in (("on", []), ("eyes", []), ("on", ["--corrupt", "gaussian_noise"]),
+                        ("eyes", ["--corrupt", "gaussian_noise"])):  # fmt: skip
+        out = tmp_path / f"{mode}{len(extra)}"
+        res = CliRunner().invoke(
+            build_app, [room, "--alpha-map", mode, "--out", str(out), "-q", *extra]
+        )
+        assert res.exit_code == 0, res.output
+        runs[mode, bool(extra)] = json.loads((out / "metrics.json").read_text())
+    assert runs["eyes", False]["config"]["perception"]["alpha_map"] == "eyes"
+    assert runs["eyes", False]["mean_alpha_map"] == runs["on", False]["mean_alpha_map"]
+    assert runs["eyes", True]["mean_alpha_map"] < runs["on", True]["mean_alpha_map"] - 0.05
 
 
 @pytest.mark.parametrize("per_cell", [1, 16], ids=["a row per point", "16 points per row"])

@@ -22,7 +22,7 @@ def test_gap_closed_formula():
 def burst_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("rob")
     return out, run(out, ROOM, kinds=("gaussian_noise", "dark"), severities=(5,), corrupted_fraction=0.5,
-                    burst_len=4, coverage=0.4, seed=1)  # fmt: skip
+                    burst_len=4, coverage=0.4, seed=1, eyes_margin=0.05)  # fmt: skip
 
 
 def test_burst_run(burst_run):
@@ -49,7 +49,7 @@ def test_burst_run(burst_run):
     # map trust frame by frame: the corrupted and the clean run see the same frames, maps and
     # trust until the first corrupted frame, so their figures agree exactly up to there
     written = json.loads((out / "results.json").read_text())  # NaN written as null
-    f = written["map_trust_frames"][net]
+    f = written["map_trust_frames"][f"{net}+map"]
     first_bad = r["schedule"]["per_frame"].index(next(e for e in r["schedule"]["per_frame"] if e))
     assert len(f["corrupted_run"]) == len(f["clean_run"]) == r["schedule"]["frames"]
     assert f["corrupted_run"][:first_bad] == f["clean_run"][:first_bad]
@@ -71,7 +71,14 @@ def test_burst_run(burst_run):
     factors = np.array([x["frame_factor"] for x in f["clean_run"]])
     assert s["mean_frame_factor_clean_run"] == pytest.approx(factors.mean())
     assert s["clean_run_frames_discounted"] == pytest.approx((factors < 1).mean())
-    assert f"| {net}+map | " in table
+    assert f"| {net}+map | 0" in table or f"| {net}+map | n/a" in table
+    # with eyes_margin, the variant whose frames the eyes also weigh: scored beside the others;
+    # the plain variant never reads the eyes
+    assert {f"alpha:{net}+map+eyes", f"clean+alpha:{net}+map+eyes"} <= set(v)
+    eyes = written["map_trust_frames"][f"{net}+map+eyes"]
+    assert all(x["eyes_factor"] == 1.0 for x in f["corrupted_run"] + f["clean_run"])
+    assert all(0.25 <= x["eyes_factor"] <= 1.0 for x in eyes["corrupted_run"])
+    assert min(x["eyes_factor"] for x in eyes["corrupted_run"]) < 1.0  # a corrupted frame looks it
 
 
 def test_no_corruption_every_map_is_the_reference(tmp_path):

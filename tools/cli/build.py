@@ -94,8 +94,9 @@ def build(
     alpha_map: Annotated[
         str | None,
         typer.Option(
-            help="on | off: map-aware trust — discount what contradicts a confident, "
-            "well-observed map (default off).",
+            help="on | off | eyes: map-aware trust — discount what contradicts a confident, "
+            "well-observed map; eyes: also weigh each frame by its appearance distrust against "
+            "the recording's own (default off).",
             rich_help_panel="Perception",
         ),
     ] = None,

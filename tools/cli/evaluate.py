@@ -206,6 +206,13 @@ def eval_robustness(
         str, typer.Option(help="scale | shafer | linear (how alpha discounts).")
     ] = "scale",
     ema_decay: Annotated[float, typer.Option(help="Decay of the alpha+ema variant.")] = 0.6,
+    map_eyes_margin: Annotated[
+        float | None,
+        typer.Option(
+            help="Also score map trust that weighs each frame by its appearance distrust above the "
+            "recording's median by more than this (variants alpha:NET+map+eyes)."
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the burst schedule and corruptions.")] = 0,
     seeds: SeedsOption = 1,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
@@ -224,7 +231,8 @@ def eval_robustness(
                               [str(p) for p in alpha_checkpoint] if alpha_checkpoint else None, frames,
                               tuple(x for x in kinds.split(",") if x) if kinds else None,
                               tuple(int(x) for x in severities.split(",")), region, corrupted_fraction,
-                              burst_len, coverage, voxel_size, discount, 0.5, ema_decay, s, progress)  # fmt: skip
+                              burst_len, coverage, voxel_size, discount, 0.5, ema_decay, s, progress,
+                              map_eyes_margin)  # fmt: skip
 
     def variants_of(r):
         rows = {
@@ -236,7 +244,7 @@ def eval_robustness(
                 {k: v for k, v in p.items() if isinstance(v, float)}
             )
         for name, f in r.get("map_trust_frames", {}).items():  # map trust frame by frame
-            rows.setdefault(f"alpha:{name}+map", {}).update(
+            rows.setdefault(f"alpha:{name}", {}).update(
                 {f"map_trust_{k}": float(v) for k, v in f["summary"].items()}
             )
         return rows

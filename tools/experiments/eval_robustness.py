@@ -33,7 +33,7 @@ CAMERA_KINDS = ("gaussian_noise", "motion_blur", "fog", "dark", "overexposure", 
                 "depth_noise")  # fmt: skip
 LIDAR_KINDS = ("beam_dropout", "lidar_noise")
 PIXELS_PER_FRAME = 20_000
-FRAME_KEYS = ("disagreement", "reference", "frame_factor", "mean_alpha_map")
+FRAME_KEYS = ("disagreement", "reference", "frame_factor", "eyes_factor", "mean_alpha_map")
 MAP_KEYS = ("agreement_all", "agreement_corrupted", "gap_closed_corrupted", "gap_closed_all",
             "voxel_ece_vs_reference", "voxel_miou", "gap_closed_miou", "voxel_ece",
             "mean_ignorance_agree", "mean_ignorance_disagree", "mean_conflict_agree",
@@ -125,6 +125,7 @@ def run(
     ema_decay: float = 0.6,
     seed: int = 0,
     progress=None,
+    eyes_margin: float | None = None,
 ) -> dict:
     """Run the benchmark; write ``results.json``, ``table.md``, ``by_kind.png`` and ``worst_frames.png``."""
     import torch
@@ -191,16 +192,26 @@ def run(
     if ema_name:
         maps[ema_name] = new_map()
     clean_maps = {f"clean+alpha:{n}": new_map() for n in nets}
-    # map-aware trust (camera frames): the appearance α, then the map checks the frame
-    aware = {} if lidar else {n: (MapTrust(), MapTrust()) for n in nets}  # corrupted, clean
-    for n in aware:
-        maps[f"alpha:{n}+map"] = new_map()
-        clean_maps[f"clean+alpha:{n}+map"] = new_map()
+    # map-aware trust (camera frames): the appearance α, then the map checks the frame (and,
+    # with eyes_margin, a second variant also weighs each frame by its appearance distrust
+    # against the recording's own); per variant: its α-Net, the corrupted and the clean run's
+    aware: dict[str, tuple[str, MapTrust, MapTrust]] = {}
+    for n in [] if lidar else nets:
+        aware[f"{n}+map"] = (n, MapTrust(), MapTrust())
+        if eyes_margin is not None:
+            aware[f"{n}+map+eyes"] = (
+                n,
+                MapTrust(eyes_margin=eyes_margin),
+                MapTrust(eyes_margin=eyes_margin),
+            )
+    for v in aware:
+        maps[f"alpha:{v}"] = new_map()
+        clean_maps[f"clean+alpha:{v}"] = new_map()
     attribution = VoxelMap(voxel_size_m, len(events) + 1, "vote", "per_point")
     labelled = first.labels is not None and tuple(base.class_names or ()) == loaded.class_names
     gt = VoxelGroundTruth(voxel_size_m, k) if labelled else None
-    pixels = {n: _Pixels() for n in (*nets, *(f"{n}+map" for n in aware))}
-    frame_log = {n: {"corrupted_run": [], "clean_run": []} for n in aware}  # map trust per frame
+    pixels = {n: _Pixels() for n in (*nets, *aware)}
+    frame_log = {v: {"corrupted_run": [], "clean_run": []} for v in aware}  # map trust per frame
     trust_ms: dict[bool, list[float]] = {False: [], True: []}  # map trust's ms a frame
     rng = np.random.default_rng(seed)
     strips: list[tuple[float, int, dict]] = []
@@ -260,22 +271,24 @@ def run(
                     bp_c,
                 )
             map_alpha = {}
-            for name, (mt, mt_clean) in aware.items():
-                for m, trust, e, a, b, mk in ((maps[f"alpha:{name}+map"], mt, e_x, a_x[name], bp, mask),
-                                              (clean_maps[f"clean+alpha:{name}+map"], mt_clean, e_c,
+            for variant, (name, mt, mt_clean) in aware.items():
+                for m, trust, e, a, b, mk in ((maps[f"alpha:{variant}"], mt, e_x, a_x[name], bp, mask),
+                                              (clean_maps[f"clean+alpha:{variant}"], mt_clean, e_c,
                                                a_c[name], bp_c, None)):  # fmt: skip
                     obs = learned[name].observe(e, mk, a)
                     cells, n_cells = block_cells(tuple(e.shape[:2]), trust.block)
                     t0 = time.perf_counter()
                     bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
-                                          b.pixel_index, cells, n_cells)  # fmt: skip
-                    if trust is mt:  # its cost, on clean and on corrupted frames
+                                          b.pixel_index, cells, n_cells, 1.0 - float(np.mean(obs.alpha)))  # fmt: skip
+                    if (
+                        trust is mt and variant == f"{name}+map"
+                    ):  # its cost, clean and corrupted frames
                         trust_ms[event is not None].append(1e3 * (time.perf_counter() - t0))
                     m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
                                 rows=b.pixel_index)  # fmt: skip
-                map_alpha[f"{name}+map"] = a_x[name] * mt.row_alpha.reshape(a_x[name].shape)
+                map_alpha[variant] = a_x[name] * mt.row_alpha.reshape(a_x[name].shape)
                 for run_name, t in (("corrupted_run", mt), ("clean_run", mt_clean)):
-                    frame_log[name][run_name].append({k_: t.last[k_] for k_ in FRAME_KEYS})
+                    frame_log[variant][run_name].append({k_: t.last[k_] for k_ in FRAME_KEYS})
             if ema_name:
                 first_net = next(iter(nets))
                 fused = ema.update(a_x[first_net], frame.depth_m, frame.K, frame.world_from_sensor)
@@ -477,7 +490,7 @@ def table(result: dict) -> str:
                   "corrupted frames / clean frames / clean run | clean-run frames discounted |", "|---|---|---|---|"]  # fmt: skip
         for name, f in frames.items():
             s = f["summary"]
-            lines.append(f"| {name}+map | {_f(s['auroc_excess_disagreement_corrupted_frame'])} | "
+            lines.append(f"| {name} | {_f(s['auroc_excess_disagreement_corrupted_frame'])} | "
                          f"{_f(s['mean_frame_factor_corrupted_frames'])} / {_f(s['mean_frame_factor_clean_frames'])} / "
                          f"{_f(s['mean_frame_factor_clean_run'])} | {_f(s['clean_run_frames_discounted'])} |")  # fmt: skip
     return "\n".join(lines) + "\n"
