@@ -200,7 +200,8 @@ class MapTrust:
     _past_distrust: deque = field(default_factory=deque, repr=False)
     _contradictions: Contradictions = field(default_factory=Contradictions, repr=False)
     last: dict = field(default_factory=dict, repr=False)
-    """The last frame's figures: disagreement, reference, frame factor, mean map trust."""
+    """The last frame's figures: disagreement, reference, frame factor (the map's), eyes factor,
+    mean map trust."""
     row_alpha: np.ndarray | None = field(default=None, repr=False)
     """The last frame's map trust per row of its BPA table ``(C,)``."""
 

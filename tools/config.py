@@ -24,6 +24,7 @@ DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.p
 #: checkpoint or any other range segmenter): a range-image ``context`` α-Net trained label-free
 #: with the ``mask`` target on real KITTI scans (see docs/results.md).
 DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_mask.pt"
+#: ``--alpha-map``: map-aware trust off, on, or on and asking the eyes (docs/guide/trust.md).
 ALPHA_MAP = ("on", "off", "eyes")
 EYES_MARGIN = 0.05
 """``--alpha-map eyes``: appearance distrust above the recording's median that starts to cost a

@@ -8,7 +8,11 @@ One pass over the frames builds, side by side and from the same segmenter output
   α = 0 on corrupted pixels, 1 elsewhere — the map that never fuses them), one ``alpha:NAME``
   per α-Net and ``alpha:NAME+ema`` (the first α-Net, temporally filtered);
 - ``clean+alpha:NAME``: the α-Net applied to the clean sequence (selectivity: it should agree with
-  the reference on nearly every voxel).
+  the reference on nearly every voxel);
+- camera frames: ``alpha:NAME+map`` (map-aware trust on top of the α-Net) and, with
+  ``eyes_margin``, ``alpha:NAME+map+eyes`` (map trust that also weighs each frame by its
+  appearance distrust against the recording's), each with its ``clean+`` twin; their map trust
+  frame by frame goes to ``results.json → map_trust_frames``.
 
 Per variant: agreement of voxel labels with the reference over all common voxels and over the
 voxels seen mostly in corrupted pixels (split by the corruption event that saw them most), voxel
@@ -280,9 +284,7 @@ def run(
                     t0 = time.perf_counter()
                     bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
                                           b.pixel_index, cells, n_cells, 1.0 - float(np.mean(obs.alpha)))  # fmt: skip
-                    if (
-                        trust is mt and variant == f"{name}+map"
-                    ):  # its cost, clean and corrupted frames
+                    if trust is mt and variant == f"{name}+map":  # its cost, clean or corrupted
                         trust_ms[event is not None].append(1e3 * (time.perf_counter() - t0))
                     m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
                                 rows=b.pixel_index)  # fmt: skip
