@@ -248,9 +248,7 @@ class MapTrust:
             if ref is not None:
                 excess = float(_excess(np.asarray(D), ref + self.tolerance_frame))
                 factor = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.gain_frame * excess)
-            self._past.append(D)
-            while len(self._past) > self.history:
-                self._past.popleft()
+            _push(self._past, D, self.history)
         else:
             D = float("nan")
         eyes = self._eyes_factor(distrust)
@@ -287,9 +285,7 @@ class MapTrust:
         if len(past) >= self.warmup:
             excess = max(0.0, float(distrust) - float(np.median(past)) - self.eyes_margin)
             f = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.eyes_gain * excess)
-        past.append(float(distrust))
-        while len(past) > self.history:
-            past.popleft()
+        _push(past, float(distrust), self.history)
         return f
 
     @staticmethod
@@ -339,6 +335,13 @@ class MapTrust:
         conf_row = np.bincount(r, weights=conf, minlength=len(table))
         judged = np.flatnonzero(conf_row > 0)
         return judged, np.bincount(r, weights=d, minlength=len(table))[judged] / conf_row[judged]
+
+
+def _push(window: deque, value: float, size: int) -> None:
+    """Append ``value`` to ``window``, keeping its last ``size`` values."""
+    window.append(value)
+    while len(window) > size:
+        window.popleft()
 
 
 def _excess(d: npt.NDArray, base: float) -> npt.NDArray:

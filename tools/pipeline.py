@@ -494,7 +494,10 @@ class MapBuildPipeline:
             # the block of its centre
             grid = None if obs.cells is None else obs.cell_bpa.shape[:2]
             cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block, grid)
-            distrust = 1.0 - float(np.mean(obs.alpha))  # what the eyes think of the frame
+            # what the eyes think of the frame, where map trust asks them
+            distrust = (
+                None if self.map_trust.eyes_margin is None else 1.0 - float(np.mean(obs.alpha))
+            )
             table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells,
                                             distrust)  # fmt: skip
             st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]

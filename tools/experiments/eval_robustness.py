@@ -282,8 +282,11 @@ def run(
                     obs = learned[name].observe(e, mk, a)
                     cells, n_cells = block_cells(tuple(e.shape[:2]), trust.block)
                     t0 = time.perf_counter()
+                    distrust = (
+                        None if trust.eyes_margin is None else 1.0 - float(np.mean(obs.alpha))
+                    )
                     bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
-                                          b.pixel_index, cells, n_cells, 1.0 - float(np.mean(obs.alpha)))  # fmt: skip
+                                          b.pixel_index, cells, n_cells, distrust)  # fmt: skip
                     if trust is mt and variant == f"{name}+map":  # its cost, clean or corrupted
                         trust_ms[event is not None].append(1e3 * (time.perf_counter() - t0))
                     m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
@@ -405,10 +408,10 @@ def _frame_figures(log: dict, corrupted: np.ndarray) -> dict:
         if f["reference"] is not None and f["disagreement"] == f["disagreement"]
     ]
     excess = np.array([cor[i]["disagreement"] - cor[i]["reference"] for i in judged])
-    is_bad = np.asarray(corrupted, bool)[judged]
+    bad = np.asarray(corrupted, bool)
+    is_bad = bad[judged]
     factor = np.array([f["frame_factor"] for f in cor])
     clean_factor = np.array([f["frame_factor"] for f in log["clean_run"]])
-    bad = np.asarray(corrupted, bool)
     out["summary"] = {
         "frames_judged": len(judged),
         "auroc_excess_disagreement_corrupted_frame": auroc(excess, is_bad) if len(judged) else float("nan"),
