@@ -1,4 +1,5 @@
-"""Map-aware trust: the map checks the eyes before a frame is fused (``map-build --alpha-map on``).
+"""Map-aware trust: the map checks the eyes before a frame is fused (``map-build --alpha-map on``;
+``on`` gives ``eyes_margin`` 0.05, ``map-only`` none).
 
 By the time a corruption burst starts most of the scene has been seen clean, and a frame whose
 labels contradict a confident, well-observed map is the frame to trust less. Per frame:

@@ -24,10 +24,12 @@ DEFAULT_ALPHA_GRU = Path(__file__).resolve().parent / "data" / "room_alpha_gru.p
 #: checkpoint or any other range segmenter): a range-image ``context`` α-Net trained label-free
 #: with the ``mask`` target on real KITTI scans (see docs/results.md).
 DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_mask.pt"
-#: ``--alpha-map``: map-aware trust off, on, or on and asking the eyes (docs/guide/trust.md).
-ALPHA_MAP = ("on", "off", "eyes")
+#: ``--alpha-map``: map-aware trust off; ``on`` (the map, asking the eyes too); ``map-only`` (the
+#: map alone: ``on`` before this release); ``eyes`` (the same as ``on``: its name in the release
+#: that introduced it). See docs/guide/trust.md.
+ALPHA_MAP = ("on", "off", "map-only", "eyes")
 EYES_MARGIN = 0.05
-"""``--alpha-map eyes``: appearance distrust above the recording's median that starts to cost a
+"""``--alpha-map on``: appearance distrust above the recording's median that starts to cost a
 frame its weight (chosen on 7-Scenes kitchen frames 50–99; docs/guide/trust.md)."""
 #: The ``confidence`` evidence rule fitted label-free per softmax segmenter (map-train --mode
 #: evidence_calibrate; see docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
@@ -142,9 +144,10 @@ class PerceptionConfig:
     """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
     for an evmap checkpoint other than the shipped one: its own α-Net)."""
     alpha_map: str = "off"
-    """on | off | eyes: map-aware trust — discount what contradicts a confident, well-observed map
-    (:mod:`evmap.perception.map_trust`); ``eyes``: it also weighs each frame by its appearance
-    distrust against the recording's own (``MapTrust.eyes_margin`` :data:`EYES_MARGIN`)."""
+    """on | off | map-only | eyes: map-aware trust — discount what contradicts a confident,
+    well-observed map (:mod:`evmap.perception.map_trust`) and, with ``on``, also weigh each frame
+    by its appearance distrust against the recording's own (``MapTrust.eyes_margin``
+    :data:`EYES_MARGIN`); ``map-only``: the map alone; ``eyes``: the same as ``on``."""
     overlap: str = "on"
     """on | off: load and perceive the next frame on a worker thread while this one is fused
     (the same map either way; map-bench's pipeline section measures both)."""

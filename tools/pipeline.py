@@ -226,12 +226,14 @@ class MapBuildPipeline:
                                    "range" if lidar else "rgb", p.grid)  # fmt: skip
         self.alpha_filter = self._make_alpha_filter()
         self.map_trust = None
-        if p.alpha_map in ("on", "eyes"):
+        if p.alpha_map != "off":
             from evmap.perception.map_trust import MapTrust
 
             from .config import EYES_MARGIN
 
-            self.map_trust = MapTrust(eyes_margin=EYES_MARGIN if p.alpha_map == "eyes" else None)
+            self.map_trust = MapTrust(
+                eyes_margin=None if p.alpha_map == "map-only" else EYES_MARGIN
+            )
             if lidar:
                 self.stats.warnings.append(f"alpha_map {p.alpha_map}: map-aware trust works on camera "
                                            "frames; these LiDAR scans are fused without it")  # fmt: skip

@@ -286,35 +286,37 @@ def test_block_cells_by_hand():
 
 
 def test_map_build_with_map_trust(tmp_path):
-    """--alpha-map on through the CLI: the map is built, metrics.json has the mean map trust and
-    the stage's time, and clean rendered frames keep a high trust."""
+    """--alpha-map through the CLI: the map is built, metrics.json has the mean map trust and
+    the stage's time, and clean rendered frames keep a high trust. ``on`` also asks the eyes:
+    on clean frames they all trust it changes nothing against ``map-only``; on frames half of
+    which carry noise the eyes see, it weighs those frames down on top of what the map says;
+    ``eyes`` is the same as ``on``."""
     import json
 
     from evmap.tools.cli import build_app
     from typer.testing import CliRunner
 
-    room = "synthetic://room?n_frames=12&width=64&height=48&seed=3"
-    res = CliRunner().invoke(build_app, [room, "--alpha-map", "on", "--out", str(tmp_path), "-q"])
-    assert res.exit_code == 0, res.output
-    m = json.loads((tmp_path / "metrics.json").read_text())
-    assert m["frames"] == 12 and m["config"]["perception"]["alpha_map"] == "on"
-    assert 0.9 <= m["mean_alpha_map"] <= 1.0
-    assert m["stage_seconds"]["map_trust"] > 0
-    # --alpha-map eyes: on clean frames the eyes all trust it changes nothing; on frames half of
-    # which carry noise the eyes see, it weighs those frames down on top of what the map says
-    room = "synthetic://room?n_frames=10&width=128&height=96&seed=3"
-    runs = {}
-    for mode, extra in (("on", []), ("eyes", []), ("on", ["--corrupt", "gaussian_noise"]),
-                        ("eyes", ["--corrupt", "gaussian_noise"])):  # fmt: skip
-        out = tmp_path / f"{mode}{len(extra)}"
+    def build(room, mode, *extra):
+        out = tmp_path / f"{mode}{len(extra)}{room[-6:]}"
         res = CliRunner().invoke(
             build_app, [room, "--alpha-map", mode, "--out", str(out), "-q", *extra]
         )
         assert res.exit_code == 0, res.output
-        runs[mode, bool(extra)] = json.loads((out / "metrics.json").read_text())
-    assert runs["eyes", False]["config"]["perception"]["alpha_map"] == "eyes"
-    assert runs["eyes", False]["mean_alpha_map"] == runs["on", False]["mean_alpha_map"]
-    assert runs["eyes", True]["mean_alpha_map"] < runs["on", True]["mean_alpha_map"] - 0.05
+        return json.loads((out / "metrics.json").read_text())
+
+    m = build("synthetic://room?n_frames=12&width=64&height=48&seed=3", "map-only")
+    assert m["frames"] == 12 and m["config"]["perception"]["alpha_map"] == "map-only"
+    assert 0.9 <= m["mean_alpha_map"] <= 1.0
+    assert m["stage_seconds"]["map_trust"] > 0
+    room = "synthetic://room?n_frames=10&width=128&height=96&seed=3"
+    runs = {(mode, bool(extra)): build(room, mode, *extra)
+            for mode, extra in (("on", ()), ("map-only", ()), ("on", ("--corrupt", "gaussian_noise")),
+                                ("map-only", ("--corrupt", "gaussian_noise")),
+                                ("eyes", ("--corrupt", "gaussian_noise")))}  # fmt: skip
+    assert runs["on", False]["config"]["perception"]["alpha_map"] == "on"
+    assert 0.9 <= runs["on", False]["mean_alpha_map"] == runs["map-only", False]["mean_alpha_map"]
+    assert runs["on", True]["mean_alpha_map"] < runs["map-only", True]["mean_alpha_map"] - 0.05
+    assert runs["eyes", True]["mean_alpha_map"] == runs["on", True]["mean_alpha_map"]
 
 
 @pytest.mark.parametrize("per_cell", [1, 16], ids=["a row per point", "16 points per row"])

@@ -94,9 +94,9 @@ def build(
     alpha_map: Annotated[
         str | None,
         typer.Option(
-            help="on | off | eyes: map-aware trust — discount what contradicts a confident, "
-            "well-observed map; eyes: also weigh each frame by its appearance distrust against "
-            "the recording's own (default off).",
+            help="on | off | map-only | eyes: map-aware trust — discount what contradicts a "
+            "confident, well-observed map and weigh each frame by its appearance distrust against "
+            "the recording's own; map-only: the map alone; eyes: the same as on (default off).",
             rich_help_panel="Perception",
         ),
     ] = None,

@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from ..config import EYES_MARGIN
 from .common import (
     VersionOption,
     _fail,
@@ -209,10 +210,11 @@ def eval_robustness(
     map_eyes_margin: Annotated[
         float | None,
         typer.Option(
-            help="Also score map trust that weighs each frame by its appearance distrust above the "
-            "recording's median by more than this (variants alpha:NET+map+eyes)."
+            help="Map trust that also weighs each frame by its appearance distrust above the "
+            "recording's median by more than this: variants alpha:NET+map+eyes (what "
+            "--alpha-map on does), scored beside alpha:NET+map (--alpha-map map-only)."
         ),
-    ] = None,
+    ] = EYES_MARGIN,
     seed: Annotated[int, typer.Option(help="Seed of the burst schedule and corruptions.")] = 0,
     seeds: SeedsOption = 1,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,

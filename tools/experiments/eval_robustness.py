@@ -9,10 +9,11 @@ One pass over the frames builds, side by side and from the same segmenter output
   per α-Net and ``alpha:NAME+ema`` (the first α-Net, temporally filtered);
 - ``clean+alpha:NAME``: the α-Net applied to the clean sequence (selectivity: it should agree with
   the reference on nearly every voxel);
-- camera frames: ``alpha:NAME+map`` (map-aware trust on top of the α-Net) and, with
-  ``eyes_margin``, ``alpha:NAME+map+eyes`` (map trust that also weighs each frame by its
-  appearance distrust against the recording's), each with its ``clean+`` twin; their map trust
-  frame by frame goes to ``results.json → map_trust_frames``.
+- camera frames: ``alpha:NAME+map`` (map-aware trust on top of the α-Net: ``--alpha-map
+  map-only``) and, with ``eyes_margin``, ``alpha:NAME+map+eyes`` (map trust that also weighs each
+  frame by its appearance distrust against the recording's: ``--alpha-map on``; the CLI gives
+  ``eyes_margin`` 0.05, its margin), each with its ``clean+`` twin; their map trust frame by
+  frame goes to ``results.json → map_trust_frames``.
 
 Per variant: agreement of voxel labels with the reference over all common voxels and over the
 voxels seen mostly in corrupted pixels (split by the corruption event that saw them most), voxel
