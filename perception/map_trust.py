@@ -181,6 +181,9 @@ class MapTrust:
             recording's last ``history`` frames by more than this is weighted by
             ``1 − (1 − floor_frame)·min(1, eyes_gain · excess)``. ``None``: not asked.
         eyes_gain: how fast that weight falls with the excess distrust.
+        eyes_quantile: the quantile of the last ``history`` frames' distrust the eyes compare
+            with (0.5: their median).
+        eyes_warmup: frames of distrust the eyes need before they judge (None: ``warmup``).
     """
 
     min_obs: int = 3
@@ -197,6 +200,8 @@ class MapTrust:
     warmup: int = 5
     eyes_margin: float | None = None
     eyes_gain: float = 10.0
+    eyes_quantile: float = 0.5
+    eyes_warmup: int | None = None
     _past: deque = field(default_factory=deque, repr=False)
     _past_distrust: deque = field(default_factory=deque, repr=False)
     _contradictions: Contradictions = field(default_factory=Contradictions, repr=False)
@@ -283,8 +288,9 @@ class MapTrust:
             return 1.0
         past = self._past_distrust
         f = 1.0
-        if len(past) >= self.warmup:
-            excess = max(0.0, float(distrust) - float(np.median(past)) - self.eyes_margin)
+        if len(past) >= (self.warmup if self.eyes_warmup is None else self.eyes_warmup):
+            ref = float(np.quantile(past, self.eyes_quantile))
+            excess = max(0.0, float(distrust) - ref - self.eyes_margin)
             f = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.eyes_gain * excess)
         _push(past, float(distrust), self.history)
         return f

@@ -130,6 +130,34 @@ def test_the_eyes_weigh_a_frame_against_the_recordings_own_distrust():
     assert factors[0] == 0.25 and factors[-1] == 1.0
 
 
+def test_the_eyes_reference_is_a_low_quantile_after_their_own_warmup():
+    """``eyes_quantile`` 0.25 and ``eyes_warmup`` 3: three clean frames (distrust 0.02) are
+    enough to judge the next; a burst (0.3) that follows is judged against the 25th percentile of
+    the distrust so far (linear interpolation), which stays clean until the burst's values reach
+    it: by hand, weights 0.25 for eight frames, then 0.325, 0.85 and 1 (the new normal)."""
+    rng = np.random.default_rng(0)
+    pts = (rng.uniform(0, 1, (3000, 3)) * [1, 1, 0.05]).astype(np.float32)
+    rows, cells = np.arange(len(pts)), np.zeros(len(pts), np.int64)
+    agreeing = _bpa(np.zeros(len(pts), np.int64))
+    vm = VoxelMap(0.1, K)
+    trust = MapTrust(eyes_margin=0.05, eyes_quantile=0.25, eyes_warmup=3)
+    median = MapTrust(eyes_margin=0.05)  # the median after the map's warm-up of 5 frames
+    got, got_median = [], []
+    for distrust in [0.02] * 3 + [0.3] * 11:
+        trust.discount(vm, pts, agreeing, rows, cells, 1, distrust)
+        median.discount(vm, pts, agreeing, rows, cells, 1, distrust)
+        got.append(trust.last["eyes_factor"])
+        got_median.append(median.last["eyes_factor"])
+    # the 25th percentile of n values sits at 0.25·(n − 1): clean while that is ≤ 2 (n ≤ 9)
+    ref = [0.02 + 0.28 * min(1.0, max(0.0, 0.25 * (n - 1) - 2)) for n in range(3, 14)]
+    want = [1 - 0.75 * min(1, 10 * max(0, 0.3 - r - 0.05)) for r in ref]
+    np.testing.assert_allclose(got, [1.0] * 3 + want, atol=1e-9)
+    assert want[:8] == [0.25] * 8 and want[8:] == pytest.approx([0.325, 0.85, 1.0])
+    # the median, after 5 frames: judges the burst's 3rd frame, and from its 4th the burst is
+    # half of its reference (median 0.16: weight 0.325), from its 5th more than half
+    assert got_median == pytest.approx([1.0] * 5 + [0.25, 0.325] + [1.0] * 7)
+
+
 def test_in_a_disagreeing_cell_the_rows_that_agree_keep_their_weight():
     """One trust cell, a map sure of class 0: a frame whose first half says 1 and second half 0.
     The cell's disagreement exceeds the reference, but only the rows that contradict their
