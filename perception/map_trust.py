@@ -26,8 +26,9 @@ labels contradict a confident, well-observed map is the frame to trust less. Per
    itself, after ``warmup`` frames; nothing is discounted before), so the disagreement clean
    frames show anyway (segmentation noise, borders) costs nothing. With ``eyes_margin`` the
    frame is also weighted by what the eyes say of it against the recording's own normal: its
-   appearance distrust ``1 − mean α`` above the median of the last ``history`` frames' by more
-   than the margin lowers the weight of all its rows (see :class:`MapTrust`).
+   appearance distrust ``1 − mean α`` above the 25th percentile of the last ``history`` frames'
+   (after 3 of them) by more than the margin lowers the weight of all its rows (see
+   :class:`MapTrust`).
 4. **Weight** each row's BPA by ``α`` in Dempster's additive form (:func:`temper`: the frame
    counts ``α`` times in the map's log-plausibilities), on top of the appearance α that already
    scaled its evidence.
@@ -41,7 +42,8 @@ the run starts), so a lasting change loses at most about ``(1 − floor_cell)·(
 frames' weight — at most about half the frames the map needs to follow it without map trust,
 which is of the order of ``n_obs``; and ``D_ref`` follows the recording — once a change (or a
 burst) of the whole view has lasted half of the ``history`` window, its disagreement is the new
-normal and the frame factor lets it in. The price on a scene that changes is measured in the
+normal and the frame factor lets it in (the eyes' reference follows a lasting look too, once it
+fills three quarters of the window). The price on a scene that changes is measured in the
 tests and docs/guide/trust.md.
 """
 
@@ -177,13 +179,16 @@ class MapTrust:
         min_confident: confident samples a frame needs for its frame factor.
         warmup: frames of reference needed before anything is discounted.
         eyes_margin: the frame factor also asks the eyes: a frame whose appearance distrust
-            (``1 −`` its mean appearance α, given to :meth:`discount`) exceeds the median of the
-            recording's last ``history`` frames by more than this is weighted by
+            (``1 −`` its mean appearance α, given to :meth:`discount`) exceeds the
+            ``eyes_quantile`` of the recording's last ``history`` frames' by more than this is
+            weighted by
             ``1 − (1 − floor_frame)·min(1, eyes_gain · excess)``. ``None``: not asked.
         eyes_gain: how fast that weight falls with the excess distrust.
         eyes_quantile: the quantile of the last ``history`` frames' distrust the eyes compare
-            with (0.5: their median).
-        eyes_warmup: frames of distrust the eyes need before they judge (None: ``warmup``).
+            with. A low one (0.25) keeps a burst out of its own reference until it fills three
+            quarters of the window (0.5, the median: half).
+        eyes_warmup: frames of distrust the eyes need before they judge (None: ``warmup``); a
+            clean frame's distrust wanders little, so 3 let a burst that starts early be seen.
     """
 
     min_obs: int = 3
@@ -200,8 +205,8 @@ class MapTrust:
     warmup: int = 5
     eyes_margin: float | None = None
     eyes_gain: float = 10.0
-    eyes_quantile: float = 0.5
-    eyes_warmup: int | None = None
+    eyes_quantile: float = 0.25
+    eyes_warmup: int | None = 3
     _past: deque = field(default_factory=deque, repr=False)
     _past_distrust: deque = field(default_factory=deque, repr=False)
     _contradictions: Contradictions = field(default_factory=Contradictions, repr=False)
@@ -281,9 +286,10 @@ class MapTrust:
         return out
 
     def _eyes_factor(self, distrust: float | None) -> float:
-        """The frame's weight from its appearance ``distrust`` against the median of the last
-        ``history`` frames' (after ``warmup`` of them; 1 without ``eyes_margin``). Every frame's
-        distrust joins that history: the reference follows the recording, as ``D_ref`` does."""
+        """The frame's weight from its appearance ``distrust`` against the ``eyes_quantile`` of
+        the last ``history`` frames' (after ``eyes_warmup`` of them; 1 without ``eyes_margin``).
+        Every frame's distrust joins that history: the reference follows the recording, as
+        ``D_ref`` does."""
         if self.eyes_margin is None or distrust is None:
             return 1.0
         past = self._past_distrust

@@ -102,9 +102,9 @@ def test_a_frame_that_contradicts_a_confident_map_is_discounted():
 
 
 def test_the_eyes_weigh_a_frame_against_the_recordings_own_distrust():
-    """With ``eyes_margin``, a frame whose appearance distrust exceeds the median of the last
-    frames' by more than the margin is weighted by 1 − 0.75·min(1, 10·excess) on top of what the
-    map says, even where it agrees with the map; a look that lasts becomes the new normal."""
+    """With ``eyes_margin``, a frame whose appearance distrust exceeds the 25th percentile of the
+    last frames' by more than the margin is weighted by 1 − 0.75·min(1, 10·excess) on top of what
+    the map says, even where it agrees with the map; a look that lasts becomes the new normal."""
     rng = np.random.default_rng(0)
     pts = (rng.uniform(0, 1, (3000, 3)) * [1, 1, 0.05]).astype(np.float32)
     rows, cells = np.arange(len(pts)), np.zeros(len(pts), np.int64)
@@ -122,12 +122,16 @@ def test_the_eyes_weigh_a_frame_against_the_recordings_own_distrust():
         # without eyes_margin the distrust is not read
         np.testing.assert_array_equal(plain.discount(vm, pts, agreeing, rows, cells, 1, distrust),
                                       agreeing)  # fmt: skip
-    # a look that lasts: once most of the last 20 frames look like it, it costs nothing
+    # a look that lasts: once three quarters of the last 20 frames look like it, it costs
+    # nothing. Before its 15th frame the window holds 6 others (3 × 0.02, 0.08, 0.2, 0.06): the
+    # 25th percentile, at 4.75 of 20 sorted, is 0.08 + 0.75·(0.2 − 0.08) = 0.17; before its 16th,
+    # 5 others (0.02, 0.02, 0.08, 0.2, 0.06): 0.2 + 0.75·0.1 = 0.275, no excess.
     factors = []
-    for _ in range(12):
+    for _ in range(16):
         trust.discount(vm, pts, agreeing, rows, cells, 1, 0.3)
         factors.append(trust.last["eyes_factor"])
-    assert factors[0] == 0.25 and factors[-1] == 1.0
+    assert factors[:14] == [0.25] * 14
+    assert factors[14:] == pytest.approx([1 - 0.75 * 10 * (0.3 - 0.17 - 0.05), 1.0])
 
 
 def test_the_eyes_reference_is_a_low_quantile_after_their_own_warmup():
@@ -141,7 +145,7 @@ def test_the_eyes_reference_is_a_low_quantile_after_their_own_warmup():
     agreeing = _bpa(np.zeros(len(pts), np.int64))
     vm = VoxelMap(0.1, K)
     trust = MapTrust(eyes_margin=0.05, eyes_quantile=0.25, eyes_warmup=3)
-    median = MapTrust(eyes_margin=0.05)  # the median after the map's warm-up of 5 frames
+    median = MapTrust(eyes_margin=0.05, eyes_quantile=0.5, eyes_warmup=None)  # after 5 frames
     got, got_median = [], []
     for distrust in [0.02] * 3 + [0.3] * 11:
         trust.discount(vm, pts, agreeing, rows, cells, 1, distrust)

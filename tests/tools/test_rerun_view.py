@@ -66,9 +66,9 @@ def test_recording_layout_values_and_size(tmp_path):
 def test_map_trust_is_logged_with_its_view(tmp_path):
     """``--alpha-map on`` over a room with corrupted frames: each frame's map-trust image under
     ``trust/map`` (values at half resolution, like α), its mean as a scalar whose frames average
-    to metrics.json's mean map trust. Before the warm-up (5 frames of reference) nothing is
-    discounted, so those images read 1 everywhere; a later frame is discounted somewhere.
-    Without map trust there is neither."""
+    to metrics.json's mean map trust. Before the warm-up (3 frames for the eyes, 5 for the map)
+    nothing is discounted, so those images read 1 everywhere; a later frame is discounted
+    somewhere. Without map trust there is neither."""
     import json
 
     room = "synthetic://room?n_frames=12&width=320&height=240&seed=7"
@@ -87,8 +87,8 @@ def test_map_trust_is_logged_with_its_view(tmp_path):
             assert (fmt[0]["width"], fmt[0]["height"]) == (160, 120)
             logged[f] = np.asarray(buf[0], np.uint8)
     assert sorted(logged) == list(range(12))
-    assert all((logged[f] == 255).all() for f in range(5))
-    assert any((logged[f] < 255).any() for f in range(5, 12))
+    assert all((logged[f] == 255).all() for f in range(3))
+    assert any((logged[f] < 255).any() for f in range(3, 12))
     means = [
         v for b in ch["/metrics/mean_alpha_map"] for v in b.column("Scalars:scalars").to_pylist()
     ]
