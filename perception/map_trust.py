@@ -181,8 +181,8 @@ class MapTrust:
         eyes_margin: the frame factor also asks the eyes: a frame whose appearance distrust
             (``1 −`` its mean appearance α, given to :meth:`discount`) exceeds the
             ``eyes_quantile`` of the recording's last ``history`` frames' by more than this is
-            weighted by
-            ``1 − (1 − floor_frame)·min(1, eyes_gain · excess)``. ``None``: not asked.
+            weighted by ``1 − (1 − floor_frame)·min(1, eyes_gain · excess)``. ``None``: not
+            asked.
         eyes_gain: how fast that weight falls with the excess distrust.
         eyes_quantile: the quantile of the last ``history`` frames' distrust the eyes compare
             with. A low one (0.25) keeps a burst out of its own reference until it fills three

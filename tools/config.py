@@ -29,8 +29,9 @@ DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_ma
 #: that introduced it). See docs/guide/trust.md.
 ALPHA_MAP = ("on", "off", "map-only", "eyes")
 EYES_MARGIN = 0.05
-"""``--alpha-map on``: appearance distrust above the recording's median that starts to cost a
-frame its weight (chosen on 7-Scenes kitchen frames 50–99; docs/guide/trust.md)."""
+"""``--alpha-map on``: appearance distrust above the recording's own (the 25th percentile of its
+last 20 frames', ``MapTrust.eyes_quantile``) that starts to cost a frame its weight (chosen on
+7-Scenes kitchen frames 50–99; docs/guide/trust.md)."""
 #: The ``confidence`` evidence rule fitted label-free per softmax segmenter (map-train --mode
 #: evidence_calibrate; see docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
 DEFAULT_EVIDENCE: dict[str, Path] = {

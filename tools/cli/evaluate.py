@@ -211,8 +211,9 @@ def eval_robustness(
         float | None,
         typer.Option(
             help="Map trust that also weighs each frame by its appearance distrust above the "
-            "recording's median by more than this: variants alpha:NET+map+eyes (what "
-            "--alpha-map on does), scored beside alpha:NET+map (--alpha-map map-only)."
+            "recording's own (the 25th percentile of its last 20 frames') by more than this: "
+            "variants alpha:NET+map+eyes (what --alpha-map on does), scored beside "
+            "alpha:NET+map (--alpha-map map-only)."
         ),
     ] = EYES_MARGIN,
     seed: Annotated[int, typer.Option(help="Seed of the burst schedule and corruptions.")] = 0,
