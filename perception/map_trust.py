@@ -187,8 +187,8 @@ class MapTrust:
         eyes_quantile: the quantile of the last ``history`` frames' distrust the eyes compare
             with. A low one (0.25) keeps a burst out of its own reference until it fills three
             quarters of the window (0.5, the median: half).
-        eyes_warmup: frames of distrust the eyes need before they judge (None: ``warmup``); a
-            clean frame's distrust wanders little, so 3 let a burst that starts early be seen.
+        eyes_warmup: frames of distrust the eyes need before they judge; a clean frame's
+            distrust wanders little, so 3 let a burst that starts early be seen.
     """
 
     min_obs: int = 3
@@ -206,7 +206,7 @@ class MapTrust:
     eyes_margin: float | None = None
     eyes_gain: float = 10.0
     eyes_quantile: float = 0.25
-    eyes_warmup: int | None = 3
+    eyes_warmup: int = 3
     _past: deque = field(default_factory=deque, repr=False)
     _past_distrust: deque = field(default_factory=deque, repr=False)
     _contradictions: Contradictions = field(default_factory=Contradictions, repr=False)
@@ -258,7 +258,7 @@ class MapTrust:
             D = float(d.sum()) / total
             if ref is not None:
                 excess = float(_excess(np.asarray(D), ref + self.tolerance_frame))
-                factor = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.gain_frame * excess)
+                factor = self._frame_weight(self.gain_frame * excess)
             _push(self._past, D, self.history)
         else:
             D = float("nan")
@@ -294,12 +294,17 @@ class MapTrust:
             return 1.0
         past = self._past_distrust
         f = 1.0
-        if len(past) >= (self.warmup if self.eyes_warmup is None else self.eyes_warmup):
+        if len(past) >= self.eyes_warmup:
             ref = float(np.quantile(past, self.eyes_quantile))
             excess = max(0.0, float(distrust) - ref - self.eyes_margin)
-            f = 1.0 - (1.0 - self.floor_frame) * min(1.0, self.eyes_gain * excess)
+            f = self._frame_weight(self.eyes_gain * excess)
         _push(past, float(distrust), self.history)
         return f
+
+    def _frame_weight(self, x: float) -> float:
+        """A frame's weight for a scaled excess ``x ≥ 0`` (the map's or the eyes'):
+        ``1 − (1 − floor_frame)·min(1, x)``."""
+        return 1.0 - (1.0 - self.floor_frame) * min(1.0, x)
 
     @staticmethod
     def _sureness(seen: MapRender) -> npt.NDArray:

@@ -145,7 +145,7 @@ def test_the_eyes_reference_is_a_low_quantile_after_their_own_warmup():
     agreeing = _bpa(np.zeros(len(pts), np.int64))
     vm = VoxelMap(0.1, K)
     trust = MapTrust(eyes_margin=0.05, eyes_quantile=0.25, eyes_warmup=3)
-    median = MapTrust(eyes_margin=0.05, eyes_quantile=0.5, eyes_warmup=None)  # after 5 frames
+    median = MapTrust(eyes_margin=0.05, eyes_quantile=0.5, eyes_warmup=5)  # as first released
     got, got_median = [], []
     for distrust in [0.02] * 3 + [0.3] * 11:
         trust.discount(vm, pts, agreeing, rows, cells, 1, distrust)

@@ -267,21 +267,20 @@ def run(
                 gt.add(bp_c.points_world, y[bp_c.pixel_index])
             for name, rule in rules.items():
                 fuse(maps[name], rule.observe(e_x, mask, None))
+            seen = {}  # per α-Net: its observations of the corrupted and of the clean frame
             for name, perc in learned.items():
-                fuse(maps[f"alpha:{name}"], perc.observe(e_x, mask, a_x[name]))
-                fuse(
-                    clean_maps[f"clean+alpha:{name}"],
+                seen[name] = (
+                    perc.observe(e_x, mask, a_x[name]),
                     perc.observe(e_c, None, a_c[name]),
-                    bp_c,
-                    bp_c,
                 )
+                fuse(maps[f"alpha:{name}"], seen[name][0])
+                fuse(clean_maps[f"clean+alpha:{name}"], seen[name][1], bp_c, bp_c)
             map_alpha = {}
             for variant, (name, mt, mt_clean) in aware.items():
-                for m, trust, e, a, b, mk in ((maps[f"alpha:{variant}"], mt, e_x, a_x[name], bp, mask),
-                                              (clean_maps[f"clean+alpha:{variant}"], mt_clean, e_c,
-                                               a_c[name], bp_c, None)):  # fmt: skip
-                    obs = learned[name].observe(e, mk, a)
-                    cells, n_cells = block_cells(tuple(e.shape[:2]), trust.block)
+                for m, trust, obs, b in ((maps[f"alpha:{variant}"], mt, seen[name][0], bp),
+                                         (clean_maps[f"clean+alpha:{variant}"], mt_clean,
+                                          seen[name][1], bp_c)):  # fmt: skip
+                    cells, n_cells = block_cells(tuple(obs.alpha.shape[:2]), trust.block)
                     t0 = time.perf_counter()
                     distrust = (
                         None if trust.eyes_margin is None else 1.0 - float(np.mean(obs.alpha))
