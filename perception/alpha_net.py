@@ -545,6 +545,41 @@ class WorkingScale(nn.Module):
         return self._back(self.inner(shrink(x, small), e), size)
 
 
+class RelativeScale(nn.Module):
+    """An α-Net that sees its input shrunk by ``factor`` (area averaging, as a camera with
+    ``factor`` times as many pixels along each side records it), α resized back (bilinear).
+
+    Unlike :class:`WorkingScale`, the scale follows the input: an image and its half-size copy
+    are seen at ``factor`` of their own size. As a part of a :class:`MaxAlpha` with the same net
+    at full size (``map-train --mode alpha_max --alpha-scale 1 --alpha-scale 0.5``), a pixel is
+    distrusted only where the net distrusts it at both scales. Images whose shorter side would
+    fall under 16 pixels are seen at their own size. Image-only α-Nets only.
+    """
+
+    uses_evidence: Final[bool] = False
+
+    def __init__(self, inner: nn.Module, factor: float) -> None:
+        super().__init__()
+        if not (math.isfinite(factor) and 0 < factor < 1):
+            raise ValueError(f"a relative scale needs a factor in (0, 1), got {factor}")
+        if getattr(inner, "uses_evidence", False):
+            raise ValueError("a relative scale takes an image-only alpha-net")
+        self.inner, self.factor = inner, float(factor)
+
+    def extra_repr(self) -> str:
+        return f"factor={self.factor!r}"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """α ``(B, H, W)`` of ``x (B, C, H, W)``."""
+        h, w = int(x.shape[-2]), int(x.shape[-1])
+        small = (max(1, round(h * self.factor)), max(1, round(w * self.factor)))
+        if min(small) < 16:
+            return self.inner(x)
+        a = self.inner(shrink(x, small))
+        a = F.interpolate(a[:, None], size=(h, w), mode="bilinear", align_corners=False)
+        return a[:, 0].clamp(0, 1)
+
+
 class MaxAlpha(nn.Module):
     """The largest α of several image-only α-Nets, per pixel: a pixel is distrusted only where
     every part distrusts it. Parts that see different things (the shipped grey-level net, the

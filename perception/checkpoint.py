@@ -200,7 +200,8 @@ def save_alpha_checkpoint(
     ``extra`` records what it was trained for and how (segmenter, target, figures). An
     :class:`~evmap.perception.alpha_net.OperatingPoint` is stored as its inner net plus
     ``operating_point = {scale, shift[, frame]}``, and :func:`load_alpha_net` wraps it again; a
-    :class:`~evmap.perception.alpha_net.WorkingScale` (outermost) as ``work_size``. A
+    :class:`~evmap.perception.alpha_net.WorkingScale` as ``work_size``; a
+    :class:`~evmap.perception.alpha_net.RelativeScale` (outermost) as ``relative_scale``. A
     :class:`~evmap.perception.alpha_net.MaxAlpha` (``variant`` ``"max"``) is stored as its
     parts, each as above.
     """
@@ -232,9 +233,12 @@ def _alpha_header(variant: str, image_channels: int, input_kind: str, uses_evide
 
 def _alpha_payload(alpha_net: nn.Module, variant: str, image_channels: int, extra) -> dict:
     """What :func:`save_alpha_checkpoint` writes for one α-Net."""
-    from .alpha_net import EvidenceAlphaNet, OperatingPoint, WorkingScale
+    from .alpha_net import EvidenceAlphaNet, OperatingPoint, RelativeScale, WorkingScale
 
-    point = work_size = None
+    point = work_size = relative = None
+    if isinstance(alpha_net, RelativeScale):
+        relative = alpha_net.factor
+        alpha_net = alpha_net.inner
     if isinstance(alpha_net, WorkingScale):
         work_size = alpha_net.short_side
         alpha_net = alpha_net.inner
@@ -249,6 +253,8 @@ def _alpha_payload(alpha_net: nn.Module, variant: str, image_channels: int, extr
         payload["operating_point"] = point
     if work_size is not None:
         payload["work_size"] = int(work_size)
+    if relative is not None:
+        payload["relative_scale"] = float(relative)
     return payload
 
 
@@ -283,7 +289,13 @@ def load_alpha_net(path: str | Path, map_location: str = "cpu") -> tuple[nn.Modu
 
 def _alpha_from_payload(path: Path, ck: Any, what: str = "") -> tuple[nn.Module, dict[str, Any]]:
     """One α-Net of an α checkpoint's payload ``ck`` (``what`` names a part of an alpha max)."""
-    from .alpha_net import EvidenceAlphaNet, FrameContext, OperatingPoint, WorkingScale
+    from .alpha_net import (
+        EvidenceAlphaNet,
+        FrameContext,
+        OperatingPoint,
+        RelativeScale,
+        WorkingScale,
+    )
 
     where = f"{path}: {what}: " if what else f"{path}: "
     if not isinstance(ck, dict) or ck.get("format") != ALPHA_FORMAT:
@@ -320,4 +332,12 @@ def _alpha_from_payload(path: Path, ck: Any, what: str = "") -> tuple[nn.Module,
         except (TypeError, ValueError) as exc:
             raise MapFileError(f"{where}bad work_size {ck['work_size']!r} ({exc})") from None
         meta["work_size"] = int(ck["work_size"])
+    if ck.get("relative_scale") is not None:
+        try:
+            net = RelativeScale(net, float(ck["relative_scale"]))
+        except (TypeError, ValueError) as exc:
+            raise MapFileError(
+                f"{where}bad relative_scale {ck['relative_scale']!r} ({exc})"
+            ) from None
+        meta["relative_scale"] = float(ck["relative_scale"])
     return net.eval(), meta

@@ -346,3 +346,52 @@ def test_tempered_probability_known_values():
         tempered_probability(e, 0.0)
     with pytest.raises(ValueError, match="no labelled"):
         fit_temperature(np.ones((3, 5)), np.full(3, -1))
+
+
+def test_alpha_max_over_scales_sees_the_image_smaller_too(tmp_path):
+    """``map-train --mode alpha_max --alpha-scale 1 --alpha-scale 0.5``: α is the per-pixel
+    maximum of the net on the image and on the image shrunk to half by 2×2 area averaging (α
+    brought back bilinearly), by hand; the checkpoint reloads to the same α, ONNX gives it; a
+    factor outside (0, 1] or a single part at a single scale is refused in one line."""
+    import torch.nn.functional as F
+    from evmap.perception.alpha_net import MaxAlpha, RelativeScale
+    from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
+    from evmap.tools.cli import train_app
+    from evmap.tools.config import DEFAULT_ALPHA
+    from typer.testing import CliRunner
+
+    grey_path = DEFAULT_ALPHA["evmap"]
+    out = tmp_path / "scales.pt"
+    res = CliRunner().invoke(train_app, ["--out", str(out), "--mode", "alpha_max", "--alpha-part",
+                                         str(grey_path), "--alpha-scale", "1", "--alpha-scale", "0.5"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "at 1, 0.5 of the image's size" in res.output
+    both, meta = load_alpha_net(out)
+    assert isinstance(both, MaxAlpha) and isinstance(both.parts[1], RelativeScale)
+    assert [m.get("relative_scale") for m in meta["parts"]] == [None, 0.5]
+    grey = load_alpha_net(grey_path)[0]
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(1, 3, 96, 128, generator=g)
+    with torch.inference_mode():
+        half = x.reshape(1, 3, 48, 2, 64, 2).mean(dim=(3, 5))  # 2×2 area averaging by hand
+        back = F.interpolate(grey(half)[:, None], size=(96, 128), mode="bilinear",
+                             align_corners=False)[:, 0]  # fmt: skip
+        np.testing.assert_allclose(both(x).numpy(), torch.maximum(grey(x), back).numpy(), atol=1e-6)
+        # an image too small to shrink (short side under 32) is seen at its own size
+        tiny = torch.rand(1, 3, 24, 40, generator=g)
+        assert torch.equal(both(tiny), grey(tiny))
+    save_alpha_checkpoint(tmp_path / "again.pt", both, "max")
+    with torch.inference_mode():
+        assert torch.equal(load_alpha_net(tmp_path / "again.pt")[0](x), both(x))
+    import onnxruntime as ort
+    from evmap.perception.onnx_export import export_alpha_net
+
+    onnx = export_alpha_net(both, tmp_path / "scales.onnx", (96, 128), 6, 3, str(out))
+    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
+    with torch.inference_mode():
+        np.testing.assert_allclose(got.reshape(1, 96, 128), both(x).numpy(), atol=1e-5)
+    for bad, why in ((["--alpha-scale", "1.5"], "distinct fractions"), ([], "two or more")):
+        res = CliRunner().invoke(train_app, ["--out", str(tmp_path / "x.pt"), "--mode", "alpha_max",
+                                             "--alpha-part", str(grey_path), *bad])  # fmt: skip
+        assert res.exit_code == 2 and why in res.output and "Traceback" not in res.output

@@ -53,7 +53,8 @@ def train(
             "(fit --init-checkpoint alpha's operating point so that clean frames keep --clean-alpha; "
             "on its own held-out frames, or on --sequence/--also with --frames) | alpha_max (one "
             "alpha checkpoint whose alpha is the per-pixel largest of the --alpha-part checkpoints' "
-            "alpha, each kept as it is) | evidence_calibrate "
+            "alpha, each kept as it is; with --alpha-scale, each seen at those fractions of the "
+            "image's size too) | evidence_calibrate "
             "(fit --segmenter's evidence rule without labels on the posed RGB-D --sequence: the other "
             "views' labels of each pixel's voxel; --frames START:STOP trains, the rest is held out; "
             "writes a JSON for map-build --evidence-calibration) | self_train (label-free, LiDAR: map "
@@ -129,6 +130,14 @@ def train(
         typer.Option(
             "--alpha-part",
             help="alpha_max: an image-only alpha checkpoint to combine (repeat: two or more).",
+        ),
+    ] = None,
+    alpha_scale: Annotated[
+        list[float] | None,
+        typer.Option(
+            "--alpha-scale",
+            help="alpha_max: see every --alpha-part at this fraction of the image's own size "
+            "too (repeat; 1 = as recorded, 0.5 = half size; default: 1 only).",
         ),
     ] = None,
     extra_sequence: Annotated[
@@ -265,7 +274,7 @@ def train(
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
         return
     if mode == "alpha_max":
-        _alpha_max(out, alpha_part or [])
+        _alpha_max(out, alpha_part or [], alpha_scale or [1.0])
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
@@ -410,11 +419,15 @@ def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:
                f"{a['mean_ignorance']:.3f}; wrote {out}")  # fmt: skip
 
 
-def _alpha_max(out: Path, parts: list[Path]) -> None:
+def _alpha_max(out: Path, parts: list[Path], scales: list[float]) -> None:
     """``map-train --mode alpha_max``: an α checkpoint of the per-pixel largest α of ``parts``
-    (image-only α checkpoints, each with its own operating point and working scale)."""
-    if len(parts) < 2:
-        _fail("map-train", "--mode alpha_max needs two or more --alpha-part checkpoints")
+    (image-only α checkpoints, each with its own operating point and working scale), each seen
+    at every fraction ``scales`` of the image's own size."""
+    if any(not (0 < s <= 1) for s in scales) or len(set(scales)) != len(scales):
+        _fail("map-train", f"--alpha-scale takes distinct fractions in (0, 1], got {scales}")
+    if len(parts) * len(scales) < 2:
+        _fail("map-train", "--mode alpha_max needs two or more --alpha-part checkpoints "
+              "(or one seen at two or more --alpha-scale)")  # fmt: skip
 
     def run():
         from evmap.perception.alpha_net import MaxAlpha
@@ -425,15 +438,33 @@ def _alpha_max(out: Path, parts: list[Path]) -> None:
             if getattr(n, "uses_evidence", False):
                 raise ValueError(f"{p}: reads the segmenter's evidence; an alpha max combines "
                                  "image-only alpha-nets")  # fmt: skip
-        net = MaxAlpha([n for n, _ in loaded], [m["alpha_variant"] for _, m in loaded])
-        save_alpha_checkpoint(out, net, "max", extra={"part_files": [str(p) for p in parts]})
+        nets, variants = [], []
+        for s in scales:
+            for n, m in loaded:
+                nets += [n if s == 1 else _at_scale(n, s)]
+                variants += [m["alpha_variant"]]
+        net = MaxAlpha(nets, variants)
+        save_alpha_checkpoint(out, net, "max", extra={"part_files": [str(p) for p in parts],
+                                                      "scales": list(scales)})  # fmt: skip
         return loaded
 
     loaded = guarded("map-train", run)
     names = ", ".join(
         f"{p.name} ({m['alpha_variant']})" for p, (_, m) in zip(parts, loaded, strict=True)
     )
-    typer.echo(f"map-train: alpha = the per-pixel largest alpha of {names}; wrote {out}")
+    at = f" at {', '.join(f'{s:g}' for s in scales)} of the image's size" if scales != [1.0] else ""
+    typer.echo(f"map-train: alpha = the per-pixel largest alpha of {names}{at}; wrote {out}")
+
+
+def _at_scale(net, factor: float):
+    """``net`` seen at ``factor`` of the image's size; each part of an alpha max on its own."""
+    from evmap.perception.alpha_net import MaxAlpha, RelativeScale
+
+    if isinstance(net, MaxAlpha):
+        return MaxAlpha([_at_scale(p, factor) for p in net.parts], net.variants)
+    if isinstance(net, RelativeScale):  # a part already seen smaller: the factors multiply
+        return RelativeScale(net.inner, net.factor * factor)
+    return RelativeScale(net, factor)
 
 
 def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,
