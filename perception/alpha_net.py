@@ -497,6 +497,15 @@ def shrink(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.adaptive_avg_pool2d(x, size)
 
 
+def resize_alpha(alpha: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``alpha (B, h, w)`` resized to ``size = (H, W)`` (bilinear, kept in [0, 1]); ``alpha``
+    itself at its own size."""
+    if tuple(alpha.shape[-2:]) == tuple(size):
+        return alpha
+    up = F.interpolate(alpha[:, None], size=size, mode="bilinear", align_corners=False)
+    return up[:, 0].clamp(0, 1)
+
+
 class WorkingScale(nn.Module):
     """An α-Net that always sees images at one scale: the input is shrunk so that its shorter
     side is ``short_side`` pixels, α is computed there and resized back (bilinear) to the input.
@@ -522,19 +531,13 @@ class WorkingScale(nn.Module):
     def extra_repr(self) -> str:
         return f"short_side={self.short_side}"
 
-    def _back(self, alpha: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        if tuple(alpha.shape[-2:]) == tuple(size):
-            return alpha
-        up = F.interpolate(alpha[:, None], size=size, mode="bilinear", align_corners=False)
-        return up[:, 0].clamp(0, 1)
-
     def forward(self, x: torch.Tensor, evidence: torch.Tensor | None = None) -> torch.Tensor:
         """α ``(B, H, W)`` of ``x (B, C, H, W)``; ``evidence (B, K, h, w)`` on any grid for an
         inner net that reads it (resized to the working scale)."""
         size = tuple(x.shape[-2:])
         small = working_size(size, self.short_side)
         if not self.uses_evidence:
-            return self._back(self.inner(shrink(x, small)), size)
+            return resize_alpha(self.inner(shrink(x, small)), size)
         if evidence is None:
             raise ValueError("this alpha-net reads the segmenter's evidence; none was given")
         e = evidence.float()
@@ -542,7 +545,7 @@ class WorkingScale(nn.Module):
             e = shrink(e, small)
         elif tuple(e.shape[-2:]) != small:  # a coarser network grid
             e = F.interpolate(e, size=small, mode="bilinear", align_corners=False)
-        return self._back(self.inner(shrink(x, small), e), size)
+        return resize_alpha(self.inner(shrink(x, small), e), size)
 
 
 class RelativeScale(nn.Module):
@@ -575,9 +578,7 @@ class RelativeScale(nn.Module):
         small = (max(1, round(h * self.factor)), max(1, round(w * self.factor)))
         if min(small) < 16:
             return self.inner(x)
-        a = self.inner(shrink(x, small))
-        a = F.interpolate(a[:, None], size=(h, w), mode="bilinear", align_corners=False)
-        return a[:, 0].clamp(0, 1)
+        return resize_alpha(self.inner(shrink(x, small)), (h, w))
 
 
 class MaxAlpha(nn.Module):

@@ -209,6 +209,20 @@ def test_chroma_alpha_trusts_brightness_texture_not_colour_noise():
         assert grey(texture.clamp(0, 1)).mean() < 0.1
 
 
+def _assert_onnx_gives_alpha(net, x, onnx_path, source: str) -> None:
+    """The α-Net ``net`` exported to ONNX at the size of ``x (1, 3, H, W)`` gives its α on ``x``
+    under onnxruntime (to 1e-5)."""
+    import onnxruntime as ort
+    from evmap.perception.onnx_export import export_alpha_net
+
+    h, w = x.shape[-2:]
+    onnx = export_alpha_net(net, onnx_path, (h, w), 6, 3, source)
+    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
+    with torch.inference_mode():
+        np.testing.assert_allclose(got.reshape(1, h, w), net(x).numpy(), atol=1e-5)
+
+
 def test_alpha_max_is_the_larger_alpha_and_round_trips(tmp_path):
     """``map-train --mode alpha_max`` of the default and the chroma α-Net: α is their per-pixel
     maximum (exactly), the checkpoint reloads with both operating points, and the combination
@@ -246,14 +260,7 @@ def test_alpha_max_is_the_larger_alpha_and_round_trips(tmp_path):
     save_alpha_checkpoint(tmp_path / "again.pt", both, "max")
     with torch.inference_mode():
         assert torch.equal(load_alpha_net(tmp_path / "again.pt")[0](photo), both(photo))
-    import onnxruntime as ort
-    from evmap.perception.onnx_export import export_alpha_net
-
-    onnx = export_alpha_net(both, tmp_path / "max.onnx", (120, 160), 6, 3, str(out))
-    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
-    got = sess.run(None, {sess.get_inputs()[0].name: photo.numpy()})[0]
-    with torch.inference_mode():
-        np.testing.assert_allclose(got.reshape(1, 120, 160), both(photo).numpy(), atol=1e-5)
+    _assert_onnx_gives_alpha(both, photo, tmp_path / "max.onnx", str(out))
     # a max of a max and a third net is one max of three parts, and round-trips
     third = tmp_path / "three.pt"
     res = CliRunner().invoke(train_app, ["--out", str(third), "--mode", "alpha_max",
@@ -383,14 +390,7 @@ def test_alpha_max_over_scales_sees_the_image_smaller_too(tmp_path):
     save_alpha_checkpoint(tmp_path / "again.pt", both, "max")
     with torch.inference_mode():
         assert torch.equal(load_alpha_net(tmp_path / "again.pt")[0](x), both(x))
-    import onnxruntime as ort
-    from evmap.perception.onnx_export import export_alpha_net
-
-    onnx = export_alpha_net(both, tmp_path / "scales.onnx", (96, 128), 6, 3, str(out))
-    sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
-    got = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
-    with torch.inference_mode():
-        np.testing.assert_allclose(got.reshape(1, 96, 128), both(x).numpy(), atol=1e-5)
+    _assert_onnx_gives_alpha(both, x, tmp_path / "scales.onnx", str(out))
     for bad, why in ((["--alpha-scale", "1.5"], "distinct fractions"), ([], "two or more")):
         res = CliRunner().invoke(train_app, ["--out", str(tmp_path / "x.pt"), "--mode", "alpha_max",
                                              "--alpha-part", str(grey_path), *bad])  # fmt: skip
