@@ -620,6 +620,17 @@ class MaxAlpha(nn.Module):
         return out
 
 
+def at_scale(net: nn.Module, factor: float) -> nn.Module:
+    """An image-only α-Net ``net`` seen at ``factor`` (in (0, 1)) of the image's size
+    (:class:`RelativeScale`); each part of a :class:`MaxAlpha` on its own, and a part already
+    seen smaller at the product of the factors."""
+    if isinstance(net, MaxAlpha):
+        return MaxAlpha([at_scale(p, factor) for p in net.parts], net.variants)
+    if isinstance(net, RelativeScale):
+        return RelativeScale(net.inner, net.factor * factor)
+    return RelativeScale(net, factor)
+
+
 def count_parameters(module: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)

@@ -158,6 +158,27 @@ class Contradictions:
 
 
 @dataclass
+class RecordingNormal:
+    """What a recording's frames normally look like to the eyes: the ``quantile`` of the
+    appearance distrust (``1 −`` mean α, in [0, 1]) of its last ``history`` frames, once
+    ``warmup`` of them have been seen. The eyes of :class:`MapTrust` and the scale choice of
+    :class:`~evmap.perception.scale_choice.ScaleChoice` judge a frame against it."""
+
+    quantile: float = 0.25
+    history: int = 20
+    warmup: int = 3
+    _past: deque = field(default_factory=deque, repr=False)
+
+    def excess(self, distrust: float) -> float | None:
+        """How far ``distrust`` lies above the reference of the frames before it (may be
+        negative; None while fewer than ``warmup`` frames were seen); then it joins them."""
+        past = self._past
+        ref = float(np.quantile(past, self.quantile)) if len(past) >= self.warmup else None
+        _push(past, float(distrust), self.history)
+        return None if ref is None else float(distrust) - ref
+
+
+@dataclass
 class MapTrust:
     """The state and settings of map-aware trust (see the module docstring).
 
@@ -208,13 +229,16 @@ class MapTrust:
     eyes_quantile: float = 0.25
     eyes_warmup: int = 3
     _past: deque = field(default_factory=deque, repr=False)
-    _past_distrust: deque = field(default_factory=deque, repr=False)
+    _eyes: RecordingNormal = field(init=False, repr=False)
     _contradictions: Contradictions = field(default_factory=Contradictions, repr=False)
     last: dict = field(default_factory=dict, repr=False)
     """The last frame's figures: disagreement, reference, frame factor (the map's), eyes factor,
     mean map trust."""
     row_alpha: np.ndarray | None = field(default=None, repr=False)
     """The last frame's map trust per row of its BPA table ``(C,)``."""
+
+    def __post_init__(self) -> None:
+        self._eyes = RecordingNormal(self.eyes_quantile, self.history, self.eyes_warmup)
 
     def reference(self) -> float | None:
         """``D_ref``: the median disagreement of the last ``history`` frames (None before any)."""
@@ -292,14 +316,10 @@ class MapTrust:
         ``D_ref`` does."""
         if self.eyes_margin is None or distrust is None:
             return 1.0
-        past = self._past_distrust
-        f = 1.0
-        if len(past) >= self.eyes_warmup:
-            ref = float(np.quantile(past, self.eyes_quantile))
-            excess = max(0.0, float(distrust) - ref - self.eyes_margin)
-            f = self._frame_weight(self.eyes_gain * excess)
-        _push(past, float(distrust), self.history)
-        return f
+        above = self._eyes.excess(distrust)
+        if above is None:
+            return 1.0
+        return self._frame_weight(self.eyes_gain * max(0.0, above - self.eyes_margin))
 
     def _frame_weight(self, x: float) -> float:
         """A frame's weight for a scaled excess ``x ≥ 0`` (the map's or the eyes'):

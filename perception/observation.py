@@ -38,7 +38,11 @@ class Observation:
         cells: ``(H, W)`` int64 flat cell index of each pixel, or None (the arrays are the image's).
         cell_bpa, cell_probs, cell_labels, cell_evidence: the arrays on the cell grid
             (``(h, w, ·)``; the image's own arrays when ``cells`` is None).
+        eyes_distrust: with a scale choice, ``1 −`` the mean α the α-Net gave the frame at its
+            own size (what the eyes of map trust judge, whichever α the frame took); else None.
     """
+
+    eyes_distrust: float | None = None
 
     def __init__(self, bpa, alpha, probs, labels, evidence=None, cells=None) -> None:
         self.cell_bpa, self.cell_evidence, self.alpha, self.cells = bpa, evidence, alpha, cells
@@ -169,6 +173,9 @@ class Perceiver:
             ADE20K one) are evaluated, discounted and fused on that grid — each pixel takes its
             nearest cell, α of a cell is the mean α of its pixels — which skips the ``(H, W, K)``
             arrays (see :class:`Observation`).
+        scale_choice: a :class:`~evmap.perception.scale_choice.ScaleChoice` of ``alpha_net``:
+            camera frames that look like the recording's normal are also seen smaller
+            (``--alpha-scales eyes``); frames must then come in the recording's order.
     """
 
     def __init__(
@@ -183,6 +190,7 @@ class Perceiver:
         device: str = "cpu",
         alpha_input_kind: str = "rgb",
         grid: str = "image",
+        scale_choice=None,
     ) -> None:
         if grid not in GRIDS:
             raise ValueError(f"unknown perception grid {grid!r}, expected one of {GRIDS}")
@@ -198,6 +206,7 @@ class Perceiver:
         self.alpha_net = alpha_net.to(self.device).eval() if alpha_net is not None else None
         self.discount, self.temperature = discount, float(temperature)
         self.alpha_input_kind = alpha_input_kind
+        self.scale_choice = scale_choice
         from .dual import DualBranchSegmenter
 
         self.dual = isinstance(segmenter, DualBranchSegmenter)
@@ -259,14 +268,20 @@ class Perceiver:
             learned = predict_alpha(self.alpha_net, x, ev.movedim(-1, 0)[None])[0]
             if range_projection is not None:
                 learned = learned[self._rows_cols(range_projection)]
+        distrust = None
+        if self.scale_choice is not None and learned is not None and frame.trust is None:
+            if range_projection is None:  # camera frames: the eyes choose the scale
+                learned, distrust, _ = self.scale_choice.choose(x, learned)
         if range_projection is not None and on_image:
             evidence = evidence[self._rows_cols(range_projection)]
-        return self.observe(
+        obs = self.observe(
             evidence.float().cpu(),
             frame.noise_mask,
             None if learned is None else learned.float().cpu(),
             cells,
         )
+        obs.eyes_distrust = distrust
+        return obs
 
     def _rows_cols(self, proj) -> tuple[torch.Tensor, torch.Tensor]:
         return (

@@ -28,6 +28,8 @@ DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_ma
 #: map alone: ``on`` before this release); ``eyes`` (the same as ``on``: its name in the release
 #: that introduced it). See docs/guide/trust.md.
 ALPHA_MAP = ("on", "off", "map-only", "eyes")
+#: ``--alpha-scales``: every frame at its own size, or the eyes choose (docs/guide/trust.md).
+ALPHA_SCALES = ("full", "eyes")
 EYES_MARGIN = 0.05
 """``--alpha-map on``: appearance distrust above the recording's own (the 25th percentile of its
 last 20 frames', ``MapTrust.eyes_quantile``) that starts to cost a frame its weight (chosen on
@@ -149,6 +151,11 @@ class PerceptionConfig:
     well-observed map (:mod:`evmap.perception.map_trust`) and, with ``on``, also weigh each frame
     by its appearance distrust against the recording's own (``MapTrust.eyes_margin``
     :data:`EYES_MARGIN`); ``map-only``: the map alone; ``eyes``: the same as ``on``."""
+    alpha_scales: str = "full"
+    """full | eyes: with ``eyes``, camera frames that look like the recording's normal to the
+    eyes (distrust within :data:`EYES_MARGIN` of the 25th percentile of the last 20 frames') take
+    the largest α of the image at 1, ½ and ¼ of its size; other frames, and the first 3, the α
+    at its own size (:mod:`evmap.perception.scale_choice`; image-only torch α-Nets)."""
     overlap: str = "on"
     """on | off: load and perceive the next frame on a worker thread while this one is fused
     (the same map either way; map-bench's pipeline section measures both)."""
@@ -307,6 +314,10 @@ def validate(cfg: BuildConfig) -> None:
         (p.grid in GRIDS, f"perception.grid must be one of {', '.join(GRIDS)}"),
         (p.overlap in ("on", "off"), "perception.overlap must be on or off"),
         (p.alpha_map in ALPHA_MAP, f"perception.alpha_map must be one of {', '.join(ALPHA_MAP)}"),
+        (
+            p.alpha_scales in ALPHA_SCALES,
+            f"perception.alpha_scales must be one of {', '.join(ALPHA_SCALES)}",
+        ),
         (
             p.segmenter in (AUTO, *SEGMENTERS),
             f"perception.segmenter must be one of {', '.join((AUTO, *SEGMENTERS))}",

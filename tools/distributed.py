@@ -12,6 +12,8 @@ additions (probabilities agree to ~1e-6); ground-truth counts and run counters m
 - A temporal α filter (EMA, GRU) restarts at each chunk: the ``warmup`` frames before the chunk are
   perceived to build the filter's state but not fused, so the α of a chunk's first frames equals
   the one-process α only as far as the filter forgets its older history within ``warmup`` frames.
+- Map-aware trust (``--alpha-map``) and the eyes' scale choice (``--alpha-scales eyes``) judge
+  each frame against what its own chunk saw before it: they too start afresh at each chunk.
 - Every finished chunk is written atomically to ``OUT/chunks/chunk-NNNNN.npz`` (with the
   fingerprint of the settings it was made with); ``resume=True`` reuses the chunks that match, so a
   driver that died loses only the chunks in flight. On a multi-node cluster OUT must be a shared

@@ -223,7 +223,8 @@ class MapBuildPipeline:
         self.temperature = temperature
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
-                                   "range" if lidar else "rgb", p.grid)  # fmt: skip
+                                   "range" if lidar else "rgb", p.grid,
+                                   self._make_scale_choice(alpha_net, lidar))  # fmt: skip
         self.alpha_filter = self._make_alpha_filter()
         self.map_trust = None
         if p.alpha_map != "off":
@@ -287,6 +288,27 @@ class MapBuildPipeline:
         if self.label_map is None:
             return None
         return VoxelGroundTruth(self.cfg.mapping.voxel_size_m, len(self.class_names))
+
+    def _make_scale_choice(self, alpha_net, lidar: bool):
+        """``--alpha-scales eyes``: the recording's :class:`ScaleChoice`, or None."""
+        p = self.cfg.perception
+        if p.alpha_scales == "full":
+            return None
+        if lidar:
+            self.stats.warnings.append(f"alpha_scales {p.alpha_scales}: the eyes choose the scale "
+                                       "of camera frames; these LiDAR scans keep theirs")  # fmt: skip
+            return None
+        if p.discount not in ("scale", "shafer", "linear") or alpha_net is None:
+            raise PipelineError(f"alpha_scales {p.alpha_scales} chooses a learned alpha; "
+                                f"discount {p.discount!r} without an alpha-net has none")  # fmt: skip
+        from evmap.perception.scale_choice import ScaleChoice
+
+        from .config import EYES_MARGIN
+
+        try:
+            return ScaleChoice(alpha_net, margin=EYES_MARGIN)
+        except ValueError as exc:
+            raise PipelineError(f"alpha_scales {p.alpha_scales}: {exc}") from None
 
     def _make_alpha_filter(self):
         """The temporal α filter (EMA or GRU) in its initial state, or None."""
@@ -459,7 +481,9 @@ class MapBuildPipeline:
             fused = self.alpha_filter.update(
                 obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor
             )
+            distrust = obs.eyes_distrust
             obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, fused, obs.cells)
+            obs.eyes_distrust = distrust
         if keep and self.save_predictions is not None:
             from evmap.perception.predictions import frame_keys, write_prediction
 
@@ -497,9 +521,11 @@ class MapBuildPipeline:
             grid = None if obs.cells is None else obs.cell_bpa.shape[:2]
             cells, n_cells = block_cells(frame.depth_m.shape, self.map_trust.block, grid)
             # what the eyes think of the frame, where map trust asks them
-            distrust = (
-                None if self.map_trust.eyes_margin is None else 1.0 - float(np.mean(obs.alpha))
-            )
+            distrust = None
+            if self.map_trust.eyes_margin is not None:  # of the α at the frame's own size
+                distrust = obs.eyes_distrust
+                if distrust is None:
+                    distrust = 1.0 - float(np.mean(obs.alpha))
             table = self.map_trust.discount(self.map, bp.points_world, table, rows, cells, n_cells,
                                             distrust)  # fmt: skip
             st.map_alpha_sum += self.map_trust.last["mean_alpha_map"]
@@ -667,6 +693,10 @@ class MapBuildPipeline:
             "mean_alpha_map": st.map_alpha_sum / st.map_alpha_frames
             if st.map_alpha_frames
             else None,
+            # --alpha-scales eyes: the frames the eyes found normal, also seen smaller
+            "frames_seen_smaller": None
+            if self.perceiver.scale_choice is None
+            else self.perceiver.scale_choice.chosen,
             "mean_conflict": summary["mean_conflict"],
             "mean_ignorance": summary["mean_ignorance"],
             "mean_uncertainty": summary["mean_uncertainty"],  # deprecated name, one release

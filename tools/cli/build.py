@@ -100,6 +100,15 @@ def build(
             rich_help_panel="Perception",
         ),
     ] = None,
+    alpha_scales: Annotated[
+        str | None,
+        typer.Option(
+            help="full | eyes: with eyes, frames that look like the recording's normal take the "
+            "largest alpha of the image at 1, 1/2 and 1/4 of its size, other frames the alpha at "
+            "its own size (default full).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     overlap: Annotated[
         str | None,
         typer.Option(
@@ -447,7 +456,7 @@ def build(
         _fail("map-build", f"--predictions replaces the network; drop --segmenter {segmenter}")
     overrides = {
         "data": data,
-        "perception": {"discount": discount, "grid": perception_grid, "overlap": overlap, "alpha_map": alpha_map, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
+        "perception": {"discount": discount, "grid": perception_grid, "overlap": overlap, "alpha_map": alpha_map, "alpha_scales": alpha_scales, "checkpoint": str(checkpoint) if checkpoint else None, "segmenter": segmenter,
                        "alpha_checkpoint": str(alpha_checkpoint) if alpha_checkpoint else None,
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,

@@ -216,12 +216,23 @@ def eval_robustness(
             "alpha:NET+map (--alpha-map map-only)."
         ),
     ] = EYES_MARGIN,
+    alpha_scales: Annotated[
+        str,
+        typer.Option(
+            help="full | eyes: with eyes, also alpha:NET+map+eyes+scales, the variant with map "
+            "trust and the eyes on the alpha the eyes choose the scale of (--alpha-scales eyes)."
+        ),
+    ] = "full",
     seed: Annotated[int, typer.Option(help="Seed of the burst schedule and corruptions.")] = 0,
     seeds: SeedsOption = 1,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
     """Maps of a sequence corrupted in bursts against its clean map: none / global / oracle mask /
     alpha-nets (+EMA); agreement, gap closed, voxel ECE, AUROC of 1 - alpha per pixel."""
+    if alpha_scales not in ("full", "eyes"):
+        _fail("map-eval", f"--alpha-scales must be full or eyes, got {alpha_scales!r}")
+    if alpha_scales == "eyes" and map_eyes_margin is None:
+        _fail("map-eval", "--alpha-scales eyes is measured with the eyes: keep --map-eyes-margin")
 
     def once(s, d):
         from ..experiments.eval_robustness import run as run_robustness
@@ -235,7 +246,7 @@ def eval_robustness(
                               tuple(x for x in kinds.split(",") if x) if kinds else None,
                               tuple(int(x) for x in severities.split(",")), region, corrupted_fraction,
                               burst_len, coverage, voxel_size, discount, 0.5, ema_decay, s, progress,
-                              map_eyes_margin)  # fmt: skip
+                              map_eyes_margin, alpha_scales == "eyes")  # fmt: skip
 
     def variants_of(r):
         rows = {

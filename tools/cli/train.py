@@ -430,7 +430,7 @@ def _alpha_max(out: Path, parts: list[Path], scales: list[float]) -> None:
               "(or one seen at two or more --alpha-scale)")  # fmt: skip
 
     def run():
-        from evmap.perception.alpha_net import MaxAlpha
+        from evmap.perception.alpha_net import MaxAlpha, at_scale
         from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
 
         loaded = [load_alpha_net(p) for p in parts]
@@ -441,7 +441,7 @@ def _alpha_max(out: Path, parts: list[Path], scales: list[float]) -> None:
         nets, variants = [], []
         for s in scales:
             for n, m in loaded:
-                nets += [n if s == 1 else _at_scale(n, s)]
+                nets += [n if s == 1 else at_scale(n, s)]
                 variants += [m["alpha_variant"]]
         net = MaxAlpha(nets, variants)
         save_alpha_checkpoint(out, net, "max", extra={"part_files": [str(p) for p in parts],
@@ -454,17 +454,6 @@ def _alpha_max(out: Path, parts: list[Path], scales: list[float]) -> None:
     )
     at = f" at {', '.join(f'{s:g}' for s in scales)} of the image's size" if scales != [1.0] else ""
     typer.echo(f"map-train: alpha = the per-pixel largest alpha of {names}{at}; wrote {out}")
-
-
-def _at_scale(net, factor: float):
-    """``net`` seen at ``factor`` of the image's size; each part of an alpha max on its own."""
-    from evmap.perception.alpha_net import MaxAlpha, RelativeScale
-
-    if isinstance(net, MaxAlpha):
-        return MaxAlpha([_at_scale(p, factor) for p in net.parts], net.variants)
-    if isinstance(net, RelativeScale):  # a part already seen smaller: the factors multiply
-        return RelativeScale(net.inner, net.factor * factor)
-    return RelativeScale(net, factor)
 
 
 def _calibrate_alpha(out, init_checkpoint, sequences, frames, segmenter, checkpoint, clean_alpha,

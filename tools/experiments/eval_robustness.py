@@ -131,8 +131,13 @@ def run(
     seed: int = 0,
     progress=None,
     eyes_margin: float | None = None,
+    scale_choice: bool = False,
 ) -> dict:
-    """Run the benchmark; write ``results.json``, ``table.md``, ``by_kind.png`` and ``worst_frames.png``."""
+    """Run the benchmark; write ``results.json``, ``table.md``, ``by_kind.png`` and ``worst_frames.png``.
+
+    ``scale_choice`` (with ``eyes_margin``, camera frames): per image-only α-Net also
+    ``alpha:NAME+map+eyes+scales``, map trust with the eyes on the α the eyes choose the scale
+    of (``--alpha-scales eyes``, :mod:`evmap.perception.scale_choice`; a choice per run)."""
     import torch
     from evmap.datasets import BurstCorruptedSequence, FrameRange, open_sequence, parse_frame_range
     from evmap.datasets.semantickitti import spherical_projection
@@ -143,6 +148,7 @@ def run(
     from evmap.perception.checkpoint import load_alpha_net
     from evmap.perception.map_trust import MapTrust, block_cells
     from evmap.perception.observation import Perceiver
+    from evmap.perception.scale_choice import ScaleChoice
     from evmap.perception.temporal import AlphaEMA
 
     from ..config import MappingConfig
@@ -209,6 +215,20 @@ def run(
                 MapTrust(eyes_margin=eyes_margin),
                 MapTrust(eyes_margin=eyes_margin),
             )
+    # the eyes choose the scale: per variant, the choice of the corrupted and of the clean run
+    choices: dict[str, tuple[ScaleChoice, ScaleChoice]] = {}
+    if scale_choice and not lidar:
+        if eyes_margin is None:
+            raise ValueError(
+                "the scale choice is measured with map trust and the eyes: give an eyes margin"
+            )
+        for n, net in nets.items():
+            if not getattr(net, "uses_evidence", False):
+                aware[f"{n}+map+eyes+scales"] = (n, MapTrust(eyes_margin=eyes_margin),
+                                                 MapTrust(eyes_margin=eyes_margin))  # fmt: skip
+                choices[f"{n}+map+eyes+scales"] = (ScaleChoice(net, margin=eyes_margin),
+                                                   ScaleChoice(net, margin=eyes_margin))  # fmt: skip
+    seen_smaller = {v: {"corrupted_run": [], "clean_run": []} for v in choices}
     for v in aware:
         maps[f"alpha:{v}"] = new_map()
         clean_maps[f"clean+alpha:{v}"] = new_map()
@@ -229,7 +249,7 @@ def run(
         return proj, transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
 
     def perceive(frame, proj):
-        """Evidence (grid, K) and every α-Net's α (grid) for one frame."""
+        """Evidence (grid, K), every α-Net's α (grid) and the networks' input for one frame."""
         x = seg._input(frame, proj)
         e = loaded.segmenter(x)  # (1, K, H, W)
         alphas = {n: predict_alpha(net, x, e)[0] for n, net in nets.items()}
@@ -238,7 +258,7 @@ def run(
             rows, cols = torch.as_tensor(proj.rows), torch.as_tensor(proj.cols)
             e = e[rows, cols]
             alphas = {n: a[rows, cols] for n, a in alphas.items()}
-        return e.float(), {n: a.float().numpy() for n, a in alphas.items()}
+        return e.float(), {n: a.float().numpy() for n, a in alphas.items()}, x
 
     with torch.inference_mode():
         for i in range(len(base)):
@@ -246,12 +266,12 @@ def run(
             frame = bursts.corrupt_frame(i, clean)
             event = bursts.schedule[i]
             proj_c, bp_c = project(clean)
-            e_c, a_c = perceive(clean, proj_c)
+            e_c, a_c, x_c = perceive(clean, proj_c)
             if event is None:
-                proj, bp, e_x, a_x = proj_c, bp_c, e_c, a_c
+                proj, bp, e_x, a_x, x_x = proj_c, bp_c, e_c, a_c, x_c
             else:
                 proj, bp = project(frame)
-                e_x, a_x = perceive(frame, proj)
+                e_x, a_x, x_x = perceive(frame, proj)
             mask = (
                 frame.noise_mask if frame.noise_mask is not None else np.zeros(e_x.shape[:-1], bool)
             )
@@ -277,21 +297,31 @@ def run(
                 fuse(clean_maps[f"clean+alpha:{name}"], seen[name][1], bp_c, bp_c)
             map_alpha = {}
             for variant, (name, mt, mt_clean) in aware.items():
-                for m, trust, obs, b in ((maps[f"alpha:{variant}"], mt, seen[name][0], bp),
-                                         (clean_maps[f"clean+alpha:{variant}"], mt_clean,
-                                          seen[name][1], bp_c)):  # fmt: skip
+                runs = [(maps[f"alpha:{variant}"], mt, seen[name][0], bp),
+                        (clean_maps[f"clean+alpha:{variant}"], mt_clean, seen[name][1], bp_c)]  # fmt: skip
+                distrusts = [None if mt.eyes_margin is None else 1.0 - float(np.mean(a_x[name])),
+                             None if mt.eyes_margin is None else 1.0 - float(np.mean(a_c[name]))]  # fmt: skip
+                if variant in choices:  # the α each run's eyes choose the scale of
+                    for j, (choice, x_, a_, e_, mask_) in enumerate(
+                        zip(choices[variant], (x_x, x_c), (a_x, a_c), (e_x, e_c), (mask, None))
+                    ):
+                        a_sel, distrusts[j], smaller = choice.choose(x_, torch.as_tensor(a_[name]))
+                        seen_smaller[variant][("corrupted_run", "clean_run")[j]].append(smaller)
+                        runs[j] = (
+                            *runs[j][:2],
+                            learned[name].observe(e_, mask_, a_sel.numpy()),
+                            runs[j][3],
+                        )
+                for (m, trust, obs, b), distrust in zip(runs, distrusts, strict=True):
                     cells, n_cells = block_cells(tuple(obs.alpha.shape[:2]), trust.block)
                     t0 = time.perf_counter()
-                    distrust = (
-                        None if trust.eyes_margin is None else 1.0 - float(np.mean(obs.alpha))
-                    )
                     bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
                                           b.pixel_index, cells, n_cells, distrust)  # fmt: skip
                     if trust is mt and variant == f"{name}+map":  # its cost, clean or corrupted
                         trust_ms[event is not None].append(1e3 * (time.perf_counter() - t0))
                     m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
                                 rows=b.pixel_index)  # fmt: skip
-                map_alpha[variant] = a_x[name] * mt.row_alpha.reshape(a_x[name].shape)
+                map_alpha[variant] = runs[0][2].alpha * mt.row_alpha.reshape(a_x[name].shape)
                 for run_name, t in (("corrupted_run", mt), ("clean_run", mt_clean)):
                     frame_log[variant][run_name].append({k_: t.last[k_] for k_ in FRAME_KEYS})
             if ema_name:
@@ -384,6 +414,11 @@ def run(
         "variants": variants,
         "pixel": pixel,
         "map_trust_frames": {n: _frame_figures(log, bursts.corrupted) for n, log in frame_log.items()},
+        "frames_seen_smaller": {v: {"corrupted_frames": int(np.sum(np.array(r["corrupted_run"]) & bursts.corrupted)),
+                                    "clean_frames_of_corrupted_run": int(np.sum(np.array(r["corrupted_run"]) & ~bursts.corrupted)),
+                                    "clean_run": int(np.sum(r["clean_run"])), "frames": len(base),
+                                    "corrupted_frame_count": int(bursts.corrupted.sum())}
+                                for v, r in seen_smaller.items()},
         "map_trust_ms": {"clean_frames": float(np.mean(trust_ms[False])) if trust_ms[False] else None,
                          "corrupted_frames": float(np.mean(trust_ms[True])) if trust_ms[True] else None},
     }  # fmt: skip
