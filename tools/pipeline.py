@@ -299,8 +299,8 @@ class MapBuildPipeline:
                                        "of camera frames; these LiDAR scans keep theirs")  # fmt: skip
             return None
         if p.discount not in ("scale", "shafer", "linear") or alpha_net is None:
-            raise PipelineError(f"alpha_scales {p.alpha_scales} chooses a learned alpha; "
-                                f"discount {p.discount!r} without an alpha-net has none")  # fmt: skip
+            raise PipelineError(f"alpha_scales {p.alpha_scales} chooses the scale of a learned alpha; "
+                                f"discount {p.discount!r} (or no alpha-net) learns none")  # fmt: skip
         from evmap.perception.scale_choice import ScaleChoice
 
         from .config import EYES_MARGIN

@@ -187,3 +187,25 @@ def test_poses_from_a_file_move_the_scan(tmp_path):
 
     centres = VoxelMap.load(out / "map.npz").decode().centers
     np.testing.assert_allclose(np.sort(centres[:, 0]), [10.25, 10.25])  # moved 10 m along x
+
+
+def test_alpha_scales_eyes_lifts_trust_where_the_room_looks_normal(tmp_path):
+    """``--alpha-scales eyes`` on a clean room with dark furniture (which the shipped α partly
+    distrusts): frames the eyes find normal, never the first 3, take an α at least as high per
+    pixel, so the mean α rises; a run without it records none. Without a learned α there is no
+    scale to choose: one line, exit 2."""
+    room = "synthetic://room?furniture=dark&light=0.6&width=96&height=72&n_frames=8&seed=5"
+    metrics = {}
+    for scales in ("full", "eyes"):
+        out = tmp_path / scales
+        res = runner.invoke(build_app, [room, "--alpha-scales", scales, "--out", str(out), "-q"])
+        assert res.exit_code == 0, res.output
+        metrics[scales] = json.loads((out / "metrics.json").read_text())
+    assert metrics["full"]["frames_seen_smaller"] is None
+    assert 1 <= metrics["eyes"]["frames_seen_smaller"] <= 8 - 3
+    assert metrics["eyes"]["mean_alpha"] > metrics["full"]["mean_alpha"]
+    res = runner.invoke(build_app, [room, "--alpha-scales", "eyes", "--discount", "none", "--out",
+                                    str(tmp_path / "none"), "-q"])  # fmt: skip
+    assert res.exit_code == 2
+    assert "alpha_scales eyes chooses the scale of a learned alpha" in res.output
+    assert "Traceback" not in res.output

@@ -22,7 +22,7 @@ def test_gap_closed_formula():
 def burst_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("rob")
     return out, run(out, ROOM, kinds=("gaussian_noise", "dark"), severities=(5,), corrupted_fraction=0.5,
-                    burst_len=4, coverage=0.4, seed=1, eyes_margin=0.05)  # fmt: skip
+                    burst_len=4, coverage=0.4, seed=1, eyes_margin=0.05, scale_choice=True)  # fmt: skip
 
 
 def test_burst_run(burst_run):
@@ -79,6 +79,18 @@ def test_burst_run(burst_run):
     assert all(x["eyes_factor"] == 1.0 for x in f["corrupted_run"] + f["clean_run"])
     assert all(0.25 <= x["eyes_factor"] <= 1.0 for x in eyes["corrupted_run"])
     assert min(x["eyes_factor"] for x in eyes["corrupted_run"]) < 1.0  # a corrupted frame looks it
+    # the eyes choose the scale: a frame is seen smaller exactly when, after the 3 frames of
+    # warm-up, its eyes (which judge its own-size alpha) find it within their margin
+    scaled = f"{net}+map+eyes+scales"
+    assert {f"alpha:{scaled}", f"clean+alpha:{scaled}"} <= set(v) and scaled in r["pixel"]
+    smaller, frames = written["frames_seen_smaller"][scaled], written["map_trust_frames"][scaled]
+    for run_ in ("corrupted_run", "clean_run"):
+        assert smaller[run_] == [i >= 3 and x["eyes_factor"] == 1.0
+                                 for i, x in enumerate(frames[run_])]  # fmt: skip
+    assert smaller["corrupted_run"][:first_bad] == smaller["clean_run"][:first_bad]
+    s = smaller["summary"]
+    assert 0 < s["clean_run_frames_seen_smaller"] <= r["schedule"]["frames"] - 3
+    assert s["corrupted_frames_seen_smaller"] < s["corrupted_frames"] == 7
 
 
 def test_no_corruption_every_map_is_the_reference(tmp_path):

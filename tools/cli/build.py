@@ -27,7 +27,7 @@ class _BuildCommand(PanelledCommand):
     panels = {
         "Data": "Input", "Bags": "Input: ROS bags and MCAP", "--poses": "Input",
         "Perception": "Network", "ONNX": "Network: ONNX files", "Predictions": "Network: saved predictions",
-        "--discount": "Trust", "--alpha-map": "Trust", "--alpha-checkpoint": "Trust",
+        "--discount": "Trust", "--alpha-map": "Trust", "--alpha-scales": "Trust", "--alpha-checkpoint": "Trust",
         "--alpha-temporal": "Trust", "--alpha-gru-checkpoint": "Trust",
         "Mapping": "Fusion",
         "--out": "Outputs", "--config": "Outputs", "--dump-config": "Outputs", "Durability": "Outputs",

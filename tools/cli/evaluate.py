@@ -337,14 +337,23 @@ def eval_selectivity(
         Path, typer.Option(help="The shared data folder (its data/ holds the image sets).")
     ] = Path("../shared"),
     models: Annotated[str | None, typer.Option(help="Pretrained models folder.")] = None,
+    alpha_scales: Annotated[
+        str,
+        typer.Option(
+            help="full | eyes: with eyes, each image-only alpha-net also as --alpha-scales eyes "
+            "fuses it (the recordings frame by frame in order; a photo alone keeps its own size)."
+        ),
+    ] = "full",
 ) -> None:
     """Trust on clean frames of scenes and cameras the alpha-nets never saw, at full and half
     size: 7-Scenes kitchen 100-149, the ADE20K photos, the Cityscapes frame, a dark rendered room."""
     from ..experiments.eval_selectivity import run
 
+    if alpha_scales not in ("full", "eyes"):
+        _fail("map-eval", f"--alpha-scales must be full or eyes, got {alpha_scales!r}")
     r = guarded("map-eval", lambda: run(segmenter, [str(p) for p in alpha_checkpoint] if alpha_checkpoint
                                         else None, json_out, shared, models,
-                                        str(checkpoint) if checkpoint else None))  # fmt: skip
+                                        str(checkpoint) if checkpoint else None, alpha_scales == "eyes"))  # fmt: skip
     for variant, sets in r.items():
         typer.echo(f"map-eval: {variant}")
         for name, f in sets.items():

@@ -414,11 +414,7 @@ def run(
         "variants": variants,
         "pixel": pixel,
         "map_trust_frames": {n: _frame_figures(log, bursts.corrupted) for n, log in frame_log.items()},
-        "frames_seen_smaller": {v: {"corrupted_frames": int(np.sum(np.array(r["corrupted_run"]) & bursts.corrupted)),
-                                    "clean_frames_of_corrupted_run": int(np.sum(np.array(r["corrupted_run"]) & ~bursts.corrupted)),
-                                    "clean_run": int(np.sum(r["clean_run"])), "frames": len(base),
-                                    "corrupted_frame_count": int(bursts.corrupted.sum())}
-                                for v, r in seen_smaller.items()},
+        "frames_seen_smaller": {v: _smaller_figures(r, bursts.corrupted) for v, r in seen_smaller.items()},
         "map_trust_ms": {"clean_frames": float(np.mean(trust_ms[False])) if trust_ms[False] else None,
                          "corrupted_frames": float(np.mean(trust_ms[True])) if trust_ms[True] else None},
     }  # fmt: skip
@@ -426,6 +422,17 @@ def run(
     (out / "table.md").write_text(table(result))
     _plots(out, result, strips, loaded.class_names)
     return result
+
+
+def _smaller_figures(flags: dict, corrupted: np.ndarray) -> dict:
+    """Which frames the eyes took smaller (``flags``: per run, one bool a frame), and how many
+    of the corrupted frames (``corrupted (F,)`` bool) and of the others."""
+    bad = np.asarray(corrupted, bool)
+    cor, clean = np.asarray(flags["corrupted_run"], bool), np.asarray(flags["clean_run"], bool)
+    return {**{k: [bool(x) for x in f] for k, f in flags.items()},
+            "summary": {"corrupted_frames": int(bad.sum()), "corrupted_frames_seen_smaller": int((cor & bad).sum()),
+                        "clean_frames_seen_smaller": int((cor & ~bad).sum()),
+                        "clean_run_frames_seen_smaller": int(clean.sum()), "frames": len(bad)}}  # fmt: skip
 
 
 def _frame_figures(log: dict, corrupted: np.ndarray) -> dict:

@@ -16,6 +16,12 @@ Each image is scored at its own size and at half size (area-averaged, as a camer
 resolution would record it). Per set: the mean α over its images at each size, the lowest image,
 and the change between the two sizes; against the trust issue's targets (mean α ≥ 0.90 per set,
 sizes within 0.03).
+
+With ``scale_choice`` (``map-eval selectivity --alpha-scales eyes``) each image-only α-Net is
+also scored as ``--alpha-scales eyes`` fuses it (:mod:`evmap.perception.scale_choice`): the two
+recordings run frame by frame in their order (kitchen 100–149, the room's 0–59; a fresh choice
+per size) and are scored on the same frames as above; a photo is a recording of one frame, which
+keeps the α at its own size.
 """
 
 from __future__ import annotations
@@ -32,20 +38,38 @@ SCALES = (1.0, 0.5)
 DARK_ROOM = "synthetic://room?furniture=dark&light=0.6&width=640&height=480&n_frames=60&seed=5"
 
 
-def clean_image_sets(shared: Path) -> dict[str, list[tuple[str, np.ndarray]]]:
-    """``{set: [(name, rgb (H, W, 3) uint8), …]}`` of the sets above that exist under ``shared``
-    (the ``../shared`` folder); the rendered room is always there."""
+def clean_recordings(shared: Path) -> dict[str, tuple[list[tuple[str, np.ndarray]], int]]:
+    """``{set: ([(name, rgb), …] every frame in order, step)}`` of the two recordings above
+    (the kitchen where ``shared`` has it); their image sets take every ``step``-th frame."""
     from evmap.datasets import open_sequence
+
+    out = {}
+    kitchen = shared / "data" / "7scenes-redkitchen-seq01"
+    if kitchen.is_dir():
+        seq = open_sequence(str(kitchen))
+        out["kitchen-test"] = (
+            [(f"frame {i}", seq[i].rgb) for i in range(100, min(150, len(seq)))],
+            5,
+        )
+    room = open_sequence(DARK_ROOM)
+    out["room-dark"] = ([(f"frame {i}", room[i].rgb) for i in range(len(room))], 10)
+    return out
+
+
+def clean_image_sets(
+    shared: Path, recordings: dict | None = None
+) -> dict[str, list[tuple[str, np.ndarray]]]:
+    """``{set: [(name, rgb (H, W, 3) uint8), …]}`` of the sets above that exist under ``shared``
+    (the ``../shared`` folder); the rendered room is always there. ``recordings``: those of
+    :func:`clean_recordings`, if already read."""
     from evmap.datasets.io import read_rgb
 
     data = shared / "data"
+    recordings = clean_recordings(shared) if recordings is None else recordings
     sets: dict[str, list[tuple[str, np.ndarray]]] = {}
-    kitchen = data / "7scenes-redkitchen-seq01"
-    if kitchen.is_dir():
-        seq = open_sequence(str(kitchen))
-        sets["kitchen-test"] = [
-            (f"frame {i}", seq[i].rgb) for i in range(100, min(150, len(seq)), 5)
-        ]
+    if "kitchen-test" in recordings:
+        frames, step = recordings["kitchen-test"]
+        sets["kitchen-test"] = frames[::step]
     photos = sorted((data / "ade20k-tiny").glob("*.jpg"))
     for name, part in (("ade20k 1-5", photos[:5]), ("ade20k 6-10", photos[5:])):
         if part:
@@ -53,8 +77,8 @@ def clean_image_sets(shared: Path) -> dict[str, list[tuple[str, np.ndarray]]]:
     city = sorted((data / "cityscapes-frame").glob("*_leftImg8bit_full.png"))
     if city:
         sets["cityscapes"] = [(p.name, read_rgb(p)) for p in city]
-    room = open_sequence(DARK_ROOM)
-    sets["room-dark"] = [(f"frame {i}", room[i].rgb) for i in range(0, len(room), 10)]
+    frames, step = recordings["room-dark"]
+    sets["room-dark"] = frames[::step]
     return sets
 
 
@@ -83,19 +107,59 @@ def score_sets(perceiver, sets: dict[str, list[tuple[str, np.ndarray]]]) -> dict
             alphas = [mean_alpha(perceiver, resize(rgb, s)) for s in SCALES]
             rows.append({"image": label, "size": list(rgb.shape[1::-1]),
                          **{f"alpha_x{s:g}": a for s, a in zip(SCALES, alphas, strict=True)}})  # fmt: skip
-        full = np.array([r["alpha_x1"] for r in rows])
-        half = np.array([r["alpha_x0.5"] for r in rows])
-        out[name] = {
-            "images": rows,
-            "mean_alpha": float(full.mean()),
-            "mean_alpha_half_size": float(half.mean()),
-            "lowest_image_alpha": float(full.min()),
-            "size_change": float(abs(full.mean() - half.mean())),
-            "largest_image_size_change": float(np.abs(full - half).max()),
-            "meets_clean_target": bool(min(full.mean(), half.mean()) >= CLEAN_TARGET),
-            "meets_resolution_target": bool(abs(full.mean() - half.mean()) <= RESOLUTION_TOLERANCE),
-        }
+        out[name] = _set_figures(rows)
     return out
+
+
+def score_sets_choosing_scales(net, sets: dict, recordings: dict) -> dict:
+    """:func:`score_sets` for α-Net ``net`` (image-only) as ``--alpha-scales eyes`` fuses it:
+    the sets of ``recordings`` (:func:`clean_recordings`) run frame by frame, a fresh choice per
+    size, scored on their image set's frames; every other image alone. Each set's figures also
+    count the scored images the eyes took smaller (``seen_smaller_x1``, ``seen_smaller_x0.5``)."""
+    from evmap.perception.scale_choice import ScaleChoice
+
+    def choosing():
+        return _ImageOnly(net, ScaleChoice(net))
+
+    out: dict[str, dict] = {}
+    for name, images in sets.items():
+        frames, step = recordings.get(name, (None, 1))
+        rows = [{"image": label, "size": list(rgb.shape[1::-1])} for label, rgb in images]
+        smaller = {}
+        for s in SCALES:
+            key = f"alpha_x{s:g}"
+            if frames is None:  # photos: each a recording of one frame
+                for row, (_, rgb) in zip(rows, images, strict=True):
+                    row[key] = mean_alpha(choosing(), resize(rgb, s))
+                smaller[f"seen_smaller_x{s:g}"] = 0
+                continue
+            p, taken = choosing(), 0
+            for j, (_, rgb) in enumerate(frames):
+                before = p.choice.chosen
+                a = mean_alpha(p, resize(rgb, s))
+                if j % step == 0:
+                    rows[j // step][key] = a
+                    taken += p.choice.chosen > before
+            smaller[f"seen_smaller_x{s:g}"] = taken
+        out[name] = {**_set_figures(rows), **smaller}
+    return out
+
+
+def _set_figures(rows: list[dict]) -> dict:
+    """A set's figures (see the module docstring) from its images' ``alpha_x1`` and
+    ``alpha_x0.5``."""
+    full = np.array([r["alpha_x1"] for r in rows])
+    half = np.array([r["alpha_x0.5"] for r in rows])
+    return {
+        "images": rows,
+        "mean_alpha": float(full.mean()),
+        "mean_alpha_half_size": float(half.mean()),
+        "lowest_image_alpha": float(full.min()),
+        "size_change": float(abs(full.mean() - half.mean())),
+        "largest_image_size_change": float(np.abs(full - half).max()),
+        "meets_clean_target": bool(min(full.mean(), half.mean()) >= CLEAN_TARGET),
+        "meets_resolution_target": bool(abs(full.mean() - half.mean()) <= RESOLUTION_TOLERANCE),
+    }
 
 
 def run(
@@ -105,15 +169,18 @@ def run(
     shared: Path,
     models: str | None = None,
     checkpoint: str | None = None,
+    scale_choice: bool = False,
 ) -> dict:
     """Score the shipped α of ``segmenter`` (weights ``checkpoint``, as map-build takes them) or
-    each of ``alpha_checkpoints`` on the clean sets; writes ``out_json`` and returns
-    ``{variant: per-set figures}``."""
+    each of ``alpha_checkpoints`` on the clean sets — with ``scale_choice`` each image-only one
+    also as ``--alpha-scales eyes`` fuses it (variant ``SOURCE + eyes' scales``); writes
+    ``out_json`` and returns ``{variant: per-set figures}``."""
     from evmap.perception.observation import Perceiver
 
     from ..perception_loader import SegmenterOptions, load_perception
 
-    sets = clean_image_sets(shared)
+    recordings = clean_recordings(shared)
+    sets = clean_image_sets(shared, recordings)
     results: dict[str, dict] = {}
     for ck in alpha_checkpoints or [None]:
         loaded = load_perception(segmenter, checkpoint, ck, SegmenterOptions(models=models))
@@ -124,6 +191,10 @@ def run(
         else:  # the α-Net reads the image only: no need to run the segmenter
             perceiver = _ImageOnly(loaded.alpha_net)
         results[ck or loaded.alpha_source] = score_sets(perceiver, sets)
+        if scale_choice and not getattr(loaded.alpha_net, "uses_evidence", False):
+            results[f"{ck or loaded.alpha_source} + eyes' scales"] = score_sets_choosing_scales(
+                loaded.alpha_net, sets, recordings
+            )
     out_json.parent.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps({"segmenter": segmenter, "targets": {"clean": CLEAN_TARGET,
                         "resolution": RESOLUTION_TOLERANCE}, "results": results}, indent=2))  # fmt: skip
@@ -134,10 +205,11 @@ class _ImageOnly:
     """A stand-in :class:`Perceiver` for α-Nets that do not read the evidence: the same α as
     map-build's without running the segmenter (the evidence it would pass is unused)."""
 
-    def __init__(self, alpha_net) -> None:
+    def __init__(self, alpha_net, choice=None) -> None:
         from evmap.perception.observation import Perceiver
 
-        self._p = Perceiver(None, alpha_net, "scale")
+        self.choice = choice  # a ScaleChoice: frames must come in their recording's order
+        self._p = Perceiver(None, alpha_net, "scale", scale_choice=choice)
 
     def perceive(self, frame):
         import dataclasses
