@@ -10,13 +10,17 @@ finds; a frame that looks worse than the recording's normal as a whole, the map 
 
 1. the α-Net's α at the frame's own size, and its distrust ``d = 1 − mean α``;
 2. against the recording's normal (:class:`~evmap.perception.map_trust.RecordingNormal`: the
-   25th percentile of the last 20 frames' ``d``, after 3 frames — the reference the eyes of
-   ``--alpha-map on`` use): a frame with ``d`` at most ``margin`` above it takes
-   ``max(α, α at ½, α at ¼)`` per pixel; the first frames and any frame above it keep ``α``.
+   25th percentile of the last 20 frames' ``d``, as the eyes of ``--alpha-map on`` judge): a
+   frame with ``d`` at most ``margin`` above it takes ``max(α, α at ½, α at ¼)`` per pixel; any
+   frame above it keeps ``α``, and so does every frame until a whole window of 20 has been seen.
 
 Every frame's ``d`` (of its own-size α) joins the history, so the choice follows the recording.
-A frame with a corrupted patch large enough to raise its distrust by the margin keeps the strict
-α; a smaller one may be seen smaller and trusted, and is then left to the map. The figures, and
+The whole window is what keeps a burst that *starts* the recording from becoming its normal: with
+the eyes' 3 frames of warm-up the noisy first frames of a recording were the normal, and were
+seen smaller (the benchmark's seed 6; docs/guide/trust.md). Now a burst is taken smaller only
+once it fills three quarters of the window (15 frames), or, at the start, lasts past frame 20. A
+frame with a corrupted patch large enough to raise its distrust by the margin keeps the strict α;
+a smaller one may be seen smaller and trusted, and is then left to the map. The figures, and
 what this misses, are in docs/guide/trust.md (*Letting the eyes choose the scale*).
 """
 
@@ -43,7 +47,8 @@ class ScaleChoice:
         factors: the fractions (in (0, 1)) of the image's size a normal frame is also seen at.
         margin: distrust above the recording's normal that keeps a frame at its own size (the
             eyes' margin of ``--alpha-map on``).
-        quantile, history, warmup: the recording's normal (:class:`RecordingNormal`).
+        quantile, history: the recording's normal (:class:`RecordingNormal`).
+        warmup: frames of the recording seen before any is seen smaller (a whole window).
     """
 
     net: nn.Module
@@ -51,7 +56,7 @@ class ScaleChoice:
     margin: float = 0.05
     quantile: float = 0.25
     history: int = 20
-    warmup: int = 3
+    warmup: int = 20
     frames: int = 0
     """Frames judged so far."""
     chosen: int = 0

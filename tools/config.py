@@ -154,7 +154,7 @@ class PerceptionConfig:
     alpha_scales: str = "full"
     """full | eyes: with ``eyes``, camera frames that look like the recording's normal to the
     eyes (distrust within :data:`EYES_MARGIN` of the 25th percentile of the last 20 frames') take
-    the largest α of the image at 1, ½ and ¼ of its size; other frames, and the first 3, the α
+    the largest α of the image at 1, ½ and ¼ of its size; other frames, and the first 20, the α
     at its own size (:mod:`evmap.perception.scale_choice`; image-only torch α-Nets)."""
     overlap: str = "on"
     """on | off: load and perceive the next frame on a worker thread while this one is fused

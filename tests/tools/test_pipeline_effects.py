@@ -191,10 +191,10 @@ def test_poses_from_a_file_move_the_scan(tmp_path):
 
 def test_alpha_scales_eyes_lifts_trust_where_the_room_looks_normal(tmp_path):
     """``--alpha-scales eyes`` on a clean room with dark furniture (which the shipped α partly
-    distrusts): frames the eyes find normal, never the first 3, take an α at least as high per
+    distrusts): frames the eyes find normal, never the first 20, take an α at least as high per
     pixel, so the mean α rises; a run without it records none. Without a learned α there is no
     scale to choose: one line, exit 2."""
-    room = "synthetic://room?furniture=dark&light=0.6&width=96&height=72&n_frames=8&seed=5"
+    room = "synthetic://room?furniture=dark&light=0.6&width=96&height=72&n_frames=24&seed=5"
     metrics = {}
     for scales in ("full", "eyes"):
         out = tmp_path / scales
@@ -202,7 +202,7 @@ def test_alpha_scales_eyes_lifts_trust_where_the_room_looks_normal(tmp_path):
         assert res.exit_code == 0, res.output
         metrics[scales] = json.loads((out / "metrics.json").read_text())
     assert metrics["full"]["frames_seen_smaller"] is None
-    assert 1 <= metrics["eyes"]["frames_seen_smaller"] <= 8 - 3
+    assert 1 <= metrics["eyes"]["frames_seen_smaller"] <= 24 - 20
     assert metrics["eyes"]["mean_alpha"] > metrics["full"]["mean_alpha"]
     res = runner.invoke(build_app, [room, "--alpha-scales", "eyes", "--discount", "none", "--out",
                                     str(tmp_path / "none"), "-q"])  # fmt: skip

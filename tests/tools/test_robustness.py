@@ -3,10 +3,12 @@ corruption every variant's map is the reference's; the outputs are written."""
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
 import pytest
+from evmap.perception import scale_choice
 from evmap.tools.experiments.eval_robustness import gap_closed, run
 
 ROOM = "synthetic://room?n_frames=14&width=64&height=48&seed=3"
@@ -21,8 +23,14 @@ def test_gap_closed_formula():
 @pytest.fixture(scope="module")
 def burst_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("rob")
-    return out, run(out, ROOM, kinds=("gaussian_noise", "dark"), severities=(5,), corrupted_fraction=0.5,
-                    burst_len=4, coverage=0.4, seed=1, eyes_margin=0.05, scale_choice=True)  # fmt: skip
+    with (
+        pytest.MonkeyPatch.context() as mp
+    ):  # 14 frames: the scale choice waits 3, not a window of 20
+        mp.setattr(
+            scale_choice, "ScaleChoice", functools.partial(scale_choice.ScaleChoice, warmup=3)
+        )
+        return out, run(out, ROOM, kinds=("gaussian_noise", "dark"), severities=(5,), corrupted_fraction=0.5,
+                        burst_len=4, coverage=0.4, seed=1, eyes_margin=0.05, scale_choice=True)  # fmt: skip
 
 
 def test_burst_run(burst_run):
@@ -80,7 +88,7 @@ def test_burst_run(burst_run):
     assert all(0.25 <= x["eyes_factor"] <= 1.0 for x in eyes["corrupted_run"])
     assert min(x["eyes_factor"] for x in eyes["corrupted_run"]) < 1.0  # a corrupted frame looks it
     # the eyes choose the scale: a frame is seen smaller exactly when, after the 3 frames of
-    # warm-up, its eyes (which judge its own-size alpha) find it within their margin
+    # warm-up (the fixture's), its eyes (which judge its own-size alpha) find it within their margin
     scaled = f"{net}+map+eyes+scales"
     assert {f"alpha:{scaled}", f"clean+alpha:{scaled}"} <= set(v) and scaled in r["pixel"]
     smaller, frames = written["frames_seen_smaller"][scaled], written["map_trust_frames"][scaled]

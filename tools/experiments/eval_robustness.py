@@ -13,7 +13,10 @@ One pass over the frames builds, side by side and from the same segmenter output
   map-only``) and, with ``eyes_margin``, ``alpha:NAME+map+eyes`` (map trust that also weighs each
   frame by its appearance distrust against the recording's: ``--alpha-map on``; the CLI gives
   ``eyes_margin`` 0.05, its margin), each with its ``clean+`` twin; their map trust frame by
-  frame goes to ``results.json → map_trust_frames``.
+  frame goes to ``results.json → map_trust_frames``. With ``scale_choice`` also
+  ``alpha:NAME+map+eyes+scales``: the same on the α the eyes choose the scale of
+  (``--alpha-scales eyes``); which frames each run took smaller goes to
+  ``results.json → frames_seen_smaller``.
 
 Per variant: agreement of voxel labels with the reference over all common voxels and over the
 voxels seen mostly in corrupted pixels (split by the corruption event that saw them most), voxel
