@@ -21,7 +21,7 @@ seen smaller (the benchmark's seed 6; docs/guide/trust.md). Now a burst is taken
 once it fills three quarters of the window (15 frames), or, at the start, lasts past frame 20. A
 frame with a corrupted patch large enough to raise its distrust by the margin keeps the strict α;
 a smaller one may be seen smaller and trusted, and is then left to the map. The figures, and
-what this misses, are in docs/guide/trust.md (*Letting the eyes choose the scale*).
+what this misses, are in docs/guide/trust.md (*The eyes choose the scale*).
 """
 
 from __future__ import annotations

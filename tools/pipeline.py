@@ -224,7 +224,7 @@ class MapBuildPipeline:
         self.perceiver = Perceiver(segmenter, alpha_net, p.discount, temperature, p.global_alpha,
                                    p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
                                    "range" if lidar else "rgb", p.grid,
-                                   self._make_scale_choice(alpha_net, lidar))  # fmt: skip
+                                   self._make_scale_choice(segmenter, alpha_net, lidar))  # fmt: skip
         self.alpha_filter = self._make_alpha_filter()
         self.map_trust = None
         if p.alpha_map != "off":
@@ -289,11 +289,16 @@ class MapBuildPipeline:
             return None
         return VoxelGroundTruth(self.cfg.mapping.voxel_size_m, len(self.class_names))
 
-    def _make_scale_choice(self, alpha_net, lidar: bool):
+    def _make_scale_choice(self, segmenter, alpha_net, lidar: bool):
         """``--alpha-scales eyes``: the recording's :class:`ScaleChoice`, or None."""
+        from evmap.perception.dual import DualBranchSegmenter
+
         p = self.cfg.perception
         if p.alpha_scales == "full":
             return None
+        if isinstance(segmenter, DualBranchSegmenter):
+            raise PipelineError(f"alpha_scales {p.alpha_scales} needs a single-branch segmenter "
+                                "(this checkpoint is dual: each branch has its own alpha)")  # fmt: skip
         if lidar:
             self.stats.warnings.append(f"alpha_scales {p.alpha_scales}: the eyes choose the scale "
                                        "of camera frames; these LiDAR scans keep theirs")  # fmt: skip
