@@ -269,9 +269,9 @@ class Perceiver:
             if range_projection is not None:
                 learned = learned[self._rows_cols(range_projection)]
         distrust = None
-        if self.scale_choice is not None and learned is not None and frame.trust is None:
-            if range_projection is None:  # camera frames: the eyes choose the scale
-                learned, distrust, _ = self.scale_choice.choose(x, learned)
+        chooses = self.scale_choice is not None and learned is not None and frame.trust is None
+        if chooses and range_projection is None:  # camera frames: the eyes choose the scale
+            learned, distrust, _ = self.scale_choice.choose(x, learned)
         if range_projection is not None and on_image:
             evidence = evidence[self._rows_cols(range_projection)]
         obs = self.observe(

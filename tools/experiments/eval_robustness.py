@@ -310,11 +310,12 @@ def run(
                     ):
                         a_sel, distrusts[j], smaller = choice.choose(x_, torch.as_tensor(a_[name]))
                         seen_smaller[variant][("corrupted_run", "clean_run")[j]].append(smaller)
-                        runs[j] = (
-                            *runs[j][:2],
-                            learned[name].observe(e_, mask_, a_sel.numpy()),
-                            runs[j][3],
-                        )
+                        if smaller:  # otherwise the α-Net's own observation of the frame stands
+                            runs[j] = (
+                                *runs[j][:2],
+                                learned[name].observe(e_, mask_, a_sel.numpy()),
+                                runs[j][3],
+                            )
                 for (m, trust, obs, b), distrust in zip(runs, distrusts, strict=True):
                     cells, n_cells = block_cells(tuple(obs.alpha.shape[:2]), trust.block)
                     t0 = time.perf_counter()
