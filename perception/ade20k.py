@@ -6,19 +6,22 @@ the class names (index 0 = every ADE20K class not listed, then ADE20K's 31 most 
 in ADE20K's order), the score tensor (the logits before the model's own upsampling), the input
 normalisation (pixels to [−1, 1]) and ADE20K's palette.
 
-Models folder, first found: ``--models DIR``, ``$EVMAP_MODELS``, ``../shared/models`` beside the
-checkout. The file goes to ``<models>/deeplabv3-ade20k/deeplabv3_mnv2_ade20k_int8.tflite``.
+Models folder, first found: ``--models DIR``, ``$EVMAP_MODELS``, the model cache (``map-models
+fetch deeplabv3-ade20k``), ``../shared/models`` beside the checkout. The file goes to
+``<models>/deeplabv3-ade20k/deeplabv3_mnv2_ade20k_int8.tflite``. The other presets:
+:mod:`evmap.perception.presets`.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Final
 
 import numpy as np
 from evmap.mapping.io import MapFileError
 from evmap.mapping.voxel_map import ADE20K_NAMES, ADE20K_PALETTE
+
+from . import model_registry
 
 NAME: Final[str] = "ade20k"
 FOLDER: Final[str] = "deeplabv3-ade20k"
@@ -33,32 +36,25 @@ CLASS_NAMES: Final[tuple[str, ...]] = ADE20K_NAMES
 #: ADE20K's colours (the SceneParsing / MMSegmentation palette) for classes 1–31; black for other.
 PALETTE: Final[np.ndarray] = ADE20K_PALETTE
 
-_CHECKOUT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
 
 
 def models_dirs(models: str | Path | None = None) -> list[Path]:
-    """Where pretrained models are looked for, in order: ``models``, ``$EVMAP_MODELS``,
-    ``../shared/models`` beside the checkout."""
-    out = [Path(models)] if models else []
-    if os.environ.get("EVMAP_MODELS"):
-        out.append(Path(os.environ["EVMAP_MODELS"]))
-    out.append(_CHECKOUT_MODELS)
-    return out
+    """Where pretrained models are looked for, in order: ``models``, ``$EVMAP_MODELS``, the model
+    cache, ``../shared/models`` beside the checkout (:func:`model_registry.models_dirs`)."""
+    return model_registry.models_dirs(models)
 
 
 def find_model(models: str | Path | None = None, file: str = DEFAULT_FILE) -> Path | None:
     """The preset's model file in the first models folder that holds it, or None."""
-    for d in models_dirs(models):
-        for p in (d / FOLDER / file, d / file):
-            if p.is_file():
-                return p
-    return None
+    return model_registry.find_file(f"{FOLDER}/{file}", models)
 
 
 def require_model(models: str | Path | None = None, file: str = DEFAULT_FILE) -> Path:
-    """:func:`find_model`, or ``MapFileError`` saying where to put the file."""
+    """:func:`find_model`, or ``MapFileError`` naming where it was looked and the fetch command."""
     path = find_model(models, file)
     if path is None:
+        if file == DEFAULT_FILE:
+            raise MapFileError(model_registry.missing_message("deeplabv3-ade20k", models))
         where = models_dirs(models)[0]
         raise MapFileError(
             f"the ADE20K model {file} was not found; put it at {where / FOLDER / file} "

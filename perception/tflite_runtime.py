@@ -30,6 +30,38 @@ from .segmenter import EvidentialSegmenter
 MOBILENET_MEAN: Final[tuple[float, float, float]] = (127.5, 127.5, 127.5)
 MOBILENET_STD: Final[tuple[float, float, float]] = (127.5, 127.5, 127.5)
 """Default normalisation, in pixel units (0–255): maps pixels to [−1, 1] (MobileNet / DeepLab)."""
+FITS: Final[tuple[str, ...]] = ("stretch", "pad")
+"""How a frame meets the network's fixed input size: ``stretch`` (resized to it, whatever its
+aspect) or ``pad`` (resized by one factor to fit, centred on a canvas of the normalisation's zero
+value; the scores of the canvas are cut away again, so the grid covers the frame alone)."""
+
+
+def fit_box(frame_hw: tuple[int, int], input_hw: tuple[int, int], fit: str) -> tuple[int, int, int, int]:
+    """``(top, left, height, width)`` of the frame inside the network's input (input pixels)."""
+    (h, w), (hn, wn) = frame_hw, input_hw
+    if fit == "stretch":
+        return 0, 0, hn, wn
+    if fit != "pad":
+        raise ValueError(f"unknown input fit {fit!r}, expected one of {FITS}")
+    s = min(hn / h, wn / w)
+    nh, nw = min(hn, max(1, round(h * s))), min(wn, max(1, round(w * s)))
+    return (hn - nh) // 2, (wn - nw) // 2, nh, nw
+
+
+def crop_scores(y: torch.Tensor, box: tuple[int, int, int, int], input_hw: tuple[int, int]) -> torch.Tensor:
+    """The part ``(B, K, oh, ow)`` of scores ``y (B, K, hg, wg)`` (computed on the whole input
+    of size ``input_hw``) that lies over ``box``, at the grid's own density: cell centres sampled
+    bilinearly (``align_corners=False``: the grid's cells tile the input)."""
+    top, left, nh, nw = box
+    (hn, wn), (hg, wg) = input_hw, y.shape[-2:]
+    if (top, left, nh, nw) == (0, 0, hn, wn):
+        return y
+    oh, ow = max(1, round(nh * hg / hn)), max(1, round(nw * wg / wn))
+    py = top + (torch.arange(oh, dtype=torch.float32) + 0.5) * nh / oh
+    px = left + (torch.arange(ow, dtype=torch.float32) + 0.5) * nw / ow
+    gy, gx = torch.meshgrid(py / hn * 2 - 1, px / wn * 2 - 1, indexing="ij")
+    grid = torch.stack([gx, gy], -1)[None].expand(y.shape[0], oh, ow, 2)
+    return F.grid_sample(y, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
 def _litert(module: str):
@@ -209,11 +241,15 @@ class TFLiteLogits(nn.Module):
         scores: the score tensor's name (None = found, see :meth:`TFLiteGraph.scores`).
         threads: LiteRT threads (None = torch's thread count).
         mean, std: per-channel normalisation in pixel units (see module doc).
+        fit: how a frame meets the input size, one of :data:`FITS`.
     """
 
     def __init__(self, path: str | Path, num_classes: int | None = None, scores: str | None = None,
-                 threads: int | None = None, mean=MOBILENET_MEAN, std=MOBILENET_STD) -> None:  # fmt: skip
+                 threads: int | None = None, mean=MOBILENET_MEAN, std=MOBILENET_STD,
+                 fit: str = "stretch") -> None:  # fmt: skip
         super().__init__()
+        fit_box((1, 1), (1, 1), fit)  # an unknown fit fails before the model is read
+        self.fit = fit
         graph = TFLiteGraph(path)
         self.path = graph.path
         if len(graph.inputs) != 1:
@@ -250,7 +286,8 @@ class TFLiteLogits(nn.Module):
         self.out_zero = s.zero_point if s.dtype != "float32" else 0
 
     def extra_repr(self) -> str:
-        return f"{self.path.name}, input {self.size} {self.input_dtype}, scores {self.score_info.name.split(';')[0]!r}"
+        return (f"{self.path.name}, input {self.size} {self.input_dtype}, scores "
+                f"{self.score_info.name.split(';')[0]!r}, fit {self.fit}")  # fmt: skip
 
     def quantised_input(self, x: torch.Tensor) -> np.ndarray:
         """The model's input ``(1, H, W, 3)`` (or NCHW) for one image ``x (1, 3, h, w)`` in [0, 1].
@@ -261,13 +298,16 @@ class TFLiteLogits(nn.Module):
         float resize does not, and one worker's map would then differ from two workers')."""
         pix = (x[0].float() * 255.0).round_().clamp_(0, 255).to(torch.uint8)
         pix = pix.permute(1, 2, 0).contiguous().numpy()  # (h, w, 3) uint8
-        if pix.shape[:2] != self.size:
+        top, left, nh, nw = fit_box(pix.shape[:2], self.size, self.fit)
+        if pix.shape[:2] != (nh, nw):
             from PIL import Image
 
-            img = Image.fromarray(pix).resize(
-                (self.size[1], self.size[0]), Image.Resampling.BILINEAR
-            )
-            pix = np.asarray(img)
+            pix = np.asarray(Image.fromarray(pix).resize((nw, nh), Image.Resampling.BILINEAR))
+        if (nh, nw) != self.size:  # pad: the canvas takes the value the network sees as 0
+            canvas = np.empty((*self.size, 3), np.uint8)
+            canvas[:] = np.clip(np.round(self.mean), 0, 255).astype(np.uint8)
+            canvas[top : top + nh, left : left + nw] = pix
+            pix = canvas
         if self.identity_lut:
             z = pix
         elif self.lut is None:
@@ -291,18 +331,23 @@ class TFLiteLogits(nn.Module):
             self.interpreter.invoke()
             q = self.interpreter.get_tensor(self.output_index)
             outs.append((q.astype(np.float32) - self.out_zero) * np.float32(self.out_scale))
-        return torch.from_numpy(np.concatenate(outs)).permute(0, 3, 1, 2).to(x.device)
+        y = torch.from_numpy(np.concatenate(outs)).permute(0, 3, 1, 2)
+        y = crop_scores(y, fit_box(tuple(x.shape[-2:]), self.size, self.fit), self.size)
+        return y.to(x.device)
 
 
 def load_tflite_segmenter(path: str | Path, class_names: tuple[str, ...] | None,
                           scores: str | None = None, evidence: str = "exp",
-                          threads: int | None = None) -> tuple[EvidentialSegmenter, tuple[str, ...], list[str]]:  # fmt: skip
-    """A TFLite network as an evidential segmenter: ``(segmenter, class names, notes)``.
+                          threads: int | None = None, mean=MOBILENET_MEAN, std=MOBILENET_STD,
+                          fit: str = "stretch") -> tuple[EvidentialSegmenter, tuple[str, ...], list[str]]:  # fmt: skip
+    """A TFLite network as an evidential segmenter: ``(segmenter, class names, notes)``;
+    ``mean``, ``std``, ``fit``: the input normalisation in pixel units and how a frame meets the
+    input size (:class:`TFLiteLogits`).
 
     Raises:
         MapFileError: file, graph, score tensor or class count problems (one line naming the file).
     """
-    logits = TFLiteLogits(path, len(class_names) if class_names else None, scores, threads)
+    logits = TFLiteLogits(path, len(class_names) if class_names else None, scores, threads, mean, std, fit)
     notes = []
     if not class_names:
         class_names = tuple(f"class_{i}" for i in range(logits.num_classes))

@@ -51,6 +51,10 @@ DEFAULT_EVIDENCE: dict[str, Path] = {
 DEFAULT_ALPHA: dict[str, Path] = {
     "evmap": Path(__file__).resolve().parent / "data" / "alpha_rgb_mask.pt",
     "ade20k": Path(__file__).resolve().parent / "data" / "alpha_rgb_max_dir.pt",
+    # the other LiteRT presets read the same ADE20K frames: the α-Net reads only the image
+    "mosaic": Path(__file__).resolve().parent / "data" / "alpha_rgb_max_dir.pt",
+    "autoseg": Path(__file__).resolve().parent / "data" / "alpha_rgb_max_dir.pt",
+    "ade20k-150": Path(__file__).resolve().parent / "data" / "alpha_rgb_max_dir.pt",
     "espnet": Path(__file__).resolve().parent / "data" / "alpha_rgb_max_dir_espnet.pt",
 }
 
@@ -109,6 +113,10 @@ class PerceptionConfig:
     None = the one shipped for the segmenter (ade20k), 'none' = the plain evidence rule."""
     tflite_scores: str | None = None
     """tflite: name of the class-score tensor (None = the ArgMax input, or the 4-D output)."""
+    input_fit: str = "auto"
+    """auto | stretch | pad: how a frame meets a LiteRT network's fixed input size — resized to
+    it whatever its aspect (stretch), or resized by one factor and padded (pad, the frame's
+    aspect kept); auto = the preset's own choice (pad for the presets), stretch for tflite."""
     models: str | None = None
     """Folder of pretrained models for the presets (None = $EVMAP_MODELS, ../shared/models)."""
     checkpoint: str | None = None
@@ -327,6 +335,7 @@ def validate(cfg: BuildConfig) -> None:
             "perception.segmenter tflite needs --checkpoint (the .tflite file)",
         ),
         (p.backend in ("auto", "torch", "onnx"), "perception.backend must be auto, torch or onnx"),
+        (p.input_fit in ("auto", "stretch", "pad"), "perception.input_fit must be auto, stretch or pad"),
         (
             p.segmenter != "onnx" or bool(p.checkpoint),
             "perception.segmenter onnx needs --checkpoint (the .onnx file)",

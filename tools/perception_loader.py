@@ -22,7 +22,14 @@ from .config import (
     DEFAULT_RANGE_CHECKPOINT,
 )
 
-SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", "ade20k", "predictions")
+from evmap.perception.presets import PRESETS
+
+#: The LiteRT presets (:mod:`evmap.perception.presets`): ade20k, mosaic, autoseg, ade20k-150.
+PRESET_NAMES = tuple(PRESETS)
+SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", *PRESET_NAMES, "predictions")
+#: The preset ``auto`` labels real camera recordings with when its model is found (chosen on the
+#: Replica benchmark, docs/results.md).
+DEFAULT_RGB_PRESET = "ade20k"
 #: ``auto`` (map-build's default) picks one of SEGMENTERS per run: see :func:`resolve_segmenter`.
 AUTO = "auto"
 BACKENDS = ("auto", "torch", "onnx")
@@ -48,6 +55,8 @@ class SegmenterOptions:
     """Pretrained models folder of the presets (None = ``$EVMAP_MODELS``, ``../shared/models``)."""
     evidence_calibration: str | None = None
     """A fitted evidence rule file (None = the one shipped for the segmenter, ``none`` = off)."""
+    input_fit: str = "auto"
+    """LiteRT networks: stretch | pad | auto (the preset's fit; stretch for tflite files)."""
 
 
 @dataclass
@@ -68,7 +77,7 @@ class LoadedPerception:
 def default_runtime(network: str) -> str:
     """The map-bench row ``backend auto`` corresponds to: ``auto`` for FastFCN (torch segmenter,
     onnxruntime α-Net), ``onnx`` for ESPNet and ONNX files (everything in onnxruntime)."""
-    if network.startswith("ade20k"):
+    if network.startswith(PRESET_NAMES):
         return "litert"
     return "auto" if network == "fastfcn" else "onnx"
 
@@ -118,24 +127,28 @@ def _load_segmenter(
         overrides = {**opts.onnx, "evidence": opts.evidence}
         seg, names, t, notes = load_onnx_segmenter(checkpoint, names, overrides)
         return seg, names, t, None, Path(checkpoint), notes
-    if kind in ("tflite", "ade20k"):
-        from evmap.perception import ade20k
-        from evmap.perception.tflite_runtime import load_tflite_segmenter
+    if kind == "tflite" or kind in PRESETS:
+        from evmap.perception.tflite_runtime import MOBILENET_MEAN, MOBILENET_STD, load_tflite_segmenter
 
         if kind == "tflite" and checkpoint is None:
             raise ValueError("segmenter 'tflite' needs --checkpoint (the .tflite file)")
-        if kind == "ade20k":  # the preset: its file, classes and score tensor
-            path = Path(checkpoint) if checkpoint else ade20k.require_model(opts.models)
+        mean, std, fit = MOBILENET_MEAN, MOBILENET_STD, "stretch"
+        if kind in PRESETS:  # the preset: its file, classes, score tensor and normalisation
+            pre = PRESETS[kind]
+            path = Path(checkpoint) if checkpoint else pre.require(opts.models)
             if opts.classes:
-                raise ValueError("segmenter 'ade20k' has its own classes; drop --classes")
-            names, scores = ade20k.CLASS_NAMES, opts.tflite_scores or ade20k.SCORES
+                raise ValueError(f"segmenter {kind!r} has its own classes; drop --classes")
+            names, scores, mean, std = pre.class_names, opts.tflite_scores or pre.scores, pre.mean, pre.std
+            fit = pre.fit
         else:
             path, names, scores = (
                 Path(checkpoint),
                 _class_file(opts.classes) or None,
                 opts.tflite_scores,
             )
-        seg, names, notes = load_tflite_segmenter(path, names, scores, opts.evidence or "exp")
+        fit = fit if opts.input_fit == "auto" else opts.input_fit
+        seg, names, notes = load_tflite_segmenter(path, names, scores, opts.evidence or "exp",
+                                                  mean=mean, std=std, fit=fit)  # fmt: skip
         return seg, names, 1.0, None, path, notes
     if kind == "espnet":
         from evmap.perception.espnet import load_espnet_segmenter
@@ -159,9 +172,10 @@ def resolve_segmenter(
     """The segmenter ``auto`` stands for, and a note when the choice needs one.
 
     ``auto``: by the checkpoint's suffix when one is given (``.tflite`` → tflite, ``.onnx`` →
-    onnx, else an evmap checkpoint); else the ADE20K preset for real camera recordings (any
-    reader, bags) when its model file is found, and the shipped room / street net for synthetic
-    sequences, LiDAR scans, and when the ADE20K file is missing (said in the note).
+    onnx, else an evmap checkpoint); else the preset :data:`DEFAULT_RGB_PRESET` for real camera
+    recordings (any reader, bags) when its model file is found, and the shipped room / street net
+    for synthetic sequences, LiDAR scans, and when the preset's file is missing (the note then
+    names the fetch command).
     """
     if kind != AUTO:
         return kind, None
@@ -170,14 +184,14 @@ def resolve_segmenter(
         return {".tflite": "tflite", ".onnx": "onnx"}.get(suffix, "evmap"), None
     if lidar or str(sequence).startswith("synthetic://"):
         return "evmap", None
-    from evmap.perception import ade20k
+    from evmap.perception import model_registry
 
-    if ade20k.find_model(models) is not None:
-        return "ade20k", None
+    pre = PRESETS[DEFAULT_RGB_PRESET]
+    if pre.find(models) is not None:
+        return pre.name, None
     return "evmap", (
-        f"the ADE20K model ({ade20k.DEFAULT_FILE}) was not found in "
-        f"{', '.join(str(d) for d in ade20k.models_dirs(models))}: labelling with the room net "
-        "trained on rendered rooms (see --segmenter ade20k)"
+        f"{model_registry.missing_message(pre.model, models)}: labelling with the room net "
+        f"trained on rendered rooms instead (or name another preset: --segmenter {'|'.join(PRESETS)})"
     )
 
 

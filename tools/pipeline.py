@@ -188,6 +188,7 @@ class MapBuildPipeline:
             p.tflite_scores,
             p.models,
             p.evidence_calibration,
+            p.input_fit,
         )
         alpha_ck = p.alpha_checkpoint
         if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:

@@ -201,15 +201,18 @@ def test_ade20k_preset_resolution(tmp_path, monkeypatch):
     from evmap.perception import ade20k
     from evmap.tools.perception_loader import resolve_segmenter
 
+    from evmap.perception import model_registry
+
     folder = tmp_path / "models" / ade20k.FOLDER
     folder.mkdir(parents=True)
-    monkeypatch.setattr(ade20k, "_CHECKOUT_MODELS", tmp_path / "none")
+    monkeypatch.setattr(model_registry, "_CHECKOUT_MODELS", tmp_path / "none")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     monkeypatch.delenv("EVMAP_MODELS", raising=False)
     assert ade20k.find_model() is None
-    with pytest.raises(MapFileError, match=f"put it at {tmp_path / 'x' / ade20k.FOLDER}"):
+    with pytest.raises(MapFileError, match="get it with: map-models fetch deeplabv3-ade20k"):
         ade20k.require_model(tmp_path / "x")
     kind, note = resolve_segmenter("auto", None, "/data/kitchen", lidar=False)
-    assert kind == "evmap" and "was not found" in note
+    assert kind == "evmap" and "was not found" in note and "map-models fetch" in note
     (folder / ade20k.DEFAULT_FILE).write_bytes(b"")
     monkeypatch.setenv("EVMAP_MODELS", str(tmp_path / "models"))
     assert ade20k.find_model() == folder / ade20k.DEFAULT_FILE

@@ -135,9 +135,10 @@ def build(
     segmenter: Annotated[
         str | None,
         typer.Option(
-            help="auto | evmap | espnet | onnx | tflite | ade20k (auto: the ADE20K preset for real "
-            "camera recordings when its model is found, else the shipped room/street nets; onnx and "
-            "tflite: --checkpoint NET --classes names.txt).",
+            help="auto | evmap | espnet | onnx | tflite | ade20k | mosaic | autoseg | ade20k-150 "
+            "(auto: the default ADE20K preset for real camera recordings when its model is found, "
+            "else the shipped room/street nets; onnx and tflite: --checkpoint NET --classes names.txt; "
+            "the presets' files: map-models list).",
             rich_help_panel="Perception",
         ),
     ] = None,
@@ -156,11 +157,20 @@ def build(
             rich_help_panel="Perception",
         ),
     ] = None,
+    input_fit: Annotated[
+        str | None,
+        typer.Option(
+            help="auto | stretch | pad: how a frame meets a LiteRT network's square input — "
+            "resized whatever its aspect, or resized and padded, its aspect kept (auto: pad for "
+            "the presets, stretch for tflite files).",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     models: Annotated[
         Path | None,
         typer.Option(
-            help="Pretrained models folder of --segmenter ade20k (default: $EVMAP_MODELS, then "
-            "../shared/models beside the checkout).",
+            help="Pretrained models folder of the presets (default: $EVMAP_MODELS, the model cache "
+            "of map-models fetch, then ../shared/models beside the checkout).",
             rich_help_panel="Perception",
         ),
     ] = None,
@@ -461,7 +471,7 @@ def build(
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
                        "temperature": temperature, "device": device, "backend": backend,
-                       "tflite_scores": tflite_scores, "evidence_calibration": evidence_calibration, "models": str(models) if models else None,
+                       "tflite_scores": tflite_scores, "input_fit": input_fit, "evidence_calibration": evidence_calibration, "models": str(models) if models else None,
                        "classes": str(classes) if classes else None, "evidence": evidence,
                        "onnx_layout": onnx_layout, "onnx_color": onnx_color, "onnx_scale": onnx_scale,
                        "onnx_mean": _floats("--onnx-mean", onnx_mean), "onnx_std": _floats("--onnx-std", onnx_std),

@@ -404,6 +404,67 @@ def eval_lidar(
                    f"{c['mean_alpha_altered']:.3f} on altered points vs {c['mean_alpha_other']:.3f}")  # fmt: skip
 
 
+@eval_app.command("semantic")
+def eval_semantic(
+    sequence: Annotated[str, typer.Argument(help="A posed RGB-D sequence with per-pixel labels.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("runs/eval-semantic"),
+    labels: Annotated[
+        Path | None, typer.Option(help="Label images (default: SEQ/labels/), FRAME.label.png, 255 = void.")
+    ] = None,
+    label_classes: Annotated[
+        Path | None, typer.Option(help="The labels' classes.txt ('id name' lines; default: LABELS/classes.txt).")
+    ] = None,
+    class_map: Annotated[
+        Path | None,
+        typer.Option(help="Class map 'class: network classes | label classes' (default: the shipped "
+                     "map that fits, e.g. ADE20K <-> Replica; else the shared names)."),
+    ] = None,
+    map_file: Annotated[
+        Path | None, typer.Option("--map", help="Score this map.npz instead of building one.")
+    ] = None,
+    segmenter: Annotated[
+        str, typer.Option(help="As map-build --segmenter (auto: map-build's default).")
+    ] = "auto",
+    checkpoint: Annotated[Path | None, typer.Option(help="As map-build --checkpoint.")] = None,
+    models: Annotated[Path | None, typer.Option(help="As map-build --models.")] = None,
+    input_fit: Annotated[str, typer.Option(help="As map-build --input-fit.")] = "auto",
+    evidence_calibration: Annotated[
+        str | None, typer.Option(help="As map-build --evidence-calibration.")
+    ] = None,
+    discount: Annotated[str | None, typer.Option(help="As map-build --discount.")] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="A map-build YAML config (the options above override it).")
+    ] = None,
+    max_frames: MaxFramesOption = None,
+    stride: Annotated[int, typer.Option(help="Use every N-th frame.")] = 1,
+) -> None:
+    """Voxel mIoU of a map against per-pixel labels, beside the network's pixel mIoU on the same frames."""
+
+    def once():
+        from ..config import load_config
+        from ..experiments.eval_semantic import run
+
+        overrides = {
+            "data": {"sequence": sequence, "max_frames": max_frames, "stride": stride},
+            "perception": {"segmenter": segmenter, "checkpoint": str(checkpoint) if checkpoint else None,
+                           "models": str(models) if models else None, "input_fit": input_fit,
+                           "evidence_calibration": evidence_calibration, "discount": discount},
+            "output": {"out_dir": str(out)},
+        }  # fmt: skip
+        for section in overrides.values():
+            for k in [k for k, v in section.items() if v is None]:
+                del section[k]
+        cfg = load_config(config, overrides)
+        return run(cfg, out, labels, label_classes, class_map, map_file)
+
+    r = guarded("map-eval", once)
+    pix = (f", pixel mIoU {r['pixel_miou']:.3f} (fusion gain {r['fusion_gain']:+.3f})"
+           if "pixel_miou" in r else "")  # fmt: skip
+    typer.echo(f"map-eval: {r['labelled_by']}: voxel mIoU {r['voxel_miou']:.3f}, voxel accuracy "
+               f"{r['voxel_accuracy']:.3f}{pix} over {len(r['scored_classes'])} classes "
+               f"({r['voxels_labelled']} labelled voxels, {r['frames']} frames); wrote {out}/results.json")  # fmt: skip
+
+
 @eval_app.command("segmenter")
 def eval_segmenter(
     checkpoint: Annotated[
