@@ -20,6 +20,7 @@ unasked: presets only *look* (:func:`find_file`).
 from __future__ import annotations
 
 import hashlib
+import http.client
 import os
 import shutil
 import tempfile
@@ -239,8 +240,12 @@ def fetch(e: ModelEntry | str, source: str | None = None, cache: Path | None = N
                 try:
                     with opener() as src:
                         shutil.copyfileobj(src, out_fh, 1 << 20)
-                except (OSError, urllib.error.URLError, ValueError) as exc:
+                except (OSError, urllib.error.URLError, http.client.HTTPException, ValueError) as exc:
                     reason = getattr(exc, "reason", None) or getattr(exc, "strerror", None) or exc
+                    if isinstance(exc, urllib.error.HTTPError):
+                        reason = f"HTTP {exc.code} {exc.reason}"
+                    elif isinstance(exc, http.client.IncompleteRead):
+                        reason = f"the download broke off after {len(exc.partial)} bytes"
                     raise ModelFetchError(f"{where}: cannot read {f.path} ({reason})") from None
             problem = verify(Path(tmp), f)
             if problem is not None:

@@ -99,8 +99,9 @@ class SegmenterPreset:
 PRESETS: Final[dict[str, SegmenterPreset]] = {
     p.name: p
     for p in (
+        # stretch: the fit its shipped evidence rule, α operating point and figures were made with
         SegmenterPreset("ade20k", "deeplabv3-ade20k", ADE20K_NAMES, "logits/semantic/BiasAdd",
-                        description="DeepLabV3-MobileNetV2, ADE20K 32 classes, int8 (MLPerf Mobile)"),
+                        fit="stretch", description="DeepLabV3-MobileNetV2, ADE20K 32 classes, int8 (MLPerf Mobile)"),
         # raw RGB: the uint8 input (scale 1/127.5, zero point 128) takes the pixel as it is
         SegmenterPreset("mosaic", "mosaic-ade20k", ADE20K_NAMES, "decoder/add",
                         mean=(128.0, 128.0, 128.0),

@@ -81,16 +81,17 @@ def test_map_build_real_7scenes(shared_data, tmp_path):
     # the kitchen lies within a few metres of the first camera
     assert np.abs(v.centers).max() < 10
     assert "DepthImage:buffer" in _entities(out / "k.rrd")["/trust/alpha"]
-    # a real recording without --segmenter is labelled by the ADE20K preset (its file is in
-    # ../shared/models), and every output says so
-    from evmap.perception import ade20k
+    # a real recording without --segmenter is labelled by the default preset, MOSAIC (its file
+    # is in ../shared/models), and every output says so
+    from evmap.perception.presets import PRESETS
 
-    if ade20k.find_model() is not None:
-        assert metrics["segmenter"] == "ade20k" and metrics["labelled_by"].startswith("ade20k ")
-        assert metrics["evidence_calibration"].endswith("evidence_ade20k.json")
-        assert vm.class_names == ade20k.CLASS_NAMES and vm.labelled_by == metrics["labelled_by"]
+    if PRESETS["mosaic"].find() is not None:
+        assert metrics["segmenter"] == "mosaic" and metrics["labelled_by"].startswith("mosaic ")
+        assert metrics["evidence_calibration"].endswith("evidence_mosaic.json")
+        assert vm.class_names == PRESETS["mosaic"].class_names
+        assert vm.labelled_by == metrics["labelled_by"]
         assert (
-            yaml.safe_load((out / "config.yaml").read_text())["perception"]["segmenter"] == "ade20k"
+            yaml.safe_load((out / "config.yaml").read_text())["perception"]["segmenter"] == "mosaic"
         )
         header = (out / "map.ply").read_bytes()[:4096].decode(errors="replace")
         assert f"comment evmap labelled_by {metrics['labelled_by']}" in header

@@ -35,9 +35,11 @@ EYES_MARGIN = 0.05
 last 20 frames', ``MapTrust.eyes_quantile``) that starts to cost a frame its weight (chosen on
 7-Scenes kitchen frames 50–99; docs/guide/trust.md)."""
 #: The ``confidence`` evidence rule fitted label-free per softmax segmenter (map-train --mode
-#: evidence_calibrate; see docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
+#: evidence_calibrate on 7-Scenes kitchen frames 0–99, each preset with its own input fit; see
+#: docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
 DEFAULT_EVIDENCE: dict[str, Path] = {
-    "ade20k": Path(__file__).resolve().parent / "data" / "evidence_ade20k.json",
+    name: Path(__file__).resolve().parent / "data" / f"evidence_{name}.json"
+    for name in ("ade20k", "mosaic", "autoseg", "ade20k-150")
 }
 #: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
 #: shipped checkpoint; segmenters not named take evmap's). RGB-only nets trained label-free with

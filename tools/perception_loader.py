@@ -29,7 +29,7 @@ PRESET_NAMES = tuple(PRESETS)
 SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", *PRESET_NAMES, "predictions")
 #: The preset ``auto`` labels real camera recordings with when its model is found (chosen on the
 #: Replica benchmark, docs/results.md).
-DEFAULT_RGB_PRESET = "ade20k"
+DEFAULT_RGB_PRESET = "mosaic"
 #: ``auto`` (map-build's default) picks one of SEGMENTERS per run: see :func:`resolve_segmenter`.
 AUTO = "auto"
 BACKENDS = ("auto", "torch", "onnx")

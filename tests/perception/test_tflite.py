@@ -217,7 +217,15 @@ def test_ade20k_preset_resolution(tmp_path, monkeypatch):
     monkeypatch.setenv("EVMAP_MODELS", str(tmp_path / "models"))
     assert ade20k.find_model() == folder / ade20k.DEFAULT_FILE
     assert ade20k.find_model(tmp_path / "elsewhere") == folder / ade20k.DEFAULT_FILE  # env next
-    assert resolve_segmenter("auto", None, "/data/kitchen", lidar=False) == ("ade20k", None)
+    # the default preset is MOSAIC: without its file, auto still falls back and names the fetch
+    kind, note = resolve_segmenter("auto", None, "/data/kitchen", lidar=False)
+    assert kind == "evmap" and "map-models fetch mosaic-ade20k" in note
+    from evmap.perception.presets import PRESETS
+
+    mosaic = tmp_path / "models" / PRESETS["mosaic"].file
+    mosaic.parent.mkdir(parents=True)
+    mosaic.write_bytes(b"")
+    assert resolve_segmenter("auto", None, "/data/kitchen", lidar=False) == ("mosaic", None)
     assert resolve_segmenter("auto", None, "synthetic://room", lidar=False)[0] == "evmap"
     assert resolve_segmenter("auto", None, "/data/scans", lidar=True)[0] == "evmap"
     assert resolve_segmenter("auto", "net.onnx", "/data/kitchen", lidar=False)[0] == "onnx"
