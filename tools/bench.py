@@ -297,6 +297,7 @@ MAP_TRUST_SHARE = 0.15
 """Map-aware trust's budget at 640×480: its share of a frame's stage time (``--alpha-map on``)."""
 E2E_TARGETS = {
     "ade20k-int8 overlap 640x480": 15.0,
+    "mosaic overlap 640x480": 8.0,  # the default for real RGB-D (the real-classes issue)
     "fastfcn overlap 320x240": 25.0,
     "replay overlap 640x480": 60.0,
 }
@@ -344,7 +345,8 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
     """``map-build`` stage by stage on real RGB-D frames (the 7-Scenes kitchen, 640×480 and
     resized to 320×240; the rendered room when the kitchen is not there): each stage's median
     ms a frame, its share, and how many cores it kept busy (process CPU / wall), for the ADE20K
-    int8 model (LiteRT), the room net, and the replay of saved predictions; each run once warm
+    int8 model (LiteRT), MOSAIC (the default preset), the room net, and the replay of saved
+    predictions; each run once warm
     (JIT caches, first-call set-up), ``--overlap`` off and on; at 640×480 also with map-aware
     trust (``--alpha-map on``), whose share of the frame is judged, and its worst case
     (:func:`bench_map_trust_worst`)."""
@@ -372,6 +374,11 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
                 nets[:0] = [("ade20k-int8", {"segmenter": "ade20k", "checkpoint": str(ade),
                                              "save_predictions": str(saved)}),
                             ("replay", {"predictions": str(saved)})]  # fmt: skip
+            from evmap.perception.presets import PRESETS
+
+            mosaic = PRESETS["mosaic"].find(models)
+            if mosaic is not None:  # the default network for real camera recordings
+                nets.insert(1, ("mosaic", {"segmenter": "mosaic", "checkpoint": str(mosaic)}))
             if (w, h) == (640, 480):  # map-aware trust, where its budget is set
                 nets += [(f"{name} map trust", {k: v for k, v in p.items() if k != "save_predictions"}
                           | {"alpha_map": "on"}) for name, p in nets if name != "replay"]  # fmt: skip

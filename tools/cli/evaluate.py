@@ -423,8 +423,16 @@ def eval_semantic(
         Path | None, typer.Option("--map", help="Score this map.npz instead of building one.")
     ] = None,
     segmenter: Annotated[
-        str, typer.Option(help="As map-build --segmenter (auto: map-build's default).")
+        str,
+        typer.Option(help="As map-build --segmenter (auto: map-build's default); a comma-separated "
+                     "list scores each and writes table.md / table.json."),
     ] = "auto",
+    speed_sequence: Annotated[
+        Path | None,
+        typer.Option(help="With a list: also time map-build end to end on this recording (e.g. the "
+                     "640x480 kitchen)."),
+    ] = None,
+    speed_frames: Annotated[int, typer.Option(help="Frames of --speed-sequence to time.")] = 60,
     checkpoint: Annotated[Path | None, typer.Option(help="As map-build --checkpoint.")] = None,
     models: Annotated[Path | None, typer.Option(help="As map-build --models.")] = None,
     input_fit: Annotated[str, typer.Option(help="As map-build --input-fit.")] = "auto",
@@ -446,7 +454,7 @@ def eval_semantic(
 
         overrides = {
             "data": {"sequence": sequence, "max_frames": max_frames, "stride": stride},
-            "perception": {"segmenter": segmenter, "checkpoint": str(checkpoint) if checkpoint else None,
+            "perception": {"segmenter": None if "," in segmenter else segmenter, "checkpoint": str(checkpoint) if checkpoint else None,
                            "models": str(models) if models else None, "input_fit": input_fit,
                            "evidence_calibration": evidence_calibration, "discount": discount},
             "output": {"out_dir": str(out)},
@@ -455,9 +463,23 @@ def eval_semantic(
             for k in [k for k, v in section.items() if v is None]:
                 del section[k]
         cfg = load_config(config, overrides)
+        if "," in segmenter:
+            from ..experiments.eval_semantic import table
+
+            if map_file is not None:
+                raise ValueError("--map scores one map: give one --segmenter")
+            names = [s.strip() for s in segmenter.split(",") if s.strip()]
+            return table(names, cfg, out, speed_sequence, speed_frames, labels=labels,
+                         label_classes=label_classes, class_map=class_map)  # fmt: skip
         return run(cfg, out, labels, label_classes, class_map, map_file)
 
     r = guarded("map-eval", once)
+    if "rows" in r:
+        typer.echo(r["markdown"])
+        best = max(r["rows"], key=lambda n: r["rows"][n]["voxel_miou"])
+        typer.echo(f"map-eval: best voxel mIoU {r['rows'][best]['voxel_miou']:.3f} ({best}); wrote "
+                   f"{out}/table.md, {out}/table.json and {out}/NAME/results.json")  # fmt: skip
+        return
     pix = (f", pixel mIoU {r['pixel_miou']:.3f} (fusion gain {r['fusion_gain']:+.3f})"
            if "pixel_miou" in r else "")  # fmt: skip
     typer.echo(f"map-eval: {r['labelled_by']}: voxel mIoU {r['voxel_miou']:.3f}, voxel accuracy "

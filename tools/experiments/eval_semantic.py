@@ -364,3 +364,68 @@ def _pictures(res: dict, sc: SemanticScorer, view, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "top_view.png", dpi=110)
     plt.close(fig)
+
+
+def speed(segmenter: str, sequence: str | Path, frames: int, out: Path, input_fit: str = "auto") -> dict:
+    """End-to-end ``map-build`` frames/s of ``segmenter`` on the first ``frames`` frames of
+    ``sequence`` (default options: overlap on, the shipped α-Net), after a 2-frame warm-up."""
+    from ..config import load_config
+
+    def cfg(n, d):
+        return load_config(None, {"data": {"sequence": str(sequence), "max_frames": n},
+                                  "perception": {"segmenter": segmenter, "input_fit": input_fit},
+                                  "output": {"out_dir": str(out / d)}})  # fmt: skip
+
+    MapBuildPipeline(cfg(2, "warmup")).run()
+    m = MapBuildPipeline(cfg(frames, "speed")).run()
+    return {"frames_per_s": m["frames_per_s"], "perceive_ms": m["stage_ms_per_frame"]["perceive"],
+            "frames": m["frames"], "mean_alpha": m["mean_alpha"], "sequence": str(sequence)}  # fmt: skip
+
+
+TABLE_COLUMNS = (
+    ("pixel mIoU", "pixel_miou", "{:.3f}"), ("voxel mIoU", "voxel_miou", "{:.3f}"),
+    ("fusion gain", "fusion_gain", "{:+.3f}"), ("voxel acc.", "voxel_accuracy", "{:.3f}"),
+    ("ECE (belief)", "voxel_ece_belief", "{:.3f}"), ("AUROC ign. wrong", "auroc_ignorance_wrong", "{:.3f}"),
+    ("AUROC confl. wrong", "auroc_conflict_wrong", "{:.3f}"), ("mean α", "mean_alpha", "{:.3f}"),
+    ("perceive ms (this seq.)", "perceive_ms", "{:.0f}"),
+)  # fmt: skip
+
+
+def table(segmenters: list[str], cfg: BuildConfig, out: Path, speed_sequence: str | Path | None = None,
+          speed_frames: int = 60, **kw) -> dict:  # fmt: skip
+    """:func:`run` for each segmenter (into ``out/NAME``), with the end-to-end speed on
+    ``speed_sequence`` and the label-free cross-view disagreement on the kitchen that each
+    preset's shipped evidence rule was fitted with; writes ``table.json`` and ``table.md``."""
+    import copy
+
+    from ..config import DEFAULT_EVIDENCE
+
+    rows = {}
+    for name in segmenters:
+        c = copy.deepcopy(cfg)
+        c.perception.segmenter = name
+        r = run(c, out / name, **kw)
+        row = {k: r.get(k) for _, k, _ in TABLE_COLUMNS}
+        row["labelled_by"] = r["labelled_by"]
+        ev = DEFAULT_EVIDENCE.get(name)
+        if ev is not None and ev.is_file():
+            held = json.loads(ev.read_text()).get("held_out", {}).get("after", {})
+            row["kitchen_disagree"] = held.get("disagree")
+        if speed_sequence is not None:
+            s = speed(name, speed_sequence, speed_frames, out / name, c.perception.input_fit)
+            row["end_to_end_frames_per_s"] = s["frames_per_s"]
+            row["speed_perceive_ms"] = s["perceive_ms"]
+        rows[name] = row
+    head = ["network", *(t for t, _, _ in TABLE_COLUMNS), "kitchen: disagree with other views",
+            "end to end frames/s"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, row in rows.items():
+        cells = [name] + [fmt.format(row[k]) if row.get(k) is not None else "–" for _, k, fmt in TABLE_COLUMNS]
+        cells.append(f"{100 * row['kitchen_disagree']:.1f} %" if row.get("kitchen_disagree") is not None else "–")
+        cells.append(f"{row['end_to_end_frames_per_s']:.1f}" if "end_to_end_frames_per_s" in row else "–")
+        lines.append("| " + " | ".join(cells) + " |")
+    res = {"sequence": str(cfg.data.sequence), "speed_sequence": str(speed_sequence) if speed_sequence else None,
+           "speed_frames": speed_frames, "rows": rows, "markdown": "\n".join(lines)}  # fmt: skip
+    (out / "table.json").write_text(json.dumps(res, indent=2))
+    (out / "table.md").write_text(res["markdown"] + "\n")
+    return res
