@@ -25,9 +25,11 @@ def _commands() -> dict:
     from evmap.tools.export_cli import export_app
     from evmap.tools.info_cli import info_app
     from evmap.tools.merge_cli import merge_app
+    from evmap.tools.models_cli import models_app
 
     apps = {"map-build": build_app, "map-train": train_app, "map-eval": eval_app, "map-bench": bench_app,
-            "map-export": export_app, "map-info": info_app, "map-merge": merge_app}  # fmt: skip
+            "map-export": export_app, "map-info": info_app, "map-merge": merge_app,
+            "map-models": models_app}  # fmt: skip
     return {name: typer.main.get_command(app) for name, app in apps.items()}
 
 

@@ -223,7 +223,9 @@ def test_compiled_temper_equals_numpy_temper(k):
     alpha[::7], alpha[1::7], alpha[2::7] = 0.0, 1.0, 1e-3
     out = m.copy()
     kernels.temper_rows(out, rows, alpha)
-    np.testing.assert_allclose(out[rows], temper(m[rows], alpha), atol=3e-6, rtol=0)
+    # exp·log against np.power, both float32: up to ~30 ulps near 1 (3.04e-6 seen for k = 32 on
+    # one machine's numba build)
+    np.testing.assert_allclose(out[rows], temper(m[rows], alpha), atol=5e-6, rtol=0)
     untouched = np.ones(len(m), bool)
     untouched[rows] = False
     assert np.array_equal(out[untouched], m[untouched])
