@@ -376,8 +376,8 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
                             ("replay", {"predictions": str(saved)})]  # fmt: skip
             from evmap.perception.presets import PRESETS
 
-            mosaic = PRESETS["mosaic"].find(models)
-            if mosaic is not None:  # the default network for real camera recordings
+            mosaic = models / PRESETS["mosaic"].file if models is not None else None
+            if mosaic is not None and mosaic.is_file():  # the default for real camera recordings
                 nets.insert(1, ("mosaic", {"segmenter": "mosaic", "checkpoint": str(mosaic)}))
             if (w, h) == (640, 480):  # map-aware trust, where its budget is set
                 nets += [(f"{name} map trust", {k: v for k, v in p.items() if k != "save_predictions"}
