@@ -107,15 +107,7 @@ class ClassMap:
         """
         index = {n: i for i, n in enumerate(network_names)}
         lut = np.full(len(network_names), OTHER, np.int64)
-        for e, items in enumerate(self.network):
-            for item in items:
-                if item not in index:
-                    raise ClassMapError(
-                        f"{self.source}: network class {item!r} (for {self.names[e]!r}) is not one of "
-                        f"the network's {len(network_names)} classes"
-                    )
-                lut[index[item]] = e
-        return lut
+        return self._fill(lut, self.network, index, f"one of the network's {len(index)} classes", "network")
 
     def label_lut(self, label_classes: dict[int, str]) -> npt.NDArray[np.int64]:
         """``(256,)`` evaluation class of each label id (:data:`UNMAPPED` for none) from the
@@ -125,16 +117,15 @@ class ClassMap:
             ClassMapError: a label class the map names is not in ``label_classes``.
         """
         by_name = {n: i for i, n in label_classes.items()}
-        size = max([255, *label_classes]) + 1
-        lut = np.full(size, UNMAPPED, np.int64)
-        for e, items in enumerate(self.labels):
+        lut = np.full(max([255, *label_classes]) + 1, UNMAPPED, np.int64)
+        return self._fill(lut, self.labels, by_name, f"in the labels' {len(by_name)} classes", "label")
+
+    def _fill(self, lut: np.ndarray, sides, index: dict[str, int], where: str, kind: str) -> np.ndarray:
+        for e, items in enumerate(sides):
             for item in items:
-                if item not in by_name:
-                    raise ClassMapError(
-                        f"{self.source}: label class {item!r} (for {self.names[e]!r}) is not in the "
-                        f"labels' {len(label_classes)} classes"
-                    )
-                lut[by_name[item]] = e
+                if item not in index:
+                    raise ClassMapError(f"{self.source}: {kind} class {item!r} (for {self.names[e]!r}) is not {where}")
+                lut[index[item]] = e
         return lut
 
     def unmapped_labels(self, label_classes: dict[int, str]) -> list[str]:

@@ -142,6 +142,14 @@ def test_semantic_eval_matches_an_independent_computation(tmp_path):
     assert r["fusion_gain"] == pytest.approx(r["voxel_miou"] - r["pixel_miou"])
     for name in ("confusion.png", "per_class_iou.png", "top_view.png"):
         assert (out / name).stat().st_size > 1000
+    # the saved map scored again (--map): the same figures, the map file left as it was
+    before = (out / "map.npz").read_bytes()
+    res = runner.invoke(eval_app, ["semantic", str(seq), "--class-map", str(cm), "--config", str(cfg),
+                                   "--map", str(out / "map.npz"), "--out", str(tmp_path / "again")])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    again = json.loads((tmp_path / "again" / "results.json").read_text())
+    assert again["voxel_miou"] == r["voxel_miou"] and again["pixel_miou"] == r["pixel_miou"]
+    assert (out / "map.npz").read_bytes() == before and not (tmp_path / "again" / "map.npz").exists()
 
 
 @pytest.mark.parametrize("case", ["unknown class", "wrong size", "missing label"])

@@ -241,16 +241,21 @@ def _f(x) -> float | None:
 
 class _EvalPipeline(MapBuildPipeline):
     """map-build's pipeline that also hands every fused frame to a :class:`SemanticScorer`
-    (``fuse=False``: the map comes from a file; frames are only perceived and scored)."""
+    (``fixed``: a map read from a file; frames are then only perceived and scored, and no map,
+    PLY or checkpoint is written)."""
 
     def __init__(self, cfg: BuildConfig, labels: LabelFolder, class_map: str | None,
-                 fuse: bool = True, **kw) -> None:  # fmt: skip
+                 fixed=None, **kw) -> None:  # fmt: skip
         super().__init__(cfg, **kw)
-        self.label_folder, self.class_map_path, self.fuse_map = labels, class_map, fuse
+        self.label_folder, self.class_map_path, self.fixed = labels, class_map, fixed
+        self.fuse_map = fixed is None
         self.scorer: SemanticScorer | None = None
 
     def _open(self) -> None:
         super()._open()
+        if self.fixed is not None and tuple(self.fixed.class_names) != tuple(self.class_names):
+            raise ClassMapError(f"the map's {self.fixed.num_classes} classes are not those of the network "
+                                f"({self.labelled_by}); give the --segmenter that built it")  # fmt: skip
         cm, net_lut, lab_lut = choose_class_map(self.class_names, self.label_folder.classes,
                                                 self.class_map_path)  # fmt: skip
         self.scorer = SemanticScorer(cm, net_lut, lab_lut, self.cfg.mapping.voxel_size_m)
@@ -262,6 +267,14 @@ class _EvalPipeline(MapBuildPipeline):
         bp = self.backproject(frame)
         pred = None if obs is None else obs.labels.reshape(labels.shape)
         self.scorer.add_frame(labels, pred, bp.points_world, bp.pixel_index, frame.world_from_sensor)
+
+    def _export(self) -> None:  # a map read from a file is not written over
+        if self.fuse_map:
+            super()._export()
+
+    def _save_checkpoint(self) -> None:
+        if self.fuse_map:
+            super()._save_checkpoint()
 
 
 def run(cfg: BuildConfig, out: Path, labels: str | Path | None = None,
@@ -279,14 +292,10 @@ def run(cfg: BuildConfig, out: Path, labels: str | Path | None = None,
     if map_path is not None:
         fixed = VoxelMap.load(map_path)
         cfg.mapping.voxel_size_m = float(fixed.voxel_size_m)
-    pipe = _EvalPipeline(cfg, folder, str(class_map) if class_map else None, fuse=fixed is None,
+    pipe = _EvalPipeline(cfg, folder, str(class_map) if class_map else None, fixed=fixed,
                          progress=progress)  # fmt: skip
     build = pipe.run()
-    vmap = fixed if fixed is not None else pipe.map
-    if fixed is not None and tuple(fixed.class_names) != tuple(pipe.class_names):
-        raise ClassMapError(f"{map_path}: the map's classes are not the network's ({pipe.labelled_by}); "
-                            "give the --segmenter that built it")  # fmt: skip
-    view = vmap.decode()
+    view = (fixed if fixed is not None else pipe.map).decode()
     sc = pipe.scorer
     res = sc.results(view)
     res.update(
