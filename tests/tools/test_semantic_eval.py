@@ -234,3 +234,19 @@ def test_semantic_eval_on_replica(shared_data, shared_models, tmp_path):
     # float rounding can put a point right at a voxel face in the other voxel: a few voxels of 10^4
     assert r["voxel_miou"] == pytest.approx(np.mean(ious), abs=0.003)
     assert r["voxels_labelled"] == pytest.approx(ok.sum(), rel=0.002)
+
+
+def test_table_and_photo_sheet(tmp_path, shared_models, shared_data):
+    """The table rows are the runs' own results; the photo sheet labels a real photo."""
+    from evmap.tools.config import load_config
+    from evmap.tools.experiments.eval_semantic import photo_sheet, table
+
+    seq, cm, cfg_file, *_ = _scene(tmp_path)
+    cfg = load_config(cfg_file, {"data": {"sequence": str(seq)}})
+    res = table(["predictions"], cfg, tmp_path / "t", class_map=cm)
+    one = json.loads((tmp_path / "t" / "predictions" / "results.json").read_text())
+    assert res["rows"]["predictions"]["voxel_miou"] == one["voxel_miou"]
+    assert f"| predictions | {one['pixel_miou']:.3f} | {one['voxel_miou']:.3f} |" in (tmp_path / "t" / "table.md").read_text()
+    photo = sorted((shared_data / "ade20k-tiny").glob("*.jpg"))[4]  # two armchairs
+    sheet, tops = photo_sheet(["mosaic"], [photo], tmp_path)
+    assert sheet.is_file() and "armchair" in tops[photo.name]["mosaic"]

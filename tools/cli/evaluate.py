@@ -433,6 +433,10 @@ def eval_semantic(
                      "640x480 kitchen)."),
     ] = None,
     speed_frames: Annotated[int, typer.Option(help="Frames of --speed-sequence to time.")] = 60,
+    photos: Annotated[
+        Path | None,
+        typer.Option(help="With a list: a folder of photos (.jpg/.png) to label side by side (OUT/photos.png)."),
+    ] = None,
     checkpoint: Annotated[Path | None, typer.Option(help="As map-build --checkpoint.")] = None,
     models: Annotated[Path | None, typer.Option(help="As map-build --models.")] = None,
     input_fit: Annotated[str, typer.Option(help="As map-build --input-fit.")] = "auto",
@@ -469,7 +473,10 @@ def eval_semantic(
             if map_file is not None:
                 raise ValueError("--map scores one map: give one --segmenter")
             names = [s.strip() for s in segmenter.split(",") if s.strip()]
-            return table(names, cfg, out, speed_sequence, speed_frames, labels=labels,
+            shots = sorted(p for p in photos.iterdir() if p.suffix.lower() in (".jpg", ".png")) if photos else None
+            if photos and not shots:
+                raise ValueError(f"{photos}: no .jpg or .png photos (--photos)")
+            return table(names, cfg, out, speed_sequence, speed_frames, shots, labels=labels,
                          label_classes=label_classes, class_map=class_map)  # fmt: skip
         return run(cfg, out, labels, label_classes, class_map, map_file)
 

@@ -401,10 +401,11 @@ TABLE_COLUMNS = (
 
 
 def table(segmenters: list[str], cfg: BuildConfig, out: Path, speed_sequence: str | Path | None = None,
-          speed_frames: int = 60, **kw) -> dict:  # fmt: skip
+          speed_frames: int = 60, photos: list[Path] | None = None, **kw) -> dict:  # fmt: skip
     """:func:`run` for each segmenter (into ``out/NAME``), with the end-to-end speed on
-    ``speed_sequence`` and the label-free cross-view disagreement on the kitchen that each
-    preset's shipped evidence rule was fitted with; writes ``table.json`` and ``table.md``."""
+    ``speed_sequence``, the label-free cross-view disagreement on the kitchen that each preset's
+    shipped evidence rule was fitted with, and ``photos`` labelled side by side
+    (:func:`photo_sheet`); writes ``table.json`` and ``table.md``."""
     import copy
 
     from ..config import DEFAULT_EVIDENCE
@@ -435,6 +436,53 @@ def table(segmenters: list[str], cfg: BuildConfig, out: Path, speed_sequence: st
         lines.append("| " + " | ".join(cells) + " |")
     res = {"sequence": str(cfg.data.sequence), "speed_sequence": str(speed_sequence) if speed_sequence else None,
            "speed_frames": speed_frames, "rows": rows, "markdown": "\n".join(lines)}  # fmt: skip
+    if photos:
+        path, tops = photo_sheet(segmenters, photos, out, cfg.perception.models)
+        res["photos"], res["photo_classes"] = str(path), tops
     (out / "table.json").write_text(json.dumps(res, indent=2))
     (out / "table.md").write_text(res["markdown"] + "\n")
     return res
+
+
+def photo_sheet(segmenters: list[str], photos: list[Path], out: Path,
+                models: str | None = None) -> tuple[Path, dict[str, dict[str, list[str]]]]:  # fmt: skip
+    """A picture to judge by eye: each photo (rows) and each segmenter's labels on it (columns,
+    ADE20K's palette), with each network's three largest classes; writes ``out/photos.png``.
+
+    Returns:
+        The picture's path and, per photo name and segmenter, its three largest classes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+    from evmap.mapping.voxel_map import palette_for
+    from PIL import Image
+
+    from ..perception_loader import SegmenterOptions, load_segmenter
+
+    nets = {n: load_segmenter(n, None, SegmenterOptions(models=models))[:2] for n in segmenters}
+    tops: dict[str, dict[str, list[str]]] = {}
+    fig, axes = plt.subplots(len(photos), len(nets) + 1, figsize=(2.6 * (len(nets) + 1), 2.2 * len(photos)),
+                             squeeze=False)  # fmt: skip
+    for r, photo in enumerate(photos):
+        rgb = np.asarray(Image.open(photo).convert("RGB"))
+        axes[r, 0].imshow(rgb)
+        axes[r, 0].set_title(Path(photo).name, fontsize=7)
+        x = torch.from_numpy(rgb.copy()).permute(2, 0, 1)[None].float() / 255
+        for c, (name, (seg, names)) in enumerate(nets.items(), 1):
+            with torch.no_grad():
+                lab = seg.logits(x).argmax(1)[0].numpy()
+            share = np.bincount(lab.ravel(), minlength=len(names)) / lab.size
+            order = np.argsort(share)[::-1][:3]
+            tops.setdefault(Path(photo).name, {})[name] = [names[i] for i in order]
+            top = ", ".join(f"{names[i]} {share[i]:.2f}" for i in order)
+            axes[r, c].imshow(palette_for(names)[lab])
+            axes[r, c].set_title(f"{name}: {top}", fontsize=6)
+    for ax in axes.ravel():
+        ax.axis("off")
+    fig.tight_layout()
+    path = Path(out) / "photos.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path, tops
