@@ -102,11 +102,29 @@ class Samples:
     voxel: np.ndarray
 
 
+def _scan_logits(segmenter, f, point_step: int) -> tuple[np.ndarray, np.ndarray]:
+    """A LiDAR scan's every ``point_step``-th point: logits ``(n, K)`` (the range network's at
+    the point's pixel) and world points ``(n, 3)``."""
+    from evmap.datasets.semantickitti import spherical_projection
+
+    from .segmenter import scan_input
+
+    proj = spherical_projection(f.points, width=2048)
+    with torch.no_grad():
+        z = segmenter.logits(scan_input(f, proj))[0]  # (K, H, W)
+    idx = np.arange(0, len(f.points), point_step)
+    idx = idx[np.isfinite(f.points[idx]).all(1)]
+    zk = z[:, torch.from_numpy(proj.rows[idx]), torch.from_numpy(proj.cols[idx])].T.numpy()
+    T = np.asarray(f.world_from_sensor, np.float64)
+    return zk, f.points[idx].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
 def collect(
     segmenter, sequence, frames, pixel_step: int = 8, voxel_size_m: float = 0.05
 ) -> Samples:
     """Run ``segmenter`` on ``frames`` of ``sequence`` and keep every ``pixel_step``-th pixel with
-    a valid depth: its logits, frame index and voxel."""
+    a valid depth (camera frames) or every ``pixel_step``-th point (LiDAR scans, through the
+    range network's logits at the point's pixel): its logits, frame index and voxel."""
     from evmap.mapping.backproject import backproject_depth
     from evmap.mapping.voxel_map import voxel_keys
 
@@ -115,6 +133,12 @@ def collect(
     logits, frame_ids, keys = [], [], []
     for i in frames:
         f = sequence[i]
+        if f.points is not None and f.depth_m is None and f.world_from_sensor is not None:
+            zk, world = _scan_logits(segmenter, f, pixel_step)
+            logits.append(zk.astype(np.float32))
+            frame_ids.append(np.full(len(zk), i, np.int32))
+            keys.append(voxel_keys(world, voxel_size_m))
+            continue
         if f.rgb is None or f.depth_m is None or f.K is None or f.world_from_sensor is None:
             continue
         x = make_input(torch.from_numpy(np.array(f.rgb))[None])
@@ -251,7 +275,7 @@ class ExpRule:
 
 def calibrate_recording(segmenter, sequence, train_frames, held_frames, pixel_step: int = 8,
                         voxel_size_m: float = 0.05, min_views: int = 2) -> tuple[EvidenceMap, dict]:  # fmt: skip
-    """Fit :class:`EvidenceMap` on ``train_frames`` of a posed RGB-D ``sequence`` and report the
+    """Fit :class:`EvidenceMap` on ``train_frames`` of a posed RGB-D (or LiDAR) ``sequence`` and report the
     figures of the plain ``exp`` rule and of the fit on ``held_frames`` (whose other views include
     the training frames; their own pixels are never fitted on).
 

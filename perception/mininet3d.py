@@ -50,26 +50,9 @@ MEANS: Final[tuple[float, ...]] = (12.12, 10.88, 0.23, -1.04, 0.21)
 """Training-set means of range, x, y, z, remission (``arch_cfg.yaml``)."""
 STDS: Final[tuple[float, ...]] = (12.32, 11.47, 6.91, 0.86, 0.16)
 FILES: Final[tuple[str, ...]] = ("backbone", "segmentation_decoder", "segmentation_head")
-#: SemanticKITTI's learning classes in the network's output order (0 = unlabelled, ignored).
-CLASS_NAMES: Final[tuple[str, ...]] = (
-    "unlabeled", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
-    "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence",
-    "vegetation", "trunk", "terrain", "pole", "traffic-sign",
-)  # fmt: skip
-#: Raw SemanticKITTI label id → learning class (``data_cfg.yaml``'s ``learning_map``).
-LEARNING_MAP: Final[dict[int, int]] = {
-    0: 0, 1: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7, 32: 8, 40: 9,
-    44: 10, 48: 11, 49: 12, 50: 13, 51: 14, 52: 0, 60: 9, 70: 15, 71: 16, 72: 17, 80: 18, 81: 19,
-    99: 0, 252: 1, 253: 7, 254: 6, 255: 8, 256: 5, 257: 5, 258: 4, 259: 5,
-}  # fmt: skip
-
-
-def learning_labels(raw: npt.ArrayLike) -> npt.NDArray[np.int64]:
-    """Raw SemanticKITTI ids (the label's low 16 bits) → learning classes 0–19 (unknown ids → 0)."""
-    lut = np.zeros(1 << 16, np.int64)
-    for k, v in LEARNING_MAP.items():
-        lut[k] = v
-    return lut[np.asarray(raw, np.uint32) & 0xFFFF]
+NETWORK_CLASSES: Final[int] = 20
+"""The head's outputs: 0 = unlabelled (ignored in training), then SemanticKITTI's 19 classes in
+the order of :data:`evmap.datasets.semantickitti.CLASS_NAMES`."""
 
 
 def _bn(c: int, eps: float = 1e-3) -> nn.BatchNorm2d:
@@ -229,7 +212,7 @@ class MiniNet3DDecoder(nn.Module):
 class MiniNet3D(nn.Module):
     """3D-MiniNet-tiny: ``(image, groups)`` of :func:`network_input` → logits ``(B, 20, 64, 2048)``."""
 
-    def __init__(self, num_classes: int = len(CLASS_NAMES)) -> None:
+    def __init__(self, num_classes: int = NETWORK_CLASSES) -> None:
         super().__init__()
         self.backbone = MiniNet3DBackbone()
         self.decoder = MiniNet3DDecoder()
@@ -335,3 +318,37 @@ def knn_labels(range_image: np.ndarray, point_range: np.ndarray, image_labels: n
     counts = np.zeros((len(rows), num_classes + 1), np.int64)
     np.add.at(counts, (np.repeat(np.arange(len(rows)), k), votes.reshape(-1)), 1)
     return counts[:, 1:num_classes].argmax(1) + 1
+
+
+class MiniNet3DLogits(nn.Module):
+    """3D-MiniNet-tiny as evmap's range logit network: the range input of
+    :func:`evmap.perception.segmenter.scan_input` ``(B, 5, 64, 2048)`` → logits ``(B, 19, 64,
+    2048)`` of SemanticKITTI's 19 classes (the head's *unlabelled* output dropped; it was never a
+    training target)."""
+
+    def __init__(self, net: MiniNet3D) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from .segmenter import RANGE_NORM_M
+
+        if tuple(x.shape[-2:]) != (HEIGHT, WIDTH) or x.shape[1] != 5:
+            raise ValueError(f"3D-MiniNet-tiny takes a (B, 5, {HEIGHT}, {WIDTH}) range image, got {tuple(x.shape)}")
+        out = []
+        for one in x:
+            raw = one.float().clone()
+            raw[:4] *= RANGE_NORM_M  # back to metres
+            out.append(self.net(*network_input(raw.cpu().numpy()))[:, 1:])
+        return torch.cat(out).to(x.device)
+
+
+def load_mininet3d_segmenter(folder: str | Path, evidence: str = "exp"):
+    """``(segmenter, class names)``: :class:`MiniNet3DLogits` of ``folder``'s weights as an
+    evidential range segmenter (:class:`evmap.perception.segmenter.EvidentialSegmenter`)."""
+    from evmap.datasets.semantickitti import CLASS_NAMES
+
+    from .segmenter import EvidentialSegmenter
+
+    seg = EvidentialSegmenter(MiniNet3DLogits(load_mininet3d(folder)), len(CLASS_NAMES), evidence, "range")
+    return seg.eval(), CLASS_NAMES

@@ -111,6 +111,17 @@ REGISTRY: dict[str, ModelEntry] = {
             "Apache-2.0 (TF Hub)", "TF Hub sayakpaul/deeplabv3-mobilenetv2-ade20k",
         ),
         ModelEntry(
+            "3d-mininet-tiny", "LiDAR segmentation, SemanticKITTI 19 classes (torch state dicts)",
+            tuple(ModelFile(f"3d-mininet-tiny/{name}", size, digest,
+                            "https://github.com/Shathe/3D-MiniNet/raw/21a27838f3a4/pytorch_code/lidar-bonnetal/"
+                            f"train/tasks/semantic/models/3D-MiniNet-tiny/{name}")
+                  for name, size, digest in (
+                      ("backbone", 1_772_843, "e9a36ae69c420a9533addbb17160ec9d3f21a611fa3f7e293f54e37ff3c4a5d1"),
+                      ("segmentation_decoder", 117_689, "67f118b5ba9777177bb6e31b48a49021ce4835f8f9189c83d0323b531c74810c"),
+                      ("segmentation_head", 35_184, "ed5edc184e16d5d1566ac0a0642cea4ea491693008bd577e00e6da48423e4c7c"))),
+            "MIT", "Shathe/3D-MiniNet at 21a27838f3a4 (Alonso et al., RA-L/IROS 2020)",
+        ),
+        ModelEntry(
             "espnet-cityscapes", "RGB segmentation, Cityscapes 19 classes (torch state dict)",
             (ModelFile("espnet/espnet_p_2_q_8.pth", 1_501_621,
                        "343b0e77e8545d36113c4f3efbf1ee349256f25c97c9f9d5ddefe45f2f49763e",

@@ -39,7 +39,7 @@ last 20 frames', ``MapTrust.eyes_quantile``) that starts to cost a frame its wei
 #: docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
 DEFAULT_EVIDENCE: dict[str, Path] = {
     name: Path(__file__).resolve().parent / "data" / f"evidence_{name}.json"
-    for name in ("ade20k", "mosaic", "autoseg", "ade20k-150")
+    for name in ("ade20k", "mosaic", "autoseg", "ade20k-150", "mininet3d")
 }
 #: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
 #: shipped checkpoint; segmenters not named take evmap's). RGB-only nets trained label-free with

@@ -26,7 +26,10 @@ from evmap.perception.presets import PRESETS
 
 #: The LiteRT presets (:mod:`evmap.perception.presets`): ade20k, mosaic, autoseg, ade20k-150.
 PRESET_NAMES = tuple(PRESETS)
-SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", *PRESET_NAMES, "predictions")
+SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", *PRESET_NAMES, "mininet3d", "predictions")
+#: The registered model of ``--segmenter mininet3d`` (3D-MiniNet-tiny, real SemanticKITTI
+#: weights), ``auto``'s choice for LiDAR scans when it is found.
+LIDAR_MODEL = "3d-mininet-tiny"
 #: The preset ``auto`` labels real camera recordings with when its model is found (chosen on the
 #: Replica benchmark, docs/results.md).
 DEFAULT_RGB_PRESET = "mosaic"
@@ -150,6 +153,12 @@ def _load_segmenter(
         seg, names, notes = load_tflite_segmenter(path, names, scores, opts.evidence or "exp",
                                                   mean=mean, std=std, fit=fit)  # fmt: skip
         return seg, names, 1.0, None, path, notes
+    if kind == "mininet3d":
+        from evmap.perception.mininet3d import load_mininet3d_segmenter
+
+        folder = _mininet3d_folder(checkpoint, opts.models)
+        seg, names = load_mininet3d_segmenter(folder, opts.evidence or "exp")
+        return seg, names, 1.0, None, folder, []
     if kind == "espnet":
         from evmap.perception.espnet import load_espnet_segmenter
 
@@ -182,9 +191,17 @@ def resolve_segmenter(
     if checkpoint:
         suffix = Path(checkpoint).suffix.lower()
         return {".tflite": "tflite", ".onnx": "onnx"}.get(suffix, "evmap"), None
+    from evmap.perception import model_registry
+
+    if lidar and not str(sequence).startswith("synthetic://"):
+        if model_registry.path_of(LIDAR_MODEL, models) is not None:
+            return "mininet3d", None
+        return "evmap", (
+            f"{model_registry.missing_message(LIDAR_MODEL, models)}: labelling with the range net "
+            "trained on generated streets instead (see --segmenter mininet3d)"
+        )
     if lidar or str(sequence).startswith("synthetic://"):
         return "evmap", None
-    from evmap.perception import model_registry
 
     pre = PRESETS[DEFAULT_RGB_PRESET]
     if pre.find(models) is not None:
@@ -193,6 +210,21 @@ def resolve_segmenter(
         f"{model_registry.missing_message(pre.model, models)}: labelling with the room net "
         f"trained on rendered rooms instead (or name another preset: --segmenter {'|'.join(PRESETS)})"
     )
+
+
+def _mininet3d_folder(checkpoint: str | Path | None, models: str | None) -> Path:
+    """The folder of 3D-MiniNet-tiny's state dicts: ``checkpoint`` (the folder, or one of its
+    files), else where the registry finds them (``MapFileError`` naming the fetch command)."""
+    from evmap.mapping.io import MapFileError
+    from evmap.perception import model_registry
+
+    if checkpoint:
+        p = Path(checkpoint)
+        return p if p.is_dir() else p.parent
+    found = model_registry.path_of(LIDAR_MODEL, models)
+    if found is None:
+        raise MapFileError(model_registry.missing_message(LIDAR_MODEL, models))
+    return found.parent
 
 
 def _class_file(path: str | None) -> tuple[str, ...]:

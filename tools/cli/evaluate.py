@@ -381,19 +381,36 @@ def eval_lidar(
             help="Folder of KITTI (64, W, 6) range-image samples with car labels: also score car IoU there."
         ),
     ] = None,
+    segmenter: Annotated[
+        str, typer.Option(help="auto | mininet3d | evmap (auto: map-build's choice for LiDAR scans).")
+    ] = "auto",
+    voxel_size: Annotated[
+        float, typer.Option(help="Voxel size (m) of the fused map of a sequence of several scans.")
+    ] = 0.2,
+    models: Annotated[Path | None, typer.Option(help="As map-build --models.")] = None,
 ) -> None:
-    """Per-point mIoU, ECE, IoU per class and alpha under LiDAR corruptions of a range checkpoint."""
+    """Per-point mIoU, ECE, IoU per class and alpha under LiDAR corruptions of a range network; a
+    sequence of several scans also mapped and scored per voxel."""
 
     def once():
         from ..experiments.eval_lidar import run
 
-        return run(sequence, out, str(checkpoint) if checkpoint else None, car_samples=car_samples)
+        return run(sequence, out, str(checkpoint) if checkpoint else None, car_samples=car_samples,
+                   segmenter=segmenter, voxel_size_m=voxel_size, models=str(models) if models else None)  # fmt: skip
 
     r = guarded("map-eval", once)
     per = ", ".join(f"{n} {v:.2f}" for n, v in r["iou_per_class"].items() if v == v)
     typer.echo(f"map-eval: {r['points']} points, accuracy {r['point_accuracy']:.3f}, mIoU {r['miou']:.3f}, "
                f"ECE {r['ece']:.3f}, ignorance {r['mean_ignorance_correct']:.3f} right / {r['mean_ignorance_wrong']:.3f} wrong "
                f"(IoU: {per}); wrote {out}/results.json")  # fmt: skip
+    scans = ", ".join(f"{s['miou']:.3f}" + (f" (KNN {s['knn_miou']:.3f})" if "knn_miou" in s else "") for s in r["scans"])
+    typer.echo(f"map-eval: {r['segmenter']}: per-scan point mIoU {scans}; AUROC of ignorance for wrong points "
+               f"{r['auroc_ignorance_wrong']:.3f}, mean alpha {r['mean_alpha']:.3f}")  # fmt: skip
+    if "fused" in r:
+        f = r["fused"]
+        typer.echo(f"map-eval: fused map of {f['frames']} scans ({f['voxel_size_m']:g} m voxels): voxel mIoU "
+                   f"{f['voxel_miou']:.3f} over {f['voxels']} voxels; read back at each scan's points: mIoU "
+                   f"{f['point_miou_mean']:.3f} (each scan alone: {r['scan_miou_mean']:.3f})")  # fmt: skip
     if "car_samples" in r:
         c = r["car_samples"]
         typer.echo(

@@ -397,16 +397,23 @@ def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:
             raise ValueError(f"segmenter {segmenter!r} has no logits to calibrate")
         seq = open_sequence(sequence)
         n = len(seq)
+        lidar = n > 0 and seq[0].points is not None and seq[0].depth_m is None
+        if lidar and not getattr(seq, "has_poses", True):  # scans without poses: KISS-ICP first
+            from evmap.datasets.odometry import PosedSequence, kiss_icp_poses
+
+            seq = PosedSequence(seq, dict(enumerate(kiss_icp_poses((seq[i].points for i in range(n)), max_range_m=100.0))))
+        step = 1 if lidar else 2  # a few scans, each with many points: every scan
         lo, hi = parse_frame_range(frames) if frames else (0, (2 * n) // 3)
         hi = min(hi if hi is not None else n, n)
         if not 0 <= lo < hi < n:
             raise ValueError(
                 f"--frames {frames}: need START:STOP with frames left after STOP (of {n})"
             )
-        train_frames = range(lo, hi, 2)
-        held = [i for i in range(0, n, 2) if not lo <= i < hi]
-        em, report = calibrate_recording(seg, seq, train_frames, held)
-        em.save(out, fitted_on=f"{sequence} frames {lo}:{hi} (every 2nd)", segmenter=segmenter,
+        train_frames = range(lo, hi, step)
+        held = [i for i in range(0, n, step) if not lo <= i < hi]
+        em, report = calibrate_recording(seg, seq, train_frames, held,
+                                         *((4, 0.2) if lidar else ()))  # fmt: skip
+        em.save(out, fitted_on=f"{sequence} frames {lo}:{hi}" + (" (every 2nd)" if step == 2 else ""), segmenter=segmenter,
                 held_out=report)  # fmt: skip
         return em, report
 

@@ -33,6 +33,63 @@ def read_car_sample(path: Path):
                  labels=(returns[:, 5] == 1).astype(np.int32))  # fmt: skip
 
 
+def _knn_scores(frame, obs, y, keep, k: int) -> tuple[float, float]:
+    """mIoU and accuracy of 3D-MiniNet's labels after its KNN post-processing."""
+    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.mapping import metrics
+    from evmap.perception.mininet3d import knn_labels
+
+    proj = spherical_projection(frame.points, width=2048)
+    image = np.zeros(proj.index.shape, np.int64)
+    kept = proj.index >= 0
+    image[kept] = obs.labels[proj.index[kept]] + 1  # 0 = no point; 1 … k the classes
+    r = np.linalg.norm(frame.points, axis=1).astype(np.float32)
+    lab = knn_labels(proj.range_m, r, image, proj.rows, proj.cols, k + 1) - 1
+    return metrics.mean_iou(lab[keep], y[keep], k, present="gt")[0], float((lab[keep] == y[keep]).mean())
+
+
+def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m: float, out: Path,
+                     names: tuple[str, ...]) -> dict:  # fmt: skip
+    """The sequence mapped as map-build maps it (poses of the sequence, or KISS-ICP), scored per
+    voxel against the majority of its points' labels: voxel mIoU over the classes present, IoU
+    and mean conflict per class."""
+    from evmap.mapping import metrics
+
+    from ..config import load_config
+    from ..pipeline import MapBuildPipeline
+
+    cfg = load_config(None, {"data": {"sequence": str(sequence)},
+                             "perception": {"segmenter": kind, "checkpoint": str(checkpoint) if checkpoint else None,
+                                            "models": models},
+                             "mapping": {"voxel_size_m": voxel_size_m}, "output": {"out_dir": str(out)}})  # fmt: skip
+    pipe = MapBuildPipeline(cfg)
+    m = pipe.run()
+    view = pipe.map.decode()
+    y = pipe.gt.labels_for(view.keys) if pipe.gt is not None else np.full(len(view.keys), -1)
+    has = y >= 0
+    miou, per = metrics.mean_iou(view.labels[has], y[has], len(names), present="gt")
+    conflict = np.nan_to_num(view.conflict[has])
+    # the fused map read back at every scan's points: point-weighted, as the per-scan figures
+    from ..pipeline import _mapped
+
+    at_points = []
+    for i in pipe.indices:
+        frame = pipe.sequence[i]
+        bp = pipe.backproject(frame)
+        found, q = pipe.map.query(bp.points_world)
+        yy = _mapped(pipe.label_map, frame.labels)[bp.pixel_index][found]
+        keep = yy >= 0
+        at_points.append(metrics.mean_iou(q.labels[keep], yy[keep], len(names), present="gt")[0])
+    return {"voxels": int(has.sum()), "voxel_size_m": voxel_size_m, "frames": m["frames"],
+            "voxel_miou": float(miou), "voxel_accuracy": float((view.labels[has] == y[has]).mean()),
+            "point_miou_per_scan": [float(v) for v in at_points],
+            "point_miou_mean": float(np.mean(at_points)),
+            "iou_per_class": {n: float(v) for n, v in zip(names, per)},
+            "mean_conflict_per_class": {n: float(conflict[y[has] == j].mean()) for j, n in enumerate(names)
+                                        if (y[has] == j).any()},
+            "warnings": m["warnings"]}  # fmt: skip
+
+
 def car_iou(folder: str | Path, perceiver, names: tuple[str, ...]) -> dict:
     """Car IoU (car vs everything else) on the KITTI samples in ``folder``, per sample and pooled."""
     from evmap.datasets import DatasetError
@@ -60,9 +117,13 @@ def car_iou(folder: str | Path, perceiver, names: tuple[str, ...]) -> dict:
 
 def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         kinds: tuple[str, ...] = ("beam_dropout", "lidar_noise"), severity: int = 3,
-        car_samples: str | Path | None = None) -> dict:  # fmt: skip
+        car_samples: str | Path | None = None, segmenter: str = "auto",
+        voxel_size_m: float = 0.2, models: str | None = None) -> dict:  # fmt: skip
     """Evaluate, write ``results.json`` and return it (with ``car_samples``: also the car IoU on
-    those KITTI range-image samples)."""
+    those KITTI range-image samples). ``segmenter``: ``evmap`` (a range checkpoint),
+    ``mininet3d`` (3D-MiniNet-tiny, also scored after its KNN post-processing), or ``auto``
+    (map-build's choice for the sequence). A sequence of several scans is also mapped as
+    map-build maps it (``voxel_size_m``) and its fused map scored per voxel."""
     from evmap.datasets import corrupt, open_sequence
     from evmap.datasets.semantickitti import spherical_projection
     from evmap.mapping import metrics
@@ -71,10 +132,13 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     from ..perception_loader import SegmenterOptions, load_perception
     from ..pipeline import _finite, _mapped, label_lookup
 
+    from ..perception_loader import resolve_segmenter
+
     seq = open_sequence(sequence)
-    loaded = load_perception(
-        "evmap", checkpoint, None, SegmenterOptions(backend="torch", lidar=True)
-    )
+    net, note = resolve_segmenter(segmenter, checkpoint, sequence, lidar=True, models=models)
+    if checkpoint and segmenter == "auto":
+        net = "evmap"  # a range checkpoint file, as before
+    loaded = load_perception(net, checkpoint, None, SegmenterOptions(backend="torch", lidar=True, models=models))
     if loaded.segmenter.input_kind != "range":
         raise ValueError(f"{loaded.checkpoint}: not a range-image (LiDAR) checkpoint")
     names = loaded.class_names
@@ -91,7 +155,7 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         proj = spherical_projection(frame.points, width=2048)
         return perc.perceive(frame, proj), plain.perceive(frame, proj)
 
-    probs, labels, ign = [], [], []
+    probs, labels, ign, alphas, scans = [], [], [], [], []
     corrupted = {kind: {"correct": 0, "n": 0, "alpha": [], "mask": []} for kind in kinds}
     for i in range(len(seq)):
         frame = seq[i]
@@ -101,6 +165,13 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         probs.append(raw.probs[keep])
         labels.append(y[keep])
         ign.append(raw.ignorance[keep])
+        alphas.append(obs.alpha)
+        scan = {"points": int(keep.sum()),
+                "miou": metrics.mean_iou(raw.labels[keep], y[keep], k, present="gt")[0],
+                "accuracy": float((raw.labels[keep] == y[keep]).mean()), "mean_alpha": float(obs.alpha.mean())}  # fmt: skip
+        if net == "mininet3d":  # its labels after the KNN post-processing
+            scan["knn_miou"], scan["knn_accuracy"] = _knn_scores(frame, raw, y, keep, k)
+        scans.append(scan)
         for kind in kinds:
             bad = corrupt(frame, kind, severity, "patches", seed=i)
             y_bad = _mapped(lut, bad.labels)
@@ -119,6 +190,8 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     correct = pred == y
     res = {
         "sequence": sequence,
+        "segmenter": net,
+        "note": note,
         "checkpoint": str(loaded.checkpoint),
         "temperature": loaded.temperature,
         "class_names": list(names),
@@ -129,6 +202,10 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         "ece": metrics.expected_calibration_error(p, y),
         "mean_ignorance_correct": float(u[correct].mean()) if correct.any() else float("nan"),
         "mean_ignorance_wrong": float(u[~correct].mean()) if (~correct).any() else float("nan"),
+        "auroc_ignorance_wrong": metrics.auroc(u, ~correct),
+        "mean_alpha": float(np.concatenate(alphas).mean()),
+        "scans": scans,
+        "scan_miou_mean": float(np.mean([s["miou"] for s in scans])),
         "true_share": {n: float((y == j).mean()) for j, n in enumerate(names)},
         "predicted_share": {n: float((pred == j).mean()) for j, n in enumerate(names)},
         "corrupted": {},
@@ -142,9 +219,13 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
             "mean_alpha_other": float(a[~m].mean()) if (~m).any() else float("nan"),
             "auroc_altered": metrics.auroc(1 - a, m) if m.any() and (~m).any() else float("nan"),
         }
+    if scans and "knn_miou" in scans[0]:
+        res["scan_knn_miou_mean"] = float(np.mean([s["knn_miou"] for s in scans]))
     if car_samples is not None:
         res["car_samples"] = {"folder": str(car_samples), **car_iou(car_samples, plain, names)}
     out = Path(out_dir)
+    if len(seq) > 1 and not str(sequence).startswith("synthetic://"):
+        res["fused"] = fused_map_scores(sequence, net, checkpoint, models, voxel_size_m, out / "map", names)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(_finite(res), indent=2))
     return res
