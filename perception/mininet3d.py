@@ -255,23 +255,24 @@ def load_mininet3d(folder: str | Path) -> MiniNet3D:
     return net.eval()
 
 
-def network_input(channels: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+def network_input(channels: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``channels (5, 64, 2048)`` raw range, x, y, z, remission (0 where no point) → the network's
-    ``(image (1, 5, 64, 2048), groups (1, 11, 16, 8192))`` (module doc, step 1)."""
-    raw = torch.as_tensor(np.asarray(channels, np.float32))
-    valid = (raw[0] > 0).float()
-    mean = torch.tensor(MEANS).view(5, 1, 1)
-    std = torch.tensor(STDS).view(5, 1, 1)
+    ``(image (1, 5, 64, 2048), groups (1, 11, 16, 8192))`` (module doc, step 1). Torch operations
+    only, so that the network and its input export to ONNX as one graph."""
+    raw = torch.as_tensor(channels, dtype=torch.float32)
+    valid = (raw[0:1] > 0).to(raw.dtype)  # (1, H, W)
+    mean = torch.tensor(MEANS, dtype=raw.dtype).view(5, 1, 1)
+    std = torch.tensor(STDS, dtype=raw.dtype).view(5, 1, 1)
     norm = (raw - mean) / std * valid
     raw = raw * valid
     k = GROUP
     # (5, 16, G): each channel's 16 pixels per block, blocks in row-major order
     pts = F.unfold(raw[:, None], k, stride=k)
-    mask = F.unfold(valid[None, None], k, stride=k)  # (1, 16, G)
+    mask = F.unfold(valid[None], k, stride=k)  # (1, 16, G)
     count = mask.sum(1, keepdim=True)
-    centre = torch.where(count > 0, pts.sum(1, keepdim=True) / count.clamp(min=1), torch.zeros(()))
+    centre = pts.sum(1, keepdim=True) / count.clamp(min=1.0)  # 0 for an empty block
     rel = (pts - centre) * mask
-    dist = rel[1:4].norm(dim=0, keepdim=True)
+    dist = torch.sqrt((rel[1:4] ** 2).sum(0, keepdim=True))
     groups = torch.cat([F.unfold(norm[:, None], k, stride=k), rel, dist], 0)
     return norm[None], groups[None]
 
@@ -335,12 +336,9 @@ class MiniNet3DLogits(nn.Module):
 
         if tuple(x.shape[-2:]) != (HEIGHT, WIDTH) or x.shape[1] != 5:
             raise ValueError(f"3D-MiniNet-tiny takes a (B, 5, {HEIGHT}, {WIDTH}) range image, got {tuple(x.shape)}")
-        out = []
-        for one in x:
-            raw = one.float().clone()
-            raw[:4] *= RANGE_NORM_M  # back to metres
-            out.append(self.net(*network_input(raw.cpu().numpy()))[:, 1:])
-        return torch.cat(out).to(x.device)
+        scale = torch.tensor([RANGE_NORM_M] * 4 + [1.0], dtype=torch.float32, device=x.device).view(5, 1, 1)
+        out = [self.net(*network_input(one.float() * scale))[:, 1:] for one in x]  # metres again
+        return torch.cat(out)
 
 
 def load_mininet3d_segmenter(folder: str | Path, evidence: str = "exp"):

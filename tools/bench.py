@@ -743,6 +743,8 @@ def run(
         res["networks"] = bench_networks(models, reps, 4 if quick else 10)
     if pipeline:
         res["pipeline"] = bench_pipeline(models, data, 6 if quick else 30)
+    if networks:
+        res["lidar"] = bench_lidar(models, data, reps)
     res["linearity"] = linearity(
         frames[: max(3, n_frames // 2)],
         20,
@@ -826,6 +828,7 @@ def summary(res: dict) -> str:
         ),
         *_network_lines(res.get("networks")),
         *pipeline_lines(res.get("pipeline")),
+        *lidar_lines(res.get("lidar")),
         "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
     ]  # fmt: skip
     return "\n".join(lines)
@@ -917,3 +920,74 @@ def workers_summary(res: dict) -> str:
         lines.append(f"  merge: {m['chunk_maps']} chunk maps, {m['input_voxels']} voxels in -> {m['output_voxels']} "
                      f"in {m['seconds'] * 1e3:.0f} ms ({m['ns_per_input_voxel']:.0f} ns per input voxel)")  # fmt: skip
     return "\n".join(lines)
+
+
+LIDAR_SCANS_PER_S = 5.0
+"""The LiDAR perception target: 3D-MiniNet-tiny + KNN on a 124k-point scan, two cores."""
+
+
+def bench_lidar(models: Path | None, data: Path | None, reps: int = 5) -> dict | None:
+    """LiDAR perception with the real network on a real 124k-point scan (SemanticKITTI): the
+    network (its input built in the graph) in torch and in onnxruntime, the KNN post-processing,
+    and the whole perception of map-build (network, evidence, α-Net) per runtime; median ms of
+    ``reps`` after a warm-up; then map-build end to end on the three seq-00 scans (KISS-ICP poses).
+    None when the model or the scans are not there."""
+    from evmap.datasets import open_sequence
+    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.perception import mininet3d as mn
+    from evmap.perception.observation import Perceiver
+    from evmap.perception.segmenter import scan_input
+
+    from .perception_loader import SegmenterOptions, load_perception
+    from .pipeline import torch_inference
+
+    folder = models / "3d-mininet-tiny" if models is not None else None
+    scan = data / "semantickitti-scan" if data is not None else None
+    if folder is None or not (folder / "backbone").is_file() or scan is None or not scan.is_dir():
+        return None
+    f = open_sequence(str(scan))[0]
+    proj = spherical_projection(f.points, width=2048)
+    x = scan_input(f, proj)
+    r = np.linalg.norm(f.points, axis=1).astype(np.float32)
+    rows: dict = {"points": int(len(f.points))}
+    for backend in ("torch", "onnx"):
+        lp = load_perception("mininet3d", str(folder), None, SegmenterOptions(backend=backend, lidar=True))
+        with torch_inference():
+            net_ms = 1e3 * _median_time(lambda lp=lp: lp.segmenter.logits(x), reps, warmup=1)
+            labels = lp.segmenter.logits(x)[0].argmax(0).numpy() + 1
+            perc = Perceiver(lp.segmenter, lp.alpha_net, "scale", alpha_input_kind="range")
+            perceive_ms = 1e3 * _median_time(lambda p=perc: p.perceive(f, proj), reps, warmup=1)
+        knn_ms = 1e3 * _median_time(lambda: mn.knn_labels(proj.range_m, r, labels, proj.rows, proj.cols, 20),
+                                    reps, warmup=1)  # fmt: skip
+        rows[backend] = {"network_ms": net_ms, "knn_ms": knn_ms, "network_knn_scans_per_s": 1e3 / (net_ms + knn_ms),
+                         "perceive_ms": perceive_ms}  # fmt: skip
+    seq = data / "semantickitti-seq00-3scans"
+    if seq.is_dir():
+        from .config import load_config
+        from .pipeline import MapBuildPipeline
+
+        with tempfile.TemporaryDirectory() as tmp:
+            m = MapBuildPipeline(load_config(None, {"data": {"sequence": str(seq)},
+                                                    "output": {"out_dir": tmp}})).run()  # fmt: skip
+        rows["map_build"] = {"scans": m["frames"], "frames_per_s": m["frames_per_s"], "segmenter": m["segmenter"],
+                             "stage_ms_per_frame": m["stage_ms_per_frame"]}  # fmt: skip
+    best = max(rows[b]["network_knn_scans_per_s"] for b in ("torch", "onnx"))
+    rows["target"] = {"scans_per_s": LIDAR_SCANS_PER_S, "measured": best, "met": best >= LIDAR_SCANS_PER_S}
+    return rows
+
+
+def lidar_lines(res: dict | None) -> list[str]:
+    """Terminal lines of :func:`bench_lidar`."""
+    if not res:
+        return []
+    out = [f"LiDAR perception, 3D-MiniNet-tiny on a real {res['points']}-point scan (median ms):"]
+    for b in ("torch", "onnx"):
+        r = res[b]
+        out.append(f"  {b:5s} network {r['network_ms']:6.1f} + KNN {r['knn_ms']:5.1f} -> {r['network_knn_scans_per_s']:.1f} "
+                   f"scans/s; map-build's perception {r['perceive_ms']:.1f} ms")  # fmt: skip
+    if "map_build" in res:
+        mb = res["map_build"]
+        out.append(f"  map-build on {mb['scans']} real scans ({mb['segmenter']}): {mb['frames_per_s']:.1f} scans/s end to end")
+    t = res["target"]
+    out.append(f"  target >= {t['scans_per_s']:g} scans/s (network + KNN): {t['measured']:.1f}, {'met' if t['met'] else 'NOT met'}")
+    return out

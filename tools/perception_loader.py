@@ -158,6 +158,7 @@ def _load_segmenter(
 
         folder = _mininet3d_folder(checkpoint, opts.models)
         seg, names = load_mininet3d_segmenter(folder, opts.evidence or "exp")
+        _accelerate(seg, opts.backend, default=True)  # onnxruntime: 62 ms a scan against torch's 94
         return seg, names, 1.0, None, folder, []
     if kind == "espnet":
         from evmap.perception.espnet import load_espnet_segmenter

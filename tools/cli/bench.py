@@ -43,6 +43,9 @@ def bench(
     only_pipeline: Annotated[
         bool, typer.Option("--only-pipeline", help="Only the stage-by-stage pipeline section.")
     ] = False,
+    only_lidar: Annotated[
+        bool, typer.Option("--only-lidar", help="Only LiDAR perception with the real network (3D-MiniNet-tiny).")
+    ] = False,
     data: Annotated[
         Path | None,
         typer.Option(
@@ -132,6 +135,17 @@ def bench(
         models = Path("../shared/models")
     if data is None and Path("../shared/data").is_dir():
         data = Path("../shared/data")
+    if only_lidar:
+        from ..bench import bench_lidar, lidar_lines
+
+        res = guarded("map-bench", lambda: {"lidar": bench_lidar(models, data, 3 if quick else 7)})
+        if res["lidar"] is None:
+            _fail("map-bench", "--only-lidar needs MODELS/3d-mininet-tiny and DATA/semantickitti-scan (--models, --data)")
+        if json_out:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(json.dumps(res, indent=2))
+        typer.echo("\n".join(lidar_lines(res["lidar"])))
+        return
     if only_pipeline:
         from ..bench import bench_pipeline, pipeline_lines
 
