@@ -115,6 +115,13 @@ class PerceptionConfig:
     None = the one shipped for the segmenter (ade20k), 'none' = the plain evidence rule."""
     tflite_scores: str | None = None
     """tflite: name of the class-score tensor (None = the ArgMax input, or the 4-D output)."""
+    lidar_sensor: str = "auto"
+    """auto | hdl-64e | os1-64 | vlp-32c | vlp-16: the LiDAR whose geometry projects each scan
+    for the range network (auto: the sensor read off each scan; the network's own, HDL-64E, when
+    the scan fits it). A scan from another sensor than the network's has its trust scaled by
+    ``sensor_mismatch_alpha`` (datasets/lidar_presets.py)."""
+    sensor_mismatch_alpha: float = 0.5
+    """Factor on α of every point of a scan whose sensor differs from the network's training one."""
     input_fit: str = "auto"
     """auto | stretch | pad: how a frame meets a LiteRT network's fixed input size — resized to
     it whatever its aspect (stretch), or resized by one factor and padded (pad, the frame's
@@ -338,6 +345,8 @@ def validate(cfg: BuildConfig) -> None:
         ),
         (p.backend in ("auto", "torch", "onnx"), "perception.backend must be auto, torch or onnx"),
         (p.input_fit in ("auto", "stretch", "pad"), "perception.input_fit must be auto, stretch or pad"),
+        (p.lidar_sensor in ("auto", *_sensor_names()), f"perception.lidar_sensor must be auto or one of {', '.join(_sensor_names())}"),
+        (0.0 <= p.sensor_mismatch_alpha <= 1.0, "perception.sensor_mismatch_alpha must lie in [0, 1]"),
         (
             p.segmenter != "onnx" or bool(p.checkpoint),
             "perception.segmenter onnx needs --checkpoint (the .onnx file)",
@@ -379,6 +388,12 @@ def validate(cfg: BuildConfig) -> None:
     for ok, msg in checks:
         if not ok:
             raise ConfigError(msg)
+
+
+def _sensor_names() -> tuple[str, ...]:
+    from evmap.datasets.lidar_presets import SENSORS
+
+    return tuple(SENSORS)
 
 
 def resolve_device(device: str) -> str:

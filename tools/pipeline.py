@@ -473,12 +473,19 @@ class MapBuildPipeline:
             evidence, trust = self.predictions.read(frame, self.cfg.perception.grid == "network")
             frame = frame.with_(evidence=evidence, trust=trust)
         t = self._tick("load", t, times)
-        proj = None
+        proj, mismatch = None, None
         if frame.points is not None:
             from evmap.datasets.semantickitti import spherical_projection
 
-            proj = spherical_projection(frame.points, width=self.range_width)
+            sensor, mismatch = self._lidar_sensor(i, frame)
+            if sensor.intensity_scale != 1.0 and frame.intensity is not None:
+                frame = frame.with_(intensity=(frame.intensity * sensor.intensity_scale).astype(np.float32))
+            proj = spherical_projection(frame.points, 64, self.range_width, sensor.fov_up_deg, sensor.fov_down_deg)
         obs = self.perceiver.perceive(frame, proj)
+        if mismatch is not None and self.cfg.perception.sensor_mismatch_alpha < 1.0:
+            # a network out of its sensor: the whole scan is trusted less
+            alpha = obs.alpha * np.float32(self.cfg.perception.sensor_mismatch_alpha)
+            obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, alpha, obs.cells)
         if self.alpha_filter is not None:
             if frame.depth_m is None:
                 raise ValueError(
@@ -498,6 +505,31 @@ class MapBuildPipeline:
             write_prediction(self.save_predictions / f"{name}.npz", obs.cell_evidence, obs.alpha)
         self._tick("perceive", t, times)
         return frame, obs, times
+
+    def _lidar_sensor(self, i: int, frame):
+        """``(the sensor whose geometry projects frame i, what differs from the network's training
+        sensor or None)``; the first scan of each kind of difference is named in a warning."""
+        from evmap.datasets.lidar_presets import SENSORS, TRAINING_SENSOR, estimate_sensor, mismatch
+
+        name = self.cfg.perception.lidar_sensor
+        seen = self.__dict__.setdefault("_sensor_warned", set())
+        if name == "auto":
+            est = estimate_sensor(frame.points, frame.intensity)
+            differs = mismatch(est)
+            sensor = TRAINING_SENSOR if differs is None else est
+        else:
+            sensor = SENSORS[name]
+            differs = mismatch(sensor)
+            off = mismatch(estimate_sensor(frame.points, frame.intensity), trained_on=sensor)
+            if off is not None and "preset" not in seen:
+                seen.add("preset")
+                self.stats.warnings.append(f"frame {i}: the scan does not look like an {name} ({off}); check --lidar-sensor")
+        if differs is not None and "mismatch" not in seen:
+            seen.add("mismatch")
+            factor = self.cfg.perception.sensor_mismatch_alpha
+            self.stats.warnings.append(f"frame {i}: a scan of another sensor than the network's {TRAINING_SENSOR.name} "
+                                       f"({differs}): its trust is scaled by {factor:g}")  # fmt: skip
+        return sensor, differs
 
     def backproject(self, frame):
         """The frame's points in the world as the map fuses them (:class:`BackProjection`): a

@@ -157,6 +157,14 @@ def build(
             rich_help_panel="Perception",
         ),
     ] = None,
+    lidar_sensor: Annotated[
+        str | None,
+        typer.Option(
+            help="auto | hdl-64e | os1-64 | vlp-32c | vlp-16: the LiDAR whose geometry projects the "
+            "scans (auto: read off each scan); a scan of another sensor than the network's is trusted less.",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     input_fit: Annotated[
         str | None,
         typer.Option(
@@ -471,7 +479,7 @@ def build(
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
                        "temperature": temperature, "device": device, "backend": backend,
-                       "tflite_scores": tflite_scores, "input_fit": input_fit, "evidence_calibration": evidence_calibration, "models": str(models) if models else None,
+                       "tflite_scores": tflite_scores, "input_fit": input_fit, "lidar_sensor": lidar_sensor, "evidence_calibration": evidence_calibration, "models": str(models) if models else None,
                        "classes": str(classes) if classes else None, "evidence": evidence,
                        "onnx_layout": onnx_layout, "onnx_color": onnx_color, "onnx_scale": onnx_scale,
                        "onnx_mean": _floats("--onnx-mean", onnx_mean), "onnx_std": _floats("--onnx-std", onnx_std),
