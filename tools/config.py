@@ -116,10 +116,10 @@ class PerceptionConfig:
     tflite_scores: str | None = None
     """tflite: name of the class-score tensor (None = the ArgMax input, or the 4-D output)."""
     lidar_sensor: str = "auto"
-    """auto | hdl-64e | os1-64 | vlp-32c | vlp-16: the LiDAR whose geometry projects each scan
-    for the range network (auto: the sensor read off each scan; the network's own, HDL-64E, when
-    the scan fits it). A scan from another sensor than the network's has its trust scaled by
-    ``sensor_mismatch_alpha`` (datasets/lidar_presets.py)."""
+    """auto | hdl-64e | os1-64 | vlp-32c | vlp-16: with the real LiDAR network (mininet3d), the
+    sensor whose geometry projects each scan (auto: the sensor read off each scan; the network's
+    own, HDL-64E, when the scan fits it). A scan from another sensor than the network's has its
+    trust scaled by ``sensor_mismatch_alpha`` (datasets/lidar_presets.py)."""
     sensor_mismatch_alpha: float = 0.5
     """Factor on α of every point of a scan whose sensor differs from the network's training one."""
     input_fit: str = "auto"

@@ -477,7 +477,12 @@ class MapBuildPipeline:
         if frame.points is not None:
             from evmap.datasets.semantickitti import spherical_projection
 
-            sensor, mismatch = self._lidar_sensor(i, frame)
+            from evmap.datasets.lidar_presets import TRAINING_SENSOR
+
+            # the sensor a scan is read as: for the real network (trained on KITTI's HDL-64E);
+            # the shipped range nets see every scan as their synthetic HDL-64E, as before
+            sensor, mismatch = (self._lidar_sensor(i, frame) if self.cfg.perception.segmenter == "mininet3d"
+                                else (TRAINING_SENSOR, None))  # fmt: skip
             if sensor.intensity_scale != 1.0 and frame.intensity is not None:
                 frame = frame.with_(intensity=(frame.intensity * sensor.intensity_scale).astype(np.float32))
             proj = spherical_projection(frame.points, 64, self.range_width, sensor.fov_up_deg, sensor.fov_down_deg)

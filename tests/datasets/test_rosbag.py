@@ -70,7 +70,8 @@ def test_lidar_bag_gives_the_synthetic_map_and_posesless_bag_uses_kiss_icp(tmp_p
     bag = tmp_path / "scans"
     a, b = tmp_path / "synthetic", tmp_path / "bag"
     assert runner.invoke(build_app, [uri, "--out", str(a), "-q"]).exit_code == 0
-    res = runner.invoke(build_app, [str(bag), "--out", str(b), "-q"])
+    # a bag is a real recording to map-build: name the synthetic street's net for a like-for-like map
+    res = runner.invoke(build_app, [str(bag), "--out", str(b), "-q", "--segmenter", "evmap"])
     assert res.exit_code == 0, res.output
     _same_map(VoxelMap.load(a / "map.npz").decode(), VoxelMap.load(b / "map.npz").decode(), 1e-6)
     write_lidar_bag(tmp_path / "noposes.bag", "ros1", frames, with_poses=False)

@@ -134,7 +134,7 @@ def test_a_user_without_shared_fetches_and_maps_with_the_real_network(shared_mod
     assert kind == "evmap" and "map-models fetch mosaic-ade20k" in note  # nothing yet
     res = runner.invoke(models_app, ["fetch", "--all", "--from", str(shared_models)])
     assert res.exit_code == 0, res.output
-    assert len(res.output.strip().splitlines()) == len(reg.REGISTRY)
+    assert len(res.output.strip().splitlines()) == sum(len(e.files) for e in reg.REGISTRY.values())
     out = tmp_path / "k"
     res = runner.invoke(app, [str(shared_data / "7scenes-redkitchen-seq01"), "--max-frames", "2",
                               "--out", str(out)])  # fmt: skip
