@@ -518,14 +518,21 @@ class MapBuildPipeline:
 
         name = self.cfg.perception.lidar_sensor
         seen = self.__dict__.setdefault("_sensor_warned", set())
-        if name == "auto":
+        try:
             est = estimate_sensor(frame.points, frame.intensity)
+        except ValueError as exc:  # a handful of returns: read as the sensor named, or the network's
+            if "small" not in seen:
+                seen.add("small")
+                self.stats.warnings.append(f"frame {i}: {exc}; read as {name if name != 'auto' else TRAINING_SENSOR.name}")
+            sensor = TRAINING_SENSOR if name == "auto" else SENSORS[name]
+            return sensor, mismatch(sensor)
+        if name == "auto":
             differs = mismatch(est)
             sensor = TRAINING_SENSOR if differs is None else est
         else:
             sensor = SENSORS[name]
             differs = mismatch(sensor)
-            off = mismatch(estimate_sensor(frame.points, frame.intensity), trained_on=sensor)
+            off = mismatch(est, trained_on=sensor)
             if off is not None and "preset" not in seen:
                 seen.add("preset")
                 self.stats.warnings.append(f"frame {i}: the scan does not look like an {name} ({off}); check --lidar-sensor")
