@@ -413,9 +413,8 @@ def eval_lidar(
                    f"{f['point_miou_mean']:.3f} (each scan alone: {r['scan_miou_mean']:.3f})")  # fmt: skip
     if "car_samples" in r:
         c = r["car_samples"]
-        typer.echo(
-            f"map-eval: car IoU {c['car_iou']:.3f} on the {c['samples']} samples in {c['folder']}"
-        )
+        knn = f" (KNN {c['car_iou_knn']:.3f})" if "car_iou_knn" in c else ""
+        typer.echo(f"map-eval: car IoU {c['car_iou']:.3f}{knn} on the {c['samples']} samples in {c['folder']}")
     for kind, c in r["corrupted"].items():
         typer.echo(f"map-eval: {kind} severity {c['severity']}: accuracy {c['point_accuracy']:.3f}, mean alpha "
                    f"{c['mean_alpha_altered']:.3f} on altered points vs {c['mean_alpha_other']:.3f}")  # fmt: skip

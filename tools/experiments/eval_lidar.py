@@ -33,10 +33,9 @@ def read_car_sample(path: Path):
                  labels=(returns[:, 5] == 1).astype(np.int32))  # fmt: skip
 
 
-def _knn_scores(frame, obs, y, keep, k: int) -> tuple[float, float]:
-    """mIoU and accuracy of 3D-MiniNet's labels after its KNN post-processing."""
+def _knn_point_labels(frame, obs, k: int) -> np.ndarray:
+    """Each point's label after 3D-MiniNet's KNN post-processing of ``obs``'s labels."""
     from evmap.datasets.semantickitti import spherical_projection
-    from evmap.mapping import metrics
     from evmap.perception.mininet3d import knn_labels
 
     proj = spherical_projection(frame.points, width=2048)
@@ -44,7 +43,14 @@ def _knn_scores(frame, obs, y, keep, k: int) -> tuple[float, float]:
     kept = proj.index >= 0
     image[kept] = obs.labels[proj.index[kept]] + 1  # 0 = no point; 1 … k the classes
     r = np.linalg.norm(frame.points, axis=1).astype(np.float32)
-    lab = knn_labels(proj.range_m, r, image, proj.rows, proj.cols, k + 1) - 1
+    return knn_labels(proj.range_m, r, image, proj.rows, proj.cols, k + 1) - 1
+
+
+def _knn_scores(frame, obs, y, keep, k: int) -> tuple[float, float]:
+    """mIoU and accuracy of 3D-MiniNet's labels after its KNN post-processing."""
+    from evmap.mapping import metrics
+
+    lab = _knn_point_labels(frame, obs, k)
     return metrics.mean_iou(lab[keep], y[keep], k, present="gt")[0], float((lab[keep] == y[keep]).mean())
 
 
@@ -90,8 +96,9 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
             "warnings": m["warnings"]}  # fmt: skip
 
 
-def car_iou(folder: str | Path, perceiver, names: tuple[str, ...]) -> dict:
-    """Car IoU (car vs everything else) on the KITTI samples in ``folder``, per sample and pooled."""
+def car_iou(folder: str | Path, perceiver, names: tuple[str, ...], knn: bool = False) -> dict:
+    """Car IoU (car vs everything else) on the KITTI samples in ``folder``, per sample and pooled
+    (``knn``: also after 3D-MiniNet's KNN post-processing, ``car_iou_knn``)."""
     from evmap.datasets import DatasetError
     from evmap.datasets.semantickitti import spherical_projection
 
@@ -101,18 +108,23 @@ def car_iou(folder: str | Path, perceiver, names: tuple[str, ...]) -> dict:
     if "car" not in names:
         raise ValueError(f"the checkpoint has no class 'car' ({names})")
     car = names.index("car")
-    inter = union = 0
+    inter = union = ik = uk = 0
     per = {}
     for f in files:
         frame = read_car_sample(f)
-        pred = (
-            perceiver.perceive(frame, spherical_projection(frame.points, width=2048)).labels == car
-        )
+        obs = perceiver.perceive(frame, spherical_projection(frame.points, width=2048))
+        pred = obs.labels == car
         gt = frame.labels == 1
         i, u = int((pred & gt).sum()), int((pred | gt).sum())
         per[f.stem] = i / max(u, 1)
         inter, union = inter + i, union + u
-    return {"samples": len(files), "car_iou": inter / max(union, 1), "car_iou_per_sample": per}
+        if knn:
+            lab = _knn_point_labels(frame, obs, len(names)) == car
+            ik, uk = ik + int((lab & gt).sum()), uk + int((lab | gt).sum())
+    out = {"samples": len(files), "car_iou": inter / max(union, 1), "car_iou_per_sample": per}
+    if knn:
+        out["car_iou_knn"] = ik / max(uk, 1)
+    return out
 
 
 def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
@@ -222,7 +234,7 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     if scans and "knn_miou" in scans[0]:
         res["scan_knn_miou_mean"] = float(np.mean([s["knn_miou"] for s in scans]))
     if car_samples is not None:
-        res["car_samples"] = {"folder": str(car_samples), **car_iou(car_samples, plain, names)}
+        res["car_samples"] = {"folder": str(car_samples), **car_iou(car_samples, plain, names, net == "mininet3d")}
     out = Path(out_dir)
     if len(seq) > 1 and not str(sequence).startswith("synthetic://"):
         res["fused"] = fused_map_scores(sequence, net, checkpoint, models, voxel_size_m, out / "map", names)
