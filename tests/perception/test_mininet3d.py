@@ -121,3 +121,24 @@ def test_labels_on_the_three_seq00_scans(weights, shared_data):
         r = np.linalg.norm(f.points, axis=1).astype(np.float32)
         knn = mn.knn_labels(proj.range_m, r, image, proj.rows, proj.cols, mn.NETWORK_CLASSES)
         assert abs(_miou(knn[keep], y[keep]) - ref_knn) < 0.02
+
+
+def test_map_eval_lidar_with_the_real_network(shared_data, shared_models, tmp_path):
+    """map-eval lidar on the three seq-00 scans (KISS-ICP poses): map-build's evidence path keeps
+    the network's labels (the reference figures), ignorance ranks its wrong points, and the fused
+    map read back at the scans' points scores at least each scan alone."""
+    import json
+
+    from evmap.tools.cli import eval_app
+    from typer.testing import CliRunner
+
+    res = CliRunner().invoke(eval_app, ["lidar", str(shared_data / "semantickitti-seq00-3scans"),
+                                        "--out", str(tmp_path)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    r = json.loads((tmp_path / "results.json").read_text())
+    assert r["segmenter"] == "mininet3d" and len(r["scans"]) == 3
+    for scan, ref, ref_knn in zip(r["scans"], (0.669, 0.704, 0.644), (0.710, 0.763, 0.679)):
+        assert abs(scan["miou"] - ref) < 0.02 and abs(scan["knn_miou"] - ref_knn) < 0.02
+    assert r["auroc_ignorance_wrong"] > 0.7 and r["mean_alpha"] > 0.95
+    assert r["fused"]["frames"] == 3 and r["fused"]["point_miou_mean"] >= r["scan_miou_mean"]
+    assert "fused map of 3 scans" in res.output
