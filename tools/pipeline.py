@@ -529,13 +529,15 @@ class MapBuildPipeline:
         if name == "auto":
             differs = mismatch(est)
             sensor = TRAINING_SENSOR if differs is None else est
-        else:
-            sensor = SENSORS[name]
+        else:  # the preset's geometry, the intensity scale the scan shows
+            import dataclasses
+
+            sensor = dataclasses.replace(SENSORS[name], intensity_scale=est.intensity_scale)
             differs = mismatch(sensor)
-            off = mismatch(est, trained_on=sensor)
+            off = mismatch(dataclasses.replace(est, intensity_scale=1.0), trained_on=SENSORS[name])
             if off is not None and "preset" not in seen:
                 seen.add("preset")
-                self.stats.warnings.append(f"frame {i}: the scan does not look like an {name} ({off}); check --lidar-sensor")
+                self.stats.warnings.append(f"frame {i}: the scan does not fit the {name} preset ({off}); check --lidar-sensor")
         if differs is not None and "mismatch" not in seen:
             seen.add("mismatch")
             factor = self.cfg.perception.sensor_mismatch_alpha

@@ -62,4 +62,6 @@ def test_map_build_trusts_a_scan_of_another_sensor_less(shared_data, shared_mode
     assert mm["mean_ignorance_wrong"] > mm["mean_ignorance_correct"]
     res = CliRunner().invoke(build_app, [str(dst), "--out", str(tmp_path / "p"), "-q", "--lidar-sensor", "hdl-64e"])
     m = json.loads((tmp_path / "p" / "metrics.json").read_text())
-    assert any("does not look like an hdl-64e" in w for w in m["warnings"]) and m["mean_alpha"] > 0.9
+    # named, the preset's geometry is kept; the dimmed remission is still another sensor's
+    assert any("does not fit the hdl-64e preset (" in w for w in m["warnings"]), m["warnings"]
+    assert any("intensity on another scale" in w for w in m["warnings"]) and m["mean_alpha"] <= 0.5
