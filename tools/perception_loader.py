@@ -181,8 +181,8 @@ def resolve_segmenter(
 ) -> tuple[str, str | None]:
     """The segmenter ``auto`` stands for, and a note when the choice needs one.
 
-    ``auto``: by the checkpoint's suffix when one is given (``.tflite`` → tflite, ``.onnx`` →
-    onnx, else an evmap checkpoint); else the preset :data:`DEFAULT_RGB_PRESET` for real camera
+    ``auto``: by the checkpoint when one is given (``.tflite`` → tflite, ``.onnx`` → onnx, a
+    folder holding ``backbone`` → mininet3d, else an evmap checkpoint); else the preset :data:`DEFAULT_RGB_PRESET` for real camera
     recordings (any reader, bags) when its model file is found, and the shipped room / street net
     for synthetic sequences, LiDAR scans, and when the preset's file is missing (the note then
     names the fetch command).
@@ -190,6 +190,8 @@ def resolve_segmenter(
     if kind != AUTO:
         return kind, None
     if checkpoint:
+        if (Path(checkpoint) / "backbone").is_file():  # a folder of 3D-MiniNet-tiny state dicts
+            return "mininet3d", None
         suffix = Path(checkpoint).suffix.lower()
         return {".tflite": "tflite", ".onnx": "onnx"}.get(suffix, "evmap"), None
     from evmap.perception import model_registry

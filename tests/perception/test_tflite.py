@@ -231,6 +231,9 @@ def test_ade20k_preset_resolution(tmp_path, monkeypatch):
     assert resolve_segmenter("auto", "net.onnx", "/data/kitchen", lidar=False)[0] == "onnx"
     assert resolve_segmenter("auto", "m.tflite", "/data/kitchen", lidar=False)[0] == "tflite"
     assert resolve_segmenter("auto", "my.pt", "/data/kitchen", lidar=False)[0] == "evmap"
+    (tmp_path / "mn").mkdir()
+    (tmp_path / "mn" / "backbone").write_bytes(b"")
+    assert resolve_segmenter("auto", str(tmp_path / "mn"), "/data/scans", lidar=True)[0] == "mininet3d"
     assert resolve_segmenter("espnet", None, "/data/kitchen", lidar=False)[0] == "espnet"
 
 
