@@ -148,8 +148,6 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
 
     seq = open_sequence(sequence)
     net, note = resolve_segmenter(segmenter, checkpoint, sequence, lidar=True, models=models)
-    if checkpoint and segmenter == "auto":
-        net = "evmap"  # a range checkpoint file, as before
     loaded = load_perception(net, checkpoint, None, SegmenterOptions(backend="torch", lidar=True, models=models))
     if loaded.segmenter.input_kind != "range":
         raise ValueError(f"{loaded.checkpoint}: not a range-image (LiDAR) checkpoint")
