@@ -308,6 +308,9 @@ def run(cfg: BuildConfig, out: Path, labels: str | Path | None = None,
         perceive_ms=build.get("stage_ms_per_frame", {}).get("perceive"),
     )
     out.mkdir(parents=True, exist_ok=True)
+    from ..pipeline import _finite
+
+    res = _finite(res)  # NaN (a class never seen) as null: strict JSON
     (out / "results.json").write_text(json.dumps(res, indent=2))
     _pictures(res, sc, view, out)
     return res
