@@ -1,10 +1,12 @@
 """One place that turns the perception options (segmenter kind, checkpoint, α checkpoint, runtime)
 into modules, with the shipped defaults: used by map-build, map-train's α targets and map-eval.
 
-Shipped defaults: the room checkpoint for camera frames, the street range checkpoint for LiDAR
-scans (``lidar=True``), and per segmenter the α-Net of :data:`DEFAULT_ALPHA`. ``backend``
-``auto`` runs ESPNet and the α-Nets through onnxruntime (exported once into the cache; measured
-faster on CPU by ``map-bench``) and FastFCN in torch.
+Defaults: for real recordings the pretrained networks the model registry finds (MOSAIC for camera
+frames, 3D-MiniNet-tiny for LiDAR scans, :func:`resolve_segmenter`); the shipped room checkpoint
+and street range checkpoint (``lidar=True``) otherwise; per segmenter the α-Net of
+:data:`DEFAULT_ALPHA`. ``backend`` ``auto`` runs ESPNet, 3D-MiniNet-tiny and the α-Nets through
+onnxruntime (exported once into the cache; measured faster on CPU by ``map-bench``) and FastFCN
+in torch.
 """
 
 from __future__ import annotations
@@ -182,10 +184,10 @@ def resolve_segmenter(
     """The segmenter ``auto`` stands for, and a note when the choice needs one.
 
     ``auto``: by the checkpoint when one is given (``.tflite`` → tflite, ``.onnx`` → onnx, a
-    folder holding ``backbone`` → mininet3d, else an evmap checkpoint); else the preset :data:`DEFAULT_RGB_PRESET` for real camera
-    recordings (any reader, bags) when its model file is found, and the shipped room / street net
-    for synthetic sequences, LiDAR scans, and when the preset's file is missing (the note then
-    names the fetch command).
+    folder holding ``backbone`` → mininet3d, else an evmap checkpoint); else, when its files are
+    found, the preset :data:`DEFAULT_RGB_PRESET` for real camera recordings (any reader, bags) and
+    3D-MiniNet-tiny (:data:`LIDAR_MODEL`) for real LiDAR scans; the shipped room / street nets for
+    synthetic sequences and when those files are missing (the note then names the fetch command).
     """
     if kind != AUTO:
         return kind, None
