@@ -115,6 +115,12 @@ class PerceptionConfig:
     None = the one shipped for the segmenter (ade20k), 'none' = the plain evidence rule."""
     tflite_scores: str | None = None
     """tflite: name of the class-score tensor (None = the ArgMax input, or the 4-D output)."""
+    geometry: str = "off"
+    """off | on: the depth's geometry as a second source of evidence on sets of classes (floor
+    level, ceiling level, vertical structure, objects; perception/geometry_source.py), combined
+    with the network's by Dempster's rule before discounting. Camera frames with depth only."""
+    geometry_mass: float = 0.5
+    """The geometry source's mass on its set of classes (``geometry on``)."""
     lidar_sensor: str = "auto"
     """auto | hdl-64e | os1-64 | vlp-32c | vlp-16: with the real LiDAR network (mininet3d), the
     sensor whose geometry projects each scan (auto: the sensor read off each scan; the network's
@@ -347,6 +353,8 @@ def validate(cfg: BuildConfig) -> None:
         (p.input_fit in ("auto", "stretch", "pad"), "perception.input_fit must be auto, stretch or pad"),
         (p.lidar_sensor in ("auto", *_sensor_names()), f"perception.lidar_sensor must be auto or one of {', '.join(_sensor_names())}"),
         (0.0 <= p.sensor_mismatch_alpha <= 1.0, "perception.sensor_mismatch_alpha must lie in [0, 1]"),
+        (p.geometry in ("off", "on"), "perception.geometry must be off or on"),
+        (0.0 < p.geometry_mass < 1.0, "perception.geometry_mass must lie in (0, 1)"),
         (
             p.segmenter != "onnx" or bool(p.checkpoint),
             "perception.segmenter onnx needs --checkpoint (the .onnx file)",

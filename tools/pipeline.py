@@ -227,6 +227,7 @@ class MapBuildPipeline:
                                    "range" if lidar else "rgb", p.grid,
                                    self._make_scale_choice(segmenter, alpha_net, lidar))  # fmt: skip
         self.alpha_filter = self._make_alpha_filter()
+        self.geometry = self._make_geometry(lidar)
         self.map_trust = None
         if p.alpha_map != "off":
             from evmap.perception.map_trust import MapTrust
@@ -315,6 +316,22 @@ class MapBuildPipeline:
             return ScaleChoice(alpha_net, margin=EYES_MARGIN)
         except ValueError as exc:
             raise PipelineError(f"alpha_scales {p.alpha_scales}: {exc}") from None
+
+    def _make_geometry(self, lidar: bool):
+        """``geometry on``: the :class:`GeometrySource` of the recording's levels, or None."""
+        p = self.cfg.perception
+        if p.geometry == "off":
+            return None
+        if lidar:
+            self.stats.warnings.append("geometry on: the geometry source reads depth images; these LiDAR scans are fused without it")
+            return None
+        from evmap.perception.geometry_source import GeometrySource, scene_levels
+
+        try:
+            levels = scene_levels(self.sequence, self.indices)
+            return GeometrySource(self.class_names, levels, p.geometry_mass)
+        except ValueError as exc:
+            raise PipelineError(str(exc)) from None
 
     def _make_alpha_filter(self):
         """The temporal α filter (EMA or GRU) in its initial state, or None."""
@@ -487,6 +504,13 @@ class MapBuildPipeline:
                 frame = frame.with_(intensity=(frame.intensity * sensor.intensity_scale).astype(np.float32))
             proj = spherical_projection(frame.points, 64, self.range_width, sensor.fov_up_deg, sensor.fov_down_deg)
         obs = self.perceiver.perceive(frame, proj)
+        if self.geometry is not None and frame.depth_m is not None:  # a second source of evidence
+            grid = obs.cell_bpa.shape[:2]
+            groups = self.geometry.cell_groups(frame, obs.cells, grid)
+            distrust = obs.eyes_distrust
+            obs = self.perceiver.observe(self.geometry.combine(obs.cell_evidence, groups), frame.noise_mask,
+                                         obs.alpha, obs.cells)  # fmt: skip
+            obs.eyes_distrust = distrust
         if mismatch is not None and self.cfg.perception.sensor_mismatch_alpha < 1.0:
             # a network out of its sensor: the whole scan is trusted less
             alpha = obs.alpha * np.float32(self.cfg.perception.sensor_mismatch_alpha)

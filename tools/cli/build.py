@@ -157,6 +157,14 @@ def build(
             rich_help_panel="Perception",
         ),
     ] = None,
+    geometry: Annotated[
+        str | None,
+        typer.Option(
+            help="off | on: the depth's geometry (floor, ceiling, vertical structure, objects) as a "
+            "second source of evidence, combined with the network's by Dempster's rule.",
+            rich_help_panel="Perception",
+        ),
+    ] = None,
     lidar_sensor: Annotated[
         str | None,
         typer.Option(
@@ -479,7 +487,7 @@ def build(
                        "alpha_temporal": alpha_temporal,
                        "alpha_gru_checkpoint": str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None,
                        "temperature": temperature, "device": device, "backend": backend,
-                       "tflite_scores": tflite_scores, "input_fit": input_fit, "lidar_sensor": lidar_sensor, "evidence_calibration": evidence_calibration, "models": str(models) if models else None,
+                       "tflite_scores": tflite_scores, "input_fit": input_fit, "lidar_sensor": lidar_sensor, "geometry": geometry, "evidence_calibration": evidence_calibration, "models": str(models) if models else None,
                        "classes": str(classes) if classes else None, "evidence": evidence,
                        "onnx_layout": onnx_layout, "onnx_color": onnx_color, "onnx_scale": onnx_scale,
                        "onnx_mean": _floats("--onnx-mean", onnx_mean), "onnx_std": _floats("--onnx-std", onnx_std),

@@ -1,0 +1,172 @@
+"""The depth's geometry as a second source of evidence on *sets* of classes (``--geometry on``).
+
+A network that calls a sofa "wall" or a chair "floor" meets here evidence that says what kind of
+surface it looks at, from the depth alone:
+
+- horizontal (``|n · up| > 0.9``) within ``tolerance_m`` of the recording's floor level →
+  {floor, rug};
+- horizontal at its ceiling level → {ceiling};
+- vertical (``|n · up| < 0.2``) → the structure classes {wall, door, windowpane, painting,
+  curtain, mirror, cabinet, shelf, building};
+- anything else → the object classes (every class but these, sky and the floor and ceiling).
+
+Each cell of the network's grid (or pixel) takes the mean normal and height of its valid depth
+pixels. The recording's up direction (the mean of the cameras' up axis, −y in OpenCV's convention)
+and its floor and ceiling levels (the 1st and 99th percentile of the heights of its depth points)
+are read off the recording before it is fused (:func:`scene_levels`), so every frame, chunk and
+resumed run sees the same levels.
+
+**Combination.** The network's BPA (singletons and Θ: ``m_k = e_k / S``, ``u = K / S``) and the
+geometry's (``m(A) = w``, ``m(Θ) = 1 − w``) by Dempster's rule give masses on the singletons, on
+``A`` and on Θ (:func:`combine_with_set`, exact; tested against Dempster over the whole power
+set). The map keeps singletons-plus-Θ masses, so ``m(A)`` is then shared among ``A``'s classes in
+proportion to their masses (evenly when the network puts none there): a stated approximation
+that keeps the singleton maps' exact, mergeable additive fusion. The result goes back to evidence
+``e_k = K · m_k / m(Θ)`` before discounting. A prototype of this rule on the Replica benchmark
+lifted MOSAIC's voxel mIoU from 0.256 to 0.275 (docs/results.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+
+GROUPS: Final[dict[str, tuple[str, ...]]] = {
+    "floor": ("floor", "rug"),
+    "ceiling": ("ceiling",),
+    "structure": ("wall", "door", "windowpane", "painting", "curtain", "mirror", "cabinet",
+                  "shelf", "building"),  # fmt: skip
+}
+NOT_OBJECTS: Final[tuple[str, ...]] = ("sky", "wall", "windowpane", "door", "painting", "curtain",
+                                       "building", "floor", "rug", "ceiling")  # fmt: skip
+"""Classes left out of the object set (surfaces, not things standing in the room)."""
+
+
+@dataclass(frozen=True)
+class SceneLevels:
+    """The recording's up direction ``(3,)`` (unit, world frame) and floor and ceiling heights
+    along it (metres)."""
+
+    up: npt.NDArray[np.float64]
+    floor_m: float
+    ceiling_m: float
+
+
+def scene_levels(sequence, indices, frame_step: int = 5, pixel_step: int = 16) -> SceneLevels:
+    """:class:`SceneLevels` of the posed RGB-D ``sequence`` over ``indices`` (every
+    ``frame_step``-th frame, every ``pixel_step``-th pixel of its valid depth).
+
+    Raises:
+        ValueError: no frame with depth, intrinsics and a pose.
+    """
+    ups, heights = [], []
+    frames = [sequence[i] for i in list(indices)[::frame_step]]
+    for f in frames:
+        if f.depth_m is None or f.K is None or f.world_from_sensor is None:
+            continue
+        ups.append(-np.asarray(f.world_from_sensor, np.float64)[:3, 1])
+        heights.append(_world_points(f)[f.depth_m > 0][::pixel_step])
+    if not ups:
+        raise ValueError("geometry on: no frame with depth, intrinsics and a pose to find the floor")
+    up = np.mean(ups, 0)
+    up /= max(np.linalg.norm(up), 1e-12)
+    h = np.concatenate(heights) @ up
+    return SceneLevels(up, float(np.percentile(h, 1)), float(np.percentile(h, 99)))
+
+
+def _world_points(f) -> npt.NDArray[np.float64]:
+    """``(H, W, 3)`` world points of every pixel of ``f``'s depth (0 depth → the camera centre)."""
+    z = np.asarray(f.depth_m, np.float64)
+    z = np.where(np.isfinite(z), z, 0.0)
+    h, w = z.shape
+    v, u = np.mgrid[0:h, 0:w]
+    K = np.asarray(f.K, np.float64)
+    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
+    T = np.asarray(f.world_from_sensor, np.float64)
+    return cam @ T[:3, :3].T + T[:3, 3]
+
+
+def combine_with_set(m: np.ndarray, u: np.ndarray, in_set: np.ndarray, w: float):
+    """Dempster's rule of singleton masses ``m (N, K)`` with ignorance ``u (N,)`` and a source
+    with ``m(A) = w``, ``m(Θ) = 1 − w`` (``A`` = ``in_set (K,)`` bool): the combined
+    ``(singletons (N, K), m(A) (N,), m(Θ) (N,), conflict (N,))``."""
+    keep = np.where(in_set[None], m, m * (1 - w))  # {k} ∩ A = {k} for k in A; {k} ∩ Θ = {k}
+    m_a = u * w  # Θ ∩ A
+    m_t = u * (1 - w)
+    conflict = w * np.where(in_set[None], 0.0, m).sum(1)  # {k} ∩ A = ∅ for k outside A
+    z = 1.0 - conflict
+    return keep / z[:, None], m_a / z, m_t / z, conflict
+
+
+class GeometrySource:
+    """Evidence on sets of classes from the depth (module doc).
+
+    Args:
+        class_names: the network's classes (groups keep the names they find there).
+        levels: the recording's :class:`SceneLevels`.
+        mass: ``w``, the geometry's mass on its set (0.5).
+        tolerance_m: how far from the floor or ceiling level a horizontal surface may lie.
+
+    Raises:
+        ValueError: the classes hold neither a floor nor a wall class (nothing to tell apart).
+    """
+
+    def __init__(self, class_names, levels: SceneLevels, mass: float = 0.5,
+                 tolerance_m: float = 0.15) -> None:  # fmt: skip
+        if not 0.0 < mass < 1.0:
+            raise ValueError(f"geometry mass must lie in (0, 1), got {mass}")
+        names = list(class_names)
+        self.k = len(names)
+        self.levels, self.mass, self.tolerance_m = levels, float(mass), float(tolerance_m)
+        self.sets = [np.isin(names, GROUPS[g]) for g in ("floor", "ceiling", "structure")]
+        self.sets.append(~np.isin(names, NOT_OBJECTS))
+        if not (self.sets[0].any() and self.sets[2].any()):
+            raise ValueError("geometry on needs floor and wall classes among the network's (e.g. ADE20K's)")
+
+    def cell_groups(self, frame, cells: np.ndarray | None, grid: tuple[int, int]) -> npt.NDArray[np.int64]:
+        """Group (0 floor, 1 ceiling, 2 structure, 3 objects, −1 none) of each cell of ``grid``
+        (``cells``: each pixel's flat cell, None = the image's own pixels)."""
+        p = _world_points(frame)
+        dx = np.zeros_like(p)
+        dy = np.zeros_like(p)
+        dx[:, 1:-1] = p[:, 2:] - p[:, :-2]
+        dy[1:-1] = p[2:] - p[:-2]
+        n = np.cross(dx, dy)
+        norm = np.linalg.norm(n, axis=-1)
+        up = self.levels.up
+        nz = np.abs(n @ up) / np.maximum(norm, 1e-12)
+        height = p @ up
+        valid = np.isfinite(frame.depth_m) & (frame.depth_m > 0) & (norm > 0)
+        cell = (np.arange(valid.size).reshape(valid.shape) if cells is None else cells)[valid]
+        size = grid[0] * grid[1]
+        count = np.bincount(cell, minlength=size)
+        vz = np.bincount(cell, nz[valid], size) / np.maximum(count, 1)
+        vh = np.bincount(cell, height[valid], size) / np.maximum(count, 1)
+        g = np.full(size, -1, np.int64)
+        seen = count > 0
+        flat = vz > 0.9
+        g[seen & (vz >= 0.2)] = 3
+        g[seen & (vz < 0.2)] = 2
+        g[seen & flat & (np.abs(vh - self.levels.ceiling_m) < self.tolerance_m)] = 1
+        g[seen & flat & (np.abs(vh - self.levels.floor_m) < self.tolerance_m)] = 0
+        return g.reshape(grid)
+
+    def combine(self, evidence: np.ndarray, groups: np.ndarray) -> npt.NDArray[np.float32]:
+        """Evidence ``grid + (K,)`` after the geometry of ``groups`` (module doc)."""
+        e = np.asarray(evidence, np.float64)
+        flat_e, flat_g = e.reshape(-1, self.k), groups.reshape(-1)
+        out = flat_e.copy()
+        for gid, in_set in enumerate(self.sets):
+            sel = flat_g == gid
+            if not sel.any() or not in_set.any():
+                continue
+            s = flat_e[sel].sum(1) + self.k
+            m, m_a, m_t, _ = combine_with_set(flat_e[sel] / s[:, None], self.k / s, in_set, self.mass)
+            within = np.where(in_set[None], m, 0.0)
+            total = within.sum(1, keepdims=True)
+            share = np.where(total > 0, within / np.maximum(total, 1e-300), in_set[None] / in_set.sum())
+            out[sel] = self.k * (m + share * m_a[:, None]) / m_t[:, None]
+        return out.reshape(e.shape).astype(np.float32)
