@@ -22,8 +22,8 @@ geometry's (``m(A) = w``, ``m(Θ) = 1 − w``) by Dempster's rule give masses on
 set). The map keeps singletons-plus-Θ masses, so ``m(A)`` is then shared among ``A``'s classes in
 proportion to their masses (evenly when the network puts none there): a stated approximation
 that keeps the singleton maps' exact, mergeable additive fusion. The result goes back to evidence
-``e_k = K · m_k / m(Θ)`` before discounting. A prototype of this rule on the Replica benchmark
-lifted MOSAIC's voxel mIoU from 0.256 to 0.275 (docs/results.md).
+``e_k = K · m_k / m(Θ)`` before discounting. On the Replica benchmark it lifts the default
+map's voxel mIoU from 0.249 to 0.273 (docs/results.md); it is off by default.
 """
 
 from __future__ import annotations
