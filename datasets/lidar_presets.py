@@ -73,10 +73,12 @@ def count_rings(points: npt.ArrayLike, fov_up_deg: float, fov_down_deg: float, r
     """Lasers of a scan: the filled pixels of its ``rows`` × 2048 spherical projection over its
     field of view, in rows of one laser's fill (:data:`LASER_FILL`). Half of an HDL-64E's lasers
     give 36, a quarter 19 (its 64 give 62)."""
-    from .semantickitti import spherical_projection
+    from .semantickitti import pixels_of
 
-    proj = spherical_projection(points, rows, 2048, fov_up_deg, fov_down_deg)
-    return int(round(float((proj.index >= 0).mean(1).sum()) / LASER_FILL))
+    r, c, _ = pixels_of(points, rows, 2048, fov_up_deg, fov_down_deg)
+    filled = np.zeros((rows, 2048), bool)
+    filled[r, c] = True  # which point wins a pixel does not matter here
+    return int(round(float(filled.mean(1).sum()) / LASER_FILL))
 
 
 def estimate_sensor(points: npt.ArrayLike, intensity: npt.ArrayLike | None,

@@ -211,6 +211,27 @@ class RangeProjection:
         return image[self.rows, self.cols]
 
 
+def pixels_of(
+    points: npt.ArrayLike,
+    height: int = 64,
+    width: int = 2048,
+    fov_up_deg: float = 3.0,
+    fov_down_deg: float = -25.0,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """``(rows, cols, ranges)`` of sensor-frame points ``(N, 3)`` in the range image of
+    :func:`spherical_projection` (its convention, both clamped to the image)."""
+    p = np.asarray(points, dtype=np.float64)
+    r = np.linalg.norm(p, axis=1)
+    fov_up, fov_down = np.radians(fov_up_deg), np.radians(fov_down_deg)
+    yaw = np.arctan2(p[:, 1], p[:, 0])
+    pitch = np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-9), -1, 1))
+    cols = np.clip(np.floor(0.5 * (1 - yaw / np.pi) * width), 0, width - 1).astype(np.int64)
+    rows = np.clip(
+        np.floor((1 - (pitch - fov_down) / (fov_up - fov_down)) * height), 0, height - 1
+    ).astype(np.int64)
+    return rows, cols, r
+
+
 def spherical_projection(
     points: npt.ArrayLike,
     height: int = 64,
@@ -223,15 +244,7 @@ def spherical_projection(
     Column = ``0.5 (1 − atan2(y, x)/π) W``, row = ``(1 − (pitch − fov_down)/fov) H``, both clamped to
     the image; where several points share a pixel the nearest is kept.
     """
-    p = np.asarray(points, dtype=np.float64)
-    r = np.linalg.norm(p, axis=1)
-    fov_up, fov_down = np.radians(fov_up_deg), np.radians(fov_down_deg)
-    yaw = np.arctan2(p[:, 1], p[:, 0])
-    pitch = np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-9), -1, 1))
-    cols = np.clip(np.floor(0.5 * (1 - yaw / np.pi) * width), 0, width - 1).astype(np.int64)
-    rows = np.clip(
-        np.floor((1 - (pitch - fov_down) / (fov_up - fov_down)) * height), 0, height - 1
-    ).astype(np.int64)
+    rows, cols, r = pixels_of(points, height, width, fov_up_deg, fov_down_deg)
     index = np.full((height, width), -1, dtype=np.int64)
     order = np.argsort(-r, kind="stable")  # far first, so the nearest point is written last
     index[rows[order], cols[order]] = order

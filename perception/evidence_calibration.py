@@ -115,8 +115,10 @@ def _scan_logits(segmenter, f, point_step: int) -> tuple[np.ndarray, np.ndarray]
     idx = np.arange(0, len(f.points), point_step)
     idx = idx[np.isfinite(f.points[idx]).all(1)]
     zk = z[:, torch.from_numpy(proj.rows[idx]), torch.from_numpy(proj.cols[idx])].T.numpy()
-    T = np.asarray(f.world_from_sensor, np.float64)
-    return zk, f.points[idx].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    from evmap.mapping.backproject import rigid_transform
+
+    q = f.points[idx].astype(np.float64)
+    return zk, rigid_transform(q[:, 0], q[:, 1], q[:, 2], np.asarray(f.world_from_sensor, np.float64))
 
 
 def collect(

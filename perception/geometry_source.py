@@ -73,20 +73,28 @@ def scene_levels(sequence, indices, frame_step: int = 5, pixel_step: int = 16) -
         raise ValueError("geometry on: no frame with depth, intrinsics and a pose to find the floor")
     up = np.mean(ups, 0)
     up /= max(np.linalg.norm(up), 1e-12)
-    h = np.concatenate(heights) @ up
+    h = _along(np.concatenate(heights), up)
     return SceneLevels(up, float(np.percentile(h, 1)), float(np.percentile(h, 99)))
 
 
 def _world_points(f) -> npt.NDArray[np.float64]:
     """``(H, W, 3)`` world points of every pixel of ``f``'s depth (0 depth → the camera centre)."""
+    from evmap.mapping.backproject import rigid_transform
+
     z = np.asarray(f.depth_m, np.float64)
     z = np.where(np.isfinite(z), z, 0.0)
     h, w = z.shape
     v, u = np.mgrid[0:h, 0:w]
     K = np.asarray(f.K, np.float64)
-    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
-    T = np.asarray(f.world_from_sensor, np.float64)
-    return cam @ T[:3, :3].T + T[:3, 3]
+    x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
+    # element-wise, not a BLAS matmul (whose spinning threads slow the torch inference after it)
+    world = rigid_transform(x.reshape(-1), y.reshape(-1), z.reshape(-1), np.asarray(f.world_from_sensor, np.float64))
+    return world.reshape(h, w, 3)
+
+
+def _along(a: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """``a (..., 3) · up``, element-wise (see :func:`_world_points`)."""
+    return a[..., 0] * up[0] + a[..., 1] * up[1] + a[..., 2] * up[2]
 
 
 def combine_with_set(m: np.ndarray, u: np.ndarray, in_set: np.ndarray, w: float):
@@ -137,8 +145,8 @@ class GeometrySource:
         n = np.cross(dx, dy)
         norm = np.linalg.norm(n, axis=-1)
         up = self.levels.up
-        nz = np.abs(n @ up) / np.maximum(norm, 1e-12)
-        height = p @ up
+        nz = np.abs(_along(n, up)) / np.maximum(norm, 1e-12)
+        height = _along(p, up)
         valid = np.isfinite(frame.depth_m) & (frame.depth_m > 0) & (norm > 0)
         cell = (np.arange(valid.size).reshape(valid.shape) if cells is None else cells)[valid]
         size = grid[0] * grid[1]

@@ -87,6 +87,7 @@ class MapBuildPipeline:
         self.poses_name = poses_name
         self.poses_file: Path | None = None
         self.extra_metrics: dict = {}  # fields a wrapper (the distributed build) adds to metrics.json
+        self._sensor_warned: set[str] = set()  # kinds of LiDAR sensor warning already given
         self.out = Path(cfg.output.out_dir)
         self.stats = RunStats()
         self._stop_signal: int | None = None
@@ -541,7 +542,7 @@ class MapBuildPipeline:
         from evmap.datasets.lidar_presets import SENSORS, TRAINING_SENSOR, estimate_sensor, mismatch
 
         name = self.cfg.perception.lidar_sensor
-        seen = self.__dict__.setdefault("_sensor_warned", set())
+        seen = self._sensor_warned
         try:
             est = estimate_sensor(frame.points, frame.intensity)
         except ValueError as exc:  # a handful of returns: read as the sensor named, or the network's

@@ -33,24 +33,21 @@ def read_car_sample(path: Path):
                  labels=(returns[:, 5] == 1).astype(np.int32))  # fmt: skip
 
 
-def _knn_point_labels(frame, obs, k: int) -> np.ndarray:
-    """Each point's label after 3D-MiniNet's KNN post-processing of ``obs``'s labels."""
-    from evmap.datasets.semantickitti import spherical_projection
+def _knn_point_labels(frame, obs, proj, k: int) -> np.ndarray:
+    """Each point's label after 3D-MiniNet's KNN post-processing of ``obs``'s labels (``proj``:
+    the scan's projection the observation was made on)."""
     from evmap.perception.mininet3d import knn_labels
 
-    proj = spherical_projection(frame.points, width=2048)
-    image = np.zeros(proj.index.shape, np.int64)
-    kept = proj.index >= 0
-    image[kept] = obs.labels[proj.index[kept]] + 1  # 0 = no point; 1 … k the classes
+    image = proj.to_image(obs.labels.astype(np.int64) + 1)  # 0 = no point; 1 … k the classes
     r = np.linalg.norm(frame.points, axis=1).astype(np.float32)
     return knn_labels(proj.range_m, r, image, proj.rows, proj.cols, k + 1) - 1
 
 
-def _knn_scores(frame, obs, y, keep, k: int) -> tuple[float, float]:
+def _knn_scores(frame, obs, proj, y, keep, k: int) -> tuple[float, float]:
     """mIoU and accuracy of 3D-MiniNet's labels after its KNN post-processing."""
     from evmap.mapping import metrics
 
-    lab = _knn_point_labels(frame, obs, k)
+    lab = _knn_point_labels(frame, obs, proj, k)
     return metrics.mean_iou(lab[keep], y[keep], k, present="gt")[0], float((lab[keep] == y[keep]).mean())
 
 
@@ -62,7 +59,7 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
     from evmap.mapping import metrics
 
     from ..config import load_config
-    from ..pipeline import MapBuildPipeline
+    from ..pipeline import MapBuildPipeline, _mapped
 
     cfg = load_config(None, {"data": {"sequence": str(sequence)},
                              "perception": {"segmenter": kind, "checkpoint": str(checkpoint) if checkpoint else None,
@@ -76,8 +73,6 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
     miou, per = metrics.mean_iou(view.labels[has], y[has], len(names), present="gt")
     conflict = np.nan_to_num(view.conflict[has])
     # the fused map read back at every scan's points: point-weighted, as the per-scan figures
-    from ..pipeline import _mapped
-
     at_points = []
     for i in pipe.indices:
         frame = pipe.sequence[i]
@@ -112,14 +107,15 @@ def car_iou(folder: str | Path, perceiver, names: tuple[str, ...], knn: bool = F
     per = {}
     for f in files:
         frame = read_car_sample(f)
-        obs = perceiver.perceive(frame, spherical_projection(frame.points, width=2048))
+        proj = spherical_projection(frame.points, width=2048)
+        obs = perceiver.perceive(frame, proj)
         pred = obs.labels == car
         gt = frame.labels == 1
         i, u = int((pred & gt).sum()), int((pred | gt).sum())
         per[f.stem] = i / max(u, 1)
         inter, union = inter + i, union + u
         if knn:
-            lab = _knn_point_labels(frame, obs, len(names)) == car
+            lab = _knn_point_labels(frame, obs, proj, len(names)) == car
             ik, uk = ik + int((lab & gt).sum()), uk + int((lab | gt).sum())
     out = {"samples": len(files), "car_iou": inter / max(union, 1), "car_iou_per_sample": per}
     if knn:
@@ -141,10 +137,8 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     from evmap.mapping import metrics
     from evmap.perception.observation import Perceiver
 
-    from ..perception_loader import SegmenterOptions, load_perception
+    from ..perception_loader import SegmenterOptions, load_perception, resolve_segmenter
     from ..pipeline import _finite, _mapped, label_lookup
-
-    from ..perception_loader import resolve_segmenter
 
     seq = open_sequence(sequence)
     net, note = resolve_segmenter(segmenter, checkpoint, sequence, lidar=True, models=models)
@@ -163,14 +157,14 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
 
     def perceive(frame):
         proj = spherical_projection(frame.points, width=2048)
-        return perc.perceive(frame, proj), plain.perceive(frame, proj)
+        return perc.perceive(frame, proj), plain.perceive(frame, proj), proj
 
     probs, labels, ign, alphas, scans = [], [], [], [], []
     corrupted = {kind: {"correct": 0, "n": 0, "alpha": [], "mask": []} for kind in kinds}
     for i in range(len(seq)):
         frame = seq[i]
         y = _mapped(lut, frame.labels)
-        obs, raw = perceive(frame)
+        obs, raw, proj = perceive(frame)
         keep = y >= 0
         probs.append(raw.probs[keep])
         labels.append(y[keep])
@@ -180,12 +174,12 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
                 "miou": metrics.mean_iou(raw.labels[keep], y[keep], k, present="gt")[0],
                 "accuracy": float((raw.labels[keep] == y[keep]).mean()), "mean_alpha": float(obs.alpha.mean())}  # fmt: skip
         if net == "mininet3d":  # its labels after the KNN post-processing
-            scan["knn_miou"], scan["knn_accuracy"] = _knn_scores(frame, raw, y, keep, k)
+            scan["knn_miou"], scan["knn_accuracy"] = _knn_scores(frame, raw, proj, y, keep, k)
         scans.append(scan)
         for kind in kinds:
             bad = corrupt(frame, kind, severity, "patches", seed=i)
             y_bad = _mapped(lut, bad.labels)
-            o_bad, r_bad = perceive(bad)
+            o_bad, r_bad, _ = perceive(bad)
             sel = y_bad >= 0
             c = corrupted[kind]
             c["correct"] += int((r_bad.labels[sel] == y_bad[sel]).sum())

@@ -104,7 +104,7 @@ def choose_class_map(network_names, label_classes: dict[int, str],
 def confusion(gt: np.ndarray, pred: np.ndarray, e: int) -> npt.NDArray[np.int64]:
     """``(E, E + 1)`` counts: row = evaluation class of the label, column = of the prediction
     (column E = a network class outside every evaluation class)."""
-    return np.bincount(gt * (e + 1) + pred, minlength=e * (e + 1)).reshape(e, e + 1)
+    return metrics.confusion_matrix(pred, gt, e + 1, ignore_index=None)[:e]
 
 
 def iou_per_class(conf: np.ndarray) -> npt.NDArray[np.float64]:
@@ -259,6 +259,12 @@ class _EvalPipeline(MapBuildPipeline):
         cm, net_lut, lab_lut = choose_class_map(self.class_names, self.label_folder.classes,
                                                 self.class_map_path)  # fmt: skip
         self.scorer = SemanticScorer(cm, net_lut, lab_lut, self.cfg.mapping.voxel_size_m)
+
+    def backproject(self, frame):
+        """map-build's back-projection, kept for the frame: the labels reuse the fused points."""
+        if getattr(self, "_bp_frame", None) is not frame:
+            self._bp_frame, self._bp = frame, super().backproject(frame)
+        return self._bp
 
     def _fuse(self, i: int, frame, obs, times: dict[str, float]) -> None:
         labels = self.label_folder.read(frame)  # a bad label file stops before the frame is fused
