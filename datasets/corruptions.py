@@ -181,7 +181,7 @@ def corrupt(
         raise DatasetError(f"{where}: corruption {kind!r} needs LiDAR points")
     p = frame.points
     if kind == "beam_dropout":
-        from .semantickitti import spherical_projection
+        from .range_image import spherical_projection
 
         rows = spherical_projection(p, height=64, width=16).rows
         dropped_beams = rng.uniform(size=64) < _BEAM_DROP[s]

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .frame import BaseSequence, DatasetError, Frame, select_indices
-from .io import read_rgb, require_dir
+from .frame_files import read_rgb, require_dir
 from .registry import register
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")

@@ -73,7 +73,7 @@ def count_rings(points: npt.ArrayLike, fov_up_deg: float, fov_down_deg: float, r
     """Lasers of a scan: the filled pixels of its ``rows`` × 2048 spherical projection over its
     field of view, in rows of one laser's fill (:data:`LASER_FILL`). Half of an HDL-64E's lasers
     give 36, a quarter 19 (its 64 give 62)."""
-    from .semantickitti import pixels_of
+    from .range_image import pixels_of
 
     r, c, _ = pixels_of(points, rows, 2048, fov_up_deg, fov_down_deg)
     filled = np.zeros((rows, 2048), bool)

@@ -52,7 +52,7 @@ def kiss_icp_poses(
 
 def write_kitti_poses(path: str | Path, poses: Iterable[np.ndarray]) -> None:
     """Write poses in the KITTI odometry format (atomically)."""
-    from evmap.mapping.io import atomic_write
+    from evmap.base.files import atomic_write
 
     with atomic_write(path, "w") as fh:
         for p in poses:
@@ -61,7 +61,7 @@ def write_kitti_poses(path: str | Path, poses: Iterable[np.ndarray]) -> None:
 
 def read_kitti_poses(path: str | Path) -> list[npt.NDArray[np.float64]]:
     """Read a KITTI-format pose file (``DatasetError`` naming the file and line otherwise)."""
-    from .io import check_rigid
+    from .frame_files import check_rigid
 
     path = Path(path)
     if not path.is_file():

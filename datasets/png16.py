@@ -22,14 +22,14 @@ import zlib
 
 import numpy as np
 import numpy.typing as npt
-from evmap.mapping.kernels import HAVE_NUMBA  # False without numba (or with EVMAP_NO_NUMBA)
+from evmap.base.compiled import HAVE_NUMBA  # False without numba (or with EVMAP_NO_NUMBA)
 
 from .frame import DatasetError
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 if HAVE_NUMBA:
-    from evmap.mapping.jit import njit
+    from evmap.base.compiled import njit
 
     @njit(nogil=True, inline="always")
     def _paeth(a, b, c):  # pragma: no cover

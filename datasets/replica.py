@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import BaseSequence, DatasetError, Frame, select_indices
-from .io import check_rigid, intrinsics, read_depth_png, read_rgb, read_rows, require_dir
+from .frame_files import check_rigid, intrinsics, read_depth_png, read_rgb, read_rows, require_dir
 from .registry import register
 
 _FRAME = re.compile(r"^frame(\d+)\.(jpg|png)$")

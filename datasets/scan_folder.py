@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import BaseSequence, DatasetError, Frame
-from .io import require_dir
+from .frame_files import require_dir
 from .registry import register
 
 SUFFIXES = (".pcd", ".ply")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import BaseSequence, DatasetError, Frame, select_indices
-from .io import check_rigid, intrinsics, read_depth_png, read_matrix, read_rgb, require_dir
+from .frame_files import check_rigid, intrinsics, read_depth_png, read_matrix, read_rgb, require_dir
 from .registry import register
 
 DEFAULT_K = intrinsics(585.0, 585.0, 320.0, 240.0)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import BaseSequence, DatasetError, Frame, select_indices
-from .io import (
+from .frame_files import (
     check_rigid,
     intrinsics,
     parse_numbers,

@@ -10,7 +10,7 @@ import numpy.typing as npt
 from .kernels import HAVE_NUMBA, KernelInvariantError
 
 if HAVE_NUMBA:
-    from .jit import njit
+    from evmap.base.compiled import njit
 
 
 @dataclass(frozen=True)

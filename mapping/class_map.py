@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from .io import MapFileError
+from .map_files import MapFileError
 
 OTHER = -1
 """A network class outside every evaluation class (a wrong answer on any mapped voxel)."""

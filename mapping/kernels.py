@@ -30,19 +30,9 @@ large, skewed frames.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import numpy.typing as npt
-
-try:  # numba is a dependency; the fallback keeps evmap usable where it cannot be installed
-    if os.environ.get("EVMAP_NO_NUMBA", "") not in ("", "0"):  # the numpy path, on request
-        raise ImportError("EVMAP_NO_NUMBA is set")
-    from .jit import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - exercised only without numba
-    HAVE_NUMBA = False
+from evmap.base.compiled import HAVE_NUMBA, njit  # njit is None without numba
 
 KEY_BITS = 21
 KEY_OFFSET = 1 << (KEY_BITS - 1)

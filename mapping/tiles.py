@@ -15,8 +15,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from evmap.base.files import atomic_write
 
-from .io import MapFileError, atomic_write
+from .map_files import MapFileError
 from .voxel_map import VoxelMap, unpack_keys
 
 INDEX = "index.json"
@@ -140,7 +141,7 @@ def load_tiled(path: str | Path) -> VoxelMap:
 
 def write_tiled_ply(path: str | Path, out: str | Path, with_probs: bool = False) -> int:
     """One PLY of a tiled map written tile by tile (memory: one tile); returns the voxels written."""
-    from .io import write_ply_parts
+    from .map_files import write_ply_parts
 
     _, index = read_index(path)
     tiles = iter_tiles(path)

@@ -20,7 +20,6 @@ import numpy as np
 import numpy.typing as npt
 
 from . import ds, fusion
-from .io import MapFileError, load_npz, save_npz, write_ply
 from .kernels import (
     HAVE_NUMBA,
     FrameGrouper,
@@ -29,6 +28,7 @@ from .kernels import (
     dempster_encode,
     dempster_summary,
 )
+from .map_files import MapFileError, load_npz, save_npz, write_ply
 
 if HAVE_NUMBA:
     from .kernels import _scatter_add, _sorted_insert, _sorted_lookup

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.mapping.voxel_map import ADE20K_NAMES, ADE20K_PALETTE
 
 from . import model_registry

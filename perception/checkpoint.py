@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from evmap.mapping.io import MapFileError, atomic_write
+from evmap.base.files import atomic_write
+from evmap.mapping.map_files import MapFileError
 from torch import nn
 
 from .alpha_net import ALPHA_VARIANTS, DualAlphaNet, make_alpha_net

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from torch import nn
 
 from .checkpoint import read_torch_file

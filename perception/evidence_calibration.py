@@ -65,7 +65,7 @@ class EvidenceMap:
 
     @classmethod
     def load(cls, path: str | Path) -> EvidenceMap:
-        from evmap.mapping.io import MapFileError
+        from evmap.mapping.map_files import MapFileError
 
         try:
             d = json.loads(Path(path).read_text())
@@ -105,7 +105,7 @@ class Samples:
 def _scan_logits(segmenter, f, point_step: int) -> tuple[np.ndarray, np.ndarray]:
     """A LiDAR scan's every ``point_step``-th point: logits ``(n, K)`` (the range network's at
     the point's pixel) and world points ``(n, 3)``."""
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
 
     from .segmenter import scan_input
 

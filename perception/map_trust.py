@@ -436,7 +436,7 @@ def block_cells(
     if grid is None:
         v, u = np.divmod(np.arange(h * w), w)
     else:
-        from .observation import center_sample
+        from .perceiver import center_sample
 
         rows, cols = center_sample(image_shape, grid)  # each cell's centre pixel
         v, u = np.repeat(rows, grid[1]), np.tile(cols, grid[0])

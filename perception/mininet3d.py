@@ -37,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 import torch.nn.functional as F
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from torch import nn
 
 HEIGHT: Final[int] = 64

@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 
 _CHECKOUT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
 

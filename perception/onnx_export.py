@@ -19,7 +19,7 @@ import warnings
 from pathlib import Path
 
 import torch
-from evmap.mapping.io import atomic_write
+from evmap.base.files import atomic_write
 from torch import nn
 
 from .alpha_net import predict_alpha

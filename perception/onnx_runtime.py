@@ -23,7 +23,7 @@ from typing import Final
 import numpy as np
 import torch
 import torch.nn.functional as F
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from torch import nn
 
 from .segmenter import EVIDENCE_FUNCTIONS, INPUT_CHANNELS, EvidentialSegmenter

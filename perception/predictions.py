@@ -29,7 +29,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 import torch
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 
 from .segmenter import logits_to_evidence
 
@@ -208,7 +208,7 @@ def _to_grid(values: np.ndarray, grid: tuple[int, ...], path: Path) -> np.ndarra
         return values
     if len(grid) == 1:
         raise MapFileError(f"{path}: {values.shape[0]} points predicted, the scan has {grid[0]}")
-    from .observation import center_sample
+    from .perceiver import center_sample
 
     rows, cols = center_sample(values.shape[:2], grid)
     return values[rows[:, None], cols[None, :]]
@@ -256,7 +256,7 @@ def write_prediction(
     path: str | Path, evidence: np.ndarray, alpha: np.ndarray | None = None
 ) -> None:
     """Save a frame's evidence (and α) as a predictions ``.npz`` (``map-build --save-predictions``)."""
-    from evmap.mapping.io import save_npz
+    from evmap.mapping.map_files import save_npz
 
     arrays = {"evidence": np.asarray(evidence, np.float32)}
     if alpha is not None:

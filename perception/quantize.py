@@ -55,7 +55,7 @@ def quantize_segmenter(
         ``{"path", "frames", "bytes_float", "bytes_int8"}``.
     """
     import onnx
-    from evmap.mapping.io import atomic_write
+    from evmap.base.files import atomic_write
     from onnxruntime.quantization import (
         CalibrationMethod,
         QuantFormat,

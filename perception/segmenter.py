@@ -223,10 +223,10 @@ def make_input(
 
 def scan_input(frame, projection, device: str = "cpu") -> torch.Tensor:
     """The range network input ``(1, 5, H, W)`` of a LiDAR ``frame`` (points, optional intensity)
-    on its ``projection`` (:func:`evmap.datasets.semantickitti.spherical_projection`): range,
+    on its ``projection`` (:func:`evmap.datasets.range_image.spherical_projection`): range,
     x, y, z and remission (0 without intensities), scaled by :func:`range_input`."""
     import numpy as np
-    from evmap.datasets.semantickitti import range_image_channels
+    from evmap.datasets.range_image import range_image_channels
 
     remission = (
         frame.intensity if frame.intensity is not None else np.zeros(len(frame.points), np.float32)

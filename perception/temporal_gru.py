@@ -260,7 +260,7 @@ def save_alpha_gru(path: str | Path, net: AlphaGRU, meta: dict | None = None) ->
     """Write the layer's weights and metadata atomically (plain tensors, no pickled code)."""
     import io
 
-    from evmap.mapping.io import atomic_write
+    from evmap.base.files import atomic_write
 
     blob = {"format": GRU_FORMAT, "version": GRU_VERSION, "hidden": net.hidden,
             "state_dict": net.state_dict(), "meta": meta or {}}  # fmt: skip
@@ -272,7 +272,7 @@ def save_alpha_gru(path: str | Path, net: AlphaGRU, meta: dict | None = None) ->
 
 def load_alpha_gru(path: str | Path) -> AlphaGRU:
     """Read a layer written by :func:`save_alpha_gru` (``MapFileError`` when it is not one)."""
-    from evmap.mapping.io import MapFileError
+    from evmap.mapping.map_files import MapFileError
 
     from .checkpoint import read_torch_file
 
@@ -310,7 +310,7 @@ def training_clips(
     from evmap.datasets.corruptions import CorruptedSequence
 
     from .checkpoint import load_checkpoint
-    from .observation import Perceiver
+    from .perceiver import Perceiver
 
     ck = load_checkpoint(checkpoint)
     if ck.alpha_net is None:

@@ -22,7 +22,7 @@ from typing import Final
 import numpy as np
 import torch
 import torch.nn.functional as F
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from torch import nn
 
 from .segmenter import EvidentialSegmenter
@@ -217,17 +217,30 @@ class TFLiteGraph:
 
 def input_lut(info: TensorInfo, mean, std) -> np.ndarray | None:
     """``(3, 256)`` table from pixel value to the quantised input per channel, or None for a
-    float input: ``q = clip(⌊(pixel − mean) / std / scale + zero_point + ½⌋)`` (half up, so that
-    the usual ``127.5 / 127.5`` with scale ``1/127.5`` and zero point 127 is ``q = pixel``, not a
-    banker's rounding that alternates between ``pixel`` and ``pixel − 1``)."""
+    float input.
+
+    The exact quantised value of a pixel ``p`` is ``v = (p − mean) / std / scale + zero_point``.
+    Quantised image models are built to take the raw bytes (``q = p`` for a uint8 input,
+    ``p − 128`` for int8), and with the usual ``127.5 / 127.5`` normalisation ``v`` lies exactly
+    half a step from them (scale ``1/127.5``, zero point 127: ``v = p − ½``); the scale stored as
+    float32 then puts ``v`` a hair above the tie for some pixels and below it for others, which
+    would map two neighbouring pixels to one value. So: where the raw bytes lie within half a step
+    of ``v`` for every pixel (up to float32 error) the table is the raw bytes; otherwise
+    ``q = clip(⌊v + ½⌋)``, a near-tie counted as a tie (half up)."""
     if info.dtype == "float32":
         return None
     lo, hi = {"uint8": (0, 255), "int8": (-128, 127), "int16": (-32768, 32767)}[info.dtype]
     if not info.scale > 0:
         raise MapFileError(f"input {info.name!r} is {info.dtype} without a quantisation scale")
+    tol = 1e-4  # of a step: float32 scales are off by < 1e-7 relative
     p = np.arange(256, dtype=np.float64)[None]
     real = (p - np.asarray(mean, np.float64)[:, None]) / np.asarray(std, np.float64)[:, None]
-    q = np.clip(np.floor(real / info.scale + info.zero_point + 0.5), lo, hi)
+    v = real / info.scale + info.zero_point
+    raw = p + {"uint8": 0, "int8": -128, "int16": 0}[info.dtype]
+    if info.dtype != "int16" and np.abs(v - raw).max() <= 0.5 + tol:
+        q = np.broadcast_to(raw, v.shape)
+    else:
+        q = np.clip(np.floor(v + 0.5 + tol), lo, hi)
     return q.astype({"uint8": np.uint8, "int8": np.int8, "int16": np.int16}[info.dtype])
 
 

@@ -106,7 +106,7 @@ def pixel_correspondences(
 
 def _range_grid(frame, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A LiDAR frame as range-image input ``(5, 64, W)``, labels ``(64, W)`` and noise mask ``(64, W)``."""
-    from evmap.datasets.semantickitti import range_image_channels, spherical_projection
+    from evmap.datasets.range_image import range_image_channels, spherical_projection
 
     proj = spherical_projection(frame.points, width=width)
     remission = (

@@ -157,7 +157,7 @@ def _range_view(frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(inputs (5, H, W) float32, valid (H, W) bool, noise (H, W) bool)`` of a LiDAR frame: its
     range image as the range segmenter sees it, where it holds a point, and where that point was
     altered (``noise_mask``)."""
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
 
     from .segmenter import scan_input
 
@@ -308,7 +308,7 @@ def _resampled(frame, size: tuple[int, int]):
     import torch.nn.functional as F
 
     from .alpha_net import shrink
-    from .observation import center_sample
+    from .perceiver import center_sample
 
     shape = frame.rgb.shape[:2]
     t = torch.tensor(np.moveaxis(frame.rgb, -1, 0), dtype=torch.float32)[None]

@@ -27,7 +27,7 @@ def test_map_build_synthetic_room_end_to_end(tmp_path):
 
     out = tmp_path / "run"
     res = runner.invoke(build_app, ["synthetic://room?n_frames=6&width=96&height=72", "--out", str(out),
-                                    "--rrd", str(out / "run.rrd"), "--corrupt", "motion_blur,dark", "-q"])  # fmt: skip
+                                    "--rrd", str(out / "run.rrd"), "--corruptions", "motion_blur,dark", "-q"])  # fmt: skip
     assert res.exit_code == 0, res.output
     assert "6 frames" in res.output
     for name in ("map.npz", "map.ply", "metrics.json", "config.yaml", "run.rrd"):
@@ -101,13 +101,13 @@ def test_map_build_real_7scenes(shared_data, tmp_path):
 
 
 def test_dump_config_and_overrides(tmp_path):
-    res = runner.invoke(build_app, ["--dump-config", "--voxel-size", "0.1", "--fusion", "bayes"])
+    res = runner.invoke(build_app, ["--dump-config", "--voxel-size-m", "0.1", "--fusion", "bayes"])
     assert res.exit_code == 0, res.output
     cfg = yaml.safe_load(res.output)
     assert cfg["mapping"]["voxel_size_m"] == 0.1 and cfg["mapping"]["fusion"] == "bayes"
     (tmp_path / "c.yaml").write_text("mapping:\n  voxel_size_m: 0.2\n  policy: per_point\n")
     res = runner.invoke(
-        build_app, ["--dump-config", "--config", str(tmp_path / "c.yaml"), "--voxel-size", "0.3"]
+        build_app, ["--dump-config", "--config", str(tmp_path / "c.yaml"), "--voxel-size-m", "0.3"]
     )
     cfg = yaml.safe_load(res.output)
     assert cfg["mapping"]["voxel_size_m"] == 0.3 and cfg["mapping"]["policy"] == "per_point"
@@ -118,7 +118,7 @@ def test_dump_config_and_overrides(tmp_path):
     [
         (["/nonexistent/seq"], "/nonexistent/seq: no such file or folder"),
         (["synthetic://room", "--fusion", "magic"], "mapping.fusion must be one of"),
-        (["synthetic://room", "--voxel-size", "-1"], "voxel_size_m must be > 0"),
+        (["synthetic://room", "--voxel-size-m", "-1"], "voxel_size_m must be > 0"),
         (
             ["synthetic://room", "--checkpoint", "/nonexistent.pt"],
             "/nonexistent.pt: checkpoint not found",

@@ -151,9 +151,22 @@ def test_map_build_help_lists_every_option_once_in_the_guides_groups():
                      "Scale (Ray workers, shards)", "Options"]  # fmt: skip
     cmd = _commands()["map-build"]
     for p in cmd.params:
-        if p.param_type_name == "option":
+        if p.param_type_name == "option" and not p.hidden:
             row = rf"^\s+(-\w, )?{re.escape(p.opts[0])}(?=[ ,]|$)"  # its row: "-n, --max-frames <int>"
             assert len(re.findall(row, out, re.M)) == 1, p.opts[0]
+    # the guide lists the same groups with the same options, in the same order
+    shown, group = [], None
+    for line in out.splitlines():
+        if line and not line[0].isspace() and line.endswith(":"):
+            group = line[:-1]
+            shown.append((group, []))
+        elif group != "Arguments" and (m := re.match(r"^\s{2}(?:-\w, )?(--[\w-]+)", line)):
+            if m.group(1) != "--help":
+                shown[-1][1].append(m.group(1))
+    guide = (REPO / "docs" / "guide" / "mapping.md").read_text()
+    listed = [(m.group(1), re.findall(r"`(--[\w-]+)`", m.group(2)))
+              for m in re.finditer(r"^- \*\*(.+?)\*\*: (.*)$", guide, re.M)]  # fmt: skip
+    assert [g for g in listed if g[0] in heads] == [g for g in shown if g[0] != "Arguments"]
 
 
 def _table_keys(text: str, heading: str) -> set[str]:

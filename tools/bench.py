@@ -230,7 +230,7 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
     map-build does by default; for ESPNet its default equals the ``onnx`` row.
     """
     from evmap.datasets import open_sequence
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
 
     from .config import load_config
     from .perception_loader import SegmenterOptions, load_perception
@@ -844,7 +844,7 @@ def bench_workers(counts: list[int], sequence: str | None = None, max_frames: in
     The default run is perception-bound: the real 7-Scenes kitchen at 640×480 (150 frames) when
     ``../shared/data`` is there, else 60 rendered room frames at 640×480.
     """
-    from evmap.mapping.io import load_npz
+    from evmap.mapping.map_files import load_npz
 
     from .config import load_config
     from .distributed import (
@@ -933,9 +933,9 @@ def bench_lidar(models: Path | None, data: Path | None, reps: int = 5) -> dict |
     ``reps`` after a warm-up; then map-build end to end on the three seq-00 scans (KISS-ICP poses).
     None when the model or the scans are not there."""
     from evmap.datasets import open_sequence
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
     from evmap.perception import mininet3d as mn
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
     from evmap.perception.segmenter import scan_input
 
     from .perception_loader import SegmenterOptions, load_perception

@@ -61,186 +61,274 @@ DEFAULT_ALPHA: dict[str, Path] = {
 }
 
 
+#: ``auto`` (map-build's default segmenter) picks one of :func:`segmenter_names` per run (see
+#: :func:`evmap.tools.perception_loader.resolve_segmenter`).
+AUTO = "auto"
+
+
+def segmenter_names() -> tuple[str, ...]:
+    """The values ``perception.segmenter`` takes besides ``auto``."""
+    from evmap.perception.presets import PRESETS
+
+    return ("evmap", "espnet", "onnx", "tflite", *PRESETS, "mininet3d", "predictions")
+
+
 class ConfigError(ValueError):
     """A config file or option is invalid (one line, naming the key)."""
+
+
+def setting(default: Any = None, *, help: str, panel: str, short: str | None = None,
+            aliases: tuple[str, ...] = (), factory: Any = None) -> Any:
+    """A config field that is also a ``map-build`` option (flag ``--key-with-dashes``).
+
+    Args:
+        default: the value when neither the YAML file nor the command line sets it.
+        help: what it does, as ``map-build --help`` prints it.
+        panel: the ``--help`` group it is listed in.
+        short: a second flag besides ``--key`` (``-n``; ``--out``, which every command takes).
+        aliases: earlier spellings, hidden, accepted for one release with a deprecation note.
+        factory: a ``default_factory`` instead of ``default`` (lists).
+    """
+    meta = {"help": help, "panel": panel, "short": short, "aliases": tuple(aliases)}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+_IN, _BAGS = "Input", "Input: ROS bags and MCAP"
+_NET, _ONNX, _PRED = "Network", "Network: ONNX files", "Network: saved predictions"
+_TRUST, _FUSION, _OUT = "Trust", "Fusion", "Outputs"
+_VIEW, _SCALE = "Viewer (rerun)", "Scale (Ray workers, shards)"
 
 
 @dataclass
 class DataConfig:
     """Where frames come from."""
 
-    sequence: str = "synthetic://room"
-    """Sequence folder or ``synthetic://…`` URI."""
-    format: str | None = None
-    """Reader name (guessed from the path when None)."""
-    max_frames: int | None = None
-    """Stop after this many frames (None = all)."""
-    stride: int = 1
-    """Use every ``stride``-th frame."""
-    poses: str = "auto"
-    """auto | sequence | kiss-icp | a KITTI-format pose file: auto = the sequence's own poses,
-    or KISS-ICP odometry for LiDAR scans without any (the poses are written to OUT/poses.txt)."""
-    rgb_topic: str | None = None
-    """Bags: colour image topic (None = the only one)."""
-    depth_topic: str | None = None
-    camera_info_topic: str | None = None
-    pointcloud_topic: str | None = None
-    pose_topic: str | None = None
-    """Bags: Odometry / PoseStamped topic (None = the only one, else /tf)."""
-    world_frame: str | None = None
-    """Bags: tf frame of the map (None = the root of the tf tree)."""
-    sensor_frame: str | None = None
-    """Bags: tf frame of the sensor (None = the messages' frame_id)."""
-    sync_tolerance_s: float = 0.02
-    """Bags: time association tolerance of depth and poses to a frame."""
-    corruptions: list[str] = field(default_factory=list)
-    """Corruptions applied on the fly (empty = none)."""
-    corruption_probability: float = 0.5
-    corruption_region: str = "patches"
-    corruption_seed: int = 0
+    sequence: str = setting(
+        "synthetic://room", panel=_IN,
+        help="Sequence folder, bag, synthetic://… URI, or 'demo' (the embedded default); the "
+        "command's SEQUENCE argument.")
+    format: str | None = setting(panel=_IN, help="Reader name (default: guessed from the path).")
+    max_frames: int | None = setting(panel=_IN, short="-n", help="Use at most N frames (default: all).")
+    stride: int = setting(1, panel=_IN, short="-j", help="Use every N-th frame.")
+    poses: str = setting(
+        "auto", panel=_IN,
+        help="auto | sequence | kiss-icp | FILE (KITTI format): auto = the sequence's own, or "
+        "KISS-ICP odometry for LiDAR scans without any (written to OUT/poses.txt).")
+    rgb_topic: str | None = setting(panel=_BAGS, help="Bags: colour image topic (default: the only one).")
+    depth_topic: str | None = setting(panel=_BAGS, help="Bags: depth image topic.")
+    camera_info_topic: str | None = setting(panel=_BAGS, help="Bags: CameraInfo topic.")
+    pointcloud_topic: str | None = setting(panel=_BAGS, help="Bags: PointCloud2 topic.")
+    pose_topic: str | None = setting(
+        panel=_BAGS, help="Bags: Odometry / PoseStamped topic (default: the only one, else /tf).")
+    world_frame: str | None = setting(panel=_BAGS, help="Bags: tf frame of the map (default: the tf root).")
+    sensor_frame: str | None = setting(
+        panel=_BAGS, help="Bags: tf frame of the sensor (default: the messages' frame_id).")
+    sync_tolerance_s: float = setting(
+        0.02, panel=_BAGS, aliases=("--sync-tolerance",),
+        help="Bags: time association tolerance of depth and poses to a frame, seconds.")
+    corruptions: list[str] = setting(
+        panel=_IN, factory=list, aliases=("--corrupt",),
+        help="Comma-separated corruptions applied on the fly (datasets/corruptions.py; default none).")
+    corruption_probability: float = setting(0.5, panel=_IN, help="Probability that a frame is corrupted.")
+    corruption_region: str = setting(
+        "patches", panel=_IN, help="patches | full: where a corruption is applied in a frame.")
+    corruption_seed: int = setting(0, panel=_IN, help="Seed of the corruptions' draws.")
 
 
 @dataclass
 class PerceptionConfig:
     """Segmenter, α-Net and discounting."""
 
-    segmenter: str = "auto"
-    """auto | evmap (a map-train checkpoint) | espnet (pretrained ESPNet weights given as
-    checkpoint) | onnx (any segmentation network as an .onnx checkpoint) | tflite (any TFLite
-    segmentation network, through LiteRT) | ade20k (the ADE20K DeepLabV3 preset, LiteRT) |
-    predictions (set by ``predictions``). auto = ade20k for real camera recordings when its model
-    is found, else the shipped evmap nets (resolved and saved in the run's config)."""
-    evidence_calibration: str | None = None
-    """A fitted evidence rule (map-train --mode evidence_calibrate JSON) for the segmenter's logits;
-    None = the one shipped for the segmenter (ade20k), 'none' = the plain evidence rule."""
-    tflite_scores: str | None = None
-    """tflite: name of the class-score tensor (None = the ArgMax input, or the 4-D output)."""
-    geometry: str = "off"
-    """off | on: the depth's geometry as a second source of evidence on sets of classes (floor
-    level, ceiling level, vertical structure, objects; perception/geometry_source.py), combined
-    with the network's by Dempster's rule before discounting. Camera frames with depth only."""
-    geometry_mass: float = 0.5
-    """The geometry source's mass on its set of classes (``geometry on``)."""
-    lidar_sensor: str = "auto"
-    """auto | hdl-64e | os1-64 | vlp-32c | vlp-16: with the real LiDAR network (mininet3d), the
-    sensor whose geometry projects each scan (auto: the sensor read off each scan; the network's
-    own, HDL-64E, when the scan fits it). A scan from another sensor than the network's has its
-    trust scaled by ``sensor_mismatch_alpha`` (datasets/lidar_presets.py)."""
-    sensor_mismatch_alpha: float = 0.5
-    """Factor on α of every point of a scan whose sensor differs from the network's training one."""
-    input_fit: str = "auto"
-    """auto | stretch | pad: how a frame meets a LiteRT network's fixed input size — resized to
-    it whatever its aspect (stretch), or resized by one factor and padded (pad, the frame's
-    aspect kept); auto = the preset's own choice (pad for the presets), stretch for tflite."""
-    models: str | None = None
-    """Folder of pretrained models for the presets (None = $EVMAP_MODELS, ../shared/models)."""
-    checkpoint: str | None = None
-    """Segmenter (+ α-Net) checkpoint (None = the shipped one: the room model for camera frames,
-    the street range model for LiDAR scans; required for espnet and onnx)."""
-    backend: str = "auto"
-    """auto | torch | onnx: runtime of the torch networks on CPU (auto = onnxruntime for ESPNet
-    and the α-Nets, torch for FastFCN; see map-bench)."""
-    classes: str | None = None
-    """Class-name file (one per line) of an onnx network or of predictions (None = the model's
-    metadata, or ``classes.txt`` in the predictions folder)."""
-    evidence: str | None = None
-    """exp | softplus: evidence rule of onnx / espnet logits and of predictions (None = the
-    model's metadata, else exp)."""
-    onnx_layout: str | None = None
-    """nchw | nhwc (None = the model's metadata, else nchw)."""
-    onnx_color: str | None = None
-    """rgb | bgr (None = metadata, else rgb)."""
-    onnx_scale: float | None = None
-    """The network sees (scale·x − mean)/std, x in [0, 1] (None = metadata, else 1)."""
-    onnx_mean: list[float] | None = None
-    """Per-channel mean (None = metadata, else ImageNet's)."""
-    onnx_std: list[float] | None = None
-    """Per-channel std (None = metadata, else ImageNet's)."""
-    onnx_output: str | None = None
-    """logits | probabilities (None = metadata, else logits)."""
-    predictions: str | None = None
-    """Folder of precomputed per-frame predictions (.npy/.npz/.png) used instead of a network."""
-    prediction_kind: str = "auto"
-    """auto | evidence | logits | probabilities | labels: what .npy float arrays hold."""
-    label_confidence: float = 0.9
-    """Expected probability of a predicted label (label images and integer arrays)."""
-    save_predictions: str | None = None
-    """Write each frame's evidence and α to this folder (a predictions folder for a later run)."""
-    alpha_checkpoint: str | None = None
-    """Take the α-Net from this α or evmap checkpoint (None = the one shipped for the segmenter;
-    for an evmap checkpoint other than the shipped one: its own α-Net)."""
-    alpha_map: str = "off"
-    """on | off | map-only | eyes: map-aware trust — discount what contradicts a confident,
-    well-observed map (:mod:`evmap.perception.map_trust`) and, with ``on``, also weigh each frame
-    by its appearance distrust against the recording's own (``MapTrust.eyes_margin``
-    :data:`EYES_MARGIN`); ``map-only``: the map alone; ``eyes``: the same as ``on``."""
-    alpha_scales: str = "full"
-    """full | eyes: with ``eyes``, camera frames that look like the recording's normal to the
-    eyes (distrust within :data:`EYES_MARGIN` of the 25th percentile of the last 20 frames') take
-    the largest α of the image at 1, ½ and ¼ of its size; other frames, and the first 20, the α
-    at its own size (:mod:`evmap.perception.scale_choice`; image-only torch α-Nets)."""
-    overlap: str = "on"
-    """on | off: load and perceive the next frame on a worker thread while this one is fused
-    (the same map either way; map-bench's pipeline section measures both)."""
-    grid: str = "network"
-    """network | image: where per-class work runs — on the grid a network computes its scores on
-    (TFLite models: each pixel takes its nearest cell) or at the image's resolution."""
-    discount: str = "scale"
-    """none | global | mask | scale | shafer | linear."""
-    temperature: float | None = None
-    """Calibrates the per-pixel probabilities (ê/T); None = the checkpoint's fitted temperature."""
-    alpha_temporal: str = "none"
-    """none | ema | gru: fuse α over consecutive frames, warped by depth and pose (§4.9)."""
-    alpha_ema_decay: float = 0.6
-    alpha_gru_checkpoint: str | None = None
-    """The trained GRU fusion layer of ``gru`` (None = the shipped one, trained with the shipped
-    checkpoint)."""
-    global_alpha: float = 0.5
-    alpha_noisy: float = 0.1
-    alpha_clean: float = 0.9
-    device: str = "auto"
-    """auto | cpu | cuda (auto = cuda when available)."""
+    segmenter: str = setting(
+        "auto", panel=_NET,
+        help="auto | evmap | espnet | onnx | tflite | ade20k | mosaic | autoseg | ade20k-150 | "
+        "mininet3d | predictions. auto: the MOSAIC preset for real camera recordings and "
+        "3D-MiniNet for real LiDAR scans when their models are found, else the shipped room / "
+        "street nets (resolved and saved in the run's config); onnx and tflite: --checkpoint NET "
+        "--classes names.txt; the presets' files: map-models list.")
+    evidence_calibration: str | None = setting(
+        panel=_NET,
+        help="Fitted evidence rule (map-train --mode evidence_calibrate JSON) for the logits; "
+        "default: the one shipped for the segmenter; 'none': the plain rule.")
+    tflite_scores: str | None = setting(
+        panel=_NET,
+        help="tflite: name of the class-score tensor (default: the ArgMax input, or the 4-D output).")
+    geometry: str = setting(
+        "off", panel=_NET,
+        help="off | on: the depth's geometry (floor level, ceiling level, vertical structure, "
+        "objects; perception/geometry_source.py) as a second source of evidence on sets of "
+        "classes, combined with the network's by Dempster's rule before discounting (camera "
+        "frames with depth).")
+    geometry_mass: float = setting(0.5, panel=_NET, help="--geometry on: the geometry source's mass on its set of classes.")
+    lidar_sensor: str = setting(
+        "auto", panel=_NET,
+        help="auto | hdl-64e | os1-64 | vlp-32c | vlp-16: with mininet3d, the LiDAR whose "
+        "geometry projects each scan (auto: read off each scan; the network's own, HDL-64E, when "
+        "the scan fits it); a scan of another sensor than the network's is trusted less.")
+    sensor_mismatch_alpha: float = setting(
+        0.5, panel=_TRUST,
+        help="Factor on the trust of every point of a scan whose sensor differs from the network's.")
+    input_fit: str = setting(
+        "auto", panel=_NET,
+        help="auto | stretch | pad: how a frame meets a LiteRT network's fixed input — resized "
+        "whatever its aspect, or resized by one factor and padded, its aspect kept (auto: pad for "
+        "the presets, stretch for tflite files).")
+    models: str | None = setting(
+        panel=_NET,
+        help="Pretrained models folder of the presets (default: $EVMAP_MODELS, the model cache "
+        "of map-models fetch, then ../shared/models beside the checkout).")
+    checkpoint: str | None = setting(
+        panel=_NET,
+        help="Segmenter (+ alpha-net) checkpoint (default: the shipped room model for camera "
+        "frames, the street range model for LiDAR scans; required for espnet (the .pth), onnx "
+        "and tflite).")
+    backend: str = setting(
+        "auto", panel=_NET,
+        help="auto | torch | onnx: runtime of torch networks on CPU (auto: onnxruntime for "
+        "ESPNet and the alpha-nets, torch for FastFCN; see map-bench).")
+    classes: str | None = setting(
+        panel=_NET,
+        help="Class names, one per line (onnx networks without metadata, predictions; default: "
+        "the model's metadata, or classes.txt in the predictions folder).")
+    evidence: str | None = setting(
+        panel=_NET,
+        help="exp | softplus: logits to evidence (onnx, espnet, predictions; default: the "
+        "model's metadata, else exp).")
+    onnx_layout: str | None = setting(panel=_ONNX, help="nchw | nhwc (default: metadata, else nchw).")
+    onnx_color: str | None = setting(panel=_ONNX, help="rgb | bgr (default: metadata, else rgb).")
+    onnx_scale: float | None = setting(
+        panel=_ONNX, help="The net sees (scale*x - mean)/std, x in [0, 1] (default: metadata, else 1).")
+    onnx_mean: list[float] | None = setting(
+        panel=_ONNX, help="Comma-separated channel means (default: metadata, else ImageNet's).")
+    onnx_std: list[float] | None = setting(
+        panel=_ONNX, help="Comma-separated channel stds (default: metadata, else ImageNet's).")
+    onnx_output: str | None = setting(
+        panel=_ONNX, help="logits | probabilities (default: metadata, else logits).")
+    predictions: str | None = setting(
+        panel=_PRED,
+        help="Folder of precomputed per-frame predictions (.npy/.npz/.png) used instead of a network.")
+    prediction_kind: str = setting(
+        "auto", panel=_PRED,
+        help="auto | evidence | logits | probabilities | labels: what .npy float arrays hold.")
+    label_confidence: float = setting(
+        0.9, panel=_PRED, help="Expected probability of a predicted label (label images, integer arrays).")
+    save_predictions: str | None = setting(
+        panel=_PRED, help="Write each frame's evidence and alpha here (a --predictions folder for a later run).")
+    alpha_checkpoint: str | None = setting(
+        panel=_TRUST,
+        help="Take the alpha-net from this alpha or evmap checkpoint (default: the one shipped "
+        "for the segmenter; for an evmap checkpoint other than the shipped one: its own).")
+    alpha_map: str = setting(
+        "off", panel=_TRUST,
+        help="on | off | map-only | eyes: map-aware trust (perception/map_trust.py) — discount "
+        "what contradicts a confident, well-observed map and, with on, weigh each frame by its "
+        "appearance distrust against the recording's own (margin EYES_MARGIN); map-only: the map "
+        "alone; eyes: the same as on.")
+    alpha_scales: str = setting(
+        "full", panel=_TRUST,
+        help="full | eyes: with eyes, camera frames that look like the recording's normal "
+        "(distrust within EYES_MARGIN of the 25th percentile of the last 20 frames') take the "
+        "largest alpha of the image at 1, 1/2 and 1/4 of its size; other frames, and the first 20, "
+        "the alpha at its own size (perception/scale_choice.py; image-only torch alpha-nets).")
+    overlap: str = setting(
+        "on", panel=_NET,
+        help="on | off: load and perceive the next frame on a worker thread while this one is "
+        "fused (the same map either way; map-bench's pipeline section measures both).")
+    grid: str = setting(
+        "network", panel=_NET, aliases=("--perception-grid",),
+        help="network | image: per-class work on the grid the network scores on (TFLite "
+        "models; each pixel takes its nearest cell) or at the image's resolution.")
+    discount: str = setting(
+        "scale", panel=_TRUST,
+        help="none | global | mask | scale | shafer | linear: how trust alpha discounts the "
+        "evidence (scale: e -> alpha*e, the paper's eq. 9).")
+    temperature: float | None = setting(
+        panel=_TRUST,
+        help="Calibrates the per-pixel probabilities (e/T; default: the checkpoint's fitted temperature).")
+    alpha_temporal: str = setting(
+        "none", panel=_TRUST,
+        help="none | ema | gru: fuse alpha over consecutive frames, warped by depth and pose (paper 4.9).")
+    alpha_ema_decay: float = setting(0.6, panel=_TRUST, help="--alpha-temporal ema: the weight of the past.")
+    alpha_gru_checkpoint: str | None = setting(
+        panel=_TRUST,
+        help="Trained GRU fusion layer of --alpha-temporal gru (default: the shipped one, "
+        "trained with the shipped checkpoint).")
+    global_alpha: float = setting(0.5, panel=_TRUST, help="--discount global: the one alpha of every pixel.")
+    alpha_noisy: float = setting(0.1, panel=_TRUST, help="--discount mask: alpha of the corrupted pixels.")
+    alpha_clean: float = setting(0.9, panel=_TRUST, help="--discount mask: alpha of the clean pixels.")
+    device: str = setting("auto", panel=_NET, help="auto | cpu | cuda (auto: cuda when available).")
 
 
 @dataclass
 class MappingConfig:
     """The voxel map."""
 
-    voxel_size_m: float = 0.05
-    fusion: str = "dempster"
-    policy: str = "frame_mean"
-    min_depth_m: float = 0.1
-    max_depth_m: float = 8.0
-    pixel_stride: int = 1
-    """Back-project every ``pixel_stride``-th row and column."""
-    max_voxels: int | None = None
-    """Stop integrating (keeping the map) once the map holds this many voxels."""
+    voxel_size_m: float = setting(0.05, panel=_FUSION, aliases=("--voxel-size",), help="Voxel edge in metres.")
+    fusion: str = setting(
+        "dempster", panel=_FUSION,
+        help="dempster | cumulative | bayes | vote | recursive (paper 3.5, order-dependent).")
+    policy: str = setting(
+        "frame_mean", panel=_FUSION,
+        help="frame_mean | per_point: one source per frame and voxel (the mean BPA of its "
+        "points), or every point a source.")
+    min_depth_m: float = setting(0.1, panel=_FUSION, help="Pixels nearer than this are not back-projected (m).")
+    max_depth_m: float = setting(8.0, panel=_FUSION, help="Pixels farther than this are not back-projected (m).")
+    pixel_stride: int = setting(1, panel=_FUSION, help="Back-project every N-th row and column.")
+    max_voxels: int | None = setting(
+        panel=_FUSION, help="Stop integrating (keeping the map) once it holds this many voxels.")
 
 
 @dataclass
 class RerunConfig:
     """Visual logging."""
 
-    rrd: str | None = None
-    """Save a recording to this file (headless)."""
-    spawn: bool = False
-    """Open a live viewer."""
-    map_every: int = 10
-    """Log the fused map (class layer) every N frames; every layer at the end."""
-    image_every: int = 1
-    """Log the per-frame images every N-th frame (lighter recordings)."""
-    log_depth: bool = False
-    """Also log the depth images (rerun then shows them as a point cloud too)."""
+    rrd: str | None = setting(panel=_VIEW, help="Save a rerun recording to this file (headless).")
+    spawn: bool = setting(False, panel=_VIEW, help="Open a live rerun viewer.")
+    map_every: int = setting(10, panel=_VIEW, help="Log the fused map (class layer) every N frames; every layer at the end.")
+    image_every: int = setting(
+        1, panel=_VIEW, aliases=("--rerun-every",),
+        help="Log the per-frame images every N-th frame (lighter recordings).")
+    log_depth: bool = setting(
+        False, panel=_VIEW, aliases=("--rerun-depth",),
+        help="Also log the depth images (rerun then shows them as a point cloud too).")
 
 
 @dataclass
 class OutputConfig:
     """Run outputs."""
 
-    out_dir: str = "runs/latest"
-    ply_with_probs: bool = False
-    checkpoint_every: int = 0
-    """Save map + cursor every N frames (0 = never)."""
+    out_dir: str = setting("runs/latest", panel=_OUT, short="--out", help="Output folder.")
+    ply_with_probs: bool = setting(False, panel=_OUT, help="Write every class probability into map.ply.")
+    checkpoint_every: int = setting(0, panel=_OUT, help="Checkpoint map + cursor every N frames (0 = never).")
+    resume: bool = setting(False, panel=_OUT, help="Continue from the output folder's checkpoint.")
+    skip_bad_frames: bool = setting(False, panel=_OUT, help="Warn and skip unreadable frames.")
+    quiet: bool = setting(False, panel="Options", short="-q", help="No progress bar.")
+
+
+@dataclass
+class DistributedConfig:
+    """Ray workers and shards (``map-build --workers``)."""
+
+    workers: int | None = setting(
+        panel=_SCALE,
+        help="Perceive and fuse chunks of frames on N Ray workers and merge the sub-maps exactly "
+        "(default: one process).")
+    ray_address: str | None = setting(panel=_SCALE, help="Ray cluster to join (default: a local one).")
+    chunk_frames: int | None = setting(panel=_SCALE, help="Frames per chunk (default frames / (4 x workers)).")
+    warmup_frames: int = setting(
+        5, panel=_SCALE, help="Temporal alpha: frames perceived before each chunk, not fused.")
+    threads_per_worker: int | None = setting(
+        panel=_SCALE, help="torch threads of each worker (default: the machine's cores shared out).")
+    shards: int = setting(
+        0, panel=_SCALE,
+        help="Hold the map in S shard actors owning spatial tiles; write a tiled map (OUT/tiles).")
+    tile_size_m: float = setting(
+        5.0, panel=_SCALE, aliases=("--tile-size",), help="--shards: tile edge in metres.")
+    max_voxels_per_shard: int = setting(
+        5_000_000, panel=_SCALE,
+        help="--shards: voxels a shard keeps in memory before spilling tiles to disk.")
 
 
 @dataclass
@@ -252,6 +340,7 @@ class BuildConfig:
     mapping: MappingConfig = field(default_factory=MappingConfig)
     rerun: RerunConfig = field(default_factory=RerunConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
 
 
 def to_dict(cfg: Any) -> dict:
@@ -321,11 +410,10 @@ def validate(cfg: BuildConfig) -> None:
     """Check values and ranges (``ConfigError``)."""
     from evmap.mapping.fusion import FUSION_RULES
     from evmap.mapping.voxel_map import POLICIES
-    from evmap.perception.observation import DISCOUNTS, GRIDS
+    from evmap.perception.perceiver import DISCOUNTS, GRIDS
 
-    from .perception_loader import AUTO, SEGMENTERS
-
-    m, p = cfg.mapping, cfg.perception
+    m, p, d = cfg.mapping, cfg.perception, cfg.distributed
+    segmenters = (AUTO, *segmenter_names())
     checks = [
         (m.voxel_size_m > 0, "mapping.voxel_size_m must be > 0"),
         (m.fusion in FUSION_RULES, f"mapping.fusion must be one of {FUSION_RULES}"),
@@ -342,8 +430,8 @@ def validate(cfg: BuildConfig) -> None:
             f"perception.alpha_scales must be one of {', '.join(ALPHA_SCALES)}",
         ),
         (
-            p.segmenter in (AUTO, *SEGMENTERS),
-            f"perception.segmenter must be one of {', '.join((AUTO, *SEGMENTERS))}",
+            p.segmenter in segmenters,
+            f"perception.segmenter must be one of {', '.join(segmenters)}",
         ),
         (
             p.segmenter != "tflite" or bool(p.checkpoint),
@@ -392,6 +480,13 @@ def validate(cfg: BuildConfig) -> None:
         (cfg.rerun.map_every >= 1, "rerun.map_every must be >= 1"),
         (cfg.rerun.image_every >= 1, "rerun.image_every must be >= 1"),
         (cfg.output.checkpoint_every >= 0, "output.checkpoint_every must be >= 0"),
+        (d.workers is None or d.workers >= 1, "distributed.workers must be >= 1"),
+        (d.chunk_frames is None or d.chunk_frames >= 1, "distributed.chunk_frames must be >= 1"),
+        (d.warmup_frames >= 0, "distributed.warmup_frames must be >= 0"),
+        (d.threads_per_worker is None or d.threads_per_worker >= 1, "distributed.threads_per_worker must be >= 1"),
+        (d.shards >= 0, "distributed.shards must be >= 0"),
+        (d.tile_size_m > 0, "distributed.tile_size_m must be > 0"),
+        (d.max_voxels_per_shard >= 1, "distributed.max_voxels_per_shard must be >= 1"),
     ]
     for ok, msg in checks:
         if not ok:

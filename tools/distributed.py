@@ -164,6 +164,7 @@ def fingerprint(cfg: BuildConfig, sequences: list[str], chunk: Chunk) -> str:
     d = to_dict(cfg)
     d.pop("rerun", None)
     d.pop("output", None)
+    d.pop("distributed", None)  # how the work is spread, not what it computes
     d["data"].pop("sequence", None)
     d["data"].pop("poses", None)  # a KISS-ICP pose file is a function of the rest
     text = json.dumps([d, sequences, dataclasses.asdict(chunk)], sort_keys=True, default=str)
@@ -219,7 +220,7 @@ class ChunkWorker:
     def run(self, chunk: Chunk, fingerprint_: str) -> dict:
         """Fuse ``chunk`` into a fresh sub-map, write it to the chunk folder and return it."""
         import torch
-        from evmap.mapping.io import save_npz
+        from evmap.mapping.map_files import save_npz
 
         pipe = self._pipe(chunk.sequence)
         pipe.map, pipe.gt, pipe.stats = pipe.new_map(), pipe.new_ground_truth(), RunStats()
@@ -297,7 +298,7 @@ class ShardActor:
 
     def _rebuild(self, chunk_dir: Path) -> None:
         """Delete this shard's tile files, then apply its pieces of every readable chunk file."""
-        from evmap.mapping.io import MapFileError, load_npz
+        from evmap.mapping.map_files import MapFileError, load_npz
         from evmap.mapping.tiles import split_by_tile
 
         for path in self.folder.glob("tile_*.npz"):
@@ -412,7 +413,7 @@ def init_ray(opts: DistributedOptions) -> None:
 
 def _load_chunk(path: Path, expected: str) -> dict | None:
     """A finished chunk's arrays when the file is intact and made with the same settings."""
-    from evmap.mapping.io import MapFileError, load_npz
+    from evmap.mapping.map_files import MapFileError, load_npz
 
     try:
         arrays = load_npz(path)

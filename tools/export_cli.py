@@ -39,7 +39,7 @@ def export_onnx(segmenter: str, checkpoint: Path | None, out: Path, sizes: list[
     """Write ``<name>_<H>x<W>.onnx`` (and ``alpha-<α name>_<H>x<W>.onnx`` when the α-Net
     applies: the segmenter's own, or ``alpha_checkpoint``'s) per size plus ``classes.txt`` into
     ``out``; returns the files written."""
-    from evmap.mapping.io import atomic_write
+    from evmap.base.files import atomic_write
     from evmap.perception.onnx_export import export_alpha_net, export_segmenter
 
     from .perception_loader import SegmenterOptions, load_perception

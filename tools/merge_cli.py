@@ -22,8 +22,8 @@ merge_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exce
 
 def read_transform(path: str | Path) -> np.ndarray:
     """A rigid 4×4 matrix from a text file (``MapFileError``/``DatasetError`` naming it otherwise)."""
-    from evmap.datasets.io import check_rigid
-    from evmap.mapping.io import MapFileError
+    from evmap.datasets.frame_files import check_rigid
+    from evmap.mapping.map_files import MapFileError
 
     try:
         T = np.loadtxt(path, dtype=np.float64, ndmin=2)
@@ -56,7 +56,7 @@ def merge_files(
     report = {"inputs": [{"path": n, "voxels": len(m), "transform": transforms.get(n)} for n, m in zip(names, maps)],
               "voxels": len(merged), "voxel_size_m": merged.voxel_size_m, "fusion": merged.fusion,
               "exact": not moved}  # fmt: skip
-    from evmap.mapping.io import atomic_write
+    from evmap.base.files import atomic_write
 
     with atomic_write(out / "merge.json", "w") as fh:
         json.dump(report, fh, indent=2)

@@ -14,29 +14,28 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from evmap.perception.presets import PRESETS
 from torch import nn
 
 from .config import (
+    AUTO,
     DEFAULT_ALPHA,
     DEFAULT_ALPHA_RANGE,
     DEFAULT_CHECKPOINT,
     DEFAULT_EVIDENCE,
     DEFAULT_RANGE_CHECKPOINT,
+    segmenter_names,
 )
-
-from evmap.perception.presets import PRESETS
 
 #: The LiteRT presets (:mod:`evmap.perception.presets`): ade20k, mosaic, autoseg, ade20k-150.
 PRESET_NAMES = tuple(PRESETS)
-SEGMENTERS = ("evmap", "espnet", "onnx", "tflite", *PRESET_NAMES, "mininet3d", "predictions")
+SEGMENTERS = segmenter_names()
 #: The registered model of ``--segmenter mininet3d`` (3D-MiniNet-tiny, real SemanticKITTI
 #: weights), ``auto``'s choice for LiDAR scans when it is found.
 LIDAR_MODEL = "3d-mininet-tiny"
 #: The preset ``auto`` labels real camera recordings with when its model is found (chosen on the
 #: Replica benchmark, docs/results.md).
 DEFAULT_RGB_PRESET = "mosaic"
-#: ``auto`` (map-build's default) picks one of SEGMENTERS per run: see :func:`resolve_segmenter`.
-AUTO = "auto"
 BACKENDS = ("auto", "torch", "onnx")
 
 
@@ -133,7 +132,11 @@ def _load_segmenter(
         seg, names, t, notes = load_onnx_segmenter(checkpoint, names, overrides)
         return seg, names, t, None, Path(checkpoint), notes
     if kind == "tflite" or kind in PRESETS:
-        from evmap.perception.tflite_runtime import MOBILENET_MEAN, MOBILENET_STD, load_tflite_segmenter
+        from evmap.perception.tflite_runtime import (
+            MOBILENET_MEAN,
+            MOBILENET_STD,
+            load_tflite_segmenter,
+        )
 
         if kind == "tflite" and checkpoint is None:
             raise ValueError("segmenter 'tflite' needs --checkpoint (the .tflite file)")
@@ -220,7 +223,7 @@ def resolve_segmenter(
 def _mininet3d_folder(checkpoint: str | Path | None, models: str | None) -> Path:
     """The folder of 3D-MiniNet-tiny's state dicts: ``checkpoint`` (the folder, or one of its
     files), else where the registry finds them (``MapFileError`` naming the fetch command)."""
-    from evmap.mapping.io import MapFileError
+    from evmap.mapping.map_files import MapFileError
     from evmap.perception import model_registry
 
     if checkpoint:

@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from evmap.base.files import atomic_write
 from evmap.datasets import DatasetError
-from evmap.datasets.io import check_rigid
-from evmap.mapping.io import MapFileError, atomic_write, save_npz
+from evmap.datasets.frame_files import check_rigid
+from evmap.mapping.map_files import MapFileError, save_npz
 
 from .config import (
     DEFAULT_ALPHA_GRU,
@@ -133,7 +134,7 @@ class MapBuildPipeline:
     def _open(self) -> None:
         from evmap.datasets import CorruptedSequence, open_sequence
         from evmap.mapping.voxel_map import palette_for
-        from evmap.perception.observation import Perceiver
+        from evmap.perception.perceiver import Perceiver
 
         d, p = self.cfg.data, self.cfg.perception
         seq = open_sequence(d.sequence, format=d.format, **bag_options(d))
@@ -493,9 +494,8 @@ class MapBuildPipeline:
         t = self._tick("load", t, times)
         proj, mismatch = None, None
         if frame.points is not None:
-            from evmap.datasets.semantickitti import spherical_projection
-
             from evmap.datasets.lidar_presets import TRAINING_SENSOR
+            from evmap.datasets.range_image import spherical_projection
 
             # the sensor a scan is read as: for the real network (trained on KITTI's HDL-64E);
             # the shipped range nets see every scan as their synthetic HDL-64E, as before
@@ -672,7 +672,7 @@ class MapBuildPipeline:
             json.dump(cursor, fh)
 
     def _load_checkpoint(self) -> None:
-        from evmap.mapping.io import load_npz
+        from evmap.mapping.map_files import load_npz
         from evmap.mapping.voxel_map import VoxelMap
 
         path = self._ck_dir / "checkpoint.npz"

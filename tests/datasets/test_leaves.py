@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from evmap.datasets import DatasetError, open_sequence
-from evmap.datasets.io import read_rgb
+from evmap.datasets.frame_files import read_rgb
 from evmap.datasets.synthetic_leaves import fractal_field, render_leaves
 from scipy import ndimage
 

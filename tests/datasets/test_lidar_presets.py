@@ -8,7 +8,13 @@ import json
 
 import numpy as np
 import pytest
-from evmap.datasets.lidar_presets import SENSORS, TRAINING_SENSOR, LidarSensor, estimate_sensor, mismatch
+from evmap.datasets.lidar_presets import (
+    SENSORS,
+    TRAINING_SENSOR,
+    LidarSensor,
+    estimate_sensor,
+    mismatch,
+)
 from evmap.datasets.lidar_sensor import kitti_rings
 
 

@@ -106,7 +106,7 @@ def test_corrupted_poseless_scans_are_still_posed_from_the_clean_scans(shared_da
     assert res.exit_code == 0, res.output
     res = runner.invoke(
         build_app,
-        [scans, "--out", str(tmp_path / "noisy"), "-n", "3", "--corrupt", "lidar_noise", "-q"],
+        [scans, "--out", str(tmp_path / "noisy"), "-n", "3", "--corruptions", "lidar_noise", "-q"],
     )
     assert res.exit_code == 0, res.output
     a, b = (read_kitti_poses(tmp_path / d / "poses.txt") for d in ("clean", "noisy"))

@@ -9,7 +9,7 @@ import zlib
 import numpy as np
 import pytest
 from evmap.datasets.frame import DatasetError
-from evmap.datasets.io import _depth_table, read_depth_png
+from evmap.datasets.frame_files import _depth_table, read_depth_png
 from evmap.datasets.png16 import HAVE_NUMBA, decode_depth_png
 from PIL import Image
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from evmap.datasets import DatasetError, guess_format, open_sequence
-from evmap.datasets.io import quaternion_to_rotation
+from evmap.datasets.frame_files import quaternion_to_rotation
 from evmap.datasets.semantickitti import CLASS_NAMES, LEARNING_MAP, map_labels
 from PIL import Image
 
@@ -324,7 +324,7 @@ def test_image_folder_does_not_claim_other_layouts(shared_data, tmp_path):
 
 
 def test_jpeg_decoding_is_pillows_pixels_and_names_bad_files(shared_data, tmp_path):
-    from evmap.datasets.io import read_rgb
+    from evmap.datasets.frame_files import read_rgb
 
     jpg = shared_data / "7scenes-redkitchen-seq01" / "frame-000003.color.jpg"
     with Image.open(jpg) as im:
@@ -338,7 +338,7 @@ def test_jpeg_decoding_is_pillows_pixels_and_names_bad_files(shared_data, tmp_pa
 
 
 def test_depth_png_values_exactly_and_invalid_values_zero(tmp_path):
-    from evmap.datasets.io import read_depth_png
+    from evmap.datasets.frame_files import read_depth_png
 
     raw = np.array([[0, 1, 1234], [65535, 40000, 7]], np.uint16)
     Image.fromarray(raw).save(tmp_path / "d.png")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from evmap.datasets import DatasetError, open_sequence
-from evmap.datasets.semantickitti import spherical_projection, unproject_range_image
+from evmap.datasets.range_image import spherical_projection, unproject_range_image
 from evmap.mapping.backproject import backproject_depth, transform_points
 
 

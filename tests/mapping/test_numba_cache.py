@@ -9,7 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from evmap.mapping import jit
+from evmap.base import jit
 
 # Fuses issue 27's frame (and its mirror) with the compiled path and with the numpy path and
 # exits non-zero unless they agree; points in float32 or float64 (two signatures of each kernel).

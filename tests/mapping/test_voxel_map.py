@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from evmap.mapping import ds
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.mapping.voxel_map import VoxelMap, pack_keys, unpack_keys, voxel_keys
 
 K = 4
@@ -166,7 +166,7 @@ def test_corrupt_and_foreign_map_files(tmp_path):
         VoxelMap.load(tmp_path / "trunc.npz")
     with pytest.raises(MapFileError, match="not found"):
         VoxelMap.load(tmp_path / "none.npz")
-    from evmap.mapping.io import save_npz
+    from evmap.mapping.map_files import save_npz
 
     arrays = vm.to_arrays()
     arrays["format_version"] = np.array(99)
@@ -402,7 +402,7 @@ def test_ignorance_keeps_its_old_name_as_a_deprecated_alias():
     d = decode("dempster", vm._state[: len(vm)], vm._n_obs[: len(vm)])
     with pytest.warns(DeprecationWarning, match="Decoded.ignorance"):
         np.testing.assert_array_equal(d.uncertainty, d.ignorance)
-    from evmap.perception.observation import Observation
+    from evmap.perception.perceiver import Observation
 
     obs = Observation(np.array([[0.6, 0.1, 0.3]], np.float32), np.ones(1, np.float32), None, None)
     assert obs.ignorance.tolist() == [pytest.approx(0.3)]
@@ -437,3 +437,45 @@ def test_a_table_is_checked_where_points_take_it(path, n):
     ref = VoxelMap(0.5, 3)
     ref.integrate(pts, table[rows])
     np.testing.assert_allclose(m.decode().probs, ref.decode().probs, atol=1e-6)  # run-length sums
+
+
+# --- behaviour pinned by hand-computed values (before the application layer moves) ---
+
+
+@pytest.mark.parametrize("policy, expected", [("per_point", 0.625), ("frame_mean", 0.75)])
+def test_mean_alpha_bookkeeping_of_several_points_in_one_voxel(policy, expected):
+    """Frame 1 puts three points of α 0.2, 0.5, 0.8 in voxel A and one of α 0.4 in voxel B; frame 2
+    one point of α 1.0 in A. per_point: every point is a source, A's mean α = (0.2 + 0.5 + 0.8 +
+    1.0) / 4 = 0.625 over n_obs 4; frame_mean: one source per frame, (mean(0.2, 0.5, 0.8) + 1.0) / 2
+    = 0.75 over n_obs 2. B holds 0.4 either way."""
+    vmap = VoxelMap(1.0, 2, policy=policy, track_alpha=True)
+    m = np.array([[0.5, 0.2, 0.3]] * 4)
+    pts = np.array([[0.1, 0.1, 0.1], [0.5, 0.5, 0.5], [0.9, 0.2, 0.7], [1.5, 0.5, 0.5]])
+    vmap.integrate(pts, m, alpha=np.array([0.2, 0.5, 0.8, 0.4]))
+    vmap.integrate(pts[:1], m[:1], alpha=np.array([1.0]))
+    view = vmap.decode()
+    a, b = np.argsort(view.centers[:, 0])
+    np.testing.assert_allclose(view.mean_alpha[[a, b]], [expected, 0.4], atol=1e-6)
+    assert list(view.n_obs[[a, b]]) == ([4, 1] if policy == "per_point" else [2, 1])
+
+
+def test_fused_conflict_of_strongly_conflicting_frames_hand_computed():
+    """Three frames, one voxel: m1 = m3 = (a 0.9, Θ 0.1), m2 = (b 0.9, Θ 0.1). The pairwise
+    conflict of m1 and m2 is 0.81 (> 0.5); whatever the order, the normalisers multiply to
+    (1 − 0.81)·(10.9/19) = 0.109, so the total conflict is 0.891 and the mean per fusion
+    1 − √0.109; the masses are a 9.9/10.9, b 0.9/10.9, Θ 0.1/10.9."""
+    m_a, m_b = np.array([[0.9, 0.0, 0.1]]), np.array([[0.0, 0.9, 0.1]])
+    p = np.array([[0.2, 0.2, 0.2]])
+    two = VoxelMap(1.0, 2)
+    two.integrate(p, m_a)
+    two.integrate(p, m_b)
+    np.testing.assert_allclose(two.decode().conflict, [0.81], atol=1e-5)
+    for order in ([m_a, m_b, m_a], [m_a, m_a, m_b], [m_b, m_a, m_a]):
+        vmap = VoxelMap(1.0, 2)
+        for m in order:
+            vmap.integrate(p, m)
+        v = vmap.decode()
+        np.testing.assert_allclose(v.total_conflict, [0.891], atol=1e-5)
+        np.testing.assert_allclose(v.conflict, [1 - np.sqrt(0.109)], atol=1e-5)
+        np.testing.assert_allclose(v.masses[0], [9.9 / 10.9, 0.9 / 10.9], atol=1e-5)
+        np.testing.assert_allclose(v.ignorance, [0.1 / 10.9], atol=1e-5)

@@ -40,7 +40,7 @@ def test_dual_training_checkpoint_and_perception(tmp_path):
     from evmap.datasets import open_sequence
     from evmap.perception.checkpoint import load_checkpoint
     from evmap.perception.dual import DualBranchSegmenter
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
     from evmap.perception.train import TrainConfig, train
 
     cfg = TrainConfig(
@@ -94,7 +94,7 @@ def test_lidar_range_segmenter_trains_and_maps(tmp_path):
     assert load_checkpoint(tmp_path / "lidar.pt").input_kind == "range"
     out = tmp_path / "map"
     r = CliRunner().invoke(build_app, ["synthetic://street-lidar?n_frames=3&azimuth_steps=512", "--checkpoint",
-                                       str(tmp_path / "lidar.pt"), "--out", str(out), "--voxel-size", "0.2", "-q"])  # fmt: skip
+                                       str(tmp_path / "lidar.pt"), "--out", str(out), "--voxel-size-m", "0.2", "-q"])  # fmt: skip
     assert r.exit_code == 0, r.output
     m = json.loads((out / "metrics.json").read_text())
     assert (

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.perception.espnet import load_espnet, load_espnet_segmenter
 
 FRAME = "cityscapes-frame/frankfurt_000000_000294_"

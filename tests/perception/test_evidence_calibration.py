@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.mapping.metrics import auroc
 from evmap.perception import evidence_calibration as ec
 

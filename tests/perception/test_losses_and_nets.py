@@ -229,7 +229,7 @@ def test_alpha_max_is_the_larger_alpha_and_round_trips(tmp_path):
     keeps what each trusts: grey-level texture (the chroma net's 0.9998 where the default gives
     0.0002) is trusted, colour noise that both distrust stays distrusted. Bad parts are refused
     with one line naming the file."""
-    from evmap.mapping.io import MapFileError
+    from evmap.mapping.map_files import MapFileError
     from evmap.perception.alpha_net import MaxAlpha
     from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
     from evmap.tools.cli import train_app

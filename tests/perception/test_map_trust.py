@@ -342,9 +342,9 @@ def test_map_build_with_map_trust(tmp_path):
     assert m["stage_seconds"]["map_trust"] > 0
     room = "synthetic://room?n_frames=10&width=128&height=96&seed=3"
     runs = {(mode, bool(extra)): build(room, mode, *extra)
-            for mode, extra in (("on", ()), ("map-only", ()), ("on", ("--corrupt", "gaussian_noise")),
-                                ("map-only", ("--corrupt", "gaussian_noise")),
-                                ("eyes", ("--corrupt", "gaussian_noise")))}  # fmt: skip
+            for mode, extra in (("on", ()), ("map-only", ()), ("on", ("--corruptions", "gaussian_noise")),
+                                ("map-only", ("--corruptions", "gaussian_noise")),
+                                ("eyes", ("--corruptions", "gaussian_noise")))}  # fmt: skip
     assert runs["on", False]["config"]["perception"]["alpha_map"] == "on"
     assert 0.9 <= runs["on", False]["mean_alpha_map"] == runs["map-only", False]["mean_alpha_map"]
     assert runs["on", True]["mean_alpha_map"] < runs["map-only", True]["mean_alpha_map"] - 0.05

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.perception import mininet3d as mn
 
 
@@ -105,7 +105,7 @@ def test_labels_on_the_three_seq00_scans(weights, shared_data):
     run of the original code (the model's README): 0.669 / 0.704 / 0.644, with KNN 0.710 / 0.763
     / 0.679. Sequence 00 is in the network's training split: this checks the implementation."""
     from evmap.datasets import open_sequence
-    from evmap.datasets.semantickitti import range_image_channels, spherical_projection
+    from evmap.datasets.range_image import range_image_channels, spherical_projection
 
     net = mn.load_mininet3d(weights)
     seq = open_sequence(str(shared_data / "semantickitti-seq00-3scans"))

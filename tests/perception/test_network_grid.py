@@ -10,7 +10,7 @@ import pytest
 import torch
 from evmap.datasets.frame import Frame
 from evmap.mapping import ds
-from evmap.perception.observation import Perceiver, cell_index
+from evmap.perception.perceiver import Perceiver, cell_index
 
 from .test_tflite import tiny_model
 

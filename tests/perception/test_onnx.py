@@ -11,7 +11,7 @@ import onnx
 import pytest
 import torch
 from evmap.datasets import open_sequence
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.mapping.voxel_map import VoxelMap
 from evmap.perception.alpha_net import predict_alpha
 from evmap.perception.checkpoint import load_alpha_net, load_checkpoint

@@ -7,10 +7,10 @@ import pytest
 import torch
 from evmap.datasets.synthetic_paper import PaperSyntheticDataset
 from evmap.mapping import metrics
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.perception.alpha_net import make_alpha_net
 from evmap.perception.checkpoint import load_checkpoint, save_checkpoint
-from evmap.perception.observation import Perceiver
+from evmap.perception.perceiver import Perceiver
 from evmap.perception.segmenter import make_segmenter
 from evmap.tools.experiments.eval_paper import (
     PaperExperimentConfig,

@@ -10,7 +10,7 @@ import pytest
 import torch
 from evmap.datasets import Frame, open_sequence
 from evmap.mapping import ds
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.mapping.voxel_map import VoxelMap
 from evmap.perception.checkpoint import load_checkpoint
 from evmap.perception.predictions import (

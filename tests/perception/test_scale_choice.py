@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from evmap.datasets.frame import Frame
 from evmap.perception.map_trust import RecordingNormal
-from evmap.perception.observation import Perceiver
+from evmap.perception.perceiver import Perceiver
 from evmap.perception.scale_choice import ScaleChoice
 from torch import nn
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 from evmap.perception.temporal import warp_indices, warp_previous
 from evmap.perception.temporal_gru import (
     AlphaGRU,

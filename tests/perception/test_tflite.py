@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from evmap.mapping.io import MapFileError
+from evmap.mapping.map_files import MapFileError
 
 schema = pytest.importorskip("ai_edge_litert.schema_py_generated")
 
@@ -198,10 +198,8 @@ def test_segmenter_evidence_and_cli_errors(tmp_path):
 
 
 def test_ade20k_preset_resolution(tmp_path, monkeypatch):
-    from evmap.perception import ade20k
+    from evmap.perception import ade20k, model_registry
     from evmap.tools.perception_loader import resolve_segmenter
-
-    from evmap.perception import model_registry
 
     folder = tmp_path / "models" / ade20k.FOLDER
     folder.mkdir(parents=True)
@@ -254,3 +252,35 @@ def test_ade20k_on_a_real_kitchen_frame(shared_models, shared_data):
     assert {"wall", "floor", "cabinet"} <= top, {
         names[i]: round(float(share[i]), 3) for i in np.argsort(share)[::-1][:6]
     }
+
+
+def test_quantised_input_by_hand(tmp_path):
+    """The exact integers a quantised LiteRT model receives: with MobileNet's 127.5 / 127.5 and the
+    usual uint8 scale 1/127.5, zero point 127, q = pixel for every pixel value; an int8 input of
+    scale 1/128, zero point 0 gives q = clip(⌊(p − 127.5)/127.5·128 + ½⌋, −128, 127), e.g. p = 0 →
+    −128, 127 → −1, 128 → 1, 255 → 127 (128 clipped); the pad fit fills with round(127.5) = 128."""
+    from evmap.perception.tflite_runtime import TensorInfo, TFLiteLogits, input_lut
+
+    path = tmp_path / "q.tflite"
+    tiny_model(path, quantised=True)
+    net = TFLiteLogits(path, num_classes=4)
+    pixels = np.arange(48, dtype=np.uint8).reshape(4, 4, 3) * 5 + 10
+    x = torch.from_numpy(pixels).permute(2, 0, 1)[None].float() / 255.0
+    q = net.quantised_input(x)
+    assert q.dtype == np.uint8 and q.shape == (1, 4, 4, 3)
+    assert np.array_equal(q[0], pixels)
+    every = input_lut(TensorInfo(0, "in", (1, 4, 4, 3), "uint8", 1 / 127.5, 127), [127.5] * 3, [127.5] * 3)
+    assert np.array_equal(every, np.tile(np.arange(256), (3, 1)))
+    # the scale as a model stores it (float32, a hair above 1/127.5), and the zero points of the
+    # real ADE20K models (127, 128; int8: −1): their raw bytes, not a table that jumps at 128
+    s32 = float(np.float32(1 / 127.5))
+    for dtype, zp, shift in (("uint8", 127, 0), ("uint8", 128, 0), ("int8", -1, -128)):
+        t = input_lut(TensorInfo(0, "in", (1, 4, 4, 3), dtype, s32, zp), [127.5] * 3, [127.5] * 3)
+        assert np.array_equal(t.astype(int), np.tile(np.arange(256) + shift, (3, 1))), (dtype, zp)
+    lut = input_lut(TensorInfo(0, "in", (1, 4, 4, 3), "int8", 1 / 128, 0), [127.5] * 3, [127.5] * 3)
+    assert lut.dtype == np.int8
+    assert [int(lut[0, p]) for p in (0, 127, 128, 255)] == [-128, -1, 1, 127]
+    padded = TFLiteLogits(path, num_classes=4, fit="pad")
+    wide = torch.from_numpy(np.full((3, 2, 4), 1.0, np.float32))[None]  # 2×4 white frame
+    qp = padded.quantised_input(wide)[0]
+    assert (qp[1:3] == 255).all() and (qp[0] == 128).all() and (qp[3] == 128).all()

@@ -15,7 +15,7 @@ from evmap.perception.alpha_net import (
     predict_alpha,
 )
 from evmap.perception.checkpoint import load_alpha_net, save_alpha_checkpoint
-from evmap.perception.observation import Perceiver
+from evmap.perception.perceiver import Perceiver
 from evmap.perception.trust_train import (
     AlphaTrainConfig,
     alpha_figures,
@@ -358,7 +358,7 @@ def test_range_alpha_learns_range_jitter_label_free(tmp_path):
     """LiDAR samples: the range image the range segmenter sees, the exact pixels of jittered
     points, and a mask-trained range α-Net that finds jitter on a scan it did not see."""
     from evmap.datasets import corrupt, open_sequence
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
     from evmap.perception.checkpoint import load_checkpoint
     from evmap.tools.config import DEFAULT_RANGE_CHECKPOINT
 

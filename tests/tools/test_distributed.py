@@ -91,7 +91,7 @@ def test_resume_reuses_finished_chunks(tmp_path, reference):
     _same_map(VoxelMap.load(reference[0] / "map.npz"), VoxelMap.load(out / "map.npz"))
     # chunks made with other settings are not reused
     m = _build(
-        out, ROOM, "--workers", "2", "--chunk-frames", "2", "--resume", "--voxel-size", "0.1"
+        out, ROOM, "--workers", "2", "--chunk-frames", "2", "--resume", "--voxel-size-m", "0.1"
     )
     assert m["distributed"]["chunks_reused"] == 0
 
@@ -124,7 +124,7 @@ def test_refusals_are_one_line(tmp_path):
     for args, message in (
         ([ROOM, "--workers", "2", "--fusion", "recursive"], "order of the frames"),
         ([ROOM, OTHER], "needs --workers N"),
-        ([ROOM, "--workers", "0"], "--workers must be >= 1"),
+        ([ROOM, "--workers", "0"], "distributed.workers must be >= 1"),
     ):
         res = runner.invoke(build_app, [*args, "--out", str(tmp_path / "x"), "-q"])
         assert res.exit_code == 2, res.output
@@ -202,7 +202,7 @@ def test_sharded_build_with_tiny_tiles_equals_the_unsharded_map(tmp_path, refere
     from evmap.mapping.tiles import iter_tiles, read_index
 
     out = tmp_path / "s"
-    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "3", "--shards", "2", "--tile-size", "0.2",
+    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "3", "--shards", "2", "--tile-size-m", "0.2",
                "--max-voxels-per-shard", "300")  # fmt: skip
     t = m["tiles"]
     assert (
@@ -241,7 +241,7 @@ def test_killed_shard_rebuilds_its_tiles_from_the_chunk_files(tmp_path, referenc
     marker = tmp_path / "shard-killed"
     monkeypatch.setenv(KILL_SHARD_ONCE_ENV, str(marker))
     out = tmp_path / "s"
-    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "2", "--shards", "2", "--tile-size", "0.2",
+    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "2", "--shards", "2", "--tile-size-m", "0.2",
                "--max-voxels-per-shard", "300")  # fmt: skip
     assert marker.is_file() and int(marker.read_text()) > 0  # shard 0's process did die
     # the restarted shard 0 took at least the two chunks it had lost from their files
@@ -252,7 +252,7 @@ def test_killed_shard_rebuilds_its_tiles_from_the_chunk_files(tmp_path, referenc
     assert m["mean_conflict"] == pytest.approx(reference[1]["mean_conflict"], rel=1e-6)
     # --resume with shards: the three chunks left reach the shards from their files, one is fused
     (out / "chunks" / "chunk-00001.npz").unlink()
-    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "2", "--shards", "2", "--tile-size", "0.2",
+    m = _build(out, ROOM, "--workers", "2", "--chunk-frames", "2", "--shards", "2", "--tile-size-m", "0.2",
                "--max-voxels-per-shard", "300", "--resume")  # fmt: skip
     d, t = m["distributed"], m["tiles"]
     assert (d["chunks_reused"], d["chunks_fused"]) == (3, 1)

@@ -32,7 +32,7 @@ def _run(tmp_path, *options, name="out"):
         else (tmp_path / "seq", tmp_path / "pred")
     )
     out = tmp_path / name
-    res = runner.invoke(build_app, [str(seq), "--predictions", str(pred), "--voxel-size", "0.1", "--out", str(out),
+    res = runner.invoke(build_app, [str(seq), "--predictions", str(pred), "--voxel-size-m", "0.1", "--out", str(out),
                                     "-q", *options])  # fmt: skip
     assert res.exit_code == 0, res.output
     v = VoxelMap.load(out / "map.npz").decode()
@@ -118,7 +118,7 @@ def test_global_discount_halves_the_evidence(tmp_path):
 def test_temperature_override_scales_the_logits():
     """--temperature T: reported probabilities are softmax(log p̂ / T); the fused BPA is not tempered."""
     import torch
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
 
     e = torch.tensor([[4.0, 1.0, 0.0]])
     p_hat = (e + 1) / (e.sum() + K)

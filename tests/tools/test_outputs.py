@@ -9,7 +9,7 @@ import os
 import shutil
 
 import numpy as np
-from evmap.mapping.io import atomic_write
+from evmap.base.files import atomic_write
 from evmap.mapping.voxel_map import VoxelMap, palette_for, voc_palette
 from evmap.tools.cli import build_app
 from evmap.tools.info_cli import info_app
@@ -150,7 +150,7 @@ def test_palettes_match_the_published_colour_maps():
 
 
 def test_map_files_with_mismatched_arrays_are_refused(tmp_path):
-    from evmap.mapping.io import MapFileError
+    from evmap.mapping.map_files import MapFileError
 
     vm = VoxelMap(0.1, 2)
     vm.integrate(

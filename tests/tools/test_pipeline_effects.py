@@ -41,7 +41,7 @@ def _scene(tmp_path, n=4, alpha=(0.5, 0.25, 1.0, 0.75)):
 def test_cursor_stage_times_and_mean_alpha(tmp_path):
     seq, pred = _scene(tmp_path)
     out = tmp_path / "out"
-    res = runner.invoke(build_app, [str(seq), "--predictions", str(pred), "--voxel-size", "0.1", "--out", str(out),
+    res = runner.invoke(build_app, [str(seq), "--predictions", str(pred), "--voxel-size-m", "0.1", "--out", str(out),
                                     "--checkpoint-every", "1", "-q"])  # fmt: skip
     assert res.exit_code == 0, res.output
     m = json.loads((out / "metrics.json").read_text())
@@ -77,7 +77,7 @@ def test_lidar_range_limits_and_points_without_depth(tmp_path):
     out = tmp_path / "out"
     res = runner.invoke(
         build_app,
-        [str(scans), "--poses", "sequence", "--voxel-size", "0.5", "--out", str(out), "-q"],
+        [str(scans), "--poses", "sequence", "--voxel-size-m", "0.5", "--out", str(out), "-q"],
     )
     assert res.exit_code == 0, res.output
     m = json.loads((out / "metrics.json").read_text())
@@ -180,7 +180,7 @@ def test_poses_from_a_file_move_the_scan(tmp_path):
     out = tmp_path / "out"
     res = runner.invoke(
         build_app,
-        [str(scans), "--poses", str(poses), "--voxel-size", "0.5", "--out", str(out), "-q"],
+        [str(scans), "--poses", str(poses), "--voxel-size-m", "0.5", "--out", str(out), "-q"],
     )
     assert res.exit_code == 0, res.output
     from evmap.mapping.voxel_map import VoxelMap

@@ -176,7 +176,7 @@ def _wait_for_cursor(path: Path, at_least: int, proc, timeout_s=120):
 
 def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     seq = "synthetic://room?n_frames=16&width=96&height=72"
-    common = ["--corrupt", "motion_blur,dark", "-q", "--checkpoint-every", "2"]
+    common = ["--corruptions", "motion_blur,dark", "-q", "--checkpoint-every", "2"]
     full = subprocess.run(
         [_map_build(), seq, "--out", str(tmp_path / "full"), *common],
         capture_output=True,
@@ -188,7 +188,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     # the last checkpoint is loadable whatever the kill interrupted
-    from evmap.mapping.io import load_npz
+    from evmap.mapping.map_files import load_npz
 
     assert "cursor" in load_npz(tmp_path / "killed" / "checkpoint" / "checkpoint.npz")
     resumed = subprocess.run([_map_build(), seq, "--out", str(tmp_path / "killed"), *common, "--resume"],

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from evmap.datasets import open_sequence
-from evmap.perception.observation import Perceiver
+from evmap.perception.perceiver import Perceiver
 from evmap.tools.cli import build_app
 from evmap.tools.perception_loader import load_perception
 from evmap.tools.rerun_logger import _half
@@ -73,7 +73,7 @@ def test_map_trust_is_logged_with_its_view(tmp_path):
 
     room = "synthetic://room?n_frames=12&width=320&height=240&seed=7"
     rrd = tmp_path / "run.rrd"
-    args = [room, "--corrupt", "gaussian_noise,fog,dark", "--alpha-map", "on", "--out",
+    args = [room, "--corruptions", "gaussian_noise,fog,dark", "--alpha-map", "on", "--out",
             str(tmp_path), "--rrd", str(rrd), "-q"]  # fmt: skip
     res = CliRunner().invoke(build_app, args)
     assert res.exit_code == 0, res.output

@@ -66,9 +66,9 @@ def test_a_round_of_self_training_raises_held_out_accuracy_on_a_street_it_never_
     drive generator it was trained on, a round keeps its accuracy (0.914 → 0.912) but does not
     raise it: there is little left for the map to correct."""
     from evmap.datasets import open_sequence
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
     from evmap.perception.checkpoint import load_checkpoint
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
     from evmap.tools.config import DEFAULT_RANGE_CHECKPOINT
     from evmap.tools.pipeline import _mapped, label_lookup
     from evmap.tools.self_train import SelfTrainConfig, self_train

@@ -51,7 +51,7 @@ def _fail(prog: str, msg: str, code: int = 2) -> None:
 def guarded(prog: str, fn: Callable[[], object]) -> object:
     """Run ``fn``; known input errors become one line and exit code 2, never a traceback."""
     from evmap.datasets import DatasetError
-    from evmap.mapping.io import MapFileError
+    from evmap.mapping.map_files import MapFileError
 
     from ..config import ConfigError
     from ..pipeline import Interrupted, PipelineError

@@ -527,7 +527,7 @@ def _fit_ema(out, sequence, n_frames, width, height, init_checkpoint, corruption
 
     def run():
         import yaml
-        from evmap.mapping.io import atomic_write
+        from evmap.base.files import atomic_write
         from evmap.perception.temporal_gru import fit_ema_decay, training_clips
 
         from ..config import DEFAULT_CHECKPOINT

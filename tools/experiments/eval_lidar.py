@@ -95,7 +95,7 @@ def car_iou(folder: str | Path, perceiver, names: tuple[str, ...], knn: bool = F
     """Car IoU (car vs everything else) on the KITTI samples in ``folder``, per sample and pooled
     (``knn``: also after 3D-MiniNet's KNN post-processing, ``car_iou_knn``)."""
     from evmap.datasets import DatasetError
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
 
     files = sorted(Path(folder).glob("*.npy"))
     if not files:
@@ -133,9 +133,9 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     (map-build's choice for the sequence). A sequence of several scans is also mapped as
     map-build maps it (``voxel_size_m``) and its fused map scored per voxel."""
     from evmap.datasets import corrupt, open_sequence
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
     from evmap.mapping import metrics
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
 
     from ..perception_loader import SegmenterOptions, load_perception, resolve_segmenter
     from ..pipeline import _finite, _mapped, label_lookup

@@ -143,14 +143,14 @@ def run(
     of (``--alpha-scales eyes``, :mod:`evmap.perception.scale_choice`; a choice per run)."""
     import torch
     from evmap.datasets import BurstCorruptedSequence, FrameRange, open_sequence, parse_frame_range
-    from evmap.datasets.semantickitti import spherical_projection
+    from evmap.datasets.range_image import spherical_projection
     from evmap.mapping.backproject import backproject_depth, transform_points
     from evmap.mapping.evaluation import VoxelGroundTruth, evaluate_map
     from evmap.mapping.voxel_map import VoxelMap
     from evmap.perception.alpha_net import predict_alpha
     from evmap.perception.checkpoint import load_alpha_net
     from evmap.perception.map_trust import MapTrust, block_cells
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
     from evmap.perception.scale_choice import ScaleChoice
     from evmap.perception.temporal import AlphaEMA
 

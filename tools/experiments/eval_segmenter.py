@@ -77,10 +77,10 @@ def run(
     import torch.nn.functional as F
     from evmap.datasets import Frame, corrupt
     from evmap.datasets.corruptions import RGB_CORRUPTIONS
-    from evmap.datasets.io import read_rgb
+    from evmap.datasets.frame_files import read_rgb
     from evmap.perception.calibration import fit_temperature
     from evmap.perception.checkpoint import load_checkpoint
-    from evmap.perception.observation import center_sample
+    from evmap.perception.perceiver import center_sample
     from evmap.perception.segmenter import make_input
 
     from ..config import DEFAULT_CHECKPOINT

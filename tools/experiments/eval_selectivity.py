@@ -62,7 +62,7 @@ def clean_image_sets(
     """``{set: [(name, rgb (H, W, 3) uint8), …]}`` of the sets above that exist under ``shared``
     (the ``../shared`` folder); the rendered room is always there. ``recordings``: those of
     :func:`clean_recordings`, if already read."""
-    from evmap.datasets.io import read_rgb
+    from evmap.datasets.frame_files import read_rgb
 
     data = shared / "data"
     recordings = clean_recordings(shared) if recordings is None else recordings
@@ -175,7 +175,7 @@ def run(
     each of ``alpha_checkpoints`` on the clean sets — with ``scale_choice`` each image-only one
     also as ``--alpha-scales eyes`` fuses it (variant ``SOURCE + eyes' scales``); writes
     ``out_json`` and returns ``{variant: per-set figures}``."""
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
 
     from ..perception_loader import SegmenterOptions, load_perception
 
@@ -206,7 +206,7 @@ class _ImageOnly:
     map-build's without running the segmenter (the evidence it would pass is unused)."""
 
     def __init__(self, alpha_net, choice=None) -> None:
-        from evmap.perception.observation import Perceiver
+        from evmap.perception.perceiver import Perceiver
 
         self.choice = choice  # a ScaleChoice: frames must come in their recording's order
         self._p = Perceiver(None, alpha_net, "scale", scale_choice=choice)

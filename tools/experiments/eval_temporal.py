@@ -88,7 +88,7 @@ def load_frames(sequence: str, corruptions, probability: float, seed: int, max_f
 
 def perceiver_for(checkpoint: str | None, num_classes: int):
     from evmap.perception.checkpoint import load_checkpoint
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
 
     from ..config import DEFAULT_CHECKPOINT
 

@@ -131,7 +131,7 @@ def run(
     import torch
     from evmap.datasets import FrameRange, corrupt, open_sequence, parse_frame_range
     from evmap.perception.alpha_net import evidence_features, predict_alpha
-    from evmap.perception.observation import Perceiver
+    from evmap.perception.perceiver import Perceiver
     from evmap.perception.trust_train import IMAGE_CORRUPTIONS
 
     from ..perception_loader import load_perception

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 from evmap.datasets import open_sequence
-from evmap.datasets.semantickitti import range_image_channels, spherical_projection
+from evmap.datasets.range_image import range_image_channels, spherical_projection
 from evmap.mapping import ds
 from evmap.perception.dual import DualBranchSegmenter
-from evmap.perception.observation import Perceiver
+from evmap.perception.perceiver import Perceiver
 from evmap.perception.segmenter import range_input
 
 
