@@ -682,7 +682,7 @@ VOC_NAMES = ("background", "aeroplane", "bicycle", "bird", "boat", "bottle", "bu
              "train", "tvmonitor")  # fmt: skip
 
 
-#: The ADE20K preset's classes (:mod:`evmap.perception.ade20k`): 0 = every ADE20K class not
+#: The ADE20K presets' classes (:mod:`evmap.perception.presets`): 0 = every ADE20K class not
 #: listed, then ADE20K's 31 most frequent classes in ADE20K's order.
 ADE20K_NAMES = (
     "other", "wall", "building", "sky", "floor", "tree", "ceiling", "road", "bed", "windowpane",

@@ -95,7 +95,7 @@ def test_map_build_real_7scenes(shared_data, tmp_path):
         )
         header = (out / "map.ply").read_bytes()[:4096].decode(errors="replace")
         assert f"comment evmap labelled_by {metrics['labelled_by']}" in header
-        from evmap.tools.info_cli import map_summary
+        from evmap.tools.cli.info import map_summary
 
         assert map_summary(out / "map.npz")["labelled_by"] == metrics["labelled_by"]
 

@@ -22,10 +22,10 @@ def doc_files() -> list[Path]:
 
 def _commands() -> dict:
     from evmap.tools.cli import bench_app, build_app, eval_app, train_app
-    from evmap.tools.export_cli import export_app
-    from evmap.tools.info_cli import info_app
-    from evmap.tools.merge_cli import merge_app
-    from evmap.tools.models_cli import models_app
+    from evmap.tools.cli.export import export_app
+    from evmap.tools.cli.info import info_app
+    from evmap.tools.cli.merge import merge_app
+    from evmap.tools.cli.models import models_app
 
     apps = {"map-build": build_app, "map-train": train_app, "map-eval": eval_app, "map-bench": bench_app,
             "map-export": export_app, "map-info": info_app, "map-merge": merge_app,
@@ -222,7 +222,7 @@ def test_benchmark_tables_are_the_committed_runs_figures():
     run not written back) fails."""
     import json
 
-    from evmap.tools.bench_docs import BENCH_FILE, PAGES, blocks, readme_rows, rewrite
+    from evmap.tools.lab.bench_docs import BENCH_FILE, PAGES, blocks, readme_rows, rewrite
 
     res = json.loads((REPO / BENCH_FILE).read_text())
     texts = {page: (REPO / page).read_text() for page in PAGES}

@@ -52,6 +52,10 @@ def product_modules() -> list[Path]:
     return sorted(p for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py"))
 
 
+#: the commands over the lab: map-eval runs its experiments, map-bench its benchmarks
+LAB_COMMANDS = ("evmap.tools.cli.evaluate", "evmap.tools.cli.bench")
+
+
 def breaks(paths: list[Path], root: Path = REPO) -> list[str]:
     """``module → imported`` pairs that break :data:`ALLOWED` or import the lab from outside it."""
     bad = []
@@ -62,7 +66,8 @@ def breaks(paths: list[Path], root: Path = REPO) -> list[str]:
             other = mod.split(".")[1]
             if other != pkg and other not in ALLOWED[pkg]:
                 bad.append(f"{me} → {mod}")
-            if mod.startswith("evmap.tools.lab") and not me.startswith("evmap.tools.lab"):
+            lab_side = me.startswith("evmap.tools.lab") or me in LAB_COMMANDS
+            if mod.startswith("evmap.tools.lab") and not lab_side:
                 bad.append(f"{me} → {mod} (the lab)")
     return bad
 

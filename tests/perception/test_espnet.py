@@ -21,7 +21,7 @@ def models(shared_data) -> Path:
 
 
 def test_clean_frame_matches_the_published_figures(models, shared_data, tmp_path):
-    from evmap.tools.experiments.eval_segmenter import run
+    from evmap.tools.lab.eval_segmenter import run
 
     r = run(models / "espnet_p_2_q_8.pth", shared_data / f"{FRAME}leftImg8bit_full.png",
             shared_data / f"{FRAME}gtFine_labelTrainIds.png", tmp_path / "r.json", severities=())  # fmt: skip

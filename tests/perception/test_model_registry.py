@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 from evmap.perception import model_registry as reg
-from evmap.tools.models_cli import models_app
+from evmap.tools.cli.models import models_app
 from typer.testing import CliRunner
 
 runner = CliRunner()

@@ -222,7 +222,7 @@ def test_exported_espnet_matches_torch(shared_models, tmp_path):
 
 
 def test_map_export_cli_writes_loadable_files(tmp_path):
-    from evmap.tools.export_cli import export_app
+    from evmap.tools.cli.export import export_app
 
     res = CliRunner().invoke(export_app, ["onnx", "--out", str(tmp_path), "--size", "32x48"])
     assert res.exit_code == 0, res.output

@@ -12,7 +12,7 @@ from evmap.perception.alpha_net import make_alpha_net
 from evmap.perception.checkpoint import load_checkpoint, save_checkpoint
 from evmap.perception.perceiver import Perceiver
 from evmap.perception.segmenter import make_segmenter
-from evmap.tools.experiments.eval_paper import (
+from evmap.tools.lab.eval_paper import (
     PaperExperimentConfig,
     _alpha_of,
     train_logistic_alpha,
@@ -86,7 +86,7 @@ def test_bad_checkpoints_are_rejected(tmp_path):
 
 
 def test_seed_statistics_against_scipy():
-    from evmap.tools.experiments.eval_paper import STAT_KEYS, seed_statistics
+    from evmap.tools.lab.eval_paper import STAT_KEYS, seed_statistics
     from scipy import stats
 
     rng = np.random.default_rng(3)
@@ -102,7 +102,7 @@ def test_seed_statistics_against_scipy():
 
 
 def test_uncertainty_baselines_run_and_rank_errors(tmp_path):
-    from evmap.tools.experiments.eval_uncertainty import run
+    from evmap.tools.lab.eval_uncertainty import run
 
     r = run(tmp_path, mc_passes=3, members=1, eval_frames=3)
     assert set(r) == {"evidential", "evidential+alpha", "mc_dropout", "ensemble"}

@@ -17,7 +17,7 @@ def test_map_export_int8_is_an_integer_model_with_the_float_models_labels(tmp_pa
     import onnx
     from evmap.datasets import open_sequence
     from evmap.perception.onnx_runtime import load_onnx_segmenter
-    from evmap.tools.export_cli import export_app
+    from evmap.tools.cli.export import export_app
 
     res = CliRunner().invoke(export_app, ["onnx", "--out", str(tmp_path), "--size", "48x64",
                                           "--int8", ROOM, "--int8-frames", "0:6:2"])  # fmt: skip
@@ -47,7 +47,7 @@ def test_map_export_int8_is_an_integer_model_with_the_float_models_labels(tmp_pa
 
 
 def test_map_export_int8_bad_options(tmp_path):
-    from evmap.tools.export_cli import export_app
+    from evmap.tools.cli.export import export_app
 
     res = CliRunner().invoke(export_app, ["onnx", "--out", str(tmp_path), "--size", "48x64",
                                           "--int8", ROOM, "--int8-frames", "a:b"])  # fmt: skip

@@ -111,7 +111,7 @@ def test_clean_trust_as_the_eyes_choose_scores_recordings_in_order():
     set every 7th of them, and a photo. At full size frames 0, 7 and 14 (the first window of 20)
     keep their own α, 21 is taken smaller (α 1: a one-pixel checkerboard has no detail at half
     size); at half size every frame's own α is already 1. The photo alone keeps its own α."""
-    from evmap.tools.experiments.eval_selectivity import score_sets_choosing_scales
+    from evmap.tools.lab.eval_selectivity import score_sets_choosing_scales
 
     net = Detail()
     frames = [(f"frame {i}", checker(40)) for i in range(28)]

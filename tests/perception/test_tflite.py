@@ -3,6 +3,8 @@ resolution and errors, and ``auto``'s choice of segmenter."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -198,28 +200,29 @@ def test_segmenter_evidence_and_cli_errors(tmp_path):
 
 
 def test_ade20k_preset_resolution(tmp_path, monkeypatch):
-    from evmap.perception import ade20k, model_registry
+    from evmap.perception import model_registry
+    from evmap.perception.presets import PRESETS
     from evmap.tools.perception_loader import resolve_segmenter
 
-    folder = tmp_path / "models" / ade20k.FOLDER
+    ade20k = PRESETS["ade20k"]
+    model = tmp_path / "models" / ade20k.file
+    folder = model.parent
     folder.mkdir(parents=True)
     monkeypatch.setattr(model_registry, "_CHECKOUT_MODELS", tmp_path / "none")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     monkeypatch.delenv("EVMAP_MODELS", raising=False)
-    assert ade20k.find_model() is None
+    assert ade20k.find() is None
     with pytest.raises(MapFileError, match="get it with: map-models fetch deeplabv3-ade20k"):
-        ade20k.require_model(tmp_path / "x")
+        ade20k.require(tmp_path / "x")
     kind, note = resolve_segmenter("auto", None, "/data/kitchen", lidar=False)
     assert kind == "evmap" and "was not found" in note and "map-models fetch" in note
-    (folder / ade20k.DEFAULT_FILE).write_bytes(b"")
+    model.write_bytes(b"")
     monkeypatch.setenv("EVMAP_MODELS", str(tmp_path / "models"))
-    assert ade20k.find_model() == folder / ade20k.DEFAULT_FILE
-    assert ade20k.find_model(tmp_path / "elsewhere") == folder / ade20k.DEFAULT_FILE  # env next
+    assert ade20k.find() == model
+    assert ade20k.find(tmp_path / "elsewhere") == model  # env next
     # the default preset is MOSAIC: without its file, auto still falls back and names the fetch
     kind, note = resolve_segmenter("auto", None, "/data/kitchen", lidar=False)
     assert kind == "evmap" and "map-models fetch mosaic-ade20k" in note
-    from evmap.perception.presets import PRESETS
-
     mosaic = tmp_path / "models" / PRESETS["mosaic"].file
     mosaic.parent.mkdir(parents=True)
     mosaic.write_bytes(b"")
@@ -238,11 +241,11 @@ def test_ade20k_preset_resolution(tmp_path, monkeypatch):
 def test_ade20k_on_a_real_kitchen_frame(shared_models, shared_data):
     """The real int8 model on a 7-Scenes kitchen frame names the kitchen's classes."""
     from evmap.datasets import open_sequence
-    from evmap.perception import ade20k
+    from evmap.perception.presets import PRESETS
     from evmap.tools.perception_loader import load_segmenter
 
     seg, names, _, _, path, _ = load_segmenter("ade20k", None)
-    assert names == ade20k.CLASS_NAMES and path.name == ade20k.DEFAULT_FILE
+    assert names == PRESETS["ade20k"].class_names and path.name == Path(PRESETS["ade20k"].file).name
     frame = open_sequence(str(shared_data / "7scenes-redkitchen-seq01"))[0]
     x = torch.from_numpy(np.array(frame.rgb)).permute(2, 0, 1)[None].float() / 255
     with torch.no_grad():

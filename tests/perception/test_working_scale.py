@@ -178,7 +178,7 @@ def test_onnx_runtime_runs_the_inner_net_at_the_working_scale(tmp_path, monkeypa
 
 def test_clean_trust_bookkeeping_with_a_constant_alpha():
     from evmap.perception.perceiver import Perceiver
-    from evmap.tools.experiments.eval_selectivity import _ImageOnly, score_sets
+    from evmap.tools.lab.eval_selectivity import _ImageOnly, score_sets
 
     net = LogisticAlphaNet()
     with torch.no_grad():

@@ -106,7 +106,7 @@ def test_map_train_temporal_gru_writes_a_loadable_layer(tmp_path):
 
 
 def test_bench_pieces_measure_against_baselines_in_the_same_run():
-    from evmap.tools.bench import (
+    from evmap.tools.lab.bench import (
         bench_bag_reading,
         bench_fusion,
         random_bpa,
@@ -131,7 +131,7 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
     models folder; overlap off and on): each stage's median ms, shares summing to 1, cores busy,
     the stage budgets judged against what was measured."""
 
-    from evmap.tools.bench import bench_pipeline, pipeline_lines
+    from evmap.tools.lab.bench import bench_pipeline, pipeline_lines
 
     res = bench_pipeline(None, shared_data, 3)
     assert res["recording"] == "7-Scenes kitchen"

@@ -153,7 +153,7 @@ def test_a_bad_frame_keeps_the_finished_chunks(tmp_path, shared_data):
 
 def test_map_merge_exact_and_transformed(tmp_path, reference):
     from evmap.mapping.merge import merge_maps, rebinned
-    from evmap.tools.merge_cli import merge_app
+    from evmap.tools.cli.merge import merge_app
 
     one = reference[0] / "map.npz"
     _build(tmp_path / "b", OTHER)
@@ -188,7 +188,7 @@ def test_map_merge_exact_and_transformed(tmp_path, reference):
 
 
 def test_kitchen_workers_2_equals_workers_1(tmp_path, shared_data):
-    from evmap.tools.info_cli import compare_maps
+    from evmap.tools.cli.info import compare_maps
 
     kitchen = str(shared_data / "7scenes-redkitchen-seq01")
     for w in ("1", "2"):

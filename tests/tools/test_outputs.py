@@ -12,7 +12,7 @@ import numpy as np
 from evmap.base.files import atomic_write
 from evmap.mapping.voxel_map import VoxelMap, palette_for, voc_palette
 from evmap.tools.cli import build_app
-from evmap.tools.info_cli import info_app
+from evmap.tools.cli.info import info_app
 from typer.testing import CliRunner
 
 runner = CliRunner()

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 from evmap.perception import scale_choice
-from evmap.tools.experiments.eval_robustness import gap_closed, run
+from evmap.tools.lab.eval_robustness import gap_closed, run
 
 ROOM = "synthetic://room?n_frames=14&width=64&height=48&seed=3"
 

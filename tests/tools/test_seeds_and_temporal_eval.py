@@ -14,7 +14,7 @@ runner = CliRunner()
 
 
 def test_seed_statistics_match_scipy(tmp_path):
-    from evmap.tools.experiments.seeds import run_seeds
+    from evmap.tools.lab.seeds import run_seeds
 
     def experiment(seed, out):  # a known function of the seed
         r = np.random.default_rng(seed)
@@ -42,7 +42,7 @@ def test_seed_statistics_match_scipy(tmp_path):
 
 def test_tracks_are_seen_where_they_were_seeded():
     from evmap.datasets import open_sequence
-    from evmap.tools.experiments.eval_temporal import make_tracks, observe_tracks
+    from evmap.tools.lab.eval_temporal import make_tracks, observe_tracks
 
     seq = open_sequence("synthetic://room", n_frames=6, width=80, height=60, seed=2)
     frames = list(seq)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from evmap.mapping.class_map import ClassMap, ClassMapError, read_label_classes
 from evmap.tools.cli import eval_app
-from evmap.tools.experiments.eval_semantic import binary_ece, confusion, iou_per_class
+from evmap.tools.lab.eval_semantic import binary_ece, confusion, iou_per_class
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -239,7 +239,7 @@ def test_semantic_eval_on_replica(shared_data, shared_models, tmp_path):
 def test_table_and_photo_sheet(tmp_path, shared_models, shared_data):
     """The table rows are the runs' own results; the photo sheet labels a real photo."""
     from evmap.tools.config import load_config
-    from evmap.tools.experiments.eval_semantic import photo_sheet, table
+    from evmap.tools.lab.eval_semantic import photo_sheet, table
 
     seq, cm, cfg_file, *_ = _scene(tmp_path)
     cfg = load_config(cfg_file, {"data": {"sequence": str(seq)}})

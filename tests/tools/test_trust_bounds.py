@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from evmap.tools.experiments.eval_trust_bounds import (
+from evmap.tools.lab.eval_trust_bounds import (
     changed_label_references,
     detection_figures,
     pixel_rows,

@@ -1,7 +1,9 @@
-"""Command-line entry points (typer), one module per command group: ``map-build``
-(:mod:`.build`), ``map-train`` (:mod:`.train`), ``map-eval`` (:mod:`.evaluate`), ``map-bench``
-(:mod:`.bench`); what they share (one-line errors with exit code 2, ``--version``, progress) is
-in :mod:`.common`. ``map-export``, ``map-info`` and ``map-merge`` live in ``evmap.tools.*_cli``.
+"""Command-line entry points (typer), one module per command: ``map-build`` (:mod:`.build`, its
+options generated from the config by :mod:`.options`), ``map-train`` (:mod:`.train`),
+``map-eval`` (:mod:`.evaluate`) and ``map-bench`` (:mod:`.bench`), the two commands over the lab
+(:mod:`evmap.tools.lab`), ``map-export`` (:mod:`.export`), ``map-info`` (:mod:`.info`),
+``map-merge`` (:mod:`.merge`) and ``map-models`` (:mod:`.models`); what they share (one-line
+errors with exit code 2, ``--version``, progress) is in :mod:`.common`.
 """
 
 import os

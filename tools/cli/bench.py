@@ -88,10 +88,10 @@ def bench(
     show_version: VersionOption = False,
 ) -> None:
     """Measure fusion, perception and end-to-end throughput against baselines run alongside."""
-    from ..bench import run, summary
+    from ..lab.bench import run, summary
 
     if docs_from is not None:
-        from ..bench_docs import write_docs
+        from ..lab.bench_docs import write_docs
 
         try:
             res = json.loads(docs_from.read_text())
@@ -111,7 +111,7 @@ def bench(
         return
 
     if workers is not None:
-        from ..bench import bench_workers, workers_summary
+        from ..lab.bench import bench_workers, workers_summary
 
         try:
             counts = [int(w) for w in workers.split(",") if w.strip()]
@@ -136,7 +136,7 @@ def bench(
     if data is None and Path("../shared/data").is_dir():
         data = Path("../shared/data")
     if only_lidar:
-        from ..bench import bench_lidar, lidar_lines
+        from ..lab.bench import bench_lidar, lidar_lines
 
         res = guarded("map-bench", lambda: {"lidar": bench_lidar(models, data, 3 if quick else 7)})
         if res["lidar"] is None:
@@ -147,7 +147,7 @@ def bench(
         typer.echo("\n".join(lidar_lines(res["lidar"])))
         return
     if only_pipeline:
-        from ..bench import bench_pipeline, pipeline_lines
+        from ..lab.bench import bench_pipeline, pipeline_lines
 
         res = guarded(
             "map-bench", lambda: {"pipeline": bench_pipeline(models, data, 6 if quick else 30)}

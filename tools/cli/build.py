@@ -74,7 +74,7 @@ def build(**values: Any) -> None:
     for note in notes:
         typer.echo(f"map-build: warning: {note}", err=True)
     _demo_defaults(sequences, overrides)
-    data, perception = overrides["data"], overrides["perception"]
+    perception = overrides["perception"]
     if perception["predictions"] and perception["segmenter"] not in (None, "predictions"):
         _fail("map-build", f"--predictions replaces the network; drop --segmenter {perception['segmenter']}")
     cfg = guarded("map-build", lambda: load_config(values["config"], overrides))

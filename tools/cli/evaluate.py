@@ -52,8 +52,8 @@ def eval_paper(
         _fail("map-eval", "--seeds must be >= 1")
 
     def run():
-        from ..experiments.eval_paper import PaperExperimentConfig, run_seeds
-        from ..experiments.eval_paper import run as run_paper
+        from ..lab.eval_paper import PaperExperimentConfig, run_seeds
+        from ..lab.eval_paper import run as run_paper
 
         cfg = PaperExperimentConfig(epochs=epochs, lr=lr, seed=seed)
         if seeds == 1:
@@ -103,7 +103,7 @@ def _with_seeds(
         _fail("map-eval", "--seeds must be >= 1")
     if seeds == 1:
         return guarded("map-eval", lambda: once(seed, out)), None
-    from ..experiments.seeds import run_seeds, summary_line
+    from ..lab.seeds import run_seeds, summary_line
 
     stats = guarded(
         "map-eval",
@@ -134,7 +134,7 @@ def eval_perception(
     """alpha-net logistic vs cnn vs attn per corruption type and severity (Tables 3 and 6 in kind)."""
 
     def once(s, d):
-        from ..experiments.eval_perception import run as run_perception
+        from ..lab.eval_perception import run as run_perception
 
         return run_perception(d, str(checkpoint) if checkpoint else None, sequence, epochs=epochs,
                               eval_frames=eval_frames, seed=s)  # fmt: skip
@@ -160,7 +160,7 @@ def eval_mapping(
     """Maps of one corrupted sequence under each discount and fusion rule (voxel mIoU, ECE, conflict)."""
 
     def once(s, d):
-        from ..experiments.eval_mapping import run as run_mapping
+        from ..lab.eval_mapping import run as run_mapping
 
         return run_mapping(
             d, sequence, str(checkpoint) if checkpoint else None, max_frames=max_frames, seed=s
@@ -235,7 +235,7 @@ def eval_robustness(
         _fail("map-eval", "--alpha-scales eyes is measured with the eyes: keep --map-eyes-margin")
 
     def once(s, d):
-        from ..experiments.eval_robustness import run as run_robustness
+        from ..lab.eval_robustness import run as run_robustness
 
         def progress(i, n):
             if not quiet and (i == n or i % 10 == 0):
@@ -300,7 +300,7 @@ def eval_trust_bounds(
     """How far per-pixel trust can go on patches: AUROC of 1 - alpha per kind (also away from the
     patch borders), faint patch pixels, and reference scores for the changed labels (exact mask,
     segmenter doubt, their mixes)."""
-    from ..experiments.eval_trust_bounds import run
+    from ..lab.eval_trust_bounds import run
 
     def progress(i, n):
         if not quiet and (i == n or i % 20 == 0):
@@ -347,7 +347,7 @@ def eval_selectivity(
 ) -> None:
     """Trust on clean frames of scenes and cameras the alpha-nets never saw, at full and half
     size: 7-Scenes kitchen 100-149, the ADE20K photos, the Cityscapes frame, a dark rendered room."""
-    from ..experiments.eval_selectivity import run
+    from ..lab.eval_selectivity import run
 
     if alpha_scales not in ("full", "eyes"):
         _fail("map-eval", f"--alpha-scales must be full or eyes, got {alpha_scales!r}")
@@ -393,7 +393,7 @@ def eval_lidar(
     sequence of several scans also mapped and scored per voxel."""
 
     def once():
-        from ..experiments.eval_lidar import run
+        from ..lab.eval_lidar import run
 
         return run(sequence, out, str(checkpoint) if checkpoint else None, car_samples=car_samples,
                    segmenter=segmenter, voxel_size_m=voxel_size, models=str(models) if models else None)  # fmt: skip
@@ -470,7 +470,7 @@ def eval_semantic(
 
     def once():
         from ..config import load_config
-        from ..experiments.eval_semantic import run
+        from ..lab.eval_semantic import run
 
         overrides = {
             "data": {"sequence": sequence, "max_frames": max_frames, "stride": stride},
@@ -484,7 +484,7 @@ def eval_semantic(
                 del section[k]
         cfg = load_config(config, overrides)
         if "," in segmenter:
-            from ..experiments.eval_semantic import table
+            from ..lab.eval_semantic import table
 
             if map_file is not None:
                 raise ValueError("--map scores one map: give one --segmenter")
@@ -544,14 +544,14 @@ def eval_segmenter(
         _fail("map-eval", f"--segmenter must be espnet, evmap or onnx, got {segmenter!r}")
 
     def once(s, d):
-        from ..experiments.eval_segmenter import run as run_seg
+        from ..lab.eval_segmenter import run as run_seg
 
         target = json_out if seeds == 1 else Path(d) / "results.json"
         return run_seg(checkpoint, image, labels, target, segmenter,
                        [str(p) for p in alpha_checkpoint] if alpha_checkpoint else None, (width, height), seed=s)  # fmt: skip
 
     def variants_of(r):
-        from ..experiments.eval_segmenter import corrupted_means
+        from ..lab.eval_segmenter import corrupted_means
 
         return corrupted_means(r)
 
@@ -581,7 +581,7 @@ def eval_convergence(
         import numpy as np
         from evmap.mapping.recursive import convergence_curve
 
-        from ..experiments.plots import _plt
+        from ..lab.plots import _plt
 
         res = convergence_curve(steps=steps, alpha=alpha, seed=s)
         out.mkdir(parents=True, exist_ok=True)
@@ -640,7 +640,7 @@ def eval_uncertainty(
     """Evidential (with and without alpha-net) vs MC-dropout vs deep ensemble (Table 7 in kind)."""
 
     def once(s, d):
-        from ..experiments.eval_uncertainty import run as run_unc
+        from ..lab.eval_uncertainty import run as run_unc
 
         return run_unc(
             d, str(checkpoint) if checkpoint else None, mc_passes, members, member_epochs, seed=s
@@ -676,7 +676,7 @@ def eval_temporal(
     """Temporal alpha fusion none vs ema vs gru: tECE, alpha-Var, JIT, mIoU along tracks (Table 5 in kind)."""
 
     def once(s, d):
-        from ..experiments.eval_temporal import run as run_temporal
+        from ..lab.eval_temporal import run as run_temporal
 
         return run_temporal(d, sequence, str(checkpoint) if checkpoint else None,
                             str(alpha_gru_checkpoint) if alpha_gru_checkpoint else None, seed=s, max_frames=max_frames,
@@ -705,7 +705,7 @@ def eval_interpret(
     """alpha by per-pixel conflict with the map (Figure 11) and a failure-case gallery, as PNGs."""
 
     def once(s, d):
-        from ..experiments.eval_interpret import run_interpret
+        from ..lab.eval_interpret import run_interpret
 
         return run_interpret(d, sequence, str(checkpoint) if checkpoint else None, seed=s,
                              max_frames=max_frames, n_worst=worst)  # fmt: skip

@@ -178,7 +178,7 @@ def bench_perception(k: int, reps: int) -> dict:
     from evmap.perception.checkpoint import load_alpha_net
     from evmap.perception.segmenter import make_segmenter
 
-    from .config import DEFAULT_ALPHA
+    from ..config import DEFAULT_ALPHA
 
     seg, alpha = make_segmenter("rgb", k).eval(), load_alpha_net(DEFAULT_ALPHA["evmap"])[0]
     out = {}
@@ -211,10 +211,10 @@ def _network_list(models: Path | None, h: int, w: int) -> list[tuple[str, str, s
             nets.append(("espnet", "espnet", str(espnet)))
         if v2.is_file():
             nets.append(("espnetv2", "onnx", str(v2)))
-        from evmap.perception import ade20k
+        from evmap.perception.presets import PRESETS
 
-        for quant, file in ade20k.FILES.items():  # LiteRT, the preset with each quantisation
-            path = models / ade20k.FOLDER / file
+        int8 = models / PRESETS["ade20k"].file  # LiteRT, the preset with each quantisation
+        for quant, path in (("int8", int8), ("uint8", int8.with_name(int8.name.replace("int8", "uint8")))):
             if path.is_file():
                 nets.append((f"ade20k-{quant}", "ade20k", str(path)))
     return nets
@@ -232,9 +232,9 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
     from evmap.datasets import open_sequence
     from evmap.perception.perceiver import Perceiver
 
-    from .config import load_config
-    from .perception_loader import SegmenterOptions, load_perception
-    from .pipeline import MapBuildPipeline
+    from ..config import load_config
+    from ..perception_loader import SegmenterOptions, load_perception
+    from ..pipeline import MapBuildPipeline
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -279,7 +279,7 @@ def bench_networks(models: Path | None, reps: int, n_frames: int) -> dict:
             or r["end_to_end_frames_per_s"] > faster[key]["end_to_end_frames_per_s"]
         ):
             faster[key] = r
-    from .perception_loader import default_runtime
+    from ..perception_loader import default_runtime
 
     auto = {
         f"{n} {s}": {"fastest": r["runtime"], "default": default_runtime(n)}
@@ -350,13 +350,13 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
     (JIT caches, first-call set-up), ``--overlap`` off and on; at 640×480 also with map-aware
     trust (``--alpha-map on``), whose share of the frame is judged, and its worst case
     (:func:`bench_map_trust_worst`)."""
-    from evmap.perception import ade20k
+    from evmap.perception.presets import PRESETS
 
-    from .config import load_config
-    from .pipeline import STAGES, MapBuildPipeline
+    from ..config import load_config
+    from ..pipeline import STAGES, MapBuildPipeline
 
     kitchen = data / "7scenes-redkitchen-seq01" if data is not None else None
-    ade = models / ade20k.FOLDER / ade20k.DEFAULT_FILE if models is not None else None
+    ade = models / PRESETS["ade20k"].file if models is not None else None
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         seqs = {}
@@ -506,7 +506,7 @@ def pipeline_lines(pipe: dict | None) -> list[str]:
     """The stage table and the end-to-end targets, for the terminal."""
     if not pipe:
         return []
-    from .pipeline import STAGES
+    from ..pipeline import STAGES
 
     lines = [f"pipeline on the {pipe['recording']} (median ms a frame per stage, share, cores busy):",
              f"  {'run':30s} {'size':8s} " + " ".join(f"{s:>17s}" for s in STAGES) + "  frames/s"]  # fmt: skip
@@ -586,8 +586,8 @@ def bench_end_to_end(k: int, n_frames: int) -> dict:
     from evmap.perception.checkpoint import save_checkpoint
     from evmap.perception.segmenter import make_segmenter
 
-    from .config import DEFAULT_ALPHA, load_config
-    from .pipeline import MapBuildPipeline
+    from ..config import DEFAULT_ALPHA, load_config
+    from ..pipeline import MapBuildPipeline
 
     with tempfile.TemporaryDirectory() as tmp:
         names = [f"class_{i}" for i in range(k)]
@@ -634,7 +634,7 @@ def linearity(frames, k: int, out_png: Path | None) -> dict:
             }
         )
     if out_png is not None:
-        from .experiments.plots import _plt
+        from .plots import _plt
 
         plt = _plt()
         fig, ax = plt.subplots(figsize=(5, 4))
@@ -681,7 +681,7 @@ def map_growth(frames, bpas, passes: int, out_png: Path | None = None) -> dict:
             times.append(time.perf_counter() - t)
         rows.append({"voxels": len(vm), "ms_per_frame": 1e3 * statistics.median(times)})
     if out_png is not None:
-        from .experiments.plots import _plt
+        from .plots import _plt
 
         plt = _plt()
         fig, ax = plt.subplots(figsize=(5, 4))
@@ -846,15 +846,15 @@ def bench_workers(counts: list[int], sequence: str | None = None, max_frames: in
     """
     from evmap.mapping.map_files import load_npz
 
-    from .config import load_config
-    from .distributed import (
+    from ..config import load_config
+    from ..distributed import (
         DistributedOptions,
         build_distributed,
         init_ray,
         merge_results,
         pairwise,
     )
-    from .pipeline import MapBuildPipeline
+    from ..pipeline import MapBuildPipeline
 
     if sequence is None:
         real = Path("../shared/data/7scenes-redkitchen-seq01")
@@ -938,8 +938,8 @@ def bench_lidar(models: Path | None, data: Path | None, reps: int = 5) -> dict |
     from evmap.perception.perceiver import Perceiver
     from evmap.perception.segmenter import scan_input
 
-    from .perception_loader import SegmenterOptions, load_perception
-    from .pipeline import torch_inference
+    from ..perception_loader import SegmenterOptions, load_perception
+    from ..pipeline import torch_inference
 
     folder = models / "3d-mininet-tiny" if models is not None else None
     scan = data / "semantickitti-scan" if data is not None else None
@@ -963,8 +963,8 @@ def bench_lidar(models: Path | None, data: Path | None, reps: int = 5) -> dict |
                          "perceive_ms": perceive_ms}  # fmt: skip
     seq = data / "semantickitti-seq00-3scans"
     if seq.is_dir():
-        from .config import load_config
-        from .pipeline import MapBuildPipeline
+        from ..config import load_config
+        from ..pipeline import MapBuildPipeline
 
         with tempfile.TemporaryDirectory() as tmp:
             m = MapBuildPipeline(load_config(None, {"data": {"sequence": str(seq)},

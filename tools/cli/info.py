@@ -9,7 +9,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from .cli import VersionOption, guarded
+from .common import VersionOption, guarded
 
 info_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
 

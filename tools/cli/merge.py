@@ -15,7 +15,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from .cli import VersionOption, _fail, guarded
+from .common import VersionOption, _fail, guarded
 
 merge_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
 

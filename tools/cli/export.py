@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from .cli import VersionOption, _fail, guarded
+from .common import VersionOption, _fail, guarded
 
 export_app = typer.Typer(
     add_completion=False,
@@ -42,7 +42,7 @@ def export_onnx(segmenter: str, checkpoint: Path | None, out: Path, sizes: list[
     from evmap.base.files import atomic_write
     from evmap.perception.onnx_export import export_alpha_net, export_segmenter
 
-    from .perception_loader import SegmenterOptions, load_perception
+    from ..perception_loader import SegmenterOptions, load_perception
 
     loaded = load_perception(
         segmenter,

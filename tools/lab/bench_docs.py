@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from .pipeline import STAGES
+from ..pipeline import STAGES
 
 BENCH_FILE = "docs/data/map-bench.json"
 """The run the docs quote, relative to the repository."""

@@ -16,7 +16,7 @@ from typing import Annotated
 
 import typer
 
-from .cli import VersionOption, guarded
+from .common import VersionOption, guarded
 
 models_app = typer.Typer(
     add_completion=False, rich_markup_mode=None, no_args_is_help=True, pretty_exceptions_enable=False
