@@ -356,7 +356,7 @@ def test_tempered_probability_known_values():
 
 
 def test_alpha_max_over_scales_sees_the_image_smaller_too(tmp_path):
-    """``map-train --mode alpha_max --alpha-scale 1 --alpha-scale 0.5``: α is the per-pixel
+    """``map-train --mode alpha_max --part-scale 1 --part-scale 0.5``: α is the per-pixel
     maximum of the net on the image and on the image shrunk to half by 2×2 area averaging (α
     brought back bilinearly), by hand; the checkpoint reloads to the same α, ONNX gives it; a
     factor outside (0, 1] or a single part at a single scale is refused in one line."""
@@ -370,9 +370,9 @@ def test_alpha_max_over_scales_sees_the_image_smaller_too(tmp_path):
     grey_path = DEFAULT_ALPHA["evmap"]
     out = tmp_path / "scales.pt"
     res = CliRunner().invoke(train_app, ["--out", str(out), "--mode", "alpha_max", "--alpha-part",
-                                         str(grey_path), "--alpha-scale", "1", "--alpha-scale", "0.5"])  # fmt: skip
+                                         str(grey_path), "--part-scale", "1", "--part-scale", "0.5"])  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert "at 1, 0.5 of the image's size" in res.output
+    assert "at 1, 0.5 of the image's size" in res.output and "warning" not in res.output
     both, meta = load_alpha_net(out)
     assert isinstance(both, MaxAlpha) and isinstance(both.parts[1], RelativeScale)
     assert [m.get("relative_scale") for m in meta["parts"]] == [None, 0.5]
@@ -391,7 +391,13 @@ def test_alpha_max_over_scales_sees_the_image_smaller_too(tmp_path):
     with torch.inference_mode():
         assert torch.equal(load_alpha_net(tmp_path / "again.pt")[0](x), both(x))
     _assert_onnx_gives_alpha(both, x, tmp_path / "scales.onnx", str(out))
-    for bad, why in ((["--alpha-scale", "1.5"], "distinct fractions"), ([], "two or more")):
+    # the old spelling still works, with a note that tells it from map-build --alpha-scales
+    old = CliRunner().invoke(train_app, ["--out", str(tmp_path / "old.pt"), "--mode", "alpha_max", "--alpha-part",
+                                         str(grey_path), "--alpha-scale", "1", "--alpha-scale", "0.5"])  # fmt: skip
+    assert old.exit_code == 0 and "--alpha-scale is now --part-scale" in old.output
+    with torch.inference_mode():
+        assert torch.equal(load_alpha_net(tmp_path / "old.pt")[0](x), both(x))
+    for bad, why in ((["--part-scale", "1.5"], "distinct fractions"), ([], "two or more")):
         res = CliRunner().invoke(train_app, ["--out", str(tmp_path / "x.pt"), "--mode", "alpha_max",
                                              "--alpha-part", str(grey_path), *bad])  # fmt: skip
         assert res.exit_code == 2 and why in res.output and "Traceback" not in res.output

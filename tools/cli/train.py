@@ -53,7 +53,7 @@ def train(
             "(fit --init-checkpoint alpha's operating point so that clean frames keep --clean-alpha; "
             "on its own held-out frames, or on --sequence/--also with --frames) | alpha_max (one "
             "alpha checkpoint whose alpha is the per-pixel largest of the --alpha-part checkpoints' "
-            "alpha, each kept as it is; with --alpha-scale, each seen at those fractions of the "
+            "alpha, each kept as it is; with --part-scale, each seen at those fractions of the "
             "image's size too) | evidence_calibrate "
             "(fit --segmenter's evidence rule without labels on the posed RGB-D --sequence: the other "
             "views' labels of each pixel's voxel; --frames START:STOP trains, the rest is held out; "
@@ -132,13 +132,16 @@ def train(
             help="alpha_max: an image-only alpha checkpoint to combine (repeat: two or more).",
         ),
     ] = None,
-    alpha_scale: Annotated[
+    part_scale: Annotated[
         list[float] | None,
         typer.Option(
-            "--alpha-scale",
+            "--part-scale",
             help="alpha_max: see every --alpha-part at this fraction of the image's own size "
             "too (repeat; 1 = as recorded, 0.5 = half size; default: 1 only).",
         ),
+    ] = None,
+    old_alpha_scale: Annotated[
+        list[float] | None, typer.Option("--alpha-scale", hidden=True)  # --part-scale's old name
     ] = None,
     extra_sequence: Annotated[
         list[str] | None,
@@ -274,7 +277,10 @@ def train(
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
         return
     if mode == "alpha_max":
-        _alpha_max(out, alpha_part or [], alpha_scale or [1.0])
+        if old_alpha_scale:
+            typer.echo("map-train: warning: --alpha-scale is now --part-scale (not to be confused "
+                       "with map-build --alpha-scales; the old spelling goes in the next release)", err=True)  # fmt: skip
+        _alpha_max(out, alpha_part or [], part_scale or old_alpha_scale or [1.0])
         return
     if mode == "alpha_calibrate":
         _calibrate_alpha(out, init_checkpoint, [sequence, *(extra_sequence or [])], frames, segmenter,
@@ -431,10 +437,10 @@ def _alpha_max(out: Path, parts: list[Path], scales: list[float]) -> None:
     (image-only α checkpoints, each with its own operating point and working scale), each seen
     at every fraction ``scales`` of the image's own size."""
     if any(not (0 < s <= 1) for s in scales) or len(set(scales)) != len(scales):
-        _fail("map-train", f"--alpha-scale takes distinct fractions in (0, 1], got {scales}")
+        _fail("map-train", f"--part-scale takes distinct fractions in (0, 1], got {scales}")
     if len(parts) * len(scales) < 2:
         _fail("map-train", "--mode alpha_max needs two or more --alpha-part checkpoints "
-              "(or one seen at two or more --alpha-scale)")  # fmt: skip
+              "(or one seen at two or more --part-scale)")  # fmt: skip
 
     def run():
         from evmap.perception.alpha_net import MaxAlpha, at_scale
