@@ -44,7 +44,9 @@ from pathlib import Path
 import numpy as np
 
 from .config import BuildConfig, to_dict
-from .pipeline import MapBuildPipeline, PipelineError, RunStats, map_arrays, part, restore_stats
+from .pipeline import MapBuildPipeline, PipelineError, RunStats
+from .stages.clock import restore_stats
+from .stages.fuse import map_arrays, part
 
 KILL_ONCE_ENV = "EVMAP_TEST_KILL_ONCE"
 """Fault-injection hook for the tests: a marker path; the worker of chunk 0 kills its own process
@@ -532,7 +534,7 @@ class DistributedBuild:
                 dataclasses.replace(c, data=dataclasses.replace(c.data, poses=poses), rerun=quiet)
             )
         self.main = self.shells[0]
-        self.main._write_config()
+        self.main.sinks.write_config()
 
     def _plan(self) -> None:
         lengths = [len(p.indices) for p in self.shells]
@@ -742,7 +744,7 @@ class DistributedBuild:
             },  # fmt: skip
             **extra,
         }
-        metrics = main._write_metrics(wall, self.interrupted, self.error)
+        metrics = main.sinks.write_metrics(main, wall, self.interrupted, self.error)
         n = len(self.finished)
         if self.interrupted:
             from .pipeline import Interrupted

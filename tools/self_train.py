@@ -134,7 +134,8 @@ def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None
     from evmap.mapping.backproject import transform_points
     from evmap.mapping.voxel_map import VoxelMap
 
-    from .pipeline import _mapped, label_lookup
+    from .stages.fuse import label_lookup
+    from .stages.fuse import mapped as _mapped
 
     vm = VoxelMap.load(map_dir / "map.npz")
     seq = open_sequence(cfg.recording)

@@ -21,7 +21,8 @@ from evmap.perception.predictions import (
 )
 from evmap.tools.cli import build_app
 from evmap.tools.config import DEFAULT_CHECKPOINT
-from evmap.tools.pipeline import _mapped, label_lookup
+from evmap.tools.stages.fuse import label_lookup
+from evmap.tools.stages.fuse import mapped as _mapped
 from PIL import Image
 from typer.testing import CliRunner
 

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from evmap.tools.cli import build_app
 from evmap.tools.config import load_config
-from evmap.tools.pipeline import MapBuildPipeline, PipelineError, _mapped, label_lookup
+from evmap.tools.pipeline import MapBuildPipeline, PipelineError
+from evmap.tools.stages.fuse import label_lookup
+from evmap.tools.stages.fuse import mapped as _mapped
 from tiny_scenes import write_tiny_scene
 from typer.testing import CliRunner
 

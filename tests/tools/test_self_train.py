@@ -70,8 +70,9 @@ def test_a_round_of_self_training_raises_held_out_accuracy_on_a_street_it_never_
     from evmap.perception.checkpoint import load_checkpoint
     from evmap.perception.perceiver import Perceiver
     from evmap.tools.config import DEFAULT_RANGE_CHECKPOINT
-    from evmap.tools.pipeline import _mapped, label_lookup
     from evmap.tools.self_train import SelfTrainConfig, self_train
+    from evmap.tools.stages.fuse import label_lookup
+    from evmap.tools.stages.fuse import mapped as _mapped
 
     street = open_sequence("synthetic://street-lidar?seed=21&n_frames=14")
     rec = "synthetic://street-lidar?seed=21&n_frames=8"  # its scans 0-7

@@ -939,7 +939,7 @@ def bench_lidar(models: Path | None, data: Path | None, reps: int = 5) -> dict |
     from evmap.perception.segmenter import scan_input
 
     from ..perception_loader import SegmenterOptions, load_perception
-    from ..pipeline import torch_inference
+    from ..stages.overlap import torch_inference
 
     folder = models / "3d-mininet-tiny" if models is not None else None
     scan = data / "semantickitti-scan" if data is not None else None

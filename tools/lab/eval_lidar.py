@@ -59,7 +59,8 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
     from evmap.mapping import metrics
 
     from ..config import load_config
-    from ..pipeline import MapBuildPipeline, _mapped
+    from ..pipeline import MapBuildPipeline
+    from ..stages.fuse import mapped as _mapped
 
     cfg = load_config(None, {"data": {"sequence": str(sequence)},
                              "perception": {"segmenter": kind, "checkpoint": str(checkpoint) if checkpoint else None,
@@ -138,7 +139,9 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     from evmap.perception.perceiver import Perceiver
 
     from ..perception_loader import SegmenterOptions, load_perception, resolve_segmenter
-    from ..pipeline import _finite, _mapped, label_lookup
+    from ..stages.clock import finite as _finite
+    from ..stages.fuse import label_lookup
+    from ..stages.fuse import mapped as _mapped
 
     seq = open_sequence(sequence)
     net, note = resolve_segmenter(segmenter, checkpoint, sequence, lidar=True, models=models)

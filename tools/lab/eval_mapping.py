@@ -36,7 +36,8 @@ def run(
 ) -> dict:
     """Build every variant's map; write ``results.json``, ``table.md`` and ``mapping.png``."""
     from ..config import load_config
-    from ..pipeline import MapBuildPipeline, _finite
+    from ..pipeline import MapBuildPipeline
+    from ..stages.clock import finite as _finite
     from .plots import bar_table
 
     out = Path(out_dir)

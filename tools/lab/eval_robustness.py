@@ -142,120 +142,106 @@ def run(
     ``alpha:NAME+map+eyes+scales``, map trust with the eyes on the α the eyes choose the scale
     of (``--alpha-scales eyes``, :mod:`evmap.perception.scale_choice`; a choice per run)."""
     import torch
-    from evmap.datasets import BurstCorruptedSequence, FrameRange, open_sequence, parse_frame_range
-    from evmap.datasets.range_image import spherical_projection
-    from evmap.mapping.backproject import backproject_depth, transform_points
-    from evmap.mapping.evaluation import VoxelGroundTruth, evaluate_map
-    from evmap.mapping.voxel_map import VoxelMap
-    from evmap.perception.alpha_net import predict_alpha
-    from evmap.perception.checkpoint import load_alpha_net
-    from evmap.perception.map_trust import MapTrust, block_cells
-    from evmap.perception.perceiver import Perceiver
-    from evmap.perception.scale_choice import ScaleChoice
-    from evmap.perception.temporal import AlphaEMA
 
-    from ..config import MappingConfig
-    from ..perception_loader import SegmenterOptions, load_perception
-    from ..pipeline import _finite
+    bench = _Benchmark(sequence, segmenter, checkpoint, alpha_checkpoints, frames, kinds, severities,
+                       region, corrupted_fraction, burst_len, coverage, voxel_size_m, discount,
+                       global_alpha, ema_decay, seed, eyes_margin, scale_choice)  # fmt: skip
+    with torch.inference_mode():
+        for i in range(len(bench.base)):
+            bench.step(i)
+            if progress is not None:
+                progress(i + 1, len(bench.base))
+    return bench.finish(Path(out_dir))
 
-    depth_range = MappingConfig()  # map-build's depth limits
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    base = open_sequence(sequence)
-    if frames:
-        base = FrameRange(base, *parse_frame_range(frames))
-    first = base[0]
-    lidar = first.points is not None and first.depth_m is None
-    if lidar and not getattr(
-        base, "has_poses", True
-    ):  # pose-less scans: KISS-ICP, as map-build does
-        from evmap.datasets.odometry import PosedSequence, kiss_icp_poses
 
-        poses = kiss_icp_poses(base[i].points for i in range(len(base)))
-        base = PosedSequence(base, dict(enumerate(poses)))
-        first = base[0]
-    loaded = load_perception(segmenter, checkpoint, (alpha_checkpoints or [None])[0],
-                             SegmenterOptions(lidar=lidar))  # fmt: skip
-    nets: dict[str, torch.nn.Module] = {}
-    if loaded.alpha_net is not None:
-        nets[Path(loaded.alpha_source).stem] = loaded.alpha_net
-    for path in (alpha_checkpoints or [])[1:]:
-        nets[Path(path).stem] = load_alpha_net(path)[0]
-    kinds = tuple(kinds) if kinds else (LIDAR_KINDS if lidar else CAMERA_KINDS)
-    bursts = BurstCorruptedSequence(base, kinds, severities, corrupted_fraction, burst_len, region,
-                                    coverage, seed)  # fmt: skip
-    events = sorted({e[:2] for e in bursts.schedule if e is not None})
-    event_id = {e: j for j, e in enumerate(events)}
-    k = len(loaded.class_names)
+class _Benchmark:
+    """One pass of the benchmark: the maps of every variant, built frame by frame (:meth:`step`),
+    then compared (:meth:`finish`)."""
 
-    seg = Perceiver(loaded.segmenter, None, "none")
-    rules = {"none": Perceiver(None, None, "none"),
-             "global": Perceiver(None, None, "global", global_alpha=global_alpha),
-             "oracle": Perceiver(None, None, "mask", alpha_noisy=0.0, alpha_clean=1.0)}  # fmt: skip
-    learned = {name: Perceiver(None, net, discount) for name, net in nets.items()}
-    ema_name = f"alpha:{next(iter(nets))}+ema" if nets and not lidar else None
-    ema = AlphaEMA(ema_decay) if ema_name else None
+    def __init__(self, sequence, segmenter, checkpoint, alpha_checkpoints, frames, kinds, severities,
+                 region, corrupted_fraction, burst_len, coverage, voxel_size_m, discount, global_alpha,
+                 ema_decay, seed, eyes_margin, scale_choice) -> None:  # fmt: skip
+        from evmap.datasets import BurstCorruptedSequence
+        from evmap.mapping.evaluation import VoxelGroundTruth
+        from evmap.mapping.voxel_map import VoxelMap
+        from evmap.perception.checkpoint import load_alpha_net
+        from evmap.perception.perceiver import Perceiver
+        from evmap.perception.temporal import AlphaEMA
 
-    def new_map():
-        return VoxelMap(
-            voxel_size_m, k, "dempster", "frame_mean", loaded.class_names, track_alpha=True
-        )
+        from ..config import MappingConfig
+        from ..perception_loader import SegmenterOptions, load_perception
 
-    reference = new_map()
-    maps = {name: new_map() for name in (*rules, *(f"alpha:{n}" for n in nets))}
-    if ema_name:
-        maps[ema_name] = new_map()
-    clean_maps = {f"clean+alpha:{n}": new_map() for n in nets}
-    # map-aware trust (camera frames): the appearance α, then the map checks the frame (and,
-    # with eyes_margin, a second variant also weighs each frame by its appearance distrust
-    # against the recording's own); per variant: its α-Net, the corrupted and the clean run's
-    aware: dict[str, tuple[str, MapTrust, MapTrust]] = {}
-    for n in [] if lidar else nets:
-        aware[f"{n}+map"] = (n, MapTrust(), MapTrust())
-        if eyes_margin is not None:
-            aware[f"{n}+map+eyes"] = (
-                n,
-                MapTrust(eyes_margin=eyes_margin),
-                MapTrust(eyes_margin=eyes_margin),
-            )
-    # the eyes choose the scale: per variant, the choice of the corrupted and of the clean run
-    choices: dict[str, tuple[ScaleChoice, ScaleChoice]] = {}
-    if scale_choice and not lidar:
-        if eyes_margin is None:
-            raise ValueError(
-                "the scale choice is measured with map trust and the eyes: give an eyes margin"
-            )
-        for n, net in nets.items():
-            if not getattr(net, "uses_evidence", False):
-                aware[f"{n}+map+eyes+scales"] = (n, MapTrust(eyes_margin=eyes_margin),
-                                                 MapTrust(eyes_margin=eyes_margin))  # fmt: skip
-                choices[f"{n}+map+eyes+scales"] = (ScaleChoice(net, margin=eyes_margin),
-                                                   ScaleChoice(net, margin=eyes_margin))  # fmt: skip
-    seen_smaller = {v: {"corrupted_run": [], "clean_run": []} for v in choices}
-    for v in aware:
-        maps[f"alpha:{v}"] = new_map()
-        clean_maps[f"clean+alpha:{v}"] = new_map()
-    attribution = VoxelMap(voxel_size_m, len(events) + 1, "vote", "per_point")
-    labelled = first.labels is not None and tuple(base.class_names or ()) == loaded.class_names
-    gt = VoxelGroundTruth(voxel_size_m, k) if labelled else None
-    pixels = {n: _Pixels() for n in (*nets, *aware)}
-    frame_log = {v: {"corrupted_run": [], "clean_run": []} for v in aware}  # map trust per frame
-    trust_ms: dict[bool, list[float]] = {False: [], True: []}  # map trust's ms a frame
-    rng = np.random.default_rng(seed)
-    strips: list[tuple[float, int, dict]] = []
+        self.depth_range = MappingConfig()  # map-build's depth limits
+        self.sequence, self.segmenter, self.frames, self.discount = sequence, segmenter, frames, discount
+        self.alpha_checkpoints, self.voxel_size_m = alpha_checkpoints, voxel_size_m
+        base, first, lidar = _open_frames(sequence, frames)
+        self.base, self.lidar = base, lidar
+        self.loaded = loaded = load_perception(segmenter, checkpoint, (alpha_checkpoints or [None])[0],
+                                               SegmenterOptions(lidar=lidar))  # fmt: skip
+        nets: dict = {}
+        if loaded.alpha_net is not None:
+            nets[Path(loaded.alpha_source).stem] = loaded.alpha_net
+        for path in (alpha_checkpoints or [])[1:]:
+            nets[Path(path).stem] = load_alpha_net(path)[0]
+        self.nets = nets
+        self.kinds = kinds = tuple(kinds) if kinds else (LIDAR_KINDS if lidar else CAMERA_KINDS)
+        self.schedule_args = {"severities": list(severities), "region": region,
+                              "corrupted_fraction": corrupted_fraction, "burst_len": burst_len,
+                              "coverage": coverage, "seed": seed}  # fmt: skip
+        self.bursts = BurstCorruptedSequence(base, kinds, severities, corrupted_fraction, burst_len, region,
+                                             coverage, seed)  # fmt: skip
+        self.events = sorted({e[:2] for e in self.bursts.schedule if e is not None})
+        self.event_id = {e: j for j, e in enumerate(self.events)}
+        self.k = k = len(loaded.class_names)
+        self.seg = Perceiver(loaded.segmenter, None, "none")
+        self.rules = {"none": Perceiver(None, None, "none"),
+                      "global": Perceiver(None, None, "global", global_alpha=global_alpha),
+                      "oracle": Perceiver(None, None, "mask", alpha_noisy=0.0, alpha_clean=1.0)}  # fmt: skip
+        self.learned = {name: Perceiver(None, net, discount) for name, net in nets.items()}
+        self.ema_name = f"alpha:{next(iter(nets))}+ema" if nets and not lidar else None
+        self.ema = AlphaEMA(ema_decay) if self.ema_name else None
 
-    def project(frame):
+        def new_map():
+            return VoxelMap(voxel_size_m, k, "dempster", "frame_mean", loaded.class_names, track_alpha=True)
+
+        self.reference = new_map()
+        self.maps = {name: new_map() for name in (*self.rules, *(f"alpha:{n}" for n in nets))}
+        if self.ema_name:
+            self.maps[self.ema_name] = new_map()
+        self.clean_maps = {f"clean+alpha:{n}": new_map() for n in nets}
+        self.aware, self.choices = _aware_variants(nets, lidar, eyes_margin, scale_choice)
+        self.seen_smaller = {v: {"corrupted_run": [], "clean_run": []} for v in self.choices}
+        for v in self.aware:
+            self.maps[f"alpha:{v}"] = new_map()
+            self.clean_maps[f"clean+alpha:{v}"] = new_map()
+        self.attribution = VoxelMap(voxel_size_m, len(self.events) + 1, "vote", "per_point")
+        labelled = first.labels is not None and tuple(base.class_names or ()) == loaded.class_names
+        self.gt = VoxelGroundTruth(voxel_size_m, k) if labelled else None
+        self.pixels = {n: _Pixels() for n in (*nets, *self.aware)}
+        self.frame_log = {v: {"corrupted_run": [], "clean_run": []} for v in self.aware}  # map trust per frame
+        self.trust_ms: dict[bool, list[float]] = {False: [], True: []}  # map trust's ms a frame
+        self.rng = np.random.default_rng(seed)
+        self.strips: list[tuple[float, int, dict]] = []
+
+    def project(self, frame):
+        from evmap.datasets.range_image import spherical_projection
+        from evmap.mapping.backproject import backproject_depth, transform_points
+
         if frame.depth_m is not None:
+            d = self.depth_range
             return None, backproject_depth(frame.depth_m, frame.K, frame.world_from_sensor, frame.rgb,
-                                           1, depth_range.min_depth_m, depth_range.max_depth_m)  # fmt: skip
+                                           1, d.min_depth_m, d.max_depth_m)  # fmt: skip
         proj = spherical_projection(frame.points, width=2048)
         return proj, transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
 
-    def perceive(frame, proj):
+    def perceive(self, frame, proj):
         """Evidence (grid, K), every α-Net's α (grid) and the networks' input for one frame."""
-        x = seg._input(frame, proj)
-        e = loaded.segmenter(x)  # (1, K, H, W)
-        alphas = {n: predict_alpha(net, x, e)[0] for n, net in nets.items()}
+        import torch
+        from evmap.perception.alpha_net import predict_alpha
+
+        x = self.seg._input(frame, proj)
+        e = self.loaded.segmenter(x)  # (1, K, H, W)
+        alphas = {n: predict_alpha(net, x, e)[0] for n, net in self.nets.items()}
         e = e[0].movedim(0, -1)
         if proj is not None:
             rows, cols = torch.as_tensor(proj.rows), torch.as_tensor(proj.cols)
@@ -263,169 +249,210 @@ def run(
             alphas = {n: a[rows, cols] for n, a in alphas.items()}
         return e.float(), {n: a.float().numpy() for n, a in alphas.items()}, x
 
-    with torch.inference_mode():
-        for i in range(len(base)):
-            clean = base[i]
-            frame = bursts.corrupt_frame(i, clean)
-            event = bursts.schedule[i]
-            proj_c, bp_c = project(clean)
-            e_c, a_c, x_c = perceive(clean, proj_c)
+    def fuse(self, m, obs, bp) -> None:
+        k = self.k
+        m.integrate(bp.points_world, obs.bpa.reshape(-1, k + 1)[bp.pixel_index], obs.alpha.reshape(-1)[bp.pixel_index])
+
+    def step(self, i: int) -> None:
+        """Frame ``i``: clean and corrupted, perceived once, fused into every variant's map."""
+        clean = self.base[i]
+        frame = self.bursts.corrupt_frame(i, clean)
+        event = self.bursts.schedule[i]
+        proj_c, bp_c = self.project(clean)
+        e_c, a_c, x_c = self.perceive(clean, proj_c)
+        if event is None:
+            bp, e_x, a_x, x_x = bp_c, e_c, a_c, x_c
+        else:
+            proj, bp = self.project(frame)
+            e_x, a_x, x_x = self.perceive(frame, proj)
+        mask = frame.noise_mask if frame.noise_mask is not None else np.zeros(e_x.shape[:-1], bool)
+        ref_obs = self.rules["none"].observe(e_c, None, None)
+        self.fuse(self.reference, ref_obs, bp_c)
+        if self.gt is not None:
+            y = clean.labels.reshape(-1) if clean.depth_m is not None else clean.labels
+            self.gt.add(bp_c.points_world, y[bp_c.pixel_index])
+        for name, rule in self.rules.items():
+            self.fuse(self.maps[name], rule.observe(e_x, mask, None), bp)
+        seen = {}  # per α-Net: its observations of the corrupted and of the clean frame
+        for name, perc in self.learned.items():
+            seen[name] = (perc.observe(e_x, mask, a_x[name]), perc.observe(e_c, None, a_c[name]))
+            self.fuse(self.maps[f"alpha:{name}"], seen[name][0], bp)
+            self.fuse(self.clean_maps[f"clean+alpha:{name}"], seen[name][1], bp_c)
+        map_alpha = self._map_aware(event, seen, (bp, bp_c), (x_x, x_c), (a_x, a_c), (e_x, e_c), mask)
+        if self.ema_name:
+            first_net = next(iter(self.nets))
+            fused = self.ema.update(a_x[first_net], frame.depth_m, frame.K, frame.world_from_sensor)
+            self.fuse(self.maps[self.ema_name], self.learned[first_net].observe(e_x, mask, fused), bp)
+        self._attribute(bp, mask, event)
+        self._pixel_stats(i, frame, event, ref_obs.labels, e_x.argmax(-1).numpy(), a_x, map_alpha, mask)
+
+    def _map_aware(self, event, seen, bps, xs, alphas, evidences, mask) -> dict:
+        """The map-aware variants of the frame, on the corrupted and the clean run; returns each
+        variant's α times map trust on the corrupted frame."""
+        import torch
+        from evmap.perception.map_trust import block_cells
+
+        k, map_alpha = self.k, {}
+        for variant, (name, mt, mt_clean) in self.aware.items():
+            runs = [(self.maps[f"alpha:{variant}"], mt, seen[name][0], bps[0]),
+                    (self.clean_maps[f"clean+alpha:{variant}"], mt_clean, seen[name][1], bps[1])]  # fmt: skip
+            distrusts = [None if mt.eyes_margin is None else 1.0 - float(np.mean(a[name])) for a in alphas]
+            if variant in self.choices:  # the α each run's eyes choose the scale of
+                for j, (choice, x_, a_, e_, mask_) in enumerate(
+                    zip(self.choices[variant], xs, alphas, evidences, (mask, None))
+                ):
+                    a_sel, distrusts[j], smaller = choice.choose(x_, torch.as_tensor(a_[name]))
+                    self.seen_smaller[variant][("corrupted_run", "clean_run")[j]].append(smaller)
+                    if smaller:  # otherwise the α-Net's own observation of the frame stands
+                        runs[j] = (*runs[j][:2], self.learned[name].observe(e_, mask_, a_sel.numpy()), runs[j][3])
+            for (m, trust, obs, b), distrust in zip(runs, distrusts, strict=True):
+                cells, n_cells = block_cells(tuple(obs.alpha.shape[:2]), trust.block)
+                t0 = time.perf_counter()
+                bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
+                                      b.pixel_index, cells, n_cells, distrust)  # fmt: skip
+                if trust is mt and variant == f"{name}+map":  # its cost, clean or corrupted
+                    self.trust_ms[event is not None].append(1e3 * (time.perf_counter() - t0))
+                m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index], rows=b.pixel_index)
+            map_alpha[variant] = runs[0][2].alpha * mt.row_alpha.reshape(alphas[0][name].shape)
+            for run_name, t in (("corrupted_run", mt), ("clean_run", mt_clean)):
+                self.frame_log[variant][run_name].append({k_: t.last[k_] for k_ in FRAME_KEYS})
+        return map_alpha
+
+    def _attribute(self, bp, mask, event) -> None:
+        """Which observations were corrupted, and by which event."""
+        flat_mask = mask.reshape(-1)[bp.pixel_index]
+        onehot = np.zeros((len(flat_mask), len(self.events) + 2), np.float32)
+        onehot[:, 0] = ~flat_mask
+        if event is not None:
+            onehot[flat_mask, 1 + self.event_id[event[:2]]] = 1
+        self.attribution.integrate(bp.points_world, onehot)
+
+    def _pixel_stats(self, i, frame, event, labels_c, labels_x, a_x, map_alpha, mask) -> None:
+        same_grid = labels_c.shape == labels_x.shape
+        for name, px in self.pixels.items():
+            a = map_alpha[name] if name in map_alpha else a_x[name]
             if event is None:
-                proj, bp, e_x, a_x, x_x = proj_c, bp_c, e_c, a_c, x_c
-            else:
-                proj, bp = project(frame)
-                e_x, a_x, x_x = perceive(frame, proj)
-            mask = (
-                frame.noise_mask if frame.noise_mask is not None else np.zeros(e_x.shape[:-1], bool)
-            )
+                px.clean_sum += float(a.sum())
+                px.clean_n += int(a.size)
+            pick = self.rng.choice(a.size, min(a.size, PIXELS_PER_FRAME), replace=False)
+            px.score.append(1 - a.reshape(-1)[pick])
+            px.noise.append(mask.reshape(-1)[pick])
+            px.changed.append((labels_c != labels_x).reshape(-1)[pick] if same_grid else np.zeros(len(pick), bool))
+            px.event.append(np.full(len(pick), -1 if event is None else self.event_id[event[:2]]))
+        if event is not None and same_grid and frame.rgb is not None and self.nets:
+            changed = float((labels_c != labels_x).mean())
+            self.strips.append((changed, i, {"rgb": frame.rgb, "alpha": a_x[next(iter(self.nets))],
+                                             "clean": labels_c, "corrupted": labels_x,
+                                             "event": f"{event[0]}:{event[1]}:{event[2]}"}))  # fmt: skip
+            self.strips = sorted(self.strips, key=lambda s: -s[0])[:4]
 
-            def fuse(m, obs, points=bp, which=bp):
-                m.integrate(points.points_world, obs.bpa.reshape(-1, k + 1)[which.pixel_index],
-                            obs.alpha.reshape(-1)[which.pixel_index])  # fmt: skip
+    def finish(self, out: Path) -> dict:
+        """Every variant against the reference; writes the outputs and returns the results."""
+        from ..stages.clock import finite
 
-            ref_obs = rules["none"].observe(e_c, None, None)
-            fuse(reference, ref_obs, bp_c, bp_c)
-            if gt is not None:
-                y = clean.labels.reshape(-1) if clean.depth_m is not None else clean.labels
-                gt.add(bp_c.points_world, y[bp_c.pixel_index])
-            for name, rule in rules.items():
-                fuse(maps[name], rule.observe(e_x, mask, None))
-            seen = {}  # per α-Net: its observations of the corrupted and of the clean frame
-            for name, perc in learned.items():
-                seen[name] = (
-                    perc.observe(e_x, mask, a_x[name]),
-                    perc.observe(e_c, None, a_c[name]),
-                )
-                fuse(maps[f"alpha:{name}"], seen[name][0])
-                fuse(clean_maps[f"clean+alpha:{name}"], seen[name][1], bp_c, bp_c)
-            map_alpha = {}
-            for variant, (name, mt, mt_clean) in aware.items():
-                runs = [(maps[f"alpha:{variant}"], mt, seen[name][0], bp),
-                        (clean_maps[f"clean+alpha:{variant}"], mt_clean, seen[name][1], bp_c)]  # fmt: skip
-                distrusts = [None if mt.eyes_margin is None else 1.0 - float(np.mean(a_x[name])),
-                             None if mt.eyes_margin is None else 1.0 - float(np.mean(a_c[name]))]  # fmt: skip
-                if variant in choices:  # the α each run's eyes choose the scale of
-                    for j, (choice, x_, a_, e_, mask_) in enumerate(
-                        zip(choices[variant], (x_x, x_c), (a_x, a_c), (e_x, e_c), (mask, None))
-                    ):
-                        a_sel, distrusts[j], smaller = choice.choose(x_, torch.as_tensor(a_[name]))
-                        seen_smaller[variant][("corrupted_run", "clean_run")[j]].append(smaller)
-                        if smaller:  # otherwise the α-Net's own observation of the frame stands
-                            runs[j] = (
-                                *runs[j][:2],
-                                learned[name].observe(e_, mask_, a_sel.numpy()),
-                                runs[j][3],
-                            )
-                for (m, trust, obs, b), distrust in zip(runs, distrusts, strict=True):
-                    cells, n_cells = block_cells(tuple(obs.alpha.shape[:2]), trust.block)
-                    t0 = time.perf_counter()
-                    bpas = trust.discount(m, b.points_world, obs.bpa.reshape(-1, k + 1),
-                                          b.pixel_index, cells, n_cells, distrust)  # fmt: skip
-                    if trust is mt and variant == f"{name}+map":  # its cost, clean or corrupted
-                        trust_ms[event is not None].append(1e3 * (time.perf_counter() - t0))
-                    m.integrate(b.points_world, bpas, obs.alpha.reshape(-1)[b.pixel_index],
-                                rows=b.pixel_index)  # fmt: skip
-                map_alpha[variant] = runs[0][2].alpha * mt.row_alpha.reshape(a_x[name].shape)
-                for run_name, t in (("corrupted_run", mt), ("clean_run", mt_clean)):
-                    frame_log[variant][run_name].append({k_: t.last[k_] for k_ in FRAME_KEYS})
-            if ema_name:
-                first_net = next(iter(nets))
-                fused = ema.update(a_x[first_net], frame.depth_m, frame.K, frame.world_from_sensor)
-                fuse(maps[ema_name], learned[first_net].observe(e_x, mask, fused))
-            # which observations were corrupted, and by which event
-            flat_mask = mask.reshape(-1)[bp.pixel_index]
-            onehot = np.zeros((len(flat_mask), len(events) + 2), np.float32)
-            onehot[:, 0] = ~flat_mask
-            if event is not None:
-                onehot[flat_mask, 1 + event_id[event[:2]]] = 1
-            attribution.integrate(bp.points_world, onehot)
-            # pixel statistics
-            labels_c, labels_x = ref_obs.labels, e_x.argmax(-1).numpy()
-            same_grid = labels_c.shape == labels_x.shape
-            for name, px in pixels.items():
-                a = map_alpha[name] if name in map_alpha else a_x[name]
-                if event is None:
-                    px.clean_sum += float(a.sum())
-                    px.clean_n += int(a.size)
-                pick = rng.choice(a.size, min(a.size, PIXELS_PER_FRAME), replace=False)
-                px.score.append(1 - a.reshape(-1)[pick])
-                px.noise.append(mask.reshape(-1)[pick])
-                px.changed.append(
-                    (labels_c != labels_x).reshape(-1)[pick]
-                    if same_grid
-                    else np.zeros(len(pick), bool)
-                )
-                px.event.append(np.full(len(pick), -1 if event is None else event_id[event[:2]]))
-            if event is not None and same_grid and clean.rgb is not None and nets:
-                changed = float((labels_c != labels_x).mean())
-                strips.append((changed, i, {"rgb": frame.rgb, "alpha": a_x[next(iter(nets))],
-                                            "clean": labels_c, "corrupted": labels_x,
-                                            "event": f"{event[0]}:{event[1]}:{event[2]}"}))  # fmt: skip
-                strips = sorted(strips, key=lambda s: -s[0])[:4]
-            if progress is not None:
-                progress(i + 1, len(base))
+        out.mkdir(parents=True, exist_ok=True)
+        variants = self._variant_rows()
+        bursts, loaded = self.bursts, self.loaded
+        result = {
+            "sequence": self.sequence,
+            "frames": self.frames,
+            "segmenter": self.segmenter,
+            "checkpoint": str(loaded.checkpoint),
+            "alpha_nets": {n: s for n, s in zip(self.nets, [loaded.alpha_source, *(self.alpha_checkpoints or [])[1:]])},
+            "discount": self.discount,
+            "schedule": {"kinds": list(self.kinds), **self.schedule_args,
+                         "corrupted_frames": int(bursts.corrupted.sum()), "frames": len(self.base),
+                         "events": [f"{k_}:{s_}" for k_, s_ in self.events],
+                         "per_frame": [None if e is None else ":".join(map(str, e)) for e in bursts.schedule]},
+            "variants": variants,
+            "pixel": {name: _pixel_figures(px, self.events) for name, px in self.pixels.items()},
+            "map_trust_frames": {n: _frame_figures(log, bursts.corrupted) for n, log in self.frame_log.items()},
+            "frames_seen_smaller": {v: _smaller_figures(r, bursts.corrupted) for v, r in self.seen_smaller.items()},
+            "map_trust_ms": {"clean_frames": float(np.mean(self.trust_ms[False])) if self.trust_ms[False] else None,
+                             "corrupted_frames": float(np.mean(self.trust_ms[True])) if self.trust_ms[True] else None},
+        }  # fmt: skip
+        (out / "results.json").write_text(json.dumps(finite(result), indent=2))
+        (out / "table.md").write_text(table(result))
+        _plots(out, result, self.strips, loaded.class_names)
+        return result
 
-    ref_view = reference.decode()
-    variants: dict[str, dict] = {}
-    for name, m in {**maps, **clean_maps}.items():
-        view = m.decode()
-        row = compare_maps(view, ref_view, attribution, len(events))
-        row["voxels"] = len(view)
-        row["mean_alpha"] = (
-            float(np.nanmean(view.mean_alpha)) if view.mean_alpha is not None else float("nan")
-        )
-        if gt is not None:
-            mm = evaluate_map(view, gt)
-            row.update(
-                voxel_miou=mm.get("voxel_miou", float("nan")),
-                voxel_ece=mm.get("voxel_ece", float("nan")),
-            )
-        variants[name] = row
-    if gt is not None:
-        mm = evaluate_map(ref_view, gt)
-        variants["reference"] = {"voxels": len(ref_view), "voxel_miou": mm.get("voxel_miou"),
-                                 "voxel_ece": mm.get("voxel_ece")}  # fmt: skip
-    none, oracle = variants["none"], variants["oracle"]
-    for name, row in variants.items():
-        if name.startswith("clean+") or name == "reference":
-            continue
-        for key, metric in (("gap_closed_corrupted", "agreement_corrupted"), ("gap_closed_all", "agreement_all"),
-                            ("gap_closed_miou", "voxel_miou")):  # fmt: skip
-            if metric in row and row[metric] is not None:
-                row[key] = gap_closed(row[metric], none[metric], oracle[metric])
-        if "agreement_by_event" in row:
-            row["gap_closed_by_event"] = {
-                e: gap_closed(
-                    v,
-                    none["agreement_by_event"].get(e, np.nan),
-                    oracle["agreement_by_event"].get(e, np.nan),
-                )
-                for e, v in row["agreement_by_event"].items()
-            }
-    pixel = {name: _pixel_figures(px, events) for name, px in pixels.items()}
-    result = {
-        "sequence": sequence,
-        "frames": frames,
-        "segmenter": segmenter,
-        "checkpoint": str(loaded.checkpoint),
-        "alpha_nets": {n: s for n, s in zip(nets, [loaded.alpha_source, *(alpha_checkpoints or [])[1:]])},
-        "discount": discount,
-        "schedule": {"kinds": list(kinds), "severities": list(severities), "region": region,
-                     "corrupted_fraction": corrupted_fraction, "burst_len": burst_len, "coverage": coverage,
-                     "seed": seed, "corrupted_frames": int(bursts.corrupted.sum()), "frames": len(base),
-                     "events": [f"{k_}:{s_}" for k_, s_ in events],
-                     "per_frame": [None if e is None else ":".join(map(str, e)) for e in bursts.schedule]},
-        "variants": variants,
-        "pixel": pixel,
-        "map_trust_frames": {n: _frame_figures(log, bursts.corrupted) for n, log in frame_log.items()},
-        "frames_seen_smaller": {v: _smaller_figures(r, bursts.corrupted) for v, r in seen_smaller.items()},
-        "map_trust_ms": {"clean_frames": float(np.mean(trust_ms[False])) if trust_ms[False] else None,
-                         "corrupted_frames": float(np.mean(trust_ms[True])) if trust_ms[True] else None},
-    }  # fmt: skip
-    (out / "results.json").write_text(json.dumps(_finite(result), indent=2))
-    (out / "table.md").write_text(table(result))
-    _plots(out, result, strips, loaded.class_names)
-    return result
+    def _variant_rows(self) -> dict[str, dict]:
+        from evmap.mapping.evaluation import evaluate_map
+
+        ref_view = self.reference.decode()
+        variants: dict[str, dict] = {}
+        for name, m in {**self.maps, **self.clean_maps}.items():
+            view = m.decode()
+            row = compare_maps(view, ref_view, self.attribution, len(self.events))
+            row["voxels"] = len(view)
+            row["mean_alpha"] = float(np.nanmean(view.mean_alpha)) if view.mean_alpha is not None else float("nan")
+            if self.gt is not None:
+                mm = evaluate_map(view, self.gt)
+                row.update(voxel_miou=mm.get("voxel_miou", float("nan")), voxel_ece=mm.get("voxel_ece", float("nan")))
+            variants[name] = row
+        if self.gt is not None:
+            mm = evaluate_map(ref_view, self.gt)
+            variants["reference"] = {"voxels": len(ref_view), "voxel_miou": mm.get("voxel_miou"),
+                                     "voxel_ece": mm.get("voxel_ece")}  # fmt: skip
+        none, oracle = variants["none"], variants["oracle"]
+        for name, row in variants.items():
+            if name.startswith("clean+") or name == "reference":
+                continue
+            for key, metric in (("gap_closed_corrupted", "agreement_corrupted"), ("gap_closed_all", "agreement_all"),
+                                ("gap_closed_miou", "voxel_miou")):  # fmt: skip
+                if metric in row and row[metric] is not None:
+                    row[key] = gap_closed(row[metric], none[metric], oracle[metric])
+            if "agreement_by_event" in row:
+                row["gap_closed_by_event"] = {
+                    e: gap_closed(v, none["agreement_by_event"].get(e, np.nan), oracle["agreement_by_event"].get(e, np.nan))
+                    for e, v in row["agreement_by_event"].items()
+                }
+        return variants
+
+
+def _open_frames(sequence: str, frames: str | None):
+    """``(frames, the first, LiDAR?)`` of the benchmark: pose-less scans posed by KISS-ICP, as
+    map-build does."""
+    from evmap.datasets import FrameRange, open_sequence, parse_frame_range
+
+    base = open_sequence(sequence)
+    if frames:
+        base = FrameRange(base, *parse_frame_range(frames))
+    first = base[0]
+    lidar = first.points is not None and first.depth_m is None
+    if lidar and not getattr(base, "has_poses", True):
+        from evmap.datasets.odometry import PosedSequence, kiss_icp_poses
+
+        poses = kiss_icp_poses(base[i].points for i in range(len(base)))
+        base = PosedSequence(base, dict(enumerate(poses)))
+        first = base[0]
+    return base, first, lidar
+
+
+def _aware_variants(nets: dict, lidar: bool, eyes_margin, scale_choice: bool):
+    """The map-aware variants (camera frames): the appearance α, then the map checks the frame
+    (and, with ``eyes_margin``, a second variant also weighs each frame by its appearance
+    distrust against the recording's own); per variant: its α-Net, the corrupted and the clean
+    run's map trust. With ``scale_choice``, the eyes choose the scale too: per variant, the
+    choice of the corrupted and of the clean run."""
+    from evmap.perception.map_trust import MapTrust
+    from evmap.perception.scale_choice import ScaleChoice
+
+    aware: dict[str, tuple] = {}
+    for n in [] if lidar else nets:
+        aware[f"{n}+map"] = (n, MapTrust(), MapTrust())
+        if eyes_margin is not None:
+            aware[f"{n}+map+eyes"] = (n, MapTrust(eyes_margin=eyes_margin), MapTrust(eyes_margin=eyes_margin))
+    choices: dict[str, tuple] = {}
+    if scale_choice and not lidar:
+        if eyes_margin is None:
+            raise ValueError("the scale choice is measured with map trust and the eyes: give an eyes margin")
+        for n, net in nets.items():
+            if not getattr(net, "uses_evidence", False):
+                aware[f"{n}+map+eyes+scales"] = (n, MapTrust(eyes_margin=eyes_margin), MapTrust(eyes_margin=eyes_margin))
+                choices[f"{n}+map+eyes+scales"] = (ScaleChoice(net, margin=eyes_margin),
+                                                   ScaleChoice(net, margin=eyes_margin))  # fmt: skip
+    return aware, choices
 
 
 def _smaller_figures(flags: dict, corrupted: np.ndarray) -> dict:

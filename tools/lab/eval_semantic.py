@@ -314,7 +314,7 @@ def run(cfg: BuildConfig, out: Path, labels: str | Path | None = None,
         perceive_ms=build.get("stage_ms_per_frame", {}).get("perceive"),
     )
     out.mkdir(parents=True, exist_ok=True)
-    from ..pipeline import _finite
+    from ..stages.clock import finite as _finite
 
     res = _finite(res)  # NaN (a class never seen) as null: strict JSON
     (out / "results.json").write_text(json.dumps(res, indent=2))

@@ -135,7 +135,7 @@ def run(
     from evmap.perception.trust_train import IMAGE_CORRUPTIONS
 
     from ..perception_loader import load_perception
-    from ..pipeline import _finite
+    from ..stages.clock import finite as _finite
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from evmap.mapping.temporal import paired_comparison
 
-from ..pipeline import _finite
+from ..stages.clock import finite as _finite
 
 Experiment = Callable[[int, Path], dict[str, dict[str, float]]]
 

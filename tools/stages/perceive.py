@@ -1,0 +1,211 @@
+"""Stage 2, perception (``cfg.perception``): the segmenter and α-Net a run uses (resolved from
+``auto``, loaded once per process), the :class:`~evmap.perception.perceiver.Perceiver` that turns a
+frame into an observation (evidence, the eyes' α, the discounted BPA), the scale the eyes choose,
+the depth's geometry as a second source of evidence, and the LiDAR sensor a scan is read as."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from evmap.base.files import atomic_write
+
+from ..config import DEFAULT_CHECKPOINT, EYES_MARGIN, resolve_device
+from .clock import PipelineError
+
+
+class PerceiveStage:
+    """The network side of a run.
+
+    Attributes (after :meth:`open`):
+        kind: the resolved segmenter (written back into ``cfg.perception.segmenter``).
+        class_names: the network's K classes.
+        perceiver: the :class:`Perceiver`.
+        labelled_by, checkpoint_path, alpha_source, temperature: what labelled the map.
+        predictions: the folder of saved predictions replayed instead of a network, or None.
+        geometry: the :class:`GeometrySource` of ``geometry on``, or None.
+    """
+
+    def __init__(self, p, source, warn: Callable[[str], None], cache: dict | None = None) -> None:
+        self.p, self.source, self.warn = p, source, warn
+        self.cache = cache if cache is not None else {}
+        self._sensor_warned: set[str] = set()  # kinds of LiDAR sensor warning already given
+        self.range_width = 2048
+
+    def open(self) -> None:
+        from evmap.perception.perceiver import Perceiver
+
+        from ..perception_loader import load_perception, resolve_segmenter
+
+        p, src = self.p, self.source
+        kind, note = resolve_segmenter("predictions" if p.predictions else p.segmenter, p.checkpoint,
+                                       src.data.sequence, src.lidar, p.models)  # fmt: skip
+        if note:
+            self.warn(note)
+        self.kind = p.segmenter = kind  # the resolved choice goes into config.yaml and metrics.json
+        loaded = self._load(kind, load_perception)
+        self.class_names = loaded.class_names
+        self.predictions = None
+        if kind == "predictions":
+            from evmap.perception.predictions import PredictionFolder
+
+            self.predictions = PredictionFolder(p.predictions, len(self.class_names), p.prediction_kind,
+                                                p.evidence or "exp", p.label_confidence)  # fmt: skip
+        self.save_predictions = Path(p.save_predictions) if p.save_predictions else None
+        if self.save_predictions is not None:
+            with atomic_write(self.save_predictions / "classes.txt", "w") as fh:
+                fh.write("\n".join(self.class_names) + "\n")
+        self.checkpoint_path, self.alpha_source = loaded.checkpoint, loaded.alpha_source
+        if kind == "predictions":  # no network: metrics.json names the predictions folder
+            self.checkpoint_path = Path(p.predictions)
+        self.labelled_by = f"{kind} {Path(self.checkpoint_path).name}"
+        for w in loaded.warnings:
+            self.warn(w)
+        self.temperature = loaded.temperature if p.temperature is None else p.temperature
+        self.perceiver = Perceiver(loaded.segmenter, loaded.alpha_net, p.discount, self.temperature,
+                                   p.global_alpha, p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
+                                   "range" if src.lidar else "rgb", p.grid,
+                                   self._scale_choice(loaded.segmenter, loaded.alpha_net))  # fmt: skip
+        self.geometry = self._geometry()
+
+    def _load(self, kind: str, load_perception):
+        """The networks of ``kind`` (from the process's cache when an earlier run loaded them)."""
+        from ..perception_loader import SegmenterOptions
+
+        p = self.p
+        classes = p.classes
+        if kind == "predictions" and not classes and (Path(p.predictions) / "classes.txt").is_file():
+            classes = str(Path(p.predictions) / "classes.txt")
+        if kind == "predictions" and not classes:
+            raise PipelineError(
+                f"{p.predictions}: give the class names (--classes FILE, or classes.txt in the folder)"
+            )
+        onnx = {"layout": p.onnx_layout, "color": p.onnx_color, "scale": p.onnx_scale, "output": p.onnx_output,
+                "mean": tuple(p.onnx_mean) if p.onnx_mean else None,
+                "std": tuple(p.onnx_std) if p.onnx_std else None}  # fmt: skip
+        opts = SegmenterOptions(p.backend, classes, p.evidence, onnx, self.source.lidar, p.tflite_scores,
+                                p.models, p.evidence_calibration, p.input_fit)  # fmt: skip
+        alpha_ck = p.alpha_checkpoint
+        if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
+            alpha_ck = str(DEFAULT_CHECKPOINT)  # the shipped GRU layer was trained on its α-Net
+        key = (kind, p.checkpoint, alpha_ck, repr(opts))
+        if key not in self.cache:
+            self.cache[key] = load_perception(kind, p.checkpoint, alpha_ck, opts)
+        return self.cache[key]
+
+    def _scale_choice(self, segmenter, alpha_net):
+        """``--alpha-scales eyes``: the recording's :class:`ScaleChoice`, or None."""
+        from evmap.perception.dual import DualBranchSegmenter
+
+        p = self.p
+        if p.alpha_scales == "full":
+            return None
+        if isinstance(segmenter, DualBranchSegmenter):
+            raise PipelineError(f"alpha_scales {p.alpha_scales} needs a single-branch segmenter "
+                                "(this checkpoint is dual: each branch has its own alpha)")  # fmt: skip
+        if self.source.lidar:
+            self.warn(f"alpha_scales {p.alpha_scales}: the eyes choose the scale "
+                                 "of camera frames; these LiDAR scans keep theirs")  # fmt: skip
+            return None
+        if p.discount not in ("scale", "shafer", "linear") or alpha_net is None:
+            raise PipelineError(f"alpha_scales {p.alpha_scales} chooses the scale of a learned alpha; "
+                                f"discount {p.discount!r} (or no alpha-net) learns none")  # fmt: skip
+        from evmap.perception.scale_choice import ScaleChoice
+
+        try:
+            return ScaleChoice(alpha_net, margin=EYES_MARGIN)
+        except ValueError as exc:
+            raise PipelineError(f"alpha_scales {p.alpha_scales}: {exc}") from None
+
+    def _geometry(self):
+        """``geometry on``: the :class:`GeometrySource` of the recording's levels, or None."""
+        if self.p.geometry == "off":
+            return None
+        if self.source.lidar:
+            self.warn("geometry on: the geometry source reads depth images; these LiDAR scans are fused without it")
+            return None
+        from evmap.perception.geometry_source import GeometrySource, scene_levels
+
+        try:
+            levels = scene_levels(self.source.sequence, self.source.indices)
+            return GeometrySource(self.class_names, levels, self.p.geometry_mass)
+        except ValueError as exc:
+            raise PipelineError(str(exc)) from None
+
+    def replay(self, frame):
+        """``frame`` with the saved prediction it is replayed with (as it is without one)."""
+        if self.predictions is None:
+            return frame
+        evidence, trust = self.predictions.read(frame, self.p.grid == "network")
+        return frame.with_(evidence=evidence, trust=trust)
+
+    def perceive(self, i: int, frame) -> tuple:
+        """``(frame, observation, mismatch)`` of frame ``i``: a scan is read as its sensor (its
+        intensity rescaled), the network and the eyes run, the geometry source joins; ``mismatch``
+        says how the scan's sensor differs from the network's (None: it does not, or a camera)."""
+        proj, mismatch = None, None
+        if frame.points is not None:
+            from evmap.datasets.lidar_presets import TRAINING_SENSOR
+            from evmap.datasets.range_image import spherical_projection
+
+            # the sensor a scan is read as: for the real network (trained on KITTI's HDL-64E);
+            # the shipped range nets see every scan as their synthetic HDL-64E, as before
+            sensor, mismatch = (self._lidar_sensor(i, frame) if self.p.segmenter == "mininet3d"
+                                else (TRAINING_SENSOR, None))  # fmt: skip
+            if sensor.intensity_scale != 1.0 and frame.intensity is not None:
+                frame = frame.with_(intensity=(frame.intensity * sensor.intensity_scale).astype(np.float32))
+            proj = spherical_projection(frame.points, 64, self.range_width, sensor.fov_up_deg, sensor.fov_down_deg)
+        obs = self.perceiver.perceive(frame, proj)
+        if self.geometry is not None and frame.depth_m is not None:  # a second source of evidence
+            grid = obs.cell_bpa.shape[:2]
+            groups = self.geometry.cell_groups(frame, obs.cells, grid)
+            distrust = obs.eyes_distrust
+            obs = self.perceiver.observe(self.geometry.combine(obs.cell_evidence, groups), frame.noise_mask,
+                                         obs.alpha, obs.cells)  # fmt: skip
+            obs.eyes_distrust = distrust
+        return frame, obs, mismatch
+
+    def save(self, frame, obs) -> None:
+        """``save_predictions``: the frame's evidence on the grid it was computed on, and its α
+        (a replay takes each pixel's cell)."""
+        if self.save_predictions is None:
+            return
+        from evmap.perception.predictions import frame_keys, write_prediction
+
+        name = frame_keys(frame)[0]
+        write_prediction(self.save_predictions / f"{name}.npz", obs.cell_evidence, obs.alpha)
+
+    def _lidar_sensor(self, i: int, frame):
+        """``(the sensor whose geometry projects frame i, what differs from the network's training
+        sensor or None)``; the first scan of each kind of difference is named in a warning."""
+        from evmap.datasets.lidar_presets import SENSORS, TRAINING_SENSOR, estimate_sensor, mismatch
+
+        name = self.p.lidar_sensor
+        seen = self._sensor_warned
+        try:
+            est = estimate_sensor(frame.points, frame.intensity)
+        except ValueError as exc:  # a handful of returns: read as the sensor named, or the network's
+            if "small" not in seen:
+                seen.add("small")
+                self.warn(f"frame {i}: {exc}; read as {name if name != 'auto' else TRAINING_SENSOR.name}")
+            sensor = TRAINING_SENSOR if name == "auto" else SENSORS[name]
+            return sensor, mismatch(sensor)
+        if name == "auto":
+            differs = mismatch(est)
+            sensor = TRAINING_SENSOR if differs is None else est
+        else:  # the preset's geometry, the intensity scale the scan shows
+            import dataclasses
+
+            sensor = dataclasses.replace(SENSORS[name], intensity_scale=est.intensity_scale)
+            differs = mismatch(sensor)
+            off = mismatch(dataclasses.replace(est, intensity_scale=1.0), trained_on=SENSORS[name])
+            if off is not None and "preset" not in seen:
+                seen.add("preset")
+                self.warn(f"frame {i}: the scan does not fit the {name} preset ({off}); check --lidar-sensor")
+        if differs is not None and "mismatch" not in seen:
+            seen.add("mismatch")
+            factor = self.p.sensor_mismatch_alpha
+            self.warn(f"frame {i}: a scan of another sensor than the network's {TRAINING_SENSOR.name} "
+                                 f"({differs}): its trust is scaled by {factor:g}")  # fmt: skip
+        return sensor, differs
