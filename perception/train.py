@@ -275,7 +275,66 @@ def train(
     cal_idx = list(range(n - n_val - n_cal, n - n_val))
     val_idx = list(range(n - n_val, n))
 
-    # Models
+    seg, alpha_net, alpha_variant = _models(cfg, k, class_names)
+    model = _Model(seg, alpha_net)
+    params = [p for p in seg.parameters() if p.requires_grad] + (
+        list(alpha_net.parameters()) if alpha_net else []
+    )
+    opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
+    has_geometry = all(
+        f.depth_m is not None and f.world_from_sensor is not None and f.K is not None for f in clean
+    )
+
+    def corrupted(epoch: int, idx: list[int]):
+        seq = _ListSequence([clean[i] for i in idx], class_names)
+        cs = CorruptedSequence(seq, cfg.corruptions, cfg.severities, cfg.corruption_probability, cfg.corruption_region,
+                               cfg.corruption_coverage, seed=cfg.seed * 1000 + epoch)  # fmt: skip
+        return [cs[i] for i in range(len(cs))]
+
+    rng = np.random.default_rng(cfg.seed)
+    history: list[dict[str, float]] = []
+    val_frames = corrupted(10_000, val_idx)
+    for epoch in range(cfg.epochs):
+        record = _epoch(cfg, epoch, model, opt, corrupted(epoch, train_idx), clean, train_idx, has_geometry, rng)
+        sched.step()
+        if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs:
+            seg.eval()
+            if alpha_net is not None:
+                alpha_net.eval()
+            val_now = evaluate_frames(seg, alpha_net, val_frames, seg.input_kind, 1.0, cfg.range_width)
+            record.update({f"val_{k2}": v for k2, v in val_now.items()})
+        history.append(record)
+        if progress is not None:
+            progress(epoch + 1, cfg.epochs, record)
+
+    # Temperature on the held-out calibration split
+    seg.eval()
+    if alpha_net is not None:
+        alpha_net.eval()
+    cal_frames = corrupted(20_000, cal_idx)
+    with torch.inference_mode():
+        x, y = _tensors(cal_frames, seg.input_kind, cfg.range_width)
+        e_hat = ds.bpa_to_evidence(model.outputs(x)["bpa"])
+    temperature = fit_temperature(e_hat.numpy(), y.numpy())
+    val = evaluate_frames(seg, alpha_net, val_frames, seg.input_kind, temperature, cfg.range_width)
+    n_params = {"segmenter": count_parameters(seg) if cfg.mode != "alpha_only" else sum(p.numel() for p in seg.parameters()),
+                "alpha_net": count_parameters(alpha_net) if alpha_net else 0}  # fmt: skip
+    extra = {
+        "train_config": _jsonable(asdict(cfg)),
+        "val": val,
+        "history": history,
+        "parameters": n_params,
+    }
+    save_checkpoint(out_path, seg, alpha_net, class_names, alpha_variant if alpha_net else None, _width_of(seg) if cfg.mode == "alpha_only" or cfg.init_checkpoint else cfg.width,
+                    temperature, extra)  # fmt: skip
+    return TrainResult(str(out_path), temperature, val, history, time.perf_counter() - t0, n_params)
+
+
+def _models(cfg: TrainConfig, k: int, class_names: tuple[str, ...]):
+    """``(segmenter, α-Net or None, α variant)`` to train: new ones, a checkpoint's to fine-tune,
+    or (``alpha_only``) a frozen checkpoint's segmenter with a new α-Net."""
+    start = None
     if cfg.mode == "alpha_only":
         if not cfg.init_checkpoint:
             raise ValueError("mode 'alpha_only' needs init_checkpoint (the frozen segmenter)")
@@ -305,93 +364,37 @@ def train(
             if dual
             else make_alpha_net(cfg.alpha_variant, INPUT_CHANNELS[seg.input_kind])
         )
-    model = _Model(seg, alpha_net)
-    params = [p for p in seg.parameters() if p.requires_grad] + (
-        list(alpha_net.parameters()) if alpha_net else []
-    )
-    opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
-    has_geometry = all(
-        f.depth_m is not None and f.world_from_sensor is not None and f.K is not None for f in clean
-    )
+    return seg, alpha_net, alpha_variant
 
-    def corrupted(epoch: int, idx: list[int]):
-        seq = _ListSequence([clean[i] for i in idx], class_names)
-        cs = CorruptedSequence(seq, cfg.corruptions, cfg.severities, cfg.corruption_probability, cfg.corruption_region,
-                               cfg.corruption_coverage, seed=cfg.seed * 1000 + epoch)  # fmt: skip
-        return [cs[i] for i in range(len(cs))]
 
-    rng = np.random.default_rng(cfg.seed)
-    history: list[dict[str, float]] = []
-    val_frames = corrupted(10_000, val_idx)
-    for epoch in range(cfg.epochs):
-        seg.train(cfg.mode != "alpha_only")
-        if alpha_net is not None:
-            alpha_net.train()
-        frames = corrupted(epoch, train_idx)
-        order = rng.permutation(len(frames))
-        kl_w = min(1.0, epoch / max(cfg.kl_anneal_epochs, 1))
-        sums: dict[str, float] = {}
-        # floor(n / batch) batches of at least batch_size frames (no batch of one: batch norm needs two)
-        for chunk in np.array_split(order, max(1, len(order) // cfg.batch_size)):
-            batch = [int(i) for i in chunk]
-            partners = [min(i + cfg.pair_gap, len(frames) - 1) for i in batch]
-            use_pairs = has_geometry and alpha_net is not None and cfg.weights.conflict > 0
-            ids = batch + (partners if use_pairs else [])
-            x, y = _tensors([frames[i] for i in ids], seg.input_kind, cfg.range_width)
-            out = model.outputs(x)
-            pairs = None
-            if use_pairs:
-                pairs = _pair_bpas(
-                    out["bpa"], batch, partners, clean, train_idx, cfg.pairs_per_frame, rng
-                )
-            terms = model.loss(
-                out, y, cfg.weights, kl_w, pairs, train_segmenter=cfg.mode != "alpha_only"
-            )
-            opt.zero_grad()
-            terms["total"].backward()
-            opt.step()
-            for name, v in terms.items():
-                sums[name] = sums.get(name, 0.0) + float(v.detach()) * len(batch)
-        sched.step()
-        record = {"epoch": epoch + 1, **{f"loss_{k2}": v / len(order) for k2, v in sums.items()}}
-        if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs:
-            seg.eval()
-            if alpha_net is not None:
-                alpha_net.eval()
-            record.update(
-                {
-                    f"val_{k2}": v
-                    for k2, v in evaluate_frames(
-                        seg, alpha_net, val_frames, seg.input_kind, 1.0, cfg.range_width
-                    ).items()
-                }
-            )
-        history.append(record)
-        if progress is not None:
-            progress(epoch + 1, cfg.epochs, record)
-
-    # Temperature on the held-out calibration split
-    seg.eval()
+def _epoch(cfg: TrainConfig, epoch: int, model, opt, frames: list, clean: list, train_idx: list[int],
+           has_geometry: bool, rng: np.random.Generator) -> dict[str, float]:
+    """One pass over the epoch's corrupted ``frames``; returns the mean loss terms."""
+    seg, alpha_net = model.seg, model.alpha_net
+    seg.train(cfg.mode != "alpha_only")
     if alpha_net is not None:
-        alpha_net.eval()
-    cal_frames = corrupted(20_000, cal_idx)
-    with torch.inference_mode():
-        x, y = _tensors(cal_frames, seg.input_kind, cfg.range_width)
-        e_hat = ds.bpa_to_evidence(model.outputs(x)["bpa"])
-    temperature = fit_temperature(e_hat.numpy(), y.numpy())
-    val = evaluate_frames(seg, alpha_net, val_frames, seg.input_kind, temperature, cfg.range_width)
-    n_params = {"segmenter": count_parameters(seg) if cfg.mode != "alpha_only" else sum(p.numel() for p in seg.parameters()),
-                "alpha_net": count_parameters(alpha_net) if alpha_net else 0}  # fmt: skip
-    extra = {
-        "train_config": _jsonable(asdict(cfg)),
-        "val": val,
-        "history": history,
-        "parameters": n_params,
-    }
-    save_checkpoint(out_path, seg, alpha_net, class_names, alpha_variant if alpha_net else None, _width_of(seg) if cfg.mode == "alpha_only" or cfg.init_checkpoint else cfg.width,
-                    temperature, extra)  # fmt: skip
-    return TrainResult(str(out_path), temperature, val, history, time.perf_counter() - t0, n_params)
+        alpha_net.train()
+    order = rng.permutation(len(frames))
+    kl_w = min(1.0, epoch / max(cfg.kl_anneal_epochs, 1))
+    sums: dict[str, float] = {}
+    # floor(n / batch) batches of at least batch_size frames (no batch of one: batch norm needs two)
+    for chunk in np.array_split(order, max(1, len(order) // cfg.batch_size)):
+        batch = [int(i) for i in chunk]
+        partners = [min(i + cfg.pair_gap, len(frames) - 1) for i in batch]
+        use_pairs = has_geometry and alpha_net is not None and cfg.weights.conflict > 0
+        ids = batch + (partners if use_pairs else [])
+        x, y = _tensors([frames[i] for i in ids], seg.input_kind, cfg.range_width)
+        out = model.outputs(x)
+        pairs = None
+        if use_pairs:
+            pairs = _pair_bpas(out["bpa"], batch, partners, clean, train_idx, cfg.pairs_per_frame, rng)
+        terms = model.loss(out, y, cfg.weights, kl_w, pairs, train_segmenter=cfg.mode != "alpha_only")
+        opt.zero_grad()
+        terms["total"].backward()
+        opt.step()
+        for name, v in terms.items():
+            sums[name] = sums.get(name, 0.0) + float(v.detach()) * len(batch)
+    return {"epoch": epoch + 1, **{f"loss_{k2}": v / len(order) for k2, v in sums.items()}}
 
 
 def _width_of(seg) -> int:

@@ -250,3 +250,42 @@ def test_docs_from_a_bad_file_is_a_one_line_error(tmp_path):
         res = CliRunner().invoke(bench_app, ["--docs-from", str(path)])
         assert res.exit_code != 0 and message in res.output
         assert "Traceback" not in res.output
+
+
+def _index_rows() -> list[tuple[str, str, str]]:
+    text = (REPO / "docs" / "architecture.md").read_text()
+    section = text.split("## Where is X\n", 1)[1].split("\n## ", 1)[0]
+    return [tuple(c.strip().strip("`") for c in line.split("|")[1:4])
+            for line in section.splitlines() if line.startswith("| ") and "`" in line]  # fmt: skip
+
+
+def _defines(path: Path, symbol: str) -> bool:
+    """``symbol`` is a class, function or name bound at the top level of ``path``."""
+    import ast
+
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef)) and node.name == symbol:
+            return True
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AnnAssign) else []
+        if any(isinstance(t, ast.Name) and t.id == symbol for t in targets):
+            return True
+        if isinstance(node, ast.Try):  # the numba switch binds its names in a try
+            if any(_defines_in(stmt, symbol) for stmt in ast.walk(node)):
+                return True
+    return False
+
+
+def _defines_in(node, symbol: str) -> bool:
+    import ast
+
+    return isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == symbol for t in node.targets)
+
+
+def test_the_where_is_x_index_names_real_modules_and_symbols():
+    rows = _index_rows()
+    assert len(rows) >= 40
+    concepts = {c for c, _, _ in rows}
+    for needed in ("map trust", "the α-Net", "Dempster's rule", "a reader's registration"):
+        assert needed in concepts
+    missing = [(m, s) for _, m, s in rows if not (REPO / m).is_file() or not _defines(REPO / m, s)]
+    assert missing == []

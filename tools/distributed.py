@@ -225,15 +225,15 @@ class ChunkWorker:
         from evmap.mapping.map_files import save_npz
 
         pipe = self._pipe(chunk.sequence)
-        pipe.map, pipe.gt, pipe.stats = pipe.new_map(), pipe.new_ground_truth(), RunStats()
-        pipe.alpha_filter = pipe._make_alpha_filter()  # each chunk starts the filter afresh
+        pipe.map, pipe.gt, pipe.stats = pipe.fusion.new_map(), pipe.fusion.new_ground_truth(), RunStats()
+        pipe.frame_trust.filter = pipe.frame_trust.new_filter()  # each chunk starts the filter afresh
         kill = os.environ.get(KILL_ONCE_ENV)
         t0 = time.perf_counter()
         with torch.inference_mode():
             for pos in range(chunk.start - chunk.warmup, chunk.start):
-                pipe._process(pipe.indices[pos], fuse=False)
+                pipe._process(pipe.source.indices[pos], fuse=False)
             for pos in range(chunk.start, chunk.stop):
-                pipe._process(pipe.indices[pos])
+                pipe._process(pipe.source.indices[pos])
                 done = pos - chunk.start + 1
                 if kill and chunk.id == 0 and not Path(kill).exists():
                     Path(kill).write_text(str(os.getpid()))
@@ -529,7 +529,7 @@ class DistributedBuild:
             pipe = MapBuildPipeline(c, perception_cache=cache, poses_name=name)
             pipe._open()
             self.shells.append(pipe)
-            poses = str(pipe.poses_file) if pipe.poses_file else c.data.poses
+            poses = str(pipe.source.poses_file) if pipe.source.poses_file else c.data.poses
             self.worker_cfgs.append(
                 dataclasses.replace(c, data=dataclasses.replace(c.data, poses=poses), rerun=quiet)
             )
@@ -537,7 +537,7 @@ class DistributedBuild:
         self.main.sinks.write_config()
 
     def _plan(self) -> None:
-        lengths = [len(p.indices) for p in self.shells]
+        lengths = [len(p.source.indices) for p in self.shells]
         self.total = sum(lengths)
         if self.total == 0:
             raise PipelineError(f"{', '.join(self.sequences)}: no frames to map")
@@ -624,7 +624,7 @@ class DistributedBuild:
         queue = list(self.todo)
         logging_on = self.main.cfg.rerun.rrd or self.main.cfg.rerun.spawn
         preview = (
-            self.main.new_map() if logging_on and not self.shards else None
+            self.main.fusion.new_map() if logging_on and not self.shards else None
         )  # sharded: never on one node
 
         def submit(w: int) -> None:
@@ -703,7 +703,7 @@ class DistributedBuild:
                 refs = [r if isinstance(r, ray.ObjectRef) else ray.put(r) for r in self.finished]
                 merged = ray.get(tree_merge(refs))
             else:
-                merged = result_arrays(main.new_map(), main.new_ground_truth(), RunStats(), [])
+                merged = result_arrays(main.fusion.new_map(), main.fusion.new_ground_truth(), RunStats(), [])
             main.map = VoxelMap.from_arrays(part(merged, "map/"), "merged map")
             if main.gt is not None and part(merged, "gt/"):
                 main.gt.counts = VoxelMap.from_arrays(part(merged, "gt/"), "merged ground truth")
@@ -772,7 +772,7 @@ def _finish_shards(shards: list, tiles_dir: Path, main: MapBuildPipeline, tile_v
     entries = [e for d in done for e in d["entries"]]
     keys = {k for d in done for k in d["sums"]}
     sums = {k: sum(d["sums"].get(k, 0) for d in done) for k in keys}
-    main.map = main.new_map()  # empty: the figures below come from the tiles
+    main.map = main.fusion.new_map()  # empty: the figures below come from the tiles
     main.gt = None
     index = write_index(tiles_dir, main.map, tile_voxels, frames, entries)
     n = sum(e["voxels"] for e in entries)

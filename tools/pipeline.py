@@ -18,15 +18,7 @@ from pathlib import Path
 from evmap.datasets import DatasetError
 
 from .config import BuildConfig
-from .stages.clock import (
-    STAGES,
-    Interrupted,
-    PipelineError,
-    RunStats,
-    StageClock,
-    now,
-    restore_stats,
-)
+from .stages.clock import STAGES, Interrupted, PipelineError, RunStats, StageClock, now
 from .stages.fuse import BackProjection, FuseStage
 from .stages.overlap import frames_ahead, torch_inference
 from .stages.perceive import PerceiveStage
@@ -108,24 +100,6 @@ class MapBuildPipeline:
         """The frame's points in the world as the map fuses them (:class:`BackProjection`)."""
         return self.backprojection(frame)
 
-    def new_map(self):
-        return self.fusion.new_map()
-
-    def new_ground_truth(self):
-        return self.fusion.new_ground_truth()
-
-    def _make_alpha_filter(self):
-        return self.frame_trust.new_filter()
-
-    @property
-    def alpha_filter(self):
-        """The temporal α filter (None without ``alpha_temporal``); a chunk sets a fresh one."""
-        return self.frame_trust.filter
-
-    @alpha_filter.setter
-    def alpha_filter(self, value) -> None:
-        self.frame_trust.filter = value
-
     # Opening the stages -------------------------------------------------------------------------
 
     def _open(self) -> None:
@@ -142,8 +116,7 @@ class MapBuildPipeline:
         self.backprojection = BackProjection(self.cfg.mapping)
         seq_names = tuple(getattr(src.sequence, "class_names", ()) or ())
         self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names)
-        self.label_map = self.fusion.label_map
-        self.map, self.gt = self.new_map(), self.new_ground_truth()
+        self.map, self.gt = self.fusion.new_map(), self.fusion.new_ground_truth()
         for w in self.fusion.label_warnings(seq_names, src.first):
             self.warn(w)
         self.palette = palette_for(self.class_names)
@@ -152,23 +125,6 @@ class MapBuildPipeline:
             self._load_checkpoint()
         self.logger = self.sinks.logger(map_trust=self.map_trust is not None)
         self.logger.log_static(self.class_names, self.palette)
-
-    @property
-    def sequence(self):
-        """The frames read (the source's: setting it replaces them)."""
-        return self.source.sequence
-
-    @sequence.setter
-    def sequence(self, value) -> None:
-        self.source.sequence = value
-
-    @property
-    def indices(self) -> list[int]:
-        return self.source.indices
-
-    @property
-    def poses_file(self) -> Path | None:
-        return self.source.poses_file
 
     # The frame loop -------------------------------------------------------------------------------
 
@@ -181,7 +137,7 @@ class MapBuildPipeline:
         self._t_loop = t_start
         try:
             with torch.inference_mode(), self._frames_ahead() as ahead:
-                for pos in range(self.start, len(self.indices)):
+                for pos in range(self.start, len(self.source.indices)):
                     if self._stop_signal is not None:
                         raise Interrupted
                     ahead(pos)
@@ -189,21 +145,21 @@ class MapBuildPipeline:
                     if every and self.start % every == 0:
                         self._save_checkpoint()
                     if max_voxels and len(self.map) >= max_voxels:
-                        self.warn(f"stopped after frame {self.indices[pos]}: the map holds {len(self.map)} voxels "
+                        self.warn(f"stopped after frame {self.source.indices[pos]}: the map holds {len(self.map)} voxels "
                                   f"(max_voxels {max_voxels}); the map so far is kept")  # fmt: skip
                         break
                     if self.progress is not None:
                         rate = self.start / max(time.perf_counter() - t_start, 1e-9)
-                        self.progress(self.start, len(self.indices), rate, self.map.nbytes / 2**20)
+                        self.progress(self.start, len(self.source.indices), rate, self.map.nbytes / 2**20)
         finally:
             self.loop_s += time.perf_counter() - t_start
             self.loop_frames += self.stats.frames - frames0
             for s, h in previous.items():
                 signal.signal(s, h)
-        self.logger.log_map(self.indices[max(self.start - 1, 0)] if self.indices else 0, self.map, final=True)
+        self.logger.log_map(self.source.indices[max(self.start - 1, 0)] if self.source.indices else 0, self.map, final=True)
 
     def _frames_ahead(self):
-        return frames_ahead(self.indices, self.cfg.perception.overlap == "on", self._perceive, self._fuse,
+        return frames_ahead(self.source.indices, self.cfg.perception.overlap == "on", self._perceive, self._fuse,
                             self._process, self._bad_frame)  # fmt: skip
 
     def _on_signal(self, signum, _frame) -> None:
@@ -275,18 +231,10 @@ class MapBuildPipeline:
     # Outputs --------------------------------------------------------------------------------------
 
     def _save_checkpoint(self) -> None:
-        self.sinks.save_checkpoint(self.map, self.gt, self.start, len(self.indices), self.stats)
+        self.sinks.save_checkpoint(self.map, self.gt, self.start, len(self.source.indices), self.stats)
 
     def _load_checkpoint(self) -> None:
-        found = self.sinks.load_checkpoint(self.map)
-        self.resumed = found is not None
-        if found is None:  # killed before the first checkpoint: nothing to resume
-            self.warn(f"--resume: no checkpoint in {self.sinks.checkpoint_dir} yet; started from the first frame")
-            return
-        self.map, gt_counts, stats, self.start = found
-        if self.gt is not None and gt_counts is not None:
-            self.gt.counts = gt_counts
-        restore_stats(self.stats, stats)
+        self.resumed = self.sinks.resume(self)
 
     def _export(self) -> None:
         self.sinks.export(self.map)

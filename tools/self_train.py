@@ -124,7 +124,7 @@ def _map_recording(cfg: SelfTrainConfig, checkpoint: str, out: Path, poses: str)
     b.output.out_dir = str(out)
     pipe = MapBuildPipeline(b)
     pipe.run()
-    return pipe.poses_file
+    return pipe.source.poses_file
 
 
 def _labelled_scans(cfg: SelfTrainConfig, map_dir: Path, poses_file: Path | None, names) -> tuple[list, dict]:  # fmt: skip

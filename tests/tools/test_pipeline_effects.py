@@ -94,10 +94,10 @@ def test_a_frame_without_depth_or_points_is_one_line(tmp_path, monkeypatch):
                              "perception": {"predictions": str(pred)}, "output": {"out_dir": str(tmp_path / "o")}})  # fmt: skip
     pipe = MapBuildPipeline(cfg)
     pipe._open()
-    good = pipe.sequence[0]
+    good = pipe.source.sequence[0]
     blind = Frame(index=0, timestamp_s=0.0, rgb=good.rgb, K=good.K, world_from_sensor=good.world_from_sensor,
                   meta=good.meta)  # fmt: skip
-    monkeypatch.setattr(pipe, "sequence", {0: blind})
+    monkeypatch.setattr(pipe.source, "sequence", {0: blind})
     with pytest.raises(PipelineError, match="frame 0: no depth image or LiDAR points"):
         pipe._process(0)
     shutil.rmtree(tmp_path / "o", ignore_errors=True)

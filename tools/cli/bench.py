@@ -19,72 +19,105 @@ from .common import (
 bench_app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
 
 
-@bench_app.command()
-def bench(
-    quick: Annotated[bool, typer.Option("--quick", help="Fewer frames and repetitions.")] = False,
-    json_out: Annotated[
+# bench's options, one alias each (its signature then lists one per line)
+
+_Quick = Annotated[bool, typer.Option("--quick", help="Fewer frames and repetitions.")]
+
+_JsonOut = Annotated[
         Path | None, typer.Option("--json", help="Write the results as JSON.")
-    ] = None,
-    png_dir: Annotated[
+    ]
+
+_PngDir = Annotated[
         Path | None, typer.Option("--png-dir", help="Write the linearity plot here.")
-    ] = None,
-    models: Annotated[
+    ]
+
+_Models = Annotated[
         Path | None,
         typer.Option(
             help="Pretrained models folder (ESPNet, ESPNetv2); default ../shared/models if present."
         ),
-    ] = None,
-    networks: Annotated[
+    ]
+
+_Networks = Annotated[
         bool, typer.Option(help="Benchmark the real networks, torch vs onnxruntime.")
-    ] = True,
-    pipeline: Annotated[
+    ]
+
+_Pipeline = Annotated[
         bool, typer.Option(help="Benchmark map-build stage by stage on real RGB-D frames.")
-    ] = True,
-    only_pipeline: Annotated[
+    ]
+
+_OnlyPipeline = Annotated[
         bool, typer.Option("--only-pipeline", help="Only the stage-by-stage pipeline section.")
-    ] = False,
-    only_lidar: Annotated[
+    ]
+
+_OnlyLidar = Annotated[
         bool, typer.Option("--only-lidar", help="Only LiDAR perception with the real network (3D-MiniNet-tiny).")
-    ] = False,
-    data: Annotated[
+    ]
+
+_Data = Annotated[
         Path | None,
         typer.Option(
             help="Recordings folder of the pipeline section (the 7-Scenes kitchen); "
             "default ../shared/data if present."
         ),
-    ] = None,
-    workers: Annotated[
+    ]
+
+_Workers = Annotated[
         str | None,
         typer.Option(
             help="Only the distributed build: e.g. 1,2 worker counts against one process, same run.",
             rich_help_panel="Distributed",
         ),
-    ] = None,
-    sequence: Annotated[
+    ]
+
+_Sequence = Annotated[
         str | None,
         typer.Option(
             help="--workers: sequence (default: the 7-Scenes kitchen).",
             rich_help_panel="Distributed",
         ),
-    ] = None,
-    max_frames: Annotated[
+    ]
+
+_MaxFrames = Annotated[
         int | None, typer.Option(help="--workers: frames to map.", rich_help_panel="Distributed")
-    ] = None,
-    segmenter: Annotated[
+    ]
+
+_Segmenter = Annotated[
         str, typer.Option(help="--workers: evmap | espnet | onnx.", rich_help_panel="Distributed")
-    ] = "evmap",
-    checkpoint: Annotated[
+    ]
+
+_Checkpoint = Annotated[
         str | None,
         typer.Option(help="--workers: the segmenter's weights.", rich_help_panel="Distributed"),
-    ] = None,
-    docs_from: Annotated[
+    ]
+
+_DocsFrom = Annotated[
         Path | None,
         typer.Option(
             "--docs-from",
             help="Measure nothing: rewrite the benchmark tables of README.md and docs/results.md "
             "from this map-bench --json file (the docs quote docs/data/map-bench.json).",
         ),
-    ] = None,
+    ]
+
+
+@bench_app.command()
+def bench(
+    quick: _Quick = False,
+    json_out: _JsonOut = None,
+    png_dir: _PngDir = None,
+    models: _Models = None,
+    networks: _Networks = True,
+    pipeline: _Pipeline = True,
+    only_pipeline: _OnlyPipeline = False,
+    only_lidar: _OnlyLidar = False,
+    data: _Data = None,
+    workers: _Workers = None,
+    sequence: _Sequence = None,
+    max_frames: _MaxFrames = None,
+    segmenter: _Segmenter = "evmap",
+    checkpoint: _Checkpoint = None,
+    docs_from: _DocsFrom = None,
     show_version: VersionOption = False,
 ) -> None:
     """Measure fusion, perception and end-to-end throughput against baselines run alongside."""

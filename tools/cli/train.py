@@ -37,14 +37,21 @@ class _TrainCommand(PanelledCommand):
     order = ("Training", "Alpha targets", "Self-training")
 
 
-@train_app.command(cls=_TrainCommand)
-def train(
-    out: Annotated[Path, typer.Option("--out", help="Checkpoint file to write.")],
-    sequence: Annotated[str, typer.Option(help="Training sequence.")] = "synthetic://room",
-    n_frames: Annotated[int, typer.Option(help="Frames of a synthetic sequence.")] = 80,
-    width: Annotated[int, typer.Option(help="Image width of a synthetic sequence.")] = 160,
-    height: Annotated[int, typer.Option(help="Image height of a synthetic sequence.")] = 120,
-    mode: Annotated[
+_DEMO = ",".join(DEMO_CORRUPTIONS)
+
+# train's options, one alias each (its signature then lists one per line)
+
+_Out = Annotated[Path, typer.Option("--out", help="Checkpoint file to write.")]
+
+_Sequence = Annotated[str, typer.Option(help="Training sequence.")]
+
+_NFrames = Annotated[int, typer.Option(help="Frames of a synthetic sequence.")]
+
+_Width = Annotated[int, typer.Option(help="Image width of a synthetic sequence.")]
+
+_Height = Annotated[int, typer.Option(help="Image height of a synthetic sequence.")]
+
+_Mode = Annotated[
         str,
         typer.Option(
             help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen "
@@ -61,41 +68,56 @@ def train(
             "--sequence with --init-checkpoint, label the points of the voxels the map is sure of, "
             "fine-tune, --rounds times)."
         ),
-    ] = "joint",
-    alpha_variant: Annotated[
+    ]
+
+_AlphaVariant = Annotated[
         str | None,
         typer.Option(
             help="logistic | cnn | attn | context | context_dir | context_wide | context_refine | context_chroma | context_chroma_dir (default: cnn; with --target: context)."
         ),
-    ] = None,
-    input_kind: Annotated[
+    ]
+
+_InputKind = Annotated[
         str, typer.Option(help="rgb | rgbd | dual (RGB and depth branches) | range (LiDAR).")
-    ] = "rgb",
-    init_checkpoint: Annotated[
+    ]
+
+_InitCheckpoint = Annotated[
         Path | None,
         typer.Option(
             help="Frozen segmenter for alpha_only; frozen segmenter + alpha-net for temporal_gru; "
             "the checkpoint joint/segmenter/self_train start from (fine-tuning)."
         ),
-    ] = None,
-    epochs: Annotated[int, typer.Option()] = 40,
-    batch_size: Annotated[int, typer.Option()] = 8,
-    lr: Annotated[float, typer.Option()] = 3e-3,
-    corruptions: Annotated[
+    ]
+
+_Epochs = Annotated[int, typer.Option()]
+
+_BatchSize = Annotated[int, typer.Option()]
+
+_Lr = Annotated[float, typer.Option()]
+
+_Corruptions = Annotated[
         str, typer.Option(help="Comma-separated corruptions drawn per frame.")
-    ] = ",".join(DEMO_CORRUPTIONS),
-    corruption_probability: Annotated[float, typer.Option()] = 0.8,
-    severities: Annotated[str, typer.Option(help="Comma-separated severities 1..5.")] = "1,2,3,4,5",
-    seed: Annotated[int, typer.Option()] = 0,
-    gru_hidden: Annotated[int, typer.Option(help="temporal_gru: hidden channels.")] = 8,
-    gru_clip_len: Annotated[
+    ]
+
+_CorruptionProbability = Annotated[float, typer.Option()]
+
+_Severities = Annotated[str, typer.Option(help="Comma-separated severities 1..5.")]
+
+_Seed = Annotated[int, typer.Option()]
+
+_GruHidden = Annotated[int, typer.Option(help="temporal_gru: hidden channels.")]
+
+_GruClipLen = Annotated[
         int, typer.Option(help="temporal_gru/ema: frames per training clip.")
-    ] = 6,
-    gru_smooth_weight: Annotated[
+    ]
+
+_GruSmoothWeight = Annotated[
         float, typer.Option(help="temporal_gru/ema: weight of |alpha_t - warp(alpha_t-1)|.")
-    ] = 0.5,
-    gru_lr: Annotated[float, typer.Option(help="temporal_gru: Adam learning rate.")] = 1e-2,
-    target: Annotated[
+    ]
+
+_GruLr = Annotated[float, typer.Option(help="temporal_gru: Adam learning rate.")]
+
+_Target = Annotated[
         str | None,
         typer.Option(
             help="alpha_only: consistency (no labels: label kept under corruption) | mask (no labels: "
@@ -104,79 +126,91 @@ def train(
             "--segmenter. Without it alpha_only runs the joint loss on labelled frames.",
             rich_help_panel="Alpha targets",
         ),
-    ] = None,
-    segmenter: Annotated[
+    ]
+
+_Segmenter = Annotated[
         str,
         typer.Option(
             help="--target, evidence_calibrate: evmap | espnet | onnx | tflite | ade20k.",
             rich_help_panel="Alpha targets",
         ),
-    ] = "evmap",
-    checkpoint: Annotated[
+    ]
+
+_Checkpoint = Annotated[
         Path | None,
         typer.Option(
             help="--target: the segmenter's weights (evmap default: shipped).",
             rich_help_panel="Alpha targets",
         ),
-    ] = None,
-    frames: Annotated[
+    ]
+
+_Frames = Annotated[
         str | None,
         typer.Option(
             help="--target: START:STOP frames of each sequence.", rich_help_panel="Alpha targets"
         ),
-    ] = None,
-    alpha_part: Annotated[
+    ]
+
+_AlphaPart = Annotated[
         list[Path] | None,
         typer.Option(
             "--alpha-part",
             help="alpha_max: an image-only alpha checkpoint to combine (repeat: two or more).",
         ),
-    ] = None,
-    part_scale: Annotated[
+    ]
+
+_PartScale = Annotated[
         list[float] | None,
         typer.Option(
             "--part-scale",
             help="alpha_max: see every --alpha-part at this fraction of the image's own size "
             "too (repeat; 1 = as recorded, 0.5 = half size; default: 1 only).",
         ),
-    ] = None,
-    old_alpha_scale: Annotated[
+    ]
+
+_OldAlphaScale = Annotated[
         list[float] | None, typer.Option("--alpha-scale", hidden=True)  # --part-scale's old name
-    ] = None,
-    extra_sequence: Annotated[
+    ]
+
+_ExtraSequence = Annotated[
         list[str] | None,
         typer.Option(
             "--also",
             help="--target: more sequences to train on (repeatable).",
             rich_help_panel="Alpha targets",
         ),
-    ] = None,
-    evidence_input: Annotated[
+    ]
+
+_EvidenceInput = Annotated[
         bool,
         typer.Option(
             help="--target: the alpha-net also sees the segmenter's doubt.",
             rich_help_panel="Alpha targets",
         ),
-    ] = True,
-    confidence_weight: Annotated[
+    ]
+
+_ConfidenceWeight = Annotated[
         bool,
         typer.Option(
             help="--target consistency: weight pixels by the clean confidence.",
             rich_help_panel="Alpha targets",
         ),
-    ] = False,
-    samples_per_frame: Annotated[
+    ]
+
+_SamplesPerFrame = Annotated[
         int,
         typer.Option(help="--target: corrupted draws per frame.", rich_help_panel="Alpha targets"),
-    ] = 2,
-    augment: Annotated[
+    ]
+
+_Augment = Annotated[
         bool,
         typer.Option(
             help="--target: mirror training windows and scale their brightness by 0.8-1.25.",
             rich_help_panel="Alpha targets",
         ),
-    ] = False,
-    val_gap: Annotated[
+    ]
+
+_ValGap = Annotated[
         int,
         typer.Option(
             help="--target: frames of each sequence left out between the training frames and "
@@ -184,8 +218,9 @@ def train(
             "training frames).",
             rich_help_panel="Alpha targets",
         ),
-    ] = 0,
-    work_size: Annotated[
+    ]
+
+_WorkSize = Annotated[
         int | None,
         typer.Option(
             help="--target: train at one working scale, the shorter image side in pixels (e.g. 240); "
@@ -193,8 +228,9 @@ def train(
             "checkpoint's net at this scale, its operating point fitted there.",
             rich_help_panel="Alpha targets",
         ),
-    ] = None,
-    zoom: Annotated[
+    ]
+
+_Zoom = Annotated[
         float,
         typer.Option(
             help="--target with --augment: show each frame as cameras of 1/ZOOM to ZOOM times its "
@@ -202,50 +238,103 @@ def train(
             "clean surfaces spanning more or fewer pixels are clean.",
             rich_help_panel="Alpha targets",
         ),
-    ] = 1.0,
-    ignore_faint: Annotated[
+    ]
+
+_IgnoreFaint = Annotated[
         float,
         typer.Option(
             help="--target mask: corrupted pixels whose 5x5 mean grey-level change is below this "
             "(of 255) get no weight (e.g. motion blur on a flat wall; 0: off).",
             rich_help_panel="Alpha targets",
         ),
-    ] = 0.0,
-    clean_alpha: Annotated[
+    ]
+
+_CleanAlpha = Annotated[
         float,
         typer.Option(
             help="alpha_calibrate: mean alpha wanted on clean frames.",
             rich_help_panel="Alpha targets",
         ),
-    ] = 0.95,
-    frame_context: Annotated[
+    ]
+
+_FrameContext = Annotated[
         bool,
         typer.Option(
             help="alpha_calibrate: also fit the frame-level trust for --segmenter (a frame with many "
             "distrusted pixels is distrusted as a whole).",
             rich_help_panel="Alpha targets",
         ),
-    ] = False,
-    rounds: Annotated[
+    ]
+
+_Rounds = Annotated[
         int,
         typer.Option(
             help="self_train: map, label, fine-tune rounds.", rich_help_panel="Self-training"
         ),
-    ] = 2,
-    round_epochs: Annotated[
+    ]
+
+_RoundEpochs = Annotated[
         int,
         typer.Option(
             help="self_train: fine-tuning epochs per round.", rich_help_panel="Self-training"
         ),
-    ] = 8,
-    synthetic_frames: Annotated[
+    ]
+
+_SyntheticFrames = Annotated[
         int,
         typer.Option(
             help="self_train: synthetic://drive-lidar scans mixed into each round.",
             rich_help_panel="Self-training",
         ),
-    ] = 24,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    ]
+
+_Quiet = Annotated[bool, typer.Option("--quiet", "-q")]
+
+
+@train_app.command(cls=_TrainCommand)
+def train(
+    out: _Out,
+    sequence: _Sequence = "synthetic://room",
+    n_frames: _NFrames = 80,
+    width: _Width = 160,
+    height: _Height = 120,
+    mode: _Mode = "joint",
+    alpha_variant: _AlphaVariant = None,
+    input_kind: _InputKind = "rgb",
+    init_checkpoint: _InitCheckpoint = None,
+    epochs: _Epochs = 40,
+    batch_size: _BatchSize = 8,
+    lr: _Lr = 3e-3,
+    corruptions: _Corruptions = _DEMO,
+    corruption_probability: _CorruptionProbability = 0.8,
+    severities: _Severities = "1,2,3,4,5",
+    seed: _Seed = 0,
+    gru_hidden: _GruHidden = 8,
+    gru_clip_len: _GruClipLen = 6,
+    gru_smooth_weight: _GruSmoothWeight = 0.5,
+    gru_lr: _GruLr = 1e-2,
+    target: _Target = None,
+    segmenter: _Segmenter = "evmap",
+    checkpoint: _Checkpoint = None,
+    frames: _Frames = None,
+    alpha_part: _AlphaPart = None,
+    part_scale: _PartScale = None,
+    old_alpha_scale: _OldAlphaScale = None,
+    extra_sequence: _ExtraSequence = None,
+    evidence_input: _EvidenceInput = True,
+    confidence_weight: _ConfidenceWeight = False,
+    samples_per_frame: _SamplesPerFrame = 2,
+    augment: _Augment = False,
+    val_gap: _ValGap = 0,
+    work_size: _WorkSize = None,
+    zoom: _Zoom = 1.0,
+    ignore_faint: _IgnoreFaint = 0.0,
+    clean_alpha: _CleanAlpha = 0.95,
+    frame_context: _FrameContext = False,
+    rounds: _Rounds = 2,
+    round_epochs: _RoundEpochs = 8,
+    synthetic_frames: _SyntheticFrames = 24,
+    quiet: _Quiet = False,
     show_version: VersionOption = False,
 ) -> None:
     """Train the evidential segmenter and/or the alpha-net; fits and stores a temperature.
@@ -259,19 +348,14 @@ def train(
         alpha_variant = "context" if target is not None else "cnn"
     if target is not None:
         if mode != "alpha_only":
-            _fail(
-                "map-train",
-                f"--target trains an alpha-net on a frozen segmenter: use --mode alpha_only, not {mode}",
-            )
+            _fail("map-train", f"--target trains an alpha-net on a frozen segmenter: use --mode alpha_only, not {mode}")
         _train_alpha_target(out, [sequence, *(extra_sequence or [])], frames, target, segmenter,
                             checkpoint, alpha_variant, evidence_input, confidence_weight, corruptions,
                             corruption_probability, severities, samples_per_frame, epochs, batch_size,
                             lr, seed, quiet, val_gap, augment, ignore_faint, work_size, zoom)  # fmt: skip
         return
     if mode == "self_train":
-        _self_train(
-            out, sequence, init_checkpoint, rounds, round_epochs, synthetic_frames, seed, quiet
-        )
+        _self_train(out, sequence, init_checkpoint, rounds, round_epochs, synthetic_frames, seed, quiet)
         return
     if mode == "evidence_calibrate":
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
@@ -295,16 +379,18 @@ def train(
                  corruption_probability, severities, seed, gru_clip_len, gru_smooth_weight)  # fmt: skip
         return
     if mode == "temporal_gru":
-        gru = {
-            "hidden": gru_hidden,
-            "clip_len": gru_clip_len,
-            "smooth_weight": gru_smooth_weight,
-            "lr": gru_lr,
-        }
+        gru = {"hidden": gru_hidden, "clip_len": gru_clip_len, "smooth_weight": gru_smooth_weight, "lr": gru_lr}
         _train_gru(out, sequence, n_frames, width, height, init_checkpoint, epochs, corruptions,
                    corruption_probability, severities, seed, quiet, gru)  # fmt: skip
         return
 
+    _train_network(out, sequence, n_frames, width, height, mode, alpha_variant, input_kind, init_checkpoint,
+                   epochs, batch_size, lr, corruptions, corruption_probability, seed, severities, quiet)  # fmt: skip
+
+
+def _train_network(out, sequence, n_frames, width, height, mode, alpha_variant, input_kind, init_checkpoint,
+                   epochs, batch_size, lr, corruptions, corruption_probability, seed, severities, quiet) -> None:  # fmt: skip
+    """``--mode joint | segmenter | alpha_only``: a network on labelled frames (:func:`evmap.perception.train.train`)."""
     def run():
         from evmap.perception.train import TrainConfig
         from evmap.perception.train import train as run_train

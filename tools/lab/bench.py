@@ -330,7 +330,7 @@ def kernel_ms(pipe, n_frames: int = 5, repeats: int = 3) -> float:
     :meth:`VoxelMap.integrate` of each frame's points with their BPA rows gathered beforehand,
     no table, colours or α (what ``map-bench``'s fusion section times), into the run's map."""
     times = []
-    for i in range(min(n_frames, len(pipe.sequence))):
+    for i in range(min(n_frames, len(pipe.source.sequence))):
         frame, obs, _ = pipe._perceive(i, keep=False)
         bp = pipe.backproject(frame)
         bpa, _ = obs.gather(bp.pixel_index)
@@ -957,7 +957,7 @@ def bench_lidar(models: Path | None, data: Path | None, reps: int = 5) -> dict |
             labels = lp.segmenter.logits(x)[0].argmax(0).numpy() + 1
             perc = Perceiver(lp.segmenter, lp.alpha_net, "scale", alpha_input_kind="range")
             perceive_ms = 1e3 * _median_time(lambda p=perc: p.perceive(f, proj), reps, warmup=1)
-        knn_ms = 1e3 * _median_time(lambda: mn.knn_labels(proj.range_m, r, labels, proj.rows, proj.cols, 20),
+        knn_ms = 1e3 * _median_time(lambda lab=labels: mn.knn_labels(proj.range_m, r, lab, proj.rows, proj.cols, 20),
                                     reps, warmup=1)  # fmt: skip
         rows[backend] = {"network_ms": net_ms, "knn_ms": knn_ms, "network_knn_scans_per_s": 1e3 / (net_ms + knn_ms),
                          "perceive_ms": perceive_ms}  # fmt: skip

@@ -75,11 +75,11 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
     conflict = np.nan_to_num(view.conflict[has])
     # the fused map read back at every scan's points: point-weighted, as the per-scan figures
     at_points = []
-    for i in pipe.indices:
-        frame = pipe.sequence[i]
+    for i in pipe.source.indices:
+        frame = pipe.source.sequence[i]
         bp = pipe.backproject(frame)
         found, q = pipe.map.query(bp.points_world)
-        yy = _mapped(pipe.label_map, frame.labels)[bp.pixel_index][found]
+        yy = _mapped(pipe.fusion.label_map, frame.labels)[bp.pixel_index][found]
         keep = yy >= 0
         at_points.append(metrics.mean_iou(q.labels[keep], yy[keep], len(names), present="gt")[0])
     return {"voxels": int(has.sum()), "voxel_size_m": voxel_size_m, "frames": m["frames"],

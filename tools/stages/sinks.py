@@ -13,7 +13,7 @@ from evmap.base.files import atomic_write
 from evmap.mapping.map_files import MapFileError, save_npz
 
 from ..config import dump_config, to_dict
-from .clock import PipelineError, finite, stats_dict
+from .clock import PipelineError, finite, restore_stats, stats_dict
 from .fuse import map_arrays, part
 
 
@@ -79,6 +79,19 @@ class Sinks:
         gt = VoxelMap.from_arrays(part(arrays, "gt/"), str(path)) if "gt/keys" in arrays else None
         stats = cursor.get("stats", {})  # counters only: this run's stage times and warnings stay
         return loaded, gt, {k: v for k, v in stats.items() if k not in ("stage_ns", "stage_cpu_ns", "warnings")}, start
+
+    def resume(self, run) -> bool:
+        """``run`` (a :class:`MapBuildPipeline`) continued from its checkpoint: its map, ground
+        truth, counters and next frame; False (with a warning) when there is none yet."""
+        found = self.load_checkpoint(run.map)
+        if found is None:  # killed before the first checkpoint: nothing to resume
+            run.warn(f"--resume: no checkpoint in {self.checkpoint_dir} yet; started from the first frame")
+            return False
+        run.map, gt_counts, stats, run.start = found
+        if run.gt is not None and gt_counts is not None:
+            run.gt.counts = gt_counts
+        restore_stats(run.stats, stats)
+        return True
 
     def write_metrics(self, run, wall_s: float, interrupted: bool, error: str | None = None) -> dict:
         """``metrics.json`` of ``run`` (a :class:`MapBuildPipeline`), returned as a dict."""
