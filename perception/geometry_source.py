@@ -23,7 +23,8 @@ set). The map keeps singletons-plus-Θ masses, so ``m(A)`` is then shared among 
 proportion to their masses (evenly when the network puts none there): a stated approximation
 that keeps the singleton maps' exact, mergeable additive fusion. The result goes back to evidence
 ``e_k = K · m_k / m(Θ)`` before discounting. On the Replica benchmark it lifts the default
-map's voxel mIoU from 0.249 to 0.273 (docs/results.md); it is off by default.
+map's voxel mIoU from 0.249 to 0.273 (docs/results.md); map-build's ``--geometry auto`` (the
+default) turns it on for real camera recordings labelled by the ADE20K presets.
 """
 
 from __future__ import annotations
@@ -60,11 +61,14 @@ def scene_levels(sequence, indices, frame_step: int = 5, pixel_step: int = 16) -
     ``frame_step``-th frame, every ``pixel_step``-th pixel of its valid depth).
 
     Raises:
-        ValueError: no frame with depth, intrinsics and a pose.
+        ValueError: no (readable) frame with depth, intrinsics and a pose.
     """
     ups, heights = [], []
-    frames = [sequence[i] for i in list(indices)[::frame_step]]
-    for f in frames:
+    for i in list(indices)[::frame_step]:
+        try:
+            f = sequence[i]
+        except (OSError, ValueError):  # an unreadable frame (DatasetError is a ValueError): the
+            continue  # run meets it when it comes to it, and stops or skips it there
         if f.depth_m is None or f.K is None or f.world_from_sensor is None:
             continue
         ups.append(-np.asarray(f.world_from_sensor, np.float64)[:3, 1])

@@ -43,6 +43,8 @@ class Observation:
     """
 
     eyes_distrust: float | None = None
+    source_conflict: np.ndarray | None = None
+    """An ensemble's: its networks' conflict ``(H, W)`` (:mod:`evmap.perception.sources`)."""
 
     def __init__(self, bpa, alpha, probs, labels, evidence=None, cells=None) -> None:
         self.cell_bpa, self.cell_evidence, self.alpha, self.cells = bpa, evidence, alpha, cells

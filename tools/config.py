@@ -144,10 +144,18 @@ class PerceptionConfig:
     segmenter: str = setting(
         "auto", panel=_NET,
         help="auto | evmap | espnet | onnx | tflite | ade20k | mosaic | autoseg | ade20k-150 | "
-        "mininet3d | predictions. auto: the MOSAIC preset for real camera recordings and "
+        "mininet3d | predictions, or presets joined by + (mosaic+ade20k: an ensemble). auto: the MOSAIC preset for real camera recordings and "
         "3D-MiniNet for real LiDAR scans when their models are found, else the shipped room / "
         "street nets (resolved and saved in the run's config); onnx and tflite: --checkpoint NET "
         "--classes names.txt; the presets' files: map-models list.")
+    combination: str = setting(
+        "dempster", panel=_NET,
+        help="dempster | cumulative: how the networks of an ensemble (--segmenter mosaic+ade20k) "
+        "combine their evidence (perception/sources.py); a pixel where they conflict is trusted "
+        "less by --source-conflict-weight.")
+    source_conflict_weight: float = setting(
+        1.0, panel=_TRUST,
+        help="An ensemble: a pixel's trust times 1 - W x the networks' conflict there (0: off).")
     evidence_calibration: str | None = setting(
         panel=_NET,
         help="Fitted evidence rule (map-train --mode evidence_calibrate JSON) for the logits; "
@@ -156,11 +164,13 @@ class PerceptionConfig:
         panel=_NET,
         help="tflite: name of the class-score tensor (default: the ArgMax input, or the 4-D output).")
     geometry: str = setting(
-        "off", panel=_NET,
-        help="off | on: the depth's geometry (floor level, ceiling level, vertical structure, "
-        "objects; perception/geometry_source.py) as a second source of evidence on sets of "
-        "classes, combined with the network's by Dempster's rule before discounting (camera "
-        "frames with depth).")
+        "auto", panel=_NET,
+        help="auto | on | off: the depth's geometry (floor level, ceiling level, vertical "
+        "structure, objects; perception/geometry_source.py) as a second source of evidence on "
+        "sets of classes, combined with the network's by Dempster's rule before discounting "
+        "(camera frames with depth). auto: on for real camera recordings labelled by the ADE20K "
+        "presets (it won the Replica benchmark), off otherwise (resolved and saved in the run's "
+        "config).")
     geometry_mass: float = setting(0.5, panel=_NET, help="--geometry on: the geometry source's mass on its set of classes.")
     lidar_sensor: str = setting(
         "auto", panel=_NET,
@@ -430,9 +440,11 @@ def validate(cfg: BuildConfig) -> None:
             f"perception.alpha_scales must be one of {', '.join(ALPHA_SCALES)}",
         ),
         (
-            p.segmenter in segmenters,
-            f"perception.segmenter must be one of {', '.join(segmenters)}",
+            p.segmenter in segmenters or _ensemble(p.segmenter),
+            f"perception.segmenter must be one of {', '.join(segmenters)}, or presets joined by +",
         ),
+        (p.combination in ("dempster", "cumulative"), "perception.combination must be dempster or cumulative"),
+        (0.0 <= p.source_conflict_weight <= 1.0, "perception.source_conflict_weight must lie in [0, 1]"),
         (
             p.segmenter != "tflite" or bool(p.checkpoint),
             "perception.segmenter tflite needs --checkpoint (the .tflite file)",
@@ -441,7 +453,7 @@ def validate(cfg: BuildConfig) -> None:
         (p.input_fit in ("auto", "stretch", "pad"), "perception.input_fit must be auto, stretch or pad"),
         (p.lidar_sensor in ("auto", *_sensor_names()), f"perception.lidar_sensor must be auto or one of {', '.join(_sensor_names())}"),
         (0.0 <= p.sensor_mismatch_alpha <= 1.0, "perception.sensor_mismatch_alpha must lie in [0, 1]"),
-        (p.geometry in ("off", "on"), "perception.geometry must be off or on"),
+        (p.geometry in ("auto", "off", "on"), "perception.geometry must be auto, off or on"),
         (0.0 < p.geometry_mass < 1.0, "perception.geometry_mass must lie in (0, 1)"),
         (
             p.segmenter != "onnx" or bool(p.checkpoint),
@@ -491,6 +503,14 @@ def validate(cfg: BuildConfig) -> None:
     for ok, msg in checks:
         if not ok:
             raise ConfigError(msg)
+
+
+def _ensemble(segmenter: str) -> bool:
+    """``a+b…``: two or more different presets (:mod:`evmap.perception.presets`)."""
+    from evmap.perception.presets import PRESETS
+
+    parts = segmenter.split("+")
+    return len(parts) >= 2 and len(set(parts)) == len(parts) and all(n in PRESETS for n in parts)
 
 
 def _sensor_names() -> tuple[str, ...]:

@@ -61,6 +61,8 @@ class SegmenterOptions:
     """A fitted evidence rule file (None = the one shipped for the segmenter, ``none`` = off)."""
     input_fit: str = "auto"
     """LiteRT networks: stretch | pad | auto (the preset's fit; stretch for tflite files)."""
+    combination: str = "dempster"
+    """An ensemble (``mosaic+ade20k``): how its sources combine (:data:`evmap.perception.sources.RULES`)."""
 
 
 @dataclass
@@ -97,6 +99,8 @@ def load_segmenter(
 ) -> tuple[nn.Module | None, tuple[str, ...], float, nn.Module | None, Path, list[str]]:
     """``(segmenter, class names, temperature, bundled α-Net or None, checkpoint path, notes)``,
     with the fitted evidence rule of ``options.evidence_calibration`` (or the shipped one) set."""
+    if "+" in kind:
+        return _load_ensemble(kind, checkpoint, options)
     out = _load_segmenter(kind, checkpoint, options)
     opts = options or SegmenterOptions()
     seg = out[0]
@@ -109,6 +113,32 @@ def load_segmenter(
         seg.evidence_map = EvidenceMap.load(calib)
         seg.evidence_source = str(calib)
     return out
+
+
+def _load_ensemble(kind: str, checkpoint, options: SegmenterOptions | None):
+    """``mosaic+ade20k…``: the presets as one :class:`EnsembleSegmenter` (each with its own shipped
+    evidence rule), in the first one's classes."""
+    import dataclasses
+
+    from evmap.perception.sources import EnsembleSegmenter
+
+    names = kind.split("+")
+    bad = [n for n in names if n not in PRESETS]
+    if bad or len(set(names)) != len(names) or len(names) < 2:
+        raise ValueError(f"segmenter {kind!r}: an ensemble joins two or more different presets "
+                         f"({', '.join(PRESETS)}) by '+'")  # fmt: skip
+    opts = options or SegmenterOptions()
+    if checkpoint or opts.evidence_calibration:
+        raise ValueError(f"segmenter {kind!r}: each preset of an ensemble takes its own file and "
+                         "evidence rule; drop --checkpoint and --evidence-calibration")  # fmt: skip
+    parts, notes, paths = [], [], []
+    for name in names:
+        seg, classes, _, _, path, part_notes = load_segmenter(name, None, dataclasses.replace(opts, evidence_calibration=None))
+        parts.append((name, seg, classes))
+        notes += part_notes
+        paths.append(Path(path).name)
+    ens = EnsembleSegmenter(parts, opts.combination)
+    return ens, ens.class_names, 1.0, None, Path("+".join(paths)), notes
 
 
 def _load_segmenter(
@@ -277,6 +307,7 @@ def load_perception(
     """
     opts = options or SegmenterOptions()
     seg, names, temperature, bundled, path, notes = load_segmenter(kind, checkpoint, opts)
+    kind = kind.split("+")[0]  # an ensemble's α-Net is its first network's (they read the image only)
     shipped_ck = Path(path).resolve() in (DEFAULT_CHECKPOINT, DEFAULT_RANGE_CHECKPOINT)
     own = kind == "evmap" and checkpoint and not shipped_ck
     if alpha_checkpoint:

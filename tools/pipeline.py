@@ -123,7 +123,8 @@ class MapBuildPipeline:
         self.start = 0
         if self.resume:
             self._load_checkpoint()
-        self.logger = self.sinks.logger(map_trust=self.map_trust is not None)
+        ensemble = hasattr(self.perceiver.segmenter, "last_conflict")
+        self.logger = self.sinks.logger(map_trust=self.map_trust is not None, sources=ensemble)
         self.logger.log_static(self.class_names, self.palette)
 
     # The frame loop -------------------------------------------------------------------------------
@@ -184,7 +185,9 @@ class MapBuildPipeline:
         frame = self.perception.replay(self.source.load(i))
         t = self.clock.tick("load", t, times)
         frame, obs, mismatch = self.perception.perceive(i, frame)
+        conflict = obs.source_conflict
         obs = self.frame_trust.apply(i, frame, obs, mismatch)
+        obs.source_conflict = conflict
         if keep:
             self.perception.save(frame, obs)
         self.clock.tick("perceive", t, times)
@@ -209,6 +212,10 @@ class MapBuildPipeline:
             times["map_trust"] = 0.0
         self.fusion.fuse(self.map, self.gt, frame, bp, table, rows, alpha, st)
         t = clock.tick("integrate", t, times)
+        if obs.source_conflict is not None:
+            st.source_conflict_sum += float(obs.source_conflict.mean())
+            st.source_conflict_frames += 1
+            scalars["mean_source_conflict"] = float(obs.source_conflict.mean())
         st.alpha_sum += float(obs.alpha.sum())
         st.alpha_count += int(obs.alpha.size)
         fps = st.frames / max(time.perf_counter() - self._t_loop, 1e-9)

@@ -32,7 +32,7 @@ from evmap.mapping.backproject import rigid_transform
 
 #: Stated ranges of the colour maps (value → viridis).
 RANGES = {"alpha": (0.0, 1.0), "ignorance": (0.0, 1.0), "conflict": (0.0, 0.5)}
-_IMAGE_RANGES = {**RANGES, "map": (0.0, 1.0)}  # the per-frame trust images (map trust too)
+_IMAGE_RANGES = {**RANGES, "map": (0.0, 1.0), "sources": (0.0, 1.0)}  # the per-frame trust images
 
 
 class NullLogger:
@@ -104,10 +104,12 @@ def default_blueprint(
     log_depth: bool = False,
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
     map_trust: bool = False,
+    sources: bool = False,
 ):
     """The layout described in the module docstring; with the map's ``bounds`` (min, max corner,
     metres) the 3D views look down on the map from above one long side; ``map_trust``: a view of
-    the map-trust image and a plot of its mean too."""
+    the map-trust image and a plot of its mean too; ``sources``: a view of the conflict between
+    an ensemble's networks and a plot of its mean."""
     import rerun.blueprint as rrb
 
     common = ["world/camera/**", "world/trajectory", "world/lidar"]
@@ -134,6 +136,8 @@ def default_blueprint(
     ]
     if map_trust:
         images.append(rrb.Spatial2DView(name="map trust", origin="trust/map"))
+    if sources:
+        images.append(rrb.Spatial2DView(name="networks' conflict", origin="trust/sources"))
     if log_depth:
         images.append(
             rrb.Spatial2DView(name="depth", origin="world/camera/image", contents=["$origin/depth"])
@@ -142,6 +146,7 @@ def default_blueprint(
         rrb.TimeSeriesView(name=n, origin=f"metrics/{n}")
         for n in ("frames_per_s", "voxels", "mean_alpha", "mean_conflict")
         + (("mean_alpha_map",) if map_trust else ())
+        + (("mean_source_conflict",) if sources else ())
     ]
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -167,11 +172,12 @@ class RerunLogger:
         every: log per-frame images every N-th frame (lighter recordings).
         jpeg_quality: of the RGB images.
         map_trust: the run weighs frames by map-aware trust (its image and mean get a view).
+        sources: the run's network is an ensemble (its networks' conflict gets a view).
     """
 
     def __init__(self, rrd: str | Path | None = None, spawn: bool = False, application_id: str = "evmap",
                  log_depth: bool = False, every: int = 1, jpeg_quality: int = 85,
-                 map_trust: bool = False) -> None:  # fmt: skip
+                 map_trust: bool = False, sources: bool = False) -> None:  # fmt: skip
         import rerun as rr
 
         self.rr, self.log_depth, self.every, self.quality = (
@@ -180,13 +186,14 @@ class RerunLogger:
             max(int(every), 1),
             jpeg_quality,
         )
-        self.map_trust = map_trust
+        self.map_trust, self.sources = map_trust, sources
         rr.init(application_id, spawn=spawn)
+        blueprint = default_blueprint(log_depth, map_trust=map_trust, sources=sources)
         if rrd is not None:
             Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-            rr.save(str(rrd), default_blueprint=default_blueprint(log_depth, map_trust=map_trust))
+            rr.save(str(rrd), default_blueprint=blueprint)
         else:
-            rr.send_blueprint(default_blueprint(log_depth, map_trust=map_trust))
+            rr.send_blueprint(blueprint)
         self.trajectory: list[np.ndarray] = []
         self.times: list[float] = []
         self._last_map = None
@@ -239,6 +246,8 @@ class RerunLogger:
                 ),
             )
             images = [("alpha", obs.alpha), ("ignorance", obs.ignorance)]
+            if getattr(obs, "source_conflict", None) is not None:  # an ensemble's networks
+                images.append(("sources", obs.source_conflict))
             if row_alpha is not None:  # each pixel's row
                 images.append(("map", row_alpha.reshape(obs.cell_bpa.shape[:2]) if obs.cells is None
                                       else row_alpha[obs.cells]))  # fmt: skip
@@ -276,7 +285,7 @@ class RerunLogger:
         pts = view.centers.astype(np.float32)
         if final:  # look down on the finished map
             rr.send_blueprint(
-                default_blueprint(self.log_depth, (pts.min(0), pts.max(0)), self.map_trust)
+                default_blueprint(self.log_depth, (pts.min(0), pts.max(0)), self.map_trust, self.sources)
             )
         rr.log(
             "world/map/class", rr.Points3D(pts, class_ids=view.labels.astype(np.uint16), radii=r)
@@ -308,10 +317,11 @@ def make_logger(
     log_depth: bool = False,
     every: int = 1,
     map_trust: bool = False,
+    sources: bool = False,
 ) -> NullLogger | RerunLogger:
     """``RerunLogger`` when a recording or viewer is asked for, else ``NullLogger``."""
     return (
-        RerunLogger(rrd, spawn, log_depth=log_depth, every=every, map_trust=map_trust)
+        RerunLogger(rrd, spawn, log_depth=log_depth, every=every, map_trust=map_trust, sources=sources)
         if (rrd or spawn)
         else NullLogger()
     )

@@ -117,3 +117,39 @@ def test_map_build_refuses_geometry_without_floor_and_wall_classes(tmp_path):
     assert res.exit_code == 2 and "geometry on needs floor and wall classes" in res.output.strip().splitlines()[-1]
     res = CliRunner().invoke(build_app, [str(seq), "--predictions", str(pred), "--out", str(tmp_path / "p"), "-q"])
     assert res.exit_code == 0 and json.loads((tmp_path / "p" / "metrics.json").read_text())["frames"] == 2
+
+
+def test_scene_levels_read_past_an_unreadable_frame():
+    """The levels of the hand-built camera (floor at 0 m, the wall up to 1.5 + 4 m from the image's
+    top rows) come out the same when one of the frames they read cannot be read: that frame is
+    the run's to stop at or skip, not the levels'."""
+    from evmap.datasets import DatasetError
+    from evmap.perception.geometry_source import scene_levels
+
+    h, w, f = 40, 40, 40.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)
+    T[:3, 3] = [0, 0, 1.5]
+    v = np.arange(h)[:, None] - K[1, 2]
+    depth = np.full((h, w), 8.0, np.float32)
+    below = v[:, 0] > 1.5 * f / 8.0
+    depth[below] = np.minimum(8.0, 1.5 * f / v[below, 0])[:, None]
+    good = Frame(index=0, timestamp_s=0.0, depth_m=depth, K=K, world_from_sensor=T)
+
+    class Seq:
+        def __init__(self, bad):
+            self.bad = bad
+
+        def __getitem__(self, i):
+            if i in self.bad:
+                raise DatasetError(f"frame {i}: file not found")
+            return good
+
+    clean = scene_levels(Seq(set()), range(10), frame_step=5, pixel_step=1)
+    skipped = scene_levels(Seq({5}), range(10), frame_step=5, pixel_step=1)
+    np.testing.assert_allclose(clean.up, [0, 0, 1], atol=1e-12)
+    assert (skipped.floor_m, skipped.ceiling_m) == (clean.floor_m, clean.ceiling_m)
+    assert abs(clean.floor_m) < 0.05
+    with pytest.raises(ValueError, match="no \\(readable\\) frame|no frame with depth"):
+        scene_levels(Seq({0, 5}), range(10), frame_step=5)

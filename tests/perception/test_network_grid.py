@@ -109,10 +109,11 @@ def test_kitchen_map_on_the_network_grid_matches_the_image_grid(
     from evmap.tools.pipeline import MapBuildPipeline
 
     saved = tmp_path / "predictions"
+    off = {"geometry": "off"}  # the network's own grid against the image's (not the depth's source)
     runs = {
-        "network": {"segmenter": "ade20k", "save_predictions": str(saved), "overlap": "off"},
-        "image": {"segmenter": "ade20k", "grid": "image", "overlap": "off"},
-        "overlap": {"segmenter": "ade20k", "overlap": "on"},
+        "network": {"segmenter": "ade20k", "save_predictions": str(saved), "overlap": "off", **off},
+        "image": {"segmenter": "ade20k", "grid": "image", "overlap": "off", **off},
+        "overlap": {"segmenter": "ade20k", "overlap": "on", **off},
         "replay": {"predictions": str(saved), "evidence": "exp"},  # overlap on
     }
     views = {}

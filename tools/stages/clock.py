@@ -33,6 +33,8 @@ class RunStats:
     alpha_count: int = 0
     map_alpha_sum: float = 0.0  # per frame: mean map-aware trust of its fused pixels
     map_alpha_frames: int = 0
+    source_conflict_sum: float = 0.0  # per frame: mean conflict of an ensemble's networks
+    source_conflict_frames: int = 0
     stage_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
     stage_cpu_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
     """Process CPU time (all threads) while each stage ran: ``cpu / wall`` = cores it kept busy."""

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from evmap.base.files import atomic_write
+from evmap.perception.presets import PRESETS
 
 from ..config import DEFAULT_CHECKPOINT, EYES_MARGIN, resolve_device
 from .clock import PipelineError
@@ -85,7 +86,7 @@ class PerceiveStage:
                 "mean": tuple(p.onnx_mean) if p.onnx_mean else None,
                 "std": tuple(p.onnx_std) if p.onnx_std else None}  # fmt: skip
         opts = SegmenterOptions(p.backend, classes, p.evidence, onnx, self.source.lidar, p.tflite_scores,
-                                p.models, p.evidence_calibration, p.input_fit)  # fmt: skip
+                                p.models, p.evidence_calibration, p.input_fit, p.combination)  # fmt: skip
         alpha_ck = p.alpha_checkpoint
         if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
             alpha_ck = str(DEFAULT_CHECKPOINT)  # the shipped GRU layer was trained on its α-Net
@@ -119,7 +120,14 @@ class PerceiveStage:
             raise PipelineError(f"alpha_scales {p.alpha_scales}: {exc}") from None
 
     def _geometry(self):
-        """``geometry on``: the :class:`GeometrySource` of the recording's levels, or None."""
+        """``geometry on``: the :class:`GeometrySource` of the recording's levels, or None;
+        ``auto`` resolves to ``on`` for real camera recordings labelled by the ADE20K presets (or
+        an ensemble of them), where it was measured, else ``off`` (written back into the config)."""
+        auto = self.p.geometry == "auto"
+        if auto:
+            preset = all(n in PRESETS for n in self.kind.split("+"))
+            real = not str(self.source.data.sequence).startswith("synthetic://")
+            self.p.geometry = "on" if preset and real and not self.source.lidar else "off"
         if self.p.geometry == "off":
             return None
         if self.source.lidar:
@@ -131,7 +139,11 @@ class PerceiveStage:
             levels = scene_levels(self.source.sequence, self.source.indices)
             return GeometrySource(self.class_names, levels, self.p.geometry_mass)
         except ValueError as exc:
-            raise PipelineError(str(exc)) from None
+            if not auto:
+                raise PipelineError(str(exc)) from None
+            self.warn(f"geometry auto: {exc}; fused without it")
+            self.p.geometry = "off"
+            return None
 
     def replay(self, frame):
         """``frame`` with the saved prediction it is replayed with (as it is without one)."""
@@ -156,15 +168,32 @@ class PerceiveStage:
             if sensor.intensity_scale != 1.0 and frame.intensity is not None:
                 frame = frame.with_(intensity=(frame.intensity * sensor.intensity_scale).astype(np.float32))
             proj = spherical_projection(frame.points, 64, self.range_width, sensor.fov_up_deg, sensor.fov_down_deg)
-        obs = self.perceiver.perceive(frame, proj)
+        obs = self._sources_weighed(frame, self.perceiver.perceive(frame, proj))
         if self.geometry is not None and frame.depth_m is not None:  # a second source of evidence
             grid = obs.cell_bpa.shape[:2]
             groups = self.geometry.cell_groups(frame, obs.cells, grid)
-            distrust = obs.eyes_distrust
+            distrust, conflict = obs.eyes_distrust, obs.source_conflict
             obs = self.perceiver.observe(self.geometry.combine(obs.cell_evidence, groups), frame.noise_mask,
                                          obs.alpha, obs.cells)  # fmt: skip
-            obs.eyes_distrust = distrust
+            obs.eyes_distrust, obs.source_conflict = distrust, conflict
         return frame, obs, mismatch
+
+    def _sources_weighed(self, frame, obs):
+        """An ensemble's observation with each pixel's trust times ``1 − w·C`` (C: its networks'
+        conflict there, kept on the observation as ``source_conflict``, the image's)."""
+        conflict = getattr(self.perceiver.segmenter, "last_conflict", None)
+        if conflict is None or frame.depth_m is None:
+            return obs
+        c = conflict.numpy()
+        image = c.reshape(-1)[obs.cells] if obs.cells is not None else c
+        w = np.float32(self.p.source_conflict_weight)
+        if w > 0:
+            distrust = obs.eyes_distrust
+            alpha = obs.alpha * (1 - w * image).astype(np.float32)
+            obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, alpha, obs.cells)
+            obs.eyes_distrust = distrust
+        obs.source_conflict = image.astype(np.float32)
+        return obs
 
     def save(self, frame, obs) -> None:
         """``save_predictions``: the frame's evidence on the grid it was computed on, and its α

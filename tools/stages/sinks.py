@@ -23,12 +23,12 @@ class Sinks:
     def __init__(self, cfg, out: Path) -> None:
         self.cfg, self.out = cfg, Path(out)
 
-    def logger(self, map_trust: bool):
+    def logger(self, map_trust: bool, sources: bool = False):
         """The rerun logger (a null one without ``rrd`` or ``spawn``)."""
         from ..rerun_logger import make_logger
 
         r = self.cfg.rerun
-        return make_logger(r.rrd, r.spawn, r.log_depth, r.image_every, map_trust=map_trust)
+        return make_logger(r.rrd, r.spawn, r.log_depth, r.image_every, map_trust=map_trust, sources=sources)
 
     def export(self, voxel_map) -> None:
         voxel_map.save(self.out / "map.npz")
@@ -138,6 +138,10 @@ class Sinks:
             },
             "mean_alpha": st.alpha_sum / st.alpha_count if st.alpha_count else float("nan"),
             "mean_alpha_map": st.map_alpha_sum / st.map_alpha_frames if st.map_alpha_frames else None,
+            # an ensemble (--segmenter a+b): its networks' conflict, and each one's time a frame
+            "mean_source_conflict": st.source_conflict_sum / st.source_conflict_frames
+            if st.source_conflict_frames else None,
+            "source_ms_per_frame": perceiver.segmenter.mean_ms() if hasattr(perceiver.segmenter, "mean_ms") else None,
             # --alpha-scales eyes: the frames the eyes found normal, also seen smaller
             "frames_seen_smaller": None if perceiver.scale_choice is None else perceiver.scale_choice.chosen,
             "mean_conflict": summary["mean_conflict"],

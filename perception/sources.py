@@ -1,0 +1,156 @@
+"""Several networks as sources of evidence on one class frame (``--segmenter mosaic+ade20k``).
+
+Each network's evidence ``e_i (K_i,)`` per cell is a BPA on singletons and Θ (``m_k = e_k / S``,
+``u = K / S``, ``S = Σ e + K``). Two such BPAs combine in closed form, in evidence:
+
+- **Dempster's rule** (``dempster``): ``e = e₁ + e₂ + e₁ ⊙ e₂ / K`` — the normalised product of the
+  two BPAs, written back as evidence (``e_k = K · m_k / m(Θ)``; the normaliser cancels). Tested
+  against Dempster over the whole power set.
+- **the cumulative rule** (``cumulative``): ``e = e₁ + e₂`` (subjective logic's fusion of
+  independent opinions).
+
+Either way the sources' **conflict** per cell, ``C = Σ_{j≠k} m₁(j) m₂(k) = (E₁E₂ − Σ_k e₁ₖe₂ₖ) /
+(S₁S₂)`` (``E = Σ e``), is kept (:attr:`EnsembleSegmenter.last_conflict`): map-build lowers the
+trust of a pixel by it (``α ← α · (1 − C)``), logs it, and reports its mean.
+
+**Vocabularies.** Every network speaks in the first network's classes. A network whose classes
+are finer (ADE20K-150 against the presets' 32) is *coarsened*: each of its classes goes to the
+first network's class of the same name, or to its ``other`` class, and the masses of the classes
+that meet add up (``m(c) = Σ m(j)``, Θ unchanged: exact, as evidence ``e_c = K_c / K_f · Σ e_j``).
+A class with no home (no same name and no ``other``) is refused with the class named.
+
+**Grids.** Each network scores on its own grid (128×128, 64×64, …) spanning the frame; the others
+are read at the first network's cell centres (nearest), so the combination runs on the first
+network's grid.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Final
+
+import numpy as np
+import torch
+from torch import nn
+
+RULES: Final[tuple[str, ...]] = ("dempster", "cumulative")
+
+
+def combine(e1: torch.Tensor, e2: torch.Tensor, rule: str = "dempster") -> tuple[torch.Tensor, torch.Tensor]:
+    """``(evidence, conflict)`` of two sources' evidence ``(..., K)`` (K on the last axis): the
+    combined evidence ``(..., K)`` and the conflict ``(...)`` in ``[0, 1)``."""
+    if rule not in RULES:
+        raise ValueError(f"unknown combination rule {rule!r}, expected one of {', '.join(RULES)}")
+    k = e1.shape[-1]
+    s1, s2 = e1.sum(-1) + k, e2.sum(-1) + k
+    agree = (e1 * e2).sum(-1)
+    conflict = ((s1 - k) * (s2 - k) - agree) / (s1 * s2)
+    e = e1 + e2 + e1 * e2 / k if rule == "dempster" else e1 + e2
+    return e, conflict.clamp_(0.0, 1.0)
+
+
+def fold_matrix(fine: tuple[str, ...], coarse: tuple[str, ...], source: str) -> np.ndarray | None:
+    """``(K_f, K_c)`` 0/1 matrix sending each of ``fine``'s classes to ``coarse``'s class of the same
+    name, else to its ``other`` class; None when the two class lists are the same.
+
+    Raises:
+        ValueError: a class of ``fine`` that has no home in ``coarse`` (named, with ``source``).
+    """
+    if tuple(fine) == tuple(coarse):
+        return None
+    index = {name: j for j, name in enumerate(coarse)}
+    other = index.get("other")
+    m = np.zeros((len(fine), len(coarse)), np.float32)
+    for i, name in enumerate(fine):
+        j = index.get(name, other)
+        if j is None:
+            raise ValueError(f"{source}: class {name!r} has no class of the same name, nor an 'other' "
+                             f"class, among the first network's {len(coarse)}")  # fmt: skip
+        m[i, j] = 1.0
+    return m
+
+
+def _nearest(e: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """``e (B, K, h, w)`` read at the cell centres of a ``grid`` spanning the same frame."""
+    from .perceiver import center_sample
+
+    if tuple(e.shape[-2:]) == tuple(grid):
+        return e
+    rows, cols = center_sample(tuple(e.shape[-2:]), grid)
+    return e[:, :, torch.as_tensor(rows)][:, :, :, torch.as_tensor(cols)]
+
+
+class EnsembleSegmenter(nn.Module):
+    """Evidential segmenters as one: the same interface (``forward``, ``coarse_evidence``) with the
+    sources combined by ``rule`` in the first source's classes, on its grid.
+
+    Args:
+        parts: ``(name, segmenter, class names)`` of two or more sources, the first the frame.
+        rule: one of :data:`RULES`.
+
+    Attributes:
+        last_conflict: the sources' conflict ``(h, w)`` of the last call (pairwise, accumulated
+            ``1 − Π(1 − C)`` over the sources after the second).
+        ms: milliseconds each source and the combination took, summed over the calls.
+    """
+
+    def __init__(self, parts: list[tuple[str, nn.Module, tuple[str, ...]]], rule: str = "dempster") -> None:
+        super().__init__()
+        if len(parts) < 2:
+            raise ValueError("an ensemble needs two or more segmenters")
+        if rule not in RULES:
+            raise ValueError(f"unknown combination rule {rule!r}, expected one of {', '.join(RULES)}")
+        self.names = [n for n, _, _ in parts]
+        self.parts = nn.ModuleList([s for _, s, _ in parts])
+        self.class_names = tuple(parts[0][2])
+        self.num_classes = len(self.class_names)
+        self.rule = rule
+        self.folds = [None if (m := fold_matrix(c, self.class_names, n)) is None
+                      else torch.from_numpy(m) * (self.num_classes / len(c)) for n, _, c in parts]  # fmt: skip
+        self.evidence_source = "; ".join(f"{n}: {getattr(s, 'evidence_source', None)}" for n, s, _ in parts)
+        self.last_conflict: torch.Tensor | None = None
+        self.ms = dict.fromkeys([*self.names, "combination"], 0.0)
+        self.calls = 0
+
+    @property
+    def input_kind(self) -> str:
+        return getattr(self.parts[0], "input_kind", "rgb")
+
+    def _run(self, x: torch.Tensor, coarse: bool) -> torch.Tensor:
+        evs = []
+        for name, part, fold in zip(self.names, self.parts, self.folds):
+            t = time.perf_counter()
+            try:
+                e = part.coarse_evidence(x) if coarse else part(x)
+            except (RuntimeError, ValueError) as exc:  # the frame fails, naming the network
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                raise ValueError(f"network {name} of the ensemble: {first}") from None
+            if not torch.isfinite(e).all():
+                raise ValueError(f"network {name} of the ensemble produced NaN or inf evidence")
+            if fold is not None:
+                e = torch.einsum("bkhw,kc->bchw", e.float(), fold)
+            evs.append(e.float())
+            self.ms[name] += 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
+        grid = tuple(evs[0].shape[-2:])
+        total = evs[0].movedim(1, -1)
+        agree = torch.ones(total.shape[:-1])
+        for e in evs[1:]:
+            total, c = combine(total, _nearest(e, grid).movedim(1, -1), self.rule)
+            agree = agree * (1 - c)
+        self.last_conflict = (1 - agree)[0]
+        self.ms["combination"] += 1e3 * (time.perf_counter() - t)
+        self.calls += 1
+        return total.movedim(-1, 1).contiguous()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Combined evidence ``(B, K, H, W)`` at the image's resolution."""
+        return self._run(x, coarse=False)
+
+    def coarse_evidence(self, x: torch.Tensor) -> torch.Tensor:
+        """Combined evidence ``(B, K, h, w)`` on the first source's grid."""
+        return self._run(x, coarse=True)
+
+    def mean_ms(self) -> dict[str, float]:
+        """Milliseconds a frame per source and for the combination."""
+        return {k: v / max(self.calls, 1) for k, v in self.ms.items()}

@@ -1,0 +1,147 @@
+"""Several networks as sources (perception/sources.py): the closed-form combination against
+Dempster over the whole power set, the coarsening of a finer vocabulary by hand, the grids, and
+map-build with an ensemble of the real presets (its conflict used and reported, bad input)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+import torch
+from evmap.perception.sources import EnsembleSegmenter, combine, fold_matrix
+from torch import nn
+
+
+def _bpa(e: np.ndarray) -> dict[frozenset, float]:
+    """Singletons and Θ of evidence ``e (K,)``: ``m_k = e_k / S``, ``m(Θ) = K / S``."""
+    k = len(e)
+    s = e.sum() + k
+    out = {frozenset([j]): e[j] / s for j in range(k)}
+    out[frozenset(range(k))] = k / s
+    return out
+
+
+def _dempster_power_set(m1: dict, m2: dict) -> tuple[dict, float]:
+    """Dempster's rule over every pair of focal sets (any subsets), normalised."""
+    out: dict[frozenset, float] = {}
+    conflict = 0.0
+    for (a, wa), (b, wb) in itertools.product(m1.items(), m2.items()):
+        if a & b:
+            out[a & b] = out.get(a & b, 0.0) + wa * wb
+        else:
+            conflict += wa * wb
+    return {s: w / (1 - conflict) for s, w in out.items()}, conflict
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_dempster_in_evidence_equals_the_power_set_rule(seed):
+    rng = np.random.default_rng(seed)
+    k = 3
+    e1, e2 = rng.gamma(0.7, 3.0, k), rng.gamma(0.7, 3.0, k)
+    e, c = combine(torch.tensor(e1), torch.tensor(e2), "dempster")
+    ref, ref_c = _dempster_power_set(_bpa(e1), _bpa(e2))
+    got = _bpa(e.numpy())
+    assert set(ref) <= set(got)  # singletons and Θ only: nothing lands on a pair
+    for s, w in ref.items():
+        assert got[s] == pytest.approx(w, abs=1e-12)
+    assert float(c) == pytest.approx(ref_c, abs=1e-12)
+    cum, c2 = combine(torch.tensor(e1), torch.tensor(e2), "cumulative")
+    np.testing.assert_allclose(cum.numpy(), e1 + e2)
+    assert float(c2) == pytest.approx(ref_c, abs=1e-12)  # the conflict is the sources', either rule
+
+
+def test_hand_computed_conflict_and_a_vacuous_source():
+    """K = 2, e₁ = (8, 0), e₂ = (0, 8): m₁ = (0.8, 0, 0.2), m₂ = (0, 0.8, 0.2), conflict 0.64; a
+    source with no evidence leaves the other as it is, with no conflict."""
+    e, c = combine(torch.tensor([8.0, 0.0]), torch.tensor([0.0, 8.0]))
+    assert float(c) == pytest.approx(0.64)
+    np.testing.assert_allclose(e.numpy(), [8.0, 8.0])  # m = (0.16, 0.16, 0.04) / 0.36
+    e, c = combine(torch.tensor([3.0, 1.0]), torch.zeros(2))
+    np.testing.assert_allclose(e.numpy(), [3.0, 1.0])
+    assert float(c) == 0.0
+    with pytest.raises(ValueError, match="unknown combination rule"):
+        combine(torch.ones(2), torch.ones(2), "yager")
+
+
+def test_a_finer_vocabulary_is_coarsened_exactly():
+    """Fine (other, wall, sofa, armchair) into coarse (other, wall, sofa): armchair goes to other.
+    e_f = (1, 2, 3, 4), K_f = 4, S = 14: m = (1, 2, 3, 4) / 14 and Θ 4/14. The coarse BPA keeps Θ
+    and adds the masses that meet: (1 + 4, 2, 3) / 14, Θ 4/14."""
+    fine, coarse = ("other", "wall", "sofa", "armchair"), ("other", "wall", "sofa")
+    m = fold_matrix(fine, coarse, "net")
+    assert m.tolist() == [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0]]
+    e_f = np.array([1.0, 2.0, 3.0, 4.0])
+    e_c = (e_f @ m) * len(coarse) / len(fine)
+    s = e_c.sum() + len(coarse)
+    np.testing.assert_allclose(np.append(e_c, len(coarse)) / s, np.array([5, 2, 3, 4]) / 14)
+    assert fold_matrix(coarse, coarse, "net") is None
+    with pytest.raises(ValueError, match="net2: class 'other' has no class of the same name"):
+        fold_matrix(fine, ("wall", "sofa", "floor"), "net2")
+
+
+class _Fixed(nn.Module):
+    """A segmenter whose coarse evidence is a fixed grid ``(1, K, h, w)``."""
+
+    def __init__(self, ev: torch.Tensor) -> None:
+        super().__init__()
+        self.ev = ev
+
+    def coarse_evidence(self, x):
+        return self.ev
+
+    def forward(self, x):
+        return torch.nn.functional.interpolate(self.ev, size=x.shape[-2:], mode="nearest")
+
+
+def test_the_ensemble_reads_the_other_grids_at_the_first_ones_cell_centres():
+    """Source 1 on 2×2 cells, source 2 (a finer vocabulary) on 4×4: cell (0, 1) of the first grid
+    reads the second at its centre (rows, columns ⌊(i + ½)·4/2⌋ = 1, 3), fine cell (1, 3)."""
+    k = 2
+    e1 = torch.zeros(1, k, 2, 2)
+    e1[0, 0] = 4.0
+    fine = torch.zeros(1, 3, 4, 4)
+    fine[0, :, 1, 3] = torch.tensor([0.0, 6.0, 3.0])  # (other, wall, chair) at fine cell (1, 3)
+    ens = EnsembleSegmenter([("a", _Fixed(e1), ("other", "wall")), ("b", _Fixed(fine), ("other", "wall", "chair"))])
+    out = ens.coarse_evidence(torch.zeros(1, 3, 8, 8))
+    assert out.shape == (1, k, 2, 2)
+    e2 = torch.tensor([3.0, 6.0]) * k / 3  # chair → other, then K_c / K_f
+    want, c = combine(torch.tensor([4.0, 0.0]), e2)
+    torch.testing.assert_close(out[0, :, 0, 1], want.float())
+    assert float(ens.last_conflict[0, 1]) == pytest.approx(float(c), abs=1e-6)
+    assert ens.calls == 1 and set(ens.mean_ms()) == {"a", "b", "combination"}
+    with pytest.raises(ValueError, match="two or more"):
+        EnsembleSegmenter([("a", _Fixed(e1), ("other", "wall"))])
+    # a network that fails on a frame is named (map-build then stops or skips that frame)
+    broken = torch.full((1, 3, 4, 4), float("nan"))
+    bad = EnsembleSegmenter([("a", _Fixed(e1), ("other", "wall")), ("b", _Fixed(broken), ("other", "wall", "chair"))])
+    with pytest.raises(ValueError, match="network b of the ensemble produced NaN or inf evidence"):
+        bad.coarse_evidence(torch.zeros(1, 3, 8, 8))
+
+
+def test_map_build_with_an_ensemble_of_real_presets(shared_data, shared_models, tmp_path):
+    """Two Replica frames labelled by MOSAIC + ADE20K: the networks' conflict is reported, and it
+    lowers the trust (the same run with --source-conflict-weight 0 keeps the eyes' α)."""
+    from evmap.tools.cli import build_app
+    from typer.testing import CliRunner
+
+    seq = str(shared_data / "replica-office0-sem")
+    runs = {}
+    for w in ("1", "0"):
+        out = tmp_path / f"w{w}"
+        res = CliRunner().invoke(build_app, [seq, "--segmenter", "mosaic+ade20k", "-n", "2", "--source-conflict-weight",
+                                             w, "--out", str(out), "-q", "--overlap", "off"])  # fmt: skip
+        assert res.exit_code == 0, res.output
+        runs[w] = json.loads((out / "metrics.json").read_text())
+    one, zero = runs["1"], runs["0"]
+    assert 0.0 < one["mean_source_conflict"] < 1.0
+    assert one["mean_source_conflict"] == pytest.approx(zero["mean_source_conflict"], abs=1e-6)
+    assert one["mean_alpha"] < zero["mean_alpha"]
+    assert set(one["source_ms_per_frame"]) == {"mosaic", "ade20k", "combination"}
+    assert one["segmenter"] == "mosaic+ade20k" and one["labelled_by"].startswith("mosaic+ade20k ")
+    for bad, why in ((["--segmenter", "mosaic+nope"], "presets joined by +"),
+                     (["--segmenter", "mosaic+ade20k", "--checkpoint", "x.tflite"], "drop --checkpoint")):  # fmt: skip
+        res = CliRunner().invoke(build_app, [seq, *bad, "-n", "1", "--out", str(tmp_path / "bad"), "-q"])
+        assert res.exit_code == 2, res.output
+        assert why in res.output.strip().splitlines()[-1] and "Traceback" not in res.output
