@@ -21,10 +21,10 @@ declare -A MODULE=(
   [voxel_map]="mapping/voxel_map.py|tests/mapping/test_voxel_map.py tests/tools/test_outputs.py tests/mapping/test_bookkeeping.py tests/mapping/test_kernels.py"
   [kernels]="mapping/kernels.py|tests/mapping/test_kernels.py tests/mapping/test_voxel_map.py tests/mapping/test_bookkeeping.py"
   [evaluation]="mapping/evaluation.py|tests/mapping/test_bookkeeping.py tests/mapping/test_metrics.py"
-  [observation]="perception/observation.py|tests/perception/test_observation.py tests/tools/test_option_wiring.py tests/perception/test_predictions.py tests/perception/test_losses_and_nets.py"
-  [pipeline]="tools/pipeline.py|tests/tools/test_option_wiring.py tests/tools/test_outputs.py tests/test_cli.py tests/tools/test_pipeline_effects.py tests/tools/test_rerun_view.py"
+  [perceiver]="perception/perceiver.py|tests/perception/test_perceiver.py tests/tools/test_option_wiring.py tests/perception/test_predictions.py tests/perception/test_losses_and_nets.py"
+  [pipeline]="tools/stages|tests/tools/test_option_wiring.py tests/tools/test_outputs.py tests/test_cli.py tests/tools/test_pipeline_effects.py tests/tools/test_rerun_view.py"
 )
-names=${1:-"ds fusion voxel_map kernels evaluation observation pipeline"}
+names=${1:-"ds fusion voxel_map kernels evaluation perceiver pipeline"}
 sample=${2:-0}
 mkdir -p runs/mutation
 for name in $names; do
