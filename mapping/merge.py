@@ -57,6 +57,8 @@ def rebinned(vm: VoxelMap, target_from_map: npt.ArrayLike) -> VoxelMap:
                n_obs=summed(z["n_obs"].astype(np.int64)).astype(np.int32))  # fmt: skip
     if "alpha_sum" in z:
         out["alpha_sum"] = summed(z["alpha_sum"]).astype(np.float32)
+    if "source_conflict_sum" in z:
+        out["source_conflict_sum"] = summed(z["source_conflict_sum"]).astype(np.float32)
     if "color" in z:  # the observation-weighted mean colour of the voxels that land together
         colour = summed(z["color"].astype(np.float64) * w) / np.maximum(summed(w), 1e-9)
         out["color"] = np.clip(np.round(colour), 0, 255).astype(np.uint8)

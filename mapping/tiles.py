@@ -21,7 +21,7 @@ from .map_files import MapFileError
 from .voxel_map import VoxelMap, unpack_keys
 
 INDEX = "index.json"
-PER_VOXEL = ("keys", "state", "n_obs", "color", "alpha_sum")
+PER_VOXEL = ("keys", "state", "n_obs", "color", "alpha_sum", "source_conflict_sum")
 
 
 def tile_coords(keys: np.ndarray, tile_voxels: int) -> np.ndarray:

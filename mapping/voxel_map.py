@@ -103,6 +103,8 @@ class MapView:
         n_obs: fused observations ``(M,)`` int32.
         colors: mean colour ``(M, 3)`` uint8 or None.
         mean_alpha: mean trust of the fused pixels ``(M,)`` or None.
+        mean_source_conflict: mean conflict between the networks of an ensemble over the fused
+            pixels ``(M,)`` or None (tracked with ``track_source_conflict``).
     """
 
     keys: npt.NDArray[np.int64]
@@ -117,6 +119,7 @@ class MapView:
     n_obs: npt.NDArray[np.int32]
     colors: npt.NDArray[np.uint8] | None
     mean_alpha: npt.NDArray[np.float32] | None
+    mean_source_conflict: npt.NDArray[np.float32] | None = None
 
     @property
     def uncertainty(self) -> npt.NDArray[np.float32]:
@@ -153,6 +156,8 @@ class VoxelMap:
         class_names: K names (default ``class_0 …``).
         track_colors: keep a running mean colour per voxel (+3 bytes/voxel).
         track_alpha: keep the sum of per-point trust α per voxel (+4 bytes/voxel).
+        track_source_conflict: keep the sum of the per-point conflict between an ensemble's
+            networks per voxel (+4 bytes/voxel; :mod:`evmap.perception.sources`).
         labelled_by: which network labelled the map (one line, e.g. ``ade20k
             deeplabv3_mnv2_ade20k_int8.tflite``); saved with it and written in the PLY header.
     """
@@ -167,6 +172,7 @@ class VoxelMap:
         track_colors: bool = False,
         track_alpha: bool = False,
         labelled_by: str | None = None,
+        track_source_conflict: bool = False,
     ) -> None:
         from . import fusion as fusion_rules
 
@@ -196,6 +202,7 @@ class VoxelMap:
         self._n_obs = np.zeros(0, np.int32)
         self._color = np.zeros((0, 3), np.uint8) if track_colors else None
         self._alpha_sum = np.zeros(0, np.float32) if track_alpha else None
+        self._conflict_sum = np.zeros(0, np.float32) if track_source_conflict else None
         self._sorted_keys = np.zeros(0, np.int64)
         self._sorted_slots = np.zeros(0, np.int32)
         self.n_integrations = 0
@@ -209,7 +216,7 @@ class VoxelMap:
     @property
     def nbytes(self) -> int:
         """Bytes held by the map's used storage."""
-        per_slot = [self._state, self._n_obs, self._color, self._alpha_sum]
+        per_slot = [self._state, self._n_obs, self._color, self._alpha_sum, self._conflict_sum]
         used = sum(a[: self._size].nbytes for a in per_slot if a is not None)
         return used + self._sorted_keys.nbytes + self._sorted_slots.nbytes
 
@@ -223,6 +230,7 @@ class VoxelMap:
             self._sorted_slots,
             self._color,
             self._alpha_sum,
+            self._conflict_sum,
         ]
         return sum(a.nbytes for a in arrays if a is not None)
 
@@ -233,6 +241,7 @@ class VoxelMap:
         alpha: npt.ArrayLike | None = None,
         colors: npt.ArrayLike | None = None,
         rows: npt.ArrayLike | None = None,
+        source_conflict: npt.ArrayLike | None = None,
     ) -> IntegrateStats:
         """Fuse one frame's observations.
 
@@ -244,6 +253,8 @@ class VoxelMap:
             alpha: optional trust ``(N,)`` in ``[0, 1]`` (recorded when ``track_alpha``).
             colors: optional ``(N, 3)`` uint8 (recorded when ``track_colors``).
             rows: optional ``(N,)`` integer rows of ``bpa``, each in ``[0, C)``.
+            source_conflict: optional ``(N,)`` conflict in ``[0, 1]`` between the networks of an
+                ensemble at each point (recorded when ``track_source_conflict``).
 
         Raises:
             ValueError: wrong shapes, NaN/inf, masses outside ``[0, 1]`` or not summing to 1 (with
@@ -252,6 +263,11 @@ class VoxelMap:
                 raises.
         """
         p, m, a, c, r = self._check_inputs(points_world, bpa, alpha, colors, rows)
+        sc = None
+        if source_conflict is not None and self._conflict_sum is not None:
+            sc = np.asarray(source_conflict, np.float32).reshape(-1)
+            if sc.shape != (len(p),) or not np.isfinite(sc).all() or (sc.size and (sc.min() < 0 or sc.max() > 1)):
+                raise ValueError(f"source_conflict must be (N,) = ({len(p)},) finite values in [0, 1]")
         n = len(p)
         if n == 0:
             self.n_integrations += 1
@@ -264,8 +280,11 @@ class VoxelMap:
         if self._color is not None and c is not None:
             blocks.append(c)
         recursive = self.fusion == "recursive"
-        if (self._alpha_sum is not None or recursive) and a is not None:
-            blocks.append(a[:, None])
+        # one block of per-point scalars summed per voxel: the networks' conflict, then α (the
+        # recursive rule reads α from its last column)
+        scalars = [v for v in (sc, a if (self._alpha_sum is not None or recursive) else None) if v is not None]
+        if scalars:
+            blocks.append(np.stack(scalars, 1).astype(np.float32))
         uniq, sums, counts = self._grouper.group(
             p, self.voxel_size_m, blocks, check_first=frame_mean,
             mean_first=frame_mean, rows=r,
@@ -274,7 +293,7 @@ class VoxelMap:
         slots, n_new = self._lookup_or_insert(uniq)
         old_n = self._n_obs[slots].astype(np.float64) if self._color is not None else None
         if recursive:  # order-dependent: the voxels' current BPAs are updated in place
-            alpha_sum = sums[-1][:, 0] if a is not None else None
+            alpha_sum = sums[-1][:, -1] if a is not None else None
             self._update_recursive(slots, first, n_new, sums[0], alpha_sum, counts)
         else:
             # Encode per voxel (frame_mean: one source = the mean BPA) or sum per-point encodings
@@ -298,8 +317,12 @@ class VoxelMap:
                 self._color[slots] + (mean_c - self._color[slots]) * (w / (old_n + w))[:, None]
             )
             self._color[slots] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
+        summed = next(extra) if scalars else None
+        if sc is not None:
+            csum = summed[:, 0]
+            self._conflict_sum[slots] += (csum if self.policy == "per_point" else csum / counts).astype(np.float32)
         if self._alpha_sum is not None and a is not None:
-            asum = next(extra)[:, 0]
+            asum = summed[:, -1]
             self._alpha_sum[slots] += (
                 asum if self.policy == "per_point" else asum / counts
             ).astype(np.float32)
@@ -400,6 +423,8 @@ class VoxelMap:
             self._color[slots] = np.clip(np.round(blended), 0, 255).astype(np.uint8)
         if self._alpha_sum is not None and other._alpha_sum is not None:
             self._alpha_sum[slots] += other._alpha_sum[slots_o]
+        if self._conflict_sum is not None and other._conflict_sum is not None:
+            self._conflict_sum[slots] += other._conflict_sum[slots_o]
         self.n_integrations += other.n_integrations
 
     def copy(self) -> VoxelMap:
@@ -427,6 +452,8 @@ class VoxelMap:
             arrays["color"] = self._color[s]
         if self._alpha_sum is not None:
             arrays["alpha_sum"] = self._alpha_sum[s]
+        if self._conflict_sum is not None:
+            arrays["source_conflict_sum"] = self._conflict_sum[s]
         if self.labelled_by:
             arrays["labelled_by"] = np.array(self.labelled_by)
         return arrays
@@ -460,7 +487,8 @@ class VoxelMap:
             names = tuple(str(n) for n in z["class_names"])
             vm = cls(float(z["voxel_size_m"]), len(names), str(z["fusion"]), str(z["policy"]), names,
                      "color" in z, "alpha_sum" in z,
-                     str(z["labelled_by"]) if "labelled_by" in z else None)  # fmt: skip
+                     str(z["labelled_by"]) if "labelled_by" in z else None,
+                     "source_conflict_sum" in z)  # fmt: skip
             keys, state, n_obs = (
                 z["keys"].astype(np.int64),
                 z["state"].astype(np.float32),
@@ -486,6 +514,8 @@ class VoxelMap:
             vm._color = z["color"].astype(np.uint8)
         if vm._alpha_sum is not None:
             vm._alpha_sum = z["alpha_sum"].astype(np.float32)
+        if vm._conflict_sum is not None:
+            vm._conflict_sum = z["source_conflict_sum"].astype(np.float32)
         vm.n_integrations = int(z["n_integrations"])
         return vm
 
@@ -531,6 +561,8 @@ class VoxelMap:
         }  # fmt: skip
         if v.mean_alpha is not None:
             fields["mean_alpha"] = np.asarray(v.mean_alpha, np.float32)
+        if v.mean_source_conflict is not None:
+            fields["source_conflict"] = np.asarray(v.mean_source_conflict, np.float32)
         if with_probs:
             for k in range(self.num_classes):
                 fields[f"prob_{k}"] = v.probs[:, k]
@@ -541,7 +573,8 @@ class VoxelMap:
             f"evmap voxel_size_m {self.voxel_size_m:g}",
             f"evmap fusion {self.fusion} policy {self.policy}",
             *([f"evmap labelled_by {self.labelled_by}"] if self.labelled_by else []),
-            "evmap units x y z metres (voxel centres); belief ignorance conflict mean_alpha in [0, 1]; "
+            "evmap units x y z metres (voxel centres); belief ignorance conflict mean_alpha"
+            + (" source_conflict" if v.mean_source_conflict is not None else "") + " in [0, 1]; "
             "label = class index; n_obs = fused observations",
         ]
         return fields, comments
@@ -648,6 +681,7 @@ class VoxelMap:
 
         self._state, self._n_obs = grow(self._state), grow(self._n_obs)
         self._color, self._alpha_sum = grow(self._color), grow(self._alpha_sum)
+        self._conflict_sum = grow(self._conflict_sum)
 
     def _view(self, slots: np.ndarray, keys: np.ndarray) -> MapView:
         d = fusion.decode(self.fusion, self._state[slots], self._n_obs[slots])
@@ -657,8 +691,11 @@ class VoxelMap:
         mean_alpha = None
         if self._alpha_sum is not None:
             mean_alpha = (self._alpha_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
+        mean_sc = None
+        if self._conflict_sum is not None:
+            mean_sc = (self._conflict_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
         return MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.ignorance,
-                       d.conflict, d.total_conflict, n_obs, colors, mean_alpha)  # fmt: skip
+                       d.conflict, d.total_conflict, n_obs, colors, mean_alpha, mean_sc)  # fmt: skip
 
 
 #: Colours of known class sets, by class name: indoor rooms (distinct hues, floor and wall muted so

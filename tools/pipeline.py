@@ -115,7 +115,8 @@ class MapBuildPipeline:
         self.map_trust = self.map_trust_stage.trust
         self.backprojection = BackProjection(self.cfg.mapping)
         seq_names = tuple(getattr(src.sequence, "class_names", ()) or ())
-        self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names)
+        ensemble = hasattr(self.perceiver.segmenter, "last_conflict")
+        self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names, ensemble)
         self.map, self.gt = self.fusion.new_map(), self.fusion.new_ground_truth()
         for w in self.fusion.label_warnings(seq_names, src.first):
             self.warn(w)
@@ -123,7 +124,6 @@ class MapBuildPipeline:
         self.start = 0
         if self.resume:
             self._load_checkpoint()
-        ensemble = hasattr(self.perceiver.segmenter, "last_conflict")
         self.logger = self.sinks.logger(map_trust=self.map_trust is not None, sources=ensemble)
         self.logger.log_static(self.class_names, self.palette)
 
@@ -210,7 +210,7 @@ class MapBuildPipeline:
             t = clock.tick("map_trust", t, times)
         else:  # not timed: a thread switch here would read as map trust's time
             times["map_trust"] = 0.0
-        self.fusion.fuse(self.map, self.gt, frame, bp, table, rows, alpha, st)
+        self.fusion.fuse(self.map, self.gt, frame, bp, table, rows, alpha, st, obs.source_conflict)
         t = clock.tick("integrate", t, times)
         if obs.source_conflict is not None:
             st.source_conflict_sum += float(obs.source_conflict.mean())

@@ -479,3 +479,33 @@ def test_fused_conflict_of_strongly_conflicting_frames_hand_computed():
         np.testing.assert_allclose(v.conflict, [1 - np.sqrt(0.109)], atol=1e-5)
         np.testing.assert_allclose(v.masses[0], [9.9 / 10.9, 0.9 / 10.9], atol=1e-5)
         np.testing.assert_allclose(v.ignorance, [0.1 / 10.9], atol=1e-5)
+
+
+@pytest.mark.parametrize("policy", ["per_point", "frame_mean"])
+def test_source_conflict_per_voxel_by_hand_saved_merged_and_in_the_ply(tmp_path, policy):
+    """Frame 1 puts two points in voxel A with the networks' conflict 0.2 and 0.6 and one in B
+    with 0.4; frame 2 one in A with 1.0. per_point: A's mean is (0.2 + 0.6 + 1.0) / 3 = 0.6 over
+    n_obs 3; frame_mean: (mean(0.2, 0.6) + 1.0) / 2 = 0.7. B holds 0.4 either way."""
+    m = np.array([[0.5, 0.2, 0.3]] * 3)
+    pts = np.array([[0.1, 0.1, 0.1], [0.5, 0.5, 0.5], [1.5, 0.5, 0.5]])
+    vmap = VoxelMap(1.0, 2, policy=policy, track_alpha=True, track_source_conflict=True)
+    vmap.integrate(pts, m, alpha=np.ones(3), source_conflict=np.array([0.2, 0.6, 0.4]))
+    vmap.integrate(pts[:1], m[:1], alpha=np.ones(1), source_conflict=np.array([1.0]))
+    view = vmap.decode()
+    a, b = np.argsort(view.centers[:, 0])
+    want = 0.6 if policy == "per_point" else 0.7
+    np.testing.assert_allclose(view.mean_source_conflict[[a, b]], [want, 0.4], atol=1e-6)
+    vmap.save(tmp_path / "m.npz")
+    again = VoxelMap.load(tmp_path / "m.npz").decode()
+    np.testing.assert_array_equal(again.mean_source_conflict, view.mean_source_conflict)
+    halves = [VoxelMap(1.0, 2, policy=policy, track_alpha=True, track_source_conflict=True) for _ in range(2)]
+    halves[0].integrate(pts, m, alpha=np.ones(3), source_conflict=np.array([0.2, 0.6, 0.4]))
+    halves[1].integrate(pts[:1], m[:1], alpha=np.ones(1), source_conflict=np.array([1.0]))
+    halves[0].merge(halves[1])
+    np.testing.assert_allclose(halves[0].decode().mean_source_conflict, view.mean_source_conflict, atol=1e-7)
+    vmap.to_ply(tmp_path / "m.ply")
+    header = (tmp_path / "m.ply").read_bytes().split(b"end_header")[0].decode()
+    assert "property float source_conflict" in header
+    assert VoxelMap(1.0, 2).decode().mean_source_conflict is None
+    with pytest.raises(ValueError, match="source_conflict must be"):
+        vmap.integrate(pts, m, source_conflict=np.array([0.2, 1.5, 0.0]))

@@ -140,6 +140,10 @@ def test_map_build_with_an_ensemble_of_real_presets(shared_data, shared_models, 
     assert one["mean_alpha"] < zero["mean_alpha"]
     assert set(one["source_ms_per_frame"]) == {"mosaic", "ade20k", "combination"}
     assert one["segmenter"] == "mosaic+ade20k" and one["labelled_by"].startswith("mosaic+ade20k ")
+    from evmap.mapping.voxel_map import VoxelMap
+
+    view = VoxelMap.load(tmp_path / "w1" / "map.npz").decode()  # per voxel, beside the frames' conflict
+    assert view.mean_source_conflict is not None and 0.0 < float(view.mean_source_conflict.mean()) < 1.0
     for bad, why in ((["--segmenter", "mosaic+nope"], "presets joined by +"),
                      (["--segmenter", "mosaic+ade20k", "--checkpoint", "x.tflite"], "drop --checkpoint")):  # fmt: skip
         res = CliRunner().invoke(build_app, [seq, *bad, "-n", "1", "--out", str(tmp_path / "bad"), "-q"])

@@ -28,18 +28,20 @@ class BackProjection:
 class FuseStage:
     """The map's settings and the sequence's labels in the network's classes."""
 
-    def __init__(self, m, class_names: tuple[str, ...], labelled_by: str, seq_names: tuple[str, ...]) -> None:
-        self.m, self.class_names, self.labelled_by = m, class_names, labelled_by
+    def __init__(self, m, class_names: tuple[str, ...], labelled_by: str, seq_names: tuple[str, ...],
+                 ensemble: bool = False) -> None:  # fmt: skip
+        self.m, self.class_names, self.labelled_by, self.ensemble = m, class_names, labelled_by, ensemble
         self.label_map = label_lookup(seq_names, class_names)
 
     def new_map(self):
-        """An empty map with this run's settings (voxel size, classes, rule, policy, tracking)."""
+        """An empty map with this run's settings (voxel size, classes, rule, policy, tracking;
+        an ensemble's maps also track its networks' conflict)."""
         from evmap.mapping.voxel_map import VoxelMap
 
         m = self.m
         return VoxelMap(m.voxel_size_m, len(self.class_names), m.fusion, m.policy,
                         self.class_names, track_colors=True, track_alpha=True,
-                        labelled_by=self.labelled_by)  # fmt: skip
+                        labelled_by=self.labelled_by, track_source_conflict=self.ensemble)  # fmt: skip
 
     def new_ground_truth(self):
         """Empty ground-truth counts (None when the sequence has no usable labels)."""
@@ -49,10 +51,11 @@ class FuseStage:
             return None
         return VoxelGroundTruth(self.m.voxel_size_m, len(self.class_names))
 
-    def fuse(self, voxel_map, gt, frame, bp, table, rows, alpha, stats) -> None:
+    def fuse(self, voxel_map, gt, frame, bp, table, rows, alpha, stats, source_conflict=None) -> None:
         """Fuse the frame's BPA rows into ``voxel_map``, count its labels into ``gt`` and its
-        points into ``stats``."""
-        voxel_map.integrate(bp.points_world, table, alpha, bp.colors, rows)
+        points into ``stats``; ``source_conflict (H, W)``: an ensemble's, per pixel."""
+        sc = None if source_conflict is None else source_conflict.reshape(-1)[bp.pixel_index]
+        voxel_map.integrate(bp.points_world, table, alpha, bp.colors, rows, source_conflict=sc)
         if gt is not None and frame.labels is not None:
             gt.add(bp.points_world, mapped(self.label_map, frame.labels.reshape(-1)[bp.pixel_index]))
         stats.frames += 1
