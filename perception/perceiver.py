@@ -337,6 +337,14 @@ class Perceiver:
             bpa.astype(np.float32), alpha, probs, probs.argmax(-1).astype(np.int32), None
         )
 
+    def reobserve(self, obs: Observation, evidence, noise_mask, alpha) -> Observation:
+        """``obs`` discounted again, from ``evidence`` on its grid and the image's ``alpha``
+        (a second source joined, trust scaled or fused over time), keeping what it says of the
+        frame as a whole (``eyes_distrust``, ``source_conflict``)."""
+        out = self.observe(evidence, noise_mask, alpha, obs.cells)
+        out.eyes_distrust, out.source_conflict = obs.eyes_distrust, obs.source_conflict
+        return out
+
     def observe(self, evidence, noise_mask, learned_alpha, cells=None) -> Observation:
         """Discount raw evidence ``grid + (K,)`` into an :class:`Observation`.
 

@@ -440,7 +440,7 @@ def validate(cfg: BuildConfig) -> None:
             f"perception.alpha_scales must be one of {', '.join(ALPHA_SCALES)}",
         ),
         (
-            p.segmenter in segmenters or _ensemble(p.segmenter),
+            p.segmenter in segmenters or is_ensemble(p.segmenter),
             f"perception.segmenter must be one of {', '.join(segmenters)}, or presets joined by +",
         ),
         (p.combination in ("dempster", "cumulative"), "perception.combination must be dempster or cumulative"),
@@ -505,7 +505,7 @@ def validate(cfg: BuildConfig) -> None:
             raise ConfigError(msg)
 
 
-def _ensemble(segmenter: str) -> bool:
+def is_ensemble(segmenter: str) -> bool:
     """``a+b…``: two or more different presets (:mod:`evmap.perception.presets`)."""
     from evmap.perception.presets import PRESETS
 

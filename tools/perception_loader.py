@@ -24,6 +24,7 @@ from .config import (
     DEFAULT_CHECKPOINT,
     DEFAULT_EVIDENCE,
     DEFAULT_RANGE_CHECKPOINT,
+    is_ensemble,
     segmenter_names,
 )
 
@@ -123,8 +124,7 @@ def _load_ensemble(kind: str, checkpoint, options: SegmenterOptions | None):
     from evmap.perception.sources import EnsembleSegmenter
 
     names = kind.split("+")
-    bad = [n for n in names if n not in PRESETS]
-    if bad or len(set(names)) != len(names) or len(names) < 2:
+    if not is_ensemble(kind):
         raise ValueError(f"segmenter {kind!r}: an ensemble joins two or more different presets "
                          f"({', '.join(PRESETS)}) by '+'")  # fmt: skip
     opts = options or SegmenterOptions()

@@ -115,7 +115,7 @@ class MapBuildPipeline:
         self.map_trust = self.map_trust_stage.trust
         self.backprojection = BackProjection(self.cfg.mapping)
         seq_names = tuple(getattr(src.sequence, "class_names", ()) or ())
-        ensemble = hasattr(self.perceiver.segmenter, "last_conflict")
+        ensemble = pc.ensemble
         self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names, ensemble)
         self.map, self.gt = self.fusion.new_map(), self.fusion.new_ground_truth()
         for w in self.fusion.label_warnings(seq_names, src.first):
@@ -185,9 +185,7 @@ class MapBuildPipeline:
         frame = self.perception.replay(self.source.load(i))
         t = self.clock.tick("load", t, times)
         frame, obs, mismatch = self.perception.perceive(i, frame)
-        conflict = obs.source_conflict
         obs = self.frame_trust.apply(i, frame, obs, mismatch)
-        obs.source_conflict = conflict
         if keep:
             self.perception.save(frame, obs)
         self.clock.tick("perceive", t, times)

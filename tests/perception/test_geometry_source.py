@@ -84,10 +84,9 @@ def test_combine_shares_the_set_mass_by_the_networks_masses():
     np.testing.assert_allclose(geo.combine(e[None], np.array([[-1]]))[0, 0], e[0], rtol=1e-6)
 
 
-def test_groups_of_a_hand_built_frame():
+def _level_camera(h: int = 40, w: int = 40, f: float = 40.0) -> Frame:
     """A camera 1.5 m up looking level: the lower half of its image sees the floor (z = 0), the
     upper half a wall 8 m ahead."""
-    h, w, f = 40, 40, 40.0
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
     # camera axes: x right, y down, z forward; world: x forward, y left, z up
     T = np.eye(4)
@@ -97,7 +96,14 @@ def test_groups_of_a_hand_built_frame():
     depth = np.full((h, w), 8.0, np.float32)
     below = v[:, 0] > 1.5 * f / 8.0  # rays that meet the floor before the wall
     depth[below] = np.minimum(8.0, 1.5 * f / v[below, 0])[:, None]
-    frame = Frame(index=0, timestamp_s=0.0, depth_m=depth, K=K, world_from_sensor=T)
+    return Frame(index=0, timestamp_s=0.0, depth_m=depth, K=K, world_from_sensor=T)
+
+
+def test_groups_of_a_hand_built_frame():
+    """The level camera (:func:`_level_camera`): wall cells vertical, near floor cells horizontal at
+    the floor's level."""
+    h, w = 40, 40
+    frame = _level_camera(h, w)
     geo, _ = _source()
     g = geo.cell_groups(frame, None, (h, w))
     assert (g[5:15, 5:35] == 2).all()  # the wall: vertical
@@ -120,22 +126,12 @@ def test_map_build_refuses_geometry_without_floor_and_wall_classes(tmp_path):
 
 
 def test_scene_levels_read_past_an_unreadable_frame():
-    """The levels of the hand-built camera (floor at 0 m, the wall up to 1.5 + 4 m from the image's
-    top rows) come out the same when one of the frames they read cannot be read: that frame is
+    """The levels of the level camera (floor at 0 m) come out the same when one of the frames they read cannot be read: that frame is
     the run's to stop at or skip, not the levels'."""
     from evmap.datasets import DatasetError
     from evmap.perception.geometry_source import scene_levels
 
-    h, w, f = 40, 40, 40.0
-    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
-    T = np.eye(4)
-    T[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)
-    T[:3, 3] = [0, 0, 1.5]
-    v = np.arange(h)[:, None] - K[1, 2]
-    depth = np.full((h, w), 8.0, np.float32)
-    below = v[:, 0] > 1.5 * f / 8.0
-    depth[below] = np.minimum(8.0, 1.5 * f / v[below, 0])[:, None]
-    good = Frame(index=0, timestamp_s=0.0, depth_m=depth, K=K, world_from_sensor=T)
+    good = _level_camera()
 
     class Seq:
         def __init__(self, bad):

@@ -133,19 +133,6 @@ class _Progress:
             self._bar = None
 
 
-# map-build ---------------------------------------------------------------------------------------
-
-
-def _floats(option: str, text: str | None) -> list[float] | None:
-    """``"0.485,0.456,0.406"`` → floats (one-line error otherwise)."""
-    if text is None:
-        return None
-    try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        _fail("map-build", f"{option}: expected comma-separated numbers, got {text!r}")
-
-
 class PanelledCommand(typer.core.TyperCommand):
     """A command whose plain-text ``--help`` lists its options in groups (each option's
     ``rich_help_panel``, renamed by :attr:`panels`), so that fifty options can be scanned.

@@ -106,9 +106,14 @@ def parameters(fields: list[OptionField], skip: tuple[str, ...] = ()) -> list[in
     return params
 
 
+def _given(o: OptionField, value: Any) -> bool:
+    """An option was given (a flag's False, like None, leaves the YAML file's value or the default)."""
+    return value is not None and not (o.kind is bool and value is False)
+
+
 def _parse(o: OptionField, value: Any) -> Any:
-    if value is None or (o.kind is bool and value is False):
-        return None  # not given: the YAML file's value or the default stands
+    if not _given(o, value):
+        return None
     if o.kind == "list[str]":
         return [v.strip() for v in value.split(",") if v.strip()]
     if o.kind == "list[float]":
@@ -128,10 +133,10 @@ def overrides(values: dict[str, Any], fields: list[OptionField]) -> tuple[dict, 
         value = values.get(o.key)
         for alias in o.aliases:
             old = values.get(o.alias_param(alias))
-            if old is None or (o.kind is bool and old is False):
+            if not _given(o, old):
                 continue
             notes.append(f"{alias} is now {o.flag} (the old spelling goes in the next release)")
-            if value is None or (o.kind is bool and value is False):
+            if not _given(o, value):
                 value = old
         out.setdefault(o.section, {})[o.key] = _parse(o, value)
     return out, notes

@@ -12,7 +12,7 @@ import numpy as np
 from evmap.base.files import atomic_write
 from evmap.perception.presets import PRESETS
 
-from ..config import DEFAULT_CHECKPOINT, EYES_MARGIN, resolve_device
+from ..config import DEFAULT_CHECKPOINT, EYES_MARGIN, is_ensemble, resolve_device
 from .clock import PipelineError
 
 
@@ -125,7 +125,7 @@ class PerceiveStage:
         an ensemble of them), where it was measured, else ``off`` (written back into the config)."""
         auto = self.p.geometry == "auto"
         if auto:
-            preset = all(n in PRESETS for n in self.kind.split("+"))
+            preset = self.kind in PRESETS or is_ensemble(self.kind)
             real = not str(self.source.data.sequence).startswith("synthetic://")
             self.p.geometry = "on" if preset and real and not self.source.lidar else "off"
         if self.p.geometry == "off":
@@ -144,6 +144,13 @@ class PerceiveStage:
             self.warn(f"geometry auto: {exc}; fused without it")
             self.p.geometry = "off"
             return None
+
+    @property
+    def ensemble(self) -> bool:
+        """The run's network is several (:class:`evmap.perception.sources.EnsembleSegmenter`)."""
+        from evmap.perception.sources import EnsembleSegmenter
+
+        return isinstance(self.perceiver.segmenter, EnsembleSegmenter)
 
     def replay(self, frame):
         """``frame`` with the saved prediction it is replayed with (as it is without one)."""
@@ -172,27 +179,23 @@ class PerceiveStage:
         if self.geometry is not None and frame.depth_m is not None:  # a second source of evidence
             grid = obs.cell_bpa.shape[:2]
             groups = self.geometry.cell_groups(frame, obs.cells, grid)
-            distrust, conflict = obs.eyes_distrust, obs.source_conflict
-            obs = self.perceiver.observe(self.geometry.combine(obs.cell_evidence, groups), frame.noise_mask,
-                                         obs.alpha, obs.cells)  # fmt: skip
-            obs.eyes_distrust, obs.source_conflict = distrust, conflict
+            obs = self.perceiver.reobserve(obs, self.geometry.combine(obs.cell_evidence, groups),
+                                           frame.noise_mask, obs.alpha)  # fmt: skip
         return frame, obs, mismatch
 
     def _sources_weighed(self, frame, obs):
         """An ensemble's observation with each pixel's trust times ``1 − w·C`` (C: its networks'
         conflict there, kept on the observation as ``source_conflict``, the image's)."""
-        conflict = getattr(self.perceiver.segmenter, "last_conflict", None)
-        if conflict is None or frame.depth_m is None:
+        if not self.ensemble or frame.depth_m is None:
             return obs
+        conflict = self.perceiver.segmenter.last_conflict
         c = conflict.numpy()
         image = c.reshape(-1)[obs.cells] if obs.cells is not None else c
         w = np.float32(self.p.source_conflict_weight)
-        if w > 0:
-            distrust = obs.eyes_distrust
-            alpha = obs.alpha * (1 - w * image).astype(np.float32)
-            obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, alpha, obs.cells)
-            obs.eyes_distrust = distrust
         obs.source_conflict = image.astype(np.float32)
+        if w > 0:
+            alpha = obs.alpha * (1 - w * image).astype(np.float32)
+            obs = self.perceiver.reobserve(obs, obs.cell_evidence, frame.noise_mask, alpha)
         return obs
 
     def save(self, frame, obs) -> None:

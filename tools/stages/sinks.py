@@ -141,7 +141,7 @@ class Sinks:
             # an ensemble (--segmenter a+b): its networks' conflict, and each one's time a frame
             "mean_source_conflict": st.source_conflict_sum / st.source_conflict_frames
             if st.source_conflict_frames else None,
-            "source_ms_per_frame": perceiver.segmenter.mean_ms() if hasattr(perceiver.segmenter, "mean_ms") else None,
+            "source_ms_per_frame": perceiver.segmenter.mean_ms() if run.perception.ensemble else None,
             # --alpha-scales eyes: the frames the eyes found normal, also seen smaller
             "frames_seen_smaller": None if perceiver.scale_choice is None else perceiver.scale_choice.chosen,
             "mean_conflict": summary["mean_conflict"],

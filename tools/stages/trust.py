@@ -51,16 +51,14 @@ class FrameTrust:
         if mismatch is not None and self.p.sensor_mismatch_alpha < 1.0:
             # a network out of its sensor: the whole scan is trusted less
             alpha = obs.alpha * np.float32(self.p.sensor_mismatch_alpha)
-            obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, alpha, obs.cells)
+            obs = self.perceiver.reobserve(obs, obs.cell_evidence, frame.noise_mask, alpha)
         if self.filter is not None:
             if frame.depth_m is None:
                 raise ValueError(
                     f"frame {i}: alpha_temporal warps alpha with depth images; this frame has none (LiDAR?)"
                 )
             fused = self.filter.update(obs.alpha, frame.depth_m, frame.K, frame.world_from_sensor)
-            distrust = obs.eyes_distrust
-            obs = self.perceiver.observe(obs.cell_evidence, frame.noise_mask, fused, obs.cells)
-            obs.eyes_distrust = distrust
+            obs = self.perceiver.reobserve(obs, obs.cell_evidence, frame.noise_mask, fused)
         return obs
 
 
