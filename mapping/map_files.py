@@ -134,3 +134,27 @@ def write_ply_parts(path: str | Path, parts, n_total: int) -> int:
         if written != n_total:
             raise ValueError(f"PLY parts hold {written} vertices, the header says {n_total}")
     return written
+
+
+def write_mesh_ply(
+    path: str | Path, fields: Mapping[str, np.ndarray], triangles: np.ndarray, comments: list[str] | None = None
+) -> None:
+    """Write a binary little-endian PLY mesh (atomic): one ``vertex`` element with ``fields``
+    (as :func:`write_ply`) and one ``face`` element of ``triangles (F, 3)`` vertex indices
+    (``property list uchar int vertex_indices``)."""
+    cols = {k: np.asarray(v) for k, v in fields.items()}
+    n = len(next(iter(cols.values())))
+    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
+    if tri.size and (tri.min() < 0 or tri.max() >= n):
+        raise ValueError(f"PLY faces index vertices outside 0 … {n - 1}")
+    header, dtype = _ply_layout(cols, comments, n)
+    head = header.decode("ascii").replace(
+        "end_header\n", f"element face {len(tri)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    faces = np.empty(len(tri), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    faces["n"] = 3
+    faces["v"] = tri
+    with atomic_write(path) as fh:
+        fh.write(head.encode("ascii"))
+        fh.write(_ply_records(cols, dtype))
+        fh.write(faces.tobytes())

@@ -147,7 +147,7 @@ def test_map_build_help_lists_every_option_once_in_the_guides_groups():
     out = CliRunner().invoke(build_app, ["--help"], terminal_width=200).output
     heads = [line[:-1] for line in out.splitlines() if line and not line[0].isspace() and line.endswith(":")]  # fmt: skip
     assert heads == ["Arguments", "Input", "Input: ROS bags and MCAP", "Network", "Network: ONNX files",
-                     "Network: saved predictions", "Trust", "Fusion", "Outputs", "Viewer (rerun)",
+                     "Network: saved predictions", "Trust", "Fusion", "Mesh", "Outputs", "Viewer (rerun)",
                      "Scale (Ray workers, shards)", "Options"]  # fmt: skip
     cmd = _commands()["map-build"]
     for p in cmd.params:
@@ -188,7 +188,7 @@ def test_outputs_reference_lists_what_a_real_build_writes(tmp_path):
     out = tmp_path / "o"
     res = CliRunner().invoke(
         build_app,
-        ["synthetic://room?n_frames=3&width=64&height=48&seed=2", "--out", str(out), "-q"],
+        ["synthetic://room?n_frames=3&width=64&height=48&seed=2", "--out", str(out), "-q", "--mesh"],
     )
     assert res.exit_code == 0, res.output
     text = (REPO / "docs/reference/outputs.md").read_text()
@@ -214,6 +214,19 @@ def test_outputs_reference_lists_what_a_real_build_writes(tmp_path):
     props = {line.split()[-1] for line in header if line.startswith("property")}
     fields = {n for key in _table_keys(text, "PLY") for n in key.split()}
     assert props <= fields
+    # the mesh: its header as shown (but for the counts), every property in its table, and the
+    # metrics' mesh keys
+    data = (out / "mesh.ply").read_bytes()
+    header = data[: data.index(b"end_header\n") + len(b"end_header\n")].decode().splitlines()
+    shown = text.split("## Mesh PLY\n", 1)[1].split("```text\n", 1)[1].split("```", 1)[0].splitlines()
+    counts = [i for i, line in enumerate(header) if line.startswith("element")]
+    assert len(shown) == len(header) and len(counts) == 2
+    assert [s for i, s in enumerate(shown) if i not in counts] == [h for i, h in enumerate(header) if i not in counts]
+    props = {line.split()[-1] for line in header if line.startswith("property")}
+    fields = {n for key in _table_keys(text, "Mesh PLY") for n in key.split()}
+    assert props <= fields and {"prob_0"} <= fields
+    row = next(line for line in text.splitlines() if line.startswith("| `mesh`"))
+    assert set(re.findall(r"`([a-z_]+)`", row.split("|")[2])) - {"--mesh"} == set(metrics["mesh"])
 
 
 def test_benchmark_tables_are_the_committed_runs_figures():

@@ -99,6 +99,7 @@ _IN, _BAGS = "Input", "Input: ROS bags and MCAP"
 _NET, _ONNX, _PRED = "Network", "Network: ONNX files", "Network: saved predictions"
 _TRUST, _FUSION, _OUT = "Trust", "Fusion", "Outputs"
 _VIEW, _SCALE = "Viewer (rerun)", "Scale (Ray workers, shards)"
+_MESH = "Mesh"
 
 
 @dataclass
@@ -303,6 +304,30 @@ class RerunConfig:
     log_depth: bool = setting(
         False, panel=_VIEW, aliases=("--rerun-depth",),
         help="Also log the depth images (rerun then shows them as a point cloud too).")
+    mesh_every: int = setting(
+        20, panel=_VIEW, help="--mesh: log the semantic mesh every N frames (and at the end).")
+    map_points: str = setting(
+        "auto", panel=_VIEW,
+        help="Log the map's voxels as points: auto (unless the mesh is logged), on, off.")
+
+
+@dataclass
+class MeshConfig:
+    """The TSDF beside the evidential map and its semantic mesh (``mesh.ply``; RGB-D input)."""
+
+    mesh: bool = setting(
+        False, panel=_MESH,
+        help="Also integrate a TSDF from the depth and write mesh.ply: the surface, each vertex carrying "
+        "its voxel's class, belief, ignorance and conflict.")
+    mesh_voxel_size_m: float = setting(
+        0.02, panel=_MESH, help="TSDF voxel edge in metres (finer than the map's: a 5 cm mesh is too coarse).")
+    mesh_truncation_m: float = setting(
+        0.08, panel=_MESH, help="TSDF truncation in metres (at least one TSDF voxel).")
+    mesh_min_weight: float = setting(
+        1.0, panel=_MESH, help="Marching cubes over the voxels integrated at least this many times.")
+    mesh_colors: str = setting(
+        "class", panel=_MESH, help="mesh.ply colours: class (the vertex's label) | image (the mean pixel colour).")
+    mesh_with_probs: bool = setting(False, panel=_MESH, help="Write every class probability into mesh.ply.")
 
 
 @dataclass
@@ -349,6 +374,7 @@ class BuildConfig:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     rerun: RerunConfig = field(default_factory=RerunConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
 
@@ -491,6 +517,16 @@ def validate(cfg: BuildConfig) -> None:
         (cfg.data.max_frames is None or cfg.data.max_frames >= 1, "data.max_frames must be >= 1"),
         (cfg.rerun.map_every >= 1, "rerun.map_every must be >= 1"),
         (cfg.rerun.image_every >= 1, "rerun.image_every must be >= 1"),
+        (cfg.rerun.mesh_every >= 1, "rerun.mesh_every must be >= 1"),
+        (cfg.rerun.map_points in ("auto", "on", "off"), "rerun.map_points must be auto, on or off"),
+        (cfg.mesh.mesh_colors in ("class", "image"), "mesh.mesh_colors must be class or image"),
+        (cfg.mesh.mesh_voxel_size_m > 0, "mesh.mesh_voxel_size_m must be > 0"),
+        (
+            cfg.mesh.mesh_voxel_size_m <= cfg.mesh.mesh_truncation_m,
+            f"mesh.mesh_voxel_size_m ({cfg.mesh.mesh_voxel_size_m:g} m) is larger than mesh.mesh_truncation_m "
+            f"({cfg.mesh.mesh_truncation_m:g} m): the truncation must be at least one TSDF voxel",
+        ),
+        (cfg.mesh.mesh_min_weight > 0, "mesh.mesh_min_weight must be > 0"),
         (cfg.output.checkpoint_every >= 0, "output.checkpoint_every must be >= 0"),
         (d.workers is None or d.workers >= 1, "distributed.workers must be >= 1"),
         (d.chunk_frames is None or d.chunk_frames >= 1, "distributed.chunk_frames must be >= 1"),

@@ -20,6 +20,7 @@ from evmap.datasets import DatasetError
 from .config import BuildConfig
 from .stages.clock import STAGES, Interrupted, PipelineError, RunStats, StageClock, now
 from .stages.fuse import BackProjection, FuseStage
+from .stages.mesh import MeshStage
 from .stages.overlap import frames_ahead, torch_inference
 from .stages.perceive import PerceiveStage
 from .stages.sinks import Sinks
@@ -46,6 +47,7 @@ class MapBuildPipeline:
         self.source = FrameSource(cfg.data, self.out, self.warn, poses_name)
         self.perception = PerceiveStage(cfg.perception, self.source, self.warn, perception_cache)
         self.sinks = Sinks(cfg, self.out)
+        self.mesh = MeshStage(cfg, self.warn)
         self.extra_metrics: dict = {}  # fields a wrapper (the distributed build) adds to metrics.json
         self._stop_signal: int | None = None
         self.loop_s, self.loop_frames = 0.0, 0  # wall time of the frame loop, frames it fused
@@ -121,10 +123,12 @@ class MapBuildPipeline:
         for w in self.fusion.label_warnings(seq_names, src.first):
             self.warn(w)
         self.palette = palette_for(self.class_names)
+        self.mesh.open(src)
         self.start = 0
         if self.resume:
             self._load_checkpoint()
-        self.logger = self.sinks.logger(map_trust=self.map_trust is not None, sources=ensemble)
+        self.logger = self.sinks.logger(map_trust=self.map_trust is not None, sources=ensemble,
+                                        mesh=self.mesh.active)  # fmt: skip
         self.logger.log_static(self.class_names, self.palette)
 
     # The frame loop -------------------------------------------------------------------------------
@@ -157,7 +161,10 @@ class MapBuildPipeline:
             self.loop_frames += self.stats.frames - frames0
             for s, h in previous.items():
                 signal.signal(s, h)
-        self.logger.log_map(self.source.indices[max(self.start - 1, 0)] if self.source.indices else 0, self.map, final=True)
+        last = self.source.indices[max(self.start - 1, 0)] if self.source.indices else 0
+        self.logger.log_map(last, self.map, final=True)
+        if self.mesh.active and self.logger.wants_mesh:
+            self.logger.log_mesh(last, self.mesh.mesh(self.map), final=True)
 
     def _frames_ahead(self):
         return frames_ahead(self.source.indices, self.cfg.perception.overlap == "on", self._perceive, self._fuse,
@@ -208,6 +215,7 @@ class MapBuildPipeline:
             t = clock.tick("map_trust", t, times)
         else:  # not timed: a thread switch here would read as map trust's time
             times["map_trust"] = 0.0
+        self.mesh.integrate(frame)  # before the map: a frame the TSDF refuses leaves both untouched
         self.fusion.fuse(self.map, self.gt, frame, bp, table, rows, alpha, st, obs.source_conflict)
         t = clock.tick("integrate", t, times)
         if obs.source_conflict is not None:
@@ -222,6 +230,8 @@ class MapBuildPipeline:
                               row_alpha)  # fmt: skip
         if st.frames % self.cfg.rerun.map_every == 0:
             self.logger.log_map(i, self.map)
+        if self.mesh.active and self.logger.wants_mesh and st.frames % self.cfg.rerun.mesh_every == 0:
+            self.logger.log_mesh(i, self.mesh.mesh(self.map))
         clock.tick("log", t, times)
         self.frame_stage_ms.append(times)
 
@@ -236,11 +246,13 @@ class MapBuildPipeline:
     # Outputs --------------------------------------------------------------------------------------
 
     def _save_checkpoint(self) -> None:
-        self.sinks.save_checkpoint(self.map, self.gt, self.start, len(self.source.indices), self.stats)
+        self.sinks.save_checkpoint(self.map, self.gt, self.start, len(self.source.indices), self.stats,
+                                   self.mesh.arrays())  # fmt: skip
 
     def _load_checkpoint(self) -> None:
         self.resumed = self.sinks.resume(self)
 
     def _export(self) -> None:
         self.sinks.export(self.map)
+        self.mesh.export(self.map, self.out)
 

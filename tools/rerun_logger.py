@@ -16,7 +16,11 @@ Entity layout (world z up for synthetic scenes; the camera sub-tree uses OpenCV'
   ``trust/map`` likewise, with ``--alpha-map on``: the weight map-aware trust gave each pixel;
 - ``world/map/class``, ``world/map/ignorance``, ``world/map/conflict``, ``world/map/alpha`` — the
   fused voxels as points of radius voxel/2 (colours from viridis over the stated ranges, the value
-  itself attached for hovering), class every ``map_every`` frames, all layers at the end;
+  itself attached for hovering), class every ``map_every`` frames, all layers at the end (with
+  ``--mesh`` only when ``map_points`` is on);
+- ``world/mesh/class``, ``world/mesh/ignorance``, ``world/mesh/conflict`` — with ``--mesh``, the
+  semantic mesh (``Mesh3D``, vertex colours by class or through viridis, each vertex's label and
+  value attached for hovering), every ``mesh_every`` frames and at the end; its tabs come first;
   ``world/lidar`` — LiDAR points per frame;
 - ``metrics/*`` — scalars: mean α, mean conflict, voxels, frames/s (over the last 10 frames),
   and mean map trust with ``--alpha-map on``.
@@ -37,6 +41,12 @@ _IMAGE_RANGES = {**RANGES, "map": (0.0, 1.0), "sources": (0.0, 1.0)}  # the per-
 
 class NullLogger:
     """Does nothing; the pipeline calls it exactly like :class:`RerunLogger`."""
+
+    wants_mesh = False
+    """Whether a mesh should be extracted for it (never: nothing is logged)."""
+
+    def log_mesh(self, frame_index: int, mesh, final: bool = False) -> None:
+        pass
 
     def log_static(self, class_names, palette) -> None:
         pass
@@ -105,11 +115,14 @@ def default_blueprint(
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
     map_trust: bool = False,
     sources: bool = False,
+    mesh: bool = False,
+    points: bool = True,
 ):
     """The layout described in the module docstring; with the map's ``bounds`` (min, max corner,
     metres) the 3D views look down on the map from above one long side; ``map_trust``: a view of
     the map-trust image and a plot of its mean too; ``sources``: a view of the conflict between
-    an ensemble's networks and a plot of its mean."""
+    an ensemble's networks and a plot of its mean; ``mesh``: the semantic mesh's tabs first;
+    ``points``: the voxel layers' tabs."""
     import rerun.blueprint as rrb
 
     common = ["world/camera/**", "world/trajectory", "world/lidar"]
@@ -121,9 +134,12 @@ def default_blueprint(
         c, size = (lo + hi) / 2, float(np.max(hi - lo))
         eye = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, look_target=[c[0], c[1], lo[2]],
                                 position=[c[0], c[1] - 0.6 * size, hi[2] + 1.1 * size], eye_up=[0, 0, 1])  # fmt: skip
-    layers = [rrb.Spatial3DView(name=f"map: {layer}", origin="world", contents=[f"world/map/{layer}", *common],
+    layers = [rrb.Spatial3DView(name=f"mesh: {layer}", origin="world", contents=[f"world/mesh/{layer}", *common],
                                 eye_controls=eye)
-              for layer in ("class", "ignorance", "conflict", "alpha")]  # fmt: skip
+              for layer in (("class", "ignorance", "conflict") if mesh else ())]  # fmt: skip
+    layers += [rrb.Spatial3DView(name=f"map: {layer}", origin="world", contents=[f"world/map/{layer}", *common],
+                                 eye_controls=eye)
+               for layer in (("class", "ignorance", "conflict", "alpha") if points or not mesh else ())]  # fmt: skip
     images = [
         rrb.Spatial2DView(name="RGB", origin="world/camera/image", contents=["$origin/rgb"]),
         rrb.Spatial2DView(
@@ -173,11 +189,14 @@ class RerunLogger:
         jpeg_quality: of the RGB images.
         map_trust: the run weighs frames by map-aware trust (its image and mean get a view).
         sources: the run's network is an ensemble (its networks' conflict gets a view).
+        mesh: the run has a TSDF: its semantic mesh is logged (:meth:`log_mesh`).
+        points: log the map's voxels as points (:meth:`log_map`).
     """
 
     def __init__(self, rrd: str | Path | None = None, spawn: bool = False, application_id: str = "evmap",
                  log_depth: bool = False, every: int = 1, jpeg_quality: int = 85,
-                 map_trust: bool = False, sources: bool = False) -> None:  # fmt: skip
+                 map_trust: bool = False, sources: bool = False, mesh: bool = False,
+                 points: bool = True) -> None:  # fmt: skip
         import rerun as rr
 
         self.rr, self.log_depth, self.every, self.quality = (
@@ -186,9 +205,9 @@ class RerunLogger:
             max(int(every), 1),
             jpeg_quality,
         )
-        self.map_trust, self.sources = map_trust, sources
+        self.map_trust, self.sources, self.wants_mesh, self.points = map_trust, sources, mesh, points
         rr.init(application_id, spawn=spawn)
-        blueprint = default_blueprint(log_depth, map_trust=map_trust, sources=sources)
+        blueprint = default_blueprint(log_depth, map_trust=map_trust, sources=sources, mesh=mesh, points=points)
         if rrd is not None:
             Path(rrd).parent.mkdir(parents=True, exist_ok=True)
             rr.save(str(rrd), default_blueprint=blueprint)
@@ -284,15 +303,16 @@ class RerunLogger:
         r = voxel_map.voxel_size_m / 2
         pts = view.centers.astype(np.float32)
         if final:  # look down on the finished map
-            rr.send_blueprint(
-                default_blueprint(self.log_depth, (pts.min(0), pts.max(0)), self.map_trust, self.sources)
-            )
-        rr.log(
-            "world/map/class", rr.Points3D(pts, class_ids=view.labels.astype(np.uint16), radii=r)
-        )
+            rr.send_blueprint(default_blueprint(self.log_depth, (pts.min(0), pts.max(0)), self.map_trust,
+                                                self.sources, self.wants_mesh, self.points))  # fmt: skip
         seen = view.conflict[view.n_obs > 1]
         if seen.size and np.isfinite(seen).any():  # the map's mean conflict, as in metrics.json
             rr.log("metrics/mean_conflict", rr.Scalars(float(np.nanmean(seen))))
+        if not self.points:
+            return
+        rr.log(
+            "world/map/class", rr.Points3D(pts, class_ids=view.labels.astype(np.uint16), radii=r)
+        )
         if not final:
             return
         layers = {
@@ -307,6 +327,23 @@ class RerunLogger:
             rr.log(f"world/map/{name}", rr.Points3D(pts, colors=viridis(values, lo, hi), radii=r),
                    rr.AnyValues(**{name: np.asarray(values, np.float32)}))  # fmt: skip
 
+    def log_mesh(self, frame_index: int, mesh, final: bool = False) -> None:
+        """The semantic mesh (:class:`~evmap.mapping.mesh.SemanticMesh`): by class, and at the
+        end by ignorance and conflict too (vertex colours; label and value attached)."""
+        rr = self.rr
+        if len(mesh.triangles) == 0:
+            return
+        rr.set_time("frame", sequence=int(frame_index))
+        layers = {"class": (mesh.class_colors(), None)}
+        if final:
+            layers |= {name: (viridis(getattr(mesh, name), *RANGES[name]), getattr(mesh, name))
+                       for name in ("ignorance", "conflict")}  # fmt: skip
+        for name, (colors, values) in layers.items():
+            extra = {"label": mesh.labels} if values is None else {"label": mesh.labels, name: values}
+            rr.log(f"world/mesh/{name}", rr.Mesh3D(vertex_positions=mesh.vertices, triangle_indices=mesh.triangles,
+                                                   vertex_colors=colors),
+                   rr.AnyValues(**extra))  # fmt: skip
+
     def close(self) -> None:
         self.rr.disconnect()
 
@@ -318,10 +355,13 @@ def make_logger(
     every: int = 1,
     map_trust: bool = False,
     sources: bool = False,
+    mesh: bool = False,
+    points: bool = True,
 ) -> NullLogger | RerunLogger:
     """``RerunLogger`` when a recording or viewer is asked for, else ``NullLogger``."""
     return (
-        RerunLogger(rrd, spawn, log_depth=log_depth, every=every, map_trust=map_trust, sources=sources)
+        RerunLogger(rrd, spawn, log_depth=log_depth, every=every, map_trust=map_trust, sources=sources,
+                    mesh=mesh, points=points)
         if (rrd or spawn)
         else NullLogger()
     )

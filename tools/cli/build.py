@@ -28,7 +28,7 @@ class _BuildCommand(PanelledCommand):
 
     panels = {"--config": "Outputs", "--dump-config": "Outputs", "--list-topics": "Input: ROS bags and MCAP"}
     order = ("Input", "Input: ROS bags and MCAP", "Network", "Network: ONNX files", "Network: saved predictions",
-             "Trust", "Fusion", "Outputs", "Viewer (rerun)", "Scale (Ray workers, shards)")  # fmt: skip
+             "Trust", "Fusion", "Mesh", "Outputs", "Viewer (rerun)", "Scale (Ray workers, shards)")  # fmt: skip
 
 
 FIELDS = option_fields()
@@ -126,6 +126,9 @@ def _check_scale(cfg, sequences: list[str]) -> None:
         _fail("map-build", "--shards holds the map in Ray actors: give --workers N too")
     if d.workers is not None and cfg.output.checkpoint_every:
         _fail("map-build", "--checkpoint-every is for one process; --workers writes every finished chunk")
+    if d.workers is not None and cfg.mesh.mesh:
+        _fail("map-build", "--mesh is for one process: the Ray workers integrate no TSDF (map-export mesh "
+                           "needs a run's tsdf.npz)")
 
 
 def _run(cfg, sequences: list[str]) -> dict:
@@ -160,7 +163,13 @@ def _report(cfg, metrics: dict) -> None:
     for warning in metrics["warnings"]:
         typer.echo(f"map-build: warning: {warning}", err=True)
     out_dir = Path(cfg.output.out_dir)
+    mesh = metrics.get("mesh") or {}
+    if mesh.get("triangles"):
+        typer.echo(f"map-build: mesh {mesh['vertices']} vertices, {mesh['triangles']} triangles (TSDF "
+                   f"{100 * mesh['tsdf_voxel_size_m']:g} cm, {mesh['integrate_ms_per_frame'] or 0:.1f} ms a frame; "
+                   f"extracted in {mesh['extract_s']:.2f} s)")  # fmt: skip
     names = ("map.npz", "tiles/index.json", "map.ply", "metrics.json", "config.yaml", "poses.txt")
+    names += ("tsdf.npz", "mesh.ply")[: 2 if mesh.get("triangles") else 1 if mesh else 0]
     files = [f for f in names if (out_dir / f).is_file()]
     typer.echo(f"map-build: wrote {', '.join(str(out_dir / f) for f in files)}")
     if cfg.rerun.rrd:

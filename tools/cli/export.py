@@ -1,5 +1,6 @@
 """``map-export onnx``: evmap's networks (FastFCN + α-Net, ESPNet, the LiDAR model) as ONNX files
-that ``map-build --segmenter onnx`` and ``--alpha-checkpoint`` read, or any onnxruntime user."""
+that ``map-build --segmenter onnx`` and ``--alpha-checkpoint`` read, or any onnxruntime user;
+``map-export mesh``: a saved run's semantic mesh (``mesh.ply``) rebuilt from its map and TSDF."""
 
 from __future__ import annotations
 
@@ -141,6 +142,35 @@ def onnx(
         for q in guarded("map-export", lambda: quantize_exported(files, int8, int8_frames)):
             typer.echo(f"map-export: wrote {q['path']} (int8, {q['frames']} calibration frames; "
                        f"{q['bytes_float'] / 1e6:.1f} MB -> {q['bytes_int8'] / 1e6:.1f} MB)")  # fmt: skip
+
+
+@export_app.command("mesh")
+def mesh(
+    map_path: Annotated[Path, typer.Argument(metavar="MAP", help="A run's map.npz (its tsdf.npz beside it).")],
+    out: Annotated[Path | None, typer.Option("--out", help="The PLY to write (default: mesh.ply beside MAP).")] = None,
+    tsdf: Annotated[Path | None, typer.Option(help="The TSDF (default: tsdf.npz beside MAP).")] = None,
+    colors: Annotated[str, typer.Option(help="class | image: vertex colours.")] = "class",
+    with_probs: Annotated[bool, typer.Option("--with-probs", help="Write every class probability.")] = False,
+    min_weight: Annotated[float, typer.Option(help="Marching cubes over voxels integrated this often.")] = 1.0,
+) -> None:
+    """Rebuild mesh.ply from a run of map-build --mesh: marching cubes on its TSDF, each vertex
+    carrying its map voxel's class, belief, ignorance, conflict, mean alpha and observations.
+
+    Example: map-export mesh runs/kitchen/map.npz --colors image
+    """
+    from evmap.mapping.mesh import MESH_COLORS, mesh_from_files
+
+    if colors not in MESH_COLORS:
+        _fail("map-export", f"--colors must be one of {', '.join(MESH_COLORS)}, got {colors!r}")
+    if min_weight <= 0:
+        _fail("map-export", "--min-weight must be > 0")
+    semantic = guarded("map-export", lambda: mesh_from_files(map_path, tsdf, min_weight))
+    if len(semantic.triangles) == 0:
+        _fail("map-export", f"{tsdf or map_path.with_name('tsdf.npz')}: the TSDF holds no surface; no mesh written")
+    target = out or map_path.with_name("mesh.ply")
+    guarded("map-export", lambda: semantic.to_ply(target, colors, with_probs))
+    typer.echo(f"map-export: wrote {target} ({len(semantic)} vertices, {len(semantic.triangles)} triangles, "
+               f"{semantic.observed.mean():.1%} of the vertices on a map voxel)")  # fmt: skip
 
 
 def quantize_exported(files: list[Path], sequence: str, frames: str) -> list[dict]:

@@ -3,7 +3,9 @@
 Maps in one world frame merge exactly (additive states are summed, in any order); ``--transform
 MAP=FILE`` first moves a map by a rigid 4×4 matrix (text file, 4 rows of 4 numbers; FILE maps that
 map's frame into the first map's), re-binning its voxels by centre (approximate; see
-:mod:`evmap.mapping.merge`).
+:mod:`evmap.mapping.merge`). Runs of ``map-build --mesh`` (a ``tsdf.npz`` beside each map) merge
+their TSDFs too, exactly (weighted sums), and get ``mesh.ply``; a moved map's TSDF, or a set where
+some maps have none, is not merged (``merge.json → mesh`` says why).
 """
 
 from __future__ import annotations
@@ -58,9 +60,37 @@ def merge_files(
               "exact": not moved}  # fmt: skip
     from evmap.base.files import atomic_write
 
+    report["mesh"] = merge_meshes(paths, out, merged, bool(moved), with_probs)
     with atomic_write(out / "merge.json", "w") as fh:
         json.dump(report, fh, indent=2)
     return report
+
+
+def merge_meshes(paths: list[Path], out: Path, merged, moved: bool, with_probs: bool) -> dict:
+    """The maps' TSDFs merged into ``out/tsdf.npz`` and ``out/mesh.ply`` of ``merged``;
+    ``{"merged": False, "reason": …}`` when they cannot be (no error: the map is merged)."""
+    from evmap.mapping.map_files import load_npz, save_npz
+    from evmap.mapping.mesh import semantic_mesh
+    from evmap.mapping.tsdf import TSDFVolume, merge_arrays
+
+    have = [p.with_name("tsdf.npz") for p in paths if p.with_name("tsdf.npz").is_file()]
+    if not have:
+        return {"merged": False, "reason": "no map has a tsdf.npz beside it"}
+    if len(have) < len(paths):
+        return {"merged": False, "reason": f"only {len(have)} of the {len(paths)} maps have a tsdf.npz beside them"}
+    if moved:
+        return {"merged": False, "reason": "--transform: a moved TSDF would need its frames integrated again"}
+    parts = [load_npz(p) for p in have]
+    volumes = [TSDFVolume.from_arrays(a, str(p)) for a, p in zip(parts, have)]
+    if any(not v.same_settings(volumes[0]) for v in volumes[1:]):
+        return {"merged": False, "reason": "the TSDFs differ in voxel size, truncation or depth range"}
+    volume = TSDFVolume.from_arrays(merge_arrays(parts), "merged TSDF")
+    save_npz(out / "tsdf.npz", volume.to_arrays())
+    mesh = semantic_mesh(volume.extract(), merged.decode(), merged.class_names, merged.voxel_size_m,
+                         volume.voxel_size_m, volume.truncation_m)  # fmt: skip
+    if len(mesh.triangles):
+        mesh.to_ply(out / "mesh.ply", "class", with_probs)
+    return {"merged": True, "vertices": len(mesh), "triangles": int(len(mesh.triangles))}
 
 
 @merge_app.command()
@@ -97,6 +127,11 @@ def merge(
     typer.echo(f"map-merge: {len(r['inputs'])} maps ({sizes} voxels) -> {r['voxels']} voxels"
                f"{'' if r['exact'] else ' (re-binned: approximate)'}; wrote {out / 'map.npz'}, {out / 'map.ply'}, "
                f"{out / 'merge.json'}")  # fmt: skip
+    mesh = r["mesh"]
+    if mesh["merged"]:
+        typer.echo(f"map-merge: TSDFs merged: {mesh['triangles']} triangles; wrote {out / 'tsdf.npz'}, {out / 'mesh.ply'}")
+    elif mesh["reason"] != "no map has a tsdf.npz beside it":
+        typer.echo(f"map-merge: note: no mesh: {mesh['reason']}")
 
 
 def main() -> None:

@@ -23,12 +23,15 @@ class Sinks:
     def __init__(self, cfg, out: Path) -> None:
         self.cfg, self.out = cfg, Path(out)
 
-    def logger(self, map_trust: bool, sources: bool = False):
-        """The rerun logger (a null one without ``rrd`` or ``spawn``)."""
+    def logger(self, map_trust: bool, sources: bool = False, mesh: bool = False):
+        """The rerun logger (a null one without ``rrd`` or ``spawn``); ``mesh``: the run has a
+        TSDF (its mesh is logged, and the voxel points only with ``map_points on``)."""
         from ..rerun_logger import make_logger
 
         r = self.cfg.rerun
-        return make_logger(r.rrd, r.spawn, r.log_depth, r.image_every, map_trust=map_trust, sources=sources)
+        points = r.map_points == "on" or (r.map_points == "auto" and not mesh)
+        return make_logger(r.rrd, r.spawn, r.log_depth, r.image_every, map_trust=map_trust, sources=sources,
+                           mesh=mesh, points=points)  # fmt: skip
 
     def export(self, voxel_map) -> None:
         voxel_map.save(self.out / "map.npz")
@@ -42,21 +45,23 @@ class Sinks:
     def checkpoint_dir(self) -> Path:
         return self.out / "checkpoint"
 
-    def save_checkpoint(self, voxel_map, gt, next_position: int, n_indices: int, stats) -> None:
-        """One atomic file holds the map, the ground-truth counts and the cursor, so a crash at
-        any point leaves a consistent checkpoint."""
+    def save_checkpoint(self, voxel_map, gt, next_position: int, n_indices: int, stats,
+                        extra: dict | None = None) -> None:  # fmt: skip
+        """One atomic file holds the map, the ground-truth counts, the cursor and ``extra`` (the
+        TSDF's ``tsdf/…`` arrays), so a crash at any point leaves a consistent checkpoint."""
         cursor = {"next_position": next_position, "indices": n_indices, "stats": stats_dict(stats),
                   "sequence": self.cfg.data.sequence}  # fmt: skip
         arrays = map_arrays(voxel_map, gt)
         arrays["cursor"] = np.array(json.dumps(cursor))
+        arrays.update(extra or {})
         save_npz(self.checkpoint_dir / "checkpoint.npz", arrays)
         with atomic_write(self.checkpoint_dir / "cursor.json", "w") as fh:
             json.dump(cursor, fh)
 
     def load_checkpoint(self, like):
-        """``(map, gt counts or None, stats counters, next position)`` of the checkpoint, or None
-        when there is none; ``like`` (an empty map of this run) must match its classes, rule and
-        voxel size."""
+        """``(map, gt counts or None, stats counters, next position, TSDF arrays)`` of the
+        checkpoint, or None when there is none; ``like`` (an empty map of this run) must match its
+        classes, rule and voxel size; the TSDF arrays are ``{}`` when it holds none."""
         from evmap.mapping.map_files import load_npz
         from evmap.mapping.voxel_map import VoxelMap
 
@@ -78,7 +83,8 @@ class Sinks:
             raise MapFileError(f"{path}: checkpoint map does not match this configuration")
         gt = VoxelMap.from_arrays(part(arrays, "gt/"), str(path)) if "gt/keys" in arrays else None
         stats = cursor.get("stats", {})  # counters only: this run's stage times and warnings stay
-        return loaded, gt, {k: v for k, v in stats.items() if k not in ("stage_ns", "stage_cpu_ns", "warnings")}, start
+        counters = {k: v for k, v in stats.items() if k not in ("stage_ns", "stage_cpu_ns", "warnings")}
+        return loaded, gt, counters, start, part(arrays, "tsdf/")
 
     def resume(self, run) -> bool:
         """``run`` (a :class:`MapBuildPipeline`) continued from its checkpoint: its map, ground
@@ -87,9 +93,10 @@ class Sinks:
         if found is None:  # killed before the first checkpoint: nothing to resume
             run.warn(f"--resume: no checkpoint in {self.checkpoint_dir} yet; started from the first frame")
             return False
-        run.map, gt_counts, stats, run.start = found
+        run.map, gt_counts, stats, run.start, tsdf = found
         if run.gt is not None and gt_counts is not None:
             run.gt.counts = gt_counts
+        run.mesh.restore(tsdf, str(self.checkpoint_dir / "checkpoint.npz"))
         restore_stats(run.stats, stats)
         return True
 
@@ -148,6 +155,8 @@ class Sinks:
             "mean_ignorance": summary["mean_ignorance"],
             "mean_uncertainty": summary["mean_uncertainty"],  # deprecated name, one release
             "map_bytes": run.map.nbytes,
+            # --mesh: the TSDF and mesh.ply (sizes, settings, integration and extraction times)
+            "mesh": run.mesh.metrics(),
             "warnings": st.warnings[:50],
             "config": to_dict(self.cfg),
         }
