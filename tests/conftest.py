@@ -58,6 +58,9 @@ def shared_models() -> Path:
 #: loop for editing; ``pytest`` runs both. Whole modules are named by their path.
 SLOW = (
     "tests/tools/test_distributed.py",
+    "tests/tools/test_mesh_build.py::test_mesh_build_recording_and_export",
+    "tests/tools/test_mesh_build.py::test_resume_and_merge_equal_one_uninterrupted_run",
+    "tests/mapping/test_mesh.py::test_tsdf_resume_and_merge_equal_one_volume",
     "tests/datasets/test_lidar_presets.py::test_map_build_trusts_a_scan_of_another_sensor_less",
     "tests/datasets/test_odometry.py::test_corrupted_poseless_scans_are_still_posed_from_the_clean_scans",
     "tests/datasets/test_odometry.py::test_map_build_poses_real_scans_and_reuses_the_poses",
