@@ -111,6 +111,7 @@ def bench(
     pipeline: _Pipeline = True,
     only_pipeline: _OnlyPipeline = False,
     only_lidar: _OnlyLidar = False,
+    only_mesh: Annotated[bool, typer.Option("--only-mesh", help="Only map-build --mesh on the 640x480 kitchen.")] = False,
     data: _Data = None,
     workers: _Workers = None,
     sequence: _Sequence = None,
@@ -178,6 +179,17 @@ def bench(
             json_out.parent.mkdir(parents=True, exist_ok=True)
             json_out.write_text(json.dumps(res, indent=2))
         typer.echo("\n".join(lidar_lines(res["lidar"])))
+        return
+    if only_mesh:
+        from ..lab.bench import bench_mesh, mesh_lines
+
+        res = guarded("map-bench", lambda: {"mesh": bench_mesh(models, data, 10 if quick else 40)})
+        if res["mesh"] is None:
+            _fail("map-bench", "--only-mesh needs DATA/7scenes-redkitchen-seq01 (--data)")
+        if json_out:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(json.dumps(res, indent=2))
+        typer.echo("\n".join(mesh_lines(res["mesh"])))
         return
     if only_pipeline:
         from ..lab.bench import bench_pipeline, pipeline_lines

@@ -510,6 +510,31 @@ def eval_semantic(
                f"({r['voxels_labelled']} labelled voxels, {r['frames']} frames); wrote {out}/results.json")  # fmt: skip
 
 
+@eval_app.command("mesh")
+def eval_mesh(
+    run_dir: Annotated[Path, typer.Argument(metavar="RUN", help="The output folder of a map-build --mesh run.")],
+    rrd: Annotated[Path | None, typer.Option(help="The run's recording: check that it holds the mesh.")] = None,
+    points_per_frame: Annotated[int, typer.Option(help="Depth points drawn from each frame.")] = 40_000,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON.")] = None,
+    png_dir: Annotated[
+        Path | None, typer.Option(help="Also draw the mesh by class, ignorance and conflict (mesh_*.png) here.")
+    ] = None,
+    azim: Annotated[float, typer.Option(help="--png-dir: the view's azimuth in degrees.")] = -60.0,
+) -> None:
+    """How well mesh.ply lies on the run's depth and covers it, and whether its vertex labels are
+    the voxel map's (the targets of docs/results.md, *The semantic mesh*)."""
+    from ..lab.eval_mesh import pictures, run, summary
+
+    r = guarded("map-eval", lambda: run(run_dir, rrd, points_per_frame))
+    if png_dir is not None:
+        for p in guarded("map-eval", lambda: pictures(run_dir, png_dir, azim)):
+            typer.echo(f"map-eval: wrote {p}")
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(r, indent=2))
+    typer.echo(summary(r))
+
+
 @eval_app.command("segmenter")
 def eval_segmenter(
     checkpoint: Annotated[

@@ -502,6 +502,74 @@ def bench_map_trust_worst(sequence: Path, n_frames: int, k: int = 32, reps: int 
             "speedup": times["numpy"] / times["compiled"], "mean_map_trust": alpha}  # fmt: skip
 
 
+def bench_mesh(models: Path | None, data: Path | None, n_frames: int = 40) -> dict | None:
+    """``map-build --mesh`` on the 640×480 kitchen with the default network, against the same run
+    without it (both warm): the TSDF's ms a frame and its share of the frame's time (target ≤ 25 %),
+    and the extraction of the whole kitchen's mesh (all its frames; marching cubes and the
+    vertices' voxels; target ≤ 2 s). None without the kitchen."""
+    from evmap.datasets import open_sequence
+    from evmap.mapping.backproject import backproject_depth
+    from evmap.mapping.mesh import semantic_mesh
+    from evmap.mapping.tsdf import TSDFVolume
+    from evmap.mapping.voxel_map import VoxelMap
+
+    from ..config import load_config
+    from ..pipeline import MapBuildPipeline
+
+    kitchen = data / "7scenes-redkitchen-seq01" if data is not None else None
+    if kitchen is None or not (kitchen / "frame-000000.color.jpg").is_file():
+        return None
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        seq = kitchen_recording(Path(tmp) / "k", n_frames, 1, kitchen)
+        for name, mesh in (("without", False), ("with", True)):
+            def config(out: str, frames: int | None, mesh=mesh):
+                p = {"device": "cpu"} | ({"models": str(models)} if models is not None else {})
+                return load_config(None, {"data": {"sequence": str(seq), "max_frames": frames}, "perception": p,
+                                          "mesh": {"mesh": mesh}, "output": {"out_dir": str(Path(tmp) / out)}})  # fmt: skip
+
+            MapBuildPipeline(config("warmup", 2)).run()
+            m = MapBuildPipeline(config(name, None)).run()
+            runs[name] = {"frames_per_s": m["frames_per_s"], "segmenter": m["segmenter"], "mesh": m["mesh"]}
+    mesh = runs["with"]["mesh"]
+    frame_ms = 1e3 / runs["with"]["frames_per_s"]
+    full = open_sequence(str(kitchen))
+    volume, vm = TSDFVolume(0.02, 0.08), VoxelMap(0.05, 2, class_names=("a", "b"))
+    for f in full:
+        volume.integrate(f.depth_m, f.K, f.world_from_sensor, f.rgb)
+        bp = backproject_depth(f.depth_m, f.K, f.world_from_sensor, None, 1, 0.1, 8.0)
+        vm.integrate(bp.points_world, np.tile(np.float32([0.3, 0.2, 0.5]), (len(bp.points_world), 1)))
+    t = time.perf_counter()
+    tri = volume.extract()
+    whole = semantic_mesh(tri, vm.decode(), vm.class_names, 0.05, 0.02, 0.08)
+    extract_s = time.perf_counter() - t
+    share = mesh["integrate_ms_per_frame"] / frame_ms
+    return {
+        "frames": n_frames, "size": "640x480", "segmenter": runs["with"]["segmenter"], "runs": runs,
+        "tsdf_ms_per_frame": mesh["integrate_ms_per_frame"], "frame_ms": frame_ms, "tsdf_share": share,
+        # the frame loop's time a frame with --mesh over without (the TSDF's own time plus what it
+        # takes from the perception running beside it)
+        "frame_ms_increase": frame_ms - 1e3 / runs["without"]["frames_per_s"],
+        "kitchen_frames": len(full), "kitchen_triangles": int(len(whole.triangles)), "kitchen_extract_s": extract_s,
+        "targets": {"tsdf <= 25 % of a frame": share <= 0.25, "kitchen mesh extraction <= 2 s": extract_s <= 2.0},
+    }  # fmt: skip
+
+
+def mesh_lines(res: dict | None) -> list[str]:
+    if not res:
+        return []
+    r = res["runs"]
+    return [
+        f"mesh ({res['segmenter']}, {res['size']}, {res['frames']} kitchen frames): {r['without']['frames_per_s']:.1f} "
+        f"frames/s without --mesh, {r['with']['frames_per_s']:.1f} with; TSDF {res['tsdf_ms_per_frame']:.1f} ms a "
+        f"frame = {100 * res['tsdf_share']:.1f} % of the frame's {res['frame_ms']:.0f} ms (the frame takes "
+        f"{res['frame_ms_increase']:.1f} ms more)",
+        f"  the whole kitchen's mesh ({res['kitchen_frames']} frames, {res['kitchen_triangles']} triangles) extracted "
+        f"in {res['kitchen_extract_s']:.2f} s",
+        "  targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
+    ]  # fmt: skip
+
+
 def pipeline_lines(pipe: dict | None) -> list[str]:
     """The stage table and the end-to-end targets, for the terminal."""
     if not pipe:
@@ -743,6 +811,7 @@ def run(
         res["networks"] = bench_networks(models, reps, 4 if quick else 10)
     if pipeline:
         res["pipeline"] = bench_pipeline(models, data, 6 if quick else 30)
+        res["mesh"] = bench_mesh(models, data, 10 if quick else 40)
     if networks:
         res["lidar"] = bench_lidar(models, data, reps)
     res["linearity"] = linearity(
@@ -829,6 +898,7 @@ def summary(res: dict) -> str:
         *_network_lines(res.get("networks")),
         *pipeline_lines(res.get("pipeline")),
         *lidar_lines(res.get("lidar")),
+        *mesh_lines(res.get("mesh")),
         "targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in res["targets"].items()),
     ]  # fmt: skip
     return "\n".join(lines)

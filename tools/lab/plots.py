@@ -75,3 +75,76 @@ def bar_table(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+
+def mesh_picture(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray,
+                 up: np.ndarray, elev: float = 35.0, azim: float = -60.0, size: tuple[int, int] = (960, 640),
+                 distance: float = 1.6) -> None:  # fmt: skip
+    """A shaded picture of a triangle mesh, rasterised on the CPU with a z-buffer (no GPU, no
+    display): ``vertices (V, 3)`` metres, ``triangles (F, 3)``, per-vertex ``colors (V, 3)`` uint8;
+    ``up (3,)`` the world's up; a pinhole camera ``distance`` × the mesh's extent from its centre,
+    ``elev`` degrees above the horizon at azimuth ``azim``; faces lit from the camera (Lambert, 35 %
+    ambient), white background."""
+    from PIL import Image
+
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    x = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    world = np.stack([x, np.cross(up, x), up])  # rows: a frame with z up
+    v = (np.asarray(vertices, float) - np.asarray(vertices, float).mean(0)) @ world.T
+    e, a = np.radians(elev), np.radians(azim)
+    back = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])  # centre → camera
+    eye = back * distance * float(np.ptp(v, 0).max())
+    fwd = -back
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    cam = (v - eye) @ np.stack([right, down, fwd]).T  # OpenCV axes
+    w, h = size
+    f = 0.9 * w
+    tri = np.asarray(triangles, np.int64)
+    p = cam[tri]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    view = p.mean(1) / np.maximum(np.linalg.norm(p.mean(1), axis=1, keepdims=True), 1e-12)
+    shade = 0.35 + 0.65 * np.abs((n * view).sum(1))
+    face = np.clip(np.asarray(colors, float)[tri].mean(1) * shade[:, None], 0, 255)
+    uv = np.stack([f * cam[:, 0] / cam[:, 2] + w / 2, f * cam[:, 1] / cam[:, 2] + h / 2, cam[:, 2]], 1)
+    image = _rasteriser()(uv, tri, face, w, h)
+    Image.fromarray(image).save(path)
+
+
+def _rasteriser():
+    import numba
+
+    @numba.njit(cache=False)
+    def raster(uv, tri, face, w, h):
+        depth = np.full((h, w), np.inf)
+        out = np.full((h, w, 3), 255, np.uint8)
+        for t in range(tri.shape[0]):
+            a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+            if uv[a, 2] <= 0.05 or uv[b, 2] <= 0.05 or uv[c, 2] <= 0.05:
+                continue
+            x0, y0, x1, y1, x2, y2 = uv[a, 0], uv[a, 1], uv[b, 0], uv[b, 1], uv[c, 0], uv[c, 1]
+            area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+            if abs(area) < 1e-12:
+                continue
+            lo_x, hi_x = max(int(min(x0, x1, x2)), 0), min(int(max(x0, x1, x2)) + 1, w - 1)
+            lo_y, hi_y = max(int(min(y0, y1, y2)), 0), min(int(max(y0, y1, y2)) + 1, h - 1)
+            for yy in range(lo_y, hi_y + 1):
+                for xx in range(lo_x, hi_x + 1):
+                    px, py = xx + 0.5, yy + 0.5
+                    l0 = ((x1 - px) * (y2 - py) - (x2 - px) * (y1 - py)) / area
+                    l1 = ((x2 - px) * (y0 - py) - (x0 - px) * (y2 - py)) / area
+                    l2 = 1.0 - l0 - l1
+                    if l0 < 0 or l1 < 0 or l2 < 0:
+                        continue
+                    z = l0 * uv[a, 2] + l1 * uv[b, 2] + l2 * uv[c, 2]
+                    if z < depth[yy, xx]:
+                        depth[yy, xx] = z
+                        for k in range(3):
+                            out[yy, xx, k] = np.uint8(face[t, k])
+        return out
+
+    return raster

@@ -11,8 +11,9 @@ runs them):
 5. :class:`~.trust.MapTrustStage` (``alpha_map``): the map checks the frame, after
    back-projection and before fusion, on the map;
 6. :class:`~.fuse.FuseStage` (``mapping``): Dempster's rule into the voxel map, and the
-   ground-truth counts;
-7. :class:`~.sinks.Sinks` (``output``, ``rerun``): map.npz and map.ply, config.yaml,
+   ground-truth counts; with ``--mesh``, :class:`~.mesh.MeshStage` (``mesh``): the same depth
+   into a TSDF, and the semantic mesh extracted from it;
+7. :class:`~.sinks.Sinks` (``output``, ``rerun``): map.npz and map.ply (mesh.ply and tsdf.npz), config.yaml,
    metrics.json, the rerun recording, checkpoints.
 
 Each stage times itself on the run's :class:`~.clock.StageClock`.
