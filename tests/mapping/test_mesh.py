@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from evmap.mapping.ds import evidence_to_bpa
 from evmap.mapping.mesh import SemanticMesh, semantic_mesh, vertex_voxels
-from evmap.mapping.tsdf import TSDFError, TSDFVolume, TriangleMesh, merge_arrays
+from evmap.mapping.tsdf import TriangleMesh, TSDFError, TSDFVolume, merge_arrays
 from evmap.mapping.voxel_map import VoxelMap
 
 TSDF_VOXEL = 0.02
