@@ -510,6 +510,33 @@ def eval_semantic(
                f"({r['voxels_labelled']} labelled voxels, {r['frames']} frames); wrote {out}/results.json")  # fmt: skip
 
 
+@eval_app.command("consistency")
+def eval_consistency(
+    sequence: Annotated[str, typer.Argument(help="A posed RGB-D recording (no labels needed).")],
+    segmenter: Annotated[
+        str, typer.Option(help="Comma-separated segmenters and ensembles (as map-build --segmenter).")
+    ] = "mosaic,ade20k,mosaic+ade20k",
+    frames: Annotated[str | None, typer.Option(help="START:STOP frames (default: all).")] = None,
+    pixel_step: Annotated[int, typer.Option(help="Keep every N-th pixel with depth.")] = 8,
+    models: Annotated[Path | None, typer.Option(help="As map-build --models.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON.")] = None,
+) -> None:
+    """Label-free cross-view consistency: the share of pixels whose label is not the majority the
+    other frames give their voxel, per network or ensemble (lower is more consistent)."""
+    from ..lab.eval_consistency import run, summary
+
+    names = [n.strip() for n in segmenter.split(",") if n.strip()]
+    if not names:
+        _fail("map-eval", "--segmenter: name at least one segmenter")
+    if pixel_step < 1:
+        _fail("map-eval", "--pixel-step must be >= 1")
+    r = guarded("map-eval", lambda: run(sequence, names, frames, pixel_step, str(models) if models else None))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(r, indent=2))
+    typer.echo(summary(r))
+
+
 @eval_app.command("mesh")
 def eval_mesh(
     run_dir: Annotated[Path, typer.Argument(metavar="RUN", help="The output folder of a map-build --mesh run.")],
