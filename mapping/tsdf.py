@@ -135,10 +135,14 @@ class TSDFVolume:
         extr = o3c.Tensor(np.linalg.inv(pose))
         depth_img, colour_img = o3d.t.geometry.Image(o3c.Tensor(d)), o3d.t.geometry.Image(o3c.Tensor(colour))
         mult = self.truncation_m / self.voxel_size_m
-        blocks = self._grid.compute_unique_block_coordinates(depth_img, o3c.Tensor(k), extr, 1.0,
-                                                             self.max_depth_m, mult)  # fmt: skip
-        intr = o3c.Tensor(k_sample)
-        self._grid.integrate(blocks, depth_img, colour_img, intr, intr, extr, 1.0, self.max_depth_m, mult)
+        try:
+            blocks = self._grid.compute_unique_block_coordinates(depth_img, o3c.Tensor(k), extr, 1.0,
+                                                                 self.max_depth_m, mult)  # fmt: skip
+            intr = o3c.Tensor(k_sample)
+            self._grid.integrate(blocks, depth_img, colour_img, intr, intr, extr, 1.0, self.max_depth_m, mult)
+        except RuntimeError as exc:  # Open3D's own checks (one line, without its colour codes)
+            text = " ".join(str(exc).replace("\x1b[1;31m", "").replace("\x1b[0;m", "").split())
+            raise TSDFError(f"Open3D refused the frame: {text[-160:]}") from None
         self.frames += 1
 
     def extract(self, min_weight: float = 1.0) -> TriangleMesh:

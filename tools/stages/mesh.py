@@ -53,8 +53,9 @@ class MeshStage:
         d = frame.depth_m
         with np.errstate(invalid="ignore"):
             valid = np.isfinite(d) & (d >= self.m.min_depth_m) & (d <= self.m.max_depth_m)
+        rgb = frame.rgb if frame.rgb is not None and frame.rgb.shape[:2] == d.shape else None  # else grey
         try:
-            self.volume.integrate(d, frame.K, frame.world_from_sensor, frame.rgb, valid)
+            self.volume.integrate(d, frame.K, frame.world_from_sensor, rgb, valid)
         except ValueError as exc:
             raise ValueError(f"frame {frame.index}: TSDF: {exc}") from None
         self.integrate_s += time.perf_counter() - t
