@@ -141,7 +141,7 @@ def merge_stats(a: RunStats, b: RunStats) -> RunStats:
 
 def merge_results(a: dict, b: dict) -> dict:
     """The result of fusing both results' observations: maps and ground-truth counts merged
-    exactly (:meth:`VoxelMap.merge`), stats summed."""
+    exactly (:meth:`VoxelMap.merge`), TSDFs by weighted sums (``--mesh``), stats summed."""
     from evmap.mapping.voxel_map import VoxelMap
 
     ma = VoxelMap.from_arrays(part(a, "map/"), "sub-map")
@@ -153,6 +153,11 @@ def merge_results(a: dict, b: dict) -> dict:
         if ga and gb:
             counts.merge(VoxelMap.from_arrays(gb, "ground truth"))
         out.update({f"gt/{k}": v for k, v in counts.to_arrays().items()})
+    ta, tb = part(a, "tsdf/"), part(b, "tsdf/")
+    if ta or tb:  # --mesh: the chunks' TSDFs, by weighted sums
+        from evmap.mapping.tsdf import merge_arrays
+
+        out.update({f"tsdf/{k}": v for k, v in (merge_arrays([ta, tb]) if ta and tb else ta or tb).items()})
     stats = merge_stats(_stats_from(str(a["stats"])), _stats_from(str(b["stats"])))
     out["stats"] = np.array(json.dumps(dataclasses.asdict(stats)))
     out["chunks"] = np.union1d(a["chunks"], b["chunks"]).astype(np.int64)
@@ -227,6 +232,7 @@ class ChunkWorker:
         pipe = self._pipe(chunk.sequence)
         pipe.map, pipe.gt, pipe.stats = pipe.fusion.new_map(), pipe.fusion.new_ground_truth(), RunStats()
         pipe.frame_trust.filter = pipe.frame_trust.new_filter()  # each chunk starts the filter afresh
+        pipe.mesh.reset()  # and a fresh TSDF (--mesh)
         kill = os.environ.get(KILL_ONCE_ENV)
         t0 = time.perf_counter()
         with torch.inference_mode():
@@ -246,6 +252,7 @@ class ChunkWorker:
         meta = {"fingerprint": fingerprint_, "chunk": dataclasses.asdict(chunk),
                 "checkpoint": str(pipe.checkpoint_path), "alpha_source": pipe.alpha_source}  # fmt: skip
         arrays = result_arrays(pipe.map, pipe.gt, pipe.stats, [chunk.id], meta)
+        arrays.update(pipe.mesh.arrays())
         save_npz(self.chunk_dir / f"chunk-{chunk.id:05d}.npz", arrays)
         if self.shards:  # the map goes to the shards; the driver gets the counters only
             route(arrays, chunk.id, self.shards, self.tile_voxels)
@@ -705,6 +712,8 @@ class DistributedBuild:
             else:
                 merged = result_arrays(main.fusion.new_map(), main.fusion.new_ground_truth(), RunStats(), [])
             main.map = VoxelMap.from_arrays(part(merged, "map/"), "merged map")
+            if main.mesh.active and part(merged, "tsdf/"):
+                main.mesh.adopt(part(merged, "tsdf/"), "merged TSDF")
             if main.gt is not None and part(merged, "gt/"):
                 main.gt.counts = VoxelMap.from_arrays(part(merged, "gt/"), "merged ground truth")
             stats = _stats_from(str(merged["stats"]))
@@ -719,6 +728,8 @@ class DistributedBuild:
         main, st = self.main, self.main.stats
         if not self.shards:
             main.logger.log_map(self.frames_done, main.map, final=True)
+            if main.mesh.active and main.logger.wants_mesh:
+                main.logger.log_mesh(self.frames_done, main.mesh.mesh(main.map), final=True)
             main._export()
         main.logger.close()
         busy = sum(st.stage_ns.values()) / 1e9

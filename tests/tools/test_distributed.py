@@ -286,3 +286,23 @@ def test_pairwise_is_a_tree_in_rounds():
 
     assert pairwise(list("abcde"), lambda a, b: f"({a}{b})") == "(((ab)(cd))e)"
     assert pairwise(["x"], lambda a, b: a + b) == "x"
+
+
+def test_workers_merge_their_chunks_tsdfs_into_the_one_process_tsdf(tmp_path):
+    """--mesh with Ray workers: each chunk integrates its own TSDF, the chunks' TSDFs merge by
+    weighted sums into the one-process TSDF (weights exactly, distances to float rounding), and
+    the mesh is written; --shards with --mesh is refused in one line."""
+    from evmap.mapping.map_files import load_npz
+
+    _build(tmp_path / "one", ROOM, "--mesh")
+    m = _build(tmp_path / "w", ROOM, "--mesh", "--workers", "2", "--chunk-frames", "3")
+    a, b = load_npz(tmp_path / "one" / "tsdf.npz"), load_npz(tmp_path / "w" / "tsdf.npz")
+    np.testing.assert_array_equal(a["keys"], b["keys"])
+    np.testing.assert_array_equal(a["weight"], b["weight"])
+    seen = a["weight"] > 0
+    np.testing.assert_allclose(a["tsdf"][seen], b["tsdf"][seen], atol=2e-6)
+    assert int(b["frames"]) == 8 and m["mesh"]["triangles"] > 1000
+    assert (tmp_path / "w" / "mesh.ply").is_file()
+    res = runner.invoke(build_app, [ROOM, "--out", str(tmp_path / "s"), "-q", "--mesh", "--workers", "2",
+                                    "--shards", "2"])  # fmt: skip
+    assert res.exit_code == 2 and "--mesh with --shards" in res.output

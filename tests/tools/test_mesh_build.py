@@ -171,9 +171,6 @@ def test_mesh_bad_input_one_line_and_the_map_written(tmp_path, recordings):
     assert _build(recordings["first"], out, "--checkpoint-every", "2").exit_code == 0
     res = _build(recordings["first"], out, "--mesh", "--resume")
     assert res.exit_code == 2 and "holds no TSDF (it was written without --mesh)" in res.output
-    # Ray workers integrate no TSDF
-    res = runner.invoke(build_app, [ROOM, "--out", str(tmp_path / "w"), "-q", "--mesh", "--workers", "2"])
-    assert res.exit_code == 2 and "--mesh is for one process" in res.output
     # map-export mesh of a run without a TSDF
     res = runner.invoke(export_app, ["mesh", str(out / "map.npz")])
     assert res.exit_code == 2 and "tsdf.npz: no TSDF beside the map (build it with map-build --mesh)" in res.output

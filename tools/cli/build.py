@@ -126,9 +126,9 @@ def _check_scale(cfg, sequences: list[str]) -> None:
         _fail("map-build", "--shards holds the map in Ray actors: give --workers N too")
     if d.workers is not None and cfg.output.checkpoint_every:
         _fail("map-build", "--checkpoint-every is for one process; --workers writes every finished chunk")
-    if d.workers is not None and cfg.mesh.mesh:
-        _fail("map-build", "--mesh is for one process: the Ray workers integrate no TSDF (map-export mesh "
-                           "needs a run's tsdf.npz)")
+    if d.shards and cfg.mesh.mesh:
+        _fail("map-build", "--mesh with --shards: the shards hold tiles of the map, not a TSDF; drop --shards "
+                           "(--workers alone merges the chunks' TSDFs)")
 
 
 def _run(cfg, sequences: list[str]) -> dict:

@@ -44,6 +44,20 @@ class MeshStage:
             return
         self.volume = TSDFVolume(self.c.mesh_voxel_size_m, self.c.mesh_truncation_m, self.m.max_depth_m)
 
+    def reset(self) -> None:
+        """An empty TSDF of the same settings (a distributed chunk's own)."""
+        from evmap.mapping.tsdf import TSDFVolume
+
+        if self.volume is not None:
+            self.volume = TSDFVolume(self.volume.voxel_size_m, self.volume.truncation_m, self.volume.max_depth_m)
+            self._cached = None
+
+    def adopt(self, arrays: dict[str, np.ndarray], where: str) -> None:
+        """Take the TSDF of ``arrays`` (:meth:`TSDFVolume.to_arrays`; the merged chunks')."""
+        from evmap.mapping.tsdf import TSDFVolume
+
+        self.volume, self._cached = TSDFVolume.from_arrays(arrays, where), None
+
     def integrate(self, frame) -> None:
         """Fuse the frame's depth: the pixels the evidence back-projects (finite, within
         ``[min_depth_m, max_depth_m]``), at full resolution."""
