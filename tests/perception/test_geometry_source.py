@@ -149,3 +149,36 @@ def test_scene_levels_read_past_an_unreadable_frame():
     assert abs(clean.floor_m) < 0.05
     with pytest.raises(ValueError, match="no \\(readable\\) frame|no frame with depth"):
         scene_levels(Seq({0, 5}), range(10), frame_step=5)
+
+
+def test_compiled_cell_sums_equal_the_numpy_reference():
+    """The compiled per-cell sums against the numpy path, bit for bit on real-like frames: depth
+    with holes (0, NaN, inf), a tilted pose, the network's cells and the image's own pixels, a
+    skewed frame (one tall column); refusals of cells outside the grid."""
+    from evmap.perception import geometry_source as gs
+
+    if not gs.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(7)
+    K = np.array([[300.0, 0, 159.5], [0, 310.0, 120.2], [0, 0, 1]])
+    c, s = np.cos(0.4), np.sin(0.4)
+    T = np.array([[c, 0, s, 0.3], [0, 1, 0, -1.2], [-s, 0, c, 2.0], [0, 0, 0, 1]])
+    up = np.array([0.1, -0.99, 0.05]) / np.linalg.norm([0.1, -0.99, 0.05])
+    for h, w, grid in ((240, 320, (64, 64)), (400, 3, (5, 1)), (3, 3, (1, 1))):
+        z = 1.0 + rng.random((h, w)) * 3 + np.linspace(0, 1, w)[None]
+        holes = rng.random((h, w))
+        z[holes < 0.05] = 0.0
+        z[(holes >= 0.05) & (holes < 0.08)] = np.nan
+        z[(holes >= 0.08) & (holes < 0.09)] = np.inf
+        z = z.astype(np.float32)  # as frames hold it
+        rows, cols = np.arange(h) * grid[0] // h, np.arange(w) * grid[1] // w
+        for cells, size in (((rows[:, None] * grid[1] + cols[None]).astype(np.int64), grid[0] * grid[1]),
+                            (np.arange(h * w, dtype=np.int64).reshape(h, w), h * w)):  # fmt: skip
+            want = gs._cell_sums_numpy(z.astype(np.float64), K, T, up, cells, size)
+            got = gs.cell_sums(z, K, T, up, cells, size)
+            for a, b in zip(want, got):
+                np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match=r"cells must lie in \[0, 4\)"):
+        gs.cell_sums(np.ones((3, 3)), K, T, up, np.full((3, 3), 4, np.int64), 4)
+    with pytest.raises(ValueError, match="do not match the depth"):
+        gs.cell_sums(np.ones((3, 3)), K, T, up, np.zeros((2, 3), np.int64), 4)
