@@ -184,7 +184,7 @@ def _cell_sums_loop(z, K, T, up, cells, size):  # pragma: no cover - compiled
             if not norm > 0:
                 continue
             px, py, pz = point(r, c)
-            k = cells[r, c]
+            k = cells[r, c]  # capacity: 0 <= k < size, checked by cell_sums before the call
             count[k] += 1
             sum_z[k] += abs(n0 * up[0] + n1 * up[1] + n2 * up[2]) / max(norm, 1e-12)
             sum_h[k] += px * up[0] + py * up[1] + pz * up[2]
