@@ -55,6 +55,12 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
     return arrays
 
 
+def classes_comment(class_names) -> str:
+    """The ``evmap classes K 0:name 1:name …`` header comment of a PLY (spaces in names as ``_``)."""
+    names = [n.replace(" ", "_") for n in class_names]
+    return f"evmap classes {len(names)} " + " ".join(f"{i}:{n}" for i, n in enumerate(names))
+
+
 _PLY_TYPES = {
     np.dtype("float32"): "float",
     np.dtype("float64"): "double",

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from .map_files import write_mesh_ply
+from .map_files import classes_comment, write_mesh_ply
 from .tsdf import TriangleMesh
 from .voxel_map import MapView, pack_keys, palette_for
 
@@ -119,10 +119,9 @@ class SemanticMesh:
         if with_probs:
             for k in range(self.probs.shape[1]):
                 fields[f"prob_{k}"] = np.ascontiguousarray(self.probs[:, k])
-        names = [n.replace(" ", "_") for n in self.class_names]
         comments = [
             "evmap semantic mesh (marching cubes on the TSDF)",
-            f"evmap classes {len(names)} " + " ".join(f"{i}:{n}" for i, n in enumerate(names)),
+            classes_comment(self.class_names),
             f"evmap tsdf_voxel_size_m {self.voxel_size_m:g} truncation_m {self.truncation_m:g}",
             f"evmap map_voxel_size_m {self.map_voxel_size_m:g}",
             "evmap vertex rule: the map voxel containing the vertex, else the nearest occupied of its 26 "
@@ -163,6 +162,14 @@ def semantic_mesh(mesh: TriangleMesh, view: MapView, class_names: tuple[str, ...
         tuple(class_names), float(voxel_size_m), float(map_voxel_size_m), float(truncation_m))  # fmt: skip
 
 
+def mesh_of(volume, voxel_map, min_weight: float = 1.0) -> SemanticMesh:
+    """The semantic mesh of a :class:`~evmap.mapping.tsdf.TSDFVolume` and a
+    :class:`~evmap.mapping.voxel_map.VoxelMap` now: marching cubes over the voxels integrated at
+    least ``min_weight`` times, each vertex with its map voxel (the module's rule)."""
+    return semantic_mesh(volume.extract(min_weight), voxel_map.decode(), voxel_map.class_names,
+                         voxel_map.voxel_size_m, volume.voxel_size_m, volume.truncation_m)  # fmt: skip
+
+
 def mesh_from_files(map_path: str | Path, tsdf_path: str | Path | None = None, min_weight: float = 1.0) -> SemanticMesh:
     """The semantic mesh of a saved run: ``map.npz`` and the ``tsdf.npz`` beside it (or
     ``tsdf_path``). ``MapFileError`` naming the file when either is missing or corrupt."""
@@ -179,5 +186,4 @@ def mesh_from_files(map_path: str | Path, tsdf_path: str | Path | None = None, m
         volume = TSDFVolume.from_arrays(load_npz(tsdf_path), str(tsdf_path))
     except TSDFError as exc:
         raise MapFileError(str(exc)) from None
-    return semantic_mesh(volume.extract(min_weight), voxel_map.decode(), voxel_map.class_names,
-                         voxel_map.voxel_size_m, volume.voxel_size_m, volume.truncation_m)  # fmt: skip
+    return mesh_of(volume, voxel_map, min_weight)

@@ -28,7 +28,7 @@ from .kernels import (
     dempster_encode,
     dempster_summary,
 )
-from .map_files import MapFileError, load_npz, save_npz, write_ply
+from .map_files import MapFileError, classes_comment, load_npz, save_npz, write_ply
 
 if HAVE_NUMBA:
     from .kernels import _scatter_add, _sorted_insert, _sorted_lookup
@@ -566,10 +566,9 @@ class VoxelMap:
         if with_probs:
             for k in range(self.num_classes):
                 fields[f"prob_{k}"] = v.probs[:, k]
-        names = [n.replace(" ", "_") for n in self.class_names]
         comments = [
             "evmap fused evidential voxel map",
-            f"evmap classes {len(names)} " + " ".join(f"{i}:{n}" for i, n in enumerate(names)),
+            classes_comment(self.class_names),
             f"evmap voxel_size_m {self.voxel_size_m:g}",
             f"evmap fusion {self.fusion} policy {self.policy}",
             *([f"evmap labelled_by {self.labelled_by}"] if self.labelled_by else []),

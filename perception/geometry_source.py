@@ -72,14 +72,20 @@ def scene_levels(sequence, indices, frame_step: int = 5, pixel_step: int = 16) -
             continue  # run meets it when it comes to it, and stops or skips it there
         if f.depth_m is None or f.K is None or f.world_from_sensor is None:
             continue
-        ups.append(-np.asarray(f.world_from_sensor, np.float64)[:3, 1])
+        ups.append(f.world_from_sensor)
         heights.append(_world_points(f)[f.depth_m > 0][::pixel_step])
     if not ups:
         raise ValueError("geometry on: no frame with depth, intrinsics and a pose to find the floor")
-    up = np.mean(ups, 0)
-    up /= max(np.linalg.norm(up), 1e-12)
+    up = camera_up(ups)
     h = _along(np.concatenate(heights), up)
     return SceneLevels(up, float(np.percentile(h, 1)), float(np.percentile(h, 99)))
+
+
+def camera_up(poses) -> npt.NDArray[np.float64]:
+    """The recording's up ``(3,)`` (unit, world frame): the mean of the cameras' up axes (−y in
+    OpenCV's convention) over the ``(4, 4)`` ``poses``."""
+    up = np.mean([-np.asarray(T, np.float64)[:3, 1] for T in poses], 0)
+    return up / max(np.linalg.norm(up), 1e-12)
 
 
 def _world_points(f) -> npt.NDArray[np.float64]:

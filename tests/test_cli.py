@@ -8,18 +8,10 @@ import numpy as np
 import pytest
 import yaml
 from evmap.tools.cli import build_app, eval_app
+from tiny_scenes import rrd_entities
 from typer.testing import CliRunner
 
 runner = CliRunner()
-
-
-def _entities(rrd):
-    from rerun.chunk import RrdReader
-
-    out: dict[str, set[str]] = {}
-    for chunk in RrdReader(str(rrd)).stream():
-        out.setdefault(chunk.entity_path, set()).update(chunk.to_record_batch().schema.names)
-    return out
 
 
 def test_map_build_synthetic_room_end_to_end(tmp_path):
@@ -54,7 +46,7 @@ def test_map_build_synthetic_room_end_to_end(tmp_path):
     assert len(pc.point["positions"]) == metrics["voxels"]
     labels = pc.point["label"].numpy().ravel()
     assert labels.min() >= 0 and labels.max() < 6
-    ents = _entities(out / "run.rrd")
+    ents = rrd_entities(out / "run.rrd")
     assert "DepthImage:buffer" in ents["/trust/alpha"]
     assert (
         "Points3D:positions" in ents["/world/map/class"]
@@ -80,7 +72,7 @@ def test_map_build_real_7scenes(shared_data, tmp_path):
     assert len(v) == metrics["voxels"] and (v.n_obs >= 1).all()
     # the kitchen lies within a few metres of the first camera
     assert np.abs(v.centers).max() < 10
-    assert "DepthImage:buffer" in _entities(out / "k.rrd")["/trust/alpha"]
+    assert "DepthImage:buffer" in rrd_entities(out / "k.rrd")["/trust/alpha"]
     # a real recording without --segmenter is labelled by the default preset, MOSAIC (its file
     # is in ../shared/models), and every output says so
     from evmap.perception.presets import PRESETS

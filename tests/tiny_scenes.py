@@ -1,4 +1,5 @@
-"""Tiny hand-computable RGB-D recordings for map-build tests (imported by test modules)."""
+"""Tiny hand-computable RGB-D recordings for map-build tests, and what a run's rerun recording
+holds (imported by test modules)."""
 
 from __future__ import annotations
 
@@ -27,3 +28,13 @@ def write_tiny_scene(
                  alpha=np.full((2, 2), a, np.float32))  # fmt: skip
     (pred / "classes.txt").write_text("a\nb\nc\n")
     return seq, pred
+
+
+def rrd_entities(rrd) -> dict[str, set[str]]:
+    """Entity path → the component columns a ``.rrd`` recording logs there."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, set[str]] = {}
+    for chunk in RrdReader(str(rrd)).stream():
+        out.setdefault(chunk.entity_path, set()).update(chunk.to_record_batch().schema.names)
+    return out

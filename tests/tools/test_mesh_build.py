@@ -12,6 +12,7 @@ from evmap.mapping.map_files import load_npz
 from evmap.tools.cli import build_app
 from evmap.tools.cli.export import export_app
 from evmap.tools.cli.merge import merge_app
+from tiny_scenes import rrd_entities
 from typer.testing import CliRunner
 
 runner = CliRunner()
@@ -48,15 +49,6 @@ def _build(seq, out: Path, *extra: str):
     return runner.invoke(build_app, [str(seq), "--out", str(out), "-q", "--segmenter", "evmap", *extra])
 
 
-def _entities(rrd: Path) -> dict[str, set[str]]:
-    from rerun.chunk import RrdReader
-
-    out: dict[str, set[str]] = {}
-    for chunk in RrdReader(str(rrd)).stream():
-        out.setdefault(chunk.entity_path, set()).update(chunk.to_record_batch().schema.names)
-    return out
-
-
 def test_mesh_build_recording_and_export(tmp_path):
     import open3d as o3d
 
@@ -85,7 +77,7 @@ def test_mesh_build_recording_and_export(tmp_path):
     np.testing.assert_array_equal(labels[found], view.labels)
     np.testing.assert_array_equal(props["ignorance"].numpy().reshape(-1)[found], view.ignorance)
     # the recording holds the mesh by class (refreshed), by ignorance and conflict; no voxel points
-    ents = _entities(out / "run.rrd")
+    ents = rrd_entities(out / "run.rrd")
     for layer in ("class", "ignorance", "conflict"):
         assert {"Mesh3D:vertex_positions", "Mesh3D:triangle_indices", "Mesh3D:vertex_colors"} <= ents[f"/world/mesh/{layer}"]
     assert "/world/map/class" not in ents

@@ -12,6 +12,7 @@ from .common import (
     VersionOption,
     _fail,
     guarded,
+    write_json,
 )
 
 # map-bench ---------------------------------------------------------------------------------------
@@ -160,8 +161,7 @@ def bench(
             "map-bench", lambda: bench_workers(counts, sequence, max_frames, segmenter, checkpoint)
         )
         if json_out:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(json.dumps(res, indent=2))
+            write_json(json_out, res)
         typer.echo(workers_summary(res))
         return
 
@@ -176,8 +176,7 @@ def bench(
         if res["lidar"] is None:
             _fail("map-bench", "--only-lidar needs MODELS/3d-mininet-tiny and DATA/semantickitti-scan (--models, --data)")
         if json_out:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(json.dumps(res, indent=2))
+            write_json(json_out, res)
         typer.echo("\n".join(lidar_lines(res["lidar"])))
         return
     if only_mesh:
@@ -187,8 +186,7 @@ def bench(
         if res["mesh"] is None:
             _fail("map-bench", "--only-mesh needs DATA/7scenes-redkitchen-seq01 (--data)")
         if json_out:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(json.dumps(res, indent=2))
+            write_json(json_out, res)
         typer.echo("\n".join(mesh_lines(res["mesh"])))
         return
     if only_pipeline:
@@ -198,8 +196,7 @@ def bench(
             "map-bench", lambda: {"pipeline": bench_pipeline(models, data, 6 if quick else 30)}
         )
         if json_out:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(json.dumps(res, indent=2))
+            write_json(json_out, res)
         typer.echo("\n".join(pipeline_lines(res["pipeline"])))
         return
     res = guarded(

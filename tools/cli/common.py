@@ -6,6 +6,7 @@ open3d are imported only after the arguments are parsed.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 
@@ -46,6 +47,15 @@ VersionOption = Annotated[
 def _fail(prog: str, msg: str, code: int = 2) -> None:
     typer.echo(f"{prog}: error: {msg}", err=True)
     raise typer.Exit(code)
+
+
+def write_json(path, data: dict) -> None:
+    """``--json PATH``: ``data`` as indented JSON (its folder made)."""
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2))
 
 
 def guarded(prog: str, fn: Callable[[], object]) -> object:

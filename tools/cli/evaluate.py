@@ -13,6 +13,7 @@ from .common import (
     VersionOption,
     _fail,
     guarded,
+    write_json,
 )
 
 eval_app = typer.Typer(
@@ -532,8 +533,7 @@ def eval_consistency(
         _fail("map-eval", "--pixel-step must be >= 1")
     r = guarded("map-eval", lambda: run(sequence, names, frames, pixel_step, str(models) if models else None))
     if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(r, indent=2))
+        write_json(json_out, r)
     typer.echo(summary(r))
 
 
@@ -557,8 +557,7 @@ def eval_mesh(
         for p in guarded("map-eval", lambda: pictures(run_dir, png_dir, azim)):
             typer.echo(f"map-eval: wrote {p}")
     if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(r, indent=2))
+        write_json(json_out, r)
     typer.echo(summary(r))
 
 

@@ -70,7 +70,7 @@ def merge_meshes(paths: list[Path], out: Path, merged, moved: bool, with_probs: 
     """The maps' TSDFs merged into ``out/tsdf.npz`` and ``out/mesh.ply`` of ``merged``;
     ``{"merged": False, "reason": …}`` when they cannot be (no error: the map is merged)."""
     from evmap.mapping.map_files import load_npz, save_npz
-    from evmap.mapping.mesh import semantic_mesh
+    from evmap.mapping.mesh import mesh_of
     from evmap.mapping.tsdf import TSDFVolume, merge_arrays
 
     have = [p.with_name("tsdf.npz") for p in paths if p.with_name("tsdf.npz").is_file()]
@@ -86,8 +86,7 @@ def merge_meshes(paths: list[Path], out: Path, merged, moved: bool, with_probs: 
         return {"merged": False, "reason": "the TSDFs differ in voxel size, truncation or depth range"}
     volume = TSDFVolume.from_arrays(merge_arrays(parts), "merged TSDF")
     save_npz(out / "tsdf.npz", volume.to_arrays())
-    mesh = semantic_mesh(volume.extract(), merged.decode(), merged.class_names, merged.voxel_size_m,
-                         volume.voxel_size_m, volume.truncation_m)  # fmt: skip
+    mesh = mesh_of(volume, merged)
     if len(mesh.triangles):
         mesh.to_ply(out / "mesh.ply", "class", with_probs)
     return {"merged": True, "vertices": len(mesh), "triangles": int(len(mesh.triangles))}

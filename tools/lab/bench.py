@@ -509,7 +509,7 @@ def bench_mesh(models: Path | None, data: Path | None, n_frames: int = 40) -> di
     vertices' voxels; target ≤ 2 s). None without the kitchen."""
     from evmap.datasets import open_sequence
     from evmap.mapping.backproject import backproject_depth
-    from evmap.mapping.mesh import semantic_mesh
+    from evmap.mapping.mesh import mesh_of
     from evmap.mapping.tsdf import TSDFVolume
     from evmap.mapping.voxel_map import VoxelMap
 
@@ -540,8 +540,7 @@ def bench_mesh(models: Path | None, data: Path | None, n_frames: int = 40) -> di
         bp = backproject_depth(f.depth_m, f.K, f.world_from_sensor, None, 1, 0.1, 8.0)
         vm.integrate(bp.points_world, np.tile(np.float32([0.3, 0.2, 0.5]), (len(bp.points_world), 1)))
     t = time.perf_counter()
-    tri = volume.extract()
-    whole = semantic_mesh(tri, vm.decode(), vm.class_names, 0.05, 0.02, 0.08)
+    whole = mesh_of(volume, vm)
     extract_s = time.perf_counter() - t
     share = mesh["integrate_ms_per_frame"] / frame_ms
     return {

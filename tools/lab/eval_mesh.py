@@ -121,7 +121,7 @@ def pictures(run_dir: Path, out_dir: Path, azim: float = -60.0, elev: float = 35
     (:func:`~evmap.tools.lab.plots.mesh_picture`), the world's up taken from the floor's vertex
     normals (the mean of those facing the cameras' up side), else from the cameras."""
     import open3d as o3d
-    from evmap.mapping.voxel_map import palette_for
+    from evmap.mapping.voxel_map import VoxelMap, palette_for
 
     from ..rerun_logger import RANGES, viridis
     from .plots import mesh_picture
@@ -131,7 +131,7 @@ def pictures(run_dir: Path, out_dir: Path, azim: float = -60.0, elev: float = 35
     mesh = o3d.io.read_triangle_mesh(str(run_dir / "mesh.ply"))
     mesh.compute_vertex_normals()
     props = o3d.t.io.read_point_cloud(str(run_dir / "mesh.ply")).point
-    names = _class_names(run_dir / "mesh.ply")
+    names = VoxelMap.load(run_dir / "map.npz").class_names
     labels = props["label"].numpy().reshape(-1)
     up = _up(run_dir, np.asarray(mesh.vertex_normals), labels, names)
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
@@ -147,24 +147,15 @@ def pictures(run_dir: Path, out_dir: Path, azim: float = -60.0, elev: float = 35
     return written
 
 
-def _class_names(ply: Path) -> tuple[str, ...]:
-    with open(ply, "rb") as fh:
-        for line in fh:
-            if line.startswith(b"comment evmap classes"):
-                return tuple(t.split(":", 1)[1] for t in line.decode().split()[4:])
-            if line.startswith(b"end_header"):
-                break
-    raise ValueError(f"{ply}: no 'comment evmap classes' line")
-
-
 def _up(run_dir: Path, normals: np.ndarray, labels: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
     from evmap.datasets import open_sequence
+    from evmap.perception.geometry_source import camera_up
 
     from ..config import load_config
 
     cfg = load_config(run_dir / "config.yaml")
     seq = open_sequence(cfg.data.sequence, cfg.data.format)
-    cams = -np.mean([seq[i].world_from_sensor[:3, 1] for i in range(0, len(seq), max(len(seq) // 10, 1))], 0)
+    cams = camera_up([seq[i].world_from_sensor for i in range(0, len(seq), max(len(seq) // 10, 1))])
     floor = labels == names.index("floor") if "floor" in names else np.zeros(len(labels), bool)
     if floor.sum() < 100:
         return cams

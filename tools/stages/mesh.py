@@ -77,15 +77,13 @@ class MeshStage:
 
     def mesh(self, voxel_map):
         """The semantic mesh of the TSDF and ``voxel_map`` now (extracted once per state)."""
-        from evmap.mapping.mesh import semantic_mesh
+        from evmap.mapping.mesh import mesh_of
 
         state = (self.volume.frames, len(voxel_map), id(voxel_map))
         if self._cached is not None and self._cached[0] == state:
             return self._cached[1]
         t = time.perf_counter()
-        tri = self.volume.extract(self.c.mesh_min_weight)
-        out = semantic_mesh(tri, voxel_map.decode(), voxel_map.class_names, voxel_map.voxel_size_m,
-                            self.volume.voxel_size_m, self.volume.truncation_m)  # fmt: skip
+        out = mesh_of(self.volume, voxel_map, self.c.mesh_min_weight)
         self.last_extract_s = time.perf_counter() - t
         self.extract_s += self.last_extract_s
         self.extractions += 1
