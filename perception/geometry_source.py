@@ -36,6 +36,8 @@ import numpy as np
 import numpy.typing as npt
 from evmap.base.compiled import HAVE_NUMBA, njit
 
+from .set_evidence import combine_sets, project
+
 GROUPS: Final[dict[str, tuple[str, ...]]] = {
     "floor": ("floor", "rug"),
     "ceiling": ("ceiling",),
@@ -205,13 +207,11 @@ def _along(a: np.ndarray, up: np.ndarray) -> np.ndarray:
 def combine_with_set(m: np.ndarray, u: np.ndarray, in_set: np.ndarray, w: float):
     """Dempster's rule of singleton masses ``m (N, K)`` with ignorance ``u (N,)`` and a source
     with ``m(A) = w``, ``m(Θ) = 1 − w`` (``A`` = ``in_set (K,)`` bool): the combined
-    ``(singletons (N, K), m(A) (N,), m(Θ) (N,), conflict (N,))``."""
-    keep = np.where(in_set[None], m, m * (1 - w))  # {k} ∩ A = {k} for k in A; {k} ∩ Θ = {k}
-    m_a = u * w  # Θ ∩ A
-    m_t = u * (1 - w)
-    conflict = w * np.where(in_set[None], 0.0, m).sum(1)  # {k} ∩ A = ∅ for k outside A
-    z = 1.0 - conflict
-    return keep / z[:, None], m_a / z, m_t / z, conflict
+    ``(singletons (N, K), m(A) (N,), m(Θ) (N,), conflict (N,))`` (one set of
+    :func:`evmap.perception.set_evidence.combine_sets`)."""
+    n = len(u)
+    single, sets, theta, conflict = combine_sets(m, u, np.full((n, 1), w), np.full(n, 1.0 - w), in_set[None])
+    return single, sets[:, 0], theta, conflict
 
 
 class GeometrySource:
@@ -268,8 +268,5 @@ class GeometrySource:
                 continue
             s = flat_e[sel].sum(1) + self.k
             m, m_a, m_t, _ = combine_with_set(flat_e[sel] / s[:, None], self.k / s, in_set, self.mass)
-            within = np.where(in_set[None], m, 0.0)
-            total = within.sum(1, keepdims=True)
-            share = np.where(total > 0, within / np.maximum(total, 1e-300), in_set[None] / in_set.sum())
-            out[sel] = self.k * (m + share * m_a[:, None]) / m_t[:, None]
+            out[sel] = self.k * project(m, m_a[:, None], in_set[None]) / m_t[:, None]
         return out.reshape(e.shape).astype(np.float32)

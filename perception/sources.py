@@ -19,6 +19,12 @@ first network's class of the same name, or to its ``other`` class, and the masse
 that meet add up (``m(c) = Σ m(j)``, Θ unchanged: exact, as evidence ``e_c = K_c / K_f · Σ e_j``).
 A class with no home (no same name and no ``other``) is refused with the class named.
 
+A network whose classes are *coarser* (PASCAL VOC's 21 against ADE20K's 32) takes a **set map**
+(:func:`read_set_map`): each of its classes is the set of the first network's classes it covers
+(VOC ``background`` = every ADE20K class VOC lacks). Its evidence is then met by Dempster's rule
+on those sets and shared back to singletons (:func:`evmap.perception.set_evidence.refine`, the
+stated approximation); a set map whose sets are all singletons is the exact coarsening above.
+
 **Grids.** Each network scores on its own grid (128×128, 64×64, …) spanning the frame; the others
 are read at the first network's cell centres (nearest), so the combination runs on the first
 network's grid.
@@ -27,11 +33,15 @@ network's grid.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Final
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from torch import nn
+
+from .set_evidence import refine
 
 RULES: Final[tuple[str, ...]] = ("dempster", "cumulative")
 
@@ -70,6 +80,64 @@ def fold_matrix(fine: tuple[str, ...], coarse: tuple[str, ...], source: str) -> 
     return m
 
 
+def read_set_map(path: str | Path, source_names: tuple[str, ...], frame_names: tuple[str, ...],
+                 source: str) -> npt.NDArray[np.bool_]:  # fmt: skip
+    """``(J, K)`` membership of each of a source's J classes in the frame's K classes, from a set
+    map file.
+
+    Format (UTF-8, one source class a line, ``#`` starts a comment)::
+
+        # source class: the frame classes it covers ('*' = every frame class no other line names)
+        chair: chair, armchair
+        background: *, other
+
+    Every source class must have exactly one line, and every name must be one of the source's or
+    the frame's classes.
+
+    Raises:
+        ValueError: a missing or unreadable file, a malformed line, an unknown or repeated name,
+            an empty set, or a source class left unmapped (one line naming the file and ``source``).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the set map of {source} ({getattr(exc, 'strerror', None) or exc})") from None
+    frame = {n: k for k, n in enumerate(frame_names)}
+    rows: dict[str, tuple[list[str], bool, str]] = {}
+    for no, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        where = f"{path}:{no}"
+        name, sep, rest = (x.strip() for x in line.partition(":"))
+        items = [x.strip() for x in rest.split(",") if x.strip()]
+        if not sep or not name or not items:
+            raise ValueError(f"{where}: expected 'source class: frame classes', got {raw.strip()!r}")
+        if name not in source_names:
+            raise ValueError(f"{where}: {name!r} is not one of {source}'s {len(source_names)} classes")
+        if name in rows:
+            raise ValueError(f"{where}: {source} class {name!r} is mapped twice")
+        for item in items:
+            if item != "*" and item not in frame:
+                raise ValueError(f"{where}: {item!r} is not one of the first network's {len(frame)} classes")
+        rows[name] = ([x for x in items if x != "*"], "*" in items, where)
+    missing = [n for n in source_names if n not in rows]
+    if missing:
+        raise ValueError(f"{path}: {source} class {missing[0]!r} is left unmapped"
+                         + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))  # fmt: skip
+    named = {x for names, _, _ in rows.values() for x in names}
+    member = np.zeros((len(source_names), len(frame_names)), bool)
+    for j, n in enumerate(source_names):
+        names, rest, where = rows[n]
+        member[j, [frame[x] for x in names]] = True
+        if rest:
+            member[j] |= ~np.isin(frame_names, list(named))
+        if not member[j].any():
+            raise ValueError(f"{where}: {source} class {n!r} covers no class ('*' is empty here)")
+    return member
+
+
 def _nearest(e: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     """``e (B, K, h, w)`` read at the cell centres of a ``grid`` spanning the same frame."""
     from .perceiver import center_sample
@@ -87,6 +155,10 @@ class EnsembleSegmenter(nn.Module):
     Args:
         parts: ``(name, segmenter, class names)`` of two or more sources, the first the frame.
         rule: one of :data:`RULES`.
+        set_maps: per source name (not the first), its classes as sets of the first one's
+            (``(J, K)`` membership, :func:`read_set_map`); the others are coarsened by name. A
+            source with sets that are not all singletons is met by Dempster's rule on its sets
+            (:func:`evmap.perception.set_evidence.refine`) whatever ``rule`` says.
 
     Attributes:
         last_conflict: the sources' conflict ``(h, w)`` of the last call (pairwise, accumulated
@@ -94,7 +166,8 @@ class EnsembleSegmenter(nn.Module):
         ms: milliseconds each source and the combination took, summed over the calls.
     """
 
-    def __init__(self, parts: list[tuple[str, nn.Module, tuple[str, ...]]], rule: str = "dempster") -> None:
+    def __init__(self, parts: list[tuple[str, nn.Module, tuple[str, ...]]], rule: str = "dempster",
+                 set_maps: dict[str, np.ndarray] | None = None) -> None:  # fmt: skip
         super().__init__()
         if len(parts) < 2:
             raise ValueError("an ensemble needs two or more segmenters")
@@ -105,8 +178,23 @@ class EnsembleSegmenter(nn.Module):
         self.class_names = tuple(parts[0][2])
         self.num_classes = len(self.class_names)
         self.rule = rule
-        self.folds = [None if (m := fold_matrix(c, self.class_names, n)) is None
-                      else torch.from_numpy(m) * (self.num_classes / len(c)) for n, _, c in parts]  # fmt: skip
+        set_maps = dict(set_maps or {})
+        if unknown := set(set_maps) - set(self.names[1:]):
+            raise ValueError(f"a set map for {sorted(unknown)[0]!r}, which is not a later network of the ensemble")
+        self.folds: list[torch.Tensor | None] = []
+        self.sets: list[np.ndarray | None] = []
+        """Per source, its ``(J, K)`` membership when it is met on sets (None: singletons)."""
+        for n, _, c in parts:
+            member = set_maps.get(n)
+            if member is not None and member.shape != (len(c), self.num_classes):
+                raise ValueError(f"the set map of {n} is {member.shape[0]}×{member.shape[1]}, "
+                                 f"expected {len(c)}×{self.num_classes}")  # fmt: skip
+            singletons = member is not None and bool((member.sum(1) == 1).all())
+            fold = member.astype(np.float32) if singletons else None
+            if member is None:
+                fold = fold_matrix(c, self.class_names, n)
+            self.folds.append(None if fold is None else torch.from_numpy(fold) * (self.num_classes / len(c)))
+            self.sets.append(None if member is None or singletons else np.asarray(member, bool))
         self.evidence_source = "; ".join(f"{n}: {getattr(s, 'evidence_source', None)}" for n, s, _ in parts)
         self.last_conflict: torch.Tensor | None = None
         self.ms = dict.fromkeys([*self.names, "combination"], 0.0)
@@ -118,7 +206,7 @@ class EnsembleSegmenter(nn.Module):
 
     def _run(self, x: torch.Tensor, coarse: bool) -> torch.Tensor:
         evs = []
-        for name, part, fold in zip(self.names, self.parts, self.folds):
+        for name, part, fold in zip(self.names, self.parts, self.folds, strict=True):
             t = time.perf_counter()
             try:
                 e = part.coarse_evidence(x) if coarse else part(x)
@@ -135,8 +223,15 @@ class EnsembleSegmenter(nn.Module):
         grid = tuple(evs[0].shape[-2:])
         total = evs[0].movedim(1, -1)
         agree = torch.ones(total.shape[:-1])
-        for e in evs[1:]:
-            total, c = combine(total, _nearest(e, grid).movedim(1, -1), self.rule)
+        for e, member in zip(evs[1:], self.sets[1:], strict=True):
+            e = _nearest(e, grid).movedim(1, -1)
+            if member is None:
+                total, c = combine(total, e, self.rule)
+            else:
+                flat, c = refine(total.reshape(-1, self.num_classes).double().numpy(),
+                                 e.reshape(-1, e.shape[-1]).double().numpy(), member)  # fmt: skip
+                total = torch.from_numpy(flat).float().reshape(total.shape)
+                c = torch.from_numpy(c).float().reshape(total.shape[:-1])
             agree = agree * (1 - c)
         self.last_conflict = (1 - agree)[0]
         self.ms["combination"] += 1e3 * (time.perf_counter() - t)

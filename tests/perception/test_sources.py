@@ -149,3 +149,101 @@ def test_map_build_with_an_ensemble_of_real_presets(shared_data, shared_models, 
         res = CliRunner().invoke(build_app, [seq, *bad, "-n", "1", "--out", str(tmp_path / "bad"), "-q"])
         assert res.exit_code == 2, res.output
         assert why in res.output.strip().splitlines()[-1] and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sets_meet_singletons_as_dempster_over_the_power_set(seed):
+    """K = 4 and a source on overlapping sets {0, 1}, {1, 2}, {3} and Θ: the closed form gives the
+    power set's masses on every singleton, set and Θ, and its conflict."""
+    from evmap.perception.set_evidence import combine_sets
+
+    rng = np.random.default_rng(seed)
+    member = np.array([[1, 1, 0, 0], [0, 1, 1, 0], [0, 0, 0, 1], [1, 1, 1, 1]], bool)
+    sets = [frozenset(np.flatnonzero(r)) for r in member]
+    e1, e2 = rng.gamma(0.7, 3.0, 4), rng.gamma(0.7, 3.0, 4)
+    m1 = _bpa(e1)
+    s2 = e2.sum() + 4
+    m2 = {frozenset(range(4)): 4 / s2}
+    for a, x in zip(sets, e2 / s2):
+        m2[a] = m2.get(a, 0.0) + x
+    ref, ref_c = _dempster_power_set(m1, m2)
+    single, on_sets, theta, c = combine_sets((e1 / (e1.sum() + 4))[None], np.array([4 / (e1.sum() + 4)]),
+                                             (e2 / s2)[None], np.array([4 / s2]), member)  # fmt: skip
+    for k in range(4):  # the set {3} is the singleton 3
+        extra = on_sets[0, 2] if k == 3 else 0.0
+        assert single[0, k] + extra == pytest.approx(ref.get(frozenset([k]), 0.0), abs=1e-12)
+    for j in (0, 1):
+        assert on_sets[0, j] == pytest.approx(ref[sets[j]], abs=1e-12)
+    assert on_sets[0, 3] == 0.0 and theta[0] == pytest.approx(ref[frozenset(range(4))], abs=1e-12)
+    assert c[0] == pytest.approx(ref_c, abs=1e-12)
+    assert set(ref) <= {frozenset([k]) for k in range(4)} | set(sets)
+    assert single.sum() + on_sets.sum() + theta.sum() == pytest.approx(1.0)
+
+
+def test_the_set_refinement_by_hand():
+    """Frame (wall, sofa, chair); the source's classes furniture = {sofa, chair}, background =
+    {wall}. e₁ = (2, 1, 0): m₁ = (1/3, 1/6, 0), u₁ = 1/2; e₂ = (2, 0): m₂(furniture) = 1/2,
+    u₂ = 1/2. Conflict = 1/2·1/2 − 1/6·1/2 = 1/6; normalised singletons (1/5, 1/5, 0),
+    m(furniture) = 3/10, m(Θ) = 3/10; furniture goes to the sofa (the chair has no mass):
+    m = (1/5, 1/2, 0), e = 3 m / m(Θ) = (2, 5, 0). With e₁ = (2, 0, 0) (m₁ = (2/5, 0, 0), u₁ = 3/5)
+    the conflict is 1/5 and the set is shared evenly: (1/4, 3/16, 3/16), m(Θ) = 3/8 → e = (2, 1.5, 1.5)."""
+    from evmap.perception.set_evidence import refine
+
+    member = np.array([[0, 1, 1], [1, 0, 0]], bool)
+    e, c = refine(np.array([[2.0, 1.0, 0.0], [2.0, 0.0, 0.0]]), np.array([[2.0, 0.0], [2.0, 0.0]]), member)
+    np.testing.assert_allclose(e, [[2.0, 5.0, 0.0], [2.0, 1.5, 1.5]], atol=1e-12)
+    np.testing.assert_allclose(c, [1 / 6, 1 / 5], atol=1e-12)
+    # sets that are singletons: the closed-form singleton rule, exactly
+    rng = np.random.default_rng(3)
+    e1, e2 = rng.gamma(0.7, 3.0, (5, 3)), rng.gamma(0.7, 3.0, (5, 3))
+    got, got_c = refine(e1, e2, np.eye(3, dtype=bool))
+    want, want_c = combine(torch.tensor(e1), torch.tensor(e2))
+    np.testing.assert_allclose(got, want.numpy(), rtol=1e-12)
+    np.testing.assert_allclose(got_c, want_c.numpy(), atol=1e-12)
+
+
+def test_a_set_map_file_and_its_refusals(tmp_path):
+    from evmap.perception.sources import read_set_map
+
+    frame, src = ("other", "wall", "floor", "chair", "armchair"), ("background", "chair", "bottle")
+    f = tmp_path / "sets.txt"
+    f.write_text("# VOC-like\nchair: chair, armchair\nbottle: other\nbackground: *, other  # the rest\n")
+    m = read_set_map(f, src, frame, "voc")
+    assert m.astype(int).tolist() == [[1, 1, 1, 0, 0], [0, 0, 0, 1, 1], [1, 0, 0, 0, 0]]
+    for text, why in (("chair: chair\nbottle: other\n", "voc class 'background' is left unmapped"),
+                      ("chair: chair\nchair: armchair\n", "voc class 'chair' is mapped twice"),
+                      ("sofa: chair\n", "'sofa' is not one of voc's 3 classes"),
+                      ("chair: stool\n", "'stool' is not one of the first network's 5 classes"),
+                      ("chair chair\n", "expected 'source class: frame classes'"),
+                      ("background: *\nchair: other, wall, floor, chair, armchair\nbottle: other\n", "covers no class")):  # fmt: skip
+        f.write_text(text)
+        with pytest.raises(ValueError, match=why) as exc:
+            read_set_map(f, src, frame, "voc")
+        assert str(f) in str(exc.value) and "\n" not in str(exc.value)
+    with pytest.raises(ValueError, match="cannot read the set map of voc"):
+        read_set_map(tmp_path / "none.txt", src, frame, "voc")
+
+
+def test_the_ensemble_meets_a_set_mapped_source_on_its_sets():
+    """Source b (background = {other, wall}, chair = {chair}) on a 1×1 grid: the ensemble's
+    evidence and conflict are :func:`refine`'s; the same map with singleton sets is the fold."""
+    from evmap.perception.set_evidence import refine
+
+    e1 = torch.tensor([1.0, 3.0, 0.5]).reshape(1, 3, 1, 1)
+    e2 = torch.tensor([4.0, 1.0]).reshape(1, 2, 1, 1)
+    frame = ("other", "wall", "chair")
+    member = np.array([[1, 1, 0], [0, 0, 1]], bool)
+    ens = EnsembleSegmenter([("a", _Fixed(e1), frame), ("b", _Fixed(e2), ("background", "chair"))],
+                            set_maps={"b": member})  # fmt: skip
+    out = ens.coarse_evidence(torch.zeros(1, 3, 4, 4))
+    want, c = refine(e1.reshape(1, 3).double().numpy(), e2.reshape(1, 2).double().numpy(), member)
+    np.testing.assert_allclose(out.reshape(3).numpy(), want[0], rtol=1e-6)
+    assert float(ens.last_conflict[0, 0]) == pytest.approx(float(c[0]), abs=1e-6)
+    single = EnsembleSegmenter([("a", _Fixed(e1), frame), ("b", _Fixed(e2), ("background", "chair"))],
+                               set_maps={"b": np.array([[0, 1, 0], [0, 0, 1]], bool)})  # fmt: skip
+    e2c = torch.tensor([0.0, 4.0, 1.0]) * 3 / 2
+    torch.testing.assert_close(single.coarse_evidence(torch.zeros(1, 3, 4, 4)).reshape(3), combine(e1.reshape(3), e2c)[0])
+    with pytest.raises(ValueError, match="not a later network"):
+        EnsembleSegmenter([("a", _Fixed(e1), frame), ("b", _Fixed(e2), ("background", "chair"))], set_maps={"a": member})
+    with pytest.raises(ValueError, match="the set map of b is 2×2, expected 2×3"):
+        EnsembleSegmenter([("a", _Fixed(e1), frame), ("b", _Fixed(e2), ("background", "chair"))], set_maps={"b": member[:, :2]})
