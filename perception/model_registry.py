@@ -47,7 +47,8 @@ class ModelFile:
         path: relative path inside a models folder, ``<folder>/<file>``.
         bytes: exact size.
         sha256: hex digest of the whole file.
-        url: the public upstream location of this exact file.
+        url: the public upstream location of this exact file ("" when there is none: the file
+            is fetched only ``--from`` a folder or a mirror).
     """
 
     path: str
@@ -122,6 +123,13 @@ REGISTRY: dict[str, ModelEntry] = {
             "MIT", "Shathe/3D-MiniNet at 21a27838f3a4 (Alonso et al., RA-L/IROS 2020)",
         ),
         ModelEntry(
+            "espnetv2-voc", "RGB segmentation, PASCAL VOC 21 classes (ONNX, 240×320)",
+            (ModelFile("espnetv2-voc/espnetv2_s2_voc_240x320.onnx", 5_516_945,
+                       "355df4d6ff8ac8648eef01d8201edb5173dc7dc442116f3d220edd2b32d9e7cf", ""),),
+            "MIT", "an ONNX export of the public EdgeNets release's espnetv2_s_2.0_pascal_384x384.pth "
+            "(Mehta et al., CVPR 2019); no upstream file of the export: fetch it --from a folder",
+        ),
+        ModelEntry(
             "espnet-cityscapes", "RGB segmentation, Cityscapes 19 classes (torch state dict)",
             (ModelFile("espnet/espnet_p_2_q_8.pth", 1_501_621,
                        "343b0e77e8545d36113c4f3efbf1ee349256f25c97c9f9d5ddefe45f2f49763e",
@@ -168,6 +176,8 @@ def entry(name: str) -> ModelEntry:
 
 def fetch_command(name: str) -> str:
     """The command line that puts model ``name`` into the cache."""
+    if not all(f.url for f in entry(name).files):
+        return f"map-models fetch {name} --from DIR|URL (it has no public upstream file)"
     return f"map-models fetch {name} (or map-models fetch {name} --from DIR|URL)"
 
 
@@ -192,6 +202,8 @@ def is_url(source: str) -> bool:
 
 def _open_source(f: ModelFile, source: str | None) -> tuple[Callable[[], object], str]:
     """A function opening ``f``'s bytes as a binary stream from ``source``, and its name."""
+    if source is None and not f.url:
+        raise ModelFetchError(f"{f.path} has no public upstream file; fetch it --from a models folder or a mirror URL")
     if source is None or is_url(source):
         url = f.url if source is None else source.rstrip("/") + "/" + f.path
         return (lambda: urllib.request.urlopen(url, timeout=60)), url

@@ -197,15 +197,14 @@ class OnnxLogits(nn.Module):
             z = z.permute(0, 2, 3, 1)
         return np.ascontiguousarray(z.cpu().numpy(), dtype=np.float32)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        size = x.shape[-2:]
-        z = self.preprocess(x)
+    def _run(self, z: np.ndarray) -> torch.Tensor:
+        """Logits ``(B, K, h, w)`` the model returns for its input array ``z``."""
         out = np.concatenate(
             [self.session.run([self.output_name], {self.input_name: z[i : i + 1]})[0]
              for i in range(len(z))]
         )  # fmt: skip
-        y = torch.from_numpy(out).to(x.device).float()
-        if self.spec.layout == "nhwc":
+        y = torch.from_numpy(out).float()
+        if self.spec.layout == "nhwc" and y.ndim == 4:
             y = y.permute(0, 3, 1, 2)
         if y.ndim != 4:
             raise ValueError(
@@ -213,8 +212,25 @@ class OnnxLogits(nn.Module):
             )
         if self.spec.output == "probabilities":
             y = probabilities_to_logits(y, dim=1)
+        return y
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        size = x.shape[-2:]
+        y = self._run(self.preprocess(x)).to(x.device)
         if tuple(y.shape[-2:]) != tuple(size):
             y = F.interpolate(y, size=tuple(size), mode="bilinear", align_corners=False)
+        return y
+
+
+class OnnxGridLogits(OnnxLogits):
+    """:class:`OnnxLogits` that also give their scores on the grid the file computes them on
+    (``scores``: ``(B, K, h, w)`` at the file's fixed input size), so that
+    ``EvidentialSegmenter.coarse_evidence`` reads them there instead of at every pixel."""
+
+    def scores(self, x: torch.Tensor) -> torch.Tensor:
+        if self.size is None:
+            return self(x)
+        y = self._run(self.preprocess(x)).to(x.device)
         return y
 
 
@@ -229,6 +245,7 @@ def load_onnx_segmenter(
     class_names: tuple[str, ...] | None = None,
     overrides: dict | None = None,
     threads: int | None = None,
+    grid: bool = False,
 ) -> tuple[EvidentialSegmenter, tuple[str, ...], float, list[str]]:
     """An ONNX segmentation network as an evidential segmenter.
 
@@ -238,6 +255,8 @@ def load_onnx_segmenter(
         overrides: :class:`OnnxInputSpec` fields given by the user (None values skipped); they win
             over the model's metadata.
         threads: onnxruntime intra-op threads.
+        grid: coarse evidence on the file's own output grid (:class:`OnnxGridLogits`; the
+            presets) instead of at every pixel.
 
     Returns:
         ``(segmenter, class names, temperature, notes)``: the temperature is the model's
@@ -254,7 +273,7 @@ def load_onnx_segmenter(
             "reading logits (set the --onnx-* options if the network wants otherwise)"
         )
     spec = replace(spec, **given)
-    logits = OnnxLogits(path, spec, threads, session)
+    logits = (OnnxGridLogits if grid else OnnxLogits)(path, spec, threads, session)
     k = logits.num_classes
     if class_names is None and "evmap.classes" in meta:
         class_names = tuple(json.loads(meta["evmap.classes"]))

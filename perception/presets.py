@@ -3,9 +3,11 @@
 A preset fixes what a user would otherwise have to say about a LiteRT segmentation network: its
 registered model (:mod:`evmap.perception.model_registry`: file, checksum, where it is looked
 for), its class names, the tensor its per-class scores are read from, and the input
-normalisation. Every preset runs through LiteRT (:mod:`evmap.perception.tflite_runtime`), which
-cuts the graph at the score tensor, so a model whose argmax is fused into its graph still gives
-scores (found for all four: none gives labels only).
+normalisation. The ADE20K presets run through LiteRT (:mod:`evmap.perception.tflite_runtime`),
+which cuts the graph at the score tensor, so a model whose argmax is fused into its graph still
+gives scores (found for all four: none gives labels only); ``espnetv2-voc`` runs its ONNX file
+through onnxruntime (:mod:`evmap.perception.onnx_runtime`, RGB in ``[0, 1]`` with ImageNet's mean
+and std, logits at 240×320).
 
 | preset | network | classes | scores read from |
 |---|---|---|---|
@@ -13,9 +15,12 @@ scores (found for all four: none gives labels only).
 | ``mosaic`` | MOSAIC R3, uint8 | 32 | ``decoder/add`` (128×128) |
 | ``autoseg`` | AutoSeg-EdgeTPU-XS, int8 | 32 | ``seg-class-predict/BiasAdd`` (64×64), before the fused argmax |
 | ``ade20k-150`` | DeepLabV3-MobileNetV2, 150 classes | 151 | ``tfl.conv_2d40`` (129×129) |
+| ``espnetv2-voc`` | ESPNetv2 (s = 2), PASCAL VOC, ONNX | 21 | the logits (240×320) |
 
 The 32-class presets share ADE20K's 31 most frequent classes (index 0 = every other class); the
 150-class preset's first 32 names are the same, so class maps written for one fit the other.
+VOC's classes are coarser: in an ensemble (``mosaic+espnetv2-voc``) each is the set of ADE20K
+classes it covers (``tools/data/sets_voc_ade20k.txt``, :func:`evmap.perception.sources.read_set_map`).
 """
 
 from __future__ import annotations
@@ -53,6 +58,13 @@ ADE20K_150_NAMES: Final[tuple[str, ...]] = (
     "flag",
 )  # fmt: skip
 
+#: PASCAL VOC 2012's 21 classes, 0 = background (every class VOC lacks).
+VOC_NAMES: Final[tuple[str, ...]] = (
+    "background", "aeroplane", "bicycle", "bird", "boat", "bottle", "bus", "car", "cat", "chair",
+    "cow", "diningtable", "dog", "horse", "motorbike", "person", "pottedplant", "sheep", "sofa",
+    "train", "tvmonitor",
+)  # fmt: skip
+
 
 @dataclass(frozen=True)
 class SegmenterPreset:
@@ -68,6 +80,8 @@ class SegmenterPreset:
         fit: how a frame meets the input size by default (``stretch`` | ``pad``, see
             :data:`evmap.perception.tflite_runtime.FITS`).
         description: one line for ``--help`` and ``map-models list``.
+        runtime: ``litert`` (``scores``, ``mean``, ``std`` and ``fit`` apply) or ``onnx`` (the
+            file's own input size, RGB in ``[0, 1]`` with ImageNet's normalisation, its logits).
     """
 
     name: str
@@ -78,6 +92,7 @@ class SegmenterPreset:
     std: tuple[float, float, float] = (127.5, 127.5, 127.5)
     fit: str = "pad"
     description: str = ""
+    runtime: str = "litert"
 
     @property
     def file(self) -> str:
@@ -113,6 +128,8 @@ PRESETS: Final[dict[str, SegmenterPreset]] = {
                         description="AutoSeg-EdgeTPU-XS, ADE20K 32 classes, int8 (TF Model Garden)"),
         SegmenterPreset("ade20k-150", "deeplabv3-ade20k-150", ADE20K_150_NAMES, "tfl.conv_2d40",
                         description="DeepLabV3-MobileNetV2, ADE20K 150 classes, int8 weights (TF Hub)"),
+        SegmenterPreset("espnetv2-voc", "espnetv2-voc", VOC_NAMES, "logits", fit="stretch", runtime="onnx",
+                        description="ESPNetv2, PASCAL VOC 21 classes, ONNX (EdgeNets)"),
     )
 }  # fmt: skip
 

@@ -59,6 +59,17 @@ def combine(e1: torch.Tensor, e2: torch.Tensor, rule: str = "dempster") -> tuple
     return e, conflict.clamp_(0.0, 1.0)
 
 
+def shafer_discount(e: torch.Tensor, r: float) -> torch.Tensor:
+    """Evidence ``e (..., K)`` of a source of reliability ``r ∈ [0, 1]`` after Shafer's discount
+    of its BPA (``m'(A) = r · m(A)`` for A ≠ Θ, ``m'(Θ) = 1 − r + r · m(Θ)``), in evidence:
+    ``e' = r K e / (K + (1 − r) Σ e)``. Unlike the α scaling ``α e``, it caps the source's
+    committed mass at ``r`` however sure the source is."""
+    if not 0.0 <= r <= 1.0:
+        raise ValueError(f"a source's reliability must lie in [0, 1], got {r}")
+    k = e.shape[-1]
+    return r * k * e / (k + (1.0 - r) * e.sum(-1, keepdim=True))
+
+
 def fold_matrix(fine: tuple[str, ...], coarse: tuple[str, ...], source: str) -> np.ndarray | None:
     """``(K_f, K_c)`` 0/1 matrix sending each of ``fine``'s classes to ``coarse``'s class of the same
     name, else to its ``other`` class; None when the two class lists are the same.
@@ -159,6 +170,8 @@ class EnsembleSegmenter(nn.Module):
             (``(J, K)`` membership, :func:`read_set_map`); the others are coarsened by name. A
             source with sets that are not all singletons is met by Dempster's rule on its sets
             (:func:`evmap.perception.set_evidence.refine`) whatever ``rule`` says.
+        reliability: per source name, its reliability ``r`` (:func:`shafer_discount`, applied to
+            its evidence in its own classes before anything else; 1 when not named).
 
     Attributes:
         last_conflict: the sources' conflict ``(h, w)`` of the last call (pairwise, accumulated
@@ -167,7 +180,8 @@ class EnsembleSegmenter(nn.Module):
     """
 
     def __init__(self, parts: list[tuple[str, nn.Module, tuple[str, ...]]], rule: str = "dempster",
-                 set_maps: dict[str, np.ndarray] | None = None) -> None:  # fmt: skip
+                 set_maps: dict[str, np.ndarray] | None = None,
+                 reliability: dict[str, float] | None = None) -> None:  # fmt: skip
         super().__init__()
         if len(parts) < 2:
             raise ValueError("an ensemble needs two or more segmenters")
@@ -181,6 +195,12 @@ class EnsembleSegmenter(nn.Module):
         set_maps = dict(set_maps or {})
         if unknown := set(set_maps) - set(self.names[1:]):
             raise ValueError(f"a set map for {sorted(unknown)[0]!r}, which is not a later network of the ensemble")
+        self.reliability = {n: 1.0 for n in self.names} | dict(reliability or {})
+        if unknown := set(self.reliability) - set(self.names):
+            raise ValueError(f"a reliability for {sorted(unknown)[0]!r}, which is not a network of the ensemble")
+        for n, r in self.reliability.items():
+            if not 0.0 <= r <= 1.0:
+                raise ValueError(f"the reliability of {n} must lie in [0, 1], got {r}")
         self.folds: list[torch.Tensor | None] = []
         self.sets: list[np.ndarray | None] = []
         """Per source, its ``(J, K)`` membership when it is met on sets (None: singletons)."""
@@ -215,6 +235,8 @@ class EnsembleSegmenter(nn.Module):
                 raise ValueError(f"network {name} of the ensemble: {first}") from None
             if not torch.isfinite(e).all():
                 raise ValueError(f"network {name} of the ensemble produced NaN or inf evidence")
+            if self.reliability[name] != 1.0:
+                e = shafer_discount(e.float().movedim(1, -1), self.reliability[name]).movedim(-1, 1)
             if fold is not None:
                 e = torch.einsum("bkhw,kc->bchw", e.float(), fold)
             evs.append(e.float())

@@ -58,6 +58,7 @@ def shared_models() -> Path:
 #: loop for editing; ``pytest`` runs both. Whole modules are named by their path.
 SLOW = (
     "tests/tools/test_distributed.py",
+    "tests/perception/test_sources.py::test_map_build_with_a_coarser_network_on_sets",
     "tests/tools/test_mesh_build.py::test_mesh_build_recording_and_export",
     "tests/tools/test_mesh_build.py::test_resume_and_merge_equal_one_uninterrupted_run",
     "tests/mapping/test_mesh.py::test_tsdf_resume_and_merge_equal_one_volume",

@@ -39,8 +39,12 @@ last 20 frames', ``MapTrust.eyes_quantile``) that starts to cost a frame its wei
 #: docs/guide/networks.md), used unless ``evidence`` or ``evidence_calibration`` is given.
 DEFAULT_EVIDENCE: dict[str, Path] = {
     name: Path(__file__).resolve().parent / "data" / f"evidence_{name}.json"
-    for name in ("ade20k", "mosaic", "autoseg", "ade20k-150", "mininet3d")
+    for name in ("ade20k", "mosaic", "autoseg", "ade20k-150", "espnetv2-voc", "mininet3d")
 }
+#: The set map of a preset whose classes are coarser than the ADE20K presets' 32, used when it is a
+#: later network of an ensemble (``mosaic+espnetv2-voc``) in their classes (module doc of
+#: :mod:`evmap.perception.sources`); ``--source-sets NAME=FILE`` overrides it.
+DEFAULT_SET_MAPS: dict[str, Path] = {"espnetv2-voc": Path(__file__).resolve().parent / "data" / "sets_voc_ade20k.txt"}
 #: The α-Net used per segmenter when no ``alpha_checkpoint`` is given (for evmap: only with the
 #: shipped checkpoint; segmenters not named take evmap's). RGB-only nets trained label-free with
 #: the ``mask`` target on real 7-Scenes frames (they do not look at the segmenter), each with an
@@ -144,7 +148,7 @@ class PerceptionConfig:
 
     segmenter: str = setting(
         "auto", panel=_NET,
-        help="auto | evmap | espnet | onnx | tflite | ade20k | mosaic | autoseg | ade20k-150 | "
+        help="auto | evmap | espnet | onnx | tflite | ade20k | mosaic | autoseg | ade20k-150 | espnetv2-voc | "
         "mininet3d | predictions, or presets joined by + (mosaic+ade20k: an ensemble). auto: the MOSAIC preset for real camera recordings and "
         "3D-MiniNet for real LiDAR scans when their models are found, else the shipped room / "
         "street nets (resolved and saved in the run's config); onnx and tflite: --checkpoint NET "
@@ -154,6 +158,15 @@ class PerceptionConfig:
         help="dempster | cumulative: how the networks of an ensemble (--segmenter mosaic+ade20k) "
         "combine their evidence (perception/sources.py); a pixel where they conflict is trusted "
         "less by --source-conflict-weight.")
+    source_sets: list[str] = setting(
+        panel=_NET, factory=list,
+        help="An ensemble: NAME=FILE, comma-separated: network NAME's classes as sets of the first "
+        "network's (a set map, perception/sources.py); default: the shipped map for espnetv2-voc "
+        "in the ADE20K presets' classes, and by name for the others.")
+    source_reliability: list[str] = setting(
+        panel=_TRUST, factory=list,
+        help="An ensemble: NAME=R, comma-separated: network NAME's reliability R in [0, 1] "
+        "(Shafer's discount of its masses before they combine: it commits at most R; default 1).")
     source_conflict_weight: float = setting(
         1.0, panel=_TRUST,
         help="An ensemble: a pixel's trust times 1 - W x the networks' conflict there (0: off).")

@@ -14,7 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from evmap.mapping.voxel_map import ADE20K_NAMES
 from evmap.perception.presets import PRESETS
+from evmap.perception.sources import read_set_map
 from torch import nn
 
 from .config import (
@@ -24,6 +26,7 @@ from .config import (
     DEFAULT_CHECKPOINT,
     DEFAULT_EVIDENCE,
     DEFAULT_RANGE_CHECKPOINT,
+    DEFAULT_SET_MAPS,
     is_ensemble,
     segmenter_names,
 )
@@ -64,6 +67,10 @@ class SegmenterOptions:
     """LiteRT networks: stretch | pad | auto (the preset's fit; stretch for tflite files)."""
     combination: str = "dempster"
     """An ensemble (``mosaic+ade20k``): how its sources combine (:data:`evmap.perception.sources.RULES`)."""
+    source_sets: tuple[str, ...] = ()
+    """An ensemble: ``NAME=FILE`` set maps of its later networks (:data:`DEFAULT_SET_MAPS` otherwise)."""
+    source_reliability: tuple[str, ...] = ()
+    """An ensemble: ``NAME=R`` reliabilities of its networks (Shafer's discount; 1 otherwise)."""
 
 
 @dataclass
@@ -131,14 +138,38 @@ def _load_ensemble(kind: str, checkpoint, options: SegmenterOptions | None):
     if checkpoint or opts.evidence_calibration:
         raise ValueError(f"segmenter {kind!r}: each preset of an ensemble takes its own file and "
                          "evidence rule; drop --checkpoint and --evidence-calibration")  # fmt: skip
-    parts, notes, paths = [], [], []
+    files = {n: Path(f) for n, f in _name_values(opts.source_sets, names[1:], "--source-sets", "FILE").items()}
+    reliability = {}
+    for n, v in _name_values(opts.source_reliability, names, "--source-reliability", "R").items():
+        try:
+            reliability[n] = float(v)
+        except ValueError:
+            raise ValueError(f"--source-reliability {n}={v}: not a number") from None
+    parts, notes, paths, set_maps = [], [], [], {}
     for name in names:
         seg, classes, _, _, path, part_notes = load_segmenter(name, None, dataclasses.replace(opts, evidence_calibration=None))
         parts.append((name, seg, classes))
         notes += part_notes
         paths.append(Path(path).name)
-    ens = EnsembleSegmenter(parts, opts.combination)
+        default = DEFAULT_SET_MAPS.get(name) if tuple(parts[0][2]) == ADE20K_NAMES else None
+        if name != names[0] and (f := files.get(name, default)) is not None:
+            set_maps[name] = read_set_map(f, classes, parts[0][2], name)
+    ens = EnsembleSegmenter(parts, opts.combination, set_maps, reliability)
     return ens, ens.class_names, 1.0, None, Path("+".join(paths)), notes
+
+
+def _name_values(specs, allowed: list[str], option: str, what: str) -> dict[str, str]:
+    """``NAME=VALUE`` items of ``option`` (commas also split) as ``{name: value}``, each name one
+    of ``allowed`` (ValueError naming the item otherwise)."""
+    out = {}
+    for item in (x.strip() for spec in specs for x in spec.split(",") if x.strip()):
+        name, sep, value = (x.strip() for x in item.partition("="))
+        if not sep or not value:
+            raise ValueError(f"{option} {item!r}: expected NAME={what}")
+        if name not in allowed:
+            raise ValueError(f"{option} {item!r}: {name!r} is not one of {', '.join(allowed)}")
+        out[name] = value
+    return out
 
 
 def _load_segmenter(
@@ -161,6 +192,15 @@ def _load_segmenter(
         overrides = {**opts.onnx, "evidence": opts.evidence}
         seg, names, t, notes = load_onnx_segmenter(checkpoint, names, overrides)
         return seg, names, t, None, Path(checkpoint), notes
+    if kind in PRESETS and PRESETS[kind].runtime == "onnx":
+        from evmap.perception.onnx_runtime import load_onnx_segmenter
+
+        pre = PRESETS[kind]
+        if opts.classes:
+            raise ValueError(f"segmenter {kind!r} has its own classes; drop --classes")
+        path = Path(checkpoint) if checkpoint else pre.require(opts.models)
+        seg, names, t, _ = load_onnx_segmenter(path, pre.class_names, {"evidence": opts.evidence}, grid=True)
+        return seg, names, t, None, path, []
     if kind == "tflite" or kind in PRESETS:
         from evmap.perception.tflite_runtime import (
             MOBILENET_MEAN,

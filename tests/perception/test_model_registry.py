@@ -120,6 +120,11 @@ def test_map_models_cli(shared_models, isolated):
                       (["fetch", "espnet-cityscapes", "--from", str(isolated / "empty")], "no such folder")):  # fmt: skip
         res = runner.invoke(models_app, args)
         assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1 and msg in res.output
+    # a model with no public upstream file (an ONNX export) is fetched --from a folder only
+    assert "map-models fetch espnetv2-voc --from DIR|URL (it has no public upstream file)" in reg.missing_message("espnetv2-voc")
+    res = runner.invoke(models_app, ["fetch", "espnetv2-voc"])
+    assert res.exit_code == 2 and "espnetv2_s2_voc_240x320.onnx has no public upstream file" in res.output
+    assert "upstream none (an ONNX export" in runner.invoke(models_app, ["list"]).output
 
 
 def test_a_user_without_shared_fetches_and_maps_with_the_real_network(shared_models, shared_data,

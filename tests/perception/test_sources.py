@@ -247,3 +247,63 @@ def test_the_ensemble_meets_a_set_mapped_source_on_its_sets():
         EnsembleSegmenter([("a", _Fixed(e1), frame), ("b", _Fixed(e2), ("background", "chair"))], set_maps={"a": member})
     with pytest.raises(ValueError, match="the set map of b is 2×2, expected 2×3"):
         EnsembleSegmenter([("a", _Fixed(e1), frame), ("b", _Fixed(e2), ("background", "chair"))], set_maps={"b": member[:, :2]})
+
+
+def test_shafer_discount_by_hand():
+    """K = 2, e = (8, 0): m = (0.8, 0), u = 0.2; reliability 0.5 gives m' = (0.4, 0), u' = 0.6,
+    e' = 2 · 0.4 / 0.6 = 4/3 — however large e grows, m' stays below 0.5. In an ensemble the
+    source is discounted in its own classes before it meets the others."""
+    from evmap.perception.sources import shafer_discount
+
+    torch.testing.assert_close(shafer_discount(torch.tensor([8.0, 0.0]), 0.5), torch.tensor([4 / 3, 0.0]))
+    big = shafer_discount(torch.tensor([1e9, 0.0]), 0.5)
+    assert float(big[0] / (big.sum() + 2)) == pytest.approx(0.5, abs=1e-6)
+    torch.testing.assert_close(shafer_discount(torch.tensor([3.0, 1.0]), 1.0), torch.tensor([3.0, 1.0]))
+    assert float(shafer_discount(torch.tensor([3.0, 1.0]), 0.0).sum()) == 0.0
+    e1 = torch.tensor([1.0, 3.0]).reshape(1, 2, 1, 1)
+    e2 = torch.tensor([8.0, 0.0]).reshape(1, 2, 1, 1)
+    names = ("other", "wall")
+    ens = EnsembleSegmenter([("a", _Fixed(e1), names), ("b", _Fixed(e2), names)], reliability={"b": 0.5})
+    want = combine(torch.tensor([1.0, 3.0]), torch.tensor([4 / 3, 0.0]))[0]
+    torch.testing.assert_close(ens.coarse_evidence(torch.zeros(1, 3, 2, 2)).reshape(2), want)
+    for bad, why in (({"c": 0.5}, "not a network of the ensemble"), ({"b": 1.5}, r"must lie in \[0, 1\]")):
+        with pytest.raises(ValueError, match=why):
+            EnsembleSegmenter([("a", _Fixed(e1), names), ("b", _Fixed(e2), names)], reliability=bad)
+
+
+def test_map_build_with_a_coarser_network_on_sets(shared_data, shared_models, tmp_path):
+    """MOSAIC + ESPNetv2-VOC (VOC's 21 classes as sets of ADE20K's 32, the shipped set map) on two
+    Replica frames: it runs on its own grid, its conflict is reported; bad set maps and
+    reliabilities are refused in one line."""
+    from evmap.tools.cli import build_app
+    from evmap.tools.config import DEFAULT_SET_MAPS
+    from evmap.tools.perception_loader import SegmenterOptions, load_segmenter
+    from typer.testing import CliRunner
+
+    ens = load_segmenter("mosaic+espnetv2-voc", None, SegmenterOptions(models=str(shared_models)))[0]
+    member = ens.sets[1]  # background covers the room's surfaces and 'other'; chair the two chairs
+    assert member.shape == (21, 32) and ens.folds[1] is None
+    ade = ens.class_names
+    assert {ade[k] for k in np.flatnonzero(member[0])} >= {"wall", "floor", "ceiling", "rug", "other"}
+    assert {ade[k] for k in np.flatnonzero(member[9])} == {"chair", "armchair"}
+    assert not member[0, [ade.index(n) for n in ("chair", "armchair", "sofa", "table", "person", "plant", "car")]].any()
+    assert DEFAULT_SET_MAPS["espnetv2-voc"].is_file()
+
+    seq = str(shared_data / "replica-office0-sem")
+    out = tmp_path / "voc"
+    res = CliRunner().invoke(build_app, [seq, "--segmenter", "mosaic+espnetv2-voc", "-n", "2", "--source-reliability",
+                                         "espnetv2-voc=0.5", "--out", str(out), "-q", "--overlap", "off"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["source_ms_per_frame"]) == {"mosaic", "espnetv2-voc", "combination"}
+    assert 0.0 < m["mean_source_conflict"] < 0.5  # a reliability of 0.5 commits at most half the mass
+    bad_map = tmp_path / "sets.txt"
+    bad_map.write_text("background: *\n")
+    for bad, why in ((["--source-sets", f"espnetv2-voc={bad_map}"], "class 'aeroplane' is left unmapped (and 19 more)"),
+                     (["--source-sets", "mosaic=x.txt"], "'mosaic' is not one of espnetv2-voc"),
+                     (["--source-reliability", "espnetv2-voc=2"], "must lie in [0, 1]"),
+                     (["--source-reliability", "espnetv2-voc=high"], "not a number")):  # fmt: skip
+        res = CliRunner().invoke(build_app, [seq, "--segmenter", "mosaic+espnetv2-voc", *bad, "-n", "1",
+                                             "--out", str(tmp_path / "bad"), "-q"])  # fmt: skip
+        assert res.exit_code == 2, res.output
+        assert why in res.output.strip().splitlines()[-1] and "Traceback" not in res.output

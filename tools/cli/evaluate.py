@@ -520,6 +520,10 @@ def eval_consistency(
     frames: Annotated[str | None, typer.Option(help="START:STOP frames (default: all).")] = None,
     pixel_step: Annotated[int, typer.Option(help="Keep every N-th pixel with depth.")] = 8,
     models: Annotated[Path | None, typer.Option(help="As map-build --models.")] = None,
+    source_reliability: Annotated[
+        str | None, typer.Option(help="NAME=R, comma-separated (as map-build): an ensemble holding NAME is "
+                                 "scored once per R given for it (a sweep).")
+    ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON.")] = None,
 ) -> None:
     """Label-free cross-view consistency: the share of pixels whose label is not the majority the
@@ -531,7 +535,8 @@ def eval_consistency(
         _fail("map-eval", "--segmenter: name at least one segmenter")
     if pixel_step < 1:
         _fail("map-eval", "--pixel-step must be >= 1")
-    r = guarded("map-eval", lambda: run(sequence, names, frames, pixel_step, str(models) if models else None))
+    rel = [x.strip() for x in (source_reliability or "").split(",") if x.strip()]
+    r = guarded("map-eval", lambda: run(sequence, names, frames, pixel_step, str(models) if models else None, rel))
     if json_out is not None:
         write_json(json_out, r)
     typer.echo(summary(r))

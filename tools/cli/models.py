@@ -38,7 +38,7 @@ def list_models(
     for e in reg.REGISTRY.values():
         where = reg.path_of(e.name, models)
         typer.echo(f"{e.name:28s} {e.bytes / 1e6:5.2f} MB  {e.task}")
-        typer.echo(f"    licence {e.licence}; upstream {e.files[0].url}")
+        typer.echo(f"    licence {e.licence}; upstream {e.files[0].url or 'none (' + e.source + ')'}")
         typer.echo(f"    {'found: ' + str(where) if where else 'not here: ' + reg.fetch_command(e.name)}")
     typer.echo(f"cache: {reg.cache_dir()}")
 
@@ -63,6 +63,10 @@ def fetch(
 
     def run():
         wanted = list(reg.REGISTRY) if all_models else [reg.entry(n).name for n in names]
+        if all_models and source is None:  # the upstream URLs: only the models that have them
+            for n in [n for n in wanted if not all(f.url for f in reg.entry(n).files)]:
+                typer.echo(f"map-models: {n} skipped: {reg.fetch_command(n)}", err=True)
+                wanted.remove(n)
         return [(n, reg.fetch(n, source, force=force)) for n in wanted]
 
     for name, paths in guarded("map-models", run):

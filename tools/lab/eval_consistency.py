@@ -42,8 +42,11 @@ def parse_frames(text: str | None, n: int) -> list[int]:
 
 
 def run(sequence: str, segmenters: list[str], frames: str | None = None, pixel_step: int = 8,
-        models: str | None = None) -> dict:  # fmt: skip
-    """Each segmenter's share of pixels disagreeing with the other views (module docstring)."""
+        models: str | None = None, reliability: list[str] | None = None) -> dict:  # fmt: skip
+    """Each segmenter's share of pixels disagreeing with the other views (module docstring).
+
+    ``reliability``: ``NAME=R`` items (map-build's ``--source-reliability``); an ensemble holding
+    NAME is scored once per R given for it (a sweep), as ``ENSEMBLE NAME=R``."""
     from evmap.datasets import open_sequence
     from evmap.perception.evidence_calibration import collect, other_view_labels
 
@@ -52,14 +55,18 @@ def run(sequence: str, segmenters: list[str], frames: str | None = None, pixel_s
     seq = open_sequence(sequence)
     picked = parse_frames(frames, len(seq))
     rows = {}
+    runs = []
     for name in segmenters:
-        seg = load_segmenter(name, None, SegmenterOptions(models=models))[0]
+        swept = [x for x in reliability or [] if x.split("=")[0].strip() in name.split("+") and "+" in name]
+        runs += [(f"{name} {x}", name, (x,)) for x in swept] or [(name, name, ())]
+    for label, name, rel in runs:
+        seg = load_segmenter(name, None, SegmenterOptions(models=models, source_reliability=rel))[0]
         s = collect(_Logits(seg), seq, picked, pixel_step=pixel_step)
         other = other_view_labels(s)
         seen = other >= 0
         if not seen.any():
             raise ValueError(f"{sequence}: no pixel is seen by two other frames (frames {frames or 'all'})")
-        rows[name] = {"pixels": int(seen.sum()),
+        rows[label] = {"pixels": int(seen.sum()),
                       "disagree": float((s.logits.argmax(1)[seen] != other[seen]).mean())}  # fmt: skip
     return {"sequence": str(sequence), "frames": [picked[0], picked[-1] + 1], "pixel_step": pixel_step, "rows": rows}
 

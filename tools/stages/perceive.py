@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from evmap.base.files import atomic_write
+from evmap.mapping.voxel_map import ADE20K_NAMES
 from evmap.perception.presets import PRESETS
 
 from ..config import DEFAULT_CHECKPOINT, EYES_MARGIN, is_ensemble, resolve_device
@@ -86,7 +87,8 @@ class PerceiveStage:
                 "mean": tuple(p.onnx_mean) if p.onnx_mean else None,
                 "std": tuple(p.onnx_std) if p.onnx_std else None}  # fmt: skip
         opts = SegmenterOptions(p.backend, classes, p.evidence, onnx, self.source.lidar, p.tflite_scores,
-                                p.models, p.evidence_calibration, p.input_fit, p.combination)  # fmt: skip
+                                p.models, p.evidence_calibration, p.input_fit, p.combination,
+                                tuple(p.source_sets), tuple(p.source_reliability))  # fmt: skip
         alpha_ck = p.alpha_checkpoint
         if p.alpha_temporal == "gru" and not alpha_ck and not p.alpha_gru_checkpoint:
             alpha_ck = str(DEFAULT_CHECKPOINT)  # the shipped GRU layer was trained on its α-Net
@@ -125,7 +127,8 @@ class PerceiveStage:
         an ensemble of them), where it was measured, else ``off`` (written back into the config)."""
         auto = self.p.geometry == "auto"
         if auto:
-            preset = self.kind in PRESETS or is_ensemble(self.kind)
+            ade = tuple(self.class_names[: len(ADE20K_NAMES)]) == ADE20K_NAMES
+            preset = (self.kind in PRESETS or is_ensemble(self.kind)) and ade
             real = not str(self.source.data.sequence).startswith("synthetic://")
             self.p.geometry = "on" if preset and real and not self.source.lidar else "off"
         if self.p.geometry == "off":
