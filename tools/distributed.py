@@ -139,6 +139,10 @@ def merge_stats(a: RunStats, b: RunStats) -> RunStats:
     return out
 
 
+#: A chunk result's ``[TSDF integration seconds, frames integrated]`` (``--mesh``).
+MESH_TIME = "mesh_time"
+
+
 def merge_results(a: dict, b: dict) -> dict:
     """The result of fusing both results' observations: maps and ground-truth counts merged
     exactly (:meth:`VoxelMap.merge`), TSDFs by weighted sums (``--mesh``), stats summed."""
@@ -158,6 +162,8 @@ def merge_results(a: dict, b: dict) -> dict:
         from evmap.mapping.tsdf import merge_arrays
 
         out.update({f"tsdf/{k}": v for k, v in (merge_arrays([ta, tb]) if ta and tb else ta or tb).items()})
+    if MESH_TIME in a or MESH_TIME in b:  # the chunks' TSDF seconds and frames, summed
+        out[MESH_TIME] = sum(x[MESH_TIME] for x in (a, b) if MESH_TIME in x)
     stats = merge_stats(_stats_from(str(a["stats"])), _stats_from(str(b["stats"])))
     out["stats"] = np.array(json.dumps(dataclasses.asdict(stats)))
     out["chunks"] = np.union1d(a["chunks"], b["chunks"]).astype(np.int64)
@@ -253,6 +259,8 @@ class ChunkWorker:
                 "checkpoint": str(pipe.checkpoint_path), "alpha_source": pipe.alpha_source}  # fmt: skip
         arrays = result_arrays(pipe.map, pipe.gt, pipe.stats, [chunk.id], meta)
         arrays.update(pipe.mesh.arrays())
+        if pipe.mesh.active:
+            arrays[MESH_TIME] = np.array([pipe.mesh.integrate_s, pipe.mesh.integrated], np.float64)
         save_npz(self.chunk_dir / f"chunk-{chunk.id:05d}.npz", arrays)
         if self.shards:  # the map goes to the shards; the driver gets the counters only
             route(arrays, chunk.id, self.shards, self.tile_voxels)
@@ -714,6 +722,8 @@ class DistributedBuild:
             main.map = VoxelMap.from_arrays(part(merged, "map/"), "merged map")
             if main.mesh.active and part(merged, "tsdf/"):
                 main.mesh.adopt(part(merged, "tsdf/"), "merged TSDF")
+                if MESH_TIME in merged:  # the workers' integration time, for metrics.json → mesh
+                    main.mesh.integrate_s, main.mesh.integrated = float(merged[MESH_TIME][0]), int(merged[MESH_TIME][1])
             if main.gt is not None and part(merged, "gt/"):
                 main.gt.counts = VoxelMap.from_arrays(part(merged, "gt/"), "merged ground truth")
             stats = _stats_from(str(merged["stats"]))

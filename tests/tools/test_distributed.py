@@ -302,6 +302,7 @@ def test_workers_merge_their_chunks_tsdfs_into_the_one_process_tsdf(tmp_path):
     seen = a["weight"] > 0
     np.testing.assert_allclose(a["tsdf"][seen], b["tsdf"][seen], atol=2e-6)
     assert int(b["frames"]) == 8 and m["mesh"]["triangles"] > 1000
+    assert m["mesh"]["integrate_ms_per_frame"] > 0  # the workers' TSDF time, reported to the driver
     assert (tmp_path / "w" / "mesh.ply").is_file()
     res = runner.invoke(build_app, [ROOM, "--out", str(tmp_path / "s"), "-q", "--mesh", "--workers", "2",
                                     "--shards", "2"])  # fmt: skip
