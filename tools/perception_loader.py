@@ -152,6 +152,9 @@ def _load_ensemble(kind: str, checkpoint, options: SegmenterOptions | None):
         notes += part_notes
         paths.append(Path(path).name)
         default = DEFAULT_SET_MAPS.get(name) if tuple(parts[0][2]) == ADE20K_NAMES else None
+        if name != names[0] and name in DEFAULT_SET_MAPS and default is None and name not in files:
+            raise ValueError(f"{name}'s classes are sets of the ADE20K presets' 32 (its shipped set map); in "
+                             f"{names[0]}'s classes give its set map: --source-sets {name}=FILE")  # fmt: skip
         if name != names[0] and (f := files.get(name, default)) is not None:
             set_maps[name] = read_set_map(f, classes, parts[0][2], name)
     ens = EnsembleSegmenter(parts, opts.combination, set_maps, reliability)

@@ -302,7 +302,8 @@ def test_map_build_with_a_coarser_network_on_sets(shared_data, shared_models, tm
     for bad, why in ((["--source-sets", f"espnetv2-voc={bad_map}"], "class 'aeroplane' is left unmapped (and 19 more)"),
                      (["--source-sets", "mosaic=x.txt"], "'mosaic' is not one of espnetv2-voc"),
                      (["--source-reliability", "espnetv2-voc=2"], "must lie in [0, 1]"),
-                     (["--source-reliability", "espnetv2-voc=high"], "not a number")):  # fmt: skip
+                     (["--source-reliability", "espnetv2-voc=high"], "not a number"),
+                     (["--segmenter", "ade20k-150+espnetv2-voc"], "give its set map: --source-sets espnetv2-voc=FILE")):  # fmt: skip
         res = CliRunner().invoke(build_app, [seq, "--segmenter", "mosaic+espnetv2-voc", *bad, "-n", "1",
                                              "--out", str(tmp_path / "bad"), "-q"])  # fmt: skip
         assert res.exit_code == 2, res.output
