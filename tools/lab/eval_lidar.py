@@ -124,43 +124,33 @@ def car_iou(folder: str | Path, perceiver, names: tuple[str, ...], knn: bool = F
     return out
 
 
-def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
-        kinds: tuple[str, ...] = ("beam_dropout", "lidar_noise"), severity: int = 3,
-        car_samples: str | Path | None = None, segmenter: str = "auto",
-        voxel_size_m: float = 0.2, models: str | None = None) -> dict:  # fmt: skip
-    """Evaluate, write ``results.json`` and return it (with ``car_samples``: also the car IoU on
-    those KITTI range-image samples). ``segmenter``: ``evmap`` (a range checkpoint),
-    ``mininet3d`` (3D-MiniNet-tiny, also scored after its KNN post-processing), or ``auto``
-    (map-build's choice for the sequence). A sequence of several scans is also mapped as
-    map-build maps it (``voxel_size_m``) and its fused map scored per voxel."""
-    from evmap.datasets import corrupt, open_sequence
-    from evmap.datasets.range_image import spherical_projection
-    from evmap.mapping import metrics
-    from evmap.perception.perceiver import Perceiver
+def _open(sequence: str, segmenter: str, checkpoint, models):
+    """``(sequence, network, note, loaded perception, label lookup)`` of a LiDAR evaluation."""
+    from evmap.datasets import open_sequence
 
     from ..perception_loader import SegmenterOptions, load_perception, resolve_segmenter
-    from ..stages.clock import finite as _finite
     from ..stages.fuse import label_lookup
-    from ..stages.fuse import mapped as _mapped
 
     seq = open_sequence(sequence)
     net, note = resolve_segmenter(segmenter, checkpoint, sequence, lidar=True, models=models)
     loaded = load_perception(net, checkpoint, None, SegmenterOptions(backend="torch", lidar=True, models=models))
     if loaded.segmenter.input_kind != "range":
         raise ValueError(f"{loaded.checkpoint}: not a range-image (LiDAR) checkpoint")
-    names = loaded.class_names
-    lut = label_lookup(tuple(seq.class_names or ()), names)
+    lut = label_lookup(tuple(seq.class_names or ()), loaded.class_names)
     if lut is None:
         raise ValueError(
-            f"{sequence}: its classes neither hold nor are held by the checkpoint's {names}"
+            f"{sequence}: its classes neither hold nor are held by the checkpoint's {loaded.class_names}"
         )
-    k = len(names)
-    perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", loaded.temperature)
-    plain = Perceiver(loaded.segmenter, None, "none", loaded.temperature)
+    return seq, net, note, loaded, lut
 
-    def perceive(frame):
-        proj = spherical_projection(frame.points, width=2048)
-        return perc.perceive(frame, proj), plain.perceive(frame, proj), proj
+
+def _scan_pass(seq, lut, perceive, k: int, knn: bool, kinds, severity: int):
+    """Every scan perceived clean and under each corruption of ``kinds``: the clean points'
+    ``(probs, labels, ignorance)``, each scan's α and row, and the corruption tallies."""
+    from evmap.datasets import corrupt
+    from evmap.mapping import metrics
+
+    from ..stages.fuse import mapped as _mapped
 
     probs, labels, ign, alphas, scans = [], [], [], [], []
     corrupted = {kind: {"correct": 0, "n": 0, "alpha": [], "mask": []} for kind in kinds}
@@ -176,7 +166,7 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         scan = {"points": int(keep.sum()),
                 "miou": metrics.mean_iou(raw.labels[keep], y[keep], k, present="gt")[0],
                 "accuracy": float((raw.labels[keep] == y[keep]).mean()), "mean_alpha": float(obs.alpha.mean())}  # fmt: skip
-        if net == "mininet3d":  # its labels after the KNN post-processing
+        if knn:  # its labels after the KNN post-processing
             scan["knn_miou"], scan["knn_accuracy"] = _knn_scores(frame, raw, proj, y, keep, k)
         scans.append(scan)
         for kind in kinds:
@@ -191,17 +181,19 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
             c["mask"].append(
                 bad.noise_mask if bad.noise_mask is not None else np.zeros(len(y_bad), bool)
             )
-    p, y, u = np.concatenate(probs), np.concatenate(labels), np.concatenate(ign)
+    return (np.concatenate(probs), np.concatenate(labels), np.concatenate(ign)), alphas, scans, corrupted
+
+
+def _point_scores(p: np.ndarray, y: np.ndarray, u: np.ndarray, names: tuple[str, ...]) -> dict:
+    """The clean points' figures: accuracy, mIoU and per class, ECE, ignorance against errors,
+    true and predicted class shares."""
+    from evmap.mapping import metrics
+
+    k = len(names)
     pred = p.argmax(-1)
     miou, per_class = metrics.mean_iou(pred, y, k, present="gt")
     correct = pred == y
-    res = {
-        "sequence": sequence,
-        "segmenter": net,
-        "note": note,
-        "checkpoint": str(loaded.checkpoint),
-        "temperature": loaded.temperature,
-        "class_names": list(names),
+    return {
         "points": int(len(y)),
         "point_accuracy": float(correct.mean()),
         "miou": float(miou),
@@ -210,22 +202,70 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
         "mean_ignorance_correct": float(u[correct].mean()) if correct.any() else float("nan"),
         "mean_ignorance_wrong": float(u[~correct].mean()) if (~correct).any() else float("nan"),
         "auroc_ignorance_wrong": metrics.auroc(u, ~correct),
-        "mean_alpha": float(np.concatenate(alphas).mean()),
-        "scans": scans,
-        "scan_miou_mean": float(np.mean([s["miou"] for s in scans])),
         "true_share": {n: float((y == j).mean()) for j, n in enumerate(names)},
         "predicted_share": {n: float((pred == j).mean()) for j, n in enumerate(names)},
-        "corrupted": {},
     }
+
+
+def _corruption_scores(corrupted: dict, severity: int) -> dict:
+    """Per corruption: accuracy, and α on the altered points against the others."""
+    from evmap.mapping import metrics
+
+    out = {}
     for kind, c in corrupted.items():
         a, m = np.concatenate(c["alpha"]), np.concatenate(c["mask"])
-        res["corrupted"][kind] = {
+        out[kind] = {
             "severity": severity,
             "point_accuracy": c["correct"] / max(c["n"], 1),
             "mean_alpha_altered": float(a[m].mean()) if m.any() else float("nan"),
             "mean_alpha_other": float(a[~m].mean()) if (~m).any() else float("nan"),
             "auroc_altered": metrics.auroc(1 - a, m) if m.any() and (~m).any() else float("nan"),
         }
+    return out
+
+
+def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
+        kinds: tuple[str, ...] = ("beam_dropout", "lidar_noise"), severity: int = 3,
+        car_samples: str | Path | None = None, segmenter: str = "auto",
+        voxel_size_m: float = 0.2, models: str | None = None) -> dict:  # fmt: skip
+    """Evaluate, write ``results.json`` and return it (with ``car_samples``: also the car IoU on
+    those KITTI range-image samples). ``segmenter``: ``evmap`` (a range checkpoint),
+    ``mininet3d`` (3D-MiniNet-tiny, also scored after its KNN post-processing), or ``auto``
+    (map-build's choice for the sequence). A sequence of several scans is also mapped as
+    map-build maps it (``voxel_size_m``) and its fused map scored per voxel."""
+    from evmap.datasets.range_image import spherical_projection
+    from evmap.perception.perceiver import Perceiver
+
+    from ..stages.clock import finite as _finite
+
+    seq, net, note, loaded, lut = _open(sequence, segmenter, checkpoint, models)
+    names = loaded.class_names
+    perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", loaded.temperature)
+    plain = Perceiver(loaded.segmenter, None, "none", loaded.temperature)
+
+    def perceive(frame):
+        proj = spherical_projection(frame.points, width=2048)
+        return perc.perceive(frame, proj), plain.perceive(frame, proj), proj
+
+    (p, y, u), alphas, scans, corrupted = _scan_pass(seq, lut, perceive, len(names), net == "mininet3d",
+                                                     kinds, severity)  # fmt: skip
+    points = _point_scores(p, y, u, names)
+    res = {
+        "sequence": sequence,
+        "segmenter": net,
+        "note": note,
+        "checkpoint": str(loaded.checkpoint),
+        "temperature": loaded.temperature,
+        "class_names": list(names),
+        **{key: points[key] for key in ("points", "point_accuracy", "miou", "iou_per_class", "ece",
+                                        "mean_ignorance_correct", "mean_ignorance_wrong", "auroc_ignorance_wrong")},
+        "mean_alpha": float(np.concatenate(alphas).mean()),
+        "scans": scans,
+        "scan_miou_mean": float(np.mean([s["miou"] for s in scans])),
+        "true_share": points["true_share"],
+        "predicted_share": points["predicted_share"],
+        "corrupted": _corruption_scores(corrupted, severity),
+    }  # fmt: skip
     if scans and "knn_miou" in scans[0]:
         res["scan_knn_miou_mean"] = float(np.mean([s["knn_miou"] for s in scans]))
     if car_samples is not None:
