@@ -228,10 +228,8 @@ class OnnxGridLogits(OnnxLogits):
     ``EvidentialSegmenter.coarse_evidence`` reads them there instead of at every pixel."""
 
     def scores(self, x: torch.Tensor) -> torch.Tensor:
-        if self.size is None:
-            return self(x)
-        y = self._run(self.preprocess(x)).to(x.device)
-        return y
+        """Logits ``(B, K, h, w)`` on the file's grid (the input's size for a dynamic file)."""
+        return self._run(self.preprocess(x)).to(x.device) if self.size is not None else self(x)
 
 
 def probabilities_to_logits(p: torch.Tensor, dim: int = -1) -> torch.Tensor:

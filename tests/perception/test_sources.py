@@ -288,6 +288,9 @@ def test_map_build_with_a_coarser_network_on_sets(shared_data, shared_models, tm
     assert {ade[k] for k in np.flatnonzero(member[9])} == {"chair", "armchair"}
     assert not member[0, [ade.index(n) for n in ("chair", "armchair", "sofa", "table", "person", "plant", "car")]].any()
     assert DEFAULT_SET_MAPS["espnetv2-voc"].is_file()
+    voc = ens.parts[1]  # scored on its file's own 240×320 grid, at the image's size when asked
+    assert tuple(voc.coarse_evidence(torch.rand(1, 3, 480, 640)).shape) == (1, 21, 240, 320)
+    assert tuple(voc(torch.rand(1, 3, 120, 160)).shape) == (1, 21, 120, 160)
 
     seq = str(shared_data / "replica-office0-sem")
     out = tmp_path / "voc"
