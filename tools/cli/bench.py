@@ -172,37 +172,35 @@ def bench(
     if only_lidar:
         from ..lab.bench import bench_lidar, lidar_lines
 
-        res = guarded("map-bench", lambda: {"lidar": bench_lidar(models, data, 3 if quick else 7)})
-        if res["lidar"] is None:
-            _fail("map-bench", "--only-lidar needs MODELS/3d-mininet-tiny and DATA/semantickitti-scan (--models, --data)")
-        if json_out:
-            write_json(json_out, res)
-        typer.echo("\n".join(lidar_lines(res["lidar"])))
+        _one_section("lidar", lambda: bench_lidar(models, data, 3 if quick else 7), lidar_lines, json_out,
+                     "--only-lidar needs MODELS/3d-mininet-tiny and DATA/semantickitti-scan (--models, --data)")  # fmt: skip
         return
     if only_mesh:
         from ..lab.bench import bench_mesh, mesh_lines
 
-        res = guarded("map-bench", lambda: {"mesh": bench_mesh(models, data, 10 if quick else 40)})
-        if res["mesh"] is None:
-            _fail("map-bench", "--only-mesh needs DATA/7scenes-redkitchen-seq01 (--data)")
-        if json_out:
-            write_json(json_out, res)
-        typer.echo("\n".join(mesh_lines(res["mesh"])))
+        _one_section("mesh", lambda: bench_mesh(models, data, 10 if quick else 40), mesh_lines, json_out,
+                     "--only-mesh needs DATA/7scenes-redkitchen-seq01 (--data)")  # fmt: skip
         return
     if only_pipeline:
         from ..lab.bench import bench_pipeline, pipeline_lines
 
-        res = guarded(
-            "map-bench", lambda: {"pipeline": bench_pipeline(models, data, 6 if quick else 30)}
-        )
-        if json_out:
-            write_json(json_out, res)
-        typer.echo("\n".join(pipeline_lines(res["pipeline"])))
+        _one_section("pipeline", lambda: bench_pipeline(models, data, 6 if quick else 30), pipeline_lines, json_out)
         return
     res = guarded(
         "map-bench", lambda: run(quick, json_out, png_dir, models, networks, pipeline, data)
     )
     typer.echo(summary(res))
+
+
+def _one_section(key: str, compute, lines, json_out: Path | None, missing: str | None = None) -> None:
+    """``map-bench --only-KEY``: run one section, fail with ``missing`` when it finds no data,
+    write ``{KEY: result}`` to ``json_out`` and print its lines."""
+    res = guarded("map-bench", lambda: {key: compute()})
+    if missing is not None and res[key] is None:
+        _fail("map-bench", missing)
+    if json_out:
+        write_json(json_out, res)
+    typer.echo("\n".join(lines(res[key])))
 
 
 def bench_main() -> None:
