@@ -36,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 from evmap.base.compiled import HAVE_NUMBA, njit
 
-from .set_evidence import combine_sets, project
+from .set_evidence import combine_sets, refine_with_masses
 
 GROUPS: Final[dict[str, tuple[str, ...]]] = {
     "floor": ("floor", "rug"),
@@ -266,7 +266,7 @@ class GeometrySource:
             sel = flat_g == gid
             if not sel.any() or not in_set.any():
                 continue
-            s = flat_e[sel].sum(1) + self.k
-            m, m_a, m_t, _ = combine_with_set(flat_e[sel] / s[:, None], self.k / s, in_set, self.mass)
-            out[sel] = self.k * project(m, m_a[:, None], in_set[None]) / m_t[:, None]
+            n = int(sel.sum())
+            out[sel] = refine_with_masses(flat_e[sel], np.full((n, 1), self.mass), np.full(n, 1.0 - self.mass),
+                                          in_set[None])[0]  # fmt: skip
         return out.reshape(e.shape).astype(np.float32)

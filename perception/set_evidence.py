@@ -68,9 +68,18 @@ def refine(e1: np.ndarray, e2: np.ndarray, member: np.ndarray) -> tuple[npt.NDAr
     Each source's BPA is its own: ``m_k = e_k / S``, ``u = K / S`` with ``S = Σ e + K`` for the
     first, ``J`` in place of ``K`` for the second.
     """
-    e1, e2 = np.asarray(e1, np.float64), np.asarray(e2, np.float64)
-    k, j = e1.shape[-1], e2.shape[-1]
-    s1, s2 = e1.sum(1) + k, e2.sum(1) + j
-    single, sets, theta, conflict = combine_sets(e1 / s1[:, None], k / s1, e2 / s2[:, None], j / s2, member)
+    e2 = np.asarray(e2, np.float64)
+    s2 = e2.sum(1) + e2.shape[-1]
+    return refine_with_masses(e1, e2 / s2[:, None], e2.shape[-1] / s2, member)
+
+
+def refine_with_masses(e1: np.ndarray, m2: np.ndarray, u2: np.ndarray,
+                       member: np.ndarray) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:  # fmt: skip
+    """:func:`refine` with the second source given as masses ``m2 (N, J)`` on the sets and
+    ``u2 (N,)`` on Θ (the geometry source's fixed ``m(A) = w``)."""
+    e1 = np.asarray(e1, np.float64)
+    k = e1.shape[-1]
+    s1 = e1.sum(1) + k
+    single, sets, theta, conflict = combine_sets(e1 / s1[:, None], k / s1, m2, u2, member)
     m = project(single, sets, member)
     return k * m / np.maximum(theta, 1e-300)[:, None], conflict
