@@ -28,14 +28,12 @@ class _Logits:
 
 
 def parse_frames(text: str | None, n: int) -> list[int]:
-    """``START:STOP`` (either may be empty) → the frame indices of a recording of ``n`` frames."""
-    if not text:
-        return list(range(n))
-    try:
-        start, stop = (int(v) if v else None for v in text.split(":", 1))
-    except ValueError:
-        raise ValueError(f"--frames: expected START:STOP, got {text!r}") from None
-    picked = list(range(n))[slice(start, stop)]
+    """``START:STOP`` (either may be empty; :func:`evmap.datasets.parse_frame_range`) → the frame
+    indices of a recording of ``n`` frames."""
+    from evmap.datasets import parse_frame_range
+
+    start, stop = parse_frame_range(text)
+    picked = list(range(n))[start:stop]
     if not picked:
         raise ValueError(f"--frames {text}: no frames of the {n}")
     return picked
