@@ -90,9 +90,11 @@ class LoadedPerception:
 
 def default_runtime(network: str) -> str:
     """The map-bench row ``backend auto`` corresponds to: ``auto`` for FastFCN (torch segmenter,
-    onnxruntime α-Net), ``onnx`` for ESPNet and ONNX files (everything in onnxruntime)."""
-    if network.startswith(PRESET_NAMES):
-        return "litert"
+    onnxruntime α-Net), ``onnx`` for ESPNet, ONNX files and presets (everything in onnxruntime),
+    ``litert`` for the LiteRT presets."""
+    pre = next((PRESETS[p] for p in PRESET_NAMES if network.startswith(p)), None)
+    if pre is not None:
+        return pre.runtime
     return "auto" if network == "fastfcn" else "onnx"
 
 
