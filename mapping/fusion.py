@@ -5,6 +5,15 @@ is a sum: fusion order does not matter and maps of the same place merge by addin
 
 - ``dempster`` (default): Dempster's rule in its exact additive form (see ``mapping.ds``); state
   ``[a_1..a_K, log u]`` (K+1); decodes masses, ignorance and the mean conflict per fusion.
+- ``cautious``: Denœux's normalised cautious rule, which does not count a repeated view of one
+  network as new evidence. A BPA on the singletons and Θ is the Dempster combination of simple
+  support functions ``{k}^{w_k}`` with ``w_k = u / (m_k + u)``, i.e. ``a_k = −log w_k =
+  log(1 + m_k/u)``, the same ``a`` as Dempster's additive form. The cautious rule takes the
+  smallest weight per class, so the fused ``a`` is the per-class *maximum* over the sources:
+  exact, idempotent (a source fused with itself is unchanged), commutative, associative, so maps
+  merge exactly by a per-class max. State ``[max a (K), Σ a (K), Σ log u]`` (2K+1): the masses
+  decode from the max; the Dempster sums are kept so that the conflict between the views keeps
+  its Dempster meaning (how much the views contradicted each other).
 - ``cumulative``: Dirichlet evidence sum (EvSemMap / BKI without a kernel); state ``Σ e`` (K);
   ``p = (E + 1) / (ΣE + K)``, ``u = K / (ΣE + K)``.
 - ``bayes``: sum of log-probabilities with a uniform prior (SemanticFusion / Kimera); state
@@ -28,7 +37,7 @@ import numpy.typing as npt
 
 from . import ds
 
-FUSION_RULES: Final[tuple[str, ...]] = ("dempster", "cumulative", "bayes", "vote", "recursive")
+FUSION_RULES: Final[tuple[str, ...]] = ("dempster", "cautious", "cumulative", "bayes", "vote", "recursive")
 #: Probabilities are clamped to at least this before ``log`` in the ``bayes`` rule.
 BAYES_EPS: Final[float] = 1e-6
 
@@ -70,7 +79,30 @@ class Decoded:
 def state_dim(rule: str, num_classes: int) -> int:
     """Length of a rule's additive state vector."""
     check_rule(rule)
-    return {"dempster": num_classes + 1, "recursive": num_classes + 2}.get(rule, num_classes)
+    return {"dempster": num_classes + 1, "cautious": 2 * num_classes + 1,
+            "recursive": num_classes + 2}.get(rule, num_classes)
+
+
+def max_columns(rule: str, num_classes: int) -> slice | None:
+    """The state columns a rule combines by maximum instead of by sum (``cautious``: its first
+    ``K``), or None when every column is summed."""
+    return slice(0, num_classes) if rule == "cautious" else None
+
+
+def combine_into(rule: str, num_classes: int, state: np.ndarray, slots: np.ndarray,
+                 inc: np.ndarray) -> None:  # fmt: skip
+    """``state[slots] ⊕= inc`` under the rule's combination (sum, and a max on the columns of
+    :func:`max_columns`); ``slots`` must be unique."""
+    cols = max_columns(rule, num_classes)
+    if cols is None:
+        state[slots] += inc
+        return
+    cur = state[slots]
+    cur[:, cols] = np.maximum(cur[:, cols], inc[:, cols])
+    rest = np.ones(state.shape[1], bool)
+    rest[cols] = False
+    cur[:, rest] += inc[:, rest]
+    state[slots] = cur
 
 
 def check_rule(rule: str) -> None:
@@ -94,6 +126,9 @@ def encode(rule: str, bpa: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
         np.log1p(a, out=a)
         np.log(u / total, out=out[:, k])
         return out
+    if rule == "cautious":
+        d = encode("dempster", m)
+        return np.concatenate([d[:, :k], d], axis=1)
     if rule == "cumulative":
         return ds.bpa_to_evidence(m).astype(np.float32)
     if rule == "bayes":
@@ -115,13 +150,14 @@ def decode(rule: str, state: npt.NDArray[np.floating], n_obs: npt.NDArray[np.int
     s = np.asarray(state, dtype=np.float32)
     m_count = s.shape[0]
     nan = np.full(m_count, np.nan, dtype=np.float32)
-    if rule == "dempster":
-        k = s.shape[1] - 1
+    if rule in ("dempster", "cautious"):
+        k = s.shape[1] - 1 if rule == "dempster" else (s.shape[1] - 1) // 2
         a = s[:, :k]
         m = ds.from_additive(a)
         masses, u = m[:, :k], m[:, k]
         probs = masses + u[:, None] / k
-        mean_c, total_c = ds.fused_conflict(a, s[:, k], np.asarray(n_obs, dtype=np.float32))
+        a_sum = s[:, -k - 1 : -1]  # Dempster's sums (the same columns as ``a`` for dempster)
+        mean_c, total_c = ds.fused_conflict(a_sum, s[:, -1], np.asarray(n_obs, dtype=np.float32))
         conflict, total = mean_c.astype(np.float32), total_c.astype(np.float32)
     elif rule == "cumulative":
         k = s.shape[1]

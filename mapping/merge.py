@@ -1,8 +1,8 @@
 """Merging maps of separate recordings or robots (``map-merge``).
 
 Maps fused with an additive rule (``dempster``, ``cumulative``, ``bayes``, ``vote``) are sums of
-their observations' states, so merging maps in the same world frame is exact and independent of
-order (:meth:`VoxelMap.merge`). Maps in different frames are first moved by a rigid transform:
+their observations' states (``cautious``: sums, and a per-class max), so merging maps in the same
+world frame is exact and independent of order (:meth:`VoxelMap.merge`). Maps in different frames are first moved by a rigid transform:
 every voxel is re-binned by its *centre* into the voxel of the target grid that the moved centre
 falls in (voxels landing together are summed). That is approximate — a voxel's evidence moves
 whole rather than being re-split between the up to eight voxels it overlaps — and exact only for
@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from .fusion import max_columns
 from .voxel_map import VoxelMap, unpack_keys, voxel_keys
 
 
@@ -53,7 +54,13 @@ def rebinned(vm: VoxelMap, target_from_map: npt.ArrayLike) -> VoxelMap:
         return out
 
     w = z["n_obs"].astype(np.float64)[:, None]
-    out = dict(z, keys=keys, state=summed(z["state"]).astype(np.float32),
+    state = summed(z["state"])
+    cols = max_columns(vm.fusion, vm.num_classes)
+    if cols is not None:  # the cautious rule's max columns: voxels landing together take the max
+        top = np.full((m, cols.stop - cols.start), -np.inf)
+        np.maximum.at(top, inverse, z["state"][:, cols].astype(np.float64))
+        state[:, cols] = top
+    out = dict(z, keys=keys, state=state.astype(np.float32),
                n_obs=summed(z["n_obs"].astype(np.int64)).astype(np.int32))  # fmt: skip
     if "alpha_sum" in z:
         out["alpha_sum"] = summed(z["alpha_sum"]).astype(np.float32)

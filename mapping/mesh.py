@@ -71,6 +71,8 @@ class SemanticMesh:
         image_colors: ``(V, 3)`` uint8 mean image colour (the TSDF's).
         class_names: the map's classes; ``voxel_size_m``: the TSDF's voxel; ``map_voxel_size_m``;
         ``truncation_m``.
+        confidence: ``(V,)`` float32, the voxel's calibrated P(label right) (as ``map.ply``'s;
+            0 where unobserved; None: ``belief``).
     """
 
     vertices: npt.NDArray[np.float32]
@@ -87,6 +89,7 @@ class SemanticMesh:
     voxel_size_m: float
     map_voxel_size_m: float
     truncation_m: float
+    confidence: npt.NDArray[np.float32] | None = None
 
     def __len__(self) -> int:
         return len(self.vertices)
@@ -115,6 +118,7 @@ class SemanticMesh:
             "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2],
             "label": self.labels, "belief": self.belief, "ignorance": self.ignorance, "conflict": self.conflict,
             "mean_alpha": self.mean_alpha, "n_obs": self.n_obs,
+            "confidence": self.belief if self.confidence is None else self.confidence,
         }  # fmt: skip
         if with_probs:
             for k in range(self.probs.shape[1]):
@@ -126,7 +130,7 @@ class SemanticMesh:
             f"evmap map_voxel_size_m {self.map_voxel_size_m:g}",
             "evmap vertex rule: the map voxel containing the vertex, else the nearest occupied of its 26 "
             "neighbours, else unobserved (label -1, ignorance 1)",
-            f"evmap colours {colors}; units x y z metres; belief ignorance conflict mean_alpha in [0, 1]; "
+            f"evmap colours {colors}; units x y z metres; belief ignorance conflict mean_alpha confidence in [0, 1]; "
             "label = class index; n_obs = fused observations",
         ]
         return fields, comments
@@ -159,7 +163,8 @@ def semantic_mesh(mesh: TriangleMesh, view: MapView, class_names: tuple[str, ...
         mesh.vertices, mesh.triangles, take(view.labels, -1, np.int32), take(view.belief, 0.0, np.float32),
         take(view.ignorance, 1.0, np.float32), take(np.nan_to_num(view.conflict), 0.0, np.float32),
         take(view.mean_alpha, 0.0, np.float32), take(view.n_obs, 0, np.int32), probs, mesh.colors,
-        tuple(class_names), float(voxel_size_m), float(map_voxel_size_m), float(truncation_m))  # fmt: skip
+        tuple(class_names), float(voxel_size_m), float(map_voxel_size_m), float(truncation_m),
+        take(view.confidence, 0.0, np.float32))  # fmt: skip
 
 
 def mesh_of(volume, voxel_map, min_weight: float = 1.0) -> SemanticMesh:

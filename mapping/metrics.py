@@ -295,3 +295,125 @@ def auroc(scores: npt.ArrayLike, positive: npt.ArrayLike) -> float:
         return float("nan")
     ranks = rankdata(s)
     return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+# Confidence of a decision against being right (voxel level) ------------------------------------
+
+
+def binary_ece(confidence: npt.ArrayLike, correct: npt.ArrayLike, n_bins: int = 15) -> float:
+    """ECE of a confidence in [0, 1] against being right: ``Σ_b |B_b|/n · |acc_b − conf_b|``,
+    uniform bins ``(i/n, (i+1)/n]`` (0 falls in the first). NaN for no samples."""
+    d = binary_reliability(confidence, correct, n_bins)
+    n = d.count.sum()
+    if n == 0:
+        return float("nan")
+    full = d.count > 0
+    return float((d.count[full] * d.gaps[full]).sum() / n)
+
+
+def binary_reliability(confidence: npt.ArrayLike, correct: npt.ArrayLike,
+                       n_bins: int = 15) -> ReliabilityDiagram:  # fmt: skip
+    """The reliability diagram of a confidence ``(N,)`` in [0, 1] against ``correct (N,)``
+    (uniform bins as :func:`reliability_diagram`)."""
+    c = np.clip(np.asarray(confidence, np.float64).reshape(-1), 0.0, 1.0)
+    ok = np.asarray(correct, np.float64).reshape(-1)
+    if c.shape != ok.shape:
+        raise ValueError(f"confidence {c.shape} and correct {ok.shape} disagree")
+    idx = np.clip(np.ceil(c * n_bins).astype(np.int64) - 1, 0, n_bins - 1)
+    count = np.bincount(idx, minlength=n_bins).astype(np.int64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        conf = np.bincount(idx, c, n_bins) / count
+        acc = np.bincount(idx, ok, n_bins) / count
+    return ReliabilityDiagram(np.linspace(0.0, 1.0, n_bins + 1), conf, acc, count)
+
+
+def aupr(scores: npt.ArrayLike, positive: npt.ArrayLike) -> float:
+    """Area under the precision–recall curve of ``scores`` for ``positive`` samples, as average
+    precision ``Σ_t (R_t − R_{t−1}) P_t`` over the distinct score thresholds (tied scores enter
+    together). NaN when there is no positive sample."""
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    pos = np.asarray(positive).astype(bool).reshape(-1)
+    n_pos = int(pos.sum())
+    if n_pos == 0 or s.size == 0:
+        return float("nan")
+    order = np.argsort(-s, kind="stable")
+    s, pos = s[order], pos[order]
+    tp = np.cumsum(pos)
+    last = np.r_[np.nonzero(np.diff(s))[0], s.size - 1]  # the end of each run of tied scores
+    tp_t, n_t = tp[last].astype(np.float64), (last + 1).astype(np.float64)
+    recall = tp_t / n_pos
+    precision = tp_t / n_t
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
+def risk_coverage(confidence: npt.ArrayLike, correct: npt.ArrayLike
+                  ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:  # fmt: skip
+    """The risk–coverage curve: keep the ``j`` most confident samples (``j = 1 … N``); returns
+    ``(coverage j/N (N,), accuracy of those j (N,))``. Ties in confidence are kept or dropped
+    together: within a run of equal confidences the accuracy is that of the whole run."""
+    c = np.asarray(confidence, np.float64).reshape(-1)
+    ok = np.asarray(correct, np.float64).reshape(-1)
+    if c.shape != ok.shape:
+        raise ValueError(f"confidence {c.shape} and correct {ok.shape} disagree")
+    n = c.size
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
+    order = np.argsort(-c, kind="stable")
+    c, ok = c[order], ok[order]
+    hits = np.cumsum(ok)
+    last = np.r_[np.nonzero(np.diff(c))[0], n - 1]
+    run = np.repeat(np.arange(len(last)), np.diff(np.r_[-1, last]))  # each sample's run
+    start = np.r_[0, last[:-1] + 1][run]  # hits before the run, then spread evenly over it
+    before = np.where(start > 0, hits[np.maximum(start - 1, 0)], 0.0)
+    run_hits = hits[last][run] - before
+    run_len = (last[run] - start + 1).astype(np.float64)
+    j = np.arange(1, n + 1, dtype=np.float64)
+    hits_tied = before + run_hits * (j - start) / run_len
+    return j / n, hits_tied / j
+
+
+def aurc(confidence: npt.ArrayLike, correct: npt.ArrayLike) -> float:
+    """Area under the risk–coverage curve: the mean over ``j = 1 … N`` of the error rate of the
+    ``j`` most confident samples (lower is better; a confidence that ranks every error last
+    reaches its floor, ``E[risk]`` of a perfect ranking). NaN for no samples."""
+    cov, acc = risk_coverage(confidence, correct)
+    return float(np.mean(1.0 - acc)) if cov.size else float("nan")
+
+
+def uncertainty_report(confidence: npt.ArrayLike, correct: npt.ArrayLike,
+                       fields: dict[str, npt.ArrayLike], n_bins: int = 15) -> dict:  # fmt: skip
+    """How well an exported confidence and each uncertainty field point at the wrong decisions.
+
+    Args:
+        confidence: the exported probability that each decision is right ``(N,)`` in [0, 1].
+        correct: whether each decision is right ``(N,)`` bool.
+        fields: name → score ``(N,)`` that should be *high* where the decision is wrong
+            (``1 − confidence``, ignorance, conflict, …); NaN scores count as 0.
+
+    Returns:
+        ``accuracy``, ``mean_confidence``, ``ece``, ``aurc`` (and ``aurc_optimal``, the floor of a
+        perfect ranking), and per field ``auroc`` / ``aupr`` for the wrong decisions.
+    """
+    conf = np.asarray(confidence, np.float64).reshape(-1)
+    ok = np.asarray(correct, bool).reshape(-1)
+    wrong = ~ok
+    out: dict = {"n": int(ok.size), "accuracy": float(ok.mean()) if ok.size else float("nan"),
+                 "mean_confidence": float(conf.mean()) if conf.size else float("nan"),
+                 "ece": binary_ece(conf, ok, n_bins), "aurc": aurc(conf, ok),
+                 "aurc_optimal": aurc(ok.astype(np.float64), ok), "fields": {}}  # fmt: skip
+    for name, v in fields.items():
+        s = np.nan_to_num(np.asarray(v, np.float64).reshape(-1), nan=0.0)
+        out["fields"][name] = {"auroc": auroc(s, wrong), "aupr": aupr(s, wrong)}
+    return out
+
+
+def report_line(rep: dict, primary: str = "1-confidence") -> str:
+    """One line of :func:`uncertainty_report`: accuracy, confidence, ECE, AURC, the primary
+    field's AUROC and every field's AUROC."""
+    f = rep["fields"]
+    others = ", ".join(f"{k} {v['auroc']:.3f}" for k, v in f.items() if k != primary)
+    head = (f"accuracy {rep['accuracy']:.3f}, mean confidence {rep['mean_confidence']:.3f}, "
+            f"ECE {rep['ece']:.3f}, AURC {rep['aurc']:.3f} (floor {rep['aurc_optimal']:.3f})")  # fmt: skip
+    if primary in f:
+        head += f", AUROC {primary} → wrong {f[primary]['auroc']:.3f}"
+    return head + (f" (AUROC {others})" if others else "")

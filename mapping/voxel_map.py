@@ -105,6 +105,9 @@ class MapView:
         mean_alpha: mean trust of the fused pixels ``(M,)`` or None.
         mean_source_conflict: mean conflict between the networks of an ensemble over the fused
             pixels ``(M,)`` or None (tracked with ``track_source_conflict``).
+        confidence: the calibrated probability that the label is right ``(M,)``
+            (:mod:`evmap.mapping.confidence`; ``belief`` when the map has no calibration).
+        class_names: the map's K class names.
     """
 
     keys: npt.NDArray[np.int64]
@@ -120,6 +123,8 @@ class MapView:
     colors: npt.NDArray[np.uint8] | None
     mean_alpha: npt.NDArray[np.float32] | None
     mean_source_conflict: npt.NDArray[np.float32] | None = None
+    confidence: npt.NDArray[np.float32] | None = None
+    class_names: tuple[str, ...] | None = None
 
     @property
     def uncertainty(self) -> npt.NDArray[np.float32]:
@@ -150,7 +155,8 @@ class VoxelMap:
     Args:
         voxel_size_m: voxel edge length in metres.
         num_classes: K.
-        fusion: ``dempster`` (default), ``cumulative``, ``bayes`` or ``vote``.
+        fusion: ``dempster`` (default), ``cautious``, ``cumulative``, ``bayes``, ``vote`` or
+            ``recursive`` (:mod:`evmap.mapping.fusion`).
         policy: ``frame_mean`` (average the BPAs of one frame's points in a voxel into one source)
             or ``per_point`` (every point is a source).
         class_names: K names (default ``class_0 …``).
@@ -160,6 +166,8 @@ class VoxelMap:
             networks per voxel (+4 bytes/voxel; :mod:`evmap.perception.sources`).
         labelled_by: which network labelled the map (one line, e.g. ``ade20k
             deeplabv3_mnv2_ade20k_int8.tflite``); saved with it and written in the PLY header.
+        calibration: a :class:`~evmap.mapping.confidence.MapCalibration` that decodes each
+            voxel's ``confidence`` (None: ``confidence = belief``); saved with the map.
     """
 
     def __init__(
@@ -173,6 +181,7 @@ class VoxelMap:
         track_alpha: bool = False,
         labelled_by: str | None = None,
         track_source_conflict: bool = False,
+        calibration=None,
     ) -> None:
         from . import fusion as fusion_rules
 
@@ -185,6 +194,8 @@ class VoxelMap:
             raise ValueError(f"unknown policy {policy!r}, expected one of {POLICIES}")
         if fusion == "recursive" and policy != "frame_mean":
             raise ValueError("the recursive rule updates once per frame: use policy frame_mean")
+        if fusion == "cautious" and policy != "frame_mean":
+            raise ValueError("the cautious rule fuses one source per frame and voxel: use policy frame_mean")
         names = (
             tuple(class_names)
             if class_names is not None
@@ -207,6 +218,18 @@ class VoxelMap:
         self._sorted_slots = np.zeros(0, np.int32)
         self.n_integrations = 0
         self._grouper = FrameGrouper()
+        self.calibration = None
+        self.set_calibration(calibration)
+
+    def set_calibration(self, calibration) -> None:
+        """Decode ``confidence`` with ``calibration`` from now on (None: ``confidence = belief``).
+
+        Raises:
+            CalibrationError: it was fitted for other classes.
+        """
+        if calibration is not None:
+            calibration.check_classes(self.class_names)
+        self.calibration = calibration
 
     # Public interface ---------------------------------------------------------------------
 
@@ -303,7 +326,10 @@ class VoxelMap:
             else:
                 inc = np.asarray(sums[0], np.float32)
                 obs = counts.astype(np.int32)
-            if HAVE_NUMBA:  # capacity: slots < self._size <= allocated rows (_reserve)
+            if fusion.max_columns(self.fusion, self.num_classes) is not None:
+                fusion.combine_into(self.fusion, self.num_classes, self._state, slots, inc)
+                self._n_obs[slots] += obs
+            elif HAVE_NUMBA:  # capacity: slots < self._size <= allocated rows (_reserve)
                 _invariant(_scatter_add(self._state, self._n_obs, slots, inc, obs),
                            "every slot lies inside the map's storage")  # fmt: skip
             else:
@@ -410,7 +436,7 @@ class VoxelMap:
         if not len(keys):
             return
         slots, _ = self._lookup_or_insert(keys)
-        self._state[slots] += other._state[slots_o]
+        fusion.combine_into(self.fusion, self.num_classes, self._state, slots, other._state[slots_o])
         n_self = self._n_obs[slots].astype(np.float64)
         n_other = other._n_obs[slots_o].astype(np.float64)
         self._n_obs[slots] += other._n_obs[slots_o]
@@ -456,6 +482,8 @@ class VoxelMap:
             arrays["source_conflict_sum"] = self._conflict_sum[s]
         if self.labelled_by:
             arrays["labelled_by"] = np.array(self.labelled_by)
+        if self.calibration is not None:
+            arrays["calibration"] = np.array(self.calibration.to_json())
         return arrays
 
     def save(self, path: str | Path) -> None:
@@ -517,13 +545,20 @@ class VoxelMap:
         if vm._conflict_sum is not None:
             vm._conflict_sum = z["source_conflict_sum"].astype(np.float32)
         vm.n_integrations = int(z["n_integrations"])
+        if "calibration" in z:
+            from .confidence import CalibrationError, MapCalibration
+
+            try:
+                vm.set_calibration(MapCalibration.from_json(str(z["calibration"]), f"{where}: calibration"))
+            except CalibrationError as exc:
+                raise MapFileError(str(exc)) from None
         return vm
 
     def to_ply(
         self, path: str | Path, with_probs: bool = False, palette: np.ndarray | None = None
     ) -> int:
-        """Write voxel centres with ``red green blue label belief ignorance conflict n_obs`` (and
-        ``mean_alpha`` when α is tracked).
+        """Write voxel centres with ``red green blue label belief ignorance conflict n_obs
+        confidence`` (and ``mean_alpha`` when α is tracked).
 
         Colour is the tracked mean colour, else the class colour from ``palette (K, 3) uint8``
         (default :func:`palette_for` the class names). ``with_probs`` adds ``prob_0 … prob_{K−1}``. The header
@@ -557,7 +592,7 @@ class VoxelMap:
             "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2],
             "label": v.labels.astype(np.int32),
             "belief": v.belief, "ignorance": v.ignorance, "conflict": v.conflict,
-            "n_obs": v.n_obs.astype(np.int32),
+            "n_obs": v.n_obs.astype(np.int32), "confidence": np.asarray(v.confidence, np.float32),
         }  # fmt: skip
         if v.mean_alpha is not None:
             fields["mean_alpha"] = np.asarray(v.mean_alpha, np.float32)
@@ -572,9 +607,11 @@ class VoxelMap:
             f"evmap voxel_size_m {self.voxel_size_m:g}",
             f"evmap fusion {self.fusion} policy {self.policy}",
             *([f"evmap labelled_by {self.labelled_by}"] if self.labelled_by else []),
-            "evmap units x y z metres (voxel centres); belief ignorance conflict mean_alpha"
+            "evmap units x y z metres (voxel centres); belief ignorance conflict confidence mean_alpha"
             + (" source_conflict" if v.mean_source_conflict is not None else "") + " in [0, 1]; "
             "label = class index; n_obs = fused observations",
+            "evmap confidence " + ("calibrated P(label right), " + _fitted_on(self.calibration)
+                                   if self.calibration is not None else "= belief (no calibration)"),
         ]
         return fields, comments
 
@@ -619,6 +656,9 @@ class VoxelMap:
 
     def _encode(self, m: np.ndarray) -> np.ndarray:
         """Additive increments of BPAs ``m (G, K+1)`` under the map's rule."""
+        if self.fusion == "cautious":
+            d = dempster_encode(m)
+            return np.concatenate([d[:, : self.num_classes], d], axis=1)
         return dempster_encode(m) if self.fusion == "dempster" else fusion.encode(self.fusion, m)
 
     def _find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -693,8 +733,21 @@ class VoxelMap:
         mean_sc = None
         if self._conflict_sum is not None:
             mean_sc = (self._conflict_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
-        return MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.ignorance,
-                       d.conflict, d.total_conflict, n_obs, colors, mean_alpha, mean_sc)  # fmt: skip
+        view = MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.ignorance,
+                       d.conflict, d.total_conflict, n_obs, colors, mean_alpha, mean_sc,
+                       d.belief, self.class_names)  # fmt: skip
+        if self.calibration is None:
+            return view
+        import dataclasses
+
+        return dataclasses.replace(view, confidence=self.calibration.confidence(view))
+
+
+def _fitted_on(cal) -> str:
+    """One line: what a calibration was fitted on (its ``fitted_with`` record)."""
+    w = cal.fitted_with
+    what = " ".join(str(w[k]) for k in ("segmenter", "sequence", "frames") if k in w)
+    return f"fitted on {what}" if what else "fitted"
 
 
 #: Colours of known class sets, by class name: indoor rooms (distinct hues, floor and wall muted so

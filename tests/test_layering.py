@@ -52,8 +52,9 @@ def product_modules() -> list[Path]:
     return sorted(p for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py"))
 
 
-#: the commands over the lab: map-eval runs its experiments, map-bench its benchmarks
-LAB_COMMANDS = ("evmap.tools.cli.evaluate", "evmap.tools.cli.bench")
+#: the commands over the lab: map-eval runs its experiments, map-bench its benchmarks, map-train
+#: fits the map calibration on labelled frames with map-eval semantic's scorer
+LAB_COMMANDS = ("evmap.tools.cli.evaluate", "evmap.tools.cli.bench", "evmap.tools.cli.train")
 
 
 def breaks(paths: list[Path], root: Path = REPO) -> list[str]:

@@ -41,6 +41,12 @@ DEFAULT_EVIDENCE: dict[str, Path] = {
     name: Path(__file__).resolve().parent / "data" / f"evidence_{name}.json"
     for name in ("ade20k", "mosaic", "autoseg", "ade20k-150", "espnetv2-voc", "mininet3d")
 }
+#: The map calibration shipped per segmenter (``map-train --mode map_calibrate`` on the shared
+#: labelled Replica frames 400–590 only; docs/results.md), used by ``map_calibration auto``.
+DEFAULT_MAP_CALIBRATION: dict[str, Path] = {
+    name: Path(__file__).resolve().parent / "data" / f"map_calibration_{name}.json"
+    for name in ("mosaic", "ade20k", "autoseg", "ade20k-150", "espnetv2-voc", "mininet3d")
+}
 #: The set map of a preset whose classes are coarser than the ADE20K presets' 32, used when it is a
 #: later network of an ensemble (``mosaic+espnetv2-voc``) in their classes (module doc of
 #: :mod:`evmap.perception.sources`); ``--source-sets NAME=FILE`` overrides it.
@@ -117,6 +123,9 @@ class DataConfig:
     format: str | None = setting(panel=_IN, help="Reader name (default: guessed from the path).")
     max_frames: int | None = setting(panel=_IN, short="-n", help="Use at most N frames (default: all).")
     stride: int = setting(1, panel=_IN, short="-j", help="Use every N-th frame.")
+    frames: str | None = setting(
+        panel=_IN, help="START:STOP positions of the frames to use in the sequence (default: all; "
+        "then --stride and --max-frames).")
     poses: str = setting(
         "auto", panel=_IN,
         help="auto | sequence | kiss-icp | FILE (KITTI format): auto = the sequence's own, or "
@@ -302,6 +311,12 @@ class MappingConfig:
     pixel_stride: int = setting(1, panel=_FUSION, help="Back-project every N-th row and column.")
     max_voxels: int | None = setting(
         panel=_FUSION, help="Stop integrating (keeping the map) once it holds this many voxels.")
+    map_calibration: str = setting(
+        "auto", panel=_FUSION,
+        help="auto | off | FILE: the map calibration that decodes each voxel's confidence (the "
+        "probability that its label is right; map-train --mode map_calibrate). auto = the one "
+        "shipped for the segmenter when it was fitted with this run's fusion rule and policy; off "
+        "(or none found): confidence = belief.")
 
 
 @dataclass

@@ -19,7 +19,7 @@ from evmap.datasets import DatasetError
 
 from .config import BuildConfig
 from .stages.clock import STAGES, Interrupted, PipelineError, RunStats, StageClock, now
-from .stages.fuse import BackProjection, FuseStage
+from .stages.fuse import BackProjection, FuseStage, resolve_calibration
 from .stages.mesh import MeshStage
 from .stages.overlap import frames_ahead, torch_inference
 from .stages.perceive import PerceiveStage
@@ -120,6 +120,8 @@ class MapBuildPipeline:
         ensemble = pc.ensemble
         self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names, ensemble)
         self.map, self.gt = self.fusion.new_map(), self.fusion.new_ground_truth()
+        self.calibration = resolve_calibration(self.cfg.mapping, pc.kind, self.class_names, self.warn)
+        self.map.set_calibration(self.calibration)
         for w in self.fusion.label_warnings(seq_names, src.first):
             self.warn(w)
         self.palette = palette_for(self.class_names)

@@ -14,11 +14,12 @@ Entity layout (world z up for synthetic scenes; the camera sub-tree uses OpenCV'
   quantised to 1/255 (``meter`` = 255, so hovering shows the value itself, in the viewer's "m"),
   with the viridis colour map over the stated range [0, 1], at half resolution (2×2 means);
   ``trust/map`` likewise, with ``--alpha-map on``: the weight map-aware trust gave each pixel;
-- ``world/map/class``, ``world/map/ignorance``, ``world/map/conflict``, ``world/map/alpha`` — the
+- ``world/map/class``, ``world/map/confidence`` (the calibrated probability that the label is
+  right), ``world/map/ignorance``, ``world/map/conflict``, ``world/map/alpha`` — the
   fused voxels as points of radius voxel/2 (colours from viridis over the stated ranges, the value
   itself attached for hovering), class every ``map_every`` frames, all layers at the end (with
   ``--mesh`` only when ``map_points`` is on);
-- ``world/mesh/class``, ``world/mesh/ignorance``, ``world/mesh/conflict`` — with ``--mesh``, the
+- ``world/mesh/class``, ``world/mesh/confidence``, ``world/mesh/ignorance``, ``world/mesh/conflict`` — with ``--mesh``, the
   semantic mesh (``Mesh3D``, vertex colours by class or through viridis, each vertex's label and
   value attached for hovering), every ``mesh_every`` frames and at the end; its tabs come first;
   ``world/lidar`` — LiDAR points per frame;
@@ -35,7 +36,7 @@ import numpy as np
 from evmap.mapping.backproject import rigid_transform
 
 #: Stated ranges of the colour maps (value → viridis).
-RANGES = {"alpha": (0.0, 1.0), "ignorance": (0.0, 1.0), "conflict": (0.0, 0.5)}
+RANGES = {"alpha": (0.0, 1.0), "ignorance": (0.0, 1.0), "conflict": (0.0, 0.5), "confidence": (0.0, 1.0)}
 _IMAGE_RANGES = {**RANGES, "map": (0.0, 1.0), "sources": (0.0, 1.0)}  # the per-frame trust images
 
 
@@ -89,17 +90,17 @@ def legend_image(class_names, palette) -> np.ndarray:
     import matplotlib.pyplot as plt
 
     k = len(class_names)
-    fig, ax = plt.subplots(figsize=(4.2, 0.28 * (k + 5) + 0.3), dpi=100)
+    fig, ax = plt.subplots(figsize=(4.2, 0.28 * (k + 6) + 0.3), dpi=100)
     ax.set_axis_off()
     ax.set_xlim(0, 1)
-    ax.set_ylim(0, k + 5)
+    ax.set_ylim(0, k + 6)
     for i, (name, c) in enumerate(zip(class_names, palette)):
-        y = k + 4 - i
+        y = k + 5 - i
         ax.add_patch(plt.Rectangle((0.02, y - 0.4), 0.1, 0.8, color=np.asarray(c) / 255.0))
         ax.text(0.16, y, f"{i}  {name}", va="center", fontsize=9)
     grad = np.linspace(0, 1, 128)[None]
     for j, (name, (lo, hi)) in enumerate(RANGES.items()):
-        y = 3 - j
+        y = 4 - j
         ax.imshow(grad, extent=(0.3, 0.85, y - 0.35, y + 0.35), cmap="viridis", aspect="auto")
         ax.text(0.02, y, name, va="center", fontsize=9)
         ax.text(0.27, y, f"{lo:g}", va="center", ha="right", fontsize=8)
@@ -136,10 +137,11 @@ def default_blueprint(
                                 position=[c[0], c[1] - 0.6 * size, hi[2] + 1.1 * size], eye_up=[0, 0, 1])  # fmt: skip
     layers = [rrb.Spatial3DView(name=f"mesh: {layer}", origin="world", contents=[f"world/mesh/{layer}", *common],
                                 eye_controls=eye)
-              for layer in (("class", "ignorance", "conflict") if mesh else ())]  # fmt: skip
+              for layer in (("class", "confidence", "ignorance", "conflict") if mesh else ())]  # fmt: skip
     layers += [rrb.Spatial3DView(name=f"map: {layer}", origin="world", contents=[f"world/map/{layer}", *common],
                                  eye_controls=eye)
-               for layer in (("class", "ignorance", "conflict", "alpha") if points or not mesh else ())]  # fmt: skip
+               for layer in (("class", "confidence", "ignorance", "conflict", "alpha")
+                             if points or not mesh else ())]  # fmt: skip
     images = [
         rrb.Spatial2DView(name="RGB", origin="world/camera/image", contents=["$origin/rgb"]),
         rrb.Spatial2DView(
@@ -316,6 +318,7 @@ class RerunLogger:
         if not final:
             return
         layers = {
+            "confidence": view.confidence,
             "ignorance": view.ignorance,
             "conflict": view.conflict,
             "alpha": view.mean_alpha,
@@ -337,7 +340,7 @@ class RerunLogger:
         layers = {"class": (mesh.class_colors(), None)}
         if final:
             layers |= {name: (viridis(getattr(mesh, name), *RANGES[name]), getattr(mesh, name))
-                       for name in ("ignorance", "conflict")}  # fmt: skip
+                       for name in ("confidence", "ignorance", "conflict")}  # fmt: skip
         for name, (colors, values) in layers.items():
             extra = {"label": mesh.labels} if values is None else {"label": mesh.labels, name: values}
             rr.log(f"world/mesh/{name}", rr.Mesh3D(vertex_positions=mesh.vertices, triangle_indices=mesh.triangles,

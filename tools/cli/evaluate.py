@@ -466,15 +466,21 @@ def eval_semantic(
     ] = None,
     max_frames: MaxFramesOption = None,
     stride: Annotated[int, typer.Option(help="Use every N-th frame.")] = 1,
+    frames: Annotated[str | None, typer.Option(help="START:STOP positions of the frames (default: all).")] = None,
+    fusion: Annotated[str | None, typer.Option(help="As map-build --fusion.")] = None,
+    map_calibration: Annotated[str | None, typer.Option(help="As map-build --map-calibration (auto | off | FILE).")] = None,
 ) -> None:
-    """Voxel mIoU of a map against per-pixel labels, beside the network's pixel mIoU on the same frames."""
+    """Voxel mIoU of a map against per-pixel labels, beside the network's pixel mIoU on the same
+    frames, and how well the map's confidence and uncertainty fields point at its wrong voxels
+    (ECE, AUROC, AUPR, AURC; reliability.png, risk_coverage.png)."""
 
     def once():
         from ..config import load_config
         from ..lab.eval_semantic import run
 
         overrides = {
-            "data": {"sequence": sequence, "max_frames": max_frames, "stride": stride},
+            "data": {"sequence": sequence, "max_frames": max_frames, "stride": stride, "frames": frames},
+            "mapping": {"fusion": fusion, "map_calibration": map_calibration},
             "perception": {"segmenter": None if "," in segmenter else segmenter, "checkpoint": str(checkpoint) if checkpoint else None,
                            "models": str(models) if models else None, "input_fit": input_fit,
                            "evidence_calibration": evidence_calibration, "discount": discount},
@@ -509,6 +515,9 @@ def eval_semantic(
     typer.echo(f"map-eval: {r['labelled_by']}: voxel mIoU {r['voxel_miou']:.3f}, voxel accuracy "
                f"{r['voxel_accuracy']:.3f}{pix} over {len(r['scored_classes'])} classes "
                f"({r['voxels_labelled']} labelled voxels, {r['frames']} frames); wrote {out}/results.json")  # fmt: skip
+    cal = r["confidence"].get("calibration")
+    typer.echo(f"map-eval: confidence ({'calibrated on ' + str(cal.get('sequence')) + ' frames ' + str(cal.get('frames')) if cal else '= belief, no calibration'}): "
+               f"{r['line']}; wrote {out}/reliability.png, {out}/risk_coverage.png")  # fmt: skip
 
 
 @eval_app.command("consistency")

@@ -1,4 +1,5 @@
 """``map-info map.npz``: what a saved map holds — voxels, bounds, classes, ignorance, conflict, α,
+confidence (and what its calibration was fitted on),
 and the config it was built with (``config.yaml`` beside it, when there is one)."""
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ def map_summary(path: str | Path) -> dict:
         else {"min": v.centers.min(0).round(4).tolist(), "max": v.centers.max(0).round(4).tolist()},
         "classes": {name: int(c) for name, c in zip(vm.class_names, counts)},
         "mean_ignorance": mean(v.ignorance),
+        "mean_confidence": mean(v.confidence),
+        "calibration": vm.calibration.fitted_with if vm.calibration is not None else None,
         "mean_conflict": mean(v.conflict[v.n_obs > 1]) if len(v) else None,
         "mean_alpha": mean(v.mean_alpha),
         "mean_observations": mean(v.n_obs),
@@ -108,6 +111,10 @@ def info(
     typer.echo(f"mean ignorance {fmt(s['mean_ignorance'])}, mean conflict {fmt(s['mean_conflict'])} "
                f"(voxels seen twice or more), mean alpha {fmt(s['mean_alpha'])}, "
                f"mean observations {fmt(s['mean_observations'])}")  # fmt: skip
+    cal = s["calibration"]
+    how = (f"calibrated P(label right), fitted on {cal.get('segmenter', '?')} {cal.get('sequence', '?')} frames "
+           f"{cal.get('frames', '?')}" if cal else "= belief: the map has no calibration")  # fmt: skip
+    typer.echo(f"mean confidence {fmt(s['mean_confidence'])} ({how})")
     if s["config"]:
         typer.echo("built with (config.yaml):")
         typer.echo("  " + s["config"].rstrip().replace("\n", "\n  "))

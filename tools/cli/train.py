@@ -54,7 +54,10 @@ _Height = Annotated[int, typer.Option(help="Image height of a synthetic sequence
 _Mode = Annotated[
         str,
         typer.Option(
-            help="joint | alpha_only | segmenter | temporal_gru (the GRU alpha fusion layer on a frozen "
+            help="joint | alpha_only | segmenter | map_calibrate (fit the map calibration that "
+            "decodes each voxel's confidence on the labelled, posed RGB-D --sequence, e.g. Replica, "
+            "frames --frames, with map-build's defaults and --segmenter; writes a JSON for map-build "
+            "--map-calibration) | temporal_gru (the GRU alpha fusion layer on a frozen "
             "checkpoint) | temporal_ema (fit the EMA decay; writes a map-build config) | calibrate "
             "(refit --init-checkpoint's temperature on --sequence; writes a copy) | alpha_calibrate "
             "(fit --init-checkpoint alpha's operating point so that clean frames keep --clean-alpha; "
@@ -360,6 +363,9 @@ def train(
     if mode == "evidence_calibrate":
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
         return
+    if mode == "map_calibrate":
+        _calibrate_map(out, sequence, frames, segmenter, checkpoint)
+        return
     if mode == "alpha_max":
         if old_alpha_scale:
             typer.echo("map-train: warning: --alpha-scale is now --part-scale (not to be confused "
@@ -470,6 +476,25 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
         figs = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
         typer.echo(f"map-train: wrote the alpha checkpoint {res['path']} ({res['parameters']} parameters) in "
                    f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
+
+
+def _calibrate_map(out, sequence, frames, segmenter, checkpoint) -> None:
+    """``map-train --mode map_calibrate``: the map calibration of ``segmenter``'s maps, fitted
+    on the labelled frames ``frames`` of ``sequence`` (:mod:`evmap.tools.lab.map_calibrate`)."""
+
+    def run():
+        from ..config import load_config
+        from ..lab.map_calibrate import run as fit
+
+        cfg = load_config(None, {"data": {"sequence": str(sequence), "frames": frames},
+                                 "perception": {"segmenter": segmenter,
+                                                "checkpoint": str(checkpoint) if checkpoint else None}})  # fmt: skip
+        return fit(cfg, out)
+
+    r = guarded("map-train", run)
+    typer.echo(f"map-train: map calibration of {r['fitted_with']['segmenter']} on {r['fitted_with']['n_frames']} "
+               f"frames, features {', '.join(r['features']) or 'none'}{' + class' if r['per_class'] else ''}; "
+               f"on the fitting frames: {r['line']}; wrote {out}")  # fmt: skip
 
 
 def _calibrate_evidence(out, sequence, frames, segmenter, checkpoint) -> None:

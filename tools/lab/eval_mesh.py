@@ -117,7 +117,8 @@ def summary(r: dict) -> str:
 
 
 def pictures(run_dir: Path, out_dir: Path, azim: float = -60.0, elev: float = 35.0) -> list[Path]:
-    """``mesh_class.png``, ``mesh_ignorance.png`` and ``mesh_conflict.png`` of the run's mesh
+    """``mesh_class.png``, ``mesh_confidence.png``, ``mesh_ignorance.png`` and
+    ``mesh_conflict.png`` of the run's mesh (each value picture with its colour bar)
     (:func:`~evmap.tools.lab.plots.mesh_picture`), the world's up taken from the floor's vertex
     normals (the mean of those facing the cameras' up side), else from the cameras."""
     import open3d as o3d
@@ -136,13 +137,14 @@ def pictures(run_dir: Path, out_dir: Path, azim: float = -60.0, elev: float = 35
     up = _up(run_dir, np.asarray(mesh.vertex_normals), labels, names)
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     pal = np.vstack([palette_for(names), [[128, 128, 128]]])
-    layers = {"class": pal[np.where(labels >= 0, labels, len(names))]}
-    for name in ("ignorance", "conflict"):
-        layers[name] = viridis(props[name].numpy().reshape(-1), *RANGES[name])
+    layers = {"class": (pal[np.where(labels >= 0, labels, len(names))], None)}
+    for name in ("confidence", "ignorance", "conflict"):
+        if name in props:  # meshes written before confidence was exported lack it
+            layers[name] = (viridis(props[name].numpy().reshape(-1), *RANGES[name]), (name, *RANGES[name]))
     written = []
-    for name, colors in layers.items():
+    for name, (colors, scale) in layers.items():
         path = out_dir / f"mesh_{name}.png"
-        mesh_picture(path, v, f, colors, up, elev=elev, azim=azim)
+        mesh_picture(path, v, f, colors, up, elev=elev, azim=azim, scale=scale)
         written.append(path)
     return written
 

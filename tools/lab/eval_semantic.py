@@ -118,17 +118,7 @@ def iou_per_class(conf: np.ndarray) -> npt.NDArray[np.float64]:
         return tp / (tp + fp + fn)
 
 
-def binary_ece(confidence: np.ndarray, correct: np.ndarray, n_bins: int = 15) -> float:
-    """ECE of a confidence in [0, 1] against being right: ``Σ_b |B_b|/n · |acc_b − conf_b|``,
-    uniform bins ``(i/n, (i+1)/n]`` (0 in the first)."""
-    c = np.clip(np.asarray(confidence, np.float64), 0, 1)
-    ok = np.asarray(correct, np.float64)
-    if not c.size:
-        return float("nan")
-    idx = np.clip(np.ceil(c * n_bins).astype(np.int64) - 1, 0, n_bins - 1)
-    n = np.bincount(idx, minlength=n_bins)
-    gap = np.abs(np.bincount(idx, ok, n_bins) - np.bincount(idx, c, n_bins))
-    return float(gap.sum() / n.sum())
+binary_ece = metrics.binary_ece  # kept here for the callers that import it from the lab
 
 
 @dataclass
@@ -228,10 +218,75 @@ class SemanticScorer:
         wrong = ~correct
         out["auroc_ignorance_wrong"] = metrics.auroc(np.nan_to_num(view.ignorance[valid], nan=0.0), wrong)
         out["auroc_conflict_wrong"] = metrics.auroc(np.nan_to_num(view.conflict[valid], nan=0.0), wrong)
+        conf = view.confidence[valid] if view.confidence is not None else belief
+        out["confidence"] = metrics.uncertainty_report(conf, correct, uncertainty_fields(view, valid))
+        out["voxel_ece_confidence"] = out["confidence"]["ece"]
+        out["auroc_confidence_wrong"] = out["confidence"]["fields"]["1-confidence"]["auroc"]
+        out["aurc_confidence"] = out["confidence"]["aurc"]
+        self._confidence = conf
         out["mean_ignorance_right_wrong"] = [_f(np.nanmean(view.ignorance[valid][correct])) if correct.any() else None,
                                              _f(np.nanmean(view.ignorance[valid][wrong])) if wrong.any() else None]  # fmt: skip
         self._valid, self._correct, self._y = valid, correct, y
         return out
+
+
+def uncertainty_fields(view, sel) -> dict[str, np.ndarray]:
+    """Every exported uncertainty field of a decoded map ``view`` at the voxels ``sel``, each
+    oriented so that high means "likely wrong": ``1-confidence``, ``1-belief``, ``ignorance``,
+    ``conflict``, ``total_conflict``, and where tracked ``1-mean_alpha``, ``source_conflict``."""
+    conf = view.confidence if view.confidence is not None else view.belief
+    out = {"1-confidence": 1 - conf[sel], "1-belief": 1 - view.belief[sel], "ignorance": view.ignorance[sel],
+           "conflict": view.conflict[sel], "total_conflict": view.total_conflict[sel]}  # fmt: skip
+    if view.mean_alpha is not None:
+        out["1-mean_alpha"] = 1 - view.mean_alpha[sel]
+    if view.mean_source_conflict is not None:
+        out["source_conflict"] = view.mean_source_conflict[sel]
+    return out
+
+
+def confidence_pictures(conf: np.ndarray, correct: np.ndarray, out: Path, title: str) -> None:
+    """``reliability.png`` (accuracy against confidence per bin, with the bins' counts) and
+    ``risk_coverage.png`` (accuracy of the x % most confident voxels) of ``conf (N,)``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = metrics.binary_reliability(conf, correct, 15)
+    centres = (d.edges[:-1] + d.edges[1:]) / 2
+    fig, ax = plt.subplots(figsize=(5, 5))
+    full = d.count > 0
+    ax.bar(centres[full], d.accuracy[full], width=1 / 15, edgecolor="k", alpha=0.7, label="accuracy per bin")
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="calibrated")
+    ax.plot(d.confidence[full], d.accuracy[full], "o-", color="tab:red", ms=3, label="mean confidence → accuracy")
+    ax2 = ax.twinx()
+    ax2.plot(centres, d.count / max(d.count.sum(), 1), color="0.5", lw=1)
+    ax2.set_ylabel("share of voxels (grey)")
+    ax2.set_ylim(0, 1)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("confidence")
+    ax.set_ylabel("share of voxels whose label is right")
+    ax.set_title(f"{title}\nECE {metrics.binary_ece(conf, correct):.3f}", fontsize=9)
+    ax.legend(loc="upper left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "reliability.png", dpi=110)
+    plt.close(fig)
+
+    cov, acc = metrics.risk_coverage(conf, correct)
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.plot(cov, acc, label=f"by confidence (AURC {metrics.aurc(conf, correct):.3f})")
+    c_opt, a_opt = metrics.risk_coverage(correct.astype(float), correct)
+    ax.plot(c_opt, a_opt, "k:", label=f"a perfect ranking (AURC {metrics.aurc(correct.astype(float), correct):.3f})")
+    ax.axhline(float(np.mean(correct)), color="0.5", lw=1, label="no ranking")
+    ax.set_xlabel("coverage (share of voxels kept, most confident first)")
+    ax.set_ylabel("accuracy of the voxels kept")
+    ax.set_ylim(0, 1.01)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "risk_coverage.png", dpi=110)
+    plt.close(fig)
 
 
 def _f(x) -> float | None:
@@ -317,9 +372,20 @@ def run(cfg: BuildConfig, out: Path, labels: str | Path | None = None,
     from ..stages.clock import finite as _finite
 
     res = _finite(res)  # NaN (a class never seen) as null: strict JSON
+    cal = (fixed if fixed is not None else pipe.map).calibration
+    res["confidence"]["calibration"] = cal.fitted_with if cal is not None else None
+    res["line"] = summary_line(res)
     (out / "results.json").write_text(json.dumps(res, indent=2))
     _pictures(res, sc, view, out)
+    what = "calibrated" if cal is not None else "= belief, no calibration"
+    confidence_pictures(sc._confidence, sc._correct, out, f"{pipe.perception.kind}: confidence ({what})")
     return res
+
+
+def summary_line(res: dict) -> str:
+    """One line of a :func:`run` result: mIoU, then the confidence's calibration and ranking."""
+    return (f"voxel mIoU {res['voxel_miou']:.3f}, " + metrics.report_line(res["confidence"])
+            + f" [{res['voxels_labelled']} labelled voxels]")
 
 
 def _pictures(res: dict, sc: SemanticScorer, view, out: Path) -> None:

@@ -80,12 +80,13 @@ def bar_table(
 
 def mesh_picture(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray,
                  up: np.ndarray, elev: float = 35.0, azim: float = -60.0, size: tuple[int, int] = (960, 640),
-                 distance: float = 1.6) -> None:  # fmt: skip
+                 distance: float = 1.6, scale: tuple[str, float, float] | None = None) -> None:  # fmt: skip
     """A shaded picture of a triangle mesh, rasterised on the CPU with a z-buffer (no GPU, no
     display): ``vertices (V, 3)`` metres, ``triangles (F, 3)``, per-vertex ``colors (V, 3)`` uint8;
     ``up (3,)`` the world's up; a pinhole camera ``distance`` × the mesh's extent from its centre,
     ``elev`` degrees above the horizon at azimuth ``azim``; faces lit from the camera (Lambert, 35 %
-    ambient), white background."""
+    ambient), white background; ``scale = (name, low, high)`` adds a viridis colour bar on the
+    right that says which colour is ``low`` and which ``high``."""
     from PIL import Image
 
     up = np.asarray(up, float) / np.linalg.norm(up)
@@ -112,7 +113,31 @@ def mesh_picture(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, 
     face = np.clip(np.asarray(colors, float)[tri].mean(1) * shade[:, None], 0, 255)
     uv = np.stack([f * cam[:, 0] / cam[:, 2] + w / 2, f * cam[:, 1] / cam[:, 2] + h / 2, cam[:, 2]], 1)
     image = _rasteriser()(uv, tri, face, w, h)
+    if scale is not None:
+        image = colour_bar(image, *scale)
     Image.fromarray(image).save(path)
+
+
+def colour_bar(image: np.ndarray, name: str, low: float, high: float) -> np.ndarray:
+    """``image (H, W, 3)`` uint8 with a vertical viridis bar at its right edge, ``high`` at the top
+    and ``low`` at the bottom, labelled with ``name`` and both values."""
+    from PIL import Image, ImageDraw
+
+    from ..rerun_logger import viridis
+
+    h, w = image.shape[:2]
+    bar_h, bar_w = int(0.6 * h), max(12, w // 48)
+    x0, y0 = w - bar_w - 70, (h - bar_h) // 2
+    values = np.linspace(high, low, bar_h)
+    out = image.copy()
+    out[y0 : y0 + bar_h, x0 : x0 + bar_w] = viridis(values, low, high)[:, None, :]
+    pic = Image.fromarray(out)
+    draw = ImageDraw.Draw(pic)
+    draw.rectangle([x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h], outline=(0, 0, 0))
+    draw.text((x0 + bar_w + 6, y0 - 6), f"{high:g} (high)", fill=(0, 0, 0))
+    draw.text((x0 + bar_w + 6, y0 + bar_h - 6), f"{low:g} (low)", fill=(0, 0, 0))
+    draw.text((x0 - 10, y0 - 24), name, fill=(0, 0, 0))
+    return np.asarray(pic)
 
 
 def _rasteriser():

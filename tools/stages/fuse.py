@@ -4,6 +4,8 @@ by default), with the labels, where the sequence has them, counted per voxel as 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 
@@ -77,6 +79,42 @@ class FuseStage:
             f"the sequence's other {len(seq_names) - len(shared)} classes are ignored"
             + (f"; the checkpoint's {', '.join(missing)} are not the sequence's" if missing else "")
         ]
+
+
+def resolve_calibration(m, segmenter: str, class_names: tuple[str, ...], warn):
+    """The map calibration of ``m.map_calibration`` (``auto``: the one shipped for ``segmenter``
+    when it was fitted with this run's fusion rule and policy; ``off``; a file) or None.
+
+    Raises:
+        PipelineError: a named file that cannot be read or was fitted for other classes.
+    """
+    from evmap.mapping.confidence import CalibrationError, MapCalibration
+
+    from ..config import DEFAULT_MAP_CALIBRATION
+    from .clock import PipelineError
+
+    choice = m.map_calibration
+    if choice == "off":
+        return None
+    path = DEFAULT_MAP_CALIBRATION.get(segmenter) if choice == "auto" else Path(choice)
+    if path is None or (choice == "auto" and not path.is_file()):
+        return None
+    try:
+        cal = MapCalibration.load(path)
+        cal.check_classes(class_names)
+    except CalibrationError as exc:
+        if choice == "auto":
+            warn(f"map calibration: {exc}; confidence = belief")
+            return None
+        raise PipelineError(str(exc)) from None
+    fitted = cal.fitted_with
+    differs = [f"{k} {fitted[k]!r} (this run: {getattr(m, k)!r})" for k in ("fusion", "policy")
+               if k in fitted and fitted[k] != getattr(m, k)]  # fmt: skip
+    if differs and choice == "auto":
+        return None  # fitted for other settings: belief is the honest confidence
+    if differs:
+        warn(f"{path}: fitted with {', '.join(differs)}; its confidence may not be calibrated here")
+    return cal
 
 
 def label_lookup(seq_names: tuple[str, ...], model_names: tuple[str, ...]) -> np.ndarray | None:

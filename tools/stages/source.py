@@ -45,7 +45,13 @@ class FrameSource:
             self.warn(
                 f"{reader.skipped} frames of {d.sequence} have no pose within {d.sync_tolerance_s:g} s: skipped"
             )
-        indices = list(range(0, len(seq), d.stride))
+        from evmap.datasets import parse_frame_range
+
+        start, stop = parse_frame_range(d.frames)
+        stop = len(seq) if stop is None else min(stop, len(seq))
+        if d.frames and not 0 <= start < stop:
+            raise DatasetError(f"{d.sequence}: frames {d.frames} select no frame of its {len(seq)}")
+        indices = list(range(start, stop, d.stride))
         self.indices = indices[: d.max_frames] if d.max_frames else indices
         self.first = seq[self.indices[0]] if self.indices else None
         self.lidar = self.first is not None and self.first.points is not None and self.first.depth_m is None
