@@ -117,3 +117,63 @@ def mismatch(sensor: LidarSensor, trained_on: LidarSensor = TRAINING_SENSOR,
     if not 0.5 <= sensor.intensity_scale <= 2.0:
         out.append(f"intensity on another scale (×{sensor.intensity_scale:.3g} to KITTI's)")
     return "; ".join(out) or None
+
+
+@dataclass(frozen=True)
+class ScanReading:
+    """How a range network reads one scan (:func:`scan_reading`).
+
+    Attributes:
+        frame: the scan, its intensity brought to KITTI's remission scale.
+        sensor: the sensor whose geometry projects it.
+        projection: the scan's spherical projection on that sensor's field of view.
+        mismatch: how the sensor differs from the network's training sensor (one phrase) or None.
+        notes: ``(kind, message)`` pairs to tell the user once per kind (``small``, ``preset``).
+    """
+
+    frame: object
+    sensor: LidarSensor
+    projection: object
+    mismatch: str | None
+    notes: tuple[tuple[str, str], ...] = ()
+
+
+def scan_reading(frame, name: str = "auto", width: int = 2048, estimate: bool = True) -> ScanReading:
+    """The one rule by which map-build and map-eval read a LiDAR scan for a range network.
+
+    Args:
+        frame: a scan (``frame.points (N, 3)``, ``frame.intensity (N,)`` or None).
+        name: ``auto`` (the scan's own estimated sensor where it differs from the training
+            sensor, else the training sensor) or a :data:`SENSORS` preset (its geometry, with the
+            intensity scale the scan shows).
+        width: columns of the range image.
+        estimate: False for networks that see every scan as the training sensor (the shipped
+            synthetic range nets): no estimate, no mismatch.
+    """
+    import dataclasses
+
+    from .range_image import spherical_projection
+
+    notes: list[tuple[str, str]] = []
+    if not estimate:
+        sensor, differs = TRAINING_SENSOR, None
+    else:
+        try:
+            est = estimate_sensor(frame.points, frame.intensity)
+        except ValueError as exc:  # a handful of returns: read as the sensor named, or the network's
+            sensor = TRAINING_SENSOR if name == "auto" else SENSORS[name]
+            notes.append(("small", f"{exc}; read as {sensor.name}"))
+            est, differs = None, mismatch(sensor)
+        if est is not None and name == "auto":
+            differs = mismatch(est)
+            sensor = TRAINING_SENSOR if differs is None else est
+        elif est is not None:
+            sensor = dataclasses.replace(SENSORS[name], intensity_scale=est.intensity_scale)
+            differs = mismatch(sensor)
+            off = mismatch(dataclasses.replace(est, intensity_scale=1.0), trained_on=SENSORS[name])
+            if off is not None:
+                notes.append(("preset", f"the scan does not fit the {name} preset ({off}); check --lidar-sensor"))
+    if sensor.intensity_scale != 1.0 and frame.intensity is not None:
+        frame = frame.with_(intensity=(frame.intensity * sensor.intensity_scale).astype(np.float32))
+    proj = spherical_projection(frame.points, 64, width, sensor.fov_up_deg, sensor.fov_down_deg)
+    return ScanReading(frame, sensor, proj, differs, tuple(notes))

@@ -8,9 +8,11 @@ A :class:`MapCalibration` turns a voxel's fused quantities into that probability
 2. a logistic score ``s = b + b_label + Σ_f w_f x_f`` (``b_label``: an offset per class, shrunk
    towards 0 by an L2 penalty so that rare classes keep the global curve);
 3. a monotone (isotonic) map of ``s`` to the share of right voxels, so the output is calibrated
-   on the frames it was fitted on even where the logistic curve is not the right shape.
+   on the frames it was fitted on even where the logistic curve is not the right shape; kept as
+   at most 64 knots (the means of equal-count runs of voxels), interpolated linearly.
 
-The label is never changed. A map without a calibration reports ``confidence = belief``.
+The label is never changed. A map without a calibration reports :func:`~evmap.mapping.voxel_map.uncalibrated_confidence`
+(``ᾱ·(1 − K̄)·belief``: the conflict moved to Θ, Shafer's discount by the mean trust).
 The fitted map is plain JSON (``to_json``), saved beside a network's evidence rule and inside
 ``map.npz``, so a map carries the calibration it was decoded with.
 """
@@ -243,9 +245,12 @@ def fit_calibration(view, correct: npt.ArrayLike, features: tuple[str, ...] = DE
     s = b + z @ w + cb[labels]
     order = np.argsort(s, kind="stable")
     fitted = isotonic_regression(yf[order], increasing=True).x
-    # keep at most max_knots knots: the fitted value at evenly spaced ranks
-    idx = np.unique(np.linspace(0, n - 1, min(max_knots, n)).round().astype(np.int64))
-    kx, ky = s[order][idx], fitted[idx]
+    # at most max_knots knots: the mean score and the mean fitted value of equal-count runs of
+    # the sorted voxels (means of a monotone sequence stay monotone; the runs keep the tails from
+    # resting on a handful of voxels)
+    chunks = np.array_split(np.arange(n), min(max_knots, n))
+    kx = np.array([s[order][c].mean() for c in chunks])
+    ky = np.array([fitted[c].mean() for c in chunks])
     kx, first = np.unique(kx, return_index=True)
     ky = np.maximum.accumulate(ky[first])
     return MapCalibration(tuple(features), mean, scale, w, b, cb, kx, ky, tuple(view_class_names(view, k)),

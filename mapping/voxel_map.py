@@ -106,7 +106,8 @@ class MapView:
         mean_source_conflict: mean conflict between the networks of an ensemble over the fused
             pixels ``(M,)`` or None (tracked with ``track_source_conflict``).
         confidence: the calibrated probability that the label is right ``(M,)``
-            (:mod:`evmap.mapping.confidence`; ``belief`` when the map has no calibration).
+            (:mod:`evmap.mapping.confidence`); without a calibration
+            :func:`uncalibrated_confidence` (``ᾱ·(1 − K̄)·belief``).
         class_names: the map's K class names.
     """
 
@@ -167,7 +168,7 @@ class VoxelMap:
         labelled_by: which network labelled the map (one line, e.g. ``ade20k
             deeplabv3_mnv2_ade20k_int8.tflite``); saved with it and written in the PLY header.
         calibration: a :class:`~evmap.mapping.confidence.MapCalibration` that decodes each
-            voxel's ``confidence`` (None: ``confidence = belief``); saved with the map.
+            voxel's ``confidence`` (None: :func:`uncalibrated_confidence`); saved with the map.
     """
 
     def __init__(
@@ -222,7 +223,7 @@ class VoxelMap:
         self.set_calibration(calibration)
 
     def set_calibration(self, calibration) -> None:
-        """Decode ``confidence`` with ``calibration`` from now on (None: ``confidence = belief``).
+        """Decode ``confidence`` with ``calibration`` from now on (None: :func:`uncalibrated_confidence`).
 
         Raises:
             CalibrationError: it was fitted for other classes.
@@ -611,7 +612,7 @@ class VoxelMap:
             + (" source_conflict" if v.mean_source_conflict is not None else "") + " in [0, 1]; "
             "label = class index; n_obs = fused observations",
             "evmap confidence " + ("calibrated P(label right), " + _fitted_on(self.calibration)
-                                   if self.calibration is not None else "= belief (no calibration)"),
+                                   if self.calibration is not None else "= mean_alpha x (1 - conflict) x belief (no calibration)"),
         ]
         return fields, comments
 
@@ -735,12 +736,24 @@ class VoxelMap:
             mean_sc = (self._conflict_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
         view = MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.ignorance,
                        d.conflict, d.total_conflict, n_obs, colors, mean_alpha, mean_sc,
-                       d.belief, self.class_names)  # fmt: skip
+                       uncalibrated_confidence(d.belief, d.conflict, mean_alpha), self.class_names)  # fmt: skip
         if self.calibration is None:
             return view
         import dataclasses
 
         return dataclasses.replace(view, confidence=self.calibration.confidence(view))
+
+
+def uncalibrated_confidence(belief: np.ndarray, conflict: np.ndarray,
+                            mean_alpha: np.ndarray | None) -> npt.NDArray[np.float32]:  # fmt: skip
+    """A map's confidence without a calibration ``(M,)``: the label's mass after the voxel's mean
+    conflict per fusion ``K̄`` is moved to Θ (Yager's rule at decode: ``m'_k = (1 − K̄)·m_k``) and
+    Shafer's discount by the mean trust ``ᾱ`` of the views that made it (``m''_k = ᾱ·m'_k``):
+    ``ᾱ·(1 − K̄)·belief`` (``ᾱ = 1`` where α is not tracked, ``K̄ = 0`` where the rule has none)."""
+    c = np.asarray(belief, np.float32) * (1 - np.nan_to_num(np.asarray(conflict, np.float32), nan=0.0))
+    if mean_alpha is not None:
+        c = c * np.clip(np.asarray(mean_alpha, np.float32), 0, 1)
+    return c.astype(np.float32)
 
 
 def _fitted_on(cal) -> str:

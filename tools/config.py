@@ -265,6 +265,11 @@ class PerceptionConfig:
         "(distrust within EYES_MARGIN of the 25th percentile of the last 20 frames') take the "
         "largest alpha of the image at 1, 1/2 and 1/4 of its size; other frames, and the first 20, "
         "the alpha at its own size (perception/scale_choice.py; image-only torch alpha-nets).")
+    auditor: str = setting(
+        "off", panel=_TRUST,
+        help="off | flip: a second opinion that does not vote: the network again on the mirrored "
+        "image; the share of pixels where the two disagree is kept per voxel (source_conflict) "
+        "for the map calibration to read; labels and trust unchanged (one more network run a frame).")
     overlap: str = setting(
         "on", panel=_NET,
         help="on | off: load and perceive the next frame on a worker thread while this one is "
@@ -499,6 +504,7 @@ def validate(cfg: BuildConfig) -> None:
         ),
         (p.combination in ("dempster", "cumulative"), "perception.combination must be dempster or cumulative"),
         (0.0 <= p.source_conflict_weight <= 1.0, "perception.source_conflict_weight must lie in [0, 1]"),
+        (p.auditor in ("off", "flip"), "perception.auditor must be off or flip"),
         (
             p.segmenter != "tflite" or bool(p.checkpoint),
             "perception.segmenter tflite needs --checkpoint (the .tflite file)",

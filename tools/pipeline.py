@@ -118,7 +118,8 @@ class MapBuildPipeline:
         self.backprojection = BackProjection(self.cfg.mapping)
         seq_names = tuple(getattr(src.sequence, "class_names", ()) or ())
         ensemble = pc.ensemble
-        self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names, ensemble)
+        self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names,
+                                ensemble or pc.auditor is not None)  # fmt: skip
         self.map, self.gt = self.fusion.new_map(), self.fusion.new_ground_truth()
         self.calibration = resolve_calibration(self.cfg.mapping, pc.kind, self.class_names, self.warn)
         self.map.set_calibration(self.calibration)

@@ -516,7 +516,7 @@ def eval_semantic(
                f"{r['voxel_accuracy']:.3f}{pix} over {len(r['scored_classes'])} classes "
                f"({r['voxels_labelled']} labelled voxels, {r['frames']} frames); wrote {out}/results.json")  # fmt: skip
     cal = r["confidence"].get("calibration")
-    typer.echo(f"map-eval: confidence ({'calibrated on ' + str(cal.get('sequence')) + ' frames ' + str(cal.get('frames')) if cal else '= belief, no calibration'}): "
+    typer.echo(f"map-eval: confidence ({'calibrated on ' + str(cal.get('sequence')) + ' frames ' + str(cal.get('frames')) if cal else 'uncalibrated: mean_alpha x (1 - conflict) x belief'}): "
                f"{r['line']}; wrote {out}/reliability.png, {out}/risk_coverage.png")  # fmt: skip
 
 

@@ -113,7 +113,7 @@ def info(
                f"mean observations {fmt(s['mean_observations'])}")  # fmt: skip
     cal = s["calibration"]
     how = (f"calibrated P(label right), fitted on {cal.get('segmenter', '?')} {cal.get('sequence', '?')} frames "
-           f"{cal.get('frames', '?')}" if cal else "= belief: the map has no calibration")  # fmt: skip
+           f"{cal.get('frames', '?')}" if cal else "uncalibrated: mean_alpha x (1 - conflict) x belief")  # fmt: skip
     typer.echo(f"mean confidence {fmt(s['mean_confidence'])} ({how})")
     if s["config"]:
         typer.echo("built with (config.yaml):")

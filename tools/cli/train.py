@@ -338,6 +338,9 @@ def train(
     round_epochs: _RoundEpochs = 8,
     synthetic_frames: _SyntheticFrames = 24,
     quiet: _Quiet = False,
+    build_config: Annotated[
+        Path | None, typer.Option(help="map_calibrate: a map-build YAML config the labelled frames are mapped with.")
+    ] = None,
     show_version: VersionOption = False,
 ) -> None:
     """Train the evidential segmenter and/or the alpha-net; fits and stores a temperature.
@@ -364,7 +367,7 @@ def train(
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
         return
     if mode == "map_calibrate":
-        _calibrate_map(out, sequence, frames, segmenter, checkpoint)
+        _calibrate_map(out, sequence, frames, segmenter, checkpoint, build_config)
         return
     if mode == "alpha_max":
         if old_alpha_scale:
@@ -478,7 +481,7 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
                    f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
 
 
-def _calibrate_map(out, sequence, frames, segmenter, checkpoint) -> None:
+def _calibrate_map(out, sequence, frames, segmenter, checkpoint, build_config=None) -> None:
     """``map-train --mode map_calibrate``: the map calibration of ``segmenter``'s maps, fitted
     on the labelled frames ``frames`` of ``sequence`` (:mod:`evmap.tools.lab.map_calibrate`)."""
 
@@ -486,7 +489,7 @@ def _calibrate_map(out, sequence, frames, segmenter, checkpoint) -> None:
         from ..config import load_config
         from ..lab.map_calibrate import run as fit
 
-        cfg = load_config(None, {"data": {"sequence": str(sequence), "frames": frames},
+        cfg = load_config(build_config, {"data": {"sequence": str(sequence), "frames": frames},
                                  "perception": {"segmenter": segmenter,
                                                 "checkpoint": str(checkpoint) if checkpoint else None}})  # fmt: skip
         return fit(cfg, out)

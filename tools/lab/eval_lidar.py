@@ -55,7 +55,8 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
                      names: tuple[str, ...]) -> dict:  # fmt: skip
     """The sequence mapped as map-build maps it (poses of the sequence, or KISS-ICP), scored per
     voxel against the majority of its points' labels: voxel mIoU over the classes present, IoU
-    and mean conflict per class."""
+    and mean conflict per class, and the voxels' confidence against being right (``confidence``:
+    :func:`evmap.mapping.metrics.uncertainty_report`)."""
     from evmap.mapping import metrics
 
     from ..config import load_config
@@ -73,6 +74,13 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
     has = y >= 0
     miou, per = metrics.mean_iou(view.labels[has], y[has], len(names), present="gt")
     conflict = np.nan_to_num(view.conflict[has])
+    from .eval_semantic import uncertainty_fields
+
+    correct = view.labels[has] == y[has]
+    conf = view.confidence[has]
+    report = metrics.uncertainty_report(conf, correct, uncertainty_fields(view, has))
+    report["calibration"] = pipe.map.calibration.fitted_with if pipe.map.calibration is not None else None
+
     # the fused map read back at every scan's points: point-weighted, as the per-scan figures
     at_points = []
     for i in pipe.source.indices:
@@ -85,7 +93,8 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
     return {"voxels": int(has.sum()), "voxel_size_m": voxel_size_m, "frames": m["frames"],
             "voxel_miou": float(miou), "voxel_accuracy": float((view.labels[has] == y[has]).mean()),
             "point_miou_per_scan": [float(v) for v in at_points],
-            "point_miou_mean": float(np.mean(at_points)),
+            "point_miou_mean": float(np.mean(at_points)), "confidence": report,
+            "_confidence_correct": (conf, correct),
             "iou_per_class": {n: float(v) for n, v in zip(names, per)},
             "mean_conflict_per_class": {n: float(conflict[y[has] == j].mean()) for j, n in enumerate(names)
                                         if (y[has] == j).any()},
@@ -231,21 +240,34 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     """Evaluate, write ``results.json`` and return it (with ``car_samples``: also the car IoU on
     those KITTI range-image samples). ``segmenter``: ``evmap`` (a range checkpoint),
     ``mininet3d`` (3D-MiniNet-tiny, also scored after its KNN post-processing), or ``auto``
-    (map-build's choice for the sequence). A sequence of several scans is also mapped as
-    map-build maps it (``voxel_size_m``) and its fused map scored per voxel."""
-    from evmap.datasets.range_image import spherical_projection
+    (map-build's choice for the sequence). Each scan is read by map-build's rule
+    (:func:`~evmap.datasets.lidar_presets.scan_reading`: its sensor, projection, remission scale,
+    and the trust of a scan of another sensor). A recorded sequence (one scan or more) is also
+    mapped as map-build maps it (``voxel_size_m``) and its fused map scored per voxel, with the
+    voxels' confidence (``reliability.png``, ``risk_coverage.png``)."""
+    from evmap.mapping import metrics
+    from evmap.datasets.lidar_presets import scan_reading
     from evmap.perception.perceiver import Perceiver
 
+    from ..config import PerceptionConfig
     from ..stages.clock import finite as _finite
 
     seq, net, note, loaded, lut = _open(sequence, segmenter, checkpoint, models)
     names = loaded.class_names
     perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", loaded.temperature)
     plain = Perceiver(loaded.segmenter, None, "none", loaded.temperature)
+    mismatch_alpha = np.float32(PerceptionConfig().sensor_mismatch_alpha)
+    sensors: list[str | None] = []
 
     def perceive(frame):
-        proj = spherical_projection(frame.points, width=2048)
-        return perc.perceive(frame, proj), plain.perceive(frame, proj), proj
+        # map-build's rule (datasets.lidar_presets.scan_reading): the sensor, the projection, the
+        # remission's scale, and a scan of another sensor trusted less
+        r = scan_reading(frame, "auto", 2048, estimate=net == "mininet3d")
+        sensors.append(r.mismatch)
+        obs = perc.perceive(r.frame, r.projection)
+        if r.mismatch is not None:
+            obs.alpha = obs.alpha * mismatch_alpha
+        return obs, plain.perceive(r.frame, r.projection), r.projection
 
     (p, y, u), alphas, scans, corrupted = _scan_pass(seq, lut, perceive, len(names), net == "mininet3d",
                                                      kinds, severity)  # fmt: skip
@@ -271,8 +293,17 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     if car_samples is not None:
         res["car_samples"] = {"folder": str(car_samples), **car_iou(car_samples, plain, names, net == "mininet3d")}
     out = Path(out_dir)
-    if len(seq) > 1 and not str(sequence).startswith("synthetic://"):
+    mismatched = sorted({m for m in sensors if m is not None})
+    res["sensor_mismatch"] = mismatched[0] if mismatched else None
+    if not str(sequence).startswith("synthetic://"):
         res["fused"] = fused_map_scores(sequence, net, checkpoint, models, voxel_size_m, out / "map", names)
+        conf_correct = res["fused"].pop("_confidence_correct")
+        res["line"] = (f"fused map at {voxel_size_m:g} m: voxel accuracy {res['fused']['voxel_accuracy']:.3f}, "
+                       + metrics.report_line(res["fused"]["confidence"]))  # fmt: skip
+        from .eval_semantic import confidence_pictures
+
+        out.mkdir(parents=True, exist_ok=True)
+        confidence_pictures(*conf_correct, out, f"{net}: voxel confidence")
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(_finite(res), indent=2))
     return res

@@ -377,7 +377,7 @@ def run(cfg: BuildConfig, out: Path, labels: str | Path | None = None,
     res["line"] = summary_line(res)
     (out / "results.json").write_text(json.dumps(res, indent=2))
     _pictures(res, sc, view, out)
-    what = "calibrated" if cal is not None else "= belief, no calibration"
+    what = "calibrated" if cal is not None else "uncalibrated: mean_alpha x (1 - conflict) x belief"
     confidence_pictures(sc._confidence, sc._correct, out, f"{pipe.perception.kind}: confidence ({what})")
     return res
 

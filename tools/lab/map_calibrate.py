@@ -6,7 +6,8 @@ of the label images' classes that fell in it (the evaluation classes of ``map-ev
 The features the calibration reads are chosen by 2-fold cross-validation over the frames (first
 half against second half and back, each half mapped on its own), by the mean held-out negative
 log-likelihood, among the subsets of up to two of
-:data:`~evmap.mapping.confidence.CANDIDATE_FEATURES`; then the calibration is fitted on the map of
+:data:`~evmap.mapping.confidence.CANDIDATE_FEATURES` (and ``source_conflict`` where the map tracks
+it: an ensemble, ``--auditor flip``); then the calibration is fitted on the map of
 all the frames and written as JSON with what it was fitted on.
 """
 
@@ -109,11 +110,14 @@ def run(cfg: BuildConfig, out: str | Path, features: tuple[str, ...] | None = No
     cv = None
     if features is None:
         halves = [_scored(pipe, kept[:half]), _scored(pipe, kept[half:])]
-        features, cv = choose_features(halves, CANDIDATE_FEATURES, per_class)
+        tracked = halves[0][0].mean_source_conflict is not None  # an ensemble's, or the auditor's
+        candidates = CANDIDATE_FEATURES + (("source_conflict",) if tracked else ())
+        features, cv = choose_features(halves, candidates, per_class)
     view, correct = _scored(pipe, kept)
     fitted_with = {"segmenter": pipe.perception.kind, "sequence": seq.name, "frames": cfg.data.frames or "all",
                    "n_frames": len(kept), "fusion": cfg.mapping.fusion, "policy": cfg.mapping.policy,
                    "voxel_size_m": cfg.mapping.voxel_size_m, "geometry": cfg.perception.geometry,
+                   "auditor": cfg.perception.auditor,
                    "per_class": per_class, "labelled_by": pipe.labelled_by}  # fmt: skip
     cal = fit_calibration(view, correct, tuple(features), per_class=per_class, fitted_with=fitted_with)
     cal.save(out)

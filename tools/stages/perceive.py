@@ -70,6 +70,12 @@ class PerceiveStage:
                                    "range" if src.lidar else "rgb", p.grid,
                                    self._scale_choice(loaded.segmenter, loaded.alpha_net))  # fmt: skip
         self.geometry = self._geometry()
+        self.auditor = None
+        if p.auditor == "flip":
+            if src.lidar or self.ensemble:
+                raise PipelineError("auditor flip audits one camera network (not LiDAR scans or an ensemble)")
+            self.auditor = Perceiver(loaded.segmenter, None, "none", self.temperature, device=resolve_device(p.device),
+                                     grid=p.grid)  # fmt: skip
 
     def _load(self, kind: str, load_perception):
         """The networks of ``kind`` (from the process's cache when an earlier run loaded them)."""
@@ -168,23 +174,26 @@ class PerceiveStage:
         says how the scan's sensor differs from the network's (None: it does not, or a camera)."""
         proj, mismatch = None, None
         if frame.points is not None:
-            from evmap.datasets.lidar_presets import TRAINING_SENSOR
-            from evmap.datasets.range_image import spherical_projection
-
-            # the sensor a scan is read as: for the real network (trained on KITTI's HDL-64E);
-            # the shipped range nets see every scan as their synthetic HDL-64E, as before
-            sensor, mismatch = (self._lidar_sensor(i, frame) if self.p.segmenter == "mininet3d"
-                                else (TRAINING_SENSOR, None))  # fmt: skip
-            if sensor.intensity_scale != 1.0 and frame.intensity is not None:
-                frame = frame.with_(intensity=(frame.intensity * sensor.intensity_scale).astype(np.float32))
-            proj = spherical_projection(frame.points, 64, self.range_width, sensor.fov_up_deg, sensor.fov_down_deg)
+            # the sensor a scan is read as (the one rule map-eval lidar reads it by too): for the
+            # real network (trained on KITTI's HDL-64E); the shipped range nets see every scan as
+            # their synthetic HDL-64E, as before
+            frame, proj, mismatch = self.read_scan(i, frame)
         obs = self._sources_weighed(frame, self.perceiver.perceive(frame, proj))
+        if self.auditor is not None and frame.rgb is not None:
+            obs.source_conflict = self._audit(frame, obs)
         if self.geometry is not None and frame.depth_m is not None:  # a second source of evidence
             grid = obs.cell_bpa.shape[:2]
             groups = self.geometry.cell_groups(frame, obs.cells, grid)
             obs = self.perceiver.reobserve(obs, self.geometry.combine(obs.cell_evidence, groups),
                                            frame.noise_mask, obs.alpha)  # fmt: skip
         return frame, obs, mismatch
+
+    def _audit(self, frame, obs) -> np.ndarray:
+        """``auditor flip``: ``(H, W)`` float32, 1 where the network on the mirrored image gives
+        another label than the frame's observation (before the geometry joins), else 0."""
+        mirrored = frame.with_(rgb=np.ascontiguousarray(frame.rgb[:, ::-1]))
+        other = np.asarray(self.auditor.perceive(mirrored, None).labels).reshape(frame.rgb.shape[:2])[:, ::-1]
+        return (np.asarray(obs.labels).reshape(other.shape) != other).astype(np.float32)
 
     def _sources_weighed(self, frame, obs):
         """An ensemble's observation with each pixel's trust times ``1 − w·C`` (C: its networks'
@@ -211,36 +220,21 @@ class PerceiveStage:
         name = frame_keys(frame)[0]
         write_prediction(self.save_predictions / f"{name}.npz", obs.cell_evidence, obs.alpha)
 
-    def _lidar_sensor(self, i: int, frame):
-        """``(the sensor whose geometry projects frame i, what differs from the network's training
-        sensor or None)``; the first scan of each kind of difference is named in a warning."""
-        from evmap.datasets.lidar_presets import SENSORS, TRAINING_SENSOR, estimate_sensor, mismatch
+    def read_scan(self, i: int, frame):
+        """``(frame, projection, mismatch)`` of scan ``i`` by
+        :func:`~evmap.datasets.lidar_presets.scan_reading`; the first scan of each kind of note, and
+        of a sensor mismatch, is named in a warning."""
+        from evmap.datasets.lidar_presets import TRAINING_SENSOR, scan_reading
 
-        name = self.p.lidar_sensor
+        r = scan_reading(frame, self.p.lidar_sensor, self.range_width, estimate=self.p.segmenter == "mininet3d")
         seen = self._sensor_warned
-        try:
-            est = estimate_sensor(frame.points, frame.intensity)
-        except ValueError as exc:  # a handful of returns: read as the sensor named, or the network's
-            if "small" not in seen:
-                seen.add("small")
-                self.warn(f"frame {i}: {exc}; read as {name if name != 'auto' else TRAINING_SENSOR.name}")
-            sensor = TRAINING_SENSOR if name == "auto" else SENSORS[name]
-            return sensor, mismatch(sensor)
-        if name == "auto":
-            differs = mismatch(est)
-            sensor = TRAINING_SENSOR if differs is None else est
-        else:  # the preset's geometry, the intensity scale the scan shows
-            import dataclasses
-
-            sensor = dataclasses.replace(SENSORS[name], intensity_scale=est.intensity_scale)
-            differs = mismatch(sensor)
-            off = mismatch(dataclasses.replace(est, intensity_scale=1.0), trained_on=SENSORS[name])
-            if off is not None and "preset" not in seen:
-                seen.add("preset")
-                self.warn(f"frame {i}: the scan does not fit the {name} preset ({off}); check --lidar-sensor")
-        if differs is not None and "mismatch" not in seen:
+        for kind, note in r.notes:
+            if kind not in seen:
+                seen.add(kind)
+                self.warn(f"frame {i}: {note}")
+        if r.mismatch is not None and "mismatch" not in seen:
             seen.add("mismatch")
             factor = self.p.sensor_mismatch_alpha
             self.warn(f"frame {i}: a scan of another sensor than the network's {TRAINING_SENSOR.name} "
-                                 f"({differs}): its trust is scaled by {factor:g}")  # fmt: skip
-        return sensor, differs
+                      f"({r.mismatch}): its trust is scaled by {factor:g}")  # fmt: skip
+        return r.frame, r.projection, r.mismatch
