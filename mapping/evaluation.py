@@ -70,19 +70,24 @@ def summary_sums(view: MapView) -> dict[str, float]:
     """Additive sums behind map-build's summary figures of a decoded map ``view``, so that the
     sums of a map's tiles (a sharded build) give the figures of the whole map
     (:func:`summary_from_sums`): ``ignorance`` / ``ignorance_n`` over the voxels with a finite
-    ignorance, ``conflict`` / ``conflict_n`` over those seen more than once with a finite conflict."""
+    ignorance, ``conflict`` / ``conflict_n`` over those seen more than once with a finite conflict,
+    ``confidence`` / ``confidence_n`` over those with a finite confidence."""
     u = np.asarray(view.ignorance, np.float64)
     c = np.asarray(view.conflict, np.float64)[np.asarray(view.n_obs) > 1]
-    fu, fc = np.isfinite(u), np.isfinite(c)
+    q = np.asarray(view.confidence if view.confidence is not None else view.belief, np.float64)
+    fu, fc, fq = np.isfinite(u), np.isfinite(c), np.isfinite(q)
     return {"ignorance": float(u[fu].sum()), "ignorance_n": int(fu.sum()),
-            "conflict": float(c[fc].sum()), "conflict_n": int(fc.sum())}  # fmt: skip
+            "conflict": float(c[fc].sum()), "conflict_n": int(fc.sum()),
+            "confidence": float(q[fq].sum()), "confidence_n": int(fq.sum())}  # fmt: skip
 
 
 def summary_from_sums(sums: dict[str, float]) -> dict[str, float]:
     """``{"mean_ignorance" (NaN for no voxel), "mean_conflict" (0 when no voxel was seen twice),
+    "mean_confidence" (NaN for no voxel),
     "mean_uncertainty" (the deprecated name of ``mean_ignorance``, kept in metrics.json for one
     release)}`` of :func:`summary_sums` (or of the key-wise sum of several)."""
-    nu, nc = sums.get("ignorance_n", 0), sums.get("conflict_n", 0)
+    nu, nc, nq = sums.get("ignorance_n", 0), sums.get("conflict_n", 0), sums.get("confidence_n", 0)
     mean_u = sums.get("ignorance", 0.0) / nu if nu else float("nan")
     return {"mean_ignorance": mean_u, "mean_conflict": sums.get("conflict", 0.0) / nc if nc else 0.0,
+            "mean_confidence": sums.get("confidence", 0.0) / nq if nq else float("nan"),
             "mean_uncertainty": mean_u}  # fmt: skip

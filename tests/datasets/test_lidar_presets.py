@@ -64,8 +64,19 @@ def test_map_build_trusts_a_scan_of_another_sensor_less(shared_data, shared_mode
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert any("another sensor than the network's hdl-64e" in w for w in m["warnings"]), m["warnings"]
     assert m["mean_alpha"] <= 0.5
+    # the map's confidence of a sensor it was not trained on: trust and disagreement lower it
+    assert m["mean_confidence"] <= 0.6 and m["confidence_calibration"] is None
     mm = m["map_metrics"]
     assert mm["mean_ignorance_wrong"] > mm["mean_ignorance_correct"]
+    # map-eval lidar reads the scans by map-build's rule: its per-point accuracy is the map's,
+    # read back at the points (the disagreement was 0.004 against 0.26 on a real Ouster scan)
+    from evmap.tools.lab.eval_lidar import run as eval_lidar
+
+    r = eval_lidar(str(dst), tmp_path / "eval", kinds=(), voxel_size_m=0.2)
+    assert r["sensor_mismatch"] is not None and "16 rings" in r["sensor_mismatch"]
+    assert abs(r["point_accuracy"] - r["fused"]["point_accuracy"]) <= 0.05
+    assert r["fused"]["confidence"]["mean_confidence"] <= 0.6
+    assert (tmp_path / "eval" / "reliability.png").is_file() and (tmp_path / "eval" / "risk_coverage.png").is_file()
     res = CliRunner().invoke(build_app, [str(dst), "--out", str(tmp_path / "p"), "-q", "--lidar-sensor", "hdl-64e"])
     m = json.loads((tmp_path / "p" / "metrics.json").read_text())
     # named, the preset's geometry is kept; the dimmed remission is still another sensor's

@@ -411,7 +411,9 @@ def eval_lidar(
         f = r["fused"]
         typer.echo(f"map-eval: fused map of {f['frames']} scans ({f['voxel_size_m']:g} m voxels): voxel mIoU "
                    f"{f['voxel_miou']:.3f} over {f['voxels']} voxels; read back at each scan's points: mIoU "
-                   f"{f['point_miou_mean']:.3f} (each scan alone: {r['scan_miou_mean']:.3f})")  # fmt: skip
+                   f"{f['point_miou_mean']:.3f} (each scan alone: {r['scan_miou_mean']:.3f}), accuracy "
+                   f"{f['point_accuracy']:.3f} (each scan alone: {r['point_accuracy']:.3f})")  # fmt: skip
+        typer.echo(f"map-eval: {r['line']}; wrote {out}/reliability.png, {out}/risk_coverage.png")
     if "car_samples" in r:
         c = r["car_samples"]
         knn = f" (KNN {c['car_iou_knn']:.3f})" if "car_iou_knn" in c else ""

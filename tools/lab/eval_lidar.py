@@ -82,7 +82,7 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
     report["calibration"] = pipe.map.calibration.fitted_with if pipe.map.calibration is not None else None
 
     # the fused map read back at every scan's points: point-weighted, as the per-scan figures
-    at_points = []
+    at_points, hits, n_points = [], 0, 0
     for i in pipe.source.indices:
         frame = pipe.source.sequence[i]
         bp = pipe.backproject(frame)
@@ -90,10 +90,12 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
         yy = _mapped(pipe.fusion.label_map, frame.labels)[bp.pixel_index][found]
         keep = yy >= 0
         at_points.append(metrics.mean_iou(q.labels[keep], yy[keep], len(names), present="gt")[0])
+        hits, n_points = hits + int((q.labels[keep] == yy[keep]).sum()), n_points + int(keep.sum())
     return {"voxels": int(has.sum()), "voxel_size_m": voxel_size_m, "frames": m["frames"],
             "voxel_miou": float(miou), "voxel_accuracy": float((view.labels[has] == y[has]).mean()),
             "point_miou_per_scan": [float(v) for v in at_points],
             "point_miou_mean": float(np.mean(at_points)), "confidence": report,
+            "point_accuracy": hits / max(n_points, 1),
             "_confidence_correct": (conf, correct),
             "iou_per_class": {n: float(v) for n, v in zip(names, per)},
             "mean_conflict_per_class": {n: float(conflict[y[has] == j].mean()) for j, n in enumerate(names)

@@ -220,6 +220,7 @@ class SemanticScorer:
         out["auroc_conflict_wrong"] = metrics.auroc(np.nan_to_num(view.conflict[valid], nan=0.0), wrong)
         conf = view.confidence[valid] if view.confidence is not None else belief
         out["confidence"] = metrics.uncertainty_report(conf, correct, uncertainty_fields(view, valid))
+        out["belief"] = metrics.uncertainty_report(belief, correct, {"1-belief": 1 - belief})
         out["voxel_ece_confidence"] = out["confidence"]["ece"]
         out["auroc_confidence_wrong"] = out["confidence"]["fields"]["1-confidence"]["auroc"]
         out["aurc_confidence"] = out["confidence"]["aurc"]

@@ -153,6 +153,9 @@ class Sinks:
             "frames_seen_smaller": None if perceiver.scale_choice is None else perceiver.scale_choice.chosen,
             "mean_conflict": summary["mean_conflict"],
             "mean_ignorance": summary["mean_ignorance"],
+            "mean_confidence": summary["mean_confidence"],
+            # what decoded each voxel's confidence: the calibration's record, or null (uncalibrated)
+            "confidence_calibration": run.map.calibration.fitted_with if run.map.calibration is not None else None,
             "mean_uncertainty": summary["mean_uncertainty"],  # deprecated name, one release
             "map_bytes": run.map.nbytes,
             # --mesh: the TSDF and mesh.ply (sizes, settings, integration and extraction times)
