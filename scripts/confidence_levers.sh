@@ -2,10 +2,11 @@
 # The table of docs/results.md "A map that knows where it is wrong": each lever alone and combined.
 # Every calibration is fitted on the shared Replica frames 400–590 (positions 0:20) only and scored
 # on 600–800 (20:41); frames/s is map-build end to end on the 7-Scenes kitchen's first 100 frames.
-# Usage: bash scripts/confidence_levers.sh [OUT]   (inside the repository, after scripts/setup.sh)
+# Usage: bash scripts/confidence_levers.sh [OUT [ROW…]]   (after scripts/setup.sh; ROW: only those rows)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/confidence-levers}
+ONLY=" ${*:2} "
 SHARED=${EVMAP_SHARED_DATA:-../shared/data}
 REPLICA=$SHARED/replica-office0-sem
 KITCHEN=$SHARED/7scenes-redkitchen-seq01
@@ -13,8 +14,9 @@ mkdir -p "$OUT"
 B=.venv/bin
 row() {  # NAME FUSION AUDITOR SEGMENTER CALIBRATE(yes|no)
   local name=$1 fusion=$2 auditor=$3 seg=$4 cal=$5 d=$OUT/$1
+  if [ "$ONLY" != "  " ] && [[ "$ONLY" != *" $name "* ]]; then return; fi
   mkdir -p "$d"
-  printf 'mapping:\n  fusion: %s\nperception:\n  auditor: %s\n  segmenter: %s\n' "$fusion" "$auditor" "$seg" > "$d/config.yaml"
+  printf 'mapping:\n  fusion: "%s"\nperception:\n  auditor: "%s"\n  segmenter: "%s"\n' "$fusion" "$auditor" "$seg" > "$d/config.yaml"
   local calib=off
   if [ "$cal" = yes ]; then
     $B/map-train --mode map_calibrate --out "$d/calibration.json" --sequence "$REPLICA" --frames 0:20 \

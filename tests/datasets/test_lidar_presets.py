@@ -73,7 +73,7 @@ def test_map_build_trusts_a_scan_of_another_sensor_less(shared_data, shared_mode
     from evmap.tools.lab.eval_lidar import run as eval_lidar
 
     r = eval_lidar(str(dst), tmp_path / "eval", kinds=(), voxel_size_m=0.2)
-    assert r["sensor_mismatch"] is not None and "16 rings" in r["sensor_mismatch"]
+    assert r["sensor_mismatch"] is not None and "rings (trained on 64)" in r["sensor_mismatch"]
     assert abs(r["point_accuracy"] - r["fused"]["point_accuracy"]) <= 0.05
     assert r["fused"]["confidence"]["mean_confidence"] <= 0.6
     assert (tmp_path / "eval" / "reliability.png").is_file() and (tmp_path / "eval" / "risk_coverage.png").is_file()

@@ -142,13 +142,16 @@ def test_summary_sums_of_parts_give_the_whole_maps_figures():
     from evmap.mapping.evaluation import summary_from_sums, summary_sums
 
     a = SimpleNamespace(ignorance=np.array([0.2, np.nan, 0.4]), conflict=np.array([0.1, 0.5, 0.3]),
-                        n_obs=np.array([2, 3, 1]))  # fmt: skip
-    b = SimpleNamespace(ignorance=np.array([0.6]), conflict=np.array([np.nan]), n_obs=np.array([4]))
+                        n_obs=np.array([2, 3, 1]), confidence=np.array([0.9, 0.5, 0.1]))  # fmt: skip
+    b = SimpleNamespace(ignorance=np.array([0.6]), conflict=np.array([np.nan]), n_obs=np.array([4]),
+                        confidence=np.array([0.3]))  # fmt: skip
     sa, sb = summary_sums(a), summary_sums(b)
     assert sa == {"ignorance": pytest.approx(0.6), "ignorance_n": 2,
-                  "conflict": pytest.approx(0.6), "conflict_n": 2}  # fmt: skip
+                  "conflict": pytest.approx(0.6), "conflict_n": 2,
+                  "confidence": pytest.approx(1.5), "confidence_n": 3}  # fmt: skip
     whole = summary_from_sums({k: sa[k] + sb[k] for k in sa})
     assert whole["mean_ignorance"] == pytest.approx((0.2 + 0.4 + 0.6) / 3)
+    assert whole["mean_confidence"] == pytest.approx((0.9 + 0.5 + 0.1 + 0.3) / 4)
     assert whole["mean_uncertainty"] == whole["mean_ignorance"]  # the deprecated name
     assert whole["mean_conflict"] == pytest.approx((0.1 + 0.5) / 2)
     empty = summary_from_sums({})

@@ -116,3 +116,22 @@ def test_a_map_carries_its_calibration(tmp_path):
     assert any("calibrated P(label right), fitted on test" in c for c in comments)
     with pytest.raises(CalibrationError, match="fitted for 3 classes"):
         VoxelMap(0.1, 2, calibration=cal)
+
+
+def test_uncalibrated_confidence_by_hand():
+    # two views of one voxel: (0.6, 0.2 | u 0.2) with α 0.5, then (0.1, 0.6 | u 0.3) with α 1.
+    # Dempster: C = 0.6·0.6 + 0.2·0.1 = 0.38; m_2 ∝ 0.2·0.6 + 0.2·0.3 + 0.2·0.6 = 0.30 over 0.62,
+    # so belief 0.30/0.62, K̄ = 0.38 (one fusion), ᾱ = 0.75: confidence 0.75 · 0.62 · 0.30/0.62 = 0.225
+    vm = VoxelMap(0.1, 2, track_alpha=True)
+    p = np.array([[0.05, 0.05, 0.05]])
+    vm.integrate(p, np.array([[0.6, 0.2, 0.2]], np.float32), alpha=np.array([0.5]))
+    vm.integrate(p, np.array([[0.1, 0.6, 0.3]], np.float32), alpha=np.array([1.0]))
+    v = vm.decode()
+    assert v.labels[0] == 1 and v.belief[0] == pytest.approx(0.30 / 0.62, abs=1e-6)
+    assert v.conflict[0] == pytest.approx(0.38, abs=1e-6)
+    assert v.confidence[0] == pytest.approx(0.225, abs=1e-6)
+    # without α tracked: (1 − K̄)·belief
+    plain = VoxelMap(0.1, 2)
+    plain.integrate(p, np.array([[0.6, 0.2, 0.2]], np.float32))
+    plain.integrate(p, np.array([[0.1, 0.6, 0.3]], np.float32))
+    assert plain.decode().confidence[0] == pytest.approx(0.30, abs=1e-6)

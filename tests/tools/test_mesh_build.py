@@ -76,9 +76,10 @@ def test_mesh_build_recording_and_export(tmp_path):
     assert found.mean() > 0.5  # 96×72 frames leave 5 cm voxels between their pixels empty
     np.testing.assert_array_equal(labels[found], view.labels)
     np.testing.assert_array_equal(props["ignorance"].numpy().reshape(-1)[found], view.ignorance)
-    # the recording holds the mesh by class (refreshed), by ignorance and conflict; no voxel points
+    np.testing.assert_array_equal(props["confidence"].numpy().reshape(-1)[found], view.confidence)
+    # the recording holds the mesh by class (refreshed), by confidence, ignorance and conflict; no voxel points
     ents = rrd_entities(out / "run.rrd")
-    for layer in ("class", "ignorance", "conflict"):
+    for layer in ("class", "confidence", "ignorance", "conflict"):
         assert {"Mesh3D:vertex_positions", "Mesh3D:triangle_indices", "Mesh3D:vertex_colors"} <= ents[f"/world/mesh/{layer}"]
     assert "/world/map/class" not in ents
     # map-export mesh rebuilds the same file (without probabilities: as asked)

@@ -53,6 +53,11 @@ def test_recording_layout_values_and_size(tmp_path):
     radii = ch["/world/map/class"][-1].column("Points3D:radii")[0].as_py()
     assert np.allclose(radii, 0.025)
     assert "ignorance" in ch["/world/map/ignorance"][-1].schema.names
+    # the confidence tab: the finished map's confidence attached to each voxel, as map.npz decodes it
+    from evmap.mapping.voxel_map import VoxelMap
+
+    logged_conf = np.asarray(ch["/world/map/confidence"][-1].column("confidence")[0].as_py(), np.float32).reshape(-1)
+    np.testing.assert_allclose(np.sort(logged_conf), np.sort(VoxelMap.load(tmp_path / "map.npz").decode().confidence))
     # the finished map is logged at the last frame fused (frame 9 of 10)
     assert ch["/world/map/ignorance"][-1].column("frame").to_pylist() == [9]
     assert "Image:buffer" in ch["/legend"][0].schema.names

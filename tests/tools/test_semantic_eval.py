@@ -234,6 +234,20 @@ def test_semantic_eval_on_replica(shared_data, shared_models, tmp_path):
     # float rounding can put a point right at a voxel face in the other voxel: a few voxels of 10^4
     assert r["voxel_miou"] == pytest.approx(np.mean(ious), abs=0.003)
     assert r["voxels_labelled"] == pytest.approx(ok.sum(), rel=0.002)
+    # the exported confidence scored by hand: ECE over 15 bins, AUROC by pairs
+    conf, right = view.confidence[ok].astype(np.float64), gt == pr
+    bins = np.clip(np.ceil(conf * 15).astype(int) - 1, 0, 14)
+    ece = sum(abs(right[bins == b].mean() - conf[bins == b].mean()) * (bins == b).sum()
+              for b in range(15) if (bins == b).any()) / len(conf)  # fmt: skip
+    c = r["confidence"]
+    assert c["ece"] == pytest.approx(ece, abs=0.005)
+    assert c["calibration"]["segmenter"] == "mosaic" and c["calibration"]["frames"] == "0:20"
+    w, rr = 1 - conf[~right], 1 - conf[right]
+    pairs = ((w[:, None] > rr[None, :]).mean() + 0.5 * (w[:, None] == rr[None, :]).mean())
+    assert c["fields"]["1-confidence"]["auroc"] == pytest.approx(pairs, abs=0.005)
+    assert f"ECE {c['ece']:.3f}" in res.output
+    for name in ("reliability.png", "risk_coverage.png"):
+        assert (out / name).stat().st_size > 1000
 
 
 def test_table_and_photo_sheet(tmp_path, shared_models, shared_data):

@@ -442,10 +442,10 @@ def eval_semantic(
         Path | None, typer.Option("--map", help="Score this map.npz instead of building one.")
     ] = None,
     segmenter: Annotated[
-        str,
-        typer.Option(help="As map-build --segmenter (auto: map-build's default); a comma-separated "
-                     "list scores each and writes table.md / table.json."),
-    ] = "auto",
+        str | None,
+        typer.Option(help="As map-build --segmenter (default: --config's, else auto, map-build's "
+                     "default); a comma-separated list scores each and writes table.md / table.json."),
+    ] = None,
     speed_sequence: Annotated[
         Path | None,
         typer.Option(help="With a list: also time map-build end to end on this recording (e.g. the "
@@ -458,7 +458,7 @@ def eval_semantic(
     ] = None,
     checkpoint: Annotated[Path | None, typer.Option(help="As map-build --checkpoint.")] = None,
     models: Annotated[Path | None, typer.Option(help="As map-build --models.")] = None,
-    input_fit: Annotated[str, typer.Option(help="As map-build --input-fit.")] = "auto",
+    input_fit: Annotated[str | None, typer.Option(help="As map-build --input-fit (default: --config's, else auto).")] = None,
     evidence_calibration: Annotated[
         str | None, typer.Option(help="As map-build --evidence-calibration.")
     ] = None,
@@ -483,7 +483,7 @@ def eval_semantic(
         overrides = {
             "data": {"sequence": sequence, "max_frames": max_frames, "stride": stride, "frames": frames},
             "mapping": {"fusion": fusion, "map_calibration": map_calibration},
-            "perception": {"segmenter": None if "," in segmenter else segmenter, "checkpoint": str(checkpoint) if checkpoint else None,
+            "perception": {"segmenter": None if "," in (segmenter or "") else segmenter, "checkpoint": str(checkpoint) if checkpoint else None,
                            "models": str(models) if models else None, "input_fit": input_fit,
                            "evidence_calibration": evidence_calibration, "discount": discount},
             "output": {"out_dir": str(out)},
@@ -492,7 +492,7 @@ def eval_semantic(
             for k in [k for k, v in section.items() if v is None]:
                 del section[k]
         cfg = load_config(config, overrides)
-        if "," in segmenter:
+        if "," in (segmenter or ""):
             from ..lab.eval_semantic import table
 
             if map_file is not None:

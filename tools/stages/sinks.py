@@ -94,6 +94,7 @@ class Sinks:
             run.warn(f"--resume: no checkpoint in {self.checkpoint_dir} yet; started from the first frame")
             return False
         run.map, gt_counts, stats, run.start, tsdf = found
+        run.map.set_calibration(run.calibration)  # this run's --map-calibration decodes the map
         if run.gt is not None and gt_counts is not None:
             run.gt.counts = gt_counts
         run.mesh.restore(tsdf, str(self.checkpoint_dir / "checkpoint.npz"))
