@@ -341,6 +341,9 @@ def train(
     build_config: Annotated[
         Path | None, typer.Option(help="map_calibrate: a map-build YAML config the labelled frames are mapped with.")
     ] = None,
+    global_calibration: Annotated[
+        bool, typer.Option(help="map_calibrate: one curve for every class (default: an offset per class too).")
+    ] = False,
     show_version: VersionOption = False,
 ) -> None:
     """Train the evidential segmenter and/or the alpha-net; fits and stores a temperature.
@@ -367,7 +370,7 @@ def train(
         _calibrate_evidence(out, sequence, frames, segmenter, checkpoint)
         return
     if mode == "map_calibrate":
-        _calibrate_map(out, sequence, frames, segmenter, checkpoint, build_config)
+        _calibrate_map(out, sequence, frames, segmenter, checkpoint, build_config, not global_calibration)
         return
     if mode == "alpha_max":
         if old_alpha_scale:
@@ -481,7 +484,7 @@ def _train_alpha_target(out, sequences, frames, target, segmenter, checkpoint, v
                    f"{res['seconds']:.0f} s; held-out {figs}")  # fmt: skip
 
 
-def _calibrate_map(out, sequence, frames, segmenter, checkpoint, build_config=None) -> None:
+def _calibrate_map(out, sequence, frames, segmenter, checkpoint, build_config=None, per_class=True) -> None:
     """``map-train --mode map_calibrate``: the map calibration of ``segmenter``'s maps, fitted
     on the labelled frames ``frames`` of ``sequence`` (:mod:`evmap.tools.lab.map_calibrate`)."""
 
@@ -492,7 +495,7 @@ def _calibrate_map(out, sequence, frames, segmenter, checkpoint, build_config=No
         cfg = load_config(build_config, {"data": {"sequence": str(sequence), "frames": frames},
                                  "perception": {"segmenter": segmenter,
                                                 "checkpoint": str(checkpoint) if checkpoint else None}})  # fmt: skip
-        return fit(cfg, out)
+        return fit(cfg, out, per_class=per_class)
 
     r = guarded("map-train", run)
     typer.echo(f"map-train: map calibration of {r['fitted_with']['segmenter']} on {r['fitted_with']['n_frames']} "
