@@ -58,6 +58,10 @@ def merge_files(
     report = {"inputs": [{"path": n, "voxels": len(m), "transform": transforms.get(n)} for n, m in zip(names, maps)],
               "voxels": len(merged), "voxel_size_m": merged.voxel_size_m, "fusion": merged.fusion,
               "exact": not moved}  # fmt: skip
+    cals = [m.calibration.to_json() if m.calibration is not None else None for m in maps]
+    report["calibration_note"] = (None if len(set(cals)) == 1 else
+                                  f"the maps were decoded with different map calibrations; the merged map "
+                                  f"takes {names[0]}'s ({'none' if cals[0] is None else 'calibrated'})")  # fmt: skip
     from evmap.base.files import atomic_write
 
     report["mesh"] = merge_meshes(paths, out, merged, bool(moved), with_probs)
@@ -126,6 +130,8 @@ def merge(
     typer.echo(f"map-merge: {len(r['inputs'])} maps ({sizes} voxels) -> {r['voxels']} voxels"
                f"{'' if r['exact'] else ' (re-binned: approximate)'}; wrote {out / 'map.npz'}, {out / 'map.ply'}, "
                f"{out / 'merge.json'}")  # fmt: skip
+    if r["calibration_note"]:
+        typer.echo(f"map-merge: note: {r['calibration_note']}")
     mesh = r["mesh"]
     if mesh["merged"]:
         typer.echo(f"map-merge: TSDFs merged: {mesh['triangles']} triangles; wrote {out / 'tsdf.npz'}, {out / 'mesh.ply'}")

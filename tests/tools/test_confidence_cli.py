@@ -1,0 +1,54 @@
+"""The confidence where a user meets it: map-info's line, and map-merge's note when two maps were
+decoded with different calibrations."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from evmap.mapping.confidence import fit_calibration
+from evmap.mapping.voxel_map import VoxelMap
+from evmap.tools.cli.info import info_app
+from evmap.tools.cli.merge import merge_app
+from typer.testing import CliRunner
+
+runner = CliRunner()
+
+
+def _map(seed, calibrated):
+    rng = np.random.default_rng(seed)
+    vm = VoxelMap(0.1, 3, class_names=("a", "b", "c"), track_alpha=True)
+    for _ in range(2):
+        vm.integrate(rng.uniform(0, 1, (300, 3)), rng.dirichlet(np.ones(4), 300).astype(np.float32),
+                     alpha=rng.uniform(0.5, 1, 300))  # fmt: skip
+    if calibrated:
+        view = vm.decode()
+        right = rng.uniform(0, 1, len(view)) < view.belief
+        vm.set_calibration(fit_calibration(view, right, ("belief",), fitted_with={"segmenter": "net", "sequence": "rec", "frames": "0:9"}))
+    return vm
+
+
+def test_map_info_says_how_confidence_was_decoded(tmp_path):
+    a, b = _map(0, True), _map(1, False)
+    a.save(tmp_path / "a.npz")
+    b.save(tmp_path / "b.npz")
+    res = runner.invoke(info_app, [str(tmp_path / "a.npz")])
+    assert res.exit_code == 0, res.output
+    want = float(np.mean(a.decode().confidence))
+    assert f"mean confidence {want:.3f} (calibrated P(label right), fitted on net rec frames 0:9)" in res.output
+    res = runner.invoke(info_app, [str(tmp_path / "b.npz")])
+    assert "(uncalibrated: mean_alpha x (1 - conflict) x belief)" in res.output
+
+
+def test_map_merge_notes_different_calibrations(tmp_path):
+    _map(0, True).save(tmp_path / "a.npz")
+    _map(1, False).save(tmp_path / "b.npz")
+    res = runner.invoke(merge_app, [str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "m")])
+    assert res.exit_code == 0, res.output
+    assert "different map calibrations" in res.output
+    report = json.loads((tmp_path / "m" / "merge.json").read_text())
+    assert "takes" in report["calibration_note"]
+    merged = VoxelMap.load(tmp_path / "m" / "map.npz")
+    assert merged.calibration is not None  # the first map's
+    res = runner.invoke(merge_app, [str(tmp_path / "b.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "n")])
+    assert res.exit_code == 0 and "calibrations" not in res.output
