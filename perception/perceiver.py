@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import time
 from typing import Final
 
 import numpy as np
@@ -155,6 +156,25 @@ def _cell_grid(
     return cells, counts
 
 
+class PartClock:
+    """Wall time spent in each part of perception, summed over frames (``ns``: part → ns), so a
+    run can say where a frame's perceive time goes (``metrics.json → perceive_ms_per_frame``)."""
+
+    def __init__(self) -> None:
+        self.ns: dict[str, int] = {}
+
+    def add(self, name: str, since_ns: int) -> int:
+        """Count the time from ``since_ns`` (``time.perf_counter_ns()``) to now as ``name``'s;
+        returns now."""
+        now = time.perf_counter_ns()
+        self.ns[name] = self.ns.get(name, 0) + now - since_ns
+        return now
+
+    def ms_per_frame(self, frames: int) -> dict[str, float]:
+        """Each part's milliseconds a frame over ``frames`` frames."""
+        return {k: v / 1e6 / max(frames, 1) for k, v in self.ns.items()}
+
+
 class Perceiver:
     """Runs the evidential segmenter and the α-Net on a frame and discounts the evidence.
 
@@ -212,6 +232,7 @@ class Perceiver:
         from .dual import DualBranchSegmenter
 
         self.dual = isinstance(segmenter, DualBranchSegmenter)
+        self.clock = PartClock()
         self.global_alpha, self.alpha_noisy, self.alpha_clean = (
             global_alpha,
             alpha_noisy,
@@ -236,7 +257,9 @@ class Perceiver:
         needs_net = self.segmenter is not None or (
             learned_mode and frame.trust is None and self.alpha_net is not None
         )
+        clock, t = self.clock, time.perf_counter_ns()
         x = self._input(frame, range_projection) if needs_net else None
+        t = clock.add("input", t)
         if self.dual:
             return self._perceive_dual(x, frame)
         on_image = self.segmenter is not None  # evidence on the range image, not per point
@@ -258,6 +281,7 @@ class Perceiver:
                 coarse = evidence.movedim(-1, 0)[None]
         else:
             raise ValueError(f"frame {frame.index}: no segmenter and no evidence in the frame")
+        t = clock.add("network", t)
         learned = None
         if learned_mode and frame.trust is not None:
             learned = torch.as_tensor(frame.trust, device=self.device)
@@ -274,6 +298,7 @@ class Perceiver:
         chooses = self.scale_choice is not None and learned is not None and frame.trust is None
         if chooses and range_projection is None:  # camera frames: the eyes choose the scale
             learned, distrust, _ = self.scale_choice.choose(x, learned)
+        t = clock.add("alpha", t)
         if range_projection is not None and on_image:
             evidence = evidence[self._rows_cols(range_projection)]
         obs = self.observe(
@@ -282,6 +307,7 @@ class Perceiver:
             None if learned is None else learned.float().cpu(),
             cells,
         )
+        clock.add("evidence_rule", t)
         obs.eyes_distrust = distrust
         return obs
 

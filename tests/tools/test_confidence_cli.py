@@ -52,3 +52,19 @@ def test_map_merge_notes_different_calibrations(tmp_path):
     assert merged.calibration is not None  # the first map's
     res = runner.invoke(merge_app, [str(tmp_path / "b.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "n")])
     assert res.exit_code == 0 and "calibrations" not in res.output
+
+
+def test_metrics_say_where_perceive_time_goes(tmp_path):
+    """metrics.json → perceive_ms_per_frame: the Perceiver's parts, which lie inside the perceive
+    stage's own time."""
+    from evmap.tools.cli import build_app
+
+    res = runner.invoke(build_app, ["synthetic://room?n_frames=4&width=96&height=72&seed=1", "--out", str(tmp_path), "-q",
+                                    "--overlap", "off"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    parts = m["perceive_ms_per_frame"]
+    assert {"input", "network", "alpha", "evidence_rule"} <= set(parts)
+    assert all(v >= 0 for v in parts.values()) and parts["network"] > 0
+    assert sum(parts.values()) <= m["stage_ms_per_frame"]["perceive"] * 1.02 + 0.5
+    assert 0 <= m["mean_confidence"] <= 1 and m["confidence_calibration"] is None

@@ -5,6 +5,7 @@ the depth's geometry as a second source of evidence, and the LiDAR sensor a scan
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -172,20 +173,26 @@ class PerceiveStage:
         """``(frame, observation, mismatch)`` of frame ``i``: a scan is read as its sensor (its
         intensity rescaled), the network and the eyes run, the geometry source joins; ``mismatch``
         says how the scan's sensor differs from the network's (None: it does not, or a camera)."""
+        clock, t = self.perceiver.clock, time.perf_counter_ns()
         proj, mismatch = None, None
         if frame.points is not None:
             # the sensor a scan is read as (the one rule map-eval lidar reads it by too): for the
             # real network (trained on KITTI's HDL-64E); the shipped range nets see every scan as
             # their synthetic HDL-64E, as before
             frame, proj, mismatch = self.read_scan(i, frame)
-        obs = self._sources_weighed(frame, self.perceiver.perceive(frame, proj))
+            clock.add("scan_reading", t)
+        obs = self.perceiver.perceive(frame, proj)
+        t = time.perf_counter_ns()
+        obs = self._sources_weighed(frame, obs)
         if self.auditor is not None and frame.rgb is not None:
             obs.source_conflict = self._audit(frame, obs)
+            t = clock.add("auditor", t)
         if self.geometry is not None and frame.depth_m is not None:  # a second source of evidence
             grid = obs.cell_bpa.shape[:2]
             groups = self.geometry.cell_groups(frame, obs.cells, grid)
             obs = self.perceiver.reobserve(obs, self.geometry.combine(obs.cell_evidence, groups),
                                            frame.noise_mask, obs.alpha)  # fmt: skip
+            clock.add("geometry", t)
         return frame, obs, mismatch
 
     def _audit(self, frame, obs) -> np.ndarray:

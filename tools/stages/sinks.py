@@ -140,6 +140,9 @@ class Sinks:
             # --overlap the other thread's work counts too; approximate: the kernel accounts
             # other threads' CPU time coarsely, so a short stage can read above the core count)
             # (null for a stage under 1 ms a frame: the CPU clock's tick would dominate)
+            # where perceive's time goes: input, network, alpha, evidence_rule (the Perceiver),
+            # scan_reading, auditor, geometry (the stage); ms a frame over the frames perceived
+            "perceive_ms_per_frame": perceiver.clock.ms_per_frame(st.frames),
             "stage_cores_busy": {
                 s: st.stage_cpu_ns[s] / ns if ns >= 1e6 * max(st.frames, 1) else None
                 for s, ns in st.stage_ns.items()
