@@ -177,4 +177,9 @@ def test_bench_pipeline_stage_table(shared_data, tmp_path):
     assert worst["mean_map_trust"]["compiled"] < 0.5  # the frame is discounted
     assert worst["mean_map_trust"]["compiled"] == pytest.approx(worst["mean_map_trust"]["numpy"])
     assert worst["speedup"] == pytest.approx(worst["ms"]["numpy"] / worst["ms"]["compiled"])
-    assert len(pipeline_lines(res)) == 2 + 6 + len(res["targets"]) + 1
+    # each run says where its perceive time went: the parts lie inside the stage's mean time
+    for r in res["rows"]:
+        assert {"network", "alpha", "evidence_rule"} <= set(r["perceive_parts_ms"])
+    lines = pipeline_lines(res)
+    assert len(lines) == 2 + 6 + 6 + len(res["targets"]) + 1
+    assert lines[8].startswith("  perceive of fastfcn 320x240: input ") and "network" in lines[8]

@@ -410,6 +410,7 @@ def bench_pipeline(models: Path | None, data: Path | None, n_frames: int) -> dic
                          "frames_per_s": m["frames_per_s"], "median_ms": per,
                          "share": {s: v / total for s, v in per.items()} if total else {},
                          "cores_busy": m["stage_cores_busy"], "voxels": m["voxels"],
+                         "perceive_parts_ms": m.get("perceive_ms_per_frame", {}),
                          "kernel_ms": kernel_ms(pipe)})  # fmt: skip
         worst = bench_map_trust_worst(seqs[(640, 480)], n_frames)
     targets = {}
@@ -585,6 +586,10 @@ def pipeline_lines(pipe: dict | None) -> list[str]:
         cells = " ".join(f"{r['median_ms'][s]:6.1f} {100 * r['share'].get(s, 0):3.0f}% {busy(r['cores_busy'][s])}"
                          for s in STAGES)  # fmt: skip
         lines.append(f"  {r['run']:30s} {r['size']:8s} {cells}  {r['frames_per_s']:6.1f}")
+    for r in pipe["rows"]:  # where perceive's time went (mean ms a frame, metrics.json's)
+        parts = ", ".join(f"{k} {v:.1f}" for k, v in r.get("perceive_parts_ms", {}).items() if v >= 0.05)
+        if parts:
+            lines.append(f"  perceive of {r['run']} {r['size']}: {parts} (ms a frame)")
     lines += [f"  {k}: {v['measured']:.1f} {'met' if v['met'] else 'NOT met'}"
               for k, v in pipe["targets"].items()]  # fmt: skip
     w = pipe.get("map_trust_worst")
