@@ -226,10 +226,17 @@ class VoxelMap:
         """Decode ``confidence`` with ``calibration`` from now on (None: :func:`uncalibrated_confidence`).
 
         Raises:
-            CalibrationError: it was fitted for other classes.
+            CalibrationError: it was fitted for other classes, or reads a quantity this map does
+                not track (``mean_alpha``, ``source_conflict``).
         """
         if calibration is not None:
             calibration.check_classes(self.class_names)
+            tracked = {"mean_alpha": self._alpha_sum is not None, "source_conflict": self._conflict_sum is not None}
+            missing = [f for f in calibration.features if not tracked.get(f, True)]
+            if missing:
+                from .confidence import CalibrationError
+
+                raise CalibrationError(f"the calibration reads {', '.join(missing)}, which this map does not track")
         self.calibration = calibration
 
     # Public interface ---------------------------------------------------------------------

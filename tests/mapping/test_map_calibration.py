@@ -116,6 +116,8 @@ def test_a_map_carries_its_calibration(tmp_path):
     assert any("calibrated P(label right), fitted on test" in c for c in comments)
     with pytest.raises(CalibrationError, match="fitted for 3 classes"):
         VoxelMap(0.1, 2, calibration=cal)
+    with pytest.raises(CalibrationError, match="reads mean_alpha, which this map does not track"):
+        VoxelMap(0.1, 3, class_names=("a", "b", "c"), calibration=cal)
 
 
 def test_uncalibrated_confidence_by_hand():
