@@ -5,8 +5,9 @@ of being right (measured on real scenes: docs/results.md, *A map that knows wher
 A :class:`MapCalibration` turns a voxel's fused quantities into that probability:
 
 1. features of each decoded voxel (:data:`FEATURES`), standardised;
-2. a logistic score ``s = b + b_label + Σ_f w_f x_f`` (``b_label``: an offset per class, shrunk
-   towards 0 by an L2 penalty so that rare classes keep the global curve);
+2. a logistic score ``s = b + b_label + Σ_f (w_f + w_label,f) x_f`` (``b_label``, ``w_label``: an
+   offset and a change of the weights per class, shrunk towards 0 by L2 penalties so that rare
+   classes keep the global curve);
 3. a monotone (isotonic) map of ``s`` to the share of right voxels, so the output is calibrated
    on the frames it was fitted on even where the logistic curve is not the right shape; kept as
    at most 64 knots (the means of equal-count runs of voxels), interpolated linearly.
@@ -32,10 +33,10 @@ FEATURES: Final[tuple[str, ...]] = (
     "belief", "ignorance", "conflict", "total_conflict", "log_n_obs", "mean_alpha",
     "source_conflict", "margin",
 )  # fmt: skip
-#: Features a calibration reads unless told otherwise: the mean conflict per fusion (with an offset
-#: per class), what 2-fold cross-validation within the shared Replica fitting frames 400–590 chose
-#: for MOSAIC's default map (docs/results.md, *A map that knows where it is wrong*).
-DEFAULT_FEATURES: Final[tuple[str, ...]] = ("conflict",)
+#: Features a calibration reads unless told otherwise: the mean conflict per fusion and the number
+#: of views (with the class terms), what 2-fold cross-validation within the shared Replica fitting
+#: frames 400–590 chose for MOSAIC's default map (docs/results.md, *A map that knows where it is wrong*).
+DEFAULT_FEATURES: Final[tuple[str, ...]] = ("conflict", "log_n_obs")
 #: The candidates ``map-train --mode map_calibrate`` chooses among by cross-validation.
 CANDIDATE_FEATURES: Final[tuple[str, ...]] = ("belief", "ignorance", "conflict", "total_conflict",
                                               "log_n_obs", "mean_alpha", "margin")
@@ -96,6 +97,8 @@ class MapCalibration:
         mean, scale: standardisation of each feature ``(F,)``.
         weights: logistic weights ``(F,)``; ``bias``: the intercept.
         class_bias: per-class offsets ``(K,)`` (zeros for a global calibration).
+        class_weights: per-class changes of the weights ``(K, F)`` (zeros for a global
+            calibration): class ``k``'s score reads ``weights + class_weights[k]``.
         knots_x, knots_y: the isotonic map of the logistic score, increasing knots (linear
             interpolation between them, constant beyond).
         class_names: the classes it was fitted for (a map of other classes is refused).
@@ -112,12 +115,17 @@ class MapCalibration:
     knots_y: np.ndarray
     class_names: tuple[str, ...]
     fitted_with: dict = field(default_factory=dict)
+    class_weights: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.class_weights is None:
+            self.class_weights = np.zeros((len(self.class_names), len(self.features)))
 
     def score(self, view) -> npt.NDArray[np.float64]:
         """The logistic score ``(M,)`` of the decoded voxels ``view``."""
         x = (feature_matrix(view, self.features) - self.mean) / self.scale
         labels = np.asarray(view.labels, np.int64)
-        return self.bias + x @ self.weights + self.class_bias[labels]
+        return self.bias + x @ self.weights + self.class_bias[labels] + (x * self.class_weights[labels]).sum(1)
 
     def confidence(self, view) -> npt.NDArray[np.float32]:
         """P(label right) ``(M,)`` float32 in [0, 1] of the decoded voxels ``view``."""
@@ -139,7 +147,8 @@ class MapCalibration:
         return json.dumps({
             "format": FORMAT, "version": 1, "features": list(self.features), "mean": f(self.mean),
             "scale": f(self.scale), "weights": f(self.weights), "bias": float(self.bias),
-            "class_bias": f(self.class_bias), "knots_x": f(self.knots_x), "knots_y": f(self.knots_y),
+            "class_bias": f(self.class_bias), "class_weights": np.asarray(self.class_weights).tolist(),
+            "knots_x": f(self.knots_x), "knots_y": f(self.knots_y),
             "class_names": list(self.class_names), "fitted_with": self.fitted_with,
         }, indent=1)  # fmt: skip
 
@@ -153,13 +162,16 @@ class MapCalibration:
             arr = lambda k: np.asarray(d[k], np.float64)  # noqa: E731
             cal = cls(tuple(d["features"]), arr("mean"), arr("scale"), arr("weights"), float(d["bias"]),
                       arr("class_bias"), arr("knots_x"), arr("knots_y"), tuple(d["class_names"]),
-                      dict(d.get("fitted_with", {})))  # fmt: skip
+                      dict(d.get("fitted_with", {})),
+                      np.asarray(d["class_weights"], np.float64).reshape(len(d["class_names"]), len(d["features"]))
+                      if "class_weights" in d else None)  # fmt: skip
         except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, CalibrationError):
                 raise
             raise CalibrationError(f"{where}: not a readable map calibration ({exc})") from None
         nf, k = len(cal.features), len(cal.class_names)
         ok = (cal.mean.shape == cal.scale.shape == cal.weights.shape == (nf,) and cal.class_bias.shape == (k,)
+              and cal.class_weights.shape == (k, nf) and np.isfinite(cal.class_weights).all()
               and cal.knots_x.shape == cal.knots_y.shape and cal.knots_x.size >= 1
               and np.all(np.diff(cal.knots_x) >= 0) and np.all(np.diff(cal.knots_y) >= -1e-12)
               and np.all(cal.scale > 0) and all(np.isfinite(a).all() for a in
@@ -191,15 +203,18 @@ class MapCalibration:
 
 def fit_calibration(view, correct: npt.ArrayLike, features: tuple[str, ...] = DEFAULT_FEATURES,
                     per_class: bool = True, l2: float = 1e-3, class_l2: float = 1e-2,
-                    max_knots: int = 64, fitted_with: dict | None = None) -> MapCalibration:  # fmt: skip
+                    slope_l2: float = 1e-2, max_knots: int = 64,
+                    fitted_with: dict | None = None) -> MapCalibration:  # fmt: skip
     """Fit a :class:`MapCalibration` on decoded voxels ``view`` whose labels are ``correct (M,)``.
 
     Args:
         view: the decoded voxels (a ``MapView``, or any object with its attributes).
         correct: whether each voxel's label is right ``(M,)`` bool.
         features: what the score reads (:data:`FEATURES`).
-        per_class: fit an offset per class (else one global curve).
-        l2, class_l2: L2 penalties of the weights and of the class offsets (per voxel).
+        per_class: fit an offset and a change of the weights per class, both shrunk towards the
+            global curve (else one global curve).
+        l2, class_l2, slope_l2: L2 penalties of the weights, of the class offsets and of the
+            per-class changes of the weights (per voxel).
         max_knots: the isotonic map keeps at most this many knots.
 
     Raises:
@@ -222,27 +237,40 @@ def fit_calibration(view, correct: npt.ArrayLike, features: tuple[str, ...] = DE
     onehot_counts = np.bincount(labels, minlength=k)
     yf = y.astype(np.float64)
 
+    nc = k * nf if per_class else 0  # per-class changes of the weights, class-major
+
+    def unpack(theta):
+        w, b = theta[:nf], theta[nf]
+        cb = theta[nf + 1 : nf + 1 + k] if per_class else np.zeros(k)
+        cw = theta[nf + 1 + k :].reshape(k, nf) if per_class else np.zeros((k, nf))
+        return w, b, cb, cw
+
     def loss(theta):
-        w, b, cb = theta[:nf], theta[nf], theta[nf + 1 :]
-        s = b + z @ w + (cb[labels] if per_class else 0.0)
+        w, b, cb, cw = unpack(theta)
+        s = b + z @ w + cb[labels] + (z * cw[labels]).sum(1)
         # log(1 + e^s) − y s, stably; gradient (σ(s) − y)
         nll = np.logaddexp(0.0, s) - yf * s
         g = 1.0 / (1.0 + np.exp(-s)) - yf
-        val = nll.mean() + l2 * (w @ w) + class_l2 * (cb @ cb)
+        val = nll.mean() + l2 * (w @ w) + class_l2 * (cb @ cb) + slope_l2 * float((cw * cw).sum())
         grad = np.empty_like(theta)
         grad[:nf] = z.T @ g / n + 2 * l2 * w
         grad[nf] = g.mean()
-        grad[nf + 1 :] = (np.bincount(labels, g, minlength=k) / n if per_class else 0.0) + 2 * class_l2 * cb
+        if per_class:
+            grad[nf + 1 : nf + 1 + k] = np.bincount(labels, g, minlength=k) / n + 2 * class_l2 * cb
+            gz = np.zeros((k, nf))
+            np.add.at(gz, labels, z * g[:, None])
+            grad[nf + 1 + k :] = (gz / n + 2 * slope_l2 * cw).reshape(-1)
         return val, grad
 
-    theta0 = np.zeros(nf + 1 + k)
+    theta0 = np.zeros(nf + 1 + (k + nc if per_class else 0))
     theta0[nf] = _logit(np.array([yf.mean()]))[0]
-    res = minimize(loss, theta0, jac=True, method="L-BFGS-B", options={"maxiter": 500})
-    w, b, cb = res.x[:nf], float(res.x[nf]), res.x[nf + 1 :]
-    if not per_class:
-        cb = np.zeros(k)
-    cb = np.where(onehot_counts > 0, cb, 0.0)
-    s = b + z @ w + cb[labels]
+    res = minimize(loss, theta0, jac=True, method="L-BFGS-B", options={"maxiter": 1000})
+    w, b, cb, cw = unpack(res.x)
+    b = float(b)
+    seen = onehot_counts > 0
+    cb = np.where(seen, cb, 0.0)
+    cw = np.where(seen[:, None], cw, 0.0)
+    s = b + z @ w + cb[labels] + (z * cw[labels]).sum(1)
     order = np.argsort(s, kind="stable")
     fitted = isotonic_regression(yf[order], increasing=True).x
     # at most max_knots knots: the mean score and the mean fitted value of equal-count runs of
@@ -254,7 +282,7 @@ def fit_calibration(view, correct: npt.ArrayLike, features: tuple[str, ...] = DE
     kx, first = np.unique(kx, return_index=True)
     ky = np.maximum.accumulate(ky[first])
     return MapCalibration(tuple(features), mean, scale, w, b, cb, kx, ky, tuple(view_class_names(view, k)),
-                          dict(fitted_with or {}, voxels=int(n), accuracy=float(yf.mean())))  # fmt: skip
+                          dict(fitted_with or {}, voxels=int(n), accuracy=float(yf.mean())), cw)  # fmt: skip
 
 
 def view_class_names(view, k: int) -> tuple[str, ...]:

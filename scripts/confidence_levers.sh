@@ -25,14 +25,17 @@ row() {  # NAME FUSION AUDITOR SEGMENTER CALIBRATE(yes|no)
   fi
   $B/map-eval semantic "$REPLICA" --frames 20:41 --config "$d/config.yaml" --map-calibration "$calib" \
     --out "$d/eval" > "$d/eval.log" 2>&1
-  $B/map-build "$KITCHEN" --config "$d/config.yaml" --map-calibration "$calib" -n 100 -q --out "$d/kitchen" > "$d/kitchen.log" 2>&1
+  if [ -z "${LEVERS_NO_KITCHEN:-}" ]; then  # LEVERS_NO_KITCHEN=1: the Replica columns only
+    $B/map-build "$KITCHEN" --config "$d/config.yaml" --map-calibration "$calib" -n 100 -q --out "$d/kitchen" > "$d/kitchen.log" 2>&1
+  fi
   .venv/bin/python - "$name" "$d" <<'PY'
 import json, sys
 name, d = sys.argv[1], sys.argv[2]
 r = json.load(open(f"{d}/eval/results.json")); c = r["confidence"]
 if name.startswith("belief"):  # the map's belief as its confidence (what evmap exported before)
     c = r["belief"]; c["fields"]["1-confidence"] = c["fields"]["1-belief"]
-k = json.load(open(f"{d}/kitchen/metrics.json"))
+import os
+k = json.load(open(f"{d}/kitchen/metrics.json")) if os.path.exists(f"{d}/kitchen/metrics.json") else {"frames_per_s": float("nan")}
 print(f"| {name} | {r['voxel_miou']:.3f} | {c['accuracy']:.3f} | {c['mean_confidence']:.3f} | {c['ece']:.3f} | "
       f"{c['fields']['1-confidence']['auroc']:.3f} | {c['fields']['1-confidence']['aupr']:.3f} | {c['aurc']:.3f} | {k['frames_per_s']:.1f} |")
 PY

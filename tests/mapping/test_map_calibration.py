@@ -137,3 +137,24 @@ def test_uncalibrated_confidence_by_hand():
     plain.integrate(p, np.array([[0.6, 0.2, 0.2]], np.float32))
     plain.integrate(p, np.array([[0.1, 0.6, 0.3]], np.float32))
     assert plain.decode().confidence[0] == pytest.approx(0.30, abs=1e-6)
+
+
+def test_per_class_slopes_follow_a_class_whose_curve_is_flat():
+    # class a: σ(2 − 6·conflict); b: the same; c: σ(−1) whatever its conflict
+    rng = np.random.default_rng(7)
+
+    def draw(n, r):
+        view, _, _ = synthetic(n, r)
+        p = np.where(view.labels == 2, 1 / (1 + np.exp(1.0)), 1 / (1 + np.exp(-(2 - 6 * view.conflict))))
+        return view, r.uniform(0, 1, n) < p, p
+
+    view, right, _ = draw(60_000, rng)
+    test, _, p_true = draw(20_000, np.random.default_rng(8))
+    cal = fit_calibration(view, right, ("conflict",), per_class=True, slope_l2=1e-5, class_l2=1e-5)
+    assert np.abs(cal.confidence(test) - p_true).mean() < 0.03
+    c = test.labels == 2
+    lo, hi = (cal.confidence(test)[c & (test.conflict < b)].mean() for b in (0.2, 2.0))
+    assert cal.confidence(test)[c & (test.conflict > 0.8)].mean() == pytest.approx(0.269, abs=0.04)  # flat,
+    assert lo == pytest.approx(0.269, abs=0.04) and hi == pytest.approx(0.269, abs=0.03)  # not falling
+    again = MapCalibration.from_json(cal.to_json())
+    np.testing.assert_array_equal(again.class_weights, cal.class_weights)
