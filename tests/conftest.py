@@ -93,6 +93,8 @@ SLOW = (
     "tests/tools/test_semantic_eval.py::test_semantic_eval_matches_an_independent_computation",
     "tests/tools/test_semantic_eval.py::test_semantic_eval_on_replica",
     "tests/tools/test_trust_bounds.py::test_trust_bounds_cli_end_to_end",
+    "tests/tools/test_confidence_cli.py::test_map_train_map_calibrate_on_replica",
+    "tests/tools/test_confidence_cli.py::test_metrics_say_where_perceive_time_goes",
 )
 
 
