@@ -321,7 +321,7 @@ class MappingConfig:
         help="auto | off | FILE: the map calibration that decodes each voxel's confidence (the "
         "probability that its label is right; map-train --mode map_calibrate). auto = the one "
         "shipped for the segmenter when it was fitted with this run's fusion rule and policy; off "
-        "(or none found): confidence = belief.")
+        "(or none found): uncalibrated, confidence = mean alpha x (1 - conflict) x belief.")
 
 
 @dataclass

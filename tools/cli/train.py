@@ -342,7 +342,7 @@ def train(
         Path | None, typer.Option(help="map_calibrate: a map-build YAML config the labelled frames are mapped with.")
     ] = None,
     global_calibration: Annotated[
-        bool, typer.Option(help="map_calibrate: one curve for every class (default: an offset per class too).")
+        bool, typer.Option(help="map_calibrate: one curve for every class (default: an offset and weights per class too).")
     ] = False,
     show_version: VersionOption = False,
 ) -> None:
