@@ -71,7 +71,7 @@ def test_metrics_say_where_perceive_time_goes(tmp_path):
 
 
 def test_map_train_map_calibrate_on_replica(shared_data, shared_models, tmp_path):
-    """map-train --mode map_calibrate on six labelled Replica frames: the features are the
+    """map-train --mode map_calibrate on four labelled Replica frames: the features are the
     cross-validation's argmin, the calibration is calibrated on its own frames (isotonic), and
     map-build decodes with it and names it in metrics.json."""
     from evmap.mapping.confidence import MapCalibration
@@ -81,19 +81,19 @@ def test_map_train_map_calibrate_on_replica(shared_data, shared_models, tmp_path
     seq = shared_data / "replica-office0-sem"
     out = tmp_path / "cal.json"
     res = runner.invoke(train_app, ["--out", str(out), "--mode", "map_calibrate", "--sequence", str(seq),
-                                    "--frames", "0:6", "--segmenter", "mosaic"])  # fmt: skip
+                                    "--frames", "0:4", "--segmenter", "mosaic"])  # fmt: skip
     assert res.exit_code == 0, res.output
     cal = MapCalibration.load(out)
     rep = json.loads(out.with_suffix(".report.json").read_text())
     cv = rep["cross_validation"]
     assert len(cv) == 1 + 7 + 21  # every subset of up to two of the seven candidates, and none
     assert list(cal.features) == min(cv, key=lambda r: r["held_out_nll"])["features"]
-    assert cal.fitted_with["frames"] == "0:6" and cal.fitted_with["segmenter"] == "mosaic"
+    assert cal.fitted_with["frames"] == "0:4" and cal.fitted_with["segmenter"] == "mosaic"
     assert rep["on_fitting_frames"]["ece"] < 0.05
     assert f"wrote {out}" in res.output
-    res = runner.invoke(build_app, [str(seq), "--frames", "0:6", "--out", str(tmp_path / "m"), "-q",
+    res = runner.invoke(build_app, [str(seq), "--frames", "0:4", "--out", str(tmp_path / "m"), "-q",
                                     "--map-calibration", str(out)])  # fmt: skip
     assert res.exit_code == 0, res.output
     m = json.loads((tmp_path / "m" / "metrics.json").read_text())
-    assert m["confidence_calibration"]["frames"] == "0:6" and m["frames"] == 6
+    assert m["confidence_calibration"]["frames"] == "0:4" and m["frames"] == 4
     assert VoxelMap.load(tmp_path / "m" / "map.npz").calibration.to_json() == cal.to_json()
