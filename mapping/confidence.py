@@ -221,6 +221,7 @@ def fit_calibration(view, correct: npt.ArrayLike, features: tuple[str, ...] = DE
         ValueError: no voxel, or every voxel right (or every one wrong): nothing to fit.
     """
     from scipy.optimize import isotonic_regression, minimize
+    from scipy.special import expit
 
     y = np.asarray(correct, bool).reshape(-1)
     n = len(y)
@@ -236,7 +237,6 @@ def fit_calibration(view, correct: npt.ArrayLike, features: tuple[str, ...] = DE
     nf = z.shape[1]
     onehot_counts = np.bincount(labels, minlength=k)
     yf = y.astype(np.float64)
-
     nc = k * nf if per_class else 0  # per-class changes of the weights, class-major
 
     def unpack(theta):
@@ -250,7 +250,7 @@ def fit_calibration(view, correct: npt.ArrayLike, features: tuple[str, ...] = DE
         s = b + z @ w + cb[labels] + (z * cw[labels]).sum(1)
         # log(1 + e^s) − y s, stably; gradient (σ(s) − y)
         nll = np.logaddexp(0.0, s) - yf * s
-        g = 1.0 / (1.0 + np.exp(-s)) - yf
+        g = expit(s) - yf
         val = nll.mean() + l2 * (w @ w) + class_l2 * (cb @ cb) + slope_l2 * float((cw * cw).sum())
         grad = np.empty_like(theta)
         grad[:nf] = z.T @ g / n + 2 * l2 * w
