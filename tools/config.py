@@ -451,6 +451,8 @@ def _coerce(value: Any, current: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected a number, got {value!r}") from None
     if isinstance(current, list) and not isinstance(value, list):
         raise ConfigError(f"{where}: expected a list, got {value!r}")
+    if isinstance(current, str) and isinstance(value, bool):
+        return "on" if value else "off"  # YAML 1.1 reads an unquoted on / off as a boolean
     if isinstance(current, str) and not isinstance(value, str):
         raise ConfigError(f"{where}: expected a string, got {value!r}")
     return value

@@ -93,3 +93,17 @@ def test_settings_from_a_file_that_were_options_only_before(tmp_path):
     bad = runner.invoke(build_app, ["synthetic://room", "--onnx-mean", "1,x"])
     assert bad.exit_code == 2
     assert bad.output.strip() == "map-build: error: --onnx-mean: expected comma-separated numbers, got '1,x'"
+
+
+def test_unquoted_on_and_off_in_a_config_file_are_the_words(tmp_path):
+    """YAML reads an unquoted ``off`` as False: a setting that takes words gets ``off`` back;
+    a word the setting does not take is still refused by name."""
+    from evmap.tools.config import ConfigError, load_config
+
+    f = tmp_path / "c.yaml"
+    f.write_text("perception:\n  auditor: off\n  overlap: off\n  geometry: on\n")
+    cfg = load_config(f, {})
+    assert (cfg.perception.auditor, cfg.perception.overlap, cfg.perception.geometry) == ("off", "off", "on")
+    f.write_text("mapping:\n  fusion: off\n")
+    with pytest.raises(ConfigError, match="mapping.fusion must be one of"):
+        load_config(f, {})
