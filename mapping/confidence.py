@@ -41,6 +41,8 @@ DEFAULT_FEATURES: Final[tuple[str, ...]] = ("conflict", "log_n_obs")
 CANDIDATE_FEATURES: Final[tuple[str, ...]] = ("belief", "ignorance", "conflict", "total_conflict",
                                               "log_n_obs", "mean_alpha", "margin")
 FORMAT: Final[str] = "evmap-map-calibration"
+#: How a map without a calibration computes its confidence (said in the PLY header, map-info, map-eval).
+UNCALIBRATED: Final[str] = "mean_alpha x (1 - conflict) x belief"
 _EPS = 1e-6
 
 

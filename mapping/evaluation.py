@@ -74,7 +74,7 @@ def summary_sums(view: MapView) -> dict[str, float]:
     ``confidence`` / ``confidence_n`` over those with a finite confidence."""
     u = np.asarray(view.ignorance, np.float64)
     c = np.asarray(view.conflict, np.float64)[np.asarray(view.n_obs) > 1]
-    q = np.asarray(view.confidence if view.confidence is not None else view.belief, np.float64)
+    q = np.asarray(view.confidence, np.float64)
     fu, fc, fq = np.isfinite(u), np.isfinite(c), np.isfinite(q)
     return {"ignorance": float(u[fu].sum()), "ignorance_n": int(fu.sum()),
             "conflict": float(c[fc].sum()), "conflict_n": int(fc.sum()),

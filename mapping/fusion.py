@@ -105,6 +105,13 @@ def combine_into(rule: str, num_classes: int, state: np.ndarray, slots: np.ndarr
     state[slots] = cur
 
 
+def cautious_increments(dempster: np.ndarray) -> npt.NDArray[np.float32]:
+    """The cautious rule's increments ``(G, 2K+1)`` from Dempster's ``[a (K), log u]`` ``(G, K+1)``:
+    ``a`` for the max columns, then Dempster's own state."""
+    k = dempster.shape[1] - 1
+    return np.concatenate([dempster[:, :k], dempster], axis=1)
+
+
 def check_rule(rule: str) -> None:
     """Raise ``ValueError`` for an unknown rule name."""
     if rule not in FUSION_RULES:
@@ -127,8 +134,7 @@ def encode(rule: str, bpa: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
         np.log(u / total, out=out[:, k])
         return out
     if rule == "cautious":
-        d = encode("dempster", m)
-        return np.concatenate([d[:, :k], d], axis=1)
+        return cautious_increments(encode("dempster", m))
     if rule == "cumulative":
         return ds.bpa_to_evidence(m).astype(np.float32)
     if rule == "bayes":

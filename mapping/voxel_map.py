@@ -28,6 +28,7 @@ from .kernels import (
     dempster_encode,
     dempster_summary,
 )
+from .confidence import UNCALIBRATED
 from .map_files import MapFileError, classes_comment, load_npz, save_npz, write_ply
 
 if HAVE_NUMBA:
@@ -619,7 +620,7 @@ class VoxelMap:
             + (" source_conflict" if v.mean_source_conflict is not None else "") + " in [0, 1]; "
             "label = class index; n_obs = fused observations",
             "evmap confidence " + ("calibrated P(label right), " + _fitted_on(self.calibration)
-                                   if self.calibration is not None else "= mean_alpha x (1 - conflict) x belief (no calibration)"),
+                                   if self.calibration is not None else f"= {UNCALIBRATED} (no calibration)"),
         ]
         return fields, comments
 
@@ -665,8 +666,7 @@ class VoxelMap:
     def _encode(self, m: np.ndarray) -> np.ndarray:
         """Additive increments of BPAs ``m (G, K+1)`` under the map's rule."""
         if self.fusion == "cautious":
-            d = dempster_encode(m)
-            return np.concatenate([d[:, : self.num_classes], d], axis=1)
+            return fusion.cautious_increments(dempster_encode(m))
         return dempster_encode(m) if self.fusion == "dempster" else fusion.encode(self.fusion, m)
 
     def _find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -743,12 +743,12 @@ class VoxelMap:
             mean_sc = (self._conflict_sum[slots] / np.maximum(n_obs, 1)).astype(np.float32)
         view = MapView(keys.copy(), centers, d.labels, d.probs, d.masses, d.belief, d.ignorance,
                        d.conflict, d.total_conflict, n_obs, colors, mean_alpha, mean_sc,
-                       uncalibrated_confidence(d.belief, d.conflict, mean_alpha), self.class_names)  # fmt: skip
-        if self.calibration is None:
-            return view
+                       None, self.class_names)  # fmt: skip
         import dataclasses
 
-        return dataclasses.replace(view, confidence=self.calibration.confidence(view))
+        conf = (uncalibrated_confidence(d.belief, d.conflict, mean_alpha) if self.calibration is None
+                else self.calibration.confidence(view))  # fmt: skip
+        return dataclasses.replace(view, confidence=conf)
 
 
 def uncalibrated_confidence(belief: np.ndarray, conflict: np.ndarray,

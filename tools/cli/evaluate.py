@@ -517,8 +517,10 @@ def eval_semantic(
     typer.echo(f"map-eval: {r['labelled_by']}: voxel mIoU {r['voxel_miou']:.3f}, voxel accuracy "
                f"{r['voxel_accuracy']:.3f}{pix} over {len(r['scored_classes'])} classes "
                f"({r['voxels_labelled']} labelled voxels, {r['frames']} frames); wrote {out}/results.json")  # fmt: skip
+    from evmap.mapping.confidence import UNCALIBRATED
+
     cal = r["confidence"].get("calibration")
-    typer.echo(f"map-eval: confidence ({'calibrated on ' + str(cal.get('sequence')) + ' frames ' + str(cal.get('frames')) if cal else 'uncalibrated: mean_alpha x (1 - conflict) x belief'}): "
+    typer.echo(f"map-eval: confidence ({'calibrated on ' + str(cal.get('sequence')) + ' frames ' + str(cal.get('frames')) if cal else 'uncalibrated: ' + UNCALIBRATED}): "
                f"{r['line']}; wrote {out}/reliability.png, {out}/risk_coverage.png")  # fmt: skip
 
 

@@ -111,9 +111,11 @@ def info(
     typer.echo(f"mean ignorance {fmt(s['mean_ignorance'])}, mean conflict {fmt(s['mean_conflict'])} "
                f"(voxels seen twice or more), mean alpha {fmt(s['mean_alpha'])}, "
                f"mean observations {fmt(s['mean_observations'])}")  # fmt: skip
+    from evmap.mapping.confidence import UNCALIBRATED
+
     cal = s["calibration"]
     how = (f"calibrated P(label right), fitted on {cal.get('segmenter', '?')} {cal.get('sequence', '?')} frames "
-           f"{cal.get('frames', '?')}" if cal else "uncalibrated: mean_alpha x (1 - conflict) x belief")  # fmt: skip
+           f"{cal.get('frames', '?')}" if cal else f"uncalibrated: {UNCALIBRATED}")  # fmt: skip
     typer.echo(f"mean confidence {fmt(s['mean_confidence'])} ({how})")
     if s["config"]:
         typer.echo("built with (config.yaml):")

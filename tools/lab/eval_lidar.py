@@ -92,7 +92,7 @@ def fused_map_scores(sequence: str, kind: str, checkpoint, models, voxel_size_m:
         at_points.append(metrics.mean_iou(q.labels[keep], yy[keep], len(names), present="gt")[0])
         hits, n_points = hits + int((q.labels[keep] == yy[keep]).sum()), n_points + int(keep.sum())
     return {"voxels": int(has.sum()), "voxel_size_m": voxel_size_m, "frames": m["frames"],
-            "voxel_miou": float(miou), "voxel_accuracy": float((view.labels[has] == y[has]).mean()),
+            "voxel_miou": float(miou), "voxel_accuracy": float(correct.mean()),
             "point_miou_per_scan": [float(v) for v in at_points],
             "point_miou_mean": float(np.mean(at_points)), "confidence": report,
             "point_accuracy": hits / max(n_points, 1),
@@ -247,28 +247,27 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     and the trust of a scan of another sensor). A recorded sequence (one scan or more) is also
     mapped as map-build maps it (``voxel_size_m``) and its fused map scored per voxel, with the
     voxels' confidence (``reliability.png``, ``risk_coverage.png``)."""
-    from evmap.mapping import metrics
     from evmap.datasets.lidar_presets import scan_reading
+    from evmap.mapping import metrics
     from evmap.perception.perceiver import Perceiver
 
     from ..config import PerceptionConfig
     from ..stages.clock import finite as _finite
+    from ..stages.trust import FrameTrust
 
     seq, net, note, loaded, lut = _open(sequence, segmenter, checkpoint, models)
     names = loaded.class_names
     perc = Perceiver(loaded.segmenter, loaded.alpha_net, "scale", loaded.temperature)
     plain = Perceiver(loaded.segmenter, None, "none", loaded.temperature)
-    mismatch_alpha = np.float32(PerceptionConfig().sensor_mismatch_alpha)
+    trust = FrameTrust(PerceptionConfig(), perc)  # map-build's defaults: a scan of another sensor trusted less
     sensors: list[str | None] = []
 
     def perceive(frame):
         # map-build's rule (datasets.lidar_presets.scan_reading): the sensor, the projection, the
-        # remission's scale, and a scan of another sensor trusted less
+        # remission's scale; then map-build's frame trust
         r = scan_reading(frame, "auto", 2048, estimate=net == "mininet3d")
         sensors.append(r.mismatch)
-        obs = perc.perceive(r.frame, r.projection)
-        if r.mismatch is not None:
-            obs.alpha = obs.alpha * mismatch_alpha
+        obs = trust.apply(frame.index, r.frame, perc.perceive(r.frame, r.projection), r.mismatch)
         return obs, plain.perceive(r.frame, r.projection), r.projection
 
     (p, y, u), alphas, scans, corrupted = _scan_pass(seq, lut, perceive, len(names), net == "mininet3d",
@@ -297,6 +296,7 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
     out = Path(out_dir)
     mismatched = sorted({m for m in sensors if m is not None})
     res["sensor_mismatch"] = mismatched[0] if mismatched else None
+    out.mkdir(parents=True, exist_ok=True)
     if not str(sequence).startswith("synthetic://"):
         res["fused"] = fused_map_scores(sequence, net, checkpoint, models, voxel_size_m, out / "map", names)
         conf_correct = res["fused"].pop("_confidence_correct")
@@ -304,8 +304,6 @@ def run(sequence: str, out_dir: str | Path, checkpoint: str | None = None,
                        + metrics.report_line(res["fused"]["confidence"]))  # fmt: skip
         from .eval_semantic import confidence_pictures
 
-        out.mkdir(parents=True, exist_ok=True)
         confidence_pictures(*conf_correct, out, f"{net}: voxel confidence")
-    out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(_finite(res), indent=2))
     return res

@@ -25,6 +25,7 @@ import numpy.typing as npt
 from evmap.datasets import DatasetError
 from evmap.mapping import metrics
 from evmap.mapping.class_map import ClassMap, ClassMapError, read_label_classes
+from evmap.mapping.confidence import UNCALIBRATED
 from evmap.mapping.evaluation import VoxelGroundTruth
 
 from ..config import BuildConfig
@@ -218,7 +219,7 @@ class SemanticScorer:
         wrong = ~correct
         out["auroc_ignorance_wrong"] = metrics.auroc(np.nan_to_num(view.ignorance[valid], nan=0.0), wrong)
         out["auroc_conflict_wrong"] = metrics.auroc(np.nan_to_num(view.conflict[valid], nan=0.0), wrong)
-        conf = view.confidence[valid] if view.confidence is not None else belief
+        conf = view.confidence[valid]
         out["confidence"] = metrics.uncertainty_report(conf, correct, uncertainty_fields(view, valid))
         out["belief"] = metrics.uncertainty_report(belief, correct, {"1-belief": 1 - belief})
         out["voxel_ece_confidence"] = out["confidence"]["ece"]
@@ -235,8 +236,7 @@ def uncertainty_fields(view, sel) -> dict[str, np.ndarray]:
     """Every exported uncertainty field of a decoded map ``view`` at the voxels ``sel``, each
     oriented so that high means "likely wrong": ``1-confidence``, ``1-belief``, ``ignorance``,
     ``conflict``, ``total_conflict``, and where tracked ``1-mean_alpha``, ``source_conflict``."""
-    conf = view.confidence if view.confidence is not None else view.belief
-    out = {"1-confidence": 1 - conf[sel], "1-belief": 1 - view.belief[sel], "ignorance": view.ignorance[sel],
+    out = {"1-confidence": 1 - view.confidence[sel], "1-belief": 1 - view.belief[sel], "ignorance": view.ignorance[sel],
            "conflict": view.conflict[sel], "total_conflict": view.total_conflict[sel]}  # fmt: skip
     if view.mean_alpha is not None:
         out["1-mean_alpha"] = 1 - view.mean_alpha[sel]
@@ -378,7 +378,7 @@ def run(cfg: BuildConfig, out: Path, labels: str | Path | None = None,
     res["line"] = summary_line(res)
     (out / "results.json").write_text(json.dumps(res, indent=2))
     _pictures(res, sc, view, out)
-    what = "calibrated" if cal is not None else "uncalibrated: mean_alpha x (1 - conflict) x belief"
+    what = "calibrated" if cal is not None else f"uncalibrated: {UNCALIBRATED}"
     confidence_pictures(sc._confidence, sc._correct, out, f"{pipe.perception.kind}: confidence ({what})")
     return res
 

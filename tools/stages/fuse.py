@@ -88,7 +88,7 @@ def resolve_calibration(m, segmenter: str, class_names: tuple[str, ...], warn):
     Raises:
         PipelineError: a named file that cannot be read or was fitted for other classes.
     """
-    from evmap.mapping.confidence import CalibrationError, MapCalibration
+    from evmap.mapping.confidence import UNCALIBRATED, CalibrationError, MapCalibration
 
     from ..config import DEFAULT_MAP_CALIBRATION
     from .clock import PipelineError
@@ -104,14 +104,14 @@ def resolve_calibration(m, segmenter: str, class_names: tuple[str, ...], warn):
         cal.check_classes(class_names)
     except CalibrationError as exc:
         if choice == "auto":
-            warn(f"map calibration: {exc}; confidence = belief")
+            warn(f"map calibration: {exc}; confidence uncalibrated ({UNCALIBRATED})")
             return None
         raise PipelineError(str(exc)) from None
     fitted = cal.fitted_with
     differs = [f"{k} {fitted[k]!r} (this run: {getattr(m, k)!r})" for k in ("fusion", "policy")
                if k in fitted and fitted[k] != getattr(m, k)]  # fmt: skip
     if differs and choice == "auto":
-        return None  # fitted for other settings: belief is the honest confidence
+        return None  # fitted for other settings: the uncalibrated rule is the honest confidence
     if differs:
         warn(f"{path}: fitted with {', '.join(differs)}; its confidence may not be calibrated here")
     return cal
