@@ -207,21 +207,53 @@ class ContextAlphaNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
-        ph, pw = (-h) % 4, (-w) % 4
-        f = self.statistics(x, self.directional, self.range_input, self.chroma)
-        if ph or pw:
-            f = F.pad(f, (0, pw, 0, ph), mode="replicate")
-        half = self.local(F.avg_pool2d(f, 2))
-        ctx = self.context(F.avg_pool2d(half, 2))
-        ctx = F.interpolate(ctx, size=half.shape[-2:], mode="bilinear", align_corners=False)
-        logit = self.head(torch.cat([half, ctx], 1))
-        logit = F.interpolate(logit, size=f.shape[-2:], mode="bilinear", align_corners=False)
+        f = self.padded_statistics(x)
         if self.refine:
+            logit = self._logit(F.avg_pool2d(f, 2))
             logit = logit + self.refiner(torch.cat([f, logit], 1))
-        return torch.sigmoid(logit[..., :h, :w])[:, 0]
+            return torch.sigmoid(logit[..., :h, :w])[:, 0]
+        return self.from_pooled(F.avg_pool2d(f, 2), (int(h), int(w)))
+
+    def padded_statistics(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`statistics` of ``x (B, C, H, W)``, padded (replicate) at the bottom and right to
+        multiples of 4; the net's first step is their 2x2 average
+        (:func:`evmap.perception.alpha_features.pooled_statistics` computes that directly)."""
+        return pad_to_four(self.statistics(x, self.directional, self.range_input, self.chroma))
+
+    def _logit(self, pooled: torch.Tensor) -> torch.Tensor:
+        """The logit ``(B, 1, 2h, 2w)`` from the 2x2-pooled statistics ``(B, c0, h, w)``."""
+        half = self.local(pooled)
+        ctx = self.context(F.avg_pool2d(half, 2))
+        # head[0] on [half, up(ctx)] as two 1x1 convolutions, the context's before the bilinear
+        # upsampling (which it commutes with: both linear, the weights sum to 1), so the joined
+        # (B, 2·hidden) array is never built
+        first, n = self.head[0], half.shape[1]
+        z = F.interpolate(F.conv2d(ctx, first.weight[:, n:]), size=half.shape[-2:], mode="bilinear",
+                          align_corners=False)  # fmt: skip
+        logit = self.head[1:](F.conv2d(half, first.weight[:, :n], first.bias) + z)
+        size = (2 * pooled.shape[-2], 2 * pooled.shape[-1])
+        return F.interpolate(logit, size=size, mode="bilinear", align_corners=False)
+
+    def from_pooled(self, pooled: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """α ``(B, H, W)`` of an image of ``size = (H, W)`` from its 2x2-pooled padded statistics
+        ``(B, c0, ⌈H/4⌉·2, ⌈W/4⌉·2)`` (everything after the first pooling; not for ``refine``)."""
+        return torch.sigmoid(self.logit_from_pooled(pooled, size))
+
+    def logit_from_pooled(self, pooled: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """The logit ``(B, H, W)`` of :meth:`from_pooled`, before its sigmoid."""
+        if self.refine:
+            raise ValueError("a refining context alpha-net reads the full-resolution statistics")
+        h, w = size
+        return self._logit(pooled)[:, 0, :h, :w]
 
 
 DIRECTIONAL_FEATURES: Final[int] = 5
+
+
+def pad_to_four(f: torch.Tensor) -> torch.Tensor:
+    """``f (B, C, H, W)`` padded (replicate) at the bottom and right to multiples of 4."""
+    ph, pw = (-f.shape[-2]) % 4, (-f.shape[-1]) % 4
+    return F.pad(f, (0, pw, 0, ph), mode="replicate") if ph or pw else f
 
 
 def _high_pass(g: torch.Tensor) -> torch.Tensor:
@@ -466,12 +498,16 @@ class OperatingPoint(nn.Module):
         return point
 
 
+ALPHA_EPS: Final[float] = 1e-6
+"""How close to 0 or 1 an α is taken before :func:`apply_operating_point` takes its logit."""
+
+
 def apply_operating_point(
     alpha: torch.Tensor, scale: float, shift: float, frame: FrameContext | None = None
 ) -> torch.Tensor:
     """``σ(scale · logit(α) + shift)`` elementwise, with α clamped to ``[1e-6, 1 − 1e-6]``; with
     ``frame``, each frame of ``alpha (B, H, W)`` then gets its :meth:`FrameContext.offset`."""
-    z = scale * torch.logit(alpha.clamp(1e-6, 1 - 1e-6)) + shift
+    z = scale * torch.logit(alpha.clamp(ALPHA_EPS, 1 - ALPHA_EPS)) + shift
     if frame is not None and frame.weight > 0:
         distrusted = 1 - torch.sigmoid(z).mean(dim=(-2, -1), keepdim=True)
         z = z + frame.offset(distrusted)

@@ -150,8 +150,8 @@ _COMPILED = None
 
 
 def _cell_sums_compiled():
-    """The compiled :func:`cell_sums` (built on first use): one pass over the pixels, no (H, W, 3)
-    arrays; 52 ms → a few ms a 640×480 frame."""
+    """The compiled :func:`cell_sums` (built on first use): one pass over the pixels, each pixel's world
+    point computed once (three rows kept), no (H, W, 3) arrays; 52 ms → ≈ 3 ms a 640×480 frame."""
     global _COMPILED
     if _COMPILED is None:
         _COMPILED = njit()(_cell_sums_loop)
@@ -164,39 +164,89 @@ def _cell_sums_loop(z, K, T, up, cells, size):  # pragma: no cover - compiled
     sum_z = np.zeros(size)
     sum_h = np.zeros(size)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    # world points of three rows at a time (row r − 1, r, r + 1 in rows[(r ± 1) % 3]): each
+    # pixel's point is computed once, by the same arithmetic as the reference's
+    rows = np.zeros((3, w, 3))
 
-    def point(r, c):
-        d = z[r, c]
-        if not np.isfinite(d):
-            d = 0.0
-        x, y = (c - cx) * d / fx, (r - cy) * d / fy
-        return (T[0, 0] * x + T[0, 1] * y + T[0, 2] * d + T[0, 3],
-                T[1, 0] * x + T[1, 1] * y + T[1, 2] * d + T[1, 3],
-                T[2, 0] * x + T[2, 1] * y + T[2, 2] * d + T[2, 3])
+    def fill(r, out):
+        for c in range(w):
+            d = z[r, c]
+            if not np.isfinite(d):
+                d = 0.0
+            x, y = (c - cx) * d / fx, (r - cy) * d / fy
+            out[c, 0] = T[0, 0] * x + T[0, 1] * y + T[0, 2] * d + T[0, 3]
+            out[c, 1] = T[1, 0] * x + T[1, 1] * y + T[1, 2] * d + T[1, 3]
+            out[c, 2] = T[2, 0] * x + T[2, 1] * y + T[2, 2] * d + T[2, 3]
 
+    if h < 3 or w < 3:
+        return count, sum_z, sum_h
+    fill(0, rows[0])
+    fill(1, rows[1])
     for r in range(1, h - 1):
+        fill(r + 1, rows[(r + 1) % 3])
+        above, here, below = rows[(r - 1) % 3], rows[r % 3], rows[(r + 1) % 3]
         for c in range(1, w - 1):
             d = z[r, c]
             if not (np.isfinite(d) and d > 0):
                 continue
-            ax, ay, az = point(r, c + 1)
-            bx, by, bz = point(r, c - 1)
-            dx0, dx1, dx2 = ax - bx, ay - by, az - bz
-            ax, ay, az = point(r + 1, c)
-            bx, by, bz = point(r - 1, c)
-            dy0, dy1, dy2 = ax - bx, ay - by, az - bz
+            dx0 = here[c + 1, 0] - here[c - 1, 0]
+            dx1 = here[c + 1, 1] - here[c - 1, 1]
+            dx2 = here[c + 1, 2] - here[c - 1, 2]
+            dy0 = below[c, 0] - above[c, 0]
+            dy1 = below[c, 1] - above[c, 1]
+            dy2 = below[c, 2] - above[c, 2]
             n0 = dx1 * dy2 - dx2 * dy1
             n1 = dx2 * dy0 - dx0 * dy2
             n2 = dx0 * dy1 - dx1 * dy0
             norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
             if not norm > 0:
                 continue
-            px, py, pz = point(r, c)
             k = cells[r, c]  # capacity: 0 <= k < size, checked by cell_sums before the call
             count[k] += 1
             sum_z[k] += abs(n0 * up[0] + n1 * up[1] + n2 * up[2]) / max(norm, 1e-12)
-            sum_h[k] += px * up[0] + py * up[1] + pz * up[2]
+            sum_h[k] += here[c, 0] * up[0] + here[c, 1] * up[1] + here[c, 2] * up[2]
     return count, sum_z, sum_h
+
+
+_COMBINE = None
+
+
+def _combine_compiled():
+    """The compiled closed form of :meth:`GeometrySource.combine` (built on first use)."""
+    global _COMBINE
+    if _COMBINE is None:
+        _COMBINE = njit(nogil=True)(_combine_loop)
+    return _COMBINE
+
+
+def _combine_loop(e, groups, member, w):  # pragma: no cover - compiled
+    """:meth:`GeometrySource.combine` of ``e (N, K)`` float32 (float64 arithmetic, as numpy's)."""
+    n, k = e.shape
+    out = np.empty((n, k), np.float32)
+    sizes = np.zeros(member.shape[0], np.int64)
+    for j in range(member.shape[0]):
+        for c in range(k):
+            sizes[j] += member[j, c]
+    for i in range(n):
+        gid = groups[i]
+        if gid < 0 or gid >= member.shape[0] or sizes[gid] == 0:  # no group: the evidence as it is
+            for c in range(k):
+                out[i, c] = e[i, c]
+            continue
+        total = 0.0
+        for c in range(k):
+            if member[gid, c]:
+                total += np.float64(e[i, c])
+        factor = (1.0 + w * k / max(total, 1e-300)) / (1.0 - w)
+        even = k * w / (sizes[gid] * (1.0 - w))
+        for c in range(k):
+            if not member[gid, c]:
+                out[i, c] = e[i, c]
+            elif total > 0:
+                out[i, c] = np.float64(e[i, c]) * factor
+            else:
+                out[i, c] = even
+    return out
 
 
 def _along(a: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -258,7 +308,40 @@ class GeometrySource:
         return g.reshape(grid)
 
     def combine(self, evidence: np.ndarray, groups: np.ndarray) -> npt.NDArray[np.float32]:
-        """Evidence ``grid + (K,)`` after the geometry of ``groups`` (module doc)."""
+        """Evidence ``grid + (K,)`` after the geometry of ``groups`` (module doc).
+
+        Dempster's rule with ``m(A) = w``, the set's mass shared in proportion and the result back
+        to evidence (:func:`~evmap.perception.set_evidence.refine_with_masses`) reduce to a closed
+        form, which this computes: a class outside ``A`` keeps its evidence; inside it,
+        ``e_k' = e_k · (1 + w·K / Σ_A e) / (1 − w)``, or ``K·w / (|A|·(1 − w))`` for each class of
+        ``A`` where ``Σ_A e = 0`` (the set's mass shared evenly). The normalisation by
+        ``1 − conflict`` cancels between the singletons and Θ."""
+        if HAVE_NUMBA:
+            e = np.ascontiguousarray(evidence, np.float32)
+            member = np.ascontiguousarray(np.stack(self.sets), np.bool_)
+            g = np.ascontiguousarray(groups, np.int64).reshape(-1)
+            if g.size * self.k != e.size:
+                raise ValueError(f"groups {groups.shape} do not match the evidence {e.shape}")
+            return _combine_compiled()(e.reshape(-1, self.k), g, member, self.mass).reshape(e.shape)
+        e = np.asarray(evidence, np.float64)
+        flat_e, flat_g = e.reshape(-1, self.k), groups.reshape(-1)
+        out = flat_e.copy()
+        w = self.mass
+        for gid, in_set in enumerate(self.sets):
+            rows = np.flatnonzero(flat_g == gid)
+            cols = np.flatnonzero(in_set)
+            if not rows.size or not cols.size:
+                continue
+            block = flat_e[np.ix_(rows, cols)]
+            total = block.sum(1, keepdims=True)
+            scaled = block * ((1.0 + w * self.k / np.maximum(total, 1e-300)) / (1.0 - w))
+            even = self.k * w / (cols.size * (1.0 - w))
+            out[np.ix_(rows, cols)] = np.where(total > 0, scaled, even)
+        return out.reshape(e.shape).astype(np.float32)
+
+    def combine_reference(self, evidence: np.ndarray, groups: np.ndarray) -> npt.NDArray[np.float32]:
+        """:meth:`combine` by :func:`~evmap.perception.set_evidence.refine_with_masses` (the
+        general rule; the reference its closed form is tested against)."""
         e = np.asarray(evidence, np.float64)
         flat_e, flat_g = e.reshape(-1, self.k), groups.reshape(-1)
         out = flat_e.copy()

@@ -103,6 +103,28 @@ def export_logits(
     return path
 
 
+def export_pooled_alpha(tail: nn.Module, path: str | Path, size: tuple[int, int], source: str = "") -> Path:
+    """Export a :class:`~evmap.perception.alpha_features.PooledAlpha` for images of ``size =
+    (H, W)``: input the pooled statistics ``(1, C, ⌈H/4⌉·2, ⌈W/4⌉·2)``, output α ``(1, H, W)``."""
+    h, w = size
+    f = torch.rand(1, tail.plan.channels, (h + (-h) % 4) // 2, (w + (-w) % 4) // 2)
+    meta = {"evmap.kind": "alpha-pooled", "evmap.source": source}
+    path = Path(path)
+    _export(_PooledGraph(tail, (int(h), int(w))), (f,), ["pooled"], path, meta)
+    return path
+
+
+class _PooledGraph(nn.Module):
+    """A pooled α tail at one image size, for export."""
+
+    def __init__(self, tail: nn.Module, size: tuple[int, int]) -> None:
+        super().__init__()
+        self.tail, self.size = tail, size
+
+    def forward(self, pooled: torch.Tensor) -> torch.Tensor:
+        return self.tail(pooled, self.size)
+
+
 class _AlphaGraph(nn.Module):
     """An α-Net with a fixed argument list for export."""
 

@@ -356,6 +356,11 @@ def module_digest(module: nn.Module) -> str:
     return h.hexdigest()[:20]
 
 
+POOLED_FORMAT: Final[int] = 1
+"""Version of the pooled α tail's graph (:mod:`evmap.perception.alpha_features`) in the names of
+its cached exports: a change of that code gets a fresh file (the digest names the weights)."""
+
+
 class OnnxAccelerated(nn.Module):
     """A torch network run by onnxruntime: exported once per input size into :func:`cache_dir`
     (atomic writes; a later run reuses the file), the torch module kept as the fallback.
@@ -381,6 +386,11 @@ class OnnxAccelerated(nn.Module):
         self.digest = module_digest(net)
         self.sessions: dict[tuple[int, int], nn.Module | None] = {}
         self.notes: list[str] = []
+        # an image α-Net of context nets: its statistics compiled, the rest in onnxruntime
+        from .alpha_features import split_alpha
+
+        self.pooled = split_alpha(net) if role == "alpha" and not self.uses_evidence else None
+        self.pooled_sessions: dict[tuple[int, int], object] = {}
 
     def _runner(self, x: torch.Tensor, features: bool = False) -> nn.Module | None:
         size = (int(x.shape[-2]), int(x.shape[-1]))
@@ -421,7 +431,40 @@ class OnnxAccelerated(nn.Module):
         runner = self._runner(xf, features=True) if x.device.type == "cpu" else None
         return runner(xf) if runner is not None else self.net.from_features(x, features)
 
+    def _pooled_session(self, size: tuple[int, int]):
+        """The onnxruntime session of :attr:`pooled` for images of ``size``, or None (the torch
+        tail runs; the export's failure is in :attr:`notes`)."""
+        if size not in self.pooled_sessions:
+            path = cache_dir() / f"alpha-pooled{POOLED_FORMAT}-{self.digest}-{size[0]}x{size[1]}.onnx"
+            try:
+                if not path.is_file():
+                    from .onnx_export import export_pooled_alpha
+
+                    export_pooled_alpha(self.pooled, path, size)
+                session = make_session(path, self.threads)
+            except Exception as exc:  # export or runtime failure: keep the torch tail
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+                self.notes.append(f"onnxruntime not used for the alpha at {size}: {first}")
+                session = None
+            self.pooled_sessions[size] = session
+        return self.pooled_sessions[size]
+
+    def _pooled_alpha(self, x: torch.Tensor) -> torch.Tensor:
+        """α ``(B, H, W)`` of ``x`` by the compiled statistics and the pooled tail."""
+        from .alpha_features import pooled_statistics
+
+        size = (int(x.shape[-2]), int(x.shape[-1]))
+        pooled = pooled_statistics(x, self.pooled.plan)
+        session = self._pooled_session(size)
+        if session is None:
+            return self.pooled(pooled, size).clamp(0, 1)
+        name = session.get_inputs()[0].name
+        outs = [session.run(None, {name: pooled[i : i + 1].numpy()})[0] for i in range(len(pooled))]
+        return torch.from_numpy(np.concatenate(outs)).float().clamp(0, 1)
+
     def forward(self, x: torch.Tensor, evidence: torch.Tensor | None = None) -> torch.Tensor:
+        if self.pooled is not None and x.device.type == "cpu" and x.shape[1] == 3:
+            return self._pooled_alpha(x)
         runner = self._runner(x) if x.device.type == "cpu" else None
         if self.role == "alpha":
             from .alpha_net import predict_alpha

@@ -14,7 +14,7 @@ from torch import nn
 
 from .alpha_net import alpha_on_image, predict_alpha
 from .calibration import tempered_probability
-from .segmenter import make_input, scan_input
+from .segmenter import EvidentialSegmenter, make_input, scan_input
 
 DISCOUNTS: Final[tuple[str, ...]] = ("none", "global", "mask", "scale", "shafer", "linear")
 GRIDS: Final[tuple[str, ...]] = ("image", "network")
@@ -265,7 +265,10 @@ class Perceiver:
         on_image = self.segmenter is not None  # evidence on the range image, not per point
         cells = None
         if self.segmenter is not None and range_projection is None and self.grid == "network":
-            evidence = self.segmenter.coarse_evidence(x)  # (1, K, h, w), h <= H and w <= W
+            if isinstance(self.segmenter, EvidentialSegmenter) and self.input_kind == "rgb" and frame.rgb is not None:
+                evidence = self.segmenter.coarse_evidence(x, np.asarray(frame.rgb)[None])  # (1, K, h, w)
+            else:
+                evidence = self.segmenter.coarse_evidence(x)  # (1, K, h, w), h <= H and w <= W
             if evidence.shape[-2:] != x.shape[-2:]:
                 cells = cell_index(tuple(x.shape[-2:]), tuple(evidence.shape[-2:]))
             coarse = evidence

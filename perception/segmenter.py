@@ -170,12 +170,17 @@ class EvidentialSegmenter(nn.Module):
         """Evidence ``(B, K, H, W)``, ``>= 0``."""
         return self._evidence(self.logits(x))
 
-    def coarse_evidence(self, x: torch.Tensor) -> torch.Tensor:
+    def coarse_evidence(self, x: torch.Tensor, pixels=None) -> torch.Tensor:
         """Evidence ``(B, K, h, w)`` on the grid the network computes its scores on (networks
-        with a ``scores`` method, e.g. TFLite models; the image's ``(H, W)`` for the others)."""
+        with a ``scores`` method, e.g. TFLite models; the image's ``(H, W)`` for the others).
+        ``pixels``: the ``(B, H, W, 3)`` uint8 RGB ``x`` was made from, for a network that reads
+        8-bit pixels (``reads_pixels``), which then skips turning ``x`` back into them."""
         if not hasattr(self.net, "scores"):
             return self(x)
-        out = self.net.scores(x)
+        if pixels is not None and getattr(self.net, "reads_pixels", False):
+            out = self.net.scores(x, pixels)
+        else:
+            out = self.net.scores(x)
         if out.ndim != 4 or out.shape[1] != self.num_classes:
             raise ValueError(
                 f"logit network returned {tuple(out.shape)}, expected (B, {self.num_classes}, h, w)"

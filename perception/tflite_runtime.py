@@ -302,15 +302,22 @@ class TFLiteLogits(nn.Module):
         return (f"{self.path.name}, input {self.size} {self.input_dtype}, scores "
                 f"{self.score_info.name.split(';')[0]!r}, fit {self.fit}")  # fmt: skip
 
-    def quantised_input(self, x: torch.Tensor) -> np.ndarray:
-        """The model's input ``(1, H, W, 3)`` (or NCHW) for one image ``x (1, 3, h, w)`` in [0, 1].
+    reads_pixels = True
+    """:meth:`scores` also takes the 8-bit pixels ``x`` was made from (no conversion back)."""
+
+    def quantised_input(self, x: torch.Tensor, pixels: np.ndarray | None = None) -> np.ndarray:
+        """The model's input ``(1, H, W, 3)`` (or NCHW) for one image ``x (1, 3, h, w)`` in [0, 1]
+        (``pixels``: the ``(h, w, 3)`` uint8 RGB that ``x`` is ``/ 255`` of, read instead of ``x``).
 
         The frame is resized as 8-bit pixels by Pillow (bilinear, fixed-point arithmetic): a
         quantised network turns a one-level change of a pixel into a visible change of its
         scores, so the resize must give the same pixels whatever torch's thread count (torch's
         float resize does not, and one worker's map would then differ from two workers')."""
-        pix = (x[0].float() * 255.0).round_().clamp_(0, 255).to(torch.uint8)
-        pix = pix.permute(1, 2, 0).contiguous().numpy()  # (h, w, 3) uint8
+        if pixels is not None:
+            pix = np.ascontiguousarray(pixels, np.uint8)
+        else:
+            pix = (x[0].float() * 255.0).round_().clamp_(0, 255).to(torch.uint8)
+            pix = pix.permute(1, 2, 0).contiguous().numpy()  # (h, w, 3) uint8
         top, left, nh, nw = fit_box(pix.shape[:2], self.size, self.fit)
         if pix.shape[:2] != (nh, nw):
             from PIL import Image
@@ -336,11 +343,15 @@ class TFLiteLogits(nn.Module):
             y = F.interpolate(y, size=tuple(x.shape[-2:]), mode="bilinear", align_corners=False)
         return y
 
-    def scores(self, x: torch.Tensor) -> torch.Tensor:
-        """Dequantised scores ``(B, K, h, w)`` on the grid the model computes them on."""
+    def scores(self, x: torch.Tensor, pixels: np.ndarray | None = None) -> torch.Tensor:
+        """Dequantised scores ``(B, K, h, w)`` on the grid the model computes them on
+        (``pixels``: the ``(B, h, w, 3)`` uint8 RGB of ``x``, see :meth:`quantised_input`)."""
+        if pixels is not None and tuple(pixels.shape) != (len(x), *x.shape[-2:], 3):
+            raise ValueError(f"pixels {tuple(pixels.shape)} do not match the input {tuple(x.shape)}")
         outs = []
         for i in range(len(x)):
-            self.interpreter.set_tensor(self.input_index, self.quantised_input(x[i : i + 1]))
+            pix = None if pixels is None else pixels[i]
+            self.interpreter.set_tensor(self.input_index, self.quantised_input(x[i : i + 1], pix))
             self.interpreter.invoke()
             q = self.interpreter.get_tensor(self.output_index)
             outs.append((q.astype(np.float32) - self.out_zero) * np.float32(self.out_scale))

@@ -182,3 +182,35 @@ def test_compiled_cell_sums_equal_the_numpy_reference():
         gs.cell_sums(np.ones((3, 3)), K, T, up, np.full((3, 3), 4, np.int64), 4)
     with pytest.raises(ValueError, match="do not match the depth"):
         gs.cell_sums(np.ones((3, 3)), K, T, up, np.zeros((2, 3), np.int64), 4)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_closed_form_combine_equals_dempster_refinement(compiled, monkeypatch):
+    """:meth:`GeometrySource.combine` (its closed form, compiled and in numpy) against the general
+    rule (:func:`refine_with_masses` via ``combine_reference``) on every group, on cells whose
+    evidence inside the set is zero (the set's mass shared evenly), large and tiny evidence, and
+    the 32 ADE20K classes; a group grid that does not fit the evidence is refused."""
+    from evmap.mapping.voxel_map import ADE20K_NAMES
+    from evmap.perception import geometry_source as gs
+
+    if compiled and not gs.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(gs, "HAVE_NUMBA", compiled)
+    rng = np.random.default_rng(11)
+    geo = GeometrySource(ADE20K_NAMES, SceneLevels(np.array([0.0, 0.0, 1.0]), 0.0, 2.5), 0.5)
+    k = len(ADE20K_NAMES)
+    e = (rng.gamma(0.5, 4.0, (37, 41, k)) * rng.choice([1e-4, 1.0, 1e3], (37, 41, 1))).astype(np.float32)
+    e[:5] = 0.0  # no evidence at all
+    floor = np.isin(ADE20K_NAMES, ["floor", "rug"])
+    e[5:9][..., floor] = 0.0  # none inside the floor set, some outside it
+    groups = rng.integers(-1, 4, (37, 41))
+    got, want = geo.combine(e, groups), geo.combine_reference(e, groups)
+    assert got.dtype == np.float32 and got.shape == e.shape
+    np.testing.assert_allclose(got, want, rtol=2e-7, atol=0)
+    # by hand: a floor cell without floor evidence gets K·w / (|A|·(1 − w)) on floor and rug
+    row = np.argwhere(groups[5:9] == 0)[0] + (5, 0)
+    np.testing.assert_allclose(got[tuple(row)][floor], k * 0.5 / (2 * 0.5), rtol=1e-6)
+    np.testing.assert_array_equal(got[groups == -1], e[groups == -1])  # no depth: unchanged
+    if compiled:
+        with pytest.raises(ValueError, match="do not match the evidence"):
+            geo.combine(e, groups[:-1])

@@ -172,8 +172,9 @@ def test_onnx_runtime_runs_the_inner_net_at_the_working_scale(tmp_path, monkeypa
     with torch.inference_mode():
         reference = WorkingScale(alpha.inner.net, alpha.short_side)(x)  # the torch net
         torch.testing.assert_close(alpha(x), reference, atol=1e-4, rtol=0)
-    assert list(alpha.inner.sessions) == [(60, 80)]  # exported once, at the working scale
-    assert alpha.inner.sessions[(60, 80)] is not None, alpha.inner.notes
+    # exported once, at the working scale (a context net: its pooled tail, after the compiled statistics)
+    assert list(alpha.inner.sessions) == [] and list(alpha.inner.pooled_sessions) == [(60, 80)]
+    assert alpha.inner.pooled_sessions[(60, 80)] is not None, alpha.inner.notes
 
 
 def test_clean_trust_bookkeeping_with_a_constant_alpha():
