@@ -113,6 +113,9 @@ def bench(
     only_pipeline: _OnlyPipeline = False,
     only_lidar: _OnlyLidar = False,
     only_mesh: Annotated[bool, typer.Option("--only-mesh", help="Only map-build --mesh on the 640x480 kitchen.")] = False,
+    only_speed: Annotated[bool, typer.Option(
+        "--only-speed", help="Only the default pipeline against the networks it runs (kitchen 640x480, replay, "
+        "LiDAR), with a py-spy profile beside --json.")] = False,  # fmt: skip
     data: _Data = None,
     workers: _Workers = None,
     sequence: _Sequence = None,
@@ -180,6 +183,13 @@ def bench(
 
         _one_section("mesh", lambda: bench_mesh(models, data, 10 if quick else 40), mesh_lines, json_out,
                      "--only-mesh needs DATA/7scenes-redkitchen-seq01 (--data)")  # fmt: skip
+        return
+    if only_speed:
+        from ..lab.bench_speed import bench_speed, speed_lines
+
+        profile = json_out.parent / f"{json_out.stem}-profile" if json_out else None
+        _one_section("speed", lambda: bench_speed(models, data, profile_to=profile), speed_lines, json_out,
+                     "--only-speed needs DATA/7scenes-redkitchen-seq01 and MODELS/mosaic-ade20k (--data, --models)")  # fmt: skip
         return
     if only_pipeline:
         from ..lab.bench import bench_pipeline, pipeline_lines

@@ -330,7 +330,7 @@ def kernel_ms(pipe, n_frames: int = 5, repeats: int = 3) -> float:
     :meth:`VoxelMap.integrate` of each frame's points with their BPA rows gathered beforehand,
     no table, colours or α (what ``map-bench``'s fusion section times), into the run's map."""
     times = []
-    for i in range(min(n_frames, len(pipe.source.sequence))):
+    for i in pipe.source.indices[:n_frames]:  # the run's own frames
         frame, obs, _ = pipe._perceive(i, keep=False)
         bp = pipe.backproject(frame)
         bpa, _ = obs.gather(bp.pixel_index)
