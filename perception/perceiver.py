@@ -80,8 +80,11 @@ class Observation:
 
     @property
     def ignorance(self) -> npt.NDArray[np.float32]:
-        """Ignorance ``u = m(Θ)`` per pixel / point."""
-        return self.bpa[..., -1]
+        """Ignorance ``u = m(Θ)`` per pixel / point (from the cell grid: the image's whole BPA is
+        not built for it)."""
+        if self.cells is None or self.cell_bpa is None:
+            return self.bpa[..., -1]
+        return self.cell_bpa[..., -1].reshape(-1)[self.cells]
 
     @property
     def uncertainty(self) -> npt.NDArray[np.float32]:

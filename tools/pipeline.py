@@ -170,8 +170,8 @@ class MapBuildPipeline:
             self.logger.log_mesh(last, self.mesh.mesh(self.map), final=True)
 
     def _frames_ahead(self):
-        return frames_ahead(self.source.indices, self.cfg.perception.overlap == "on", self._perceive, self._fuse,
-                            self._process, self._bad_frame)  # fmt: skip
+        return frames_ahead(self.source.indices, self.cfg.perception.overlap == "on", self._perceive_loaded, self._fuse,
+                            self._process, self._bad_frame, self._load)  # fmt: skip
 
     def _on_signal(self, signum, _frame) -> None:
         self._stop_signal = signum
@@ -190,10 +190,21 @@ class MapBuildPipeline:
         """Load frame ``i``, perceive it and trust it: ``(frame, observation, stage times)``.
         Touches neither the map nor the logger, so it may run on a worker thread ahead of
         :meth:`_fuse`, in frame order."""
+        return self._perceive_loaded(i, self._load(i), keep)
+
+    def _load(self, i: int) -> tuple:
+        """Frame ``i`` as read (with its saved prediction when replayed) and its stage times:
+        ``(frame, times)``; in frame order, on a worker thread when ``overlap`` is on."""
         times: dict[str, float] = {}
         t = now()
         frame = self.perception.replay(self.source.load(i))
-        t = self.clock.tick("load", t, times)
+        self.clock.tick("load", t, times)
+        return frame, times
+
+    def _perceive_loaded(self, i: int, loaded: tuple, keep: bool = True) -> tuple:
+        """:meth:`_perceive` of frame ``i`` already read (``loaded``: :meth:`_load`'s)."""
+        frame, times = loaded
+        t = now()
         frame, obs, mismatch = self.perception.perceive(i, frame)
         obs = self.frame_trust.apply(i, frame, obs, mismatch)
         if keep:

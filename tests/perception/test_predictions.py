@@ -183,3 +183,33 @@ def test_label_lookup_maps_sequence_labels_to_model_classes_by_name():
     # a model class the sequence lacks ("c") is never the truth; lists that only overlap: no lookup
     assert _mapped(label_lookup(("a",), ("a", "c")), np.array([0, 1])).tolist() == [0, -1]
     assert label_lookup(("a", "b"), ("a", "c")) is None and label_lookup((), ("a",)) is None
+
+
+def test_replay_is_the_same_map_bit_for_bit_by_every_schedule(tmp_path):
+    """Saved predictions replayed with the next frames read and perceived ahead (``overlap on``:
+    a reader and a perceiving thread) and one frame at a time (``off``) give the map that the
+    public API builds from the files by hand — discount by the saved α, fuse each frame's rows
+    in order — to the last bit: the pipeline's threads and hand-offs add no arithmetic."""
+    from evmap.mapping.backproject import backproject_depth
+
+    pred = tmp_path / "pred"
+    res = runner.invoke(build_app, [ROOM, "--out", str(tmp_path / "first"), "--save-predictions", str(pred), "-q"])
+    assert res.exit_code == 0, res.output
+    maps = {}
+    for mode in ("on", "off"):
+        out = tmp_path / mode
+        res = runner.invoke(build_app, [ROOM, "--out", str(out), "--predictions", str(pred), "--overlap", mode, "-q"])
+        assert res.exit_code == 0, res.output
+        maps[mode] = VoxelMap.load(out / "map.npz")
+    names = tuple((pred / "classes.txt").read_text().split())
+    ref = VoxelMap(0.05, len(names), class_names=names, track_colors=True, track_alpha=True)
+    for f in open_sequence(ROOM):
+        saved = np.load(pred / f"{f.index:06d}.npz")
+        e, a = torch.from_numpy(saved["evidence"]), torch.from_numpy(saved["alpha"])
+        bpa = ds.evidence_to_bpa(ds.discount(e, a, "scale")).numpy().reshape(-1, len(names) + 1)
+        bp = backproject_depth(f.depth_m, f.K, f.world_from_sensor, f.rgb, 1, 0.1, 8.0)
+        ref.integrate(bp.points_world, bpa[bp.pixel_index], a.numpy().reshape(-1)[bp.pixel_index], bp.colors)
+    for mode, vm in maps.items():
+        got, want = vm.to_arrays(), ref.to_arrays()
+        for key in ("keys", "state", "n_obs", "color", "alpha_sum"):
+            assert np.array_equal(got[key], want[key]), (mode, key)

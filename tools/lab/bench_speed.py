@@ -9,8 +9,8 @@ busier machine moves both sides:
   letterboxed frames, the input prepared beforehand); and the same run writing ``--rrd``.
 * **replay** — ``--predictions`` of the predictions that run saved, against the fusion kernel
   alone (:func:`evmap.tools.lab.bench.kernel_ms`) on the same frames.
-* **integrate** — the stage that wraps the kernel (its median ms a frame in the default run)
-  against the kernel alone on the run's own frames.
+* **integrate** — the stage that wraps the kernel (its median ms a frame in a replay with
+  ``overlap off``, so that nothing runs beside it) against the kernel alone on the same frames.
 * **lidar** — :func:`evmap.tools.lab.bench.bench_lidar`: map-build on real scans against the
   network + KNN.
 
@@ -101,6 +101,9 @@ def bench_speed(models: Path | None, data: Path | None, lidar: bool = True, prof
         pipe_p, m_p = _build(kitchen, tmp / "replay", {"predictions": str(tmp / "pred")})
         res["replay"] = _row(pipe_p, m_p)
         res["replay_kernel_ms"] = kernel_ms(pipe_p)
+        # the stage around the kernel like for like: one thread at a time, nothing beside it
+        pipe_s, m_s = _build(kitchen, tmp / "replay-sequential", {"predictions": str(tmp / "pred"), "overlap": "off"})
+        res["replay_sequential"] = _row(pipe_s, m_s)
         if profile_to is not None:
             res["profile"] = profile_run(kitchen, models, tmp / "profiled", profile_to)
     if lidar:
@@ -118,7 +121,8 @@ def speed_targets(res: dict) -> dict:
         f"map-build >= {t['of_segmenter']:g}x the segmenter alone": d["frames_per_s"] / res["segmenter_alone"]["frames_per_s"],
         f"with --rrd >= {t['rrd_of_plain']:g}x without": res["rrd"]["frames_per_s"] / d["frames_per_s"],
         f"replay >= {t['replay_of_kernel']:g}x the kernel alone": res["replay"]["frames_per_s"] * res["replay_kernel_ms"] / 1e3,
-        f"integrate <= {t['integrate_over_kernel']:g}x the kernel": d["median_ms"]["integrate"] / res["kernel_ms"],
+        f"integrate <= {t['integrate_over_kernel']:g}x the kernel (replay, overlap off)":
+            res["replay_sequential"]["median_ms"]["integrate"] / res["replay_kernel_ms"],
     }  # fmt: skip
     lid = res.get("lidar")
     if lid and "map_build" in lid:
@@ -191,10 +195,10 @@ def speed_lines(res: dict | None) -> list[str]:
     seg = res["segmenter_alone"]
     out = [f"speed on the {res['recording']} ({res['segmenter']}):",
            f"  segmenter alone ({seg['network']}, invoke only): {seg['frames_per_s']:.1f} frames/s ({seg['ms_per_frame']:.1f} ms)"]  # fmt: skip
-    for name in ("default", "rrd", "replay"):
+    for name in ("default", "rrd", "replay", "replay_sequential"):
         r = res[name]
         stages = ", ".join(f"{s} {r['median_ms'][s]:.1f}" for s in STAGES if r["median_ms"][s] >= 0.05)
-        out.append(f"  map-build {name:8s} {r['frames_per_s']:6.1f} frames/s; median ms a frame: {stages}")
+        out.append(f"  map-build {name:17s} {r['frames_per_s']:6.1f} frames/s; median ms a frame: {stages}")
         parts = ", ".join(f"{k} {v:.1f}" for k, v in r["perceive_parts_ms"].items() if v >= 0.05)
         if parts:
             out.append(f"    perceive's parts (mean ms a frame): {parts}")
