@@ -187,9 +187,9 @@ class MapBuildPipeline:
             self._bad_frame(i, exc)
 
     def _perceive(self, i: int, keep: bool = True) -> tuple:
-        """Load frame ``i``, perceive it and trust it: ``(frame, observation, stage times)``.
-        Touches neither the map nor the logger, so it may run on a worker thread ahead of
-        :meth:`_fuse`, in frame order."""
+        """Load frame ``i``, perceive it, trust it and back-project it: ``(frame, observation,
+        stage times, (back-projection, BPA table, rows, α))``. Touches neither the map nor the
+        logger, so it may run on a worker thread ahead of :meth:`_fuse`, in frame order."""
         return self._perceive_loaded(i, self._load(i), keep)
 
     def _load(self, i: int) -> tuple:
@@ -209,17 +209,21 @@ class MapBuildPipeline:
         obs = self.frame_trust.apply(i, frame, obs, mismatch)
         if keep:
             self.perception.save(frame, obs)
-        self.clock.tick("perceive", t, times)
-        return frame, obs, times
-
-    def _fuse(self, i: int, frame, obs, times: dict[str, float]) -> None:
-        """Back-project frame ``i``, let the map judge it and fuse it (main thread); ``times``:
-        the frame's stage times so far (ms), completed here."""
-        st, clock = self.stats, self.clock
-        t = now()
+        t = self.clock.tick("perceive", t, times)
+        # the frame's points and their rows in the observation's BPA table: they need no map,
+        # so they are computed here, beside the fusion of the frame before
         bp = self.backproject(frame)
-        table, rows, alpha = obs.table(bp.pixel_index)
-        t = clock.tick("backproject", t, times)
+        placed = (bp, *obs.table(bp.pixel_index))
+        self.clock.tick("backproject", t, times)
+        return frame, obs, times, placed
+
+    def _fuse(self, i: int, frame, obs, times: dict[str, float], placed: tuple) -> None:
+        """Let the map judge frame ``i`` and fuse it (main thread); ``times``: the frame's stage
+        times so far (ms), completed here; ``placed``: its back-projection and BPA table rows
+        (:meth:`_perceive_loaded`)."""
+        st, clock = self.stats, self.clock
+        bp, table, rows, alpha = placed
+        t = now()
         row_alpha, scalars = None, {}
         if self.map_trust_stage.applies(frame, rows):
             table, row_alpha, mean_map = self.map_trust_stage.apply(self.map, frame, obs, bp.points_world, table, rows)

@@ -331,8 +331,7 @@ def kernel_ms(pipe, n_frames: int = 5, repeats: int = 3) -> float:
     no table, colours or α (what ``map-bench``'s fusion section times), into the run's map."""
     times = []
     for i in pipe.source.indices[:n_frames]:  # the run's own frames
-        frame, obs, _ = pipe._perceive(i, keep=False)
-        bp = pipe.backproject(frame)
+        frame, obs, _, (bp, *_) = pipe._perceive(i, keep=False)
         bpa, _ = obs.gather(bp.pixel_index)
         for _ in range(repeats):
             t = time.perf_counter()

@@ -316,17 +316,11 @@ class _EvalPipeline(MapBuildPipeline):
                                                 self.class_map_path)  # fmt: skip
         self.scorer = SemanticScorer(cm, net_lut, lab_lut, self.cfg.mapping.voxel_size_m)
 
-    def backproject(self, frame):
-        """map-build's back-projection, kept for the frame: the labels reuse the fused points."""
-        if getattr(self, "_bp_frame", None) is not frame:
-            self._bp_frame, self._bp = frame, super().backproject(frame)
-        return self._bp
-
-    def _fuse(self, i: int, frame, obs, times: dict[str, float]) -> None:
+    def _fuse(self, i: int, frame, obs, times: dict[str, float], placed: tuple) -> None:
         labels = self.label_folder.read(frame)  # a bad label file stops before the frame is fused
         if self.fuse_map:
-            super()._fuse(i, frame, obs, times)
-        bp = self.backproject(frame)
+            super()._fuse(i, frame, obs, times, placed)
+        bp = placed[0]  # map-build's own back-projection of the frame: the labels reuse its points
         pred = None if obs is None else obs.labels.reshape(labels.shape)
         self.scorer.add_frame(labels, pred, bp.points_world, bp.pixel_index, frame.world_from_sensor)
 
