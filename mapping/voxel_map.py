@@ -12,6 +12,8 @@ sorted-key index: ``sorted_keys (M,) int64`` with ``sorted_slots (M,) int32``. T
 
 from __future__ import annotations
 
+import json
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final, NamedTuple
@@ -222,6 +224,9 @@ class VoxelMap:
         self._grouper = FrameGrouper()
         self.calibration = None
         self.set_calibration(calibration)
+        self.references: dict = {}
+        """What the run read off the whole recording before fusing (JSON-able; e.g. the geometry
+        source's ``geometry_levels``), saved with the map so another run can be handed it."""
 
     def set_calibration(self, calibration) -> None:
         """Decode ``confidence`` with ``calibration`` from now on (None: :func:`uncalibrated_confidence`).
@@ -493,6 +498,8 @@ class VoxelMap:
             arrays["labelled_by"] = np.array(self.labelled_by)
         if self.calibration is not None:
             arrays["calibration"] = np.array(self.calibration.to_json())
+        if self.references:
+            arrays["references"] = np.array(json.dumps(self.references, sort_keys=True))
         return arrays
 
     def save(self, path: str | Path) -> None:
@@ -554,6 +561,14 @@ class VoxelMap:
         if vm._conflict_sum is not None:
             vm._conflict_sum = z["source_conflict_sum"].astype(np.float32)
         vm.n_integrations = int(z["n_integrations"])
+        if "references" in z:
+            try:
+                refs = json.loads(str(z["references"]))
+            except ValueError:
+                raise MapFileError(f"{where}: corrupt references (not JSON)") from None
+            if not isinstance(refs, dict):
+                raise MapFileError(f"{where}: references must be a mapping")
+            vm.references = refs
         if "calibration" in z:
             from .confidence import CalibrationError, MapCalibration
 

@@ -195,6 +195,16 @@ class PerceptionConfig:
         "presets (it won the Replica benchmark), off otherwise (resolved and saved in the run's "
         "config).")
     geometry_mass: float = setting(0.5, panel=_NET, help="--geometry on: the geometry source's mass on its set of classes.")
+    geometry_levels: list[float] | None = setting(
+        panel=_NET,
+        help="--geometry on: the recording references of the geometry source, 'UP_X,UP_Y,UP_Z,FLOOR_M,CEILING_M' "
+        "(the world's up direction and the floor and ceiling heights along it); default: read off "
+        "the whole recording before fusing (resolved and saved in the run's config and map).")
+    references: str | None = setting(
+        panel=_NET,
+        help="A map.npz, config.yaml or references JSON of another run: use its recording "
+        "references (the geometry source's levels) instead of reading them off this recording, "
+        "so that parts of one recording mapped apart merge into the map of the whole.")
     lidar_sensor: str = setting(
         "auto", panel=_NET,
         help="auto | hdl-64e | os1-64 | vlp-32c | vlp-16: with mininet3d, the LiDAR whose "
@@ -517,6 +527,9 @@ def validate(cfg: BuildConfig) -> None:
         (0.0 <= p.sensor_mismatch_alpha <= 1.0, "perception.sensor_mismatch_alpha must lie in [0, 1]"),
         (p.geometry in ("auto", "off", "on"), "perception.geometry must be auto, off or on"),
         (0.0 < p.geometry_mass < 1.0, "perception.geometry_mass must lie in (0, 1)"),
+        (p.geometry_levels is None or geometry_levels_ok(p.geometry_levels),
+         "perception.geometry_levels must be 5 finite numbers UP_X,UP_Y,UP_Z,FLOOR_M,CEILING_M with a "
+         "non-zero up and the floor below the ceiling"),
         (
             p.segmenter != "onnx" or bool(p.checkpoint),
             "perception.segmenter onnx needs --checkpoint (the .onnx file)",
@@ -598,6 +611,16 @@ def resolve_device(device: str) -> str:
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def geometry_levels_ok(values) -> bool:
+    """``values`` are geometry levels: 5 finite numbers, a non-zero up, floor below ceiling."""
+    import math
+
+    v = list(values)
+    if len(v) != 5 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
+        return False
+    return math.hypot(*v[:3]) > 0 and v[3] < v[4]
 
 
 def dump_config(cfg: BuildConfig) -> str:

@@ -120,6 +120,7 @@ class MapBuildPipeline:
         ensemble = pc.ensemble
         self.fusion = FuseStage(self.cfg.mapping, self.class_names, self.labelled_by, seq_names,
                                 ensemble or pc.auditor is not None)  # fmt: skip
+        self.fusion.references = pc.references  # saved in map.npz: another run can be handed them
         self.map, self.gt = self.fusion.new_map(), self.fusion.new_ground_truth()
         self.calibration = resolve_calibration(self.cfg.mapping, pc.kind, self.class_names, self.warn)
         self.map.set_calibration(self.calibration)

@@ -60,7 +60,7 @@ def test_compiled_statistics_of_a_real_frame():
         pytest.skip("numba or the kitchen frames are not here")
     from PIL import Image
 
-    rgb = np.asarray(Image.open(jpg).convert("RGB"))
+    rgb = np.array(Image.open(jpg).convert("RGB"))
     x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
     plan = StatisticsPlan(True, True)
     # the anisotropy, a ratio of small energies, has the largest rounding differences

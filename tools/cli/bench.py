@@ -115,7 +115,7 @@ def bench(
     only_mesh: Annotated[bool, typer.Option("--only-mesh", help="Only map-build --mesh on the 640x480 kitchen.")] = False,
     only_speed: Annotated[bool, typer.Option(
         "--only-speed", help="Only the default pipeline against the networks it runs (kitchen 640x480, replay, "
-        "LiDAR), with a py-spy profile beside --json.")] = False,  # fmt: skip
+        "LiDAR), with a py-spy profile beside --json. Each --only section updates its key of an existing --json file.")] = False,  # fmt: skip
     data: _Data = None,
     workers: _Workers = None,
     sequence: _Sequence = None,
@@ -208,8 +208,12 @@ def _one_section(key: str, compute, lines, json_out: Path | None, missing: str |
     res = guarded("map-bench", lambda: {key: compute()})
     if missing is not None and res[key] is None:
         _fail("map-bench", missing)
-    if json_out:
-        write_json(json_out, res)
+    if json_out:  # a map-bench run already there keeps its other sections (the docs' file)
+        try:
+            earlier = json.loads(json_out.read_text()) if json_out.is_file() else {}
+        except (OSError, ValueError):
+            earlier = {}
+        write_json(json_out, (earlier if isinstance(earlier, dict) else {}) | res)
     typer.echo("\n".join(lines(res[key])))
 
 

@@ -64,6 +64,9 @@ def merge_files(
                                   f"takes {names[0]}'s ({'none' if cals[0] is None else 'calibrated'})")  # fmt: skip
     from evmap.base.files import atomic_write
 
+    from ..stages.references import differ_note
+
+    report["references_note"] = differ_note(maps, names)
     report["mesh"] = merge_meshes(paths, out, merged, bool(moved), with_probs)
     with atomic_write(out / "merge.json", "w") as fh:
         json.dump(report, fh, indent=2)
@@ -132,6 +135,8 @@ def merge(
                f"{out / 'merge.json'}")  # fmt: skip
     if r["calibration_note"]:
         typer.echo(f"map-merge: note: {r['calibration_note']}")
+    if r["references_note"]:
+        typer.echo(f"map-merge: note: {r['references_note']}")
     mesh = r["mesh"]
     if mesh["merged"]:
         typer.echo(f"map-merge: TSDFs merged: {mesh['triangles']} triangles; wrote {out / 'tsdf.npz'}, {out / 'mesh.ply'}")

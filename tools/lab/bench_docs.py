@@ -93,7 +93,9 @@ def readme_rows(res: dict) -> list[str]:
         "`index_add_` map | `map-bench` ([results](docs/results.md)) |"
     ]
     fps = {f"{r['run']} {r['size']}": r["frames_per_s"] for r in pipe["rows"]}
-    if "ade20k-int8 overlap 640x480" in fps:
+    if res.get("speed"):  # map-bench --only-speed: the defaults against the networks they run
+        rows.append(speed_row(res["speed"]))
+    elif "ade20k-int8 overlap 640x480" in fps:
         rows.append(
             "| `map-build` end to end on the kitchen, 640×480 | "
             f"{fps['ade20k-int8 overlap 640x480']:.1f} frames/s with the ADE20K int8 network (target 15), "
@@ -101,6 +103,20 @@ def readme_rows(res: dict) -> list[str]:
             "| `map-bench` ([results](docs/results.md)) |"
         )
     return rows
+
+
+def speed_row(sp: dict) -> str:
+    """The README's end-to-end row from ``map-bench --only-speed``."""
+    t = {k.split(" >=")[0].split(" <=")[0]: v["measured"] for k, v in sp["targets"].items()}
+    seg, d, rep = sp["segmenter_alone"], sp["default"], sp["replay"]
+    lidar = next((v for k, v in t.items() if k.startswith("LiDAR")), None)
+    return ("| `map-build` end to end on the kitchen, 640×480 | the defaults (MOSAIC, its α-Net, the geometry): "
+            f"{d['frames_per_s']:.1f} frames/s, {d['frames_per_s'] / seg['frames_per_s']:.2f}× MOSAIC alone on the "
+            f"same frames ({seg['frames_per_s']:.1f}; targets 15 and 0.8×, not met on 2 cores); `--rrd` "
+            f"{sp['rrd']['frames_per_s'] / d['frames_per_s']:.2f}× the run without; replay {rep['frames_per_s']:.1f} "
+            f"frames/s, {rep['frames_per_s'] * sp['replay_kernel_ms'] / 1e3:.2f}× the fusion kernel alone (target 0.5×)"
+            + (f"; LiDAR {lidar:.2f}× network + KNN" if lidar is not None else "")
+            + " | `map-bench --only-speed` ([results](docs/results.md#fifteen-frames-a-second-where-a-frames-time-goes)) |")
 
 
 def blocks(res: dict) -> dict[str, str]:

@@ -34,16 +34,19 @@ class FuseStage:
                  ensemble: bool = False) -> None:  # fmt: skip
         self.m, self.class_names, self.labelled_by, self.ensemble = m, class_names, labelled_by, ensemble
         self.label_map = label_lookup(seq_names, class_names)
+        self.references: dict = {}  # the run's recording references, given to every new map
 
     def new_map(self):
         """An empty map with this run's settings (voxel size, classes, rule, policy, tracking;
-        an ensemble's maps also track its networks' conflict)."""
+        an ensemble's maps also track its networks' conflict) and recording references."""
         from evmap.mapping.voxel_map import VoxelMap
 
         m = self.m
-        return VoxelMap(m.voxel_size_m, len(self.class_names), m.fusion, m.policy,
-                        self.class_names, track_colors=True, track_alpha=True,
-                        labelled_by=self.labelled_by, track_source_conflict=self.ensemble)  # fmt: skip
+        vm = VoxelMap(m.voxel_size_m, len(self.class_names), m.fusion, m.policy,
+                      self.class_names, track_colors=True, track_alpha=True,
+                      labelled_by=self.labelled_by, track_source_conflict=self.ensemble)  # fmt: skip
+        vm.references = dict(self.references)
+        return vm
 
     def new_ground_truth(self):
         """Empty ground-truth counts (None when the sequence has no usable labels)."""

@@ -70,6 +70,12 @@ class PerceiveStage:
                                    p.global_alpha, p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
                                    "range" if src.lidar else "rgb", p.grid,
                                    self._scale_choice(loaded.segmenter, loaded.alpha_net))  # fmt: skip
+        if p.references:  # another run's references, where this run does not set its own
+            from .references import read_references
+
+            refs = read_references(p.references)
+            if refs.get("geometry_levels") and not p.geometry_levels:
+                p.geometry_levels = list(refs["geometry_levels"])
         self.geometry = self._geometry()
         self.auditor = None
         if p.auditor == "flip":
@@ -145,15 +151,30 @@ class PerceiveStage:
             return None
         from evmap.perception.geometry_source import GeometrySource, scene_levels
 
+        from .references import levels_values, scene_levels_of
+
         try:
-            levels = scene_levels(self.source.sequence, self.source.indices)
-            return GeometrySource(self.class_names, levels, self.p.geometry_mass)
+            if self.p.geometry_levels:  # given, or handed over by --references
+                levels = scene_levels_of(self.p.geometry_levels)
+            else:
+                levels = scene_levels(self.source.sequence, self.source.indices)
+            source = GeometrySource(self.class_names, levels, self.p.geometry_mass)
+            self.p.geometry_levels = levels_values(levels)  # the run's reference, in config.yaml
+            return source
         except ValueError as exc:
             if not auto:
                 raise PipelineError(str(exc)) from None
             self.warn(f"geometry auto: {exc}; fused without it")
             self.p.geometry = "off"
             return None
+
+    @property
+    def references(self) -> dict:
+        """The recording references this run fused with (:mod:`.references`): ``{}`` or
+        ``{"geometry_levels": [ux, uy, uz, floor_m, ceiling_m]}``."""
+        if self.geometry is None or not self.p.geometry_levels:
+            return {}
+        return {"geometry_levels": [float(v) for v in self.p.geometry_levels]}
 
     @property
     def ensemble(self) -> bool:

@@ -122,6 +122,7 @@ class Sinks:
             "checkpoint": str(run.checkpoint_path),
             "alpha_checkpoint": run.alpha_source,
             "temperature": run.temperature,
+            "references": run.map.references,
             "frames": st.frames,
             "skipped_frames": st.skipped_frames,
             "interrupted": interrupted,
