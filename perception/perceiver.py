@@ -9,6 +9,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 import torch
+from evmap.base.compiled import HAVE_NUMBA, njit
 from evmap.mapping import ds
 from torch import nn
 
@@ -114,11 +115,35 @@ def _cell_mean(alpha: torch.Tensor, cells: np.ndarray, e: torch.Tensor) -> torch
     takes: it is never gathered)."""
     n = e.shape[0] * e.shape[1]
     flat = cells.reshape(-1)
-    total = np.bincount(flat, weights=alpha.reshape(-1).double().numpy(), minlength=n)
+    a = alpha.reshape(-1).numpy()
+    if HAVE_NUMBA and a.dtype == np.float32 and flat.dtype == np.int64 and len(a) == len(flat):
+        total = _cell_sums_compiled()(flat, a, n)  # bincount's sums, in its order, without a float64 copy
+    else:
+        total = np.bincount(flat, weights=a.astype(np.float64), minlength=n)
     grid = _cell_grid(tuple(cells.shape), (e.shape[0], e.shape[1]))
     count = grid[1] if grid[0] is cells else np.bincount(flat, minlength=n)
     mean = np.where(count > 0, total / np.maximum(count, 1), 1.0)
     return torch.from_numpy(mean.astype(np.float32)).reshape(e.shape[0], e.shape[1], 1)
+
+
+_CELL_SUMS = None
+
+
+def _cell_sums_compiled():
+    """The compiled per-cell sum of :func:`_cell_mean` (built on first use)."""
+    global _CELL_SUMS
+    if _CELL_SUMS is None:
+        _CELL_SUMS = njit(nogil=True)(_cell_sums_loop)
+    return _CELL_SUMS
+
+
+def _cell_sums_loop(flat, values, n):  # pragma: no cover - compiled
+    """``np.bincount(flat, values.astype(float64), minlength=n)`` for ``flat`` in ``[0, n)``
+    (callers pass cell indices of a grid of ``n`` cells: :func:`cell_index`)."""
+    total = np.zeros(n)
+    for i in range(len(flat)):
+        total[flat[i]] += np.float64(values[i])
+    return total
 
 
 def _finite(t: torch.Tensor) -> bool:
@@ -389,7 +414,7 @@ class Perceiver:
             evidence, dtype=torch.float32
         ).contiguous()  # (H, W, K) views are slow to scan
         grid = e.shape[:-1] if cells is None else cells.shape
-        if not _finite(e) or (e.numel() and float(e.min()) < 0):
+        if not _finite(e) or (e.numel() and float(e.numpy().min() if e.device.type == "cpu" else e.min()) < 0):
             raise ValueError("the segmenter produced NaN, inf or negative evidence")
         mode = self.discount
         if mode == "none":
