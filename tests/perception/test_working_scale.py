@@ -216,11 +216,13 @@ def test_map_eval_selectivity_end_to_end(shared_data, tmp_path):
                                         "--alpha-checkpoint", str(tmp_path / "ws.pt")])  # fmt: skip
     assert res.exit_code == 0, res.output
     r = json.loads(out.read_text())["results"][str(tmp_path / "ws.pt")]
-    assert set(r) == {"kitchen-test", "ade20k 1-5", "ade20k 6-10", "cityscapes", "room-dark"}
+    assert set(r) == {"kitchen-test", "ade20k 1-5", "ade20k 6-10", "cityscapes", "replica", "room-dark"}
     assert len(r["kitchen-test"]["images"]) == 10 and r["kitchen-test"]["images"][0]["size"] == [
         640,
         480,
     ]
     for name in ("kitchen-test", "room-dark"):  # 640×480: both sizes reach the net as 320×240
-        assert r[name]["largest_image_size_change"] < 0.005, r[name]
+        change = max(abs(i["alpha_x1"] - i["alpha_x0.5"]) for i in r[name]["images"])
+        assert change < 0.005, r[name]  # (a quarter-size image is smaller than the working scale)
+        assert r[name]["size_change"] >= abs(r[name]["mean_alpha"] - r[name]["mean_alpha_quarter_size"]) - 1e-12
     assert "kitchen-test: mean alpha" in res.output

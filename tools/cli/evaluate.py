@@ -346,8 +346,9 @@ def eval_selectivity(
         ),
     ] = "full",
 ) -> None:
-    """Trust on clean frames of scenes and cameras the alpha-nets never saw, at full and half
-    size: 7-Scenes kitchen 100-149, the ADE20K photos, the Cityscapes frame, a dark rendered room."""
+    """Trust on clean frames of scenes and cameras the alpha-nets never saw, at full, half and
+    quarter size: 7-Scenes kitchen 100-149, the ADE20K photos, the Cityscapes frame, Replica office_0,
+    a dark rendered room."""
     from ..lab.eval_selectivity import run
 
     if alpha_scales not in ("full", "eyes"):
@@ -360,7 +361,7 @@ def eval_selectivity(
         for name, f in sets.items():
             ok = "met" if f["meets_clean_target"] and f["meets_resolution_target"] else "missed"
             typer.echo(f"  {name}: mean alpha {f['mean_alpha']:.3f} (half size {f['mean_alpha_half_size']:.3f}, "
-                       f"lowest image {f['lowest_image_alpha']:.3f}); {ok}")  # fmt: skip
+                       f"quarter size {f['mean_alpha_quarter_size']:.3f}, lowest image {f['lowest_image_alpha']:.3f}); {ok}")  # fmt: skip
     typer.echo(f"map-eval: wrote {json_out}")
 
 

@@ -9,13 +9,14 @@ Clean image sets (none of them in any shipped α-Net's training frames):
   (512×512; rooms, streets, landscapes): other cameras, other scenes (an α-Net may train on the
   first five, never on the last five);
 - ``cityscapes`` — the Cityscapes frame at 2048×1024: a car's camera, outdoors;
+- ``replica`` — every 4th of the 41 Replica office_0 frames (1200×680): a rendered camera indoors;
 - ``room-dark`` — ``synthetic://room`` with near-black furniture in a dim light (640×480): clean
   pixels that look like the ``dark`` corruption.
 
-Each image is scored at its own size and at half size (area-averaged, as a camera of half the
-resolution would record it). Per set: the mean α over its images at each size, the lowest image,
-and the change between the two sizes; against the trust issue's targets (mean α ≥ 0.90 per set,
-sizes within 0.03).
+Each image is scored at its own size, at half and at quarter size (area-averaged, as a camera of
+that resolution would record it). Per set: the mean α over its images at each size, the lowest
+image, and the largest change from the full size; against the trust issue's targets (mean α ≥ 0.90
+per set at full and half size, every size within 0.03 of the full size's).
 
 With ``scale_choice`` (``map-eval selectivity --alpha-scales eyes``) each image-only α-Net is
 also scored as ``--alpha-scales eyes`` fuses it (:mod:`evmap.perception.scale_choice`): the two
@@ -34,7 +35,7 @@ from PIL import Image
 
 CLEAN_TARGET = 0.90
 RESOLUTION_TOLERANCE = 0.03
-SCALES = (1.0, 0.5)
+SCALES = (1.0, 0.5, 0.25)
 DARK_ROOM = "synthetic://room?furniture=dark&light=0.6&width=640&height=480&n_frames=60&seed=5"
 
 
@@ -77,6 +78,9 @@ def clean_image_sets(
     city = sorted((data / "cityscapes-frame").glob("*_leftImg8bit_full.png"))
     if city:
         sets["cityscapes"] = [(p.name, read_rgb(p)) for p in city]
+    replica = sorted((data / "replica-office0-sem").glob("frame-*.color.jpg"))[::4]
+    if replica:
+        sets["replica"] = [(p.name, read_rgb(p)) for p in replica]
     frames, step = recordings["room-dark"]
     sets["room-dark"] = frames[::step]
     return sets
@@ -146,19 +150,22 @@ def score_sets_choosing_scales(net, sets: dict, recordings: dict) -> dict:
 
 
 def _set_figures(rows: list[dict]) -> dict:
-    """A set's figures (see the module docstring) from its images' ``alpha_x1`` and
-    ``alpha_x0.5``."""
+    """A set's figures (see the module docstring) from its images' ``alpha_x1``, ``alpha_x0.5``
+    and ``alpha_x0.25``."""
     full = np.array([r["alpha_x1"] for r in rows])
     half = np.array([r["alpha_x0.5"] for r in rows])
+    smaller = [np.array([r[f"alpha_x{s:g}"] for r in rows]) for s in SCALES[1:]]
+    change = max(abs(full.mean() - a.mean()) for a in smaller)
     return {
         "images": rows,
         "mean_alpha": float(full.mean()),
         "mean_alpha_half_size": float(half.mean()),
+        "mean_alpha_quarter_size": float(smaller[-1].mean()),
         "lowest_image_alpha": float(full.min()),
-        "size_change": float(abs(full.mean() - half.mean())),
-        "largest_image_size_change": float(np.abs(full - half).max()),
+        "size_change": float(change),
+        "largest_image_size_change": float(max(np.abs(full - a).max() for a in smaller)),
         "meets_clean_target": bool(min(full.mean(), half.mean()) >= CLEAN_TARGET),
-        "meets_resolution_target": bool(abs(full.mean() - half.mean()) <= RESOLUTION_TOLERANCE),
+        "meets_resolution_target": bool(change <= RESOLUTION_TOLERANCE),
     }
 
 
