@@ -275,6 +275,12 @@ class PerceptionConfig:
         "(distrust within EYES_MARGIN of the 25th percentile of the last 20 frames') take the "
         "largest alpha of the image at 1, 1/2 and 1/4 of its size; other frames, and the first 20, "
         "the alpha at its own size (perception/scale_choice.py; image-only torch alpha-nets).")
+    alpha_working_scale: int = setting(
+        0, panel=_TRUST,
+        help="Run the alpha-net on camera frames shrunk (area averaging) until their shorter side is "
+        "this many pixels, its alpha resized back: 240 costs a quarter at 640x480. 0: the frame's own size, as the "
+        "shipped alpha-nets were trained and measured (a smaller scale finds fewer corrupted "
+        "pixels; docs/results.md, Tried and not shipped).")
     auditor: str = setting(
         "off", panel=_TRUST,
         help="off | flip: a second opinion that does not vote: the network again on the mirrored "
@@ -506,6 +512,10 @@ def validate(cfg: BuildConfig) -> None:
         (p.grid in GRIDS, f"perception.grid must be one of {', '.join(GRIDS)}"),
         (p.overlap in ("on", "off"), "perception.overlap must be on or off"),
         (p.alpha_map in ALPHA_MAP, f"perception.alpha_map must be one of {', '.join(ALPHA_MAP)}"),
+        (
+            p.alpha_working_scale == 0 or p.alpha_working_scale >= 16,
+            "perception.alpha_working_scale must be 0 (off) or at least 16 rows",
+        ),
         (
             p.alpha_scales in ALPHA_SCALES,
             f"perception.alpha_scales must be one of {', '.join(ALPHA_SCALES)}",

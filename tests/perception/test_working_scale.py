@@ -226,3 +226,33 @@ def test_map_eval_selectivity_end_to_end(shared_data, tmp_path):
         assert change < 0.005, r[name]  # (a quarter-size image is smaller than the working scale)
         assert r[name]["size_change"] >= abs(r[name]["mean_alpha"] - r[name]["mean_alpha_quarter_size"]) - 1e-12
     assert "kitchen-test: mean alpha" in res.output
+
+
+def test_map_build_alpha_working_scale_runs_the_alpha_net_shrunk(tmp_path):
+    """``--alpha-working-scale 24``: the run's mean α is the shipped α-Net's on each frame shrunk
+    to a shorter side of 24 pixels and resized back (computed here by hand), and it is saved in
+    the run's config; LiDAR scans keep their size, with a warning."""
+    import json
+
+    import yaml
+    from evmap.datasets import open_sequence
+    from evmap.perception.perceiver import Perceiver
+    from evmap.tools.cli import build_app
+    from evmap.tools.perception_loader import load_perception
+    from typer.testing import CliRunner
+
+    room = "synthetic://room?n_frames=3&width=64&height=48&seed=3"
+    res = CliRunner().invoke(build_app, [room, "--out", str(tmp_path / "ws"), "--alpha-working-scale", "24",
+                                         "--backend", "torch", "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "ws" / "metrics.json").read_text())
+    assert yaml.safe_load((tmp_path / "ws" / "config.yaml").read_text())["perception"]["alpha_working_scale"] == 24
+    loaded = load_perception("evmap", None, None)
+    p = Perceiver(loaded.segmenter, WorkingScale(loaded.alpha_net, 24), "scale", grid="network")
+    with torch.inference_mode():
+        alphas = [p.perceive(f).alpha for f in open_sequence(room)]
+    assert m["mean_alpha"] == pytest.approx(float(np.mean([a.mean() for a in alphas])), abs=1e-6)
+    res = CliRunner().invoke(build_app, ["synthetic://street-lidar?n_frames=1&azimuth_steps=128", "--out",
+                                         str(tmp_path / "l"), "--alpha-working-scale", "24", "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert any("LiDAR scans keep their size" in w for w in json.loads((tmp_path / "l" / "metrics.json").read_text())["warnings"])

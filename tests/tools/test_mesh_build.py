@@ -67,7 +67,8 @@ def test_mesh_build_recording_and_export(tmp_path):
     assert "prob_5" in props and "prob_6" not in props
     probs = np.concatenate([props[f"prob_{k}"].numpy() for k in range(6)], axis=1)
     labels = props["label"].numpy().reshape(-1)
-    np.testing.assert_array_equal(np.argmax(probs, 1)[labels >= 0], labels[labels >= 0])
+    ok = labels >= 0  # the label is a most probable class (ties in float32: any of the tied ones)
+    np.testing.assert_array_equal(probs[np.arange(len(labels)), np.maximum(labels, 0)][ok], probs.max(1)[ok])
     # each vertex shows a voxel of map.ply: its label, belief and ignorance are that voxel's
     from evmap.mapping.voxel_map import VoxelMap
 

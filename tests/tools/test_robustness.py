@@ -30,7 +30,8 @@ def burst_run(tmp_path_factory):
             scale_choice, "ScaleChoice", functools.partial(scale_choice.ScaleChoice, warmup=3)
         )
         return out, run(out, ROOM, kinds=("gaussian_noise", "dark"), severities=(5,), corrupted_fraction=0.5,
-                        burst_len=4, coverage=0.4, seed=1, eyes_margin=0.05, scale_choice=True)  # fmt: skip
+                        burst_len=4, coverage=0.4, seed=1, eyes_margin=0.05, scale_choice=True,
+                        working_scale=24)  # fmt: skip
 
 
 def test_burst_run(burst_run):
@@ -43,6 +44,10 @@ def test_burst_run(burst_run):
     assert len({row["common_voxels"] for name, row in v.items() if name != "reference"}) == 1
     net = next(iter(r["pixel"]))
     p = r["pixel"][net]
+    # --alpha-working-scale 24: the same net on frames shrunk to 32x24, scored beside it
+    assert f"{net}@24" in r["pixel"] and f"alpha:{net}@24" in v
+    assert r["alpha_nets"][f"{net}@24"] == f"{r['alpha_nets'][net]} at a shorter side of 24"
+    assert r["pixel"][f"{net}@24"]["mean_alpha_clean_frames"] != p["mean_alpha_clean_frames"]
     assert 0.0 <= p["auroc_corrupted"] <= 1.0 and 0.0 < p["mean_alpha_clean_frames"] <= 1.0
     assert set(json.loads((out / "results.json").read_text())["variants"]) == set(v)
     table = (out / "table.md").read_text()

@@ -224,12 +224,21 @@ def eval_robustness(
             "trust and the eyes on the alpha the eyes choose the scale of (--alpha-scales eyes)."
         ),
     ] = "full",
+    alpha_working_scale: Annotated[
+        int,
+        typer.Option(
+            help="Also score each image alpha-net as map-build --alpha-working-scale N runs it "
+            "(variants NET@N: the frames shrunk to a shorter side of N pixels for the alpha-net); 0: off."
+        ),
+    ] = 0,
     seed: Annotated[int, typer.Option(help="Seed of the burst schedule and corruptions.")] = 0,
     seeds: SeedsOption = 1,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
     """Maps of a sequence corrupted in bursts against its clean map: none / global / oracle mask /
     alpha-nets (+EMA); agreement, gap closed, voxel ECE, AUROC of 1 - alpha per pixel."""
+    if alpha_working_scale and alpha_working_scale < 16:
+        _fail("map-eval", f"--alpha-working-scale must be 0 (off) or at least 16, got {alpha_working_scale}")
     if alpha_scales not in ("full", "eyes"):
         _fail("map-eval", f"--alpha-scales must be full or eyes, got {alpha_scales!r}")
     if alpha_scales == "eyes" and map_eyes_margin is None:
@@ -247,7 +256,7 @@ def eval_robustness(
                               tuple(x for x in kinds.split(",") if x) if kinds else None,
                               tuple(int(x) for x in severities.split(",")), region, corrupted_fraction,
                               burst_len, coverage, voxel_size, discount, 0.5, ema_decay, s, progress,
-                              map_eyes_margin, alpha_scales == "eyes")  # fmt: skip
+                              map_eyes_margin, alpha_scales == "eyes", alpha_working_scale)  # fmt: skip
 
     def variants_of(r):
         rows = {

@@ -135,17 +135,20 @@ def run(
     progress=None,
     eyes_margin: float | None = None,
     scale_choice: bool = False,
+    working_scale: int = 0,
 ) -> dict:
     """Run the benchmark; write ``results.json``, ``table.md``, ``by_kind.png`` and ``worst_frames.png``.
 
     ``scale_choice`` (with ``eyes_margin``, camera frames): per image-only α-Net also
     ``alpha:NAME+map+eyes+scales``, map trust with the eyes on the α the eyes choose the scale
-    of (``--alpha-scales eyes``, :mod:`evmap.perception.scale_choice`; a choice per run)."""
+    of (``--alpha-scales eyes``, :mod:`evmap.perception.scale_choice`; a choice per run).
+    ``working_scale`` N > 0 (camera frames): each image-only α-Net also as ``NAME@N``, run on the
+    frames shrunk to a shorter side of N pixels (``map-build --alpha-working-scale N``)."""
     import torch
 
     bench = _Benchmark(sequence, segmenter, checkpoint, alpha_checkpoints, frames, kinds, severities,
                        region, corrupted_fraction, burst_len, coverage, voxel_size_m, discount,
-                       global_alpha, ema_decay, seed, eyes_margin, scale_choice)  # fmt: skip
+                       global_alpha, ema_decay, seed, eyes_margin, scale_choice, working_scale)  # fmt: skip
     with torch.inference_mode():
         for i in range(len(bench.base)):
             bench.step(i)
@@ -160,7 +163,7 @@ class _Benchmark:
 
     def __init__(self, sequence, segmenter, checkpoint, alpha_checkpoints, frames, kinds, severities,
                  region, corrupted_fraction, burst_len, coverage, voxel_size_m, discount, global_alpha,
-                 ema_decay, seed, eyes_margin, scale_choice) -> None:  # fmt: skip
+                 ema_decay, seed, eyes_margin, scale_choice, working_scale=0) -> None:  # fmt: skip
         from evmap.datasets import BurstCorruptedSequence
         from evmap.mapping.evaluation import VoxelGroundTruth
         from evmap.mapping.voxel_map import VoxelMap
@@ -183,6 +186,15 @@ class _Benchmark:
             nets[Path(loaded.alpha_source).stem] = loaded.alpha_net
         for path in (alpha_checkpoints or [])[1:]:
             nets[Path(path).stem] = load_alpha_net(path)[0]
+        self.net_sources = dict(zip(nets, [loaded.alpha_source, *(alpha_checkpoints or [])[1:]]))
+        if working_scale and not lidar:  # each image α-Net also as --alpha-working-scale runs it
+            from evmap.perception.alpha_net import DualAlphaNet, WorkingScale
+
+            for name, net in list(nets.items()):
+                if not isinstance(net, DualAlphaNet):
+                    nets[f"{name}@{working_scale}"] = WorkingScale(net.inner if isinstance(net, WorkingScale) else net,
+                                                                   working_scale)  # fmt: skip
+                    self.net_sources[f"{name}@{working_scale}"] = f"{self.net_sources[name]} at a shorter side of {working_scale}"
         self.nets = nets
         self.kinds = kinds = tuple(kinds) if kinds else (LIDAR_KINDS if lidar else CAMERA_KINDS)
         self.schedule_args = {"severities": list(severities), "region": region,
@@ -358,7 +370,7 @@ class _Benchmark:
             "frames": self.frames,
             "segmenter": self.segmenter,
             "checkpoint": str(loaded.checkpoint),
-            "alpha_nets": {n: s for n, s in zip(self.nets, [loaded.alpha_source, *(self.alpha_checkpoints or [])[1:]])},
+            "alpha_nets": self.net_sources,
             "discount": self.discount,
             "schedule": {"kinds": list(self.kinds), **self.schedule_args,
                          "corrupted_frames": int(bursts.corrupted.sum()), "frames": len(self.base),

@@ -66,10 +66,11 @@ class PerceiveStage:
         for w in loaded.warnings:
             self.warn(w)
         self.temperature = loaded.temperature if p.temperature is None else p.temperature
-        self.perceiver = Perceiver(loaded.segmenter, loaded.alpha_net, p.discount, self.temperature,
+        alpha_net = self._working_scale(loaded.alpha_net)
+        self.perceiver = Perceiver(loaded.segmenter, alpha_net, p.discount, self.temperature,
                                    p.global_alpha, p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
                                    "range" if src.lidar else "rgb", p.grid,
-                                   self._scale_choice(loaded.segmenter, loaded.alpha_net))  # fmt: skip
+                                   self._scale_choice(loaded.segmenter, alpha_net))  # fmt: skip
         if p.references:  # another run's references, where this run does not set its own
             from .references import read_references
 
@@ -109,6 +110,22 @@ class PerceiveStage:
         if key not in self.cache:
             self.cache[key] = load_perception(kind, p.checkpoint, alpha_ck, opts)
         return self.cache[key]
+
+    def _working_scale(self, alpha_net):
+        """``alpha_working_scale``: the α-Net seen at that shorter side
+        (:class:`~evmap.perception.alpha_net.WorkingScale`), else as loaded."""
+        n = self.p.alpha_working_scale
+        if not n or alpha_net is None:
+            return alpha_net
+        from evmap.perception.alpha_net import DualAlphaNet, WorkingScale
+
+        if self.source.lidar:
+            self.warn(f"alpha_working_scale {n}: it shrinks camera frames; these LiDAR scans keep their size")
+            return alpha_net
+        if isinstance(alpha_net, DualAlphaNet):
+            raise PipelineError(f"alpha_working_scale {n} needs a single-branch alpha-net (this one is dual)")
+        inner = alpha_net.inner if isinstance(alpha_net, WorkingScale) else alpha_net
+        return WorkingScale(inner, n)
 
     def _scale_choice(self, segmenter, alpha_net):
         """``--alpha-scales eyes``: the recording's :class:`ScaleChoice`, or None."""
