@@ -7,6 +7,8 @@ busier machine moves both sides:
   α-Net was trained on; MOSAIC, its α-Net, the depth's geometry, ``overlap on``), after a warm-up
   run, against the segmenter alone on the same frames (its LiteRT interpreter's ``invoke`` on the
   letterboxed frames, the input prepared beforehand); and the same run writing ``--rrd``.
+* **a lever** — the same run with ``--alpha-working-scale 240`` (not the default: it finds fewer
+  corrupted pixels), for what the α-Net's size costs.
 * **replay** — ``--predictions`` of the predictions that run saved, against the fusion kernel
   alone (:func:`evmap.tools.lab.bench.kernel_ms`) on the same frames.
 * **integrate** — the stage that wraps the kernel (its median ms a frame in a replay with
@@ -98,6 +100,9 @@ def bench_speed(models: Path | None, data: Path | None, lidar: bool = True, prof
         res["segmenter_alone"] = segmenter_alone(pipe.perceiver, frames)
         pipe_r, m_r = _build(kitchen, tmp / "rrd", default, {"rrd": str(tmp / "rrd" / "run.rrd")}, cache)
         res["rrd"] = _row(pipe_r, m_r)
+        # a lever, not the default: the α-Net on frames shrunk to 240 rows (it finds fewer corruptions)
+        pipe_w, m_w = _build(kitchen, tmp / "ws240", default | {"alpha_working_scale": 240}, cache=cache)
+        res["alpha_working_scale_240"] = _row(pipe_w, m_w) | {"mean_alpha": m_w["mean_alpha"]}
         pipe_p, m_p = _build(kitchen, tmp / "replay", {"predictions": str(tmp / "pred")})
         res["replay"] = _row(pipe_p, m_p)
         res["replay_kernel_ms"] = kernel_ms(pipe_p)
@@ -195,10 +200,12 @@ def speed_lines(res: dict | None) -> list[str]:
     seg = res["segmenter_alone"]
     out = [f"speed on the {res['recording']} ({res['segmenter']}):",
            f"  segmenter alone ({seg['network']}, invoke only): {seg['frames_per_s']:.1f} frames/s ({seg['ms_per_frame']:.1f} ms)"]  # fmt: skip
-    for name in ("default", "rrd", "replay", "replay_sequential"):
+    for name in ("default", "rrd", "alpha_working_scale_240", "replay", "replay_sequential"):
+        if name not in res:
+            continue
         r = res[name]
         stages = ", ".join(f"{s} {r['median_ms'][s]:.1f}" for s in STAGES if r["median_ms"][s] >= 0.05)
-        out.append(f"  map-build {name:17s} {r['frames_per_s']:6.1f} frames/s; median ms a frame: {stages}")
+        out.append(f"  map-build {name:23s} {r['frames_per_s']:6.1f} frames/s; median ms a frame: {stages}")
         parts = ", ".join(f"{k} {v:.1f}" for k, v in r["perceive_parts_ms"].items() if v >= 0.05)
         if parts:
             out.append(f"    perceive's parts (mean ms a frame): {parts}")
