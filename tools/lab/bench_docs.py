@@ -107,12 +107,13 @@ def readme_rows(res: dict) -> list[str]:
 
 def speed_row(sp: dict) -> str:
     """The README's end-to-end row from ``map-bench --only-speed``."""
-    t = {k.split(" >=")[0].split(" <=")[0]: v["measured"] for k, v in sp["targets"].items()}
+    met = [v["met"] for k, v in sp["targets"].items() if k.startswith("map-build >=")]
+    lidar = next((v["measured"] for k, v in sp["targets"].items() if k.startswith("LiDAR")), None)
     seg, d, rep = sp["segmenter_alone"], sp["default"], sp["replay"]
-    lidar = next((v for k, v in t.items() if k.startswith("LiDAR")), None)
+    verdict = "met" if all(met) else ("one met" if any(met) else "not met")
     return ("| `map-build` end to end on the kitchen, 640×480 | the defaults (MOSAIC, its α-Net, the geometry): "
             f"{d['frames_per_s']:.1f} frames/s, {d['frames_per_s'] / seg['frames_per_s']:.2f}× MOSAIC alone on the "
-            f"same frames ({seg['frames_per_s']:.1f}; targets 15 and 0.8×, not met on 2 cores); `--rrd` "
+            f"same frames ({seg['frames_per_s']:.1f}; targets 15 and 0.8×: {verdict}); `--rrd` "
             f"{sp['rrd']['frames_per_s'] / d['frames_per_s']:.2f}× the run without; replay {rep['frames_per_s']:.1f} "
             f"frames/s, {rep['frames_per_s'] * sp['replay_kernel_ms'] / 1e3:.2f}× the fusion kernel alone (target 0.5×)"
             + (f"; LiDAR {lidar:.2f}× network + KNN" if lidar is not None else "")
