@@ -145,7 +145,7 @@ def profile_run(seq: Path, models: Path, out_dir: Path, profile_to: Path) -> dic
     stack, and in which it is the innermost); ``{"skipped": why}`` without py-spy."""
     spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
     if not Path(spy).is_file():
-        return {"skipped": "py-spy is not installed (pip install py-spy)"}
+        return {"skipped": "py-spy is not installed (pip install -e '.[bench]')"}
     build = shutil.which("map-build") or str(Path(sys.executable).with_name("map-build"))
     profile_to.mkdir(parents=True, exist_ok=True)
     raw = profile_to / "map-build.pyspy.txt"
