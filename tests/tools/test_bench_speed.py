@@ -8,10 +8,10 @@ from evmap.tools.lab.bench_docs import speed_row
 from evmap.tools.lab.bench_speed import profile_table, speed_targets
 
 
-def _result(default_fps=9.0, rrd_fps=8.1):
+def _result(default_fps=10.0, rrd_fps=9.0):
     row = lambda fps, integrate=9.0: {"frames_per_s": fps, "median_ms": {"integrate": integrate}}  # noqa: E731
     return {"default": row(default_fps), "rrd": row(rrd_fps), "replay": row(80.0),
-            "replay_sequential": row(60.0, integrate=6.0), "segmenter_alone": {"frames_per_s": 18.0},
+            "replay_sequential": row(60.0, integrate=6.0), "segmenter_alone": {"frames_per_s": 20.0},
             "kernel_ms": 5.0, "replay_kernel_ms": 5.0,
             "lidar": {"torch": {"network_knn_scans_per_s": 2.0}, "onnx": {"network_knn_scans_per_s": 4.0},
                       "map_build": {"frames_per_s": 3.6}}}  # fmt: skip
@@ -20,7 +20,7 @@ def _result(default_fps=9.0, rrd_fps=8.1):
 def test_speed_targets_are_the_ratios_of_one_run():
     t = {k: v for k, v in speed_targets(_result()).items()}
     fps = next(v for k, v in t.items() if k.endswith("frames/s"))
-    assert fps["measured"] == pytest.approx(9.0) and not fps["met"]  # against 15 frames/s
+    assert fps["measured"] == pytest.approx(10.0) and not fps["met"]  # against 15 frames/s
     ratio = next(v for k, v in t.items() if "segmenter alone" in k)
     assert ratio["measured"] == pytest.approx(0.5) and not ratio["met"]
     assert next(v for k, v in t.items() if "--rrd" in k)["measured"] == pytest.approx(0.9)
@@ -37,7 +37,7 @@ def test_readme_row_says_what_the_run_met():
     res["targets"] = speed_targets(res)
     row = speed_row(res)
     assert row.startswith("| `map-build` end to end on the kitchen, 640×480 |")
-    assert "9.0 frames/s, 0.50× MOSAIC alone" in row and "targets 15 and 0.8×: not met" in row
+    assert "10.0 frames/s, 0.50× MOSAIC alone" in row and "targets 15 and 0.8×: not met" in row
     assert "`--rrd` 0.90×" in row and "0.40× the fusion kernel" in row and "LiDAR 0.90×" in row
     fast = _result(default_fps=16.0, rrd_fps=15.0)
     fast["targets"] = speed_targets(fast)
