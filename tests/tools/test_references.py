@@ -85,3 +85,15 @@ def test_given_levels_and_bad_references(tmp_path, runs):
     res = runner.invoke(build_app, [ROOM, "--out", str(tmp_path / "y"), *COMMON, "--geometry-levels", "0,0,1,3,2"])
     assert res.exit_code != 0 and "geometry_levels must be 5 finite numbers" in res.output
     assert read_references(root / "whole" / "config.yaml")  # (still readable after the refusals)
+    # references a run cannot use are named in a warning, not dropped in silence
+    res = runner.invoke(build_app, [ROOM, "--out", str(tmp_path / "off"), "--geometry", "off", "--backend", "torch",
+                                    "-q", "--references", str(root / "whole" / "map.npz")])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    warnings = json.loads((tmp_path / "off" / "metrics.json").read_text())["warnings"]
+    assert any("no geometry source; its levels are not used" in w for w in warnings), warnings
+    empty = tmp_path / "empty.json"
+    empty.write_text("{}")
+    res = runner.invoke(build_app, [ROOM, "--out", str(tmp_path / "e"), *COMMON, "--frames", "0:2", "--references", str(empty)])
+    assert res.exit_code == 0, res.output
+    warnings = json.loads((tmp_path / "e" / "metrics.json").read_text())["warnings"]
+    assert any("it holds none; this run reads its own" in w for w in warnings), warnings

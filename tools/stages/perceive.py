@@ -77,7 +77,11 @@ class PerceiveStage:
             refs = read_references(p.references)
             if refs.get("geometry_levels") and not p.geometry_levels:
                 p.geometry_levels = list(refs["geometry_levels"])
+            elif not refs:
+                self.warn(f"references {p.references}: it holds none; this run reads its own")
         self.geometry = self._geometry()
+        if p.references and self.geometry is None:
+            self.warn(f"references {p.references}: this run has no geometry source; its levels are not used")
         self.auditor = None
         if p.auditor == "flip":
             if src.lidar or self.ensemble:
