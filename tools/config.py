@@ -288,8 +288,9 @@ class PerceptionConfig:
         "for the map calibration to read; labels and trust unchanged (one more network run a frame).")
     overlap: str = setting(
         "on", panel=_NET,
-        help="on | off: load and perceive the next frame on a worker thread while this one is "
-        "fused (the same map either way; map-bench's pipeline section measures both).")
+        help="on | off: read the next frames on one worker thread and perceive and back-project "
+        "the next one on another while this one is fused (the same map either way, bit for bit; "
+        "map-bench's pipeline section measures both).")
     grid: str = setting(
         "network", panel=_NET, aliases=("--perception-grid",),
         help="network | image: per-class work on the grid the network scores on (TFLite "
