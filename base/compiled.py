@@ -19,4 +19,20 @@ except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
     njit = None
 
-__all__ = ["HAVE_NUMBA", "njit"]
+
+
+def compiled_on_first_use(func, **options):
+    """``get()`` returning ``func`` compiled by :func:`njit` with ``options``, built the first time
+    it is called: a module defines its kernels at import without numba being needed or paying
+    for the set-up of kernels a run never uses."""
+    built = []
+
+    def get():
+        if not built:
+            built.append(njit(**options)(func))
+        return built[0]
+
+    return get
+
+
+__all__ = ["HAVE_NUMBA", "compiled_on_first_use", "njit"]

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from evmap.base.compiled import HAVE_NUMBA, njit
+from evmap.base.compiled import HAVE_NUMBA, compiled_on_first_use
 from torch import nn
 
 from .alpha_net import (ALPHA_EPS, DIRECTIONAL_FEATURES, ContextAlphaNet, MaxAlpha, OperatingPoint, apply_operating_point,
@@ -137,21 +137,10 @@ def pooled_statistics_reference(x: torch.Tensor, plan: StatisticsPlan) -> torch.
     return torch.nn.functional.avg_pool2d(pad_to_four(f), 2)
 
 
-_KERNELS: tuple | None = None
-
-
-def _compiled():
-    """The compiled ``(_grey, _band, _pool)`` kernels (built on first use)."""
-    global _KERNELS
-    if _KERNELS is None:
-        _KERNELS = tuple(njit(nogil=True, fastmath=True)(f) for f in (_grey, _band, _pool))
-    return _KERNELS
-
-
 def _run_pooled(rgb: np.ndarray, plan: StatisticsPlan, out: np.ndarray) -> None:
     """Fill ``out (C, h2, w2)`` from ``rgb (3, H, W)``: the grey level once, then the statistics
     and their pooling in two bands of rows, one per thread (the kernels release the GIL)."""
-    grey, band, pool = _compiled()
+    grey, band, pool = (get() for get in _KERNELS)
     h = rgb.shape[1]
     gp, mp = grey(rgb)
     feat = np.empty((out.shape[0] - 3, h, rgb.shape[2]), np.float32)
@@ -317,3 +306,7 @@ def _pool(rgb, feat, out, i0, i1):  # pragma: no cover - compiled
                 out[ch, i, j] = q * (rgb[ch, ra, ca] + rgb[ch, ra, cb] + rgb[ch, rb, ca] + rgb[ch, rb, cb])
             for ch in range(nf):
                 out[ch + 3, i, j] = q * (feat[ch, ra, ca] + feat[ch, ra, cb] + feat[ch, rb, ca] + feat[ch, rb, cb])
+
+
+_KERNELS = tuple(compiled_on_first_use(f, nogil=True, fastmath=True) for f in (_grey, _band, _pool))
+"""The compiled ``(_grey, _band, _pool)`` kernels, each built on first use."""

@@ -34,7 +34,7 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-from evmap.base.compiled import HAVE_NUMBA, njit
+from evmap.base.compiled import HAVE_NUMBA, compiled_on_first_use
 
 from .set_evidence import combine_sets, refine_with_masses
 
@@ -146,18 +146,6 @@ def _cell_sums_numpy(z, K, T, up, cells, size: int):
     return count, np.bincount(cell, nz[valid], size), np.bincount(cell, height[valid], size)
 
 
-_COMPILED = None
-
-
-def _cell_sums_compiled():
-    """The compiled :func:`cell_sums` (built on first use): one pass over the pixels, each pixel's world
-    point computed once (three rows kept), no (H, W, 3) arrays; 52 ms → ≈ 3 ms a 640×480 frame."""
-    global _COMPILED
-    if _COMPILED is None:
-        _COMPILED = njit()(_cell_sums_loop)
-    return _COMPILED
-
-
 def _cell_sums_loop(z, K, T, up, cells, size):  # pragma: no cover - compiled
     h, w = z.shape
     count = np.zeros(size, np.int64)
@@ -208,17 +196,6 @@ def _cell_sums_loop(z, K, T, up, cells, size):  # pragma: no cover - compiled
     return count, sum_z, sum_h
 
 
-_COMBINE = None
-
-
-def _combine_compiled():
-    """The compiled closed form of :meth:`GeometrySource.combine` (built on first use)."""
-    global _COMBINE
-    if _COMBINE is None:
-        _COMBINE = njit(nogil=True)(_combine_loop)
-    return _COMBINE
-
-
 def _combine_loop(e, groups, member, w):  # pragma: no cover - compiled
     """:meth:`GeometrySource.combine` of ``e (N, K)`` float32 (float64 arithmetic, as numpy's)."""
     n, k = e.shape
@@ -247,6 +224,14 @@ def _combine_loop(e, groups, member, w):  # pragma: no cover - compiled
             else:
                 out[i, c] = even
     return out
+
+
+# The compiled kernels (built on first use)
+_cell_sums_compiled = compiled_on_first_use(_cell_sums_loop)
+"""The compiled :func:`cell_sums`: one pass over the pixels, each pixel's world point computed once
+(three rows kept), no (H, W, 3) arrays; 52 ms → ≈ 3 ms a 640×480 frame."""
+_combine_compiled = compiled_on_first_use(_combine_loop, nogil=True)
+"""The compiled closed form of :meth:`GeometrySource.combine`."""
 
 
 def _along(a: np.ndarray, up: np.ndarray) -> np.ndarray:

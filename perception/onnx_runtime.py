@@ -418,11 +418,15 @@ class OnnxAccelerated(nn.Module):
                     else OnnxLogits(path, spec, self.threads)
                 )
             except Exception as exc:  # export or runtime failure: keep the torch module
-                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-                self.notes.append(f"onnxruntime not used for the {self.role} at {size}: {first}")
+                self._not_used(size, exc)
                 runner = None
             self.sessions[key] = runner
         return self.sessions[key]
+
+    def _not_used(self, size: tuple[int, int], exc: Exception) -> None:
+        """Note, once per size, why onnxruntime does not run the net at ``size`` (torch does)."""
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        self.notes.append(f"onnxruntime not used for the {self.role} at {size}: {first}")
 
     def from_features(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """α of an evidence-reading α-Net from the image and its evidence features
@@ -443,8 +447,7 @@ class OnnxAccelerated(nn.Module):
                     export_pooled_alpha(self.pooled, path, size)
                 session = make_session(path, self.threads)
             except Exception as exc:  # export or runtime failure: keep the torch tail
-                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-                self.notes.append(f"onnxruntime not used for the alpha at {size}: {first}")
+                self._not_used(size, exc)
                 session = None
             self.pooled_sessions[size] = session
         return self.pooled_sessions[size]

@@ -9,7 +9,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 import torch
-from evmap.base.compiled import HAVE_NUMBA, njit
+from evmap.base.compiled import HAVE_NUMBA, compiled_on_first_use
 from evmap.mapping import ds
 from torch import nn
 
@@ -126,17 +126,6 @@ def _cell_mean(alpha: torch.Tensor, cells: np.ndarray, e: torch.Tensor) -> torch
     return torch.from_numpy(mean.astype(np.float32)).reshape(e.shape[0], e.shape[1], 1)
 
 
-_CELL_SUMS = None
-
-
-def _cell_sums_compiled():
-    """The compiled per-cell sum of :func:`_cell_mean` (built on first use)."""
-    global _CELL_SUMS
-    if _CELL_SUMS is None:
-        _CELL_SUMS = njit(nogil=True)(_cell_sums_loop)
-    return _CELL_SUMS
-
-
 def _cell_sums_loop(flat, values, n):  # pragma: no cover - compiled
     """``np.bincount(flat, values.astype(float64), minlength=n)`` for ``flat`` in ``[0, n)``
     (callers pass cell indices of a grid of ``n`` cells: :func:`cell_index`)."""
@@ -144,6 +133,10 @@ def _cell_sums_loop(flat, values, n):  # pragma: no cover - compiled
     for i in range(len(flat)):
         total[flat[i]] += np.float64(values[i])
     return total
+
+
+_cell_sums_compiled = compiled_on_first_use(_cell_sums_loop, nogil=True)
+"""The compiled per-cell sum of :func:`_cell_mean` (built on first use)."""
 
 
 def _finite(t: torch.Tensor) -> bool:
