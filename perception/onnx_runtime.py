@@ -457,7 +457,11 @@ class OnnxAccelerated(nn.Module):
         from .alpha_features import pooled_statistics
 
         size = (int(x.shape[-2]), int(x.shape[-1]))
-        pooled = pooled_statistics(x, self.pooled.plan)
+        return self.alpha_from_pooled(pooled_statistics(x, self.pooled.plan), size)
+
+    def alpha_from_pooled(self, pooled: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """α ``(B, H, W)`` of images of ``size`` from their pooled statistics (:attr:`pooled`'s
+        input), by the onnxruntime tail where it runs."""
         session = self._pooled_session(size)
         if session is None:
             return self.pooled(pooled, size).clamp(0, 1)

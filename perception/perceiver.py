@@ -250,6 +250,9 @@ class Perceiver:
         self.discount, self.temperature = discount, float(temperature)
         self.alpha_input_kind = alpha_input_kind
         self.scale_choice = scale_choice
+        self.alpha_reference = None
+        """A :class:`~evmap.perception.alpha_reference.ReferencedAlpha` with its recording's
+        reference (``--alpha-reference recording``): camera frames take its α; None: the α-Net's."""
         from .dual import DualBranchSegmenter
 
         self.dual = isinstance(segmenter, DualBranchSegmenter)
@@ -309,6 +312,8 @@ class Perceiver:
         learned = None
         if learned_mode and frame.trust is not None:
             learned = torch.as_tensor(frame.trust, device=self.device)
+        elif learned_mode and self.alpha_reference is not None and range_projection is None:
+            learned = self.alpha_reference(x, frame.index)[0]  # the recording's own normal
         elif learned_mode and self.alpha_net is not None and cells is not None:
             learned = alpha_on_image(self.alpha_net, x, coarse)[0]
         elif learned_mode and self.alpha_net is not None:

@@ -30,6 +30,10 @@ DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_ma
 ALPHA_MAP = ("on", "off", "map-only", "eyes")
 #: ``--alpha-scales``: every frame at its own size, or the eyes choose (docs/guide/trust.md).
 ALPHA_SCALES = ("full", "eyes")
+ALPHA_REFERENCE = ("auto", "recording", "fixed")
+ALPHA_STATISTICS = Path(__file__).resolve().parent / "data" / "alpha_statistics_kitchen.json"
+"""The training camera's statistics of the shipped image α-Nets (7-Scenes kitchen frames 0–99,
+every 5th; ``python -m evmap.perception.alpha_reference``), for ``--alpha-reference recording``."""
 EYES_MARGIN = 0.05
 """``--alpha-map on``: appearance distrust above the recording's own (the 25th percentile of its
 last 20 frames', ``MapTrust.eyes_quantile``) that starts to cost a frame its weight (chosen on
@@ -203,7 +207,8 @@ class PerceptionConfig:
     references: str | None = setting(
         panel=_NET,
         help="A map.npz, config.yaml or references JSON of another run: use its recording "
-        "references (the geometry source's levels) instead of reading them off this recording, "
+        "references (the geometry source's levels, the alpha reference; a config.yaml holds the "
+        "levels only) instead of reading them off this recording, "
         "so that parts of one recording mapped apart merge into the map of the whole.")
     lidar_sensor: str = setting(
         "auto", panel=_NET,
@@ -275,6 +280,14 @@ class PerceptionConfig:
         "(distrust within EYES_MARGIN of the 25th percentile of the last 20 frames') take the "
         "largest alpha of the image at 1, 1/2 and 1/4 of its size; other frames, and the first 20, "
         "the alpha at its own size (perception/scale_choice.py; image-only torch alpha-nets).")
+    alpha_reference: str = setting(
+        "auto", panel=_TRUST,
+        help="auto | recording | fixed: recording: the image alpha-net reads this camera's texture "
+        "statistics as the training camera's, matched to the recording's own normal (read off "
+        "frames sampled over it; a burst, shorter than half its 301-frame window, is left out; "
+        "perception/alpha_reference.py); fixed: as trained. auto: recording for real camera "
+        "recordings with a shipped image alpha-net, fixed for LiDAR, rendered sequences and others "
+        "(resolved in config.yaml).")
     alpha_working_scale: int = setting(
         0, panel=_TRUST,
         help="Run the alpha-net on camera frames shrunk (area averaging) until their shorter side is "
@@ -513,6 +526,8 @@ def validate(cfg: BuildConfig) -> None:
         (p.grid in GRIDS, f"perception.grid must be one of {', '.join(GRIDS)}"),
         (p.overlap in ("on", "off"), "perception.overlap must be on or off"),
         (p.alpha_map in ALPHA_MAP, f"perception.alpha_map must be one of {', '.join(ALPHA_MAP)}"),
+        (p.alpha_reference in ALPHA_REFERENCE,
+         f"perception.alpha_reference must be one of {', '.join(ALPHA_REFERENCE)}"),
         (
             p.alpha_working_scale == 0 or p.alpha_working_scale >= 16,
             "perception.alpha_working_scale must be 0 (off) or at least 16 rows",

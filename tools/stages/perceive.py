@@ -71,6 +71,7 @@ class PerceiveStage:
                                    p.global_alpha, p.alpha_noisy, p.alpha_clean, resolve_device(p.device),
                                    "range" if src.lidar else "rgb", p.grid,
                                    self._scale_choice(loaded.segmenter, alpha_net))  # fmt: skip
+        refs: dict = {}
         if p.references:  # another run's references, where this run does not set its own
             from .references import read_references
 
@@ -80,8 +81,12 @@ class PerceiveStage:
             elif not refs:
                 self.warn(f"references {p.references}: it holds none; this run reads its own")
         self.geometry = self._geometry()
-        if p.references and self.geometry is None:
+        if refs.get("geometry_levels") and self.geometry is None:
             self.warn(f"references {p.references}: this run has no geometry source; its levels are not used")
+        self.alpha_reference = self._alpha_reference(refs.get("alpha_reference"))
+        if refs.get("alpha_reference") and self.alpha_reference is None:
+            self.warn(f"references {p.references}: this run fuses the alpha as trained; its alpha reference is not used")
+        self.perceiver.alpha_reference = self.alpha_reference
         self.auditor = None
         if p.auditor == "flip":
             if src.lidar or self.ensemble:
@@ -189,13 +194,122 @@ class PerceiveStage:
             self.p.geometry = "off"
             return None
 
+    def _alpha_reference(self, given: dict | None):
+        """``alpha_reference``: the :class:`~evmap.perception.alpha_reference.ReferencedAlpha` of
+        the run with its recording's reference (``given``: another run's, as saved), or None for
+        the α as trained; ``auto`` and an unusable ``recording`` resolve (written back into the
+        config)."""
+        p = self.p
+        if p.alpha_reference == "fixed":
+            return None
+        why = self._alpha_reference_unusable()
+        if why is None and p.alpha_reference == "auto" and str(self.source.data.sequence).startswith("synthetic://"):
+            why = "rendered"  # evmap's own sequences: the α-Nets trained on them
+        if why is not None:
+            if p.alpha_reference == "recording":
+                self.warn(f"alpha_reference recording: {why}; the alpha is fused as trained")
+            p.alpha_reference = "fixed"
+            return None
+        referenced = self._referenced_alpha()
+        if isinstance(referenced, str):
+            if p.alpha_reference == "recording":
+                self.warn(f"alpha_reference recording: {referenced}; the alpha is fused as trained")
+            p.alpha_reference = "fixed"
+            return None
+        from evmap.perception.alpha_reference import RecordingReference
+
+        p.alpha_reference = "recording"
+        if given:
+            referenced.reference = RecordingReference.from_json(given)
+            return referenced
+        return self._read_alpha_reference(referenced)
+
+    def _alpha_reference_unusable(self) -> str | None:
+        """Why this run cannot take its recording's α reference, or None."""
+        p, src = self.p, self.source
+        if src.lidar:
+            return "it reads camera images; these are LiDAR scans"
+        if p.discount not in ("scale", "shafer", "linear") or self.perceiver.alpha_net is None:
+            return f"discount {p.discount} learns no alpha"
+        if self.perceiver.dual:
+            return "this checkpoint is dual (each branch has its own alpha)"
+        if p.alpha_working_scale:
+            return "alpha_working_scale runs the alpha-net on frames of another size"
+        return None
+
+    def _referenced_alpha(self):
+        """The :class:`ReferencedAlpha` of the run's α-Net and its training camera's statistics
+        (the shipped ones for the shipped α-Nets, else ``ALPHA.statistics.json`` beside the
+        α checkpoint), or why there is none (a string)."""
+        from evmap.perception.alpha_reference import ReferencedAlpha, load_training_statistics
+
+        from ..config import ALPHA_STATISTICS
+
+        source = Path(str(self.alpha_source))
+        beside = source.with_suffix(".statistics.json")
+        if beside.is_file():
+            path = beside
+        elif source.resolve().parent == ALPHA_STATISTICS.parent:
+            path = ALPHA_STATISTICS
+        else:
+            return f"no training camera statistics for {source.name} (write {beside.name} beside it)"
+        try:
+            return ReferencedAlpha(self.perceiver.alpha_net, load_training_statistics(path))
+        except ValueError as exc:
+            return str(exc)
+
+    def _read_alpha_reference(self, referenced):
+        """``referenced`` with the reference read off frames sampled over the run (as the run
+        sees them, corruptions included); frames that cannot be read are left out of it."""
+        from evmap.datasets import DatasetError
+        from evmap.perception.alpha_reference import DISTRUSTED_NORMAL, sample_positions
+
+        src = self.source
+        positions = sample_positions(len(src.indices))
+        skipped: list[int] = []
+
+        def frames():
+            for pos in positions:
+                i = src.indices[pos]
+                try:
+                    frame = src.sequence[i]
+                    if frame.rgb is None:
+                        raise ValueError("no RGB image")
+                    x = self.perceiver._input(frame, None)
+                except (DatasetError, ValueError, OSError):
+                    skipped.append(i)  # the run names it when it reaches the frame
+                    continue
+                yield i, x
+
+        try:
+            ref = referenced.build(frames(), len(positions))
+        except ValueError as exc:
+            self.warn(f"alpha_reference recording: {exc}; the alpha is fused as trained")
+            self.p.alpha_reference = "fixed"
+            return None
+        departed = ref.departed()
+        if departed:
+            self.warn(f"alpha_reference recording: {len(departed)} of {len(ref.frames)} sampled frames depart "
+                      f"from the recording's normal and are left out of it (frames {_listed(departed)})")  # fmt: skip
+        if ref.alpha_fixed is not None and ref.alpha_fixed < DISTRUSTED_NORMAL:
+            self.warn(f"alpha_reference recording: the alpha-net as trained distrusts this recording's normal "
+                      f"(mean alpha {ref.alpha_fixed:.2f} of sampled frames, {ref.alpha_referenced:.2f} referenced); "
+                      "it is taken as this camera's look (a recording corrupted throughout: --alpha-reference fixed)")  # fmt: skip
+        if skipped:
+            self.warn(f"alpha_reference recording: sampled frames {_listed(skipped)} could not be read; left out")
+        return referenced
+
     @property
     def references(self) -> dict:
-        """The recording references this run fused with (:mod:`.references`): ``{}`` or
-        ``{"geometry_levels": [ux, uy, uz, floor_m, ceiling_m]}``."""
-        if self.geometry is None or not self.p.geometry_levels:
-            return {}
-        return {"geometry_levels": [float(v) for v in self.p.geometry_levels]}
+        """The recording references this run fused with (:mod:`.references`): ``{}``, or
+        ``geometry_levels`` ``[ux, uy, uz, floor_m, ceiling_m]`` and ``alpha_reference``
+        (:meth:`~evmap.perception.alpha_reference.RecordingReference.to_json`)."""
+        out: dict = {}
+        if self.geometry is not None and self.p.geometry_levels:
+            out["geometry_levels"] = [float(v) for v in self.p.geometry_levels]
+        if self.alpha_reference is not None and self.alpha_reference.reference is not None:
+            out["alpha_reference"] = self.alpha_reference.reference.to_json()
+        return out
 
     @property
     def ensemble(self) -> bool:
@@ -287,3 +401,9 @@ class PerceiveStage:
             self.warn(f"frame {i}: a scan of another sensor than the network's {TRAINING_SENSOR.name} "
                       f"({r.mismatch}): its trust is scaled by {factor:g}")  # fmt: skip
         return r.frame, r.projection, r.mismatch
+
+
+def _listed(frames: list[int], most: int = 8) -> str:
+    """``frames`` as ``1, 2, 3`` (the first ``most``, then how many more)."""
+    head = ", ".join(str(f) for f in frames[:most])
+    return head if len(frames) <= most else f"{head} and {len(frames) - most} more"

@@ -1,12 +1,14 @@
 """Recording references: what map-build reads off the whole recording before it fuses a frame.
 
-Today that is the geometry source's levels (the world's up direction and the floor and ceiling
-heights along it, :func:`evmap.perception.geometry_source.scene_levels`). Two parts of one
+They are the geometry source's levels (the world's up direction and the floor and ceiling
+heights along it, :func:`evmap.perception.geometry_source.scene_levels`) and the image α-Net's
+recording reference (``--alpha-reference recording``,
+:class:`evmap.perception.alpha_reference.RecordingReference`). Two parts of one
 recording mapped apart would read their own levels off their own frames, and their merged map
 would not be the whole's; handed the whole's references (``--references``), they merge into it.
 
-A run's references are written into its ``config.yaml`` (``perception.geometry_levels``), its
-``map.npz`` (``references``, JSON) and ``metrics.json``; :func:`read_references` reads them back
+A run's references are written into its ``map.npz`` (``references``, JSON) and ``metrics.json``,
+the geometry levels also into its ``config.yaml`` (``perception.geometry_levels``); :func:`read_references` reads them back
 from any of the three, or from a JSON file ``{"geometry_levels": [ux, uy, uz, floor_m, ceiling_m]}``.
 """
 
@@ -19,7 +21,7 @@ import numpy as np
 
 from .clock import PipelineError
 
-KEYS = ("geometry_levels",)
+KEYS = ("geometry_levels", "alpha_reference")
 """The references a run can hold (each optional)."""
 
 
@@ -60,6 +62,14 @@ def read_references(path: str | Path) -> dict:
     if levels is not None and not (isinstance(levels, list) and geometry_levels_ok(levels)):
         raise PipelineError(f"{p}: geometry_levels must be 5 numbers UP_X,UP_Y,UP_Z,FLOOR_M,CEILING_M "
                             "(non-zero up, floor below ceiling)")  # fmt: skip
+    alpha = refs.get("alpha_reference")
+    if alpha is not None:
+        from evmap.perception.alpha_reference import RecordingReference
+
+        try:
+            RecordingReference.from_json(alpha)
+        except (ValueError, AttributeError) as exc:
+            raise PipelineError(f"{p}: alpha_reference: {exc}") from None
     return refs
 
 
