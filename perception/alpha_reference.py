@@ -11,7 +11,13 @@ clean frame of another camera looks blurred or foggy, and is distrusted (clean �
 Test-time adaptation of the net's input: each energy channel of the 2×2-pooled statistics is
 mapped, monotonically, from the recording's distribution to the training camera's (quantile
 matching on :data:`QUANTILES`; beyond the outer quantiles multiplicatively, so 0 stays 0 and an
-energy twice the recording's highest stays twice the training camera's highest). The colour
+energy twice the recording's highest stays twice the training camera's highest). Only the part of
+the difference beyond the training camera's own spread is mapped: each quantile's log ratio is
+shrunk towards 0 by the channel's *band* — the farthest any single training frame lies from the
+training camera's pooled quantiles (:func:`fit_training_statistics`; ≈ 0.25, a factor 1.3, on the
+kitchen). A recording that differs from the training camera no more than the training camera's
+own frames do keeps the α as trained; a rendered camera with 4–5× less texture energy is lifted
+by the rest. The colour
 channels, the anisotropy and the colour-noise energy are not mapped: exposure is physics, not a
 camera's style, and noise in the colour channels is what the colour part detects. A frame that
 looks like the recording's normal then looks like a clean training frame; a departure from it —
@@ -153,7 +159,8 @@ class StatisticsMap:
 
 def load_training_statistics(path: str | Path) -> dict[str, np.ndarray]:
     """``{channel: quantiles (len(QUANTILES),)}`` of a training camera's statistics file (written
-    by :func:`fit_training_statistics`).
+    by :func:`fit_training_statistics`), and ``{"band:" + channel: (1,)}`` its bands (0 where the
+    file has none).
 
     Raises:
         ValueError: the file is unreadable or its quantiles are not those of :data:`QUANTILES`.
@@ -163,13 +170,25 @@ def load_training_statistics(path: str | Path) -> dict[str, np.ndarray]:
         doc = json.loads(p.read_text())
         q = np.asarray(doc["quantiles"], np.float64)
         stats = {k: np.asarray(v, np.float64) for k, v in doc["channels"].items()}
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        bands = {f"band:{k}": np.array([float(v)]) for k, v in doc.get("bands", {}).items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"{p}: not a training statistics file ({type(exc).__name__}: {exc})") from None
     if q.shape != QUANTILES.shape or not np.allclose(q, QUANTILES):
         raise ValueError(f"{p}: quantiles {q.tolist()[:3]}… are not evmap's {QUANTILES.tolist()[:3]}…")
     if any(v.shape != QUANTILES.shape or not np.all(np.isfinite(v)) for v in stats.values()):
         raise ValueError(f"{p}: each channel needs {len(QUANTILES)} finite quantiles")
-    return stats
+    if any(not (np.isfinite(v[0]) and v[0] >= 0) for v in bands.values()):
+        raise ValueError(f"{p}: bands must be finite and >= 0")
+    return {**stats, **bands}
+
+
+def banded(recording: np.ndarray, training: np.ndarray, band: float) -> np.ndarray:
+    """The quantiles a channel is mapped to: ``training`` (Q,) where it lies beyond ``band``
+    (natural log) of ``recording`` (Q,), brought ``band`` closer to it; ``recording`` itself
+    within the band (kept increasing)."""
+    g = np.log((training + _EPS) / (recording + _EPS))
+    g = np.sign(g) * np.maximum(np.abs(g) - band, 0.0)
+    return np.maximum.accumulate(np.maximum((recording + _EPS) * np.exp(g) - _EPS, 0.0))
 
 
 @dataclass
@@ -233,8 +252,9 @@ class RecordingReference:
         if key not in self._cache:
             med, _ = self.normal(index)
             rows = [j for j, n in enumerate(self.channels) if n in order and n in training]
-            self._cache[key] = StatisticsMap(med[rows], np.stack([training[self.channels[j]] for j in rows]),
-                                             [order.index(self.channels[j]) for j in rows])  # fmt: skip
+            target = [banded(med[j], training[self.channels[j]], float(training.get(f"band:{self.channels[j]}", [0.0])[0]))
+                      for j in rows]  # fmt: skip
+            self._cache[key] = StatisticsMap(med[rows], np.stack(target), [order.index(self.channels[j]) for j in rows])
         return self._cache[key]
 
     def to_json(self) -> dict:
@@ -266,11 +286,11 @@ class RecordingReference:
         return ref
 
 
-def departure(samples: np.ndarray, median: np.ndarray) -> np.ndarray:
+def departure(samples: np.ndarray, median: np.ndarray, per_channel: bool = False) -> np.ndarray:
     """``(S,)``: per sample ``(S, M, Q)``, the largest over channels of the median over quantiles of
-    ``|log((s + ε) / (median + ε))|``."""
-    ratio = np.abs(np.log((samples + _EPS) / (median[None] + _EPS)))
-    return np.median(ratio, axis=-1).max(axis=-1)
+    ``|log((s + ε) / (median + ε))|`` (``per_channel``: ``(S, M)``, each channel's)."""
+    ratio = np.median(np.abs(np.log((samples + _EPS) / (median[None] + _EPS))), axis=-1)
+    return ratio if per_channel else ratio.max(axis=-1)
 
 
 class ReferencedAlpha:
@@ -363,14 +383,21 @@ def fit_training_statistics(sequence: str, frames: str, out: str | Path) -> dict
     start, stop, step = (int(v) if v else None for v in (frames.split(":") + ["", ""])[:3])
     used = range(start or 0, min(stop or len(seq), len(seq)), step or 1)
     rows: list[list[np.ndarray]] = [[] for _ in CHANNELS]
+    per_frame = []
     for i in used:
         x = torch.from_numpy(np.ascontiguousarray(seq[i].rgb)).permute(2, 0, 1)[None].float() / 255
-        pooled = pooled_statistics(x, plan).numpy()[0]
+        pooled = pooled_statistics(x, plan)
+        per_frame.append(frame_quantiles(pooled, plan))
         for c in range(len(CHANNELS)):
-            rows[c].append(pooled[c].reshape(-1)[::_STRIDE])
+            rows[c].append(pooled.numpy()[0, c].reshape(-1)[::_STRIDE])
+    pooled_q = {n: np.round(np.quantile(np.concatenate(r).astype(np.float64), QUANTILES), 7)
+                for n, r in zip(CHANNELS, rows, strict=True)}  # fmt: skip
+    # a channel's band: the farthest one training frame lies from the pooled quantiles
+    frames_q = np.stack(per_frame)  # (F, len(MAPPED), Q)
+    spread = departure(frames_q, np.stack([pooled_q[n] for n in MAPPED]), per_channel=True)
     doc = {"camera": f"{sequence} frames {frames} ({len(used)} frames)", "quantiles": QUANTILES.tolist(),
-           "channels": {n: np.round(np.quantile(np.concatenate(r).astype(np.float64), QUANTILES), 7).tolist()
-                        for n, r in zip(CHANNELS, rows, strict=True)}}  # fmt: skip
+           "channels": {n: q.tolist() for n, q in pooled_q.items()},
+           "bands": {n: round(float(spread[:, j].max()), 4) for j, n in enumerate(MAPPED)}}  # fmt: skip
     Path(out).write_text(json.dumps(doc, indent=1) + "\n")
     return doc
 

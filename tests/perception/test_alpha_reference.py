@@ -16,6 +16,7 @@ from evmap.perception.alpha_reference import (
     RecordingReference,
     ReferencedAlpha,
     StatisticsMap,
+    banded,
     frame_quantiles,
     load_training_statistics,
     sample_positions,
@@ -48,6 +49,20 @@ def test_the_map_by_hand():
     out = m.apply(pooled)
     assert torch.equal(out[:, [0, 1, 2, 4]], pooled[:, [0, 1, 2, 4]])  # other channels untouched
     np.testing.assert_allclose(out[0, 3].numpy(), 2 * pooled[0, 3].numpy(), rtol=1e-6)
+
+
+def test_the_training_cameras_own_spread_is_left_alone():
+    """Within a channel's band (log ratio) nothing is mapped; beyond it, the rest of the ratio."""
+    r = BASE
+    np.testing.assert_array_equal(banded(r, 1.25 * r, np.log(1.3)), r)  # inside the band
+    lifted = banded(r, 2.0 * r, 0.3)  # a factor 2, less the band's e^0.3
+    np.testing.assert_allclose(lifted + 1e-4, (r + 1e-4) * np.exp(np.log((2 * r + 1e-4) / (r + 1e-4)) - 0.3))
+    np.testing.assert_allclose(banded(r, 0.25 * r, 0.0), 0.25 * r)  # no band: the training quantiles
+    ref = RecordingReference(np.array([0]), np.tile(r, (len(MAPPED), 1))[None], MAPPED)
+    training = {**{n: 1.25 * r for n in MAPPED}, **{f"band:{n}": np.array([np.log(1.3)]) for n in MAPPED}}
+    m = ref.map_at(0, training, ["red", "green", "blue", *MAPPED])
+    v = np.array([0.0, 0.02, 0.3, 0.9])
+    np.testing.assert_allclose(m.map_values(0, v), v, rtol=1e-6)  # the identity
 
 
 def test_a_burst_at_the_start_is_left_out():
@@ -143,8 +158,9 @@ def test_a_smoother_camera_is_read_as_the_training_one(shipped_net):
 def test_the_shipped_training_statistics():
     stats = load_training_statistics(ALPHA_STATISTICS)
     assert set(MAPPED) <= set(stats)
-    for n in MAPPED:  # quantile functions of energies: non-negative, increasing
+    for n in MAPPED:  # quantile functions of energies: non-negative, increasing; a band each
         assert np.all(stats[n] >= 0) and np.all(np.diff(stats[n]) >= 0)
+        assert 0.1 < stats[f"band:{n}"][0] < 0.5  # a kitchen frame strays 1.1–1.6× from the pool
 
 
 runner = CliRunner()

@@ -6,7 +6,9 @@ One pass over the frames builds, side by side and from the same segmenter output
 - the variants on the sequence corrupted in **bursts** (``BurstCorruptedSequence``): ``none``
   (V1), ``global`` (V2, one α for every pixel), ``oracle`` (V3 with the exact corruption mask:
   α = 0 on corrupted pixels, 1 elsewhere — the map that never fuses them), one ``alpha:NAME``
-  per α-Net and ``alpha:NAME+ema`` (the first α-Net, temporally filtered);
+  per α-Net and ``alpha:NAME+ema`` (the first α-Net, temporally filtered); ``alpha:NAME+ref``
+  per image α-Net with a known training camera: as ``--alpha-reference recording`` fuses it, each
+  run's reference read off its own sampled frames (the corrupted run's bursts included);
 - ``clean+alpha:NAME``: the α-Net applied to the clean sequence (selectivity: it should agree with
   the reference on nearly every voxel);
 - camera frames: ``alpha:NAME+map`` (map-aware trust on top of the α-Net: ``--alpha-map
@@ -195,17 +197,24 @@ class _Benchmark:
                     nets[f"{name}@{working_scale}"] = WorkingScale(net.inner if isinstance(net, WorkingScale) else net,
                                                                    working_scale)  # fmt: skip
                     self.net_sources[f"{name}@{working_scale}"] = f"{self.net_sources[name]} at a shorter side of {working_scale}"
-        self.nets = nets
         self.kinds = kinds = tuple(kinds) if kinds else (LIDAR_KINDS if lidar else CAMERA_KINDS)
         self.schedule_args = {"severities": list(severities), "region": region,
                               "corrupted_fraction": corrupted_fraction, "burst_len": burst_len,
                               "coverage": coverage, "seed": seed}  # fmt: skip
         self.bursts = BurstCorruptedSequence(base, kinds, severities, corrupted_fraction, burst_len, region,
                                              coverage, seed)  # fmt: skip
+        self.nets = nets
         self.events = sorted({e[:2] for e in self.bursts.schedule if e is not None})
         self.event_id = {e: j for j, e in enumerate(self.events)}
         self.k = k = len(loaded.class_names)
         self.seg = Perceiver(loaded.segmenter, None, "none")
+        # each image α-Net with a shipped training camera also as --alpha-reference recording
+        # fuses it (NAME+ref): the corrupted and the clean run each read their own reference off
+        # their own sampled frames before the pass
+        self.ref_runs = {} if lidar else self._references(nets)
+        for v, (n, _, _) in self.ref_runs.items():
+            nets[v] = nets[n]  # its Perceiver discounts with the α given; the net is not run
+            self.net_sources[v] = f"{self.net_sources[n]} with the recording reference"
         self.rules = {"none": Perceiver(None, None, "none"),
                       "global": Perceiver(None, None, "global", global_alpha=global_alpha),
                       "oracle": Perceiver(None, None, "mask", alpha_noisy=0.0, alpha_clean=1.0)}  # fmt: skip
@@ -246,14 +255,45 @@ class _Benchmark:
         proj = spherical_projection(frame.points, width=2048)
         return proj, transform_points(frame.points, frame.world_from_sensor, 0.5, 100.0)
 
-    def perceive(self, frame, proj):
-        """Evidence (grid, K), every α-Net's α (grid) and the networks' input for one frame."""
+    def _references(self, nets: dict) -> dict:
+        """``{NAME+ref: (NAME, corrupted run's, clean run's ReferencedAlpha)}`` of the image
+        α-Nets whose training camera's statistics are known, each reference read off the
+        sampled frames of its run."""
+        from evmap.perception.alpha_reference import ReferencedAlpha, load_training_statistics, sample_positions
+
+        from ..config import alpha_statistics_for
+
+        out = {}
+        positions = sample_positions(len(self.base))
+        for n, net in nets.items():
+            path = alpha_statistics_for(self.net_sources[n])
+            if path is None or "@" in n or getattr(net, "uses_evidence", False):
+                continue
+            try:
+                runs = [ReferencedAlpha(net, load_training_statistics(path)) for _ in range(2)]
+            except ValueError:  # not an α-Net of context nets
+                continue
+            for ra, corrupted in zip(runs, (True, False), strict=True):
+                frames = ((j, self.seg._input(self._frame(j, corrupted), None)) for j in positions)
+                ra.build(frames, len(positions))
+            out[f"{n}+ref"] = (n, *runs)
+        return out
+
+    def _frame(self, i: int, corrupted: bool):
+        clean = self.base[i]
+        return self.bursts.corrupt_frame(i, clean) if corrupted else clean
+
+    def perceive(self, frame, proj, i: int = 0, corrupted: bool = False):
+        """Evidence (grid, K), every α-Net's α (grid) and the networks' input for frame ``i`` of
+        the corrupted or the clean run."""
         import torch
         from evmap.perception.alpha_net import predict_alpha
 
         x = self.seg._input(frame, proj)
         e = self.loaded.segmenter(x)  # (1, K, H, W)
-        alphas = {n: predict_alpha(net, x, e)[0] for n, net in self.nets.items()}
+        alphas = {n: predict_alpha(net, x, e)[0] for n, net in self.nets.items() if n not in self.ref_runs}
+        for v, (_, ra_corrupted, ra_clean) in self.ref_runs.items():
+            alphas[v] = (ra_corrupted if corrupted else ra_clean)(x, i)[0]
         e = e[0].movedim(0, -1)
         if proj is not None:
             rows, cols = torch.as_tensor(proj.rows), torch.as_tensor(proj.cols)
@@ -271,12 +311,14 @@ class _Benchmark:
         frame = self.bursts.corrupt_frame(i, clean)
         event = self.bursts.schedule[i]
         proj_c, bp_c = self.project(clean)
-        e_c, a_c, x_c = self.perceive(clean, proj_c)
+        e_c, a_c, x_c = self.perceive(clean, proj_c, i)
         if event is None:
-            bp, e_x, a_x, x_x = bp_c, e_c, a_c, x_c
+            bp, e_x, a_x, x_x = bp_c, e_c, dict(a_c), x_c
+            for v, (_, ra_corrupted, _) in self.ref_runs.items():  # the corrupted run's own reference
+                a_x[v] = ra_corrupted(x_c, i)[0].float().numpy()
         else:
             proj, bp = self.project(frame)
-            e_x, a_x, x_x = self.perceive(frame, proj)
+            e_x, a_x, x_x = self.perceive(frame, proj, i, corrupted=True)
         mask = frame.noise_mask if frame.noise_mask is not None else np.zeros(e_x.shape[:-1], bool)
         ref_obs = self.rules["none"].observe(e_c, None, None)
         self.fuse(self.reference, ref_obs, bp_c)

@@ -54,6 +54,11 @@ def clean_recordings(shared: Path) -> dict[str, tuple[list[tuple[str, np.ndarray
         )
     room = open_sequence(DARK_ROOM)
     out["room-dark"] = ([(f"frame {i}", room[i].rgb) for i in range(len(room))], 10)
+    replica = sorted((shared / "data" / "replica-office0-sem").glob("frame-*.color.jpg"))
+    if replica:
+        from evmap.datasets.frame_files import read_rgb
+
+        out["replica"] = ([(p.name, read_rgb(p)) for p in replica], 4)
     return out
 
 
@@ -78,11 +83,10 @@ def clean_image_sets(
     city = sorted((data / "cityscapes-frame").glob("*_leftImg8bit_full.png"))
     if city:
         sets["cityscapes"] = [(p.name, read_rgb(p)) for p in city]
-    replica = sorted((data / "replica-office0-sem").glob("frame-*.color.jpg"))[::4]
-    if replica:
-        sets["replica"] = [(p.name, read_rgb(p)) for p in replica]
-    frames, step = recordings["room-dark"]
-    sets["room-dark"] = frames[::step]
+    for name in ("replica", "room-dark"):
+        if name in recordings:
+            frames, step = recordings[name]
+            sets[name] = frames[::step]
     return sets
 
 
@@ -149,6 +153,45 @@ def score_sets_choosing_scales(net, sets: dict, recordings: dict) -> dict:
     return out
 
 
+def score_sets_with_reference(net, sets: dict, recordings: dict, training: dict) -> dict:
+    """:func:`score_sets` for α-Net ``net`` as ``--alpha-reference recording`` fuses it
+    (:mod:`evmap.perception.alpha_reference`): each set of ``recordings`` is a recording whose
+    reference is read off its sampled frames at each size; every other image (a photo) is a
+    recording of one frame, its own reference. Each set's figures also give the mean α of the
+    reference's samples under the fixed α-Net (``reference_fixed_alpha_x1``)."""
+    import torch
+    from evmap.perception.alpha_reference import ReferencedAlpha, sample_positions
+
+    def x_of(rgb):
+        return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255.0
+
+    def referenced(frames):  # [(index, rgb)] of one recording, in order
+        ra = ReferencedAlpha(net, training)
+        positions = sample_positions(len(frames))
+        ra.build(((frames[j][0], x_of(frames[j][1])) for j in positions), len(positions))
+        return ra
+
+    out: dict[str, dict] = {}
+    with torch.inference_mode():
+        for name, images in sets.items():
+            frames, step = recordings.get(name, (None, 1))
+            rows = [{"image": label, "size": list(rgb.shape[1::-1])} for label, rgb in images]
+            fixed_of_samples = {}
+            for s in SCALES:
+                key = f"alpha_x{s:g}"
+                if frames is None:  # photos: each a recording of one frame
+                    for row, (_, rgb) in zip(rows, images, strict=True):
+                        row[key] = float(referenced([(0, resize(rgb, s))])(x_of(resize(rgb, s)), 0).mean())
+                    continue
+                small = [(j, resize(rgb, s)) for j, (_, rgb) in enumerate(frames)]
+                ra = referenced(small)
+                fixed_of_samples[f"reference_fixed_alpha_x{s:g}"] = ra.reference.alpha_fixed
+                for r, (j, rgb) in enumerate(small[::step]):
+                    rows[r][key] = float(ra(x_of(rgb), j * step).mean())
+            out[name] = {**_set_figures(rows), **fixed_of_samples}
+    return out
+
+
 def _set_figures(rows: list[dict]) -> dict:
     """A set's figures (see the module docstring) from its images' ``alpha_x1``, ``alpha_x0.5``
     and ``alpha_x0.25``."""
@@ -198,6 +241,11 @@ def run(
         else:  # the α-Net reads the image only: no need to run the segmenter
             perceiver = _ImageOnly(loaded.alpha_net)
         results[ck or loaded.alpha_source] = score_sets(perceiver, sets)
+        training = _training_statistics(ck or loaded.alpha_source)
+        if training is not None and not getattr(loaded.alpha_net, "uses_evidence", False):
+            results[f"{ck or loaded.alpha_source} + recording reference"] = score_sets_with_reference(
+                loaded.alpha_net, sets, recordings, training
+            )
         if scale_choice and not getattr(loaded.alpha_net, "uses_evidence", False):
             results[f"{ck or loaded.alpha_source} + eyes' scales"] = score_sets_choosing_scales(
                 loaded.alpha_net, sets, recordings
@@ -206,6 +254,16 @@ def run(
     out_json.write_text(json.dumps({"segmenter": segmenter, "targets": {"clean": CLEAN_TARGET,
                         "resolution": RESOLUTION_TOLERANCE}, "results": results}, indent=2))  # fmt: skip
     return results
+
+
+def _training_statistics(source: str):
+    """The training camera's statistics of an α checkpoint as map-build finds them, or None."""
+    from evmap.perception.alpha_reference import load_training_statistics
+
+    from ..config import alpha_statistics_for
+
+    path = alpha_statistics_for(source)
+    return None if path is None else load_training_statistics(path)
 
 
 class _ImageOnly:

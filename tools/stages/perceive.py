@@ -243,16 +243,12 @@ class PerceiveStage:
         α checkpoint), or why there is none (a string)."""
         from evmap.perception.alpha_reference import ReferencedAlpha, load_training_statistics
 
-        from ..config import ALPHA_STATISTICS
+        from ..config import alpha_statistics_for
 
-        source = Path(str(self.alpha_source))
-        beside = source.with_suffix(".statistics.json")
-        if beside.is_file():
-            path = beside
-        elif source.resolve().parent == ALPHA_STATISTICS.parent:
-            path = ALPHA_STATISTICS
-        else:
-            return f"no training camera statistics for {source.name} (write {beside.name} beside it)"
+        path = alpha_statistics_for(self.alpha_source)
+        if path is None:
+            source = Path(str(self.alpha_source))
+            return f"no training camera statistics for {source.name} (write {source.stem}.statistics.json beside it)"
         try:
             return ReferencedAlpha(self.perceiver.alpha_net, load_training_statistics(path))
         except ValueError as exc:
