@@ -53,6 +53,7 @@ from typing import Final
 
 import numpy as np
 import torch
+from evmap.base.compiled import HAVE_NUMBA, compiled_on_first_use
 from torch import nn
 
 QUANTILES: Final[np.ndarray] = np.linspace(0.02, 0.98, 25)
@@ -88,6 +89,7 @@ MAX_SAMPLES: Final[int] = 256
 MEASURED_SAMPLES: Final[int] = 16
 """Samples whose fixed and referenced α :meth:`ReferencedAlpha.build` measures (evenly chosen)."""
 
+_KNOTS: Final[int] = 32  # the compiled map's padded knot count (≥ len(QUANTILES) + 1, a power of 2)
 _EPS: Final[float] = 1e-4  # energies are ≈ 1e-3 … 1: the log ratio's floor
 _STRIDE: Final[int] = 3  # every 3rd pooled value enters a frame's quantiles
 
@@ -149,12 +151,60 @@ class StatisticsMap:
         out[hi] = t[-1] + (v[hi] - r[-1]) * (t[-1] / max(r[-1], _EPS))
         return out.astype(np.float32)
 
-    def apply(self, pooled: torch.Tensor) -> torch.Tensor:
-        """``pooled (B, C, h, w)`` with its mapped channels mapped (a new tensor)."""
-        out = pooled.detach().float().cpu().numpy().copy()
-        for row, c in enumerate(self.channels):
-            out[:, c] = self.map_values(row, out[:, c])
+    def apply(self, pooled: torch.Tensor, in_place: bool = False) -> torch.Tensor:
+        """``pooled (B, C, h, w)`` float32 with its mapped channels mapped: a new tensor, or
+        ``pooled`` itself with ``in_place`` (compiled where numba is, :meth:`map_values` otherwise)."""
+        out = pooled.detach().float().cpu().numpy()
+        if not in_place or not out.flags.writeable or not out.flags.c_contiguous:
+            out = np.ascontiguousarray(out).copy()
+        if HAVE_NUMBA:
+            r, t = self.recording, self.training
+            lo = t[:, 0] / np.maximum(r[:, 0], _EPS)
+            hi = t[:, -1] / np.maximum(r[:, -1], _EPS)
+            xs, ys = (np.full((len(r), _KNOTS), np.inf), np.zeros((len(r), _KNOTS)))
+            xs[:, : r.shape[1]], ys[:, : r.shape[1]] = r, t
+            _map_compiled()(out, np.asarray(self.channels, np.int64), xs, ys, lo, hi)
+        else:
+            for row, c in enumerate(self.channels):
+                out[:, c] = self.map_values(row, out[:, c])
         return torch.from_numpy(out)
+
+
+def _map_loop(values, channels, xs, ys, lo, hi):  # pragma: no cover - compiled
+    """In place: ``values (B, C, h, w)`` float32, channel ``channels[m]`` through the piecewise
+    linear map of knots ``xs[m] → ys[m]`` (``np.interp``; ``xs`` padded with +inf to 32 knots),
+    ``v·lo[m]`` below and ``ys[m, -1] + (v − last)·hi[m]`` above them. The knot is found by a
+    branch-free binary search (a data-dependent branch per halving costs more than the rest)."""
+    nb, _, h, w = values.shape
+    q = xs.shape[1]
+    slopes = np.zeros(xs.shape)
+    for m in range(len(channels)):
+        c = channels[m]
+        n = 0
+        while n + 1 < q and np.isfinite(xs[m, n + 1]):
+            n += 1  # the last real knot
+        for k in range(n):
+            slopes[m, k] = (ys[m, k + 1] - ys[m, k]) / (xs[m, k + 1] - xs[m, k])
+        first, last = xs[m, 0], xs[m, n]
+        for b in range(nb):
+            for i in range(h):
+                for j in range(w):
+                    v = values[b, c, i, j]
+                    a = 0
+                    half = 16
+                    while half > 0:
+                        a += half * (xs[m, a + half] <= v)
+                        half //= 2
+                    a = min(a, n - 1)
+                    out = ys[m, a] + (v - xs[m, a]) * slopes[m, a]
+                    if v < first:
+                        out = v * lo[m]
+                    elif v > last:
+                        out = ys[m, n] + (v - last) * hi[m]
+                    values[b, c, i, j] = out
+
+
+_map_compiled = compiled_on_first_use(_map_loop, nogil=True)
 
 
 def load_training_statistics(path: str | Path) -> dict[str, np.ndarray]:
@@ -366,8 +416,8 @@ class ReferencedAlpha:
 
     def __call__(self, x: torch.Tensor, index: int) -> torch.Tensor:
         """α ``(1, H, W)`` of frame ``index`` of the recording, input ``x (1, 3, H, W)``."""
-        pooled = self.statistics(x)
-        return self.from_pooled(self._map(index).apply(pooled), (int(x.shape[-2]), int(x.shape[-1])))
+        pooled = self.statistics(x)  # a fresh array: mapped in place
+        return self.from_pooled(self._map(index).apply(pooled, in_place=True), (int(x.shape[-2]), int(x.shape[-1])))
 
 
 def fit_training_statistics(sequence: str, frames: str, out: str | Path) -> dict:

@@ -189,3 +189,26 @@ def test_map_build_resolves_and_warns(tmp_path):
     metrics, config = _build(tmp_path / "global", "--alpha-reference", "recording", "--discount", "global")
     assert "alpha_reference: fixed" in config
     assert any("learns no alpha" in w for w in metrics["warnings"]), metrics["warnings"]
+
+
+@pytest.mark.parametrize("shape", [(1, 11, 121, 163), (2, 6, 7, 1), (1, 6, 1, 300)])
+def test_the_compiled_map_equals_numpys(shape, monkeypatch):
+    """The numba kernel against np.interp with the tails, on skewed energies with exact knots,
+    zeros, NaN and values far beyond the quantiles (run under NUMBA_BOUNDSCHECK=1 in CI)."""
+    import evmap.perception.alpha_reference as ar
+
+    rng = np.random.default_rng(sum(shape))
+    p = rng.gamma(0.4, 0.05, shape).astype(np.float32)
+    c = [3, 5] if shape[1] == 6 else list(range(3, 9))
+    r = np.quantile(p[:, c].reshape(len(c), -1) if shape[0] == 1 else p[0, c].reshape(len(c), -1), QUANTILES, axis=1).T
+    flat = p.reshape(-1)
+    flat[: min(6, flat.size)] = np.array([0.0, r[0, 0], r[0, -1], 50.0, np.nan, r[0, 7]], np.float32)[: min(6, flat.size)]
+    m = StatisticsMap(r, 3 * r**1.2 + 0.01, c)
+    fast = m.apply(torch.from_numpy(p)).numpy()
+    monkeypatch.setattr(ar, "HAVE_NUMBA", False)
+    slow = m.apply(torch.from_numpy(p)).numpy()
+    np.testing.assert_allclose(fast, slow, rtol=1e-6, atol=1e-9)
+    assert np.isnan(fast).sum() == np.isnan(slow).sum()
+    inplace = torch.from_numpy(p.copy())
+    monkeypatch.setattr(ar, "HAVE_NUMBA", True)
+    assert m.apply(inplace, in_place=True).data_ptr() == inplace.data_ptr()
