@@ -86,7 +86,7 @@ MAX_SAMPLES_SPACING: Final[int] = 10
 MAX_SAMPLES: Final[int] = 256
 """At most this many samples (a longer recording's are spaced further apart)."""
 
-MEASURED_SAMPLES: Final[int] = 16
+MEASURED_SAMPLES: Final[int] = 8
 """Samples whose fixed and referenced α :meth:`ReferencedAlpha.build` measures (evenly chosen)."""
 
 _KNOTS: Final[int] = 32  # the compiled map's padded knot count (≥ len(QUANTILES) + 1, a power of 2)
