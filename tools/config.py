@@ -30,20 +30,12 @@ DEFAULT_ALPHA_RANGE = Path(__file__).resolve().parent / "data" / "alpha_range_ma
 ALPHA_MAP = ("on", "off", "map-only", "eyes")
 #: ``--alpha-scales``: every frame at its own size, or the eyes choose (docs/guide/trust.md).
 ALPHA_SCALES = ("full", "eyes")
+#: ``--alpha-reference``: the recording's own normal or the α as trained (docs/guide/trust.md).
 ALPHA_REFERENCE = ("auto", "recording", "fixed")
 ALPHA_STATISTICS = Path(__file__).resolve().parent / "data" / "alpha_statistics_kitchen.json"
 """The training camera's statistics of the shipped image α-Nets (7-Scenes kitchen frames 0–99,
 every 5th; ``python -m evmap.perception.alpha_reference``), for ``--alpha-reference recording``."""
 
-
-def alpha_statistics_for(alpha_source: str | Path) -> Path | None:
-    """The training camera's statistics file of an α checkpoint: ``ALPHA.statistics.json``
-    beside it, else :data:`ALPHA_STATISTICS` for the shipped α-Nets; None when it has none."""
-    source = Path(str(alpha_source))
-    beside = source.with_suffix(".statistics.json")
-    if beside.is_file():
-        return beside
-    return ALPHA_STATISTICS if source.resolve().parent == ALPHA_STATISTICS.parent else None
 EYES_MARGIN = 0.05
 """``--alpha-map on``: appearance distrust above the recording's own (the 25th percentile of its
 last 20 frames', ``MapTrust.eyes_quantile``) that starts to cost a frame its weight (chosen on
@@ -647,6 +639,16 @@ def resolve_device(device: str) -> str:
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def alpha_statistics_for(alpha_source: str | Path) -> Path | None:
+    """The training camera's statistics file of an α checkpoint: ``ALPHA.statistics.json``
+    beside it, else :data:`ALPHA_STATISTICS` for the shipped α-Nets; None when it has none."""
+    source = Path(str(alpha_source))
+    beside = source.with_suffix(".statistics.json")
+    if beside.is_file():
+        return beside
+    return ALPHA_STATISTICS if source.resolve().parent == ALPHA_STATISTICS.parent else None
 
 
 def geometry_levels_ok(values) -> bool:
