@@ -17,9 +17,9 @@ shrunk towards 0 by the channel's *band* — the farthest any single training fr
 training camera's pooled quantiles (:func:`fit_training_statistics`; ≈ 0.25, a factor 1.3, on the
 kitchen). A recording that differs from the training camera no more than the training camera's
 own frames do keeps the α as trained; a rendered camera with 4–5× less texture energy is lifted
-by the rest. The colour
-channels, the anisotropy and the colour-noise energy are not mapped: exposure is physics, not a
-camera's style, and noise in the colour channels is what the colour part detects. A frame that
+by the rest. The colour channels, the anisotropy and the colour-noise energy are not mapped:
+exposure is physics, not a camera's style, and noise in the colour channels is what the colour
+part detects. A frame that
 looks like the recording's normal then looks like a clean training frame; a departure from it —
 blur, noise, fog, a dark or bright frame — is still one, now measured from this camera's normal.
 
@@ -29,8 +29,8 @@ frame the element-wise median of the samples within ``window`` frames of it. Gua
 
 - *a burst (at the start or anywhere)*: a median over samples spread over the recording; a sample
   more than a factor of 2 (:data:`DEPARTURE`) away from the median of its window is a departure,
-  left out, and the median taken again — so a burst shorter than half the window never becomes
-  the normal;
+  left out, and the median taken again — so a burst covering fewer than half of a window's
+  samples never becomes the normal;
 - *a slow change of lighting*: the window (:data:`WINDOW` frames) moves with the frame, so the
   normal follows a change slower than the window;
 - *a recording corrupted throughout*: it is its own normal — a camera cannot be told from a
@@ -39,8 +39,8 @@ frame the element-wise median of the samples within ``window`` frames of it. Gua
   :data:`DISTRUSTED_NORMAL` (build such a recording with ``--alpha-reference fixed``).
 
 :class:`ReferencedAlpha` runs an α-Net on a frame with its window's map: the compiled statistics,
-the map (≈ 1 ms at 640×480) and the same pooled tail as the fixed α, so it costs what the fixed α
-costs.
+the map (compiled, in place: ≈ 3–6 ms at 640×480 on 2 cores) and the same pooled tail as the
+fixed α (≈ 45 ms there).
 """
 
 from __future__ import annotations
