@@ -119,6 +119,30 @@ def score_sets(perceiver, sets: dict[str, list[tuple[str, np.ndarray]]]) -> dict
     return out
 
 
+def _score_per_size(sets: dict, recordings: dict, photo, recording) -> dict:
+    """Per set, each image's mean α at each of :data:`SCALES` and the set's figures, the sets of
+    ``recordings`` (:func:`clean_recordings`) as recordings, every other image (a photo) as a
+    recording of one frame: ``photo(rgb)`` is a photo's mean α at one size, ``recording(frames,
+    step)`` ``(alphas, extras)``: the mean α of every ``step``-th of a recording's ``frames`` at one
+    size (in order) and figures to add to the set's, keyed by the size's suffix."""
+    out: dict[str, dict] = {}
+    for name, images in sets.items():
+        frames, step = recordings.get(name, (None, 1))
+        rows = [{"image": label, "size": list(rgb.shape[1::-1])} for label, rgb in images]
+        extras: dict = {}
+        for s in SCALES:
+            key = f"alpha_x{s:g}"
+            if frames is None:  # photos: each a recording of one frame
+                alphas, more = [photo(resize(rgb, s)) for _, rgb in images], {}
+            else:
+                alphas, more = recording([resize(rgb, s) for _, rgb in frames], step)
+            for row, a in zip(rows, alphas, strict=True):
+                row[key] = a
+            extras.update({f"{k}_x{s:g}": v for k, v in more.items()})
+        out[name] = {**_set_figures(rows), **extras}
+    return out
+
+
 def score_sets_choosing_scales(net, sets: dict, recordings: dict) -> dict:
     """:func:`score_sets` for α-Net ``net`` (image-only) as ``--alpha-scales eyes`` fuses it:
     the sets of ``recordings`` (:func:`clean_recordings`) run frame by frame, a fresh choice per
@@ -129,27 +153,20 @@ def score_sets_choosing_scales(net, sets: dict, recordings: dict) -> dict:
     def choosing():
         return _ImageOnly(net, ScaleChoice(net))
 
-    out: dict[str, dict] = {}
-    for name, images in sets.items():
-        frames, step = recordings.get(name, (None, 1))
-        rows = [{"image": label, "size": list(rgb.shape[1::-1])} for label, rgb in images]
-        smaller = {}
+    def recording(frames, step):
+        p, taken, alphas = choosing(), 0, []
+        for j, rgb in enumerate(frames):
+            before = p.choice.chosen
+            a = mean_alpha(p, rgb)
+            if j % step == 0:
+                alphas.append(a)
+                taken += p.choice.chosen > before
+        return alphas, {"seen_smaller": taken}
+
+    out = _score_per_size(sets, recordings, lambda rgb: mean_alpha(choosing(), rgb), recording)
+    for name, figures in out.items():  # a photo is never seen smaller
         for s in SCALES:
-            key = f"alpha_x{s:g}"
-            if frames is None:  # photos: each a recording of one frame
-                for row, (_, rgb) in zip(rows, images, strict=True):
-                    row[key] = mean_alpha(choosing(), resize(rgb, s))
-                smaller[f"seen_smaller_x{s:g}"] = 0
-                continue
-            p, taken = choosing(), 0
-            for j, (_, rgb) in enumerate(frames):
-                before = p.choice.chosen
-                a = mean_alpha(p, resize(rgb, s))
-                if j % step == 0:
-                    rows[j // step][key] = a
-                    taken += p.choice.chosen > before
-            smaller[f"seen_smaller_x{s:g}"] = taken
-        out[name] = {**_set_figures(rows), **smaller}
+            figures.setdefault(f"seen_smaller_x{s:g}", 0)
     return out
 
 
@@ -161,35 +178,25 @@ def score_sets_with_reference(net, sets: dict, recordings: dict, training: dict)
     reference's samples under the fixed α-Net (``reference_fixed_alpha_x1``)."""
     import torch
     from evmap.perception.alpha_reference import ReferencedAlpha, sample_positions
+    from evmap.perception.segmenter import make_input
 
     def x_of(rgb):
-        return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255.0
+        return make_input(torch.tensor(rgb)[None])
 
-    def referenced(frames):  # [(index, rgb)] of one recording, in order
+    def referenced(frames):  # [rgb] of one recording, in order
         ra = ReferencedAlpha(net, training)
         positions = sample_positions(len(frames))
-        ra.build(((frames[j][0], x_of(frames[j][1])) for j in positions), len(positions))
+        ra.build(((j, x_of(frames[j])) for j in positions), len(positions))
         return ra
 
-    out: dict[str, dict] = {}
+    def recording(frames, step):
+        ra = referenced(frames)
+        alphas = [float(ra(x_of(rgb), j).mean()) for j, rgb in enumerate(frames) if j % step == 0]
+        return alphas, {"reference_fixed_alpha": ra.reference.alpha_fixed}
+
     with torch.inference_mode():
-        for name, images in sets.items():
-            frames, step = recordings.get(name, (None, 1))
-            rows = [{"image": label, "size": list(rgb.shape[1::-1])} for label, rgb in images]
-            fixed_of_samples = {}
-            for s in SCALES:
-                key = f"alpha_x{s:g}"
-                if frames is None:  # photos: each a recording of one frame
-                    for row, (_, rgb) in zip(rows, images, strict=True):
-                        row[key] = float(referenced([(0, resize(rgb, s))])(x_of(resize(rgb, s)), 0).mean())
-                    continue
-                small = [(j, resize(rgb, s)) for j, (_, rgb) in enumerate(frames)]
-                ra = referenced(small)
-                fixed_of_samples[f"reference_fixed_alpha_x{s:g}"] = ra.reference.alpha_fixed
-                for r, (j, rgb) in enumerate(small[::step]):
-                    rows[r][key] = float(ra(x_of(rgb), j * step).mean())
-            out[name] = {**_set_figures(rows), **fixed_of_samples}
-    return out
+        return _score_per_size(sets, recordings, lambda rgb: float(referenced([rgb])(x_of(rgb), 0).mean()),
+                               recording)  # fmt: skip
 
 
 def _set_figures(rows: list[dict]) -> dict:
