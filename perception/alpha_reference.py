@@ -136,19 +136,26 @@ class StatisticsMap:
 
     def __init__(self, recording: np.ndarray, training: np.ndarray, channels: list[int]) -> None:
         r = np.maximum.accumulate(np.asarray(recording, np.float64), axis=-1)
-        self.recording = r + 1e-9 * np.arange(r.shape[-1])  # strictly increasing for np.interp
-        self.training = np.asarray(training, np.float64)
+        self.recording = r = r + 1e-9 * np.arange(r.shape[-1])  # strictly increasing for np.interp
+        self.training = t = np.asarray(training, np.float64)
         self.channels = list(channels)
-        if self.recording.shape != self.training.shape or len(self.channels) != len(self.training):
+        if r.shape != t.shape or len(self.channels) != len(t):
             raise ValueError("recording and training quantiles must have one row per mapped channel")
+        # the tails' gains, and the knots as the compiled map reads them (padded, with slopes)
+        self.lo, self.hi = t[:, 0] / np.maximum(r[:, 0], _EPS), t[:, -1] / np.maximum(r[:, -1], _EPS)
+        q = r.shape[1]
+        self._xs, self._ys = np.full((len(r), _KNOTS), np.inf), np.zeros((len(r), _KNOTS))
+        self._xs[:, :q], self._ys[:, :q] = r, t
+        self._slopes = np.zeros((len(r), _KNOTS))
+        self._slopes[:, : q - 1] = np.diff(t, axis=1) / np.diff(r, axis=1)
 
     def map_values(self, row: int, v: np.ndarray) -> np.ndarray:
         """Mapped values (float32) of channel row ``row`` for values ``v``."""
         r, t = self.recording[row], self.training[row]
         out = np.interp(v, r, t)
         lo, hi = v < r[0], v > r[-1]
-        out[lo] = v[lo] * (t[0] / max(r[0], _EPS))
-        out[hi] = t[-1] + (v[hi] - r[-1]) * (t[-1] / max(r[-1], _EPS))
+        out[lo] = v[lo] * self.lo[row]
+        out[hi] = t[-1] + (v[hi] - r[-1]) * self.hi[row]
         return out.astype(np.float32)
 
     def apply(self, pooled: torch.Tensor, in_place: bool = False) -> torch.Tensor:
@@ -158,33 +165,27 @@ class StatisticsMap:
         if not in_place or not out.flags.writeable or not out.flags.c_contiguous:
             out = np.ascontiguousarray(out).copy()
         if HAVE_NUMBA:
-            r, t = self.recording, self.training
-            lo = t[:, 0] / np.maximum(r[:, 0], _EPS)
-            hi = t[:, -1] / np.maximum(r[:, -1], _EPS)
-            xs, ys = (np.full((len(r), _KNOTS), np.inf), np.zeros((len(r), _KNOTS)))
-            xs[:, : r.shape[1]], ys[:, : r.shape[1]] = r, t
-            _map_compiled()(out, np.asarray(self.channels, np.int64), xs, ys, lo, hi)
+            _map_compiled()(out, np.asarray(self.channels, np.int64), self._xs, self._ys, self._slopes,
+                            self.lo, self.hi)  # fmt: skip
         else:
             for row, c in enumerate(self.channels):
                 out[:, c] = self.map_values(row, out[:, c])
         return torch.from_numpy(out)
 
 
-def _map_loop(values, channels, xs, ys, lo, hi):  # pragma: no cover - compiled
+def _map_loop(values, channels, xs, ys, slopes, lo, hi):  # pragma: no cover - compiled
     """In place: ``values (B, C, h, w)`` float32, channel ``channels[m]`` through the piecewise
-    linear map of knots ``xs[m] → ys[m]`` (``np.interp``; ``xs`` padded with +inf to 32 knots),
+    linear map of knots ``xs[m] → ys[m]`` with ``slopes[m]`` between them (``np.interp``; ``xs``
+    padded with +inf to 32 knots),
     ``v·lo[m]`` below and ``ys[m, -1] + (v − last)·hi[m]`` above them. The knot is found by a
     branch-free binary search (a data-dependent branch per halving costs more than the rest)."""
     nb, _, h, w = values.shape
     q = xs.shape[1]
-    slopes = np.zeros(xs.shape)
     for m in range(len(channels)):
         c = channels[m]
         n = 0
         while n + 1 < q and np.isfinite(xs[m, n + 1]):
             n += 1  # the last real knot
-        for k in range(n):
-            slopes[m, k] = (ys[m, k + 1] - ys[m, k]) / (xs[m, k + 1] - xs[m, k])
         first, last = xs[m, 0], xs[m, n]
         for b in range(nb):
             for i in range(h):
@@ -427,6 +428,7 @@ def fit_training_statistics(sequence: str, frames: str, out: str | Path) -> dict
     from evmap.datasets import open_sequence
 
     from .alpha_features import StatisticsPlan, pooled_statistics
+    from .segmenter import make_input
 
     plan = StatisticsPlan(True, True)
     seq = open_sequence(sequence)
@@ -435,8 +437,7 @@ def fit_training_statistics(sequence: str, frames: str, out: str | Path) -> dict
     rows: list[list[np.ndarray]] = [[] for _ in CHANNELS]
     per_frame = []
     for i in used:
-        x = torch.from_numpy(np.ascontiguousarray(seq[i].rgb)).permute(2, 0, 1)[None].float() / 255
-        pooled = pooled_statistics(x, plan)
+        pooled = pooled_statistics(make_input(torch.tensor(seq[i].rgb)[None]), plan)
         per_frame.append(frame_quantiles(pooled, plan))
         for c in range(len(CHANNELS)):
             rows[c].append(pooled.numpy()[0, c].reshape(-1)[::_STRIDE])

@@ -205,17 +205,9 @@ class PerceiveStage:
         why = self._alpha_reference_unusable()
         if why is None and p.alpha_reference == "auto" and str(self.source.data.sequence).startswith("synthetic://"):
             why = "rendered"  # evmap's own sequences: the α-Nets trained on them
-        if why is not None:
-            if p.alpha_reference == "recording":
-                self.warn(f"alpha_reference recording: {why}; the alpha is fused as trained")
-            p.alpha_reference = "fixed"
-            return None
-        referenced = self._referenced_alpha()
+        referenced = self._referenced_alpha() if why is None else why
         if isinstance(referenced, str):
-            if p.alpha_reference == "recording":
-                self.warn(f"alpha_reference recording: {referenced}; the alpha is fused as trained")
-            p.alpha_reference = "fixed"
-            return None
+            return self._as_trained(referenced, warn=p.alpha_reference == "recording")
         from evmap.perception.alpha_reference import RecordingReference
 
         p.alpha_reference = "recording"
@@ -223,6 +215,13 @@ class PerceiveStage:
             referenced.reference = RecordingReference.from_json(given)
             return referenced
         return self._read_alpha_reference(referenced)
+
+    def _as_trained(self, why: str, warn: bool) -> None:
+        """The run fuses the α as trained (``alpha_reference fixed`` in its config); ``warn``: it
+        says why in a warning."""
+        if warn:
+            self.warn(f"alpha_reference recording: {why}; the alpha is fused as trained")
+        self.p.alpha_reference = "fixed"
 
     def _alpha_reference_unusable(self) -> str | None:
         """Why this run cannot take its recording's α reference, or None."""
@@ -280,9 +279,7 @@ class PerceiveStage:
         try:
             ref = referenced.build(frames(), len(positions))
         except ValueError as exc:
-            self.warn(f"alpha_reference recording: {exc}; the alpha is fused as trained")
-            self.p.alpha_reference = "fixed"
-            return None
+            return self._as_trained(str(exc), warn=True)
         departed = ref.departed()
         if departed:
             self.warn(f"alpha_reference recording: {len(departed)} of {len(ref.frames)} sampled frames depart "
